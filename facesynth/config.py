@@ -1,0 +1,200 @@
+"""Typed YAML configuration: schemas, loading, ``--set`` overrides, validation.
+
+Each stage declares its section as ``{key: Field(...)}``; a command's schema is a dict
+``{section: {key: Field}}``. `load_config` merges defaults < YAML file < ``--set`` overrides and
+rejects unknown keys, wrong types and missing required values *before* any work starts,
+naming the key, where it came from and what was expected.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import yaml
+
+from .errors import ConfigError
+
+Schema = Mapping[str, Mapping[str, "Field"]]
+
+
+@dataclass(frozen=True)
+class Field:
+    """One config value.
+
+    Attributes:
+        default: value when neither file nor ``--set`` gives one (deep-copied).
+        type: expected Python type(s) after YAML parsing (``float`` also accepts ints).
+        help: one line for ``--help`` and the README's config reference.
+        choices: allowed values, if restricted.
+        required: must be given (default is ignored).
+        nullable: ``null`` is accepted.
+        check: extra validation; returns an error text or None.
+    """
+
+    default: Any
+    type: type | tuple[type, ...]
+    help: str
+    choices: tuple | None = None
+    required: bool = False
+    nullable: bool = False
+    check: Callable[[Any], str | None] | None = None
+
+
+def _type_name(t: type | tuple[type, ...]) -> str:
+    ts = t if isinstance(t, tuple) else (t,)
+    names = {int: "integer", float: "number", str: "string", bool: "true/false", list: "list", dict: "mapping"}
+    return " or ".join(names.get(x, x.__name__) for x in ts)
+
+
+def _type_ok(value: Any, t: type | tuple[type, ...]) -> bool:
+    ts = t if isinstance(t, tuple) else (t,)
+    for x in ts:
+        if x is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+            return True
+        if x is int and isinstance(value, int) and not isinstance(value, bool):
+            return True
+        if x not in (int, float) and isinstance(value, x):
+            return True
+    return False
+
+
+def defaults(schema: Schema) -> dict:
+    """The config made of every field's default."""
+    return {s: {k: copy.deepcopy(f.default) for k, f in fields.items()} for s, fields in schema.items()}
+
+
+def parse_override(text: str) -> tuple[str, str, Any]:
+    """``section.key=value`` -> (section, key, YAML-typed value)."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r}: expected section.key=value")
+    lhs, rhs = text.split("=", 1)
+    parts = lhs.strip().split(".")
+    if len(parts) != 2 or not all(parts):
+        raise ConfigError(f"--set {text!r}: the key must be section.key (e.g. render.interpolation)")
+    try:
+        value = yaml.safe_load(rhs) if rhs.strip() else ""
+    except yaml.YAMLError as e:
+        raise ConfigError(f"--set {text!r}: value is not valid YAML ({e})") from None
+    return parts[0], parts[1], value
+
+
+def load_yaml(path: str | os.PathLike) -> dict:
+    """Safe-load a YAML mapping; errors name the file."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as e:
+        raise ConfigError(f"config file {p}: cannot read ({e.strerror or e})") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        raise ConfigError(f"config file {p}: not valid YAML ({e})") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {p}: expected a mapping of sections, got {type(data).__name__}")
+    return data
+
+
+def load_config(schema: Schema, path: str | os.PathLike | None = None,
+                overrides: list[str] | tuple[str, ...] = (), extra: Mapping[str, Mapping[str, Any]] | None = None) -> dict:
+    """Defaults < YAML file < `extra` (CLI options) < ``--set`` overrides, validated.
+
+    Args:
+        schema: ``{section: {key: Field}}``.
+        path: optional YAML file with the same sections.
+        overrides: ``section.key=value`` strings (values typed by YAML).
+        extra: values from dedicated CLI options (None values are ignored).
+    Returns:
+        The effective config, a plain dict of dicts.
+    Raises:
+        ConfigError naming the key, its source and the expectation.
+    """
+    cfg = defaults(schema)
+    given: dict[tuple[str, str], str] = {}
+
+    def put(section: str, key: str, value: Any, source: str) -> None:
+        if section not in schema:
+            raise ConfigError(f"{source}: unknown section {section!r} (expected one of: {', '.join(schema)})")
+        if key not in schema[section]:
+            raise ConfigError(f"{source}: unknown key {section}.{key} (known keys in {section}: "
+                              f"{', '.join(schema[section])})")
+        cfg[section][key] = value
+        given[(section, key)] = source
+
+    if path is not None:
+        data = load_yaml(path)
+        for section, body in data.items():
+            if section not in schema:
+                raise ConfigError(f"config file {path}: unknown section {section!r} "
+                                  f"(expected one of: {', '.join(schema)})")
+            if body is None:
+                continue
+            if not isinstance(body, dict):
+                raise ConfigError(f"config file {path}: section {section!r} must be a mapping")
+            for key, value in body.items():
+                put(section, str(key), value, f"config file {path}")
+    for section, body in (extra or {}).items():
+        for key, value in body.items():
+            if value is not None:
+                put(section, key, value, f"option for {section}.{key}")
+    for text in overrides:
+        section, key, value = parse_override(text)
+        put(section, key, value, f"--set {text}")
+
+    for section, fields in schema.items():
+        for key, f in fields.items():
+            value = cfg[section][key]
+            source = given.get((section, key), "default")
+            where = f"{section}.{key} (from {source})"
+            if f.required and (section, key) not in given:
+                raise ConfigError(f"{section}.{key} is required: {f.help}")
+            if value is None:
+                if f.nullable or f.required is False and f.default is None:
+                    continue
+                raise ConfigError(f"{where}: must not be null; expected {_type_name(f.type)}")
+            if not _type_ok(value, f.type):
+                raise ConfigError(f"{where}: expected {_type_name(f.type)}, got {value!r} "
+                                  f"({type(value).__name__})")
+            if f.type is float or (isinstance(f.type, tuple) and float in f.type and int not in f.type):
+                if isinstance(value, int):
+                    cfg[section][key] = value = float(value)
+            if f.choices is not None and value not in f.choices:
+                raise ConfigError(f"{where}: {value!r} is not one of {', '.join(map(str, f.choices))}")
+            if f.check is not None:
+                err = f.check(value)
+                if err:
+                    raise ConfigError(f"{where}: {err}")
+    return cfg
+
+
+def config_hash(section: Mapping[str, Any]) -> str:
+    """Stable short sha256 of a config section (keys sorted, JSON)."""
+    blob = json.dumps(section, sort_keys=True, default=str).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def dump_config(cfg: Mapping[str, Any], path: str | os.PathLike) -> Path:
+    """Write the effective config as YAML (atomically) so the run can be repeated."""
+    from .io import atomic_write_bytes
+
+    text = "# effective configuration of this run (facesynth writes this file; reuse with --config)\n"
+    text += yaml.safe_dump(json.loads(json.dumps(cfg, default=str)), sort_keys=False)
+    return atomic_write_bytes(Path(path), text.encode())
+
+
+def schema_help(schema: Schema) -> str:
+    """Markdown-ish reference of every key: ``section.key (type, default): help``."""
+    lines = []
+    for section, fields in schema.items():
+        for key, f in fields.items():
+            d = "required" if f.required else f"default {f.default!r}"
+            ch = f"; one of {', '.join(map(str, f.choices))}" if f.choices else ""
+            lines.append(f"{section}.{key} ({_type_name(f.type)}, {d}{ch}): {f.help}")
+    return "\n".join(lines)

@@ -1,0 +1,125 @@
+"""Robust image reading and encoding shared by every stage.
+
+Every stage reads inputs through `read_image`, so grayscale, RGBA, 16-bit, CMYK JPEG and
+EXIF-rotated inputs come out the same way: uint8 BGR (H, W, 3), and bad files raise
+`ItemError` with a reason code instead of crashing a worker.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .errors import ItemError
+
+DEFAULT_MAX_PIXELS = 100_000_000  # refuse decompression bombs (e.g. a 30000x30000 PNG)
+
+
+def image_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from the file header without decoding the pixels; None if unknown."""
+    import io
+
+    from PIL import Image
+
+    Image.MAX_IMAGE_PIXELS = None  # we apply our own limit below
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            return im.size
+    except Exception:
+        return None
+
+
+def _has_alpha(data: bytes) -> bool:
+    import io
+
+    from PIL import Image
+
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            return im.mode in ("RGBA", "LA", "PA") or (im.mode == "P" and "transparency" in im.info)
+    except Exception:
+        return False
+
+
+def decode_image(data: bytes, name: str = "<bytes>", max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
+    """Decode encoded image bytes to uint8 BGR (H, W, 3), honouring EXIF orientation.
+
+    Alpha is composited over white; 16-bit is scaled to 8-bit; gray is replicated.
+    Raises ItemError ``empty_file``, ``too_large`` or ``unreadable_image``.
+    """
+    if len(data) == 0:
+        raise ItemError("empty_file", f"{name}: file is empty (0 bytes)")
+    size = image_size(data)
+    if size is not None and size[0] * size[1] > max_pixels:
+        raise ItemError("too_large", f"{name}: {size[0]}x{size[1]} pixels exceeds the limit of "
+                        f"{max_pixels} (image.max_pixels)")
+    buf = np.frombuffer(data, np.uint8)
+    if _has_alpha(data):
+        img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+        if img is not None:
+            img = _flatten_alpha(img)
+    else:
+        img = cv2.imdecode(buf, cv2.IMREAD_COLOR)  # applies EXIF orientation, converts CMYK/gray/16-bit
+    if img is None or img.size == 0:
+        raise ItemError("unreadable_image", f"{name}: not a decodable image")
+    if img.dtype != np.uint8:
+        img = _to_uint8(img)
+    if img.ndim == 2:
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    return np.ascontiguousarray(img)
+
+
+def read_image(path: str | os.PathLike, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
+    """Read an image file as uint8 BGR (H, W, 3). Raises ItemError ``missing_file`` & co."""
+    p = Path(path)
+    try:
+        data = p.read_bytes()
+    except FileNotFoundError:
+        raise ItemError("missing_file", f"{p}: no such file") from None
+    except IsADirectoryError:
+        raise ItemError("unreadable_image", f"{p}: is a directory") from None
+    except PermissionError:
+        raise ItemError("unreadable_image", f"{p}: permission denied") from None
+    return decode_image(data, str(p), max_pixels)
+
+
+def _to_uint8(img: np.ndarray) -> np.ndarray:
+    if img.dtype == np.uint16:
+        return (img >> 8).astype(np.uint8)
+    if np.issubdtype(img.dtype, np.floating):
+        return np.clip(img * 255.0, 0, 255).astype(np.uint8)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def _flatten_alpha(img: np.ndarray) -> np.ndarray:
+    """Composite a BGRA / gray+alpha image over white, returning BGR."""
+    if img.dtype != np.uint8:
+        img = _to_uint8(img)
+    if img.ndim == 2:
+        return cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    if img.shape[2] == 2:  # gray + alpha
+        img = cv2.cvtColor(img[:, :, 0], cv2.COLOR_GRAY2BGR), img[:, :, 1]
+        bgr, a = img
+    elif img.shape[2] == 4:
+        bgr, a = img[:, :, :3], img[:, :, 3]
+    else:
+        return img[:, :, :3]
+    a = a.astype(np.float32)[:, :, None] / 255.0
+    return (bgr.astype(np.float32) * a + 255.0 * (1.0 - a) + 0.5).astype(np.uint8)
+
+
+def encode_image(img: np.ndarray, fmt: str = "jpg", quality: int = 95) -> bytes:
+    """Encode uint8 BGR (H, W, 3) as ``jpg`` (quality 1-100) or ``png`` bytes."""
+    fmt = fmt.lower().lstrip(".")
+    if fmt in ("jpg", "jpeg"):
+        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    elif fmt == "png":
+        ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    else:
+        raise ValueError(f"unknown image format {fmt!r} (expected jpg or png)")
+    if not ok:
+        raise RuntimeError(f"OpenCV could not encode a {img.shape} image as {fmt}")
+    return buf.tobytes()

@@ -1,0 +1,122 @@
+"""The baked lookup table of one (shape, target pose): what each output pixel sees in 3D.
+
+A table is one ``.npz`` file written by ``facesynth bake`` and read with ``allow_pickle=False``.
+Coordinates are in the model frame, millimetres, face looking towards +z, y up.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+REGION_NONE, REGION_FACE, REGION_HEAD, REGION_BACK_PLANE, REGION_SIDE_PLANE = 0, 1, 2, 3, 4
+REGION_NAMES = {0: "none", 1: "face", 2: "head", 3: "back_plane", 4: "side_plane"}
+
+
+@dataclass
+class LookupTable:
+    """Per-pixel 3D points of one baked view.
+
+    Attributes:
+        U: float32 (H, W, 3) 3D point (mm, model frame) seen at each pixel; NaN where no hit.
+        region: uint8 (H, W) 0 none, 1 face, 2 head/neck/ears, 3 back plane, 4 side plane.
+        normal: float32 (H, W, 3) unit surface normal at the hit (model frame); NaN where no hit.
+        eye_mask: bool (H, W) eye regions in this view (never mirrored by soft symmetry).
+        landmarks3d: float32 (68, 3) iBUG landmarks on this shape (mm); NaN rows for points
+            with no fixed vertex (jaw contour).
+        landmarks_visible: bool (68,) landmark has a fixed point and is seen in this view.
+        K: float64 (3, 3) target intrinsics (pixels).
+        R: float64 (3, 3), t: float64 (3,) target extrinsics: projecting U with K[R|t] gives
+            back each pixel's own (x, y) (pixel centres at integer coordinates).
+        yaw, pitch, roll: target pose in degrees; shape_index: which generic shape.
+        meta: dict with at least ``model_sha256``, ``config_hash``, ``facesynth_version``.
+    """
+
+    U: np.ndarray
+    region: np.ndarray
+    normal: np.ndarray
+    eye_mask: np.ndarray
+    landmarks3d: np.ndarray
+    landmarks_visible: np.ndarray
+    K: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    yaw: float
+    pitch: float
+    roll: float
+    shape_index: int
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(height, width) in pixels."""
+        return self.U.shape[0], self.U.shape[1]
+
+    @property
+    def name(self) -> str:
+        """Readable file stem, e.g. ``shape03_yaw40_pitch00`` (``_roll..`` only when non-zero)."""
+        return table_name(self.shape_index, self.yaw, self.pitch, self.roll)
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write atomically (temp file, fsync, rename) as compressed npz; returns the path."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        arrays = dict(
+            U=self.U.astype(np.float32), region=self.region.astype(np.uint8),
+            normal=self.normal.astype(np.float32), eye_mask=self.eye_mask.astype(bool),
+            landmarks3d=self.landmarks3d.astype(np.float32),
+            landmarks_visible=self.landmarks_visible.astype(bool),
+            K=np.asarray(self.K, np.float64), R=np.asarray(self.R, np.float64),
+            t=np.asarray(self.t, np.float64).reshape(3),
+            yaw=np.float64(self.yaw), pitch=np.float64(self.pitch), roll=np.float64(self.roll),
+            shape_index=np.int64(self.shape_index), meta=np.array(json.dumps(self.meta, sort_keys=True)),
+        )
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=path.parent)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                np.savez_compressed(f, **arrays)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "LookupTable":
+        """Read a table written by `save` (no pickle)."""
+        with np.load(path, allow_pickle=False) as z:
+            return cls(
+                U=z["U"], region=z["region"], normal=z["normal"], eye_mask=z["eye_mask"],
+                landmarks3d=z["landmarks3d"], landmarks_visible=z["landmarks_visible"],
+                K=z["K"], R=z["R"], t=z["t"], yaw=float(z["yaw"]), pitch=float(z["pitch"]),
+                roll=float(z["roll"]), shape_index=int(z["shape_index"]),
+                meta=json.loads(str(z["meta"])),
+            )
+
+
+def table_name(shape_index: int, yaw: float, pitch: float, roll: float = 0.0) -> str:
+    """File stem of a table: ``shape03_yaw40_pitch00``; negative angles as ``m``: ``pitchm10``."""
+
+    def ang(v: float) -> str:
+        s = f"{abs(v):02.0f}" if float(v).is_integer() else f"{abs(v):04.1f}".replace(".", "p")
+        return ("m" if v < 0 else "") + s
+
+    name = f"shape{shape_index:02d}_yaw{ang(yaw)}_pitch{ang(pitch)}"
+    if roll:
+        name += f"_roll{ang(roll)}"
+    return name
+
+
+def load_index(tables_dir: str | os.PathLike) -> list[dict]:
+    """Entries of a bake's ``index.json``: each has ``file``, ``shape_index``, ``yaw``, ``pitch``,
+    ``roll`` (file relative to `tables_dir`)."""
+    p = Path(tables_dir) / "index.json"
+    with open(p, encoding="utf-8") as f:
+        return json.load(f)["tables"]

@@ -1,0 +1,44 @@
+"""Shared test fixtures: where ../shared is, and skips with a clear reason where it is not."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("FACESYNTH_SHARED", ROOT.parent / "shared"))
+FACES = SHARED / "faces"
+SFM_MIRROR = SHARED / "models-src" / "sfm"
+
+
+def need(path: Path, what: str) -> Path:
+    """Skip the calling test unless `path` exists."""
+    if not path.exists():
+        pytest.skip(f"{what} not found at {path} (set FACESYNTH_SHARED to the shared data folder)")
+    return path
+
+
+@pytest.fixture
+def lfw_dir() -> Path:
+    return need(FACES / "lfw-view1", "LFW View 1")
+
+
+@pytest.fixture
+def gt_dir() -> Path:
+    return need(FACES / "landmarks-gt", "ground-truth landmark images")
+
+
+@pytest.fixture
+def umist_dir() -> Path:
+    return need(FACES / "umist", "UMIST pose sweeps")
+
+
+@pytest.fixture
+def sfm_env(tmp_path, monkeypatch) -> Path:
+    """Point the model mirror at ../shared and the cache at a fresh temp dir."""
+    need(SFM_MIRROR / "sfm_shape_3448.bin", "Surrey Face Model mirror")
+    monkeypatch.setenv("FACESYNTH_MIRROR", str(SFM_MIRROR))
+    monkeypatch.setenv("FACESYNTH_CACHE", str(tmp_path / "cache"))
+    return SFM_MIRROR
