@@ -1,0 +1,208 @@
+"""Manifests: the list of items a job works on.
+
+Three formats are read, detected from the first line:
+- CSV/TSV with a header and a ``path`` column (optional ``key``, ``subject``, ``landmarks``,
+  ``face_x, face_y, face_w, face_h``; other columns are kept in `Item.extra`);
+- IJB-A / Janus metadata CSV as-is (``TEMPLATE_ID, SUBJECT_ID, FILE, MEDIA_ID, ..., FACE_X,
+  FACE_Y, FACE_WIDTH, FACE_HEIGHT``);
+- a plain list, one image path per line, ``#`` comments.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+from dataclasses import dataclass, field
+from pathlib import Path, PurePosixPath
+
+from .errors import ConfigError
+
+IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".ppm", ".pgm", ".tif", ".tiff", ".webp")
+
+
+@dataclass(frozen=True)
+class Item:
+    """One input image.
+
+    Attributes:
+        key: unique id, e.g. ``Aaron_Eckhart/Aaron_Eckhart_0001`` (path relative to root without
+            extension by default). Never trusted as a path: see `facesynth.paths`.
+        path: absolute image path.
+        subject: identity label; default the parent folder name.
+        landmarks: per-item landmark file (manifest column ``landmarks``), or None.
+        box: face box (x, y, w, h) in pixels, or None.
+        extra: every other manifest column, as strings (e.g. TEMPLATE_ID, MEDIA_ID).
+    """
+
+    key: str
+    path: Path
+    subject: str
+    landmarks: Path | None = None
+    box: tuple[float, float, float, float] | None = None
+    extra: dict = field(default_factory=dict, compare=False, hash=False)
+
+
+def default_key(path: str, root: Path) -> str:
+    """Path relative to `root` (POSIX, without extension); the path itself if outside root."""
+    p = Path(path)
+    try:
+        rel = p.resolve().relative_to(root.resolve()) if p.is_absolute() else Path(path)
+    except ValueError:
+        rel = Path(*p.parts[1:]) if p.is_absolute() else p
+    return str(PurePosixPath(*rel.parts).with_suffix(""))
+
+
+def ijba_key(file: str, sighting_id: str | None) -> str:
+    """Key of an IJB-A row: the file without extension, ``#<SIGHTING_ID>`` when given (a file
+    can hold several faces; the same sighting in several templates is one item)."""
+    stem = str(PurePosixPath(file.replace("\\", "/")).with_suffix(""))
+    return f"{stem}#{sighting_id}" if sighting_id not in (None, "") else stem
+
+
+def _resolve(path: str, root: Path) -> Path:
+    p = Path(os.path.expanduser(path))
+    return p if p.is_absolute() else (root / p)
+
+
+def _check_text(value: str, where: str) -> str:
+    if "\x00" in value:
+        raise ConfigError(f"{where}: NUL byte in value {value!r}")
+    return value
+
+
+def _box(row: dict, names: tuple[str, str, str, str], where: str) -> tuple[float, float, float, float] | None:
+    vals = [row.get(n) for n in names]
+    if all(v in (None, "") for v in vals):
+        return None
+    try:
+        x, y, w, h = (float(v) for v in vals)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{where}: face box columns {', '.join(names)} must be numbers, got {vals}") from None
+    return (x, y, w, h)
+
+
+def read_manifest(path: str | os.PathLike, root: str | os.PathLike | None = None) -> list[Item]:
+    """Read a manifest in any of the three formats.
+
+    Args:
+        path: the manifest file.
+        root: folder relative paths resolve against (default: the manifest's folder).
+    Returns:
+        Items in manifest order.
+    Raises:
+        ConfigError: unreadable file, missing ``path`` column, bad box values, duplicate keys
+            (all listed).
+    """
+    mpath = Path(path)
+    root_p = Path(root) if root is not None else mpath.resolve().parent
+    try:
+        text = mpath.read_text(encoding="utf-8-sig")
+    except OSError as e:
+        raise ConfigError(f"manifest {mpath}: cannot read ({e.strerror or e})") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"manifest {mpath}: not UTF-8 text") from None
+    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    if not lines:
+        return []
+    first = lines[0]
+    delim = "\t" if "\t" in first else ","
+    header = [h.strip() for h in first.split(delim)]
+    upper = [h.upper() for h in header]
+    if "FILE" in upper and "TEMPLATE_ID" in upper:
+        items = _read_ijba(lines, root_p, mpath)
+    elif "path" in [h.lower() for h in header]:
+        items = _read_table(lines, delim, root_p, mpath)
+    elif delim == "," and len(header) > 1 and not Path(first).suffix.lower() in IMAGE_EXTENSIONS:
+        raise ConfigError(f"manifest {mpath}: header {header} has no 'path' column "
+                          "(CSV/TSV manifests need a header with a 'path' column)")
+    else:
+        items = []
+        for n, ln in enumerate(lines, 1):
+            p = _check_text(ln.strip(), f"manifest {mpath} line {n}")
+            full = _resolve(p, root_p)
+            items.append(Item(key=default_key(str(full), root_p), path=full.absolute(),
+                              subject=full.parent.name))
+    _check_duplicates(items, mpath)
+    return items
+
+
+def _read_table(lines: list[str], delim: str, root: Path, mpath: Path) -> list[Item]:
+    reader = csv.DictReader(io.StringIO("\n".join(lines)), delimiter=delim)
+    reader.fieldnames = [f.strip() for f in reader.fieldnames or []]
+    lower = {f.lower(): f for f in reader.fieldnames}
+    known = {"path", "key", "subject", "landmarks", "face_x", "face_y", "face_w", "face_h"}
+    items = []
+    for n, raw in enumerate(reader, 2):
+        row = {k.lower(): (v or "").strip() for k, v in raw.items() if k is not None}
+        where = f"manifest {mpath} row {n}"
+        if not row.get("path"):
+            raise ConfigError(f"{where}: empty 'path'")
+        p = _check_text(row["path"], where)
+        full = _resolve(p, root)
+        key = _check_text(row.get("key") or default_key(str(full), root), where)
+        subject = _check_text(row.get("subject") or full.parent.name, where)
+        lm = row.get("landmarks")
+        items.append(Item(
+            key=key, path=full.absolute(), subject=subject,
+            landmarks=_resolve(_check_text(lm, where), root).absolute() if lm else None,
+            box=_box(row, ("face_x", "face_y", "face_w", "face_h"), where),
+            extra={lower[k]: v for k, v in row.items() if k not in known and k in lower},
+        ))
+    return items
+
+
+def _read_ijba(lines: list[str], root: Path, mpath: Path) -> list[Item]:
+    reader = csv.DictReader(io.StringIO("\n".join(lines)))
+    reader.fieldnames = [f.strip().upper() for f in reader.fieldnames or []]
+    items: dict[str, Item] = {}
+    for n, raw in enumerate(reader, 2):
+        row = {k: (v or "").strip() for k, v in raw.items() if k is not None}
+        where = f"manifest {mpath} row {n}"
+        file = _check_text(row.get("FILE", ""), where)
+        if not file:
+            raise ConfigError(f"{where}: empty FILE")
+        key = ijba_key(file, row.get("SIGHTING_ID"))
+        if key in items:  # the same face in another template: one item, templates listed
+            prev = items[key]
+            tids = prev.extra.get("TEMPLATE_IDS", "").split(";")
+            if row.get("TEMPLATE_ID") and row["TEMPLATE_ID"] not in tids:
+                prev.extra["TEMPLATE_IDS"] = ";".join(tids + [row["TEMPLATE_ID"]])
+            continue
+        full = _resolve(file, root)
+        extra = {k: v for k, v in row.items() if k not in ("FILE",)}
+        extra["TEMPLATE_IDS"] = row.get("TEMPLATE_ID", "")
+        items[key] = Item(key=key, path=full.absolute(), subject=row.get("SUBJECT_ID") or full.parent.name,
+                          box=_box(row, ("FACE_X", "FACE_Y", "FACE_WIDTH", "FACE_HEIGHT"), where), extra=extra)
+    return list(items.values())
+
+
+def _check_duplicates(items: list[Item], mpath: Path) -> None:
+    seen: dict[str, int] = {}
+    for it in items:
+        seen[it.key] = seen.get(it.key, 0) + 1
+    dups = [k for k, c in seen.items() if c > 1]
+    if dups:
+        shown = ", ".join(dups[:20]) + (f" … ({len(dups)} in all)" if len(dups) > 20 else "")
+        raise ConfigError(f"manifest {mpath}: duplicate keys: {shown} (give a 'key' column to disambiguate)")
+
+
+def list_images(folder: str | os.PathLike) -> list[Path]:
+    """Every image file below `folder`, sorted (for building a manifest from a tree)."""
+    root = Path(folder)
+    return sorted(p for p in root.rglob("*") if p.suffix.lower() in IMAGE_EXTENSIONS and p.is_file())
+
+
+def write_manifest(items_or_paths, path: str | os.PathLike) -> Path:
+    """Write a CSV manifest with a ``path`` column (and key/subject for Items)."""
+    from .io import atomic_write_text
+
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["path", "key", "subject"])
+    for it in items_or_paths:
+        if isinstance(it, Item):
+            w.writerow([str(it.path), it.key, it.subject])
+        else:
+            w.writerow([str(it), "", ""])
+    return atomic_write_text(path, buf.getvalue())

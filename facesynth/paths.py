@@ -1,0 +1,40 @@
+"""Output paths built from untrusted keys and subjects that can never leave the output folder."""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+_BAD_CHARS = re.compile(r'[\x00-\x1f<>:"|?*\\]')
+
+
+def safe_component(name: str) -> str:
+    """One path component: control/reserved characters to ``_``, ``.``/``..``/empty to ``_``."""
+    name = _BAD_CHARS.sub("_", str(name)).strip()
+    if name in ("", ".", ".."):
+        return "_"
+    return name[:200]
+
+
+def safe_relpath(key: str) -> str:
+    """A relative POSIX path from a key such as ``Aaron/Aaron_0001``.
+
+    ``..`` and empty components, leading ``/`` and backslashes are neutralised, so the result
+    joined to any root stays inside it: ``../../x`` -> ``_/_/x``, ``/etc/passwd`` -> ``etc/passwd``.
+    """
+    parts = [p for p in str(key).replace("\\", "/").split("/") if p != ""]
+    if not parts:
+        return "_"
+    return "/".join(safe_component(p) for p in parts)
+
+
+def safe_join(root: str | os.PathLike, *parts: str) -> Path:
+    """``root / safe_relpath(part) / ...``, checked to be inside `root` (ValueError otherwise)."""
+    root_p = Path(root)
+    out = root_p.joinpath(*(safe_relpath(p) for p in parts))
+    real_root = os.path.realpath(root_p)
+    real_out = os.path.realpath(out)
+    if os.path.commonpath([real_root, real_out]) != real_root:
+        raise ValueError(f"path for {parts!r} escapes the output folder {root_p}")
+    return out
