@@ -1,0 +1,65 @@
+"""A tiny real job for runner tests: writes one file per item, optionally slowly or failing.
+
+Run as a script (spawn workers re-import it): python job_driver.py OUT N [--sleep S] [--workers K]
+[--shard-size M] [--fail-every F]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from facesynth.errors import ItemError  # noqa: E402
+from facesynth.io import atomic_write_bytes  # noqa: E402
+from facesynth.manifest import Item  # noqa: E402
+from facesynth.paths import safe_join  # noqa: E402
+from facesynth.runner import Result, ShardWriter, Stage, run_job  # noqa: E402
+
+
+class FileWriter(ShardWriter):
+    def __init__(self, out: Path):
+        self.out = out
+
+    def write(self, item, result):
+        p = safe_join(self.out, "items", item.key + ".txt")
+        atomic_write_bytes(p, result.blobs["text"], fsync=False)
+        return {"file": str(p.relative_to(self.out))}
+
+
+class SlowStage(Stage):
+    name = "slow"
+
+    def process(self, item):
+        time.sleep(self.config.get("sleep", 0.0))
+        n = int(item.key.rsplit("_", 1)[-1])
+        every = self.config.get("fail_every", 0)
+        if every and n % every == 0:
+            raise ItemError("injected", f"{item.key}: failure injected for the test")
+        return Result({"n": n}, {"text": (f"item {n}\n" * 50).encode()})
+
+    def make_writer(self, out_dir, shard):
+        return FileWriter(out_dir)
+
+
+def items(n: int) -> list[Item]:
+    return [Item(key=f"subj{i % 5}/item_{i}", path=Path(f"/nonexistent/{i}.jpg"), subject=f"subj{i % 5}")
+            for i in range(n)]
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser()
+    ap.add_argument("out")
+    ap.add_argument("n", type=int)
+    ap.add_argument("--sleep", type=float, default=0.0)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--shard-size", type=int, default=50)
+    ap.add_argument("--fail-every", type=int, default=0)
+    a = ap.parse_args()
+    s = run_job(SlowStage({"sleep": a.sleep, "fail_every": a.fail_every}), items(a.n), Path(a.out),
+                {"workers": a.workers, "shard_size": a.shard_size, "quiet": True, "max_failure_rate": 1.0},
+                progress=False)
+    print(f"done={s.done} skipped={s.skipped} failed={s.failed} locked={s.shards_locked}", flush=True)

@@ -1,0 +1,94 @@
+"""Manifests: the three formats, key/subject derivation, duplicates, hostile keys."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from facesynth.errors import ConfigError
+from facesynth.manifest import read_manifest
+from facesynth.paths import safe_join, safe_relpath
+
+
+def test_csv_with_header(tmp_path):
+    (tmp_path / "m.csv").write_text(
+        "path,subject,landmarks,face_x,face_y,face_w,face_h,quality\n"
+        "alice/a1.jpg,,lm/a1.pts,10,20,30,40,good\n"
+        "/abs/bob/b1.png,Bob,,,,,,\n")
+    items = read_manifest(tmp_path / "m.csv")
+    a, b = items
+    assert a.key == "alice/a1" and a.subject == "alice" and a.path == tmp_path / "alice" / "a1.jpg"
+    assert a.landmarks == tmp_path / "lm" / "a1.pts" and a.box == (10.0, 20.0, 30.0, 40.0)
+    assert a.extra == {"quality": "good"}
+    assert b.path == __import__("pathlib").Path("/abs/bob/b1.png") and b.subject == "Bob" and b.box is None
+    assert b.key == "abs/bob/b1"
+
+
+def test_tsv_and_root_and_key_column(tmp_path):
+    (tmp_path / "m.tsv").write_text("key\tpath\nk1\tx/1.jpg\nk2\tx/2.jpg\n")
+    items = read_manifest(tmp_path / "m.tsv", root=tmp_path / "data")
+    assert [i.key for i in items] == ["k1", "k2"]
+    assert items[0].path == tmp_path / "data" / "x" / "1.jpg" and items[0].subject == "x"
+
+
+def test_plain_list_with_comments(tmp_path):
+    (tmp_path / "list.txt").write_text("# my images\nA/1.jpg\n\n  B/2.jpg  \n# end\n")
+    items = read_manifest(tmp_path / "list.txt")
+    assert [(i.key, i.subject) for i in items] == [("A/1", "A"), ("B/2", "B")]
+
+
+def test_ijba_metadata_as_is(tmp_path):
+    (tmp_path / "verify_metadata_1.csv").write_text(
+        "TEMPLATE_ID,SUBJECT_ID,FILE,MEDIA_ID,SIGHTING_ID,FRAME,FACE_X,FACE_Y,FACE_WIDTH,FACE_HEIGHT\n"
+        "1,100,img/5.jpg,5,11,,10,20,50,60\n"
+        "1,100,frame/30_1.png,30,12,1,1,2,3,4\n"
+        "2,100,img/5.jpg,5,11,,10,20,50,60\n")
+    items = read_manifest(tmp_path / "verify_metadata_1.csv")
+    assert [i.key for i in items] == ["img/5#11", "frame/30_1#12"]
+    first = items[0]
+    assert first.subject == "100" and first.box == (10.0, 20.0, 50.0, 60.0)
+    assert first.extra["MEDIA_ID"] == "5" and first.extra["TEMPLATE_IDS"] == "1;2"
+
+
+def test_duplicate_keys_listed(tmp_path):
+    (tmp_path / "m.txt").write_text("a/1.jpg\na/1.png\nb/2.jpg\nb/2.jpg\n")
+    with pytest.raises(ConfigError) as e:
+        read_manifest(tmp_path / "m.txt")
+    assert "duplicate keys" in str(e.value) and "a/1" in str(e.value) and "b/2" in str(e.value)
+
+
+def test_csv_without_path_column(tmp_path):
+    (tmp_path / "m.csv").write_text("file,subject\na.jpg,x\n")
+    with pytest.raises(ConfigError, match="no 'path' column"):
+        read_manifest(tmp_path / "m.csv")
+
+
+def test_nul_byte_rejected(tmp_path):
+    (tmp_path / "m.csv").write_text("path,key\na.jpg,bad\x00key\n")
+    with pytest.raises(ConfigError, match="NUL"):
+        read_manifest(tmp_path / "m.csv")
+
+
+@pytest.mark.parametrize("key", ["../../x", "/etc/passwd", "a/../../b", "..", "", "a\\..\\..\\c",
+                                 "ok/../../../../tmp/evil", "x\x00y"])
+def test_hostile_keys_stay_inside(tmp_path, key):
+    out = tmp_path / "out"
+    p = safe_join(out, key + ".jpg")
+    real = os.path.realpath(p)
+    assert real.startswith(os.path.realpath(out) + os.sep)
+    assert "\x00" not in str(p)
+
+
+def test_safe_relpath_examples():
+    assert safe_relpath("../../x") == "_/_/x"
+    assert safe_relpath("/etc/passwd") == "etc/passwd"
+    assert safe_relpath("Aaron_Eckhart/Aaron_Eckhart_0001") == "Aaron_Eckhart/Aaron_Eckhart_0001"
+
+
+def test_symlink_escape_refused(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "link").symlink_to(tmp_path)
+    with pytest.raises(ValueError, match="escapes"):
+        safe_join(out, "link/../x")  # '..' is neutralised, but the symlink itself points outside
