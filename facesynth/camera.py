@@ -1,0 +1,190 @@
+"""Input camera of a face photo (paper Sec. III-B): fixed intrinsics K^I, pose by PnP.
+
+Conventions: OpenCV pinhole camera (x right, y down, z forward, pixel centres at integer
+coordinates); 3D points in the model frame of the tables (mm, y up, face looking towards +z).
+The pose angles of a camera are those of `rotation_from_angles`: yaw turns the camera about
+the model's vertical axis, pitch about its horizontal axis, roll about the optical axis, in
+degrees, so a table baked at (yaw, pitch, roll) has exactly that camera pose.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from . import ibug
+from .errors import ItemError
+
+# Frontal camera looking at the face: model (y up, face towards +z) -> OpenCV camera axes.
+_R_FRONT = np.diag([1.0, -1.0, -1.0])
+
+DEFAULT_FOCAL = 3.0  # x max(image width, height); chosen by measurement on LFW (README, bench_render_quality.py)
+DEFAULT_MAX_ERROR = 0.12  # mean reprojection error / inter-ocular distance for `bad_pose_fit`
+
+
+@dataclass
+class Camera:
+    """A pinhole camera seeing the model frame.
+
+    Attributes:
+        K: float64 (3, 3) intrinsics (pixels). R: float64 (3, 3), t: float64 (3,) extrinsics
+            mapping model points (mm) to camera coordinates: X_cam = R X + t.
+        yaw, pitch, roll: pose angles (degrees) of R, see `pose_angles`.
+        error: mean reprojection error of the fitted landmarks / inter-ocular distance.
+        n_points: landmarks used in the fit.
+    """
+
+    K: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    yaw: float = 0.0
+    pitch: float = 0.0
+    roll: float = 0.0
+    error: float = 0.0
+    n_points: int = 0
+
+    @property
+    def P(self) -> np.ndarray:
+        """float64 (3, 4) projection matrix M = K [R | t]."""
+        return self.K @ np.hstack([self.R, self.t.reshape(3, 1)])
+
+    @property
+    def center(self) -> np.ndarray:
+        """float64 (3,) the camera centre in the model frame (mm)."""
+        return -self.R.T @ self.t.reshape(3)
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """float (N, 3) model points (mm) -> float64 (N, 2) pixel coordinates."""
+        X = np.asarray(points, np.float64).reshape(-1, 3)
+        q = X @ self.P[:, :3].T + self.P[:, 3]
+        return q[:, :2] / q[:, 2:3]
+
+
+def intrinsics(width: int, height: int, focal: float = DEFAULT_FOCAL, focal_px: float | None = None) -> np.ndarray:
+    """K^I for an image of `width` x `height` pixels.
+
+    Args:
+        focal: focal length as a multiple of max(width, height) (3.0 ~ a 19 degree field of
+            view across the longer side), used when `focal_px` is None.
+        focal_px: absolute focal length in pixels.
+    Returns:
+        float64 (3, 3), principal point at the image centre ((w-1)/2, (h-1)/2).
+    """
+    f = float(focal_px) if focal_px else float(focal) * max(width, height)
+    return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
+
+
+def _rx(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def _ry(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0, s], [0, 1.0, 0], [-s, 0, c]])
+
+
+def _rz(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+def rotation_from_angles(yaw: float, pitch: float = 0.0, roll: float = 0.0) -> np.ndarray:
+    """Camera rotation (model -> OpenCV camera) of a pose in degrees.
+
+    R = diag(1, -1, -1) Rz(roll) Rx(pitch) Ry(yaw): at (0, 0, 0) the camera looks at the face
+    along -z; yaw rotates the head about its vertical (y) axis, then pitch about x, then roll
+    about the optical axis.
+    """
+    y, p, r = np.radians([yaw, pitch, roll])
+    return _R_FRONT @ _rz(r) @ _rx(p) @ _ry(y)
+
+
+def pose_angles(R: np.ndarray) -> tuple[float, float, float]:
+    """(yaw, pitch, roll) in degrees of a rotation, the inverse of `rotation_from_angles`.
+
+    Pitch is in [-90, 90]; yaw and roll in (-180, 180].
+    """
+    A = _R_FRONT @ np.asarray(R, np.float64)  # _R_FRONT is its own inverse
+    pitch = np.degrees(np.arcsin(np.clip(A[2, 1], -1.0, 1.0)))
+    yaw = np.degrees(np.arctan2(-A[2, 0], A[2, 2]))
+    roll = np.degrees(np.arctan2(-A[0, 1], A[1, 1]))
+    return float(yaw), float(pitch), float(roll)
+
+
+def fit_mask(landmarks2d: np.ndarray, landmarks3d: np.ndarray, visible: np.ndarray | None = None) -> np.ndarray:
+    """bool (68,): landmarks usable for PnP — a fixed 3D point, finite 2D, and visible."""
+    ok = np.isfinite(landmarks3d).all(1) & np.isfinite(landmarks2d).all(1)
+    if visible is not None:
+        ok &= np.asarray(visible, bool)
+    return ok
+
+
+def estimate_camera(landmarks2d: np.ndarray, table_or_landmarks3d, K: np.ndarray,
+                    visible: np.ndarray | None = None, max_error: float | None = None,
+                    guess: Camera | None = None) -> Camera:
+    """Fit R, t of the input camera with fixed intrinsics (paper Sec. III-B).
+
+    Args:
+        landmarks2d: float (68, 2) detected landmarks (pixels).
+        table_or_landmarks3d: a `LookupTable` (its ``landmarks3d`` and ``landmarks_visible`` are
+            used) or float (68, 3) 3D landmarks (mm; NaN rows for points with no fixed vertex).
+        K: float (3, 3) intrinsics K^I.
+        visible: bool (68,) overrides the table's visibility (e.g. that of the view nearest the
+            input pose).
+        max_error: when given, raise ItemError ``bad_pose_fit`` if the normalized reprojection
+            error exceeds it (or the fit is degenerate).
+        guess: start LM refinement from this camera instead of solving from scratch.
+    Returns:
+        Camera with pose angles, error = mean reprojection error / inter-ocular distance
+        (floored at a quarter of the landmarks' bounding-box diagonal so that near-profile
+        faces, whose eye corners almost coincide, are not over-penalised).
+    """
+    if hasattr(table_or_landmarks3d, "landmarks3d"):
+        L3 = np.asarray(table_or_landmarks3d.landmarks3d, np.float64)
+        if visible is None:
+            visible = table_or_landmarks3d.landmarks_visible
+    else:
+        L3 = np.asarray(table_or_landmarks3d, np.float64)
+    L2 = np.asarray(landmarks2d, np.float64)
+    if L2.shape != (ibug.N_LANDMARKS, 2) or L3.shape != (ibug.N_LANDMARKS, 3):
+        raise ValueError(f"expected (68, 2) and (68, 3) landmarks, got {L2.shape} and {L3.shape}")
+    K = np.asarray(K, np.float64)
+    ok = fit_mask(L2, L3, visible)
+    n = int(ok.sum())
+    if n < 6:
+        raise ItemError("bad_pose_fit", f"only {n} usable landmarks for PnP (need 6)")
+    obj = np.ascontiguousarray(L3[ok]).reshape(-1, 1, 3)
+    img = np.ascontiguousarray(L2[ok]).reshape(-1, 1, 2)
+    if guess is not None:
+        rvec = cv2.Rodrigues(np.asarray(guess.R, np.float64))[0]
+        tvec = np.asarray(guess.t, np.float64).reshape(3, 1).copy()
+    else:
+        # SQPnP: a global, non-iterative solver (no initial guess, no planar/degenerate traps)
+        try:
+            found, rvec, tvec = cv2.solvePnP(obj, img, K, None, flags=cv2.SOLVEPNP_SQPNP)
+        except cv2.error:  # SQPnP refuses near-degenerate normalized points (very long focal)
+            found, rvec, tvec = cv2.solvePnP(obj, img, K, None, flags=cv2.SOLVEPNP_EPNP)
+        if not found:
+            raise ItemError("bad_pose_fit", "solvePnP found no pose")
+    rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, None, rvec, tvec)
+    R = cv2.Rodrigues(rvec)[0]
+    t = tvec.reshape(3)
+    cam = Camera(K=K, R=R, t=t, n_points=n)
+    proj = cam.project(L3[ok])
+    err_px = float(np.mean(np.hypot(*(proj - L2[ok]).T)))
+    box = L2[np.isfinite(L2).all(1)]
+    diag = float(np.hypot(*(box.max(0) - box.min(0)))) if len(box) else 0.0
+    norm = max(ibug.interocular(L2), 0.25 * diag, 1e-6)
+    cam.error = err_px / norm
+    cam.yaw, cam.pitch, cam.roll = pose_angles(R)
+    if max_error is not None:
+        depth = (L3[ok] @ R.T + t)[:, 2]
+        if not np.all(depth > 0):
+            raise ItemError("bad_pose_fit", "PnP put the face behind the camera")
+        if not np.isfinite(cam.error) or cam.error > max_error:
+            raise ItemError("bad_pose_fit", f"landmark reprojection error {cam.error:.3f} x inter-ocular "
+                            f"distance exceeds render.max_pose_error = {max_error}")
+    return cam
