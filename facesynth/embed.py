@@ -1,0 +1,378 @@
+"""Face embedders: one image (and optionally a face box) in, one feature vector out.
+
+Two backends behind one `Embedder` interface (config section ``embed``):
+
+- ``dlib-resnet`` (default): dlib's ResNet face model from the ``face-recognition-models``
+  package (128-D, trained with a metric loss so cosine/correlation works directly), on a 150x150
+  chip aligned with dlib's own 5-point predictor (``get_face_chip``), exactly as dlib prepares
+  its training faces. Fully offline.
+- ``onnx``: any ONNX face model through ``cv2.dnn`` (ArcFace-style and friends). Path, input
+  size, channel order, layout, per-channel mean/std (in 0-255 pixel units) and the output layer
+  are configurable; the face is aligned to the ArcFace 5-point template (eye centres, nose tip,
+  mouth corners from dlib's 68-point predictor), to a dlib chip, to the face box, or not at all.
+
+Where the face is (`FaceFinder`): the manifest's box when given (IJB-A style), else dlib's HOG
+detector, else a centred square box. The centred fallback is what makes crops work: a rendered
+224x224 profile view has no detectable face but is framed the same way every time, and an LFW
+crop whose face HOG misses still has it in the middle.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from .config import Field
+from .errors import ConfigError
+
+Box = tuple[float, float, float, float]  # x, y, w, h in pixels
+
+# ArcFace / InsightFace reference points at 112x112: eye centres, nose tip, mouth corners.
+ARCFACE_TEMPLATE_112 = np.array([[38.2946, 51.6963], [73.5318, 51.5014], [56.0252, 71.7366],
+                                 [41.5493, 92.3655], [70.7299, 92.2041]], dtype=np.float64)
+
+FACE_MODES = ("auto", "detect", "box", "center")
+
+
+def _list_of(n: int, kind=(int, float)):
+    def check(v):
+        if not isinstance(v, list) or len(v) != n or not all(isinstance(x, kind) and not isinstance(x, bool)
+                                                             for x in v):
+            return f"must be a list of {n} numbers"
+        return None
+    return check
+
+
+EMBED_SCHEMA = {
+    "embed": {
+        "embedder": Field("dlib-resnet", str, "feature extractor: dlib's 128-D ResNet or an ONNX model",
+                          choices=("dlib-resnet", "onnx")),
+        "face": Field("auto", str, "where the face is in real images: auto = manifest box, else HOG "
+                      "detection, else a centred box; detect = HOG then centred box; box = manifest box "
+                      "(centred box if absent); center = always the centred box", choices=FACE_MODES),
+        "render_face": Field("auto", str, "the same for rendered views (they have no manifest box)",
+                             choices=FACE_MODES),
+        "upsample": Field(1, int, "HOG detector upsampling (1 finds faces down to ~40 px)",
+                          check=lambda v: None if 0 <= v <= 3 else "must be 0..3"),
+        "select": Field("largest", str, "which detection to use when several faces are found",
+                        choices=("largest", "center")),
+        "center_box": Field(0.45, float, "side of the centred fallback box as a fraction of the "
+                            "image's shorter side (LFW 250x250 faces: ~0.45)",
+                            check=lambda v: None if 0.05 <= v <= 1.0 else "must be in [0.05, 1]"),
+        "max_pixels": Field(100_000_000, int, "refuse larger images (decompression bombs)"),
+        "jitters": Field(0, int, "dlib-resnet: average over this many random jitters (0 = none; slow)",
+                         check=lambda v: None if v >= 0 else "must be >= 0"),
+        "chip_padding": Field(0.25, float, "padding of the aligned chip around the 5 landmarks "
+                              "(dlib-resnet was trained with 0.25)"),
+        "onnx_model": Field(None, str, "onnx: path of the .onnx model", nullable=True),
+        "onnx_input_size": Field([112, 112], list, "onnx: network input width, height in pixels",
+                                 check=_list_of(2, int)),
+        "onnx_channels": Field("rgb", str, "onnx: channel order the model expects", choices=("rgb", "bgr")),
+        "onnx_layout": Field("nchw", str, "onnx: input tensor layout", choices=("nchw", "nhwc")),
+        "onnx_mean": Field([127.5, 127.5, 127.5], list, "onnx: per-channel mean subtracted (0-255 units, "
+                           "in the model's channel order)", check=_list_of(3)),
+        "onnx_std": Field([127.5, 127.5, 127.5], list, "onnx: per-channel divisor after the mean",
+                          check=_list_of(3)),
+        "onnx_output": Field(None, str, "onnx: name of the output tensor to read (default: the "
+                             "graph's output)", nullable=True),
+        "onnx_align": Field("arcface", str, "onnx: face alignment: arcface = 5-point similarity to the "
+                            "ArcFace template; chip = dlib 5-point chip; box = crop of the face box; "
+                            "none = the whole image resized", choices=("arcface", "chip", "box", "none")),
+    }
+}
+
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+# --------------------------------------------------------------------------------------------
+# where is the face
+
+
+def center_box(shape: tuple[int, ...], fraction: float) -> Box:
+    """Square box of side `fraction` * min(H, W), centred in an image of `shape` (H, W, ...)."""
+    h, w = shape[:2]
+    side = fraction * min(h, w)
+    return ((w - side) / 2.0, (h - side) / 2.0, side, side)
+
+
+@dataclass
+class FaceFinder:
+    """Chooses the face box of an image: manifest box, HOG detection or centred box.
+
+    Attributes mirror the ``embed`` config keys (upsample, select, center_box).
+    """
+
+    upsample: int = 1
+    select: str = "largest"
+    center_box: float = 0.45
+    _detector: object = None
+
+    def _detect(self, rgb: np.ndarray) -> Box | None:
+        import dlib
+
+        if self._detector is None:
+            self._detector = dlib.get_frontal_face_detector()
+        dets = self._detector(rgb, self.upsample)
+        if len(dets) == 0:
+            return None
+        boxes = np.array([[d.left(), d.top(), d.width(), d.height()] for d in dets], dtype=np.float64)
+        if self.select == "center":
+            h, w = rgb.shape[:2]
+            c = boxes[:, :2] + boxes[:, 2:] / 2.0
+            i = int(np.argmin(np.hypot(c[:, 0] - w / 2.0, c[:, 1] - h / 2.0)))
+        else:
+            i = int(np.argmax(boxes[:, 2] * boxes[:, 3]))
+        return tuple(float(v) for v in boxes[i])
+
+    def find(self, rgb: np.ndarray, box: Box | None, mode: str) -> tuple[Box, str]:
+        """(box, how) with how in {"box", "hog", "center"}; `mode` is one of FACE_MODES."""
+        if mode not in FACE_MODES:
+            raise ValueError(f"unknown face mode {mode!r}")
+        if box is not None and mode in ("auto", "box"):
+            return tuple(float(v) for v in box), "box"
+        if mode in ("auto", "detect"):
+            found = self._detect(rgb)
+            if found is not None:
+                return found, "hog"
+        return center_box(rgb.shape, self.center_box), "center"
+
+
+def _rect(box: Box):
+    import dlib
+
+    x, y, w, h = box
+    return dlib.rectangle(int(round(x)), int(round(y)), int(round(x + w)) - 1, int(round(y + h)) - 1)
+
+
+# --------------------------------------------------------------------------------------------
+# embedders
+
+
+class Embedder:
+    """Images in, (N, D) float32 features out. Build with `make_embedder`; load lazily.
+
+    Subclasses implement `_encode(rgbs, boxes) -> (N, D)` for RGB uint8 images and their face
+    boxes; `embed` adds face finding.
+    """
+
+    name = "embedder"
+
+    def __init__(self, cfg: dict):
+        self.cfg = dict(cfg)
+        self.finder = FaceFinder(int(cfg.get("upsample", 1)), str(cfg.get("select", "largest")),
+                                 float(cfg.get("center_box", 0.45)))
+
+    @property
+    def dim(self) -> int:
+        raise NotImplementedError
+
+    def versions(self) -> dict:
+        """Identifiers of the model files (sha256), for done.json and the report."""
+        return {}
+
+    def embed(self, images: Sequence[np.ndarray], boxes: Sequence[Box | None] | None = None,
+              face: str = "auto") -> tuple[np.ndarray, list[str]]:
+        """Features of several images.
+
+        Args:
+            images: uint8 BGR images (H, W, 3), any sizes.
+            boxes: per-image face box (x, y, w, h) px or None (e.g. from an IJB-A manifest).
+            face: face mode (FACE_MODES) applied to every image.
+        Returns:
+            ((N, D) float32 features, per image how the face was found: "box" | "hog" | "center").
+        """
+        if boxes is None:
+            boxes = [None] * len(images)
+        rgbs, found, hows = [], [], []
+        for img, box in zip(images, boxes):
+            rgb = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+            b, how = self.finder.find(rgb, box, face)
+            rgbs.append(rgb)
+            found.append(b)
+            hows.append(how)
+        if not rgbs:
+            return np.zeros((0, self.dim), np.float32), []
+        return np.asarray(self._encode(rgbs, found), dtype=np.float32), hows
+
+    def _encode(self, rgbs: list[np.ndarray], boxes: list[Box]) -> np.ndarray:
+        raise NotImplementedError
+
+
+class DlibResNetEmbedder(Embedder):
+    """dlib's ResNet (``dlib_face_recognition_resnet_model_v1.dat``) on 5-point-aligned chips."""
+
+    name = "dlib-resnet"
+    CHIP_SIZE = 150  # the network's input size
+
+    def __init__(self, cfg: dict):
+        super().__init__(cfg)
+        import dlib
+        import face_recognition_models as frm
+
+        self.model_path = Path(frm.face_recognition_model_location())
+        self.sp_path = Path(frm.pose_predictor_five_point_model_location())
+        self.jitters = int(cfg.get("jitters", 0))
+        self.padding = float(cfg.get("chip_padding", 0.25))
+        self._net = dlib.face_recognition_model_v1(str(self.model_path))
+        self._sp = dlib.shape_predictor(str(self.sp_path))
+
+    @property
+    def dim(self) -> int:
+        return 128
+
+    def versions(self) -> dict:
+        return {"embedder": self.name, "model_sha256": file_sha256(self.model_path),
+                "shape_predictor_sha256": file_sha256(self.sp_path)}
+
+    def chips(self, rgbs: list[np.ndarray], boxes: list[Box]) -> list[np.ndarray]:
+        """150x150 RGB chips aligned on dlib's 5 landmarks inside each box."""
+        import dlib
+
+        out = []
+        for rgb, box in zip(rgbs, boxes):
+            shape = self._sp(rgb, _rect(box))
+            out.append(dlib.get_face_chip(rgb, shape, size=self.CHIP_SIZE, padding=self.padding))
+        return out
+
+    def _encode(self, rgbs: list[np.ndarray], boxes: list[Box]) -> np.ndarray:
+        chips = self.chips(rgbs, boxes)
+        descs = self._net.compute_face_descriptor(chips, self.jitters)  # batched over the chips
+        return np.array([np.asarray(d) for d in descs], dtype=np.float32)
+
+
+class OnnxEmbedder(Embedder):
+    """Any ONNX face model run with OpenCV's dnn module (CPU)."""
+
+    name = "onnx"
+
+    def __init__(self, cfg: dict):
+        super().__init__(cfg)
+        path = cfg.get("onnx_model")
+        if not path:
+            raise ConfigError("embed.onnx_model is required with embed.embedder: onnx")
+        self.model_path = Path(path)
+        if not self.model_path.is_file():
+            raise ConfigError(f"embed.onnx_model: no such file {self.model_path}")
+        try:
+            self._net = cv2.dnn.readNetFromONNX(str(self.model_path))
+        except cv2.error as e:
+            raise ConfigError(f"embed.onnx_model {self.model_path}: OpenCV cannot load it ({e})") from None
+        self.size = tuple(int(v) for v in cfg.get("onnx_input_size", [112, 112]))
+        self.rgb = cfg.get("onnx_channels", "rgb") == "rgb"
+        self.nhwc = cfg.get("onnx_layout", "nchw") == "nhwc"
+        self.mean = np.asarray(cfg.get("onnx_mean", [127.5] * 3), np.float32)
+        self.std = np.asarray(cfg.get("onnx_std", [127.5] * 3), np.float32)
+        if np.any(self.std == 0):
+            raise ConfigError("embed.onnx_std: values must be non-zero")
+        self.output = cfg.get("onnx_output") or None
+        self.align = cfg.get("onnx_align", "arcface")
+        self.padding = float(cfg.get("chip_padding", 0.25))
+        self._sp = None
+        self._dim: int | None = None
+        self._batch_fails = False
+
+    @property
+    def dim(self) -> int:
+        if self._dim is None:
+            self._dim = int(self._forward(np.zeros((1, self.size[1], self.size[0], 3), np.uint8)).shape[1])
+        return self._dim
+
+    def versions(self) -> dict:
+        return {"embedder": self.name, "model_sha256": file_sha256(self.model_path)}
+
+    def _predictor(self):
+        if self._sp is None:
+            import dlib
+            import face_recognition_models as frm
+
+            loc = (frm.pose_predictor_model_location() if self.align == "arcface"
+                   else frm.pose_predictor_five_point_model_location())
+            self._sp = dlib.shape_predictor(loc)
+        return self._sp
+
+    def crop(self, rgb: np.ndarray, box: Box) -> np.ndarray:
+        """The model's input crop (H, W, 3) RGB uint8 for one face, per ``onnx_align``."""
+        w, h = self.size
+        if self.align == "none":
+            return cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+        if self.align == "box":
+            x, y, bw, bh = box
+            src = np.float32([[x, y], [x + bw, y], [x, y + bh]])
+            dst = np.float32([[0, 0], [w, 0], [0, h]])
+            return cv2.warpAffine(rgb, cv2.getAffineTransform(src, dst), (w, h), flags=cv2.INTER_LINEAR,
+                                  borderMode=cv2.BORDER_REPLICATE)
+        shape = self._predictor()(rgb, _rect(box))
+        if self.align == "chip":
+            import dlib
+
+            chip = dlib.get_face_chip(rgb, shape, size=max(w, h), padding=self.padding)
+            return cv2.resize(chip, (w, h)) if w != h else chip
+        p = np.array([[shape.part(i).x, shape.part(i).y] for i in range(68)], np.float64)
+        five = np.stack([p[36:42].mean(0), p[42:48].mean(0), p[30], p[48], p[54]])
+        dst = ARCFACE_TEMPLATE_112 * np.array([w / 112.0, h / 112.0])
+        m, _ = cv2.estimateAffinePartial2D(five, dst, method=cv2.LMEDS)
+        if m is None:  # degenerate landmarks: fall back to the box crop
+            x, y, bw, bh = box
+            m = cv2.getAffineTransform(np.float32([[x, y], [x + bw, y], [x, y + bh]]),
+                                       np.float32([[0, 0], [w, 0], [0, h]]))
+        return cv2.warpAffine(rgb, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+    def _forward(self, crops_rgb: np.ndarray) -> np.ndarray:
+        """(N, H, W, 3) uint8 RGB crops -> (N, D) float32 network outputs."""
+        x = crops_rgb.astype(np.float32)
+        if not self.rgb:
+            x = x[..., ::-1]
+        x = (x - self.mean) / self.std
+        if not self.nhwc:
+            x = x.transpose(0, 3, 1, 2)
+        self._net.setInput(np.ascontiguousarray(x))
+        out = self._net.forward(self.output) if self.output else self._net.forward()
+        return np.asarray(out, np.float32).reshape(len(crops_rgb), -1)
+
+    def _encode(self, rgbs: list[np.ndarray], boxes: list[Box]) -> np.ndarray:
+        crops = np.stack([self.crop(rgb, box) for rgb, box in zip(rgbs, boxes)])
+        if len(crops) > 1 and not self._batch_fails:
+            try:
+                return self._forward(crops)
+            except cv2.error:  # a model exported with a fixed batch of 1
+                self._batch_fails = True
+        return np.concatenate([self._forward(c[None]) for c in crops])
+
+    def check(self) -> None:
+        """Run one blank crop through the network; ConfigError naming the setting that fails."""
+        try:
+            _ = self.dim
+        except cv2.error as e:
+            msg = str(e).strip().splitlines()[-1] if str(e).strip() else str(e)
+            hint = (f"embed.onnx_output {self.output!r} (use a tensor name of the graph)" if self.output
+                    else f"embed.onnx_input_size {list(self.size)} / onnx_layout")
+            raise ConfigError(f"embed.onnx_model {self.model_path}: forward pass failed; check {hint}: "
+                              f"{msg}") from None
+
+
+def check_embed_config(cfg: dict) -> None:
+    """Fail before any work on an unusable embedder setting (ONNX: loads the model and runs
+    one blank input); dlib-resnet needs nothing (its files come with the package)."""
+    if cfg.get("embedder", "dlib-resnet") == "onnx":
+        OnnxEmbedder(cfg).check()
+
+
+def make_embedder(cfg: dict) -> Embedder:
+    """The embedder of an ``embed`` config section (heavy: loads the model)."""
+    kind = cfg.get("embedder", "dlib-resnet")
+    if kind == "dlib-resnet":
+        return DlibResNetEmbedder(cfg)
+    if kind == "onnx":
+        return OnnxEmbedder(cfg)
+    raise ConfigError(f"embed.embedder: unknown embedder {kind!r} (expected dlib-resnet or onnx)")

@@ -1,0 +1,108 @@
+"""Embedders: the ONNX backend on a tiny hand-built model (known outputs), dlib-resnet on real faces."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from facesynth.config import defaults
+from facesynth.embed import EMBED_SCHEMA, FaceFinder, OnnxEmbedder, center_box, check_embed_config, make_embedder
+from facesynth.errors import ConfigError
+from facesynth.imageio import read_image
+
+from tiny_onnx import write_tiny_model
+
+W = np.array([[1.0, 0.0, 2.0, 0.5], [0.0, 1.0, -1.0, 0.5], [0.0, 0.0, 3.0, 0.5]], np.float32)
+
+
+def _cfg(**kw) -> dict:
+    cfg = defaults(EMBED_SCHEMA)["embed"]
+    cfg.update(kw)
+    return cfg
+
+
+@pytest.fixture
+def tiny(tmp_path):
+    p = tmp_path / "tiny.onnx"
+    write_tiny_model(p, W)
+    return p
+
+
+def _uniform(bgr, size=(40, 30)):
+    img = np.zeros((size[1], size[0], 3), np.uint8)
+    img[:] = bgr
+    return img
+
+
+def test_onnx_known_outputs_channel_order_mean_std(tiny):
+    bgr = (10, 100, 200)
+    e = make_embedder(_cfg(embedder="onnx", onnx_model=str(tiny), onnx_input_size=[8, 8], onnx_align="none",
+                           onnx_mean=[100.0, 50.0, 0.0], onnx_std=[2.0, 10.0, 5.0]))
+    assert isinstance(e, OnnxEmbedder) and e.dim == 4
+    X, how = e.embed([_uniform(bgr)], face="center")
+    rgb = np.array([200.0, 100.0, 10.0])
+    feat = (rgb - [100, 50, 0]) / [2, 10, 5]          # (50, 5, 2)
+    np.testing.assert_allclose(X[0], feat @ W, rtol=1e-5)
+    assert how == ["center"]
+    # BGR order feeds the channels the other way round
+    e2 = make_embedder(_cfg(embedder="onnx", onnx_model=str(tiny), onnx_input_size=[8, 8], onnx_align="none",
+                            onnx_channels="bgr", onnx_mean=[0.0] * 3, onnx_std=[1.0] * 3))
+    np.testing.assert_allclose(e2.embed([_uniform(bgr)])[0][0], np.array(bgr, float) @ W, rtol=1e-5)
+    # an inner tensor as the output: the 3-D pooled colour
+    e3 = make_embedder(_cfg(embedder="onnx", onnx_model=str(tiny), onnx_input_size=[8, 8], onnx_align="none",
+                            onnx_output="feat", onnx_mean=[0.0] * 3, onnx_std=[1.0] * 3))
+    assert e3.dim == 3
+    np.testing.assert_allclose(e3.embed([_uniform(bgr)])[0][0], rgb, rtol=1e-5)
+
+
+def test_onnx_batch_equals_single_and_box_crop(tiny):
+    e = make_embedder(_cfg(embedder="onnx", onnx_model=str(tiny), onnx_input_size=[8, 8], onnx_align="box",
+                           onnx_mean=[0.0] * 3, onnx_std=[255.0] * 3))
+    img = np.zeros((60, 60, 3), np.uint8)
+    img[20:40, 20:40] = (0, 0, 255)  # a red square: the box crop sees only red
+    X, how = e.embed([img, img], boxes=[(20, 20, 20, 20), None], face="auto")
+    assert how == ["box", "center"]
+    np.testing.assert_allclose(X[0], np.array([1.0, 0.0, 0.0]) @ W, atol=1e-5)
+    single = e.embed([img], boxes=[(20, 20, 20, 20)])[0]
+    np.testing.assert_allclose(single[0], X[0], atol=1e-6)
+
+
+def test_onnx_bad_settings_are_config_errors(tiny, tmp_path):
+    with pytest.raises(ConfigError, match="onnx_model is required"):
+        check_embed_config(_cfg(embedder="onnx"))
+    with pytest.raises(ConfigError, match="no such file"):
+        check_embed_config(_cfg(embedder="onnx", onnx_model=str(tmp_path / "nope.onnx")))
+    junk = tmp_path / "junk.onnx"
+    junk.write_bytes(b"not a model")
+    with pytest.raises(ConfigError, match="cannot load"):
+        check_embed_config(_cfg(embedder="onnx", onnx_model=str(junk)))
+    with pytest.raises(ConfigError, match="onnx_output"):
+        check_embed_config(_cfg(embedder="onnx", onnx_model=str(tiny), onnx_input_size=[8, 8],
+                                onnx_output="no_such_tensor"))
+
+
+def test_face_finder_modes():
+    f = FaceFinder(center_box=0.5)
+    blank = np.full((100, 200, 3), 128, np.uint8)
+    assert f.find(blank, None, "auto") == ((75.0, 25.0, 50.0, 50.0), "center")
+    assert f.find(blank, (1, 2, 3, 4), "auto") == ((1.0, 2.0, 3.0, 4.0), "box")
+    assert f.find(blank, (1, 2, 3, 4), "center")[1] == "center"
+    assert f.find(blank, None, "box")[1] == "center"
+    assert center_box((250, 250, 3), 0.4) == (75.0, 75.0, 100.0, 100.0)
+
+
+def test_dlib_resnet_on_real_faces(lfw_dir):
+    e = make_embedder(_cfg())
+    a1 = read_image(lfw_dir / "images" / "Abdullah_Gul" / "Abdullah_Gul_0013.jpg")
+    a2 = read_image(lfw_dir / "images" / "Abdullah_Gul" / "Abdullah_Gul_0014.jpg")
+    other = read_image(lfw_dir / "images" / "Zach_Safrin" / "Zach_Safrin_0001.jpg")
+    X, how = e.embed([a1, a2, other, a1[:, ::-1].copy()])
+    assert X.shape == (4, 128) and how == ["hog"] * 4
+    d = lambda i, j: float(np.linalg.norm(X[i] - X[j]))  # noqa: E731
+    assert d(0, 1) < 0.6 < d(0, 2)  # dlib's own decision distance
+    assert d(0, 3) < 0.4            # a mirrored image is nearly the same face
+    again, _ = e.embed([a1])
+    np.testing.assert_allclose(again[0], X[0], atol=1e-6)  # deterministic
+    chips = e.chips([a1[:, :, ::-1].copy()], [e.finder.find(a1[:, :, ::-1].copy(), None, "auto")[0]])
+    assert chips[0].shape == (150, 150, 3)
+    assert e.versions()["model_sha256"] and len(e.versions()["model_sha256"]) == 64
