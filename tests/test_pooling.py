@@ -1,0 +1,247 @@
+"""View pooling, template flattening on a hand-made IJB-A protocol, PCA/power-norm round trip,
+and the feature cache (per-shard npz, resume after a kill)."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from facesynth import metrics as M
+from facesynth.errors import ConfigError
+from facesynth.evaluate import KeyFeatures, identify_templates, template_features, verify_templates
+from facesynth.features import (FeatureSet, FeatureWriter, Projection, load_feature_npz, parse_views,
+                                pool_templates, signed_power, view_matches)
+from facesynth.manifest import Item
+from facesynth.protocols import find_ijba_splits, read_ijba_comparisons, read_ijba_metadata
+from facesynth.runner import Result
+
+
+def test_view_specs():
+    assert parse_views("real+aligned") == ("real", "aligned")
+    assert parse_views(["renders"]) == ("renders",)
+    with pytest.raises(ConfigError):
+        parse_views(" + ")
+    assert view_matches("real", ("real",)) and not view_matches("aligned", ("real",))
+    assert view_matches("s00_y40_p00", ("renders",)) and not view_matches("aligned", ("renders",))
+    assert not view_matches("real", ("renders",))
+    assert view_matches("s03_y40_p00", ("*y40*",)) and not view_matches("s03_y55_p00", ("*y40*",))
+    assert view_matches("aligned", ("all",)) and view_matches("real", ("all",))
+
+
+def _fs(rows: list[tuple[str, str, list[float]]]) -> FeatureSet:
+    return FeatureSet(np.array([r[0] for r in rows]), np.array([r[1] for r in rows]),
+                      np.array([r[2] for r in rows], np.float32))
+
+
+def test_pool_views_mean_fallback_and_missing():
+    fs = _fs([
+        ("a", "real", [1, 0]), ("a", "aligned", [0, 1]), ("a", "s0_y40", [2, 2]), ("a", "s0_y75", [4, 0]),
+        ("b", "real", [3, 3]),                       # b has no renders
+        ("c", "s0_y40", [1, 1]),                     # c has no real image
+    ])
+    p = fs.pool(("real", "aligned"), ["a", "b", "c", "zzz"])
+    np.testing.assert_allclose(p.X[0], [0.5, 0.5])
+    np.testing.assert_allclose(p.X[1], [3, 3])
+    np.testing.assert_allclose(p.X[2], [1, 1])       # c falls back to its only (render) row
+    assert p.ok.tolist() == [True, True, True, False]
+    assert p.n_views.tolist() == [2, 1, 1, 0]
+    assert p.fallback.tolist() == [False, False, True, False]
+    r = fs.pool(("renders",), ["a", "b"], fallback=False)
+    np.testing.assert_allclose(r.X[0], [3, 1])       # mean of the two poses, not real/aligned
+    assert r.ok.tolist() == [True, False]
+    q = fs.pool(("real", "renders"), ["a"])
+    np.testing.assert_allclose(q.X[0], [7 / 3, 2 / 3])
+    assert p.summary()["missing"] == 1 and p.summary()["fallback"] == 1
+
+
+# ------------------------------------------------------------------------------ IJB-A templates
+
+HEADER = ["TEMPLATE_ID", "SUBJECT_ID", "FILE", "MEDIA_ID", "SIGHTING_ID", "FRAME", "FACE_X", "FACE_Y",
+          "FACE_WIDTH", "FACE_HEIGHT"]
+
+# feature of each image (2-D, so the manual computation is easy to read)
+FEAT = {
+    "img/1": [1.0, 0.0], "img/2": [0.0, 1.0], "frame/10_1": [2.0, 0.0], "frame/10_2": [4.0, 2.0],
+    "frame/10_3": [0.0, 4.0], "img/3": [1.0, 1.0], "frame/20_1": [3.0, 1.0], "frame/20_2": [1.0, 3.0],
+    "img/4": [0.0, 2.0], "img/5": [-1.0, 1.0], "img/6": [2.0, 2.0],
+}
+
+# template 101 (subject 1): two stills + a video of 3 frames (media 10)
+# template 102 (subject 1): one still + a video of 2 frames (media 20)
+# template 201 (subject 2): two stills; template 202 (subject 2): one still shared with 201
+ROWS = [
+    (101, 1, "img/1.jpg", 1), (101, 1, "img/2.jpg", 2),
+    (101, 1, "frame/10_1.png", 10), (101, 1, "frame/10_2.png", 10), (101, 1, "frame/10_3.png", 10),
+    (102, 1, "img/3.jpg", 3), (102, 1, "frame/20_1.png", 20), (102, 1, "frame/20_2.png", 20),
+    (201, 2, "img/4.jpg", 4), (201, 2, "img/5.jpg", 5),
+    (202, 2, "img/5.jpg", 5), (202, 2, "img/6.jpg", 6),
+]
+
+# manual flattening: mean over each video's frames, then over the template's media
+MANUAL = {
+    "101": np.mean([[1, 0], [0, 1], np.mean([[2, 0], [4, 2], [0, 4]], axis=0)], axis=0),  # (1, 1)
+    "102": np.mean([[1, 1], np.mean([[3, 1], [1, 3]], axis=0)], axis=0),                   # (1.5, 1.5)
+    "201": np.mean([[0, 2], [-1, 1]], axis=0),                                             # (-0.5, 1.5)
+    "202": np.mean([[-1, 1], [2, 2]], axis=0),                                             # (0.5, 1.5)
+}
+
+
+def _write_csv(path: Path, rows, header=True):
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        if header:
+            w.writerow(HEADER)
+        for tid, sid, file, media in rows:
+            w.writerow([tid, sid, file, media, "", "", 0, 0, 10, 10])
+
+
+@pytest.fixture
+def mini_ijba(tmp_path) -> Path:
+    split = tmp_path / "IJB-A_11_sets" / "split1"
+    split.mkdir(parents=True)
+    _write_csv(split / "verify_metadata_1.csv", ROWS)
+    _write_csv(split / "train_1.csv", [(900, 9, "img/4.jpg", 4), (901, 9, "img/6.jpg", 6)])
+    (split / "verify_comparisons_1.csv").write_text("101,102\n101,201\n102,202\n201,202\n")
+    s1n = tmp_path / "IJB-A_1N_sets" / "split1"
+    s1n.mkdir(parents=True)
+    _write_csv(s1n / "train_1.csv", [(900, 9, "img/4.jpg", 4), (901, 9, "img/6.jpg", 6)])
+    _write_csv(s1n / "search_gallery_1.csv", [r for r in ROWS if r[0] in (101, 201)])
+    _write_csv(s1n / "search_probe_1.csv", [r for r in ROWS if r[0] in (102, 202)])
+    return tmp_path
+
+
+def _key_features(meta) -> KeyFeatures:
+    keys = sorted(set(meta.key.tolist()))
+    fs = FeatureSet(np.array(keys), np.array(["real"] * len(keys)), np.array([FEAT[k] for k in keys], np.float32))
+    return KeyFeatures(fs, ("real",), keys, True)
+
+
+def test_pool_templates_by_hand():
+    X = np.array([[1, 0], [0, 1], [2, 0], [4, 2], [0, 4]], float)
+    tids, T = pool_templates(X, ["t"] * 5, ["a", "b", "v", "v", "v"])
+    np.testing.assert_allclose(T[0], [1, 1])
+    # without media ids every row is its own media: a plain mean
+    _, T2 = pool_templates(X, ["t"] * 5, None)
+    np.testing.assert_allclose(T2[0], X.mean(axis=0))
+    # the same media id in two templates is pooled separately per template
+    tids, T3 = pool_templates(np.array([[1, 0], [3, 0], [5, 0]], float), ["x", "x", "y"], ["m", "m", "m"])
+    assert tids.tolist() == ["x", "y"]
+    np.testing.assert_allclose(T3, [[2, 0], [5, 0]])
+
+
+def test_ijba_mini_protocol_templates_verification_identification(mini_ijba):
+    (split,) = find_ijba_splits(mini_ijba)
+    assert split.n == 1 and split.verify_metadata.name == "verify_metadata_1.csv"
+    assert split.train.parent == split.verify_metadata.parent  # the 1:1 set's own train file
+    assert split.train_search is not None and split.train_search.parent == split.search_gallery.parent
+    meta = read_ijba_metadata(split.verify_metadata, mini_ijba)
+    assert len(meta.items) == 11  # img/5 appears in two templates but is one item
+    assert meta.subject == {"101": "1", "102": "1", "201": "2", "202": "2"}
+    feats = _key_features(meta)
+    index, T, lost = template_features(feats, meta)
+    assert lost == 0
+    for tid, want in MANUAL.items():
+        np.testing.assert_allclose(T[index[tid]], want, err_msg=tid)
+
+    comps = read_ijba_comparisons(split.verify_comparisons)
+    assert comps == [("101", "102"), ("101", "201"), ("102", "202"), ("201", "202")]
+    ver, roc = verify_templates(feats, meta, comps, None, "cosine", (0.5,))
+    cos = lambda a, b: float(a @ b / np.linalg.norm(a) / np.linalg.norm(b))  # noqa: E731
+    want = [cos(MANUAL["101"], MANUAL["102"]), cos(MANUAL["101"], MANUAL["201"]),
+            cos(MANUAL["102"], MANUAL["202"]), cos(MANUAL["201"], MANUAL["202"])]
+    labels = np.array([True, False, False, True])
+    ref = M.verification(np.array(want), labels, (0.5,))
+    assert ver["auc"] == pytest.approx(ref.auc) and ver["eer"] == pytest.approx(ref.eer)
+    np.testing.assert_allclose(roc.tar, ref.roc.tar)
+    assert ver["n_genuine"] == 2 and ver["n_impostor"] == 2
+
+    gal = read_ijba_metadata(split.search_gallery, mini_ijba)
+    prb = read_ijba_metadata(split.search_probe, mini_ijba)
+    ide = identify_templates(_key_features(meta), gal, prb, None, "cosine", (1, 2))
+    # probe 102 (subject 1) vs gallery 101 / 201: cos(102,101) = 1 > cos(102,201) -> rank 1
+    # probe 202 (subject 2): cos(202,201) vs cos(202,101)
+    r202 = 1 + int(cos(MANUAL["202"], MANUAL["101"]) >= cos(MANUAL["202"], MANUAL["201"]))
+    assert ide["rank"]["1"] == pytest.approx(np.mean([1 <= 1, r202 <= 1]))
+    assert ide["rank"]["2"] == 1.0 and ide["n_mated"] == 2
+
+
+# ------------------------------------------------------------------------------ projection
+
+
+def test_projection_fit_save_load_round_trip(tmp_path):
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(300, 16)) @ rng.normal(size=(16, 16)) + 5.0
+    p = Projection.fit(X, dims=8, whiten=True, alpha=0.5, config={"embed": {"embedder": "dlib-resnet"}})
+    assert p.out_dim == 8 and p.in_dim == 16
+    np.testing.assert_allclose(p.components @ p.components.T, np.eye(8), atol=1e-10)
+    # whitened PCA coordinates of the training set have unit variance, before the power step
+    Z = (X - p.mean) @ p.components.T * p.scale
+    np.testing.assert_allclose(Z.var(axis=0, ddof=1), np.ones(8), rtol=1e-8)
+    Y = p.project(X[:5])
+    np.testing.assert_allclose(np.linalg.norm(Y, axis=1), 1.0)
+    np.testing.assert_allclose(Y, signed_power(Z[:5], 0.5) / np.linalg.norm(signed_power(Z[:5], 0.5), axis=1,
+                                                                             keepdims=True))
+    path = p.save(tmp_path / "projection.npz")
+    with np.load(path, allow_pickle=False) as z:  # no pickled objects inside
+        assert set(z.files) >= {"mean", "components", "scale", "alpha", "config"}
+    q = Projection.load(path)
+    np.testing.assert_array_equal(q.project(X), p.project(X))
+    assert q.config["embed"] == {"embedder": "dlib-resnet"} and q.config["dims_kept"] == 8
+    assert q.config["n_train"] == 300 and q.alpha == 0.5
+    # a refit on the same data is identical (axis signs are fixed)
+    np.testing.assert_array_equal(Projection.fit(X, dims=8, whiten=True).components, p.components)
+    with pytest.raises(ConfigError):
+        q.project(np.zeros((1, 15)))
+
+
+def test_projection_without_pca_and_power():
+    X = np.array([[4.0, -9.0], [1.0, 0.0]])
+    p = Projection.fit(X, pca=False, alpha=0.5)
+    np.testing.assert_allclose(p.project(X), [[2 / np.sqrt(13), -3 / np.sqrt(13)], [1, 0]])
+    np.testing.assert_allclose(signed_power(np.array([-4.0, 0.0, 9.0]), 0.5), [-2, 0, 3])
+    # rank-deficient data keeps only the axes with variance
+    assert Projection.fit(np.array([[0, 0, 1.0], [1, 1, 1.0], [2, 2, 1.0]])).out_dim == 1
+
+
+# ------------------------------------------------------------------------------ feature cache
+
+
+def _result(views, X):
+    X = np.asarray(X, np.float32)
+    return Result({"views": views, "faces": ["hog"] * len(views), "rows": len(views), "dim": X.shape[1]},
+                  {"features": X.tobytes()})
+
+
+def test_feature_writer_resume_after_kill(tmp_path):
+    folder = tmp_path / "vectors"
+    items = [Item(f"k{i}", tmp_path / f"{i}.jpg", "s") for i in range(3)]
+    w = FeatureWriter(folder, 0)
+    w.resume([])
+    recs = []
+    for it, X in zip(items[:2], ([[1, 2]], [[3, 4], [5, 6]])):
+        res = _result(["real"] if len(X) == 1 else ["real", "aligned"], X)
+        recs.append({"key": it.key, "status": "ok", **res.record, **w.write(it, res)})
+    # the process dies: a third item's rows reached the part file but not the journal
+    w._f.write(np.float32([[9, 9]]).tobytes())
+    w._f.close()
+    w2 = FeatureWriter(folder, 0)
+    w2.resume(recs)
+    res = _result(["real"], [[7, 8]])
+    recs.append({"key": "k2", "status": "ok", **res.record, **w2.write(items[2], res)})
+    w2.close(recs)
+    fs = load_feature_npz(folder / "shard-00000.npz")
+    assert fs.keys.tolist() == ["k0", "k1", "k1", "k2"]
+    assert fs.views.tolist() == ["real", "real", "aligned", "real"]
+    np.testing.assert_array_equal(fs.X, [[1, 2], [3, 4], [5, 6], [7, 8]])
+    assert not (folder / "shard-00000.part.f32").exists()
+    meta = json.loads(str(np.load(folder / "shard-00000.npz", allow_pickle=False)["meta"]))
+    assert "facesynth" in meta
+    # killed after close() but before done.json: the journal resumes from the npz
+    w3 = FeatureWriter(folder, 0)
+    w3.resume(recs)
+    w3.close(recs)
+    np.testing.assert_array_equal(load_feature_npz(folder / "shard-00000.npz").X, fs.X)
