@@ -210,8 +210,9 @@ def head_size(face_vertices: np.ndarray, boundary: np.ndarray) -> HeadSize:
     front = float(np.clip((mid[2] - axis_z) / s, 0.9 * width, 1.6 * width))
     return HeadSize(x_mid=float(x_mid), axis_z=axis_z, width=float(width), front=front, back=1.38 * width,
                     y_widest=y_widest, y_top=float(y_top), y_neck=float(y_chin - 0.1 * face_h),
-                    y_bottom=float(y_chin - 1.1 * face_h), neck_width=0.70 * width,
-                    neck_front=0.66 * width, neck_back=0.86 * width)
+                    y_bottom=float(y_chin - 1.1 * face_h), neck_width=0.74 * width,
+                    # the throat is ~5 cm behind the chin, the nape ~5 cm behind the ears
+                    neck_front=0.42 * width, neck_back=0.98 * width)
 
 
 def _section_radius(a: np.ndarray, bf: np.ndarray, bb: np.ndarray, theta: np.ndarray, n: float = 2.4) -> np.ndarray:
@@ -262,29 +263,33 @@ def build_head(size: HeadSize, step: float = 3.0) -> tuple[np.ndarray, np.ndarra
 
 
 def fit_head_to_boundary(head_v: np.ndarray, size: HeadSize, boundary_pts: np.ndarray,
-                         sigma: float = 8.0, falloff: float = 30.0) -> np.ndarray:
+                         sigma: float = 6.0, falloff: float = 30.0) -> np.ndarray:
     """Bend the head radially (about its axis) so that it passes through the face boundary.
 
-    Each head vertex moves by a Gaussian-weighted average of the boundary's radial mismatch,
-    fading out with its distance to the boundary (`falloff`, mm); the rest of the head keeps
-    its shape.
+    Head vertices and boundary points are compared in the head's cylindrical parameters
+    (height, arc length around the axis), so a boundary point pulls the head vertex "under" it
+    however far apart they are radially. Each head vertex moves by a Gaussian-weighted average
+    (`sigma`, mm) of the nearby boundary points' radial mismatch, fading out smoothly within
+    `falloff` mm of the boundary; the rest of the head keeps its shape, and the pole stays put.
     """
     V = head_v.copy()
-    rel = V[:, [0, 2]] - [size.x_mid, size.axis_z]
-    r = np.linalg.norm(rel, axis=1)
-    brel = boundary_pts[:, [0, 2]] - [size.x_mid, size.axis_z]
-    br = np.linalg.norm(brel, axis=1)
-    # mismatch of each boundary point: its radius minus the head's radius in that direction
-    tree_h = cKDTree(np.column_stack([V[:, 1], np.arctan2(rel[:, 1], rel[:, 0]) * size.width]))
-    q = np.column_stack([boundary_pts[:, 1], np.arctan2(brel[:, 1], brel[:, 0]) * size.width])
-    _, nearest = tree_h.query(q, k=4)
-    head_r = r[nearest].mean(1)  # the head's radius next to each boundary point
-    mismatch = br - head_r
-    tree_b = cKDTree(boundary_pts)
-    k = min(16, len(boundary_pts))
-    d, idx = tree_b.query(V, k=k)
+
+    def cyl(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        rel = P[:, [0, 2]] - [size.x_mid, size.axis_z]
+        # angles in [-pi/2, 3pi/2): the seam of the parametrisation is at the back of the head
+        th = np.mod(np.arctan2(rel[:, 1], rel[:, 0]) + 0.5 * np.pi, 2 * np.pi) - 0.5 * np.pi
+        return rel, np.linalg.norm(rel, axis=1), np.column_stack([P[:, 1], th * size.width])
+
+    rel, r, q = cyl(V)
+    _, br, bq = cyl(boundary_pts)
+    tree_h = cKDTree(q)
+    _, nearest = tree_h.query(bq, k=3)
+    mismatch = br - r[nearest].mean(1)  # boundary radius minus the head's radius there
+    k = min(12, len(boundary_pts))
+    d, idx = cKDTree(bq).query(q, k=k)
     wts = np.exp(-(d ** 2 - d[:, :1] ** 2) / (2 * sigma ** 2))
-    delta = (wts * mismatch[idx]).sum(1) / wts.sum(1) * np.exp(-((d[:, 0] / falloff) ** 2))
+    fade = np.clip(1.0 - (d[:, 0] / falloff) ** 2, 0.0, 1.0) ** 2
+    delta = (wts * mismatch[idx]).sum(1) / wts.sum(1) * fade * np.clip(r / 20.0, 0.0, 1.0)
     scale = np.where(r > 1e-6, (r + delta) / np.maximum(r, 1e-6), 1.0)
     V[:, 0] = size.x_mid + rel[:, 0] * scale
     V[:, 2] = size.axis_z + rel[:, 1] * scale
@@ -331,8 +336,7 @@ def blend_onto_head(face_v: np.ndarray, boundary: np.ndarray, head: trimesh.Trim
         blended vertices float64 (N, 3) and the weights w float64 (N,) (1 outside the belt).
     """
     V = np.asarray(face_v, np.float64)
-    line = _densify(V[boundary], step=0.5)
-    d, _ = cKDTree(line).query(V)
+    d, _ = cKDTree(_densify(V[boundary], step=0.5)).query(V)
     d[boundary] = 0.0
     w = np.ones(len(V))
     belt = d < radius
@@ -344,7 +348,7 @@ def blend_onto_head(face_v: np.ndarray, boundary: np.ndarray, head: trimesh.Trim
 
 
 def cut_face_region(head: trimesh.Trimesh, face: trimesh.Trimesh, boundary: np.ndarray,
-                    reach: float = 60.0) -> np.ndarray:
+                    reach: float = 40.0) -> np.ndarray:
     """bool (F_head,) head triangles to keep: those not entirely covered by the face.
 
     A head vertex is covered when its closest point on the face lies inside the face (not on
@@ -355,7 +359,7 @@ def cut_face_region(head: trimesh.Trimesh, face: trimesh.Trimesh, boundary: np.n
     near = cKDTree(face.vertices).query(Vh, distance_upper_bound=reach)[0] < reach
     covered = np.zeros(len(Vh), bool)
     if near.any():
-        P, _, _ = closest_points(face, Vh[near])
+        P, _, _ = closest_points(face, Vh[near], k=8)
         line = _densify(face.vertices[boundary], step=0.25)
         db, _ = cKDTree(line).query(P)
         covered[near] = db > 0.5

@@ -33,7 +33,7 @@ def synthetic_face(rings: int = 36, sectors: int = 96, index: int = 0) -> FaceSh
     Returns a `model.FaceShape` with ~rings*sectors vertices and landmark vertices chosen as
     the nearest vertices to `_LANDMARK_XY`.
     """
-    ax, ay, az = 76.0, 100.0, 100.0  # ellipsoid semi-axes
+    ax, ay, az = 73.0, 140.0, 100.0  # ellipsoid semi-axes
     cy, cz = 10.0, -105.0           # ellipsoid centre (x = 0)
     fx, fy = 72.0, 88.0             # footprint semi-axes (face outline)
     r = np.linspace(0, 1, rings + 1)[1:]
