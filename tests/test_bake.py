@@ -1,0 +1,319 @@
+"""Ray casting into lookup tables: camera conventions, reprojection identity, depth ordering,
+landmark visibility, eye masks, the bake command (skip / rebake / user mesh) and the full
+default bake of the Surrey Face Model."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from facesynth import bake, config
+from facesynth.errors import ConfigError
+from facesynth.synthetic import synthetic_face, synthetic_scene
+from facesynth.tables import (REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_NONE, REGION_SIDE_PLANE,
+                              LookupTable, load_index)
+
+DEFAULT_YAWS = [0, 22, 40, 55, 75]
+# 0-based iBUG points on the subject's left, hidden at yaw 75 by nose, brow and cheek: outer brow,
+# eye outer corner and lower lid, nostril, mouth corner (the upper lid may peek over a flat nose)
+FAR_SIDE = [24, 25, 26, 34, 35, 45, 46, 47, 53, 54, 55]
+FAR_EYE = [42, 43, 44, 45, 46, 47]
+NEAR_EYE = [36, 37, 38, 39, 40, 41]
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return synthetic_scene()
+
+
+def project(table: LookupTable, P: np.ndarray) -> np.ndarray:
+    q = (np.asarray(P, np.float64) @ table.R.T + table.t) @ table.K.T
+    return q[:, :2] / q[:, 2:3]
+
+
+def assert_reprojection(table: LookupTable, min_coverage: float = 0.3) -> None:
+    valid = np.isfinite(table.U).all(-1)
+    assert valid.sum() > min_coverage * valid.size
+    ii, jj = np.nonzero(valid)
+    xy = project(table, table.U[valid])
+    err = np.hypot(xy[:, 0] - jj, xy[:, 1] - ii)
+    assert err.max() < 0.5, f"{table.name}: max reprojection error {err.max():.3f} px"
+    assert (table.region[valid] != REGION_NONE).all() and (table.region[~valid] == REGION_NONE).all()
+    n = table.normal[valid]
+    assert np.allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-3)
+    assert np.isnan(table.normal[~valid]).all()
+
+
+def assert_nose_tip_seen(table: LookupTable) -> None:
+    """Of the 2x2 pixels around the nose tip's projection, the one whose ray passes closest to
+    the tip hits the face right at the tip (at profile the tip is on the silhouette, so the
+    nearest pixel centre may just miss it)."""
+    tip = table.landmarks3d[30].astype(np.float64)
+    x, y = project(table, tip[None])[0]
+    cand = [(int(np.floor(y)) + dy, int(np.floor(x)) + dx) for dy in (0, 1) for dx in (0, 1)]
+    dist = [np.linalg.norm(table.U[i, j] - tip) if np.isfinite(table.U[i, j]).all() else np.inf for i, j in cand]
+    i, j = cand[int(np.argmin(dist))]
+    assert table.region[i, j] == REGION_FACE and min(dist) < 3.0, f"{table.name}: nose tip not seen"
+
+
+def silhouette(scene: bake.Scene, table: LookupTable, view: bake.ViewSpec) -> np.ndarray:
+    """bool (H, W): pixels whose ray hits the head or face (the planes removed)."""
+    keep = scene.tri_region <= REGION_HEAD
+    body = bake.Scene(mesh=trimesh.Trimesh(scene.mesh.vertices, scene.mesh.faces[keep], process=False),
+                      tri_region=scene.tri_region[keep], landmarks3d=scene.landmarks3d,
+                      eye_centers=scene.eye_centers, eye_radii=scene.eye_radii)
+    t = bake.bake_view(body, table.yaw, table.pitch, table.roll, view)
+    return t.region != REGION_NONE
+
+
+def assert_depth_order(scene: bake.Scene, table: LookupTable, view: bake.ViewSpec = bake.ViewSpec()) -> None:
+    # the ray through the nose tip's pixel hits the face, at the nose tip, not the background
+    assert_nose_tip_seen(table)
+    # background planes appear only outside the head's silhouette, and never in front of it
+    sil = silhouette(scene, table, view)
+    planes = np.isin(table.region, (REGION_BACK_PLANE, REGION_SIDE_PLANE))
+    assert not (planes & sil).any()
+    assert np.isin(table.region[sil], (REGION_FACE, REGION_HEAD)).all()
+
+
+def assert_visibility(table: LookupTable) -> None:
+    finite = np.isfinite(table.landmarks3d).all(1)
+    assert not table.landmarks_visible[~finite].any()  # no fixed point: never "visible"
+    if table.yaw == 0 and table.pitch == 0:
+        assert table.landmarks_visible[17:][finite[17:]].all()
+    if table.yaw == 75:
+        assert not table.landmarks_visible[FAR_SIDE].any()
+        assert table.landmarks_visible[FAR_EYE].sum() <= 2
+        assert table.landmarks_visible[NEAR_EYE].all()
+        assert table.landmarks_visible[30]  # nose tip
+
+
+def test_target_camera_conventions():
+    view = bake.ViewSpec()
+    for pose in [(0, 0, 0), (40, 0, 0), (75, -20, 10), (-30, 15, -5)]:
+        K, R, t = bake.target_camera(*pose, view)
+        assert np.allclose(R @ R.T, np.eye(3)) and np.isclose(np.linalg.det(R), 1.0)
+        c = R @ np.array(view.center) + t
+        assert np.allclose(c, [0, 0, view.distance])  # orbit centre at the fixed distance ...
+        assert np.allclose((K @ c)[:2] / c[2], [111.5, 111.5])  # ... on the principal point
+    # yaw > 0: the nose turns towards the image's right; the subject's right eye is image-left
+    K, R, t = bake.target_camera(40, 0, 0, view)
+    nose = (K @ (R @ np.array([0.0, 0.0, 30.0]) + t))
+    assert nose[0] / nose[2] > 111.5 + 10
+    K, R, t = bake.target_camera(0, 0, 0, view)
+    right_eye = K @ (R @ np.array([-30.0, 35.0, -30.0]) + t)
+    assert right_eye[0] / right_eye[2] < 111.5 and right_eye[1] / right_eye[2] < 111.5
+    # pitch > 0: the nose points down in the image; roll > 0: counter-clockwise in the image
+    K, R, t = bake.target_camera(0, 20, 0, view)
+    nose = K @ (R @ np.array([0.0, 6.0, 30.0]) + t)
+    assert nose[1] / nose[2] > 111.5 + 5
+    K, R, t = bake.target_camera(0, 0, 30, view)
+    top = K @ (R @ np.array([0.0, 106.0, -22.0]) + t)
+    assert top[0] / top[2] < 111.5 - 10
+    assert np.allclose(bake.ViewSpec(principal_point=(100.0, 90.0)).K[:2, 2], [100, 90])
+
+
+def test_angles_match_pose_estimation():
+    camera = pytest.importorskip("facesynth.camera")
+    for pose in [(0, 0, 0), (22, 0, 0), (75, 10, -5), (-40, -15, 20)]:
+        R = bake.pose_rotation(*pose)
+        assert np.allclose(R, camera.rotation_from_angles(*pose))
+        assert np.allclose(camera.pose_angles(R), pose, atol=1e-9)
+
+
+def test_synthetic_scene_is_fast_and_complete():
+    t0 = time.perf_counter()
+    s = synthetic_scene()
+    assert time.perf_counter() - t0 < 2.0  # < 1 s alone; slack for a loaded CI machine
+    regions = set(np.unique(s.tri_region))
+    assert regions == {REGION_FACE, REGION_HEAD, REGION_BACK_PLANE, REGION_SIDE_PLANE}
+    assert s.landmarks3d.shape == (68, 3) and s.landmarks3d.dtype == np.float32
+    assert np.isnan(s.landmarks3d[:8]).all() and np.isfinite(s.landmarks3d[17:60]).all()
+
+
+@pytest.mark.parametrize("yaw", DEFAULT_YAWS)
+def test_synthetic_views(scene, yaw):
+    view = bake.ViewSpec()
+    table = bake.bake_view(scene, yaw, 0, 0, view)
+    assert table.U.shape == (224, 224, 3) and table.U.dtype == np.float32
+    assert table.name == f"shape00_yaw{yaw:02d}_pitch00"
+    assert_reprojection(table)
+    assert_depth_order(scene, table, view)
+    assert_visibility(table)
+
+
+def test_pitch_roll_and_custom_view(scene):
+    view = bake.ViewSpec(size=(120, 160), focal=500.0, principal_point=(70.0, 64.0), distance=900.0)
+    for pose in [(30, 20, 0), (30, -25, 10), (0, 0, -15)]:
+        table = bake.bake_view(scene, *pose, view)
+        assert table.U.shape == (120, 160, 3)
+        assert_reprojection(table)
+        assert_depth_order(scene, table, view)
+
+
+def test_negative_yaw_moves_the_side_plane(scene):
+    right = bake.bake_view(scene, 40, 0, 0)
+    left = bake.bake_view(scene, -40, 0, 0)
+    xs_r = np.nonzero(right.region == REGION_SIDE_PLANE)[1]
+    xs_l = np.nonzero(left.region == REGION_SIDE_PLANE)[1]
+    assert xs_r.mean() > 140 and xs_l.mean() < 84  # always behind the head, on the far side
+    assert np.array_equal(left.region, right.region[:, ::-1]) or \
+        (left.region != right.region[:, ::-1]).mean() < 0.01  # the scene is nearly symmetric
+    assert_depth_order(scene.for_yaw(-40), left)
+    # far side of a negative yaw is the subject's right
+    far = bake.bake_view(scene, -75, 0, 0)
+    assert not far.landmarks_visible[NEAR_EYE].any() and far.landmarks_visible[[42, 43, 44, 45]].all()
+
+
+def test_eye_mask(scene):
+    t0 = bake.bake_view(scene, 0, 0, 0)
+    assert (t0.region[t0.eye_mask] == REGION_FACE).all()
+    for eye in (bake.RIGHT_EYE, bake.LEFT_EYE):
+        cx, cy = np.rint(project(t0, scene.landmarks3d[eye].mean(0)[None])[0]).astype(int)
+        assert t0.eye_mask[cy, cx]
+    lab = np.nonzero(t0.eye_mask)[1]
+    assert (lab < 111.5).any() and (lab > 111.5).any()
+    assert 100 < t0.eye_mask.sum() < 3000  # the eyes, not the whole face
+    t75 = bake.bake_view(scene, 75, 0, 0)
+    assert t75.eye_mask.sum() < t0.eye_mask.sum()
+
+
+def test_face_context_has_empty_background():
+    s = synthetic_scene(context="face")
+    t = bake.bake_view(s, 40, 0, 0)
+    assert set(np.unique(t.region)) == {REGION_NONE, REGION_FACE}
+    assert_reprojection(t, min_coverage=0.1)
+
+
+def test_table_roundtrip_and_meta(scene, tmp_path):
+    t = bake.bake_view(scene, 22, 0, 0)
+    p = t.save(tmp_path / f"{t.name}.npz")
+    with np.load(p, allow_pickle=False) as z:
+        assert {"U", "region", "normal", "eye_mask", "landmarks3d", "landmarks_visible", "K", "R", "t",
+                "yaw", "pitch", "roll", "shape_index", "meta"} <= set(z.files)
+    back = LookupTable.load(p)
+    assert np.array_equal(back.U, t.U, equal_nan=True) and back.meta["facesynth_version"]
+    assert back.meta["model_sha256"] == "synthetic-ellipsoid-v1"
+
+
+def test_config_validation():
+    ok = config.load_config(bake.SCHEMA, None, ["bake.poses=[[0,0,0],[30,10,0],45]"], {"io": {"out": "x"}})
+    assert bake.parse_poses(ok["bake"]["poses"]) == [(0, 0, 0), (30, 10, 0), (45, 0, 0)]
+    for bad in ["bake.poses=[[0,0],[0]]", "bake.poses=[[120,0,0]]", "bake.poses=[]", "bake.size=[224]",
+                "bake.context=room", "bake.center=[1,2]", "bake.poses=[{yaw: 10, tilt: 3}]"]:
+        with pytest.raises(ConfigError):
+            config.load_config(bake.SCHEMA, None, [bad], {"io": {"out": "x"}})
+    with pytest.raises(ConfigError, match="io.out"):
+        config.load_config(bake.SCHEMA, None, [], {})
+
+
+def _user_mesh(tmp_path: Path) -> tuple[Path, Path]:
+    face = synthetic_face()
+    mesh = tmp_path / "face.obj"
+    trimesh.Trimesh(face.vertices, face.faces, process=False).export(mesh)
+    lm = tmp_path / "face.landmarks.txt"
+    lm.write_text("\n".join(str(v) for v in face.landmark_vertices) + "\n")
+    return mesh, lm
+
+
+def test_bake_command_with_user_mesh(tmp_path, monkeypatch):
+    """The whole command without any model download: a user mesh as the generic shape."""
+    monkeypatch.setenv("FACESYNTH_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("FACESYNTH_MIRROR", "http://127.0.0.1:9/")  # any download attempt fails
+    mesh, lm = _user_mesh(tmp_path)
+    out = tmp_path / "tables"
+    sets = [f"bake.mesh={mesh}", f"bake.landmarks={lm}", "bake.poses=[[0,0,0],[40,0,0],[75,0,0],[30,15,0]]"]
+    cfg = config.load_config(bake.SCHEMA, None, sets, {"io": {"out": str(out)}})
+    r = bake.run(cfg, progress=False)
+    assert r["tables"] == r["baked"] == 4 and r["skipped"] == 0
+    entries = load_index(out)
+    assert [e["file"] for e in entries] == ["shape00_yaw00_pitch00.npz", "shape00_yaw40_pitch00.npz",
+                                            "shape00_yaw75_pitch00.npz", "shape00_yaw30_pitch15.npz"]
+    idx = json.loads((out / "index.json").read_text())
+    for e in entries:
+        t = LookupTable.load(out / e["file"])
+        assert (t.yaw, t.pitch, t.roll, t.shape_index) == (e["yaw"], e["pitch"], e["roll"], e["shape_index"])
+        assert t.meta["config_hash"] == idx["config_hash"] and len(t.meta["model_sha256"]) == 64
+        assert_reprojection(t)
+        assert (out / e["preview"]).stat().st_size > 1000
+    assert (out / "contact_sheet.png").stat().st_size > 5000
+    assert Path(r["meshes"], "shape00.ply").exists()
+    assert not list(out.rglob(".tmp-*"))
+    # an identical second run keeps every table; a changed setting rebakes them
+    mtime = (out / entries[0]["file"]).stat().st_mtime_ns
+    r2 = bake.run(cfg, progress=False)
+    assert r2["skipped"] == 4 and r2["baked"] == 0
+    assert (out / entries[0]["file"]).stat().st_mtime_ns == mtime
+    (out / entries[1]["file"]).write_bytes(b"truncated")
+    assert bake.run(cfg, progress=False)["baked"] == 1
+    cfg["bake"]["focal"] = 700.0
+    assert bake.run(cfg, progress=False)["baked"] == 4
+    # a mesh needs its landmark file
+    cfg["bake"]["landmarks"] = None
+    with pytest.raises(ConfigError, match="bake.landmarks"):
+        bake.run(cfg, progress=False)
+
+
+@pytest.fixture(scope="module")
+def default_bake(tmp_path_factory):
+    """The full default bake (10 SFM shapes x 5 poses at 224^2) from the shared mirror."""
+    from conftest import SFM_MIRROR
+
+    if not (SFM_MIRROR / "sfm_shape_3448.bin").exists():
+        pytest.skip(f"Surrey Face Model mirror not found at {SFM_MIRROR}")
+    tmp = tmp_path_factory.mktemp("default_bake")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("FACESYNTH_MIRROR", str(SFM_MIRROR))
+    mp.setenv("FACESYNTH_CACHE", str(tmp / "cache"))
+    try:
+        cfg = config.load_config(bake.SCHEMA, Path(__file__).parents[1] / "configs" / "bake.yaml", [],
+                                 {"io": {"out": str(tmp / "tables")}})
+        assert cfg["bake"] == config.defaults(bake.SCHEMA)["bake"]  # the shipped config is the default
+        result = bake.run(cfg, progress=False)
+        yield tmp / "tables", result, cfg
+    finally:
+        mp.undo()
+
+
+def test_default_bake_of_the_sfm(default_bake):
+    out, result, _ = default_bake
+    assert result["tables"] == result["baked"] == 50
+    entries = load_index(out)
+    assert len(entries) == 50 and len({e["file"] for e in entries}) == 50
+    assert sorted({e["shape_index"] for e in entries}) == list(range(10))
+    assert sorted({e["yaw"] for e in entries}) == DEFAULT_YAWS
+    for e in entries:
+        assert (out / e["file"]).exists() and (out / e["preview"]).exists()
+    assert (out / "contact_sheet.png").exists()
+    t = LookupTable.load(out / "shape03_yaw40_pitch00.npz")
+    from facesynth import model
+
+    assert t.meta["model_sha256"] == model.SHA256[model.MODEL_FILE]
+    assert set(np.unique(t.region)) == {REGION_FACE, REGION_HEAD, REGION_BACK_PLANE, REGION_SIDE_PLANE}
+
+
+def test_default_tables_reproject_and_see_the_right_landmarks(default_bake):
+    out, _, _ = default_bake
+    for e in load_index(out):
+        t = LookupTable.load(out / e["file"])
+        assert_reprojection(t)
+        assert_visibility(t)
+        assert_nose_tip_seen(t)
+        assert t.eye_mask.any() and (t.region[t.eye_mask] == REGION_FACE).all()
+
+
+def test_default_tables_depth_order(default_bake):
+    """Depth ordering on a real (stitched SFM) head, every default pose."""
+    out, _, cfg = default_bake
+    from facesynth import model
+
+    shape = model.sfm_shapes(cfg["bake"]["shapes"], cfg["bake"]["spread"], cfg["bake"]["components"])[7]
+    scene, _ = bake.scene_from_shape(shape)
+    for yaw in DEFAULT_YAWS:
+        t = LookupTable.load(out / f"shape07_yaw{yaw:02d}_pitch00.npz")
+        assert_depth_order(scene, t)
