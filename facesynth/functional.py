@@ -1,0 +1,683 @@
+"""Pure functional render core (paper Sec. IV-B): numpy arrays in, numpy arrays out.
+
+Rendering a view is a 2D warp: project the baked table's 3D points with the input camera
+M = K^I [R | t] (Eq. 2) and sample the input image there with one ``cv2.remap`` (H x W maps).
+Everything that does not depend on the input is computed once per table (`prepare_table`);
+everything that depends on the input but not on the view once per image (`prepare_source`).
+
+Out-of-image fill (``fill``): points of the head and background planes often project outside
+the input photo. The input is padded once per image and sampled in the padded frame:
+- ``smooth`` (default): the image mirrored across its border (OpenCV reflect-101) fading,
+  over ``fade`` of the image size, into a heavily blurred copy of that mirror, and the blurred
+  colour replicated beyond the pad. No holes, no replicate streaks, and no sharp mirrored
+  second face far from the border.
+- ``reflect``: the plain mirror (sharp, may duplicate features near tight crops).
+- ``replicate``: OpenCV border replicate (the paper's behaviour: streaks).
+- ``constant``: a constant ``fill_value`` (visible holes; for debugging / masks).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from . import ibug
+from .tables import REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_NONE, LookupTable
+
+INTERPOLATIONS = {"cubic": cv2.INTER_CUBIC, "linear": cv2.INTER_LINEAR}
+FILLS = ("smooth", "reflect", "replicate", "constant")
+CONTEXTS = ("head+background", "face")
+
+# |input yaw| -> target yaws, first rule with |yaw| < max_yaw wins (the paper's code's choice).
+DEFAULT_NEAR_VIEW = (
+    {"max_yaw": 15.0, "yaws": "all"},
+    {"max_yaw": 40.0, "yaws": [40.0, 55.0, 75.0]},
+    {"max_yaw": 181.0, "yaws": [55.0, 75.0]},
+)
+
+
+# --------------------------------------------------------------------------- input side
+
+@dataclass
+class Source:
+    """An input image ready to be sampled by every view.
+
+    Attributes:
+        image: (H + 2 pad, W + 2 pad, 3) padded image, float32 (cubic) or uint8 (linear):
+            the dtype OpenCV's remap is fastest with for that interpolation.
+        pad: pixels of fill added on each side.
+        width, height: size of the original image.
+        border: cv2 border mode for samples beyond the pad; border_value its constant colour.
+    """
+
+    image: np.ndarray
+    pad: int
+    width: int
+    height: int
+    border: int = cv2.BORDER_REPLICATE
+    border_value: tuple = (0.0, 0.0, 0.0)
+
+
+@functools.lru_cache(maxsize=16)
+def _fade_weights(h: int, w: int, f: int) -> tuple[np.ndarray, np.ndarray]:
+    """float32 (h + 2f, w + 2f) weights of the sharp mirror and of the blurred copy: 1 / 0
+    inside the image, smoothly to 0 / 1 at `f` px outside it."""
+    ys = np.arange(h + 2 * f, dtype=np.float32) - f
+    xs = np.arange(w + 2 * f, dtype=np.float32) - f
+    dy = np.maximum(np.maximum(-ys, ys - (h - 1)), 0)
+    dx = np.maximum(np.maximum(-xs, xs - (w - 1)), 0)
+    d = np.hypot(dy[:, None], dx[None, :])
+    a = np.clip(1.0 - d / max(f, 1), 0.0, 1.0)
+    a = (a * a * (3.0 - 2.0 * a)).astype(np.float32)
+    return a, (1.0 - a).astype(np.float32)
+
+
+def black_border_mask(image: np.ndarray, threshold: int = 10, grow: int = 2) -> np.ndarray | None:
+    """uint8 (H, W) mask of near-black regions connected to the image border — the empty
+    wedges that aligned/funnelled datasets (e.g. LFW deep-funneled: ~96 % of images, ~10 % of
+    the area) carry where their warp left the original photo — or None when there are none.
+
+    Args:
+        threshold: a pixel is near-black when all channels are <= this.
+        grow: dilate the mask by this many px (covers the JPEG ringing at the wedge edge).
+    """
+    dark = cv2.inRange(image, (0, 0, 0), (threshold, threshold, threshold))
+    if not (dark[0].any() or dark[-1].any() or dark[:, 0].any() or dark[:, -1].any()):
+        return None
+    n, labels = cv2.connectedComponents(dark, connectivity=4)
+    border = np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])
+    lut = np.zeros(n, np.uint8)
+    lut[border] = 1
+    lut[0] = 0  # label 0 is the non-dark pixels
+    mask = lut[labels]
+    if not mask.any():
+        return None
+    if grow > 0:
+        mask = cv2.dilate(mask, np.ones((2 * grow + 1, 2 * grow + 1), np.uint8))
+    return mask
+
+
+def fill_masked(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Copy of `image` whose `mask` pixels are replaced by a smooth fill from the valid
+    neighbourhood (Telea inpainting on a 1/4-size copy, upsampled): cheap, and what is filled
+    is background far from the face."""
+    h, w = image.shape[:2]
+    k = 4
+    sw, sh = max(1, w // k), max(1, h // k)
+    small = cv2.resize(image, (sw, sh), interpolation=cv2.INTER_AREA)
+    smask = (cv2.resize(mask, (sw, sh), interpolation=cv2.INTER_AREA) > 0).astype(np.uint8)
+    small = cv2.inpaint(small, smask, 3, cv2.INPAINT_TELEA)
+    fill = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+    out = image.copy()
+    cv2.copyTo(fill, mask, out)
+    return out
+
+
+def _sampling(img: np.ndarray, interpolation: str) -> np.ndarray:
+    # cubic remap is fastest on float32 in OpenCV (no fixed-point path); linear on uint8
+    return img.astype(np.float32) if interpolation == "cubic" else img
+
+
+def prepare_source(image: np.ndarray, interpolation: str = "cubic", fill: str = "smooth",
+                   pad: float = 0.25, fade: float = 0.1, fill_value=(0, 0, 0),
+                   black_borders: bool = True, black_threshold: int = 10) -> Source:
+    """Pad an input image for sampling with the out-of-image `fill` strategy (module docs).
+
+    Args:
+        image: uint8 (H, W, 3) BGR.
+        interpolation: ``cubic`` or ``linear`` (decides the sampling dtype).
+        fill: ``smooth`` | ``reflect`` | ``replicate`` | ``constant``.
+        pad: pad width as a fraction of max(H, W) (``smooth`` and ``reflect``).
+        fade: ``smooth`` fade-out width as a fraction of max(H, W) (at most `pad`).
+        fill_value: BGR colour for ``constant``.
+        black_borders: treat near-black regions touching the border (`black_border_mask`) as
+            outside the photo and fill them smoothly first (`fill_masked`).
+        black_threshold: the near-black level for that.
+    """
+    if fill not in FILLS:
+        raise ValueError(f"fill must be one of {FILLS}, got {fill!r}")
+    if black_borders:
+        mask = black_border_mask(image, black_threshold)
+        if mask is not None:
+            image = fill_masked(image, mask)
+    h, w = image.shape[:2]
+    p = max(2, int(math.ceil(pad * max(h, w)))) if fill in ("smooth", "reflect") else 2
+    if fill == "constant":
+        value = tuple(float(v) for v in fill_value)
+        img = cv2.copyMakeBorder(image, p, p, p, p, cv2.BORDER_CONSTANT, value=value)
+        return Source(_sampling(img, interpolation), p, w, h, cv2.BORDER_CONSTANT, value)
+    if fill == "replicate":
+        img = cv2.copyMakeBorder(image, p, p, p, p, cv2.BORDER_REPLICATE)
+        return Source(_sampling(img, interpolation), p, w, h, cv2.BORDER_REPLICATE)
+    mirror = cv2.copyMakeBorder(image, p, p, p, p, cv2.BORDER_REFLECT_101)
+    if fill == "reflect":
+        return Source(_sampling(mirror, interpolation), p, w, h, cv2.BORDER_REFLECT_101)
+    # smooth: blur a 1/8 copy of the mirror (cheap; a blurred colour field is smooth anyway),
+    # then blend sharp -> blurred over a band of f px around the image
+    H, W = mirror.shape[:2]
+    k = 8
+    small = cv2.resize(image, (max(1, w // k), max(1, h // k)), interpolation=cv2.INTER_AREA)
+    sp = max(1, int(round(p / k)))
+    small = cv2.copyMakeBorder(small, sp, sp, sp, sp, cv2.BORDER_REFLECT_101)
+    small = cv2.GaussianBlur(small, (0, 0), sigmaX=1.5)
+    out = cv2.resize(small, (W, H), interpolation=cv2.INTER_LINEAR)
+    f = min(p, max(1, int(round(fade * max(h, w)))))
+    wa, wb = _fade_weights(h, w, f)
+    y0, x0 = p - f, p - f
+    band = (slice(y0, y0 + h + 2 * f), slice(x0, x0 + w + 2 * f))
+    out[band] = cv2.blendLinear(mirror[band], out[band], wa, wb)
+    return Source(_sampling(out, interpolation), p, w, h, cv2.BORDER_REPLICATE)
+
+
+def flip_input(image: np.ndarray, landmarks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mirror an image and its (68, 2) landmarks (with the iBUG left/right permutation)."""
+    return cv2.flip(image, 1), ibug.flip_landmarks(landmarks, image.shape[1])
+
+
+def should_flip(input_yaw: float, baked_side: int) -> bool:
+    """Flip when the face shows the other side than the baked tables (`baked_side` +1 / -1,
+    0 when tables cover both sides)."""
+    return baked_side != 0 and input_yaw * baked_side < 0
+
+
+# --------------------------------------------------------------------------- target choice
+
+def near_view_targets(abs_yaw: float, available: list[float],
+                      rules=DEFAULT_NEAR_VIEW) -> list[float]:
+    """Target yaws for an input of |yaw| `abs_yaw` (degrees): the first rule with
+    ``abs_yaw < max_yaw``; ``yaws: all`` means every available yaw. Yaws that were not baked
+    are left out."""
+    avail = sorted(set(float(a) for a in available), key=abs)
+    for rule in rules:
+        if abs_yaw < float(rule["max_yaw"]):
+            want = avail if rule["yaws"] == "all" else [float(y) for y in rule["yaws"]]
+            return [y for y in avail if any(abs(y - x) < 0.5 for x in want)]
+    return []
+
+
+# --------------------------------------------------------------------------- table side
+
+@dataclass
+class Warp:
+    """The part of a table one context samples: its bounding box and 3D points.
+
+    Attributes:
+        box: (y0, y1, x0, x1) bounding box of the context's pixels in the table frame.
+        U: float32 (y1 - y0, x1 - x0, 3) contiguous 3D points (mm); pixels outside the
+            context hold the context's mean point so the map stays finite and coherent.
+        hole: uint8 (same h, w) 1 on pixels of the box outside the context (they get the
+            background colour), or None when there are none.
+    """
+
+    box: tuple[int, int, int, int]
+    U: np.ndarray
+    hole: np.ndarray | None
+
+
+@dataclass
+class Symmetry:
+    """Per-table data of soft symmetry: the pixels that may take their mirror's colour.
+
+    Attributes:
+        idx: int32 (N,) flat pixel indices (table frame) of face / head / back-plane pixels
+            outside the eye regions whose mirrored 3D point is seen in this view.
+        mirror: int32 (N,) flat index of the pixel seeing the mirrored point (x -> -x).
+        P, n: float32 (N, 3) their 3D points (mm) and unit normals facing the table camera.
+        nP, PP: float32 (N,) n.P and |P|^2 (so the per-input work is three mat-vecs).
+        keep: float32 (N,) 1 far from the eyes, smoothly to 0 at the (mirrored) eye mask.
+        keep_map: float32 (H, W) `keep` on every pixel, 0 where no mirroring is allowed (eye
+            regions, no valid mirror): the blurred weight map is multiplied by it.
+        mirror_map: int32 (H * W,) mirror pixel of every pixel (0 where none).
+        occluders: float32 (M, 1, 3) face/head points (one per pixel) splatted into a
+            depth buffer in the input view to find pixels hidden behind the face (e.g. the far
+            side of the head behind the nose and cheek), which normals alone cannot see.
+        grid: cells across the occluders' extent in that depth buffer (~1.5 table px a cell).
+    """
+
+    idx: np.ndarray
+    mirror: np.ndarray
+    P: np.ndarray
+    n: np.ndarray
+    nP: np.ndarray
+    PP: np.ndarray
+    keep: np.ndarray
+    keep_map: np.ndarray
+    mirror_map: np.ndarray
+    occluders: np.ndarray
+    grid: int
+
+
+@dataclass
+class PreparedTable:
+    """A LookupTable with everything input-independent precomputed.
+
+    Attributes:
+        name, yaw, pitch, roll, shape_index: from the table.
+        size: (H, W) of the view. region: uint8 (H, W); eye_mask: bool (H, W).
+        landmarks3d, landmarks_visible: the shape's landmarks and this view's visibility.
+        landmarks2d: float32 (68, 2) where the table's camera sees the landmarks (NaN rows
+            for jaw points with no fixed vertex).
+        warps: context name -> Warp. symmetry: Symmetry or None (not prepared / no face).
+    """
+
+    name: str
+    yaw: float
+    pitch: float
+    roll: float
+    shape_index: int
+    size: tuple[int, int]
+    region: np.ndarray
+    eye_mask: np.ndarray
+    landmarks3d: np.ndarray
+    landmarks_visible: np.ndarray
+    landmarks2d: np.ndarray
+    warps: dict = field(default_factory=dict)
+    symmetry: Symmetry | None = None
+
+    @property
+    def nbytes(self) -> int:
+        n = self.region.nbytes + self.eye_mask.nbytes
+        for w in self.warps.values():
+            n += w.U.nbytes + (w.hole.nbytes if w.hole is not None else 0)
+        if self.symmetry is not None:
+            s = self.symmetry
+            n += sum(a.nbytes for a in (s.idx, s.mirror, s.P, s.n, s.nP, s.PP, s.keep))
+        return n
+
+
+def _warp(U: np.ndarray, mask: np.ndarray) -> Warp | None:
+    if not mask.any():
+        return None
+    ys, xs = np.nonzero(mask)
+    y0, y1, x0, x1 = int(ys.min()), int(ys.max()) + 1, int(xs.min()), int(xs.max()) + 1
+    sub = U[y0:y1, x0:x1].astype(np.float32)
+    m = mask[y0:y1, x0:x1]
+    hole = None
+    if not m.all():
+        sub = sub.copy()
+        sub[~m] = sub[m].mean(0)
+        hole = (~m).astype(np.uint8)
+    return Warp((y0, y1, x0, x1), np.ascontiguousarray(sub), hole)
+
+
+def _table_camera_center(table: LookupTable) -> np.ndarray:
+    return -np.asarray(table.R, np.float64).T @ np.asarray(table.t, np.float64).reshape(3)
+
+
+def _project(P: np.ndarray, K, R, t) -> np.ndarray:
+    q = (np.asarray(P, np.float64) @ np.asarray(R, np.float64).T + np.asarray(t, np.float64).reshape(3)) @ np.asarray(K, np.float64).T
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return q[..., :2] / q[..., 2:3]
+
+
+SYMMETRY_REGIONS = (REGION_FACE, REGION_HEAD, REGION_BACK_PLANE)
+
+
+def _symmetry(table: LookupTable, eye_feather: float, mirror_tol: float,
+              regions=SYMMETRY_REGIONS) -> Symmetry | None:
+    H, W = table.U.shape[:2]
+    U = np.asarray(table.U, np.float32)
+    region = np.asarray(table.region)
+    solid = np.isfinite(U).all(2) & ((region == REGION_FACE) | (region == REGION_HEAD))
+    valid = np.isfinite(U).all(2) & np.isin(region, regions)
+    if not valid.any():
+        return None
+    # the pixel that sees each point's mirror image (x -> -x) in this same view
+    Um = U * np.array([-1.0, 1.0, 1.0], np.float32)
+    q = _project(Um, table.K, table.R, table.t)
+    with np.errstate(invalid="ignore"):
+        qx, qy = np.rint(q[..., 0]), np.rint(q[..., 1])
+        inside = valid & (qx >= 0) & (qx < W) & (qy >= 0) & (qy < H)
+    mi = np.where(inside, qy * W + qx, 0).astype(np.int64)
+    flatU = U.reshape(-1, 3)
+    ok = inside & valid.reshape(-1)[mi].reshape(H, W)
+    with np.errstate(invalid="ignore"):
+        ok &= np.linalg.norm(flatU[mi].reshape(H, W, 3) - Um, axis=2) < mirror_tol
+    eye = np.asarray(table.eye_mask, bool)
+    eye_any = eye | (eye.reshape(-1)[mi].reshape(H, W) & ok)
+    ok &= ~eye_any  # eye pixels keep their own colour; no pixel takes an eye's colour
+    if not ok.any():
+        return None
+    dist = cv2.distanceTransform((~eye_any).astype(np.uint8), cv2.DIST_L2, 3)
+    keep = np.clip(dist / max(eye_feather, 1e-6), 0, 1) if eye_feather > 0 else (dist > 0).astype(np.float32)
+    keep = keep * keep * (3 - 2 * keep)
+    idx = np.flatnonzero(ok)
+    P = flatU[idx].astype(np.float32)
+    n = np.asarray(table.normal, np.float32).reshape(-1, 3)[idx].copy()
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    C = _table_camera_center(table).astype(np.float32)
+    n[((C - P) * n).sum(1) < 0] *= -1  # every surface seen by the table camera faces it
+    occ = U[solid].reshape(-1, 1, 3)
+    ys, xs = np.nonzero(solid)
+    grid = int(np.clip(max(np.ptp(xs), np.ptp(ys)) / 1.5, 8, 512))  # ~1.5 table pixels per cell
+    return Symmetry(idx=idx.astype(np.int32), mirror=mi.reshape(-1)[idx].astype(np.int32),
+                    P=np.ascontiguousarray(P), n=np.ascontiguousarray(n),
+                    nP=(n * P).sum(1).astype(np.float32), PP=(P * P).sum(1).astype(np.float32),
+                    keep=keep.reshape(-1)[idx].astype(np.float32),
+                    keep_map=np.where(ok, keep, 0).astype(np.float32),
+                    mirror_map=np.where(ok.reshape(-1), mi.reshape(-1), 0).astype(np.int32),
+                    occluders=np.ascontiguousarray(occ, np.float32), grid=grid)
+
+
+def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
+                  eye_feather: float = 3.0, mirror_tol: float = 6.0) -> PreparedTable:
+    """Precompute what rendering with `table` needs and does not depend on the input.
+
+    Args:
+        table: a baked LookupTable.
+        contexts: which of ``head+background`` (every pixel with a 3D point) and ``face``
+            (face region only) to prepare.
+        symmetry: also prepare soft symmetry (`Symmetry`).
+        eye_feather: px over which the mirrored colour fades out towards the eye regions.
+        mirror_tol: mm; a pixel's mirror pixel must see a point this close to its mirrored point.
+    """
+    U = np.asarray(table.U, np.float32)
+    finite = np.isfinite(U).all(2)
+    region = np.asarray(table.region, np.uint8)
+    masks = {"head+background": finite & (region != REGION_NONE), "face": finite & (region == REGION_FACE)}
+    warps = {}
+    for c in contexts:
+        if c not in masks:
+            raise ValueError(f"context must be one of {CONTEXTS}, got {c!r}")
+        w = _warp(U, masks[c])
+        if w is not None:
+            warps[c] = w
+    L3 = np.asarray(table.landmarks3d, np.float32)
+    L2 = _project(L3, table.K, table.R, table.t).astype(np.float32)
+    return PreparedTable(
+        name=table.name, yaw=float(table.yaw), pitch=float(table.pitch), roll=float(table.roll),
+        shape_index=int(table.shape_index), size=(U.shape[0], U.shape[1]), region=region.copy(),
+        eye_mask=np.asarray(table.eye_mask, bool).copy(), landmarks3d=L3.copy(),
+        landmarks_visible=np.asarray(table.landmarks_visible, bool).copy(), landmarks2d=L2,
+        warps=warps, symmetry=_symmetry(table, eye_feather, mirror_tol) if symmetry else None)
+
+
+# --------------------------------------------------------------------------- the render
+
+def source_matrix(cam_P: np.ndarray, source: Source) -> np.ndarray:
+    """float32 (3, 4): M = K^I [R | t] followed by the shift into the padded source frame."""
+    M = np.asarray(cam_P, np.float64).copy()
+    M[0] += source.pad * M[2]
+    M[1] += source.pad * M[2]
+    return M.astype(np.float32)
+
+
+def project_table(warp: Warp, M: np.ndarray) -> np.ndarray:
+    """Project a warp's 3D points with a 3x4 matrix (Eq. 2) into remap maps.
+
+    cv2.transform applies the 3x4 matrix to the 3-vectors as [x y z 1] (the homogeneous 1 is
+    implicit, so U needs no fourth channel); the division is one C++ pass too.
+    Returns float32 (h, w, 2) pixel coordinates (x, y) in the frame M maps to.
+    """
+    h, w = warp.U.shape[:2]
+    q = cv2.transform(warp.U, M)
+    return cv2.convertPointsFromHomogeneous(q.reshape(-1, 3)).reshape(h, w, 2)
+
+
+def _to_uint8(img: np.ndarray) -> np.ndarray:
+    if img.dtype == np.uint8:
+        return img
+    np.clip(img, 0.0, 255.0, out=img)
+    return cv2.convertScaleAbs(img)  # rounds; values are already non-negative
+
+
+def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context: str = "head+background",
+                interpolation: str = "cubic", background=(0, 0, 0), symmetry=None,
+                cam_center: np.ndarray | None = None) -> np.ndarray:
+    """Render the input to the table's view (paper Eq. 1-2).
+
+    Args:
+        source: the prepared input (`prepare_source`).
+        cam_P: float (3, 4) input camera M = K^I [R | t] for this table's shape.
+        table: a PreparedTable with `context` prepared.
+        context: ``head+background`` or ``face`` (face region on a constant `background`).
+        interpolation: ``cubic`` or ``linear``.
+        background: BGR colour of pixels with nothing to show.
+        symmetry: None, or a `SymmetryParams` to apply soft symmetry (needs `cam_center`).
+        cam_center: float (3,) input camera centre in the model frame (mm).
+    Returns:
+        uint8 (H, W, 3) BGR view.
+    """
+    warp = table.warps.get(context)
+    H, W = table.size
+    if warp is None:
+        return np.full((H, W, 3), background, np.uint8)
+    maps = project_table(warp, source_matrix(cam_P, source))
+    res = cv2.remap(source.image, maps, None, INTERPOLATIONS[interpolation],
+                    borderMode=source.border, borderValue=source.border_value)
+    res = _to_uint8(res)
+    if warp.hole is not None:
+        cv2.copyTo(np.full_like(res, background), warp.hole, res)  # in place, C++ masked copy
+    y0, y1, x0, x1 = warp.box
+    if (y0, y1, x0, x1) == (0, H, 0, W):
+        out = res
+    else:
+        out = np.empty((H, W, 3), np.uint8)
+        out[:] = background
+        out[y0:y1, x0:x1] = res
+    if symmetry is not None and table.symmetry is not None:
+        soft_symmetry(out, cam_center, table.symmetry, symmetry, M=cam_P,
+                      context_mask=(table.region == REGION_FACE) if context == "face" else None)
+    return out
+
+
+@dataclass(frozen=True)
+class SymmetryParams:
+    """How much of a pixel's colour comes from its mirror (smooth weights).
+
+    A pixel is *bad* in the input view when it is foreshortened: cos(angle between its normal
+    and the direction to the input camera) below `hi`, fully bad below `lo` (back-facing); or
+    when `occlusion` is on and it lies more than `occlusion_tol` mm behind the nearest surface
+    the input camera sees there (fully bad at twice that). It takes its mirror's colour with
+    weight max(0, bad(pixel) - bad(mirror)) * keep (keep = 0 on and near the eye regions), so
+    a pixel and its mirror that are seen equally well (a frontal photo) keep their colours.
+    """
+
+    lo: float = 0.0
+    hi: float = 0.3
+    occlusion: bool = True
+    occlusion_tol: float = 15.0
+
+
+def _smoothstep(e0: float, e1: float, x: np.ndarray) -> np.ndarray:
+    t = np.clip((x - e0) * (1.0 / max(e1 - e0, 1e-6)), 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+def _facing(sym: Symmetry, C: np.ndarray) -> np.ndarray:
+    """cos of the angle between each point's normal and its direction to camera centre C."""
+    C = np.asarray(C, np.float32)
+    nC = sym.n @ C
+    PC = sym.P @ C
+    d2 = np.maximum(float(C @ C) - 2.0 * PC + sym.PP, 1e-6)
+    return (nC - sym.nP) / np.sqrt(d2)
+
+
+def _hidden_depth(sym: Symmetry, M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """mm by which each point of `sym.P` and of its mirror lies behind the depth buffer of the
+    occluders in the input view of camera M (3, 4); <= 0 means seen."""
+    q = cv2.transform(sym.occluders, M).reshape(-1, 3)
+    z = q[:, 2]
+    xy = q[:, :2] / z[:, None]
+    lo = xy.min(0)
+    cell = max(float((xy.max(0) - lo).max()) / sym.grid, 1e-6)
+    g = sym.grid + 1
+    zbuf = np.full(g * g, np.inf, np.float32)
+    cxy = ((xy - lo) * (1.0 / cell)).astype(np.int32)
+    np.minimum.at(zbuf, cxy[:, 1] * g + cxy[:, 0], z)
+    # a cell the splats missed must not hide anything: take the nearest of the 3x3 cells
+    zb = zbuf.reshape(g, g)
+    occupied = np.isfinite(zb).astype(np.uint8)
+    zb[occupied == 0] = 1e9
+    # cells the splats missed inside the surface take their neighbours' nearest depth; a
+    # closing (not a dilation) of the occupied cells, so the silhouette does not grow
+    holes = cv2.morphologyEx(occupied, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)) > occupied
+    if holes.any():
+        zb = np.where(holes, cv2.erode(zb, np.ones((3, 3), np.uint8)), zb)
+    # hidden only if the whole 3x3 neighbourhood is nearer: a cell on the silhouette holds
+    # both the occluder's edge and what is seen just beside it
+    zb = cv2.dilate(zb, np.ones((3, 3), np.uint8))
+    out = []
+    for P in (sym.P, sym.P * np.array([-1.0, 1.0, 1.0], np.float32)):
+        qp = cv2.transform(P.reshape(-1, 1, 3), M).reshape(-1, 3)
+        zp = qp[:, 2]
+        c = np.floor((qp[:, :2] / zp[:, None] - lo) * (1.0 / cell))
+        inside = (c >= 0).all(1) & (c < g).all(1)  # outside the occluders' extent: seen
+        c = np.clip(c, 0, g - 1).astype(np.int32)
+        out.append(np.where(inside, zp - zb[c[:, 1], c[:, 0]], np.float32(-1.0)))
+    return out[0], out[1]
+
+
+def symmetry_weights(sym: Symmetry, cam_center: np.ndarray, params: SymmetryParams,
+                     M: np.ndarray | None = None) -> np.ndarray:
+    """float32 (N,) weight of the mirrored colour for each of `sym.idx` (0 = own colour).
+
+    Args:
+        cam_center: float (3,) input camera centre, model frame (mm).
+        M: float (3, 4) input camera matrix (needed for `params.occlusion`).
+    """
+    C = np.asarray(cam_center, np.float32).reshape(3)
+    bad_p = 1.0 - _smoothstep(params.lo, params.hi, _facing(sym, C))
+    bad_m = 1.0 - _smoothstep(params.lo, params.hi, _facing(sym, C * np.array([-1, 1, 1], np.float32)))
+    if params.occlusion and M is not None:
+        dp, dm = _hidden_depth(sym, np.asarray(M, np.float32))
+        tol = params.occlusion_tol
+        bad_p = np.maximum(bad_p, _smoothstep(tol, 2 * tol, dp))
+        bad_m = np.maximum(bad_m, _smoothstep(tol, 2 * tol, dm))
+    # take the mirror's colour only as far as the mirror is seen better than the pixel itself
+    return np.clip(bad_p - bad_m, 0.0, 1.0) * sym.keep
+
+
+def soft_symmetry(view: np.ndarray, cam_center: np.ndarray, sym: Symmetry, params: SymmetryParams,
+                  context_mask: np.ndarray | None = None, M: np.ndarray | None = None) -> np.ndarray:
+    """Blend self-occluded / foreshortened pixels with their mirror's colour, in place.
+
+    The per-pixel weights (`symmetry_weights`) are smoothed over a few pixels (the occlusion
+    test works on a coarse depth buffer) and multiplied by `sym.keep_map`, which is exactly 0
+    on the eye regions: eye-mask pixels are never changed.
+
+    Args:
+        view: uint8 (H, W, 3) rendered view (modified and returned).
+        cam_center: float (3,) input camera centre, model frame (mm).
+        sym: the table's `Symmetry`. params: weights.
+        context_mask: bool (H, W) pixels that may change (e.g. the face region in ``face``
+            context), or None for all of `sym.idx`.
+        M: float (3, 4) input camera matrix K^I [R | t] (for the occlusion test).
+    """
+    H, W = view.shape[:2]
+    w = symmetry_weights(sym, cam_center, params, M)
+    if not (w > 1.0 / 512).any():
+        return view
+    wmap = np.zeros(H * W, np.float32)
+    wmap[sym.idx] = w
+    wmap = cv2.GaussianBlur(wmap.reshape(H, W), (7, 7), 1.5)
+    wmap *= sym.keep_map
+    if context_mask is not None:
+        wmap *= context_mask.reshape(-1)[sym.mirror_map].reshape(H, W) & context_mask
+    i = np.flatnonzero(wmap > 1.0 / 512)
+    if not len(i):
+        return view
+    j = sym.mirror_map[i]
+    a = wmap.reshape(-1)[i][:, None]
+    flat = view.reshape(-1, view.shape[2])
+    own = flat[i].astype(np.float32)
+    other = flat[j].astype(np.float32)
+    flat[i] = (own + a * (other - own) + 0.5).astype(np.uint8)
+    return view
+
+
+# --------------------------------------------------------------------------- other views
+
+def similarity_transform(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Least-squares similarity (rotation, uniform scale, translation; no reflection).
+
+    Args: src, dst: float (N, 2) corresponding points. Returns float64 (2, 3) A with
+    dst ~ A @ [x, y, 1].
+    """
+    s = np.asarray(src, np.float64)
+    d = np.asarray(dst, np.float64)
+    ms, md = s.mean(0), d.mean(0)
+    s0, d0 = s - ms, d - md
+    n = float((s0 * s0).sum())
+    if n <= 0:
+        raise ValueError("degenerate points for a similarity transform")
+    a = float((s0 * d0).sum()) / n
+    b = float((s0[:, 0] * d0[:, 1] - s0[:, 1] * d0[:, 0]).sum()) / n
+    A = np.array([[a, -b], [b, a]])
+    return np.hstack([A, (md - A @ ms)[:, None]])
+
+
+def reference_points(size: int, scale: float = 1.0, layout: np.ndarray = ibug.REFERENCE_LAYOUT) -> np.ndarray:
+    """float64 (68, 2): the reference layout in pixels of a `size` x `size` aligned image,
+    zoomed by `scale` about the image centre (scale > 1: tighter crop)."""
+    L = (np.asarray(layout, np.float64) - 0.5) * scale + 0.5
+    return L * size - 0.5
+
+
+def align_inplane(source: Source, landmarks2d: np.ndarray, size: int = 224, scale: float = 1.0,
+                  interpolation: str = "cubic", points=ibug.INNER_FACE,
+                  layout: np.ndarray = ibug.REFERENCE_LAYOUT) -> tuple[np.ndarray, np.ndarray]:
+    """In-plane aligned view: similarity transform of the landmarks to the reference layout.
+
+    Args:
+        source: the prepared input; landmarks2d: float (68, 2) in the original image's pixels.
+        size: output side (px); scale: zoom of the layout (see `reference_points`).
+        points: landmark indices used for the fit (default: all but the pose-dependent jaw).
+    Returns:
+        (uint8 (size, size, 3) image, float64 (2, 3) transform original image -> output).
+    """
+    ref = reference_points(size, scale, layout)
+    L = np.asarray(landmarks2d, np.float64)
+    ok = np.asarray(points)[np.isfinite(L[points]).all(1)]
+    A = similarity_transform(L[ok], ref[ok])
+    Ap = A.copy()
+    Ap[:, 2] -= A[:, :2] @ np.array([source.pad, source.pad], np.float64)  # from the padded frame
+    res = cv2.warpAffine(source.image, Ap, (size, size), flags=INTERPOLATIONS[interpolation],
+                         borderMode=source.border, borderValue=source.border_value)
+    return _to_uint8(res), A
+
+
+def finish_view(img: np.ndarray, size: int | None = None, crop: float = 1.0) -> np.ndarray:
+    """Keep the central `crop` fraction of a view and resize it to `size` x `size` px
+    (None: keep the size). Area interpolation when shrinking, cubic when enlarging."""
+    h, w = img.shape[:2]
+    if crop < 1.0:
+        ch, cw = max(1, int(round(h * crop))), max(1, int(round(w * crop)))
+        y0, x0 = (h - ch) // 2, (w - cw) // 2
+        img = img[y0:y0 + ch, x0:x0 + cw]
+        h, w = ch, cw
+    if size is not None and (h, w) != (size, size):
+        inter = cv2.INTER_AREA if size < max(h, w) else cv2.INTER_CUBIC
+        img = cv2.resize(img, (size, size), interpolation=inter)
+    return np.ascontiguousarray(img)
+
+
+def contact_sheet(rows: list[list[np.ndarray]], labels: list[list[str]] | None = None,
+                  cell: int = 160, gap: int = 4) -> np.ndarray:
+    """uint8 BGR image with one row per item, each image scaled to `cell` px height and
+    labelled below (e.g. input | aligned | each view)."""
+    label_h = 16 if labels else 0
+    scaled_rows = []
+    for r in rows:
+        scaled_rows.append([cv2.resize(im, (max(1, round(im.shape[1] * cell / im.shape[0])), cell),
+                                       interpolation=cv2.INTER_AREA if im.shape[0] > cell else cv2.INTER_CUBIC)
+                            for im in r])
+    width = max(sum(im.shape[1] + gap for im in r) + gap for r in scaled_rows) if scaled_rows else cell
+    height = len(rows) * (cell + label_h + gap) + gap
+    sheet = np.full((height, width, 3), 255, np.uint8)
+    y = gap
+    for ri, r in enumerate(scaled_rows):
+        x = gap
+        for ci, im in enumerate(r):
+            sheet[y:y + cell, x:x + im.shape[1]] = im
+            if labels:
+                text = labels[ri][ci] if ci < len(labels[ri]) else ""
+                cv2.putText(sheet, text[:max(4, im.shape[1] // 7)], (x + 2, y + cell + 12),
+                            cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1, cv2.LINE_AA)
+            x += im.shape[1] + gap
+        y += cell + label_h + gap
+    return sheet

@@ -1,0 +1,248 @@
+"""The pure render core on a synthetic head (no download): round trip through a known camera,
+projection, fills, soft symmetry and its eye mask, in-plane alignment, target choice."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from facesynth import camera, functional as F, ibug
+from facesynth.tables import REGION_FACE
+
+IN_SIZE = 320
+
+
+def texture(U: np.ndarray, bg=(90, 110, 130)) -> np.ndarray:
+    """A smooth procedural colour of each 3D point (mm): uint8 BGR, `bg` where U is NaN."""
+    x, y, z = U[..., 0], U[..., 1], U[..., 2]
+    img = np.stack([128 + 90 * np.sin(x / 9.0 + 0.3 * z / 9.0),
+                    128 + 90 * np.cos(y / 11.0 - x / 23.0),
+                    128 + 90 * np.sin((x + y + z) / 13.0)], -1)
+    img = np.where(np.isfinite(img), img, np.array(bg, np.float64))
+    return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    from facesynth.synthetic import synthetic_scene
+
+    return synthetic_scene()
+
+
+@pytest.fixture(scope="module")
+def frontal(scene):
+    from facesynth.bake import bake_view
+
+    return bake_view(scene, 0.0)
+
+
+def input_view(scene, yaw, pitch=0.0, roll=0.0):
+    """A photo of the textured synthetic head from a known camera, and its exact landmarks."""
+    from facesynth.bake import ViewSpec, bake_view
+
+    spec = ViewSpec(size=(IN_SIZE, IN_SIZE), focal=camera.DEFAULT_FOCAL * IN_SIZE, distance=1000.0)
+    t = bake_view(scene, yaw, pitch, roll, spec)
+    cam = camera.Camera(K=t.K, R=t.R, t=t.t)
+    lm = cam.project(np.nan_to_num(scene.landmarks3d)).astype(np.float32)
+    return t, texture(t.U), lm
+
+
+def visible_in(table_in, U: np.ndarray, tol: float = 1.5) -> np.ndarray:
+    """bool (H, W): the points U (H, W, 3) are the first surface the input camera sees."""
+    cam = camera.Camera(K=table_in.K, R=table_in.R, t=table_in.t)
+    q = cam.project(np.nan_to_num(U.reshape(-1, 3)))
+    qi = np.rint(q).astype(int)
+    h, w = table_in.size
+    ok = (qi[:, 0] >= 0) & (qi[:, 0] < w) & (qi[:, 1] >= 0) & (qi[:, 1] < h) & np.isfinite(U.reshape(-1, 3)).all(1)
+    seen = np.full(len(q), np.nan)
+    seen[ok] = np.linalg.norm(table_in.U[qi[ok, 1], qi[ok, 0]] - U.reshape(-1, 3)[ok], axis=1)
+    return (seen < tol).reshape(U.shape[:2])
+
+
+def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
+    d = a[mask].astype(np.float64) - b[mask].astype(np.float64)
+    return 10 * np.log10(255.0 ** 2 / max(np.mean(d ** 2), 1e-12))
+
+
+def test_round_trip_through_a_known_camera(scene, frontal):
+    """Photo at yaw 25: the pose comes back within 2 deg and the frontal render matches a
+    direct frontal render of the same texture on the face pixels the photo shows."""
+    t_in, img, lm = input_view(scene, 25.0, 4.0)
+    pt = F.prepare_table(frontal)
+    cam = camera.estimate_camera(lm, frontal, t_in.K, max_error=0.05)
+    assert abs(cam.yaw - 25.0) < 2.0 and abs(cam.pitch - 4.0) < 2.0 and abs(cam.roll) < 2.0
+    src = F.prepare_source(img, "cubic")
+    out = F.render_view(src, cam.P, pt, "head+background", "cubic")
+    direct = texture(frontal.U)
+    mask = (frontal.region == REGION_FACE) & visible_in(t_in, frontal.U)
+    assert mask.sum() > 5000
+    assert psnr(out, direct, mask) > 32.0
+    lin = F.render_view(F.prepare_source(img, "linear"), cam.P, pt, "head+background", "linear")
+    assert psnr(lin, direct, mask) > 30.0
+
+
+def test_projection_gives_the_table_its_own_pixels(frontal):
+    """With the table's own camera as the input camera the maps are the identity."""
+    pt = F.prepare_table(frontal, contexts=("head+background",))
+    w = pt.warps["head+background"]
+    M = (frontal.K @ np.hstack([frontal.R, frontal.t.reshape(3, 1)])).astype(np.float32)
+    maps = F.project_table(w, M)
+    y0, y1, x0, x1 = w.box
+    yy, xx = np.mgrid[y0:y1, x0:x1]
+    ok = np.isfinite(frontal.U[y0:y1, x0:x1]).all(2)
+    assert np.abs(maps[..., 0][ok] - xx[ok]).max() < 0.05
+    assert np.abs(maps[..., 1][ok] - yy[ok]).max() < 0.05
+    assert maps.shape == (y1 - y0, x1 - x0, 2) and maps.dtype == np.float32
+
+
+def test_face_context_is_the_face_on_a_constant_background(scene, frontal):
+    t_in, img, lm = input_view(scene, 10.0)
+    pt = F.prepare_table(frontal)
+    cam = camera.estimate_camera(lm, frontal, t_in.K)
+    out = F.render_view(F.prepare_source(img), cam.P, pt, "face", background=(7, 200, 33))
+    face = frontal.region == REGION_FACE
+    assert (out[~face] == (7, 200, 33)).all()
+    assert not (out[face] == (7, 200, 33)).all(1).any()
+
+
+@pytest.mark.parametrize("fill", ["smooth", "reflect", "replicate"])
+def test_points_outside_the_photo_get_no_holes(scene, frontal, fill):
+    """A tight crop of the photo: most background points project outside it; no pixel of the
+    render is left at a constant hole colour, and `smooth` keeps low-frequency colour only."""
+    t_in, img, lm = input_view(scene, 0.0)
+    crop = img[90:230, 90:230].copy()  # the face only
+    lm_c = lm - 90
+    K = t_in.K.copy()
+    K[0, 2] -= 90
+    K[1, 2] -= 90
+    pt = F.prepare_table(frontal)
+    cam = camera.estimate_camera(lm_c, frontal, K)
+    out = F.render_view(F.prepare_source(crop, fill=fill), cam.P, pt)
+    q = cam.project(np.nan_to_num(frontal.U.reshape(-1, 3))).reshape(224, 224, 2)
+    outside = ~((q[..., 0] > 0) & (q[..., 0] < 139) & (q[..., 1] > 0) & (q[..., 1] < 139))
+    assert outside.mean() > 0.3
+    const = F.render_view(F.prepare_source(crop, fill="constant", fill_value=(255, 0, 255)), cam.P, pt)
+    assert (const[outside] == (255, 0, 255)).all(1).mean() > 0.9  # the debugging fill shows the holes
+    assert not (out[outside] == (255, 0, 255)).all(1).any()
+    assert (out[outside].max(1) > 20).mean() > 0.99  # no black holes either
+
+
+def test_smooth_fill_has_no_streaks():
+    """Far outside the photo `smooth` is a blurred colour field: its gradient is small, unlike
+    the replicate border's stripes."""
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 256, (100, 100, 3), dtype=np.uint8)
+    s = F.prepare_source(img, "linear", "smooth", pad=0.5)
+    band = s.image[:, :20].astype(np.float32)  # left edge of the pad, 30+ px outside the photo
+    assert np.abs(np.diff(band, axis=0)).mean() < 3.0
+    r = F.prepare_source(img, "linear", "replicate")
+    assert np.abs(np.diff(r.image[:, :2].astype(np.float32), axis=0)).mean() > 30.0
+    inside = s.image[s.pad:s.pad + 100, s.pad:s.pad + 100]
+    assert np.array_equal(inside, img)  # the photo itself is untouched
+
+
+def test_black_border_wedges_are_filled():
+    img = np.full((120, 120, 3), 180, np.uint8)
+    img[:30, :30][np.tri(30, dtype=bool)[::-1]] = 0  # a black wedge in a corner (LFW deep-funneled)
+    img[60:64, 60:64] = 0  # a dark spot inside the photo is content, not border
+    mask = F.black_border_mask(img)
+    assert mask is not None and mask[0, 0] and not mask[62, 62] and not mask[100, 100]
+    filled = F.fill_masked(img, mask)
+    assert filled[2, 2].min() > 150 and (filled[62, 62] == 0).all()
+    assert F.black_border_mask(np.full((50, 50, 3), 100, np.uint8)) is None
+
+
+def test_soft_symmetry_never_touches_the_eyes(scene, frontal):
+    t_in, img, lm = input_view(scene, 35.0)
+    pt = F.prepare_table(frontal)
+    cam = camera.estimate_camera(lm, frontal, t_in.K)
+    src = F.prepare_source(img)
+    plain = F.render_view(src, cam.P, pt)
+    sym = F.render_view(src, cam.P, pt, symmetry=F.SymmetryParams(), cam_center=cam.center)
+    eye = frontal.eye_mask
+    assert eye.sum() > 100
+    assert np.array_equal(sym[eye], plain[eye])
+    changed = (sym != plain).any(2)
+    assert changed.sum() > 500  # the far side of the face did take its mirror's colour
+    far_side = np.zeros_like(eye)
+    far_side[:, 112:] = True  # yaw > 0 hides the subject's left: the image's right in a frontal view
+    assert changed[far_side].sum() > 5 * changed[~far_side].sum()
+    # on a frontal photo nothing is hidden: (almost) nothing changes
+    t0, img0, lm0 = input_view(scene, 0.0)
+    cam0 = camera.estimate_camera(lm0, frontal, t0.K)
+    src0 = F.prepare_source(img0)
+    a = F.render_view(src0, cam0.P, pt)
+    b = F.render_view(src0, cam0.P, pt, symmetry=F.SymmetryParams(), cam_center=cam0.center)
+    assert (a != b).any(2).mean() < 0.01
+
+
+def test_symmetry_mirror_pixels(frontal):
+    """The mirror pixel of a frontal view is (about) the horizontally mirrored pixel."""
+    s = F.prepare_table(frontal).symmetry
+    W = frontal.size[1]
+    x, y = s.idx % W, s.idx // W
+    mx, my = s.mirror % W, s.mirror // W
+    assert np.median(np.abs(mx - (W - 1 - x))) <= 1 and np.median(np.abs(my - y)) <= 1
+    assert not frontal.eye_mask.reshape(-1)[s.idx].any()
+    assert (s.keep_map[frontal.eye_mask] == 0).all()
+
+
+def test_flip_input_mirrors_image_and_landmarks(scene):
+    t_in, img, lm = input_view(scene, 30.0)
+    f_img, f_lm = F.flip_input(img, lm)
+    assert np.array_equal(f_img, img[:, ::-1])
+    assert np.allclose(f_lm, ibug.flip_landmarks(lm, IN_SIZE))
+    c = camera.estimate_camera(lm, scene.landmarks3d, t_in.K)
+    cf = camera.estimate_camera(f_lm, scene.landmarks3d, t_in.K)
+    assert abs(c.yaw + cf.yaw) < 2.0  # the mirrored photo shows the other side
+    assert F.should_flip(-20.0, +1) and not F.should_flip(20.0, +1) and not F.should_flip(-20.0, 0)
+
+
+def test_near_view_targets():
+    avail = [0, 22, 40, 55, 75]
+    assert F.near_view_targets(5, avail) == [0, 22, 40, 55, 75]
+    assert F.near_view_targets(20, avail) == [40, 55, 75]
+    assert F.near_view_targets(40, avail) == [55, 75]
+    assert F.near_view_targets(80, avail) == [55, 75]
+    rules = [{"max_yaw": 30, "yaws": [0, 22]}, {"max_yaw": 90, "yaws": "all"}]
+    assert F.near_view_targets(10, avail, rules) == [0, 22]
+    assert F.near_view_targets(10, [0, 40], rules) == [0]  # unbaked poses are left out
+
+
+def test_align_inplane_puts_landmarks_on_the_reference(scene):
+    t_in, img, lm = input_view(scene, 0.0, 0.0, 20.0)  # rolled 20 deg in the image
+    src = F.prepare_source(img)
+    out, A = F.align_inplane(src, lm, size=160)
+    assert out.shape == (160, 160, 3) and out.dtype == np.uint8
+    ref = F.reference_points(160)
+    moved = lm[ibug.INNER_FACE] @ A[:, :2].T + A[:, 2]
+    ok = np.isfinite(scene.landmarks3d[ibug.INNER_FACE]).all(1)
+    assert np.median(np.linalg.norm(moved[ok] - ref[ibug.INNER_FACE][ok], axis=1)) < 6.0
+    # roll > 0 turns the head counter-clockwise on screen; undoing it is +20 deg in y-down pixels
+    assert abs(np.degrees(np.arctan2(A[1, 0], A[0, 0])) - 20) < 3
+    # the transform is applied to the real image: the mapped eye centre has the eye's colour
+    eye = lm[ibug.RIGHT_EYE].mean(0)
+    e = eye @ A[:, :2].T + A[:, 2]
+    assert np.abs(out[int(round(e[1])), int(round(e[0]))].astype(int)
+                  - img[int(round(eye[1])), int(round(eye[0]))].astype(int)).max() < 25
+
+
+def test_similarity_transform_is_exact_on_a_similarity():
+    rng = np.random.default_rng(3)
+    P = rng.normal(size=(30, 2)) * 50
+    a = np.radians(17)
+    A = 1.3 * np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    Q = P @ A.T + [5.0, -7.0]
+    T = F.similarity_transform(P, Q)
+    assert np.allclose(T[:, :2], A) and np.allclose(T[:, 2], [5.0, -7.0])
+
+
+def test_finish_view_and_contact_sheet():
+    img = np.random.default_rng(0).integers(0, 256, (224, 224, 3), dtype=np.uint8)
+    assert F.finish_view(img).shape == (224, 224, 3)
+    assert F.finish_view(img, 160).shape == (160, 160, 3)
+    c = F.finish_view(img, None, crop=0.5)
+    assert c.shape == (112, 112, 3) and np.array_equal(c, img[56:168, 56:168])
+    sheet = F.contact_sheet([[img, img[:100]], [img]], [["a", "b"], ["c"]], cell=64)
+    assert sheet.dtype == np.uint8 and sheet.shape[0] > 2 * 64
