@@ -42,6 +42,7 @@ import trimesh
 from . import __version__
 from .config import Field, config_hash
 from .errors import ConfigError
+from .head import REGION_COLORS, Assembly, assemble, write_ply
 from .tables import (REGION_BACK_PLANE, REGION_FACE, REGION_SIDE_PLANE, LookupTable, table_name)
 
 # The orbit centre: centroid of the inner-face landmarks (iBUG 18-68) of the SFM mean shape.
@@ -89,7 +90,8 @@ def pose_rotation(yaw: float, pitch: float = 0.0, roll: float = 0.0) -> np.ndarr
     return _R_FRONT @ Rz @ Rx @ Ry
 
 
-def target_camera(yaw: float, pitch: float, roll: float, view: ViewSpec = ViewSpec()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def target_camera(yaw: float, pitch: float, roll: float,
+                  view: ViewSpec = ViewSpec()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(K, R, t) of a target view: float64 (3, 3), (3, 3), (3,).
 
     The camera looks at ``view.center`` from ``view.distance`` mm: ``R @ center + t = (0, 0,
@@ -171,11 +173,9 @@ def eye_regions(landmarks3d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def scene_from_shape(shape, context: str = "head+background", ears: bool = True,
-                     belt_radius: float = 20.0) -> tuple[Scene, "object"]:
+                     belt_radius: float = 20.0) -> tuple[Scene, Assembly]:
     """Assemble a `model.FaceShape` into a Scene (face stitched into a head with planes, or
     the face alone). Returns (scene, head.Assembly)."""
-    from .head import assemble
-
     asm = assemble(shape.vertices, shape.faces, context=context, ears=ears,
                    landmark_vertices=shape.landmark_vertices, belt_radius=belt_radius)
     lm = np.full((68, 3), np.nan, np.float32)
@@ -242,7 +242,8 @@ def landmark_visibility(scene: Scene, K: np.ndarray, R: np.ndarray, t: np.ndarra
     return vis
 
 
-def bake_view(scene: Scene, yaw: float, pitch: float = 0.0, roll: float = 0.0, view: ViewSpec = ViewSpec()) -> LookupTable:
+def bake_view(scene: Scene, yaw: float, pitch: float = 0.0, roll: float = 0.0,
+              view: ViewSpec = ViewSpec()) -> LookupTable:
     """Ray-cast one target view of a scene: one ray per output pixel through its centre.
 
     Returns a `tables.LookupTable` whose U, projected with K[R|t], gives back each pixel's
@@ -290,7 +291,6 @@ def bake_view(scene: Scene, yaw: float, pitch: float = 0.0, roll: float = 0.0, v
 
 # --------------------------------------------------------------------------- previews
 
-_REGION_BGR = np.array([(0, 0, 0), (150, 180, 230), (210, 150, 120), (160, 160, 160), (130, 190, 130)], np.float64)
 
 
 def preview_image(table: LookupTable) -> np.ndarray:
@@ -309,7 +309,8 @@ def preview_image(table: LookupTable) -> np.ndarray:
         depth = (U[hit] @ R.T + t)[:, 2]
         near, far = np.percentile(depth, [1, 99])
         fade = 1.0 - 0.55 * np.clip((depth - near) / max(far - near, 1e-6), 0, 1)
-        col = _REGION_BGR[table.region.reshape(-1)[hit]]
+        bgr = np.array([REGION_COLORS[r][::-1] for r in range(len(REGION_COLORS))], np.float64)
+        col = bgr[table.region.reshape(-1)[hit]]
         img[hit] = col * (0.3 + 0.7 * lam[:, None]) * fade[:, None]
     eye = table.eye_mask.reshape(-1)
     img[eye] = 0.5 * img[eye] + 0.5 * np.array([255.0, 255.0, 0.0])
@@ -344,7 +345,8 @@ def contact_sheet(images: dict[tuple[int, int], np.ndarray], labels: dict[tuple[
 
 
 def _check_size(v) -> str | None:
-    if not (isinstance(v, list) and len(v) == 2 and all(isinstance(x, int) and not isinstance(x, bool) and 8 <= x <= 4096 for x in v)):
+    ints = isinstance(v, list) and all(isinstance(x, int) and not isinstance(x, bool) for x in v)
+    if not (ints and len(v) == 2 and all(8 <= x <= 4096 for x in v)):
         return "expected [height, width], two integers in 8..4096"
     return None
 
@@ -353,7 +355,8 @@ def _check_point(n: int, what: str):
     def check(v) -> str | None:
         if v is None:
             return None
-        if not (isinstance(v, list) and len(v) == n and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
+        numbers = isinstance(v, list) and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+        if not (numbers and len(v) == n):
             return f"expected {what}"
         return None
     return check
@@ -423,7 +426,8 @@ SCHEMA = {
         "distance": Field(1000.0, float, "camera distance (mm) from the orbit centre; the face scale is "
                           "focal/distance pixels per mm", check=lambda v: None if v > 300 else "must exceed 300 mm"),
         "center": Field(list(DEFAULT_CENTER), list, "model point [x, y, z] (mm) every view orbits and centres "
-                        "(default: centroid of the SFM mean's inner-face landmarks)", check=_check_point(3, "[x, y, z]")),
+                        "(default: centroid of the SFM mean's inner-face landmarks)",
+                        check=_check_point(3, "[x, y, z]")),
         "poses": Field(DEFAULT_POSES, list, "target poses [yaw, pitch, roll] in degrees (yaw > 0: the face turns "
                        "towards the image's right)", check=_check_poses),
         "mesh": Field(None, str, "a generic shape of your own instead of the SFM: PLY/OBJ face (or head) mesh in "
@@ -478,13 +482,12 @@ def run(cfg: dict, progress: bool = True) -> dict:
 
     Writes ``<table>.npz`` (see `tables.LookupTable`), ``index.json``, ``previews/<table>.png``
     and ``contact_sheet.png``; the assembled meshes go to ``bake.meshes_dir`` as PLY. A table
-    whose file already holds the same config hash and model sha256 is kept as is.
+    whose file already holds the same config hash, model sha256 and facesynth version is kept.
 
     Returns a summary: tables, baked, skipped, seconds, out, index, contact_sheet, meshes.
     """
     from tqdm import tqdm
 
-    from .head import write_ply
     from .io import atomic_write_bytes, atomic_write_text
     from .model import cache_dir
 
@@ -506,7 +509,7 @@ def run(cfg: dict, progress: bool = True) -> dict:
         paths = [out / f"{n}.npz" for n in names]
         metas = [_existing_meta(p) for p in paths]
         same = [m is not None and m.get("config_hash") == chash and m.get("model_sha256") == shape.source
-                for m in metas]
+                and m.get("facesynth_version") == __version__ for m in metas]
         scene = None
         ply = meshes_dir / f"shape{shape.index:02d}.ply"
         if not all(same) or not ply.exists():

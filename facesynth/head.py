@@ -263,7 +263,7 @@ def build_head(size: HeadSize, step: float = 3.0) -> tuple[np.ndarray, np.ndarra
 
 
 def fit_head_to_boundary(head_v: np.ndarray, size: HeadSize, boundary_pts: np.ndarray,
-                         sigma: float = 6.0, falloff: float = 30.0) -> np.ndarray:
+                         sigma: float = 6.0, falloff: float = 50.0) -> np.ndarray:
     """Bend the head radially (about its axis) so that it passes through the face boundary.
 
     Head vertices and boundary points are compared in the head's cylindrical parameters
@@ -312,7 +312,8 @@ def build_ears(size: HeadSize, y_eyes: float, step: float = 3.0) -> tuple[np.nda
     south, north = n_u * (n_v - 1), n_u * (n_v - 1) + 1
     ii = np.arange(n_u)
     F = np.vstack([F, np.stack([ii * (n_v - 1), ((ii + 1) % n_u) * (n_v - 1), np.full(n_u, south)], 1),
-                   np.stack([ii * (n_v - 1) + n_v - 2, np.full(n_u, north), ((ii + 1) % n_u) * (n_v - 1) + n_v - 2], 1)])
+                   np.stack([ii * (n_v - 1) + n_v - 2, np.full(n_u, north),
+                             ((ii + 1) % n_u) * (n_v - 1) + n_v - 2], 1)])
     semi = np.array([0.11, 0.42, 0.24]) * size.width  # thickness, height, width of an ear
     tilt = np.radians(15.0)  # ears lean back
     rot = np.array([[1, 0, 0], [0, np.cos(tilt), np.sin(tilt)], [0, -np.sin(tilt), np.cos(tilt)]])
@@ -374,8 +375,8 @@ def background_planes(bounds: np.ndarray, extent: float = PLANE_EXTENT, back_gap
         bounds: float (2, 3) min/max corner of the head (with ears).
         side: +1 puts the side plane on the +x side of the head (background of views with
             positive yaw), -1 on the -x side.
-    Returns vertices (8, 3), faces (4, 3), regions (4,) uint8. The planes meet at a corner
-    behind the head, like the two walls of a room; each is a subdivided-free quad pair.
+    Returns vertices (8, 3), faces (4, 3), regions (4,) uint8: two triangles per plane. The
+    planes meet at a corner behind the head, like two walls of a room.
     """
     lo, hi = np.asarray(bounds, np.float64)
     zb = lo[2] - back_gap

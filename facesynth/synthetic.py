@@ -42,7 +42,9 @@ def synthetic_face(rings: int = 36, sectors: int = 96, index: int = 0) -> FaceSh
     x = np.concatenate([[0.0], (fx * rr * np.cos(pp)).ravel()])
     y = np.concatenate([[cy], (cy + fy * rr * np.sin(pp)).ravel()])
     s = np.clip(1 - (x / ax) ** 2 - ((y - cy) / ay) ** 2, 0, None)
-    nose = 24.0 * np.exp(-(x ** 2 / (2 * 8.0 ** 2) + (y - 3.0) ** 2 / (2 * 16.0 ** 2)) - np.clip(-(y - 3.0), 0, None) / 12.0)
+    # a nose: a Gaussian ridge that ends sharply below its tip at (0, 3)
+    below = np.clip(-(y - 3.0), 0, None) / 12.0
+    nose = 24.0 * np.exp(-(x ** 2 / (2 * 8.0 ** 2) + (y - 3.0) ** 2 / (2 * 16.0 ** 2)) - below)
     z = cz + az * np.sqrt(s) + nose
     V = np.stack([x, y, z], 1)
     # centre fan, then quads between rings; (x, y) counter-clockwise -> normals towards +z
