@@ -1,0 +1,40 @@
+# facesynth landmarks: face detection + 68-point iBUG landmarks over a manifest.
+#   facesynth landmarks --config configs/landmarks.yaml --manifest M.csv --out OUT [--export pts]
+# Every value below is the default; override any with --set landmarks.KEY=VALUE.
+# Models come from the face-recognition-models package (dlib's HOG detector, MMOD CNN detector
+# and shape_predictor_68_face_landmarks): nothing is downloaded at run time.
+
+io:
+  # manifest: images.csv      # required (--manifest): CSV/TSV with a path column, a plain list, or IJB-A CSV
+  # root: null                # relative manifest paths resolve against this (default: the manifest's folder)
+  # out: landmarks-out        # required (--out): landmarks-XXXXX.npz per shard, shards/ journals
+  export: none                # pts: also write <out>/pts/<key>.pts (300-W, 1-based) for other tools
+
+image:
+  max_pixels: 100000000       # larger images (decompression bombs) fail as too_large without decoding
+
+landmarks:
+  # First detector of the chain: dlib-hog (fast frontal HOG), dlib-cnn (MMOD CNN, pose-robust,
+  # ~40x slower), boxes (manifest face_x/face_y/face_w/face_h or IJB-A FACE_X..., predictor only),
+  # file (manifest `landmarks` column: .pts / x y rows / CSV), center-box (assume a centred face).
+  detector: dlib-hog
+  upsample: 0                 # upsampling steps of the first detector (0 finds faces >= ~80 px; +1: >= ~40 px, 4x cost)
+  threshold: 0.0              # score threshold of the first detector (HOG adjust_threshold / CNN confidence)
+  detect_max_side: 800        # detect on a copy downscaled to this longer side (box mapped back); 0: never
+  # Tried in order when the steps before found no usable face; a name or a mapping
+  # {detector, upsample, threshold, max_side} (defaults: 0, 0.0, detect_max_side).
+  # Append center-box for centred crops (e.g. LFW) to never fail; it is recorded as such.
+  fallback:
+    - {detector: dlib-hog, upsample: 1}
+    - {detector: dlib-cnn, max_side: 640}
+  select: largest             # largest | center (nearest the image centre) | all (key "<key>#face<i>", largest first)
+  min_face_size: 20           # ignore boxes narrower than this (px); only such faces -> too_small
+  min_image_size: 32          # images with a shorter side below this (px) fail as too_small
+  box_scale: 1.0              # boxes: scale the manifest box about its centre (dlib expects HOG-like boxes)
+  center_box_size: 0.4        # center-box: box side as a fraction of the image's shorter side
+  file_format: auto           # file: auto | pts | xy | csv
+  file_base: auto             # file: 0 | 1 | auto (1 for 300-W .pts with a { } block, else 0)
+
+run:
+  # workers: null             # worker processes (default: all cores); each loads the models once
+  shard_size: 1000            # items per shard (or --num-shards / --shard-index, SLURM arrays)
