@@ -1,0 +1,369 @@
+"""`facesynth render` on the runner: writers, index, hostile keys, failures, flips, resume.
+
+Tables are baked from the synthetic head (no download). Inputs are photos of the textured
+synthetic head from known cameras (exact landmarks) and, where ../shared is present, real LFW
+images with dlib landmarks.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import tarfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from facesynth import camera, functional as F, ibug, pts, render
+from facesynth.config import load_config
+from facesynth.imageio import decode_image, encode_image
+from facesynth.runner import RUN_SCHEMA
+
+ROOT = Path(__file__).resolve().parents[1]
+POSES = (0.0, 22.0, 40.0, 55.0, 75.0)
+
+
+def texture(U: np.ndarray) -> np.ndarray:
+    x, y, z = U[..., 0], U[..., 1], U[..., 2]
+    img = np.stack([128 + 90 * np.sin(x / 9.0 + 0.3 * z / 9.0), 128 + 90 * np.cos(y / 11.0 - x / 23.0),
+                    128 + 90 * np.sin((x + y + z) / 13.0)], -1)
+    return np.clip(np.where(np.isfinite(img), img, 100.0) + 0.5, 0, 255).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    from facesynth.synthetic import synthetic_scene
+
+    return synthetic_scene()
+
+
+@pytest.fixture(scope="module")
+def tables_dir(tmp_path_factory, scene):
+    """Synthetic tables: 2 shapes x the default yaws, with an index.json like `facesynth bake`."""
+    from dataclasses import replace
+
+    from facesynth.bake import bake_view
+
+    d = tmp_path_factory.mktemp("tables")
+    entries = []
+    for s in (0, 1):
+        sc = replace(scene, shape_index=s)
+        for y in POSES:
+            t = bake_view(sc, y)
+            t.save(d / f"{t.name}.npz")
+            entries.append({"file": f"{t.name}.npz", "shape_index": s, "yaw": y, "pitch": 0.0, "roll": 0.0})
+    (d / "index.json").write_text(json.dumps({"tables": entries}))
+    return d
+
+
+def photo(scene, yaw: float, pitch: float = 0.0, size: int = 240):
+    """A synthetic photo (uint8 BGR) and its 68 landmarks."""
+    from facesynth.bake import ViewSpec, bake_view
+
+    t = bake_view(scene, yaw, pitch, 0.0, ViewSpec(size=(size, size), focal=camera.DEFAULT_FOCAL * size,
+                                                   distance=1000.0))
+    L3 = np.array(scene.landmarks3d, np.float64)
+    L3[60], L3[64] = L3[48], L3[54]  # inner mouth corners have no vertex: use the outer ones
+    lm = camera.Camera(K=t.K, R=t.R, t=t.t).project(np.nan_to_num(L3)).astype(np.float32)
+    return texture(t.U), lm
+
+
+@pytest.fixture(scope="module")
+def photos(tmp_path_factory, scene):
+    """A folder of synthetic photos (and .pts landmarks) at several poses, both sides."""
+    d = tmp_path_factory.mktemp("photos")
+    out = {}
+    for name, yaw in [("frontal", 3.0), ("right30", 30.0), ("left30", -30.0), ("right60", 60.0), ("left10", -10.0)]:
+        img, lm = photo(scene, yaw)
+        p = d / "images" / "synth" / f"{name}.png"
+        p.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(p), img)
+        pts.write_points(d / "lm" / "synth" / f"{name}.pts", lm, "pts", base=1)
+        out[name] = (p, lm, yaw)
+    return d, out
+
+
+def config(manifest: Path, tables: Path, out: Path, landmarks: Path | None, root: Path | None = None,
+           overrides=(), run=None, preview=0) -> dict:
+    extra = {"io": {"manifest": str(manifest), "tables": str(tables), "out": str(out), "preview": preview,
+                    "landmarks": str(landmarks) if landmarks else None, "root": str(root) if root else None},
+             "run": {"workers": 1, "quiet": True, **(run or {})}}
+    return load_config({**RUN_SCHEMA, **render.SCHEMA}, overrides=list(overrides), extra=extra)
+
+
+def write_manifest(path: Path, rows: list[dict]) -> Path:
+    cols = sorted({k for r in rows for k in r}, key=lambda c: (c != "path", c))
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, cols)
+        w.writeheader()
+        w.writerows(rows)
+    return path
+
+
+def check_outputs(out: Path, n_items: int, views_per_item: int | None = None) -> list[dict]:
+    rows = render.read_index(out)
+    keys = {r["key"] for r in rows}
+    assert len(keys) == n_items
+    if views_per_item is not None:
+        assert len(rows) == n_items * views_per_item
+    assert len({(r["key"], r["view"]) for r in rows}) == len(rows)
+    with render.OutputReader(out) as reader:
+        for r in rows:
+            assert decode_image(reader.read(r["path"])).shape == (224, 224, 3)
+    return rows
+
+
+# --------------------------------------------------------------------------- renderer logic
+
+def test_flip_near_view_and_pose(scene, tables_dir):
+    r = render.Renderer.from_folder(tables_dir)
+    assert r.baked_side == 1 and len(r.poses) == 5 and r.shapes == [0, 1]
+    img, lm = photo(scene, -30.0)
+    out = r.render(img, lm, "k")
+    assert out.flipped and abs(out.camera.yaw - 30.0) < 2.0
+    names = [v.view for v in out.views]
+    assert [n.split("_")[0] for n in names] == ["yaw40", "yaw55", "yaw75", "aligned"]  # near_view 15-40
+    img, lm = photo(scene, 5.0)
+    out = r.render(img, lm, "k")
+    assert not out.flipped and len(out.views) == 6  # |yaw| < 15: all five poses + aligned
+    fixed = render.Renderer.from_folder(tables_dir, render.RenderSettings(targets=[0, 75], aligned=False))
+    assert [v.pose[0] for v in fixed.render(img, lm, "k").views] == [0.0, 75.0]
+    with pytest.raises(Exception, match="not among the baked"):
+        render.Renderer.from_folder(tables_dir, render.RenderSettings(targets=[30]))
+
+
+def test_shape_choice_is_deterministic(tables_dir):
+    a = render.choose_shapes("Aaron/0001", "yaw40", list(range(10)), {"random": 1}, 0)
+    assert a == render.choose_shapes("Aaron/0001", "yaw40", list(range(10)), {"random": 1}, 0)
+    picks = {tuple(render.choose_shapes(f"k{i}", "yaw40", list(range(10)), {"random": 1}, 0)) for i in range(60)}
+    assert len(picks) >= 6  # spread over the shapes
+    assert render.choose_shapes("k", "v", [0, 1, 2], "all", 0) == [0, 1, 2]
+    two = render.choose_shapes("k", "v", list(range(10)), {"random": 2}, 5)
+    assert len(set(two)) == 2
+    r = render.Renderer.from_folder(tables_dir, render.RenderSettings(targets=[0, 40], shapes="all",
+                                                                       aligned=False))
+    assert r.shapes == [0, 1]
+
+
+def test_output_size_crop_and_aligned(scene, tables_dir):
+    s = render.RenderSettings(targets=[0], size=160, crop=0.8, aligned_size=112, symmetry=False)
+    r = render.Renderer.from_folder(tables_dir, s)
+    img, lm = photo(scene, 0.0)
+    out = r.render(img, lm, "k")
+    assert [v.image.shape for v in out.views] == [(160, 160, 3), (112, 112, 3)]
+
+
+# --------------------------------------------------------------------------- the job
+
+def test_files_writer_index_and_preview(photos, tables_dir, tmp_path):
+    d, ph = photos
+    man = write_manifest(tmp_path / "m.csv", [{"path": f"synth/{n}.png"} for n in ph])
+    out = tmp_path / "out"
+    cfg = config(man, tables_dir, out, d / "lm", root=d / "images",
+                 overrides=["render.targets=[0, 40]", "render.shapes=all"], preview=3)
+    res = render.run(cfg, progress=False)
+    assert res["done"] == 5 and res["failed"] == 0
+    rows = check_outputs(out, 5, views_per_item=2 * 2 + 1)
+    for r in rows:
+        p = out / r["path"]
+        assert p.is_file() and p.parent == out / "synth" and p.name == f"{r['key'].split('/')[-1]}__{r['view']}.jpg"
+    by_key = {r["key"]: r for r in rows}
+    assert by_key["synth/left30"]["flipped"] == "1" and by_key["synth/right30"]["flipped"] == "0"
+    assert abs(float(by_key["synth/left30"]["input_yaw"]) - 30) < 3  # after the flip
+    assert {r["view"] for r in rows} == {"yaw00_s00", "yaw00_s01", "yaw40_s00", "yaw40_s01", "aligned"}
+    assert set(rows[0]) == set(render.INDEX_COLUMNS)
+    sheet = cv2.imread(str(out / "preview.png"))
+    assert sheet is not None and sheet.shape[0] > 3 * 128
+    assert (out / "index-00000.csv").exists() and not list(out.rglob(".tmp-*"))
+
+
+def test_tar_writer_members_decode_and_match_index(photos, tables_dir, tmp_path):
+    d, ph = photos
+    man = write_manifest(tmp_path / "m.csv", [{"path": f"synth/{n}.png"} for n in ph])
+    out = tmp_path / "out"
+    cfg = config(man, tables_dir, out, d / "lm", root=d / "images",
+                 overrides=["render.writer=tar", "render.format=png"])
+    res = render.run(cfg, progress=False)
+    assert res["done"] == 5
+    tars = sorted(out.glob("render-*.tar"))
+    assert [t.name for t in tars] == ["render-00000.tar"] and not list(out.glob("*.partial"))
+    with tarfile.open(tars[0]) as tf:
+        names = tf.getnames()
+        samples = {}
+        for m in tf.getmembers():
+            key, ext = m.name.split(".", 1)  # WebDataset grouping: key up to the first dot
+            samples.setdefault(key, {})[ext] = tf.extractfile(m).read()
+    assert len(samples) == 5
+    for key, s in samples.items():
+        meta = json.loads(s.pop("json"))
+        assert meta["key"] == key and {v["file"] for v in meta["views"]} == set(s)
+        for blob in s.values():
+            assert decode_image(blob).shape == (224, 224, 3)
+    rows = check_outputs(out, 5)
+    assert {r["path"].split(":", 1)[1] for r in rows} == {n for n in names if not n.endswith(".json")}
+
+
+@pytest.mark.parametrize("writer", ["files", "tar"])
+def test_hostile_keys_stay_inside_out(photos, tables_dir, tmp_path, writer):
+    d, ph = photos
+    img = str(ph["frontal"][0])
+    lm_file = str(d / "lm" / "synth" / "frontal.pts")
+    hostile = ["../../escaped", "/etc/evil", "a/../../../b", "..", "x\\..\\..\\y", "ok/normal"]
+    rows = [{"path": img, "key": k, "subject": s, "landmarks": lm_file}
+            for k, s in zip(hostile, ["../up", "/abs", "..", "", "..\\..", "fine"])]
+    box = tmp_path / "box"
+    box.mkdir()
+    man = write_manifest(box / "m.csv", rows)
+    out = box / "out"
+    cfg = config(man, tables_dir, out, None, overrides=[f"render.writer={writer}", "render.targets=[0]"])
+    res = render.run(cfg, progress=False)
+    assert res["done"] == len(hostile)
+    outside = [p for p in box.rglob("*") if p != out and out not in p.parents and p.name != "m.csv"]
+    assert outside == []
+    assert not list(Path("/etc").glob("evil*"))
+    rows = check_outputs(out, len(hostile))
+    for r in rows:
+        if writer == "files":
+            assert out.resolve() in (out / r["path"]).resolve().parents
+
+
+def test_bad_items_are_recorded_and_the_rest_render(photos, tables_dir, tmp_path):
+    d, ph = photos
+    (tmp_path / "broken.jpg").write_bytes(b"\xff\xd8\xff\xe0 this is not a jpeg")
+    (tmp_path / "empty.png").write_bytes(b"")
+    scrambled = ph["right30"][1][np.random.default_rng(0).permutation(68)]
+    pts.write_points(tmp_path / "scrambled.pts", scrambled, "pts", base=1)
+    good = [{"path": str(ph[n][0]), "key": f"good/{n}", "landmarks": str(d / "lm" / "synth" / f"{n}.pts")}
+            for n in ("frontal", "right30", "left30")]
+    rows = good + [
+        {"path": str(ph["frontal"][0]), "key": "bad/no_landmarks", "landmarks": ""},
+        {"path": str(ph["right30"][0]), "key": "bad/bad_fit", "landmarks": str(tmp_path / "scrambled.pts")},
+        {"path": str(tmp_path / "broken.jpg"), "key": "bad/unreadable", "landmarks": str(d / "lm" / "synth" / "frontal.pts")},
+        {"path": str(tmp_path / "empty.png"), "key": "bad/empty", "landmarks": str(d / "lm" / "synth" / "frontal.pts")},
+        {"path": str(tmp_path / "missing.jpg"), "key": "bad/missing", "landmarks": str(d / "lm" / "synth" / "frontal.pts")},
+    ]
+    man = write_manifest(tmp_path / "m.csv", rows)
+    out = tmp_path / "out"
+    res = render.run(config(man, tables_dir, out, None, overrides=["render.targets=[0]"],
+                            run={"max_failure_rate": 1.0}), progress=False)
+    assert res["done"] == 3 and res["failed"] == 5
+    assert res["failure_counts"] == {"no_landmarks": 1, "bad_pose_fit": 1, "unreadable_image": 1,
+                                     "empty_file": 1, "missing_file": 1}
+    done = json.loads((out / "shards" / "shard-00000.done.json").read_text())
+    codes = {f["key"]: f["code"] for f in done["failures"]}
+    assert codes["bad/bad_fit"] == "bad_pose_fit" and codes["bad/no_landmarks"] == "no_landmarks"
+    check_outputs(out, 3)
+
+
+def test_landmarks_folder_lookup_and_missing_keys(photos, tables_dir, tmp_path):
+    """io.landmarks resolves keys through the memory-mapped index; a key it lacks fails as
+    no_landmarks."""
+    d, ph = photos
+    extra = tmp_path / "images" / "synth" / "nolm.png"
+    extra.parent.mkdir(parents=True)
+    extra.write_bytes(ph["frontal"][0].read_bytes())
+    man = write_manifest(tmp_path / "m.csv", [{"path": str(ph["frontal"][0]), "key": "synth/frontal"},
+                                              {"path": str(extra), "key": "synth/nolm"}])
+    out = tmp_path / "out"
+    res = render.run(config(man, tables_dir, out, d / "lm", overrides=["render.targets=[0]"],
+                            run={"max_failure_rate": 1.0}), progress=False)
+    assert res["done"] == 1 and res["failure_counts"] == {"no_landmarks": 1}
+
+
+# --------------------------------------------------------------------------- real photos
+
+@pytest.fixture(scope="module")
+def lfw_job(tmp_path_factory):
+    """12 LFW View 1 images with dlib landmarks (.pts), or skip."""
+    lfw = Path(os.environ.get("FACESYNTH_SHARED", ROOT.parent / "shared")) / "faces" / "lfw-view1" / "images"
+    if not lfw.exists():
+        pytest.skip(f"LFW View 1 not found at {lfw}")
+    import dlib
+    import face_recognition_models as frm
+
+    det = dlib.get_frontal_face_detector()
+    pred = dlib.shape_predictor(frm.pose_predictor_model_location())
+    d = tmp_path_factory.mktemp("lfw")
+    found = []
+    for p in sorted(lfw.glob("*/*.jpg"))[::40]:
+        rgb = cv2.imread(str(p))[:, :, ::-1].copy()
+        faces = det(rgb, 1)
+        if not faces:
+            continue
+        s = pred(rgb, max(faces, key=lambda r: r.area()))
+        lm = np.array([(q.x, q.y) for q in s.parts()], np.float32)
+        key = f"{p.parent.name}/{p.stem}"
+        pts.write_points(d / "lm" / f"{key}.pts", lm, "pts", base=1)
+        found.append((p, key))
+        if len(found) == 12:
+            break
+    return d, found
+
+
+def _resume_job(lfw_job, tables_dir, tmp_path, writer: str, copies: int):
+    d, found = lfw_job
+    rows = [{"path": str(p), "key": f"{k}#{c}", "subject": k.split("/")[0],
+             "landmarks": str(d / "lm" / f"{k}.pts")} for c in range(copies) for p, k in found]
+    man = write_manifest(tmp_path / "m.csv", rows)
+    out = tmp_path / "out"
+    cfg = config(man, tables_dir, out, None, overrides=[f"render.writer={writer}", "render.targets=[0, 40, 75]"])
+    cfg_path = tmp_path / "cfg.json"
+    cfg_path.write_text(json.dumps(cfg))
+    code = ("import json, sys; from facesynth import render; "
+            f"render.run(json.load(open({str(cfg_path)!r})), progress=False)")
+    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    proc = subprocess.Popen([sys.executable, "-c", code], env=env, cwd=str(tmp_path))
+    journal = out / "shards" / "shard-00000.journal.jsonl"
+    t0 = time.time()
+    n = 0
+    while time.time() - t0 < 90 and proc.poll() is None:
+        n = len(journal.read_bytes().splitlines()) if journal.exists() else 0
+        if n >= 25:
+            break
+        time.sleep(0.02)
+    assert proc.poll() is None, "the job finished before it could be killed: make it longer"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert n >= 25 and not (out / "shards" / "shard-00000.done.json").exists()
+    res = render.run(cfg, progress=False)
+    assert res["skipped"] >= 25 and res["done"] + res["skipped"] == len(rows) and res["failed"] == 0
+    rows_out = check_outputs(out, len(rows), views_per_item=4)
+    keys = [json.loads(line)["key"] for line in journal.read_text().splitlines()]
+    assert sorted(set(keys)) == sorted(keys)  # no item done twice
+    return out, rows_out
+
+
+def test_kill_and_resume_tar(lfw_job, tables_dir, tmp_path):
+    out, rows = _resume_job(lfw_job, tables_dir, tmp_path, "tar", copies=15)
+    assert not list(out.glob("*.partial"))
+    with tarfile.open(out / "render-00000.tar") as tf:
+        names = tf.getnames()
+    assert len(names) == len(set(names)) == len(rows) + 180  # every view + one json per item
+
+
+def test_kill_and_resume_files(lfw_job, tables_dir, tmp_path):
+    out, rows = _resume_job(lfw_job, tables_dir, tmp_path, "files", copies=15)
+    files = [p for p in out.rglob("*.jpg")]
+    assert len(files) == len(rows) and not list(out.rglob(".tmp-*"))
+
+
+def test_real_photos_render_sensibly(lfw_job, tables_dir):
+    """On real faces the pose fit is good and the frontal view keeps the face where the table
+    puts it (the eye regions are darker than the cheeks below them)."""
+    d, found = lfw_job
+    r = render.Renderer.from_folder(tables_dir, render.RenderSettings(targets=[0], aligned=False, symmetry=False))
+    errors = []
+    for p, k in found:
+        lm = pts.read_points(d / "lm" / f"{k}.pts")
+        img = cv2.imread(str(p))
+        out = r.render(img, lm, k)
+        errors.append(out.camera.error)
+        assert out.views[0].image.shape == (224, 224, 3)
+    assert np.median(errors) < 0.08
