@@ -28,7 +28,7 @@ class LookupTable:
         normal: float32 (H, W, 3) unit surface normal at the hit (model frame); NaN where no hit.
         eye_mask: bool (H, W) eye regions in this view (never mirrored by soft symmetry).
         landmarks3d: float32 (68, 3) iBUG landmarks on this shape (mm); NaN rows for points
-            with no fixed vertex (jaw contour).
+            with no fixed vertex (jaw contour 1-8, 10-17, inner mouth corners 61, 65).
         landmarks_visible: bool (68,) landmark has a fixed point and is seen in this view.
         K: float64 (3, 3) target intrinsics (pixels).
         R: float64 (3, 3), t: float64 (3,) target extrinsics: projecting U with K[R|t] gives
