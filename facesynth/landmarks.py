@@ -245,13 +245,11 @@ class Face:
         score: detector score (dlib-hog SVM margin, dlib-cnn confidence), NaN when there is none
             (boxes, file, center-box).
         detector: label of the step that found it (`DetectorSpec.label`).
-        points: float32 (68, 2) when the step provides landmarks itself (``file``), else None.
     """
 
     box: np.ndarray
     score: float
     detector: str
-    points: np.ndarray | None = None
 
 
 # dlib's predictor was trained on dlib-hog boxes; MMOD boxes sit higher and are smaller. Median

@@ -1,0 +1,153 @@
+#!/usr/bin/env python
+"""Benchmark of `facesynth landmarks`: speed per worker, detection rate, landmark accuracy.
+
+Prints measured figures:
+1. images/s of one worker (one process, one thread) on 250x250 LFW View 1 images with
+   ``dlib-hog`` and with ``dlib-cnn``: read + decode + detect + 68-point predictor per image.
+   Both wall-clock and CPU-time rates are printed; on a shared machine the CPU-time rate is
+   the per-core figure.
+2. Detection rate of the default chain (configs/landmarks.yaml) over all LFW View 1 images,
+   with the detector that found each face.
+3. Mean NME (point-to-point error / outer-eye-corner distance, 68 points) on the
+   landmarks-gt images with the default chain: with the default face selection (largest)
+   and with the detected face that overlaps the ground truth most (the usual protocol for
+   images with several faces).
+
+    python scripts/bench_landmarks.py [--shared ../shared] [--n-hog 500] [--n-cnn 40] [--limit N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+from facesynth import imageio, pts  # noqa: E402
+from facesynth import landmarks as L  # noqa: E402
+from facesynth.config import load_config  # noqa: E402
+from facesynth.errors import ItemError  # noqa: E402
+from facesynth.runner import RUN_SCHEMA  # noqa: E402
+
+GT_IMAGES = ("breakingbad.jpg", "einstein.jpg", "fsa_input_1.jpg", "lfpw_image_0010.png", "takeo.ppm")
+
+
+def default_section() -> dict:
+    cfg = load_config({**RUN_SCHEMA, **L.SCHEMA}, ROOT / "configs" / "landmarks.yaml",
+                      overrides=["io.manifest=unused.csv", "io.out=unused"])
+    return cfg["landmarks"]
+
+
+def one_item(path: Path, lm: L.FaceLandmarker) -> list[L.FaceLandmarks]:
+    rgb = cv2.cvtColor(imageio.read_image(path), cv2.COLOR_BGR2RGB)
+    return lm.find(rgb)
+
+
+def throughput(files: list[Path], spec: L.DetectorSpec, models: L.Models) -> tuple[float, float, int]:
+    """(wall img/s, CPU img/s, faces found) of one process running `spec` + predictor."""
+    lm = L.FaceLandmarker([spec], models=models)
+    one_item(files[0], lm)  # warm up: model loading is once per worker, not per image
+    found = 0
+    w0, c0 = time.perf_counter(), time.process_time()
+    for f in files:
+        try:
+            one_item(f, lm)
+            found += 1
+        except ItemError:
+            pass
+    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    return len(files) / wall, len(files) / cpu, found
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    x1, y1 = max(a[0], b[0]), max(a[1], b[1])
+    x2, y2 = min(a[0] + a[2], b[0] + b[2]), min(a[1] + a[3], b[1] + b[3])
+    inter = max(0.0, x2 - x1) * max(0.0, y2 - y1)
+    return float(inter / (a[2] * a[3] + b[2] * b[3] - inter))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--shared", type=Path, default=Path(os.environ.get("FACESYNTH_SHARED", ROOT.parent / "shared")))
+    ap.add_argument("--n-hog", type=int, default=500, help="LFW images timed with dlib-hog")
+    ap.add_argument("--n-cnn", type=int, default=40, help="LFW images timed with dlib-cnn")
+    ap.add_argument("--limit", type=int, default=0, help="detection rate on the first N images only (0: all)")
+    args = ap.parse_args()
+    faces = args.shared / "faces"
+    lfw = sorted((faces / "lfw-view1" / "images").glob("*/*.jpg"))
+    gt_dir = faces / "landmarks-gt"
+    if not lfw or not gt_dir.is_dir():
+        sys.exit(f"shared face data not found under {faces}")
+    cv2.setNumThreads(1)
+    models = L.Models()
+    section = default_section()
+    chain = L.parse_chain(section)
+    print(f"default chain: {' -> '.join(f'{s.label}(max_side={s.max_side})' for s in chain)}, "
+          f"select={section['select']}")
+
+    # 1. speed per worker
+    step = max(1, len(lfw) // args.n_hog)
+    hog_files = lfw[::step][:args.n_hog]
+    wall, cpu, found = throughput(hog_files, L.DetectorSpec("dlib-hog"), models)
+    print(f"dlib-hog : {wall:6.1f} img/s wall, {cpu:6.1f} img/s per CPU core "
+          f"({len(hog_files)} LFW images 250x250, decode+detect+68 points; {found} with a face)")
+    step = max(1, len(lfw) // args.n_cnn)
+    cnn_files = lfw[::step][:args.n_cnn]
+    wall, cpu, found = throughput(cnn_files, L.DetectorSpec("dlib-cnn"), models)
+    print(f"dlib-cnn : {wall:6.2f} img/s wall, {cpu:6.2f} img/s per CPU core "
+          f"({len(cnn_files)} LFW images; {found} with a face)")
+
+    # 2. detection rate of the default chain
+    lm = L.FaceLandmarker.from_config(section, models=models)
+    files = lfw[:args.limit] if args.limit else lfw
+    by_detector: Counter = Counter()
+    failures: Counter = Counter()
+    t0 = time.perf_counter()
+    for f in files:
+        try:
+            by_detector[one_item(f, lm)[0].detector] += 1
+        except ItemError as e:
+            failures[e.code] += 1
+    dt = time.perf_counter() - t0
+    n_found = sum(by_detector.values())
+    real = sum(v for k, v in by_detector.items() if k != "center-box")
+    print(f"detection rate (default chain): {n_found}/{len(files)} = {100.0 * n_found / len(files):.2f} % "
+          f"of LFW View 1 ({100.0 * real / len(files):.2f} % by a real detector) in {dt:.0f} s; "
+          f"by detector: {dict(by_detector)}; failures: {dict(failures) or 'none'}")
+
+    # 3. accuracy on ground truth
+    largest, matched = [], []
+    for name in GT_IMAGES:
+        truth = pts.read_points((gt_dir / name).with_suffix(".pts"), n_points=68)
+        rgb = cv2.cvtColor(imageio.read_image(gt_dir / name), cv2.COLOR_BGR2RGB)
+        t0 = time.perf_counter()
+        try:
+            (face,) = lm.find(rgb)
+            e_l = L.nme(face.points, truth)
+        except ItemError as e:
+            face, e_l = None, float("nan")
+            print(f"  {name}: {e.code}")
+        ms = 1000 * (time.perf_counter() - t0)
+        all_faces = L.FaceLandmarker.from_config({**section, "select": "all"}, models=models).find(rgb)
+        gt_box = L.box_of_points(truth)
+        best = max(all_faces, key=lambda f: iou(f.box, gt_box))
+        e_m = L.nme(best.points, truth) if iou(best.box, gt_box) > 0.3 else float("nan")
+        largest.append(e_l)
+        matched.append(e_m)
+        print(f"  {name:20s} {rgb.shape[1]}x{rgb.shape[0]}: NME largest {e_l:.4f}, GT-matched {e_m:.4f} "
+              f"({face.detector if face else '-'}, {len(all_faces)} face(s), {ms:.0f} ms)")
+    print(f"mean NME on landmarks-gt (default chain, {len(GT_IMAGES)} images): largest face {np.mean(largest):.4f}, "
+          f"GT-matched face {np.mean(matched):.4f} (target <= 0.06)")
+
+
+if __name__ == "__main__":
+    main()
