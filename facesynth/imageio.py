@@ -32,16 +32,26 @@ def image_size(data: bytes) -> tuple[int, int] | None:
         return None
 
 
-def _has_alpha(data: bytes) -> bool:
+def _alpha_and_orientation(data: bytes) -> tuple[bool, int]:
+    """(has an alpha channel, EXIF orientation 1-8) from the header."""
     import io
 
     from PIL import Image
 
     try:
         with Image.open(io.BytesIO(data)) as im:
-            return im.mode in ("RGBA", "LA", "PA") or (im.mode == "P" and "transparency" in im.info)
+            alpha = im.mode in ("RGBA", "LA", "PA") or (im.mode == "P" and "transparency" in im.info)
+            return alpha, int(im.getexif().get(0x0112, 1) or 1)
     except Exception:
-        return False
+        return False, 1
+
+
+def _apply_orientation(img: np.ndarray, orientation: int) -> np.ndarray:
+    """Rotate/flip as EXIF orientation says (OpenCV does this itself only for IMREAD_COLOR)."""
+    ops = {2: [1], 3: [-1], 4: [0], 5: ["T"], 6: ["T", 1], 7: ["T", -1], 8: ["T", 0]}
+    for op in ops.get(orientation, []):
+        img = np.ascontiguousarray(np.swapaxes(img, 0, 1)) if op == "T" else cv2.flip(img, op)
+    return img
 
 
 def decode_image(data: bytes, name: str = "<bytes>", max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
@@ -57,10 +67,11 @@ def decode_image(data: bytes, name: str = "<bytes>", max_pixels: int = DEFAULT_M
         raise ItemError("too_large", f"{name}: {size[0]}x{size[1]} pixels exceeds the limit of "
                         f"{max_pixels} (image.max_pixels)")
     buf = np.frombuffer(data, np.uint8)
-    if _has_alpha(data):
+    alpha, orientation = _alpha_and_orientation(data)
+    if alpha:
         img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
         if img is not None:
-            img = _flatten_alpha(img)
+            img = _apply_orientation(_flatten_alpha(img), orientation)
     else:
         img = cv2.imdecode(buf, cv2.IMREAD_COLOR)  # applies EXIF orientation, converts CMYK/gray/16-bit
     if img is None or img.size == 0:
