@@ -101,16 +101,24 @@ def black_border_mask(image: np.ndarray, threshold: int = 10, grow: int = 2) -> 
     return mask
 
 
+def _shrink(img: np.ndarray, k: int) -> np.ndarray:
+    """Area-average by an integer factor k (crops the remainder: OpenCV's fast path)."""
+    h, w = img.shape[:2]
+    hk, wk = max(1, h // k), max(1, w // k)
+    if h < k or w < k:
+        return cv2.resize(img, (wk, hk), interpolation=cv2.INTER_AREA)
+    return cv2.resize(img[:hk * k, :wk * k], (wk, hk), interpolation=cv2.INTER_AREA)
+
+
 def fill_masked(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Copy of `image` whose `mask` pixels are replaced by a smooth fill from the valid
-    neighbourhood (Telea inpainting on a 1/4-size copy, upsampled): cheap, and what is filled
+    neighbourhood (Telea inpainting on a 1/8-size copy, upsampled): cheap, and what is filled
     is background far from the face."""
     h, w = image.shape[:2]
-    k = 4
-    sw, sh = max(1, w // k), max(1, h // k)
-    small = cv2.resize(image, (sw, sh), interpolation=cv2.INTER_AREA)
-    smask = (cv2.resize(mask, (sw, sh), interpolation=cv2.INTER_AREA) > 0).astype(np.uint8)
-    small = cv2.inpaint(small, smask, 3, cv2.INPAINT_TELEA)
+    k = 8
+    small = _shrink(image, k)
+    smask = (_shrink(mask, k) > 0).astype(np.uint8)
+    small = cv2.inpaint(small, smask, 2, cv2.INPAINT_TELEA)
     fill = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
     out = image.copy()
     cv2.copyTo(fill, mask, out)
@@ -160,16 +168,20 @@ def prepare_source(image: np.ndarray, interpolation: str = "cubic", fill: str = 
     # then blend sharp -> blurred over a band of f px around the image
     H, W = mirror.shape[:2]
     k = 8
-    small = cv2.resize(image, (max(1, w // k), max(1, h // k)), interpolation=cv2.INTER_AREA)
+    small = _shrink(image, k)
     sp = max(1, int(round(p / k)))
     small = cv2.copyMakeBorder(small, sp, sp, sp, sp, cv2.BORDER_REFLECT_101)
     small = cv2.GaussianBlur(small, (0, 0), sigmaX=1.5)
     out = cv2.resize(small, (W, H), interpolation=cv2.INTER_LINEAR)
     f = min(p, max(1, int(round(fade * max(h, w)))))
     wa, wb = _fade_weights(h, w, f)
-    y0, x0 = p - f, p - f
-    band = (slice(y0, y0 + h + 2 * f), slice(x0, x0 + w + 2 * f))
-    out[band] = cv2.blendLinear(mirror[band], out[band], wa, wb)
+    o = p - f  # the band's origin in the padded frame
+    # blend the four strips of the band around the photo; the photo itself is copied as is
+    for ys, xs in ((slice(0, f), slice(0, w + 2 * f)), (slice(h + f, h + 2 * f), slice(0, w + 2 * f)),
+                   (slice(f, h + f), slice(0, f)), (slice(f, h + f), slice(w + f, w + 2 * f))):
+        dst = (slice(ys.start + o, ys.stop + o), slice(xs.start + o, xs.stop + o))
+        out[dst] = cv2.blendLinear(mirror[dst], out[dst], wa[ys, xs], wb[ys, xs])
+    out[p:p + h, p:p + w] = image
     return Source(_sampling(out, interpolation), p, w, h, cv2.BORDER_REPLICATE)
 
 
@@ -220,35 +232,51 @@ class Warp:
 
 @dataclass
 class Symmetry:
-    """Per-table data of soft symmetry: the pixels that may take their mirror's colour.
+    """Per-table data of soft symmetry: which pixels may take their mirror's colour.
+
+    Weights are computed on a half-resolution sample of the pixels (they are smoothed anyway)
+    and applied at full resolution through `keep_map`, which is exactly 0 on the eye regions.
 
     Attributes:
-        idx: int32 (N,) flat pixel indices (table frame) of face / head / back-plane pixels
-            outside the eye regions whose mirrored 3D point is seen in this view.
-        mirror: int32 (N,) flat index of the pixel seeing the mirrored point (x -> -x).
+        idx: int32 (N,) flat indices into the (H2, W2) half-resolution grid of the sample
+            pixels: face / head / back-plane pixels (2i, 2j) outside the eye regions whose
+            mirrored 3D point is seen in this view.
+        small: (H2, W2) size of that grid.
         P, n: float32 (N, 3) their 3D points (mm) and unit normals facing the table camera.
-        nP, PP: float32 (N,) n.P and |P|^2 (so the per-input work is three mat-vecs).
+        nP, PP: float32 (N,) n.P and |P|^2 (so the per-input work is a few mat-vecs).
         keep: float32 (N,) 1 far from the eyes, smoothly to 0 at the (mirrored) eye mask.
-        keep_map: float32 (H, W) `keep` on every pixel, 0 where no mirroring is allowed (eye
-            regions, no valid mirror): the blurred weight map is multiplied by it.
-        mirror_map: int32 (H * W,) mirror pixel of every pixel (0 where none).
-        occluders: float32 (M, 1, 3) face/head points (one per pixel) splatted into a
-            depth buffer in the input view to find pixels hidden behind the face (e.g. the far
-            side of the head behind the nose and cheek), which normals alone cannot see.
+        both: float32 (2N, 1, 3) `P` followed by its mirror image (x -> -x).
+        keep_map: float32 (H, W) keep on every pixel, 0 where no mirroring is allowed (eye
+            regions, pixels without a valid mirror); keep_map_face: the same, restricted to
+            face pixels whose mirror is a face pixel (``face`` context).
+        mirror_xy: float32 (H, W, 2) the pixel seeing each pixel's mirrored point (itself where
+            there is none), a nearest-neighbour remap map.
+        occluders: float32 (M, 1, 3) face/head points (one per pixel) splatted into a depth
+            buffer in the input view to find pixels hidden behind the face (e.g. the far side
+            of the head behind the nose and cheek), which normals alone cannot see.
+        occluder_box: float32 (8, 1, 3) corners of the occluders' bounding box.
         grid: cells across the occluders' extent in that depth buffer (~1.5 table px a cell).
     """
 
     idx: np.ndarray
-    mirror: np.ndarray
+    small: tuple
     P: np.ndarray
     n: np.ndarray
     nP: np.ndarray
     PP: np.ndarray
     keep: np.ndarray
+    both: np.ndarray
     keep_map: np.ndarray
-    mirror_map: np.ndarray
+    keep_map_face: np.ndarray
+    mirror_xy: np.ndarray
     occluders: np.ndarray
+    occluder_box: np.ndarray
     grid: int
+
+    @property
+    def nbytes(self) -> int:
+        return sum(getattr(self, k).nbytes for k in ("idx", "P", "n", "nP", "PP", "keep", "both", "keep_map",
+                                                     "keep_map_face", "mirror_xy", "occluders", "occluder_box"))
 
 
 @dataclass
@@ -284,8 +312,7 @@ class PreparedTable:
         for w in self.warps.values():
             n += w.U.nbytes + (w.hole.nbytes if w.hole is not None else 0)
         if self.symmetry is not None:
-            s = self.symmetry
-            n += sum(a.nbytes for a in (s.idx, s.mirror, s.P, s.n, s.nP, s.PP, s.keep))
+            n += self.symmetry.nbytes
         return n
 
 
@@ -317,13 +344,20 @@ def _project(P: np.ndarray, K, R, t) -> np.ndarray:
 SYMMETRY_REGIONS = (REGION_FACE, REGION_HEAD, REGION_BACK_PLANE)
 
 
+def _box_corners(P: np.ndarray) -> np.ndarray:
+    lo, hi = P.min(0), P.max(0)
+    c = np.array([[(hi if (k >> i) & 1 else lo)[i] for i in range(3)] for k in range(8)], np.float32)
+    return c.reshape(8, 1, 3)
+
+
 def _symmetry(table: LookupTable, eye_feather: float, mirror_tol: float,
               regions=SYMMETRY_REGIONS) -> Symmetry | None:
     H, W = table.U.shape[:2]
     U = np.asarray(table.U, np.float32)
     region = np.asarray(table.region)
-    solid = np.isfinite(U).all(2) & ((region == REGION_FACE) | (region == REGION_HEAD))
-    valid = np.isfinite(U).all(2) & np.isin(region, regions)
+    finite = np.isfinite(U).all(2)
+    solid = finite & ((region == REGION_FACE) | (region == REGION_HEAD))
+    valid = finite & np.isin(region, regions)
     if not valid.any():
         return None
     # the pixel that sees each point's mirror image (x -> -x) in this same view
@@ -344,23 +378,35 @@ def _symmetry(table: LookupTable, eye_feather: float, mirror_tol: float,
         return None
     dist = cv2.distanceTransform((~eye_any).astype(np.uint8), cv2.DIST_L2, 3)
     keep = np.clip(dist / max(eye_feather, 1e-6), 0, 1) if eye_feather > 0 else (dist > 0).astype(np.float32)
-    keep = keep * keep * (3 - 2 * keep)
-    idx = np.flatnonzero(ok)
-    P = flatU[idx].astype(np.float32)
-    n = np.asarray(table.normal, np.float32).reshape(-1, 3)[idx].copy()
+    keep = np.where(ok, keep * keep * (3 - 2 * keep), 0).astype(np.float32)
+    face = region == REGION_FACE
+    keep_face = np.where(face & face.reshape(-1)[mi].reshape(H, W), keep, 0).astype(np.float32)
+    yy, xx = np.mgrid[0:H, 0:W]
+    mxy = np.where(ok[..., None], np.stack([mi.reshape(H, W) % W, mi.reshape(H, W) // W], -1),
+                   np.stack([xx, yy], -1)).astype(np.float32)
+    # the weights are computed on every second pixel of every second row
+    H2, W2 = (H + 1) // 2, (W + 1) // 2
+    sample = np.zeros((H, W), bool)
+    sample[::2, ::2] = ok[::2, ::2]
+    ys, xs = np.nonzero(sample)
+    flat = ys * W + xs
+    P = flatU[flat].astype(np.float32)
+    n = np.asarray(table.normal, np.float32).reshape(-1, 3)[flat].copy()
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
     C = _table_camera_center(table).astype(np.float32)
     n[((C - P) * n).sum(1) < 0] *= -1  # every surface seen by the table camera faces it
     occ = U[solid].reshape(-1, 1, 3)
-    ys, xs = np.nonzero(solid)
-    grid = int(np.clip(max(np.ptp(xs), np.ptp(ys)) / 1.5, 8, 512))  # ~1.5 table pixels per cell
-    return Symmetry(idx=idx.astype(np.int32), mirror=mi.reshape(-1)[idx].astype(np.int32),
+    sy, sx = np.nonzero(solid)
+    grid = int(np.clip(max(np.ptp(sx), np.ptp(sy)) / 1.5, 8, 512))  # ~1.5 table pixels per cell
+    return Symmetry(idx=((ys // 2) * W2 + xs // 2).astype(np.int32), small=(H2, W2),
                     P=np.ascontiguousarray(P), n=np.ascontiguousarray(n),
                     nP=(n * P).sum(1).astype(np.float32), PP=(P * P).sum(1).astype(np.float32),
-                    keep=keep.reshape(-1)[idx].astype(np.float32),
-                    keep_map=np.where(ok, keep, 0).astype(np.float32),
-                    mirror_map=np.where(ok.reshape(-1), mi.reshape(-1), 0).astype(np.int32),
-                    occluders=np.ascontiguousarray(occ, np.float32), grid=grid)
+                    keep=keep.reshape(-1)[flat].astype(np.float32),
+                    both=np.ascontiguousarray(np.concatenate([P, P * np.array([-1.0, 1.0, 1.0], np.float32)])
+                                              .reshape(-1, 1, 3)),
+                    keep_map=keep, keep_map_face=keep_face, mirror_xy=np.ascontiguousarray(mxy),
+                    occluders=np.ascontiguousarray(occ, np.float32), occluder_box=_box_corners(occ.reshape(-1, 3)),
+                    grid=grid)
 
 
 def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
@@ -460,8 +506,7 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
         out[:] = background
         out[y0:y1, x0:x1] = res
     if symmetry is not None and table.symmetry is not None:
-        soft_symmetry(out, cam_center, table.symmetry, symmetry, M=cam_P,
-                      context_mask=(table.region == REGION_FACE) if context == "face" else None)
+        soft_symmetry(out, cam_center, table.symmetry, symmetry, face_only=context == "face", M=cam_P)
     return out
 
 
@@ -500,16 +545,18 @@ def _facing(sym: Symmetry, C: np.ndarray) -> np.ndarray:
 def _hidden_depth(sym: Symmetry, M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """mm by which each point of `sym.P` and of its mirror lies behind the depth buffer of the
     occluders in the input view of camera M (3, 4); <= 0 means seen."""
-    q = cv2.transform(sym.occluders, M).reshape(-1, 3)
-    z = q[:, 2]
-    xy = q[:, :2] / z[:, None]
-    lo = xy.min(0)
-    cell = max(float((xy.max(0) - lo).max()) / sym.grid, 1e-6)
+    # grid frame: the projected 3D box of the occluders, folded into the camera matrix so one
+    # cv2.transform gives cell coordinates directly (no per-point numpy arithmetic)
+    qb = cv2.convertPointsFromHomogeneous(cv2.transform(sym.occluder_box, M)).reshape(-1, 2)
+    lo, hi = qb.min(0), qb.max(0)
+    inv = sym.grid / max(float((hi - lo).max()), 1e-6)
+    A = np.array([[inv, 0, -lo[0] * inv], [0, inv, -lo[1] * inv], [0, 0, 1.0]], np.float32)
+    Mg = A @ M
     g = sym.grid + 1
+    q = cv2.transform(sym.occluders, Mg)
+    c = cv2.convertPointsFromHomogeneous(q).reshape(-1, 2).astype(np.int32)
     zbuf = np.full(g * g, np.inf, np.float32)
-    cxy = ((xy - lo) * (1.0 / cell)).astype(np.int32)
-    np.minimum.at(zbuf, cxy[:, 1] * g + cxy[:, 0], z)
-    # a cell the splats missed must not hide anything: take the nearest of the 3x3 cells
+    np.minimum.at(zbuf, c[:, 1] * g + c[:, 0], q[:, 0, 2])
     zb = zbuf.reshape(g, g)
     occupied = np.isfinite(zb).astype(np.uint8)
     zb[occupied == 0] = 1e9
@@ -521,15 +568,14 @@ def _hidden_depth(sym: Symmetry, M: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     # hidden only if the whole 3x3 neighbourhood is nearer: a cell on the silhouette holds
     # both the occluder's edge and what is seen just beside it
     zb = cv2.dilate(zb, np.ones((3, 3), np.uint8))
-    out = []
-    for P in (sym.P, sym.P * np.array([-1.0, 1.0, 1.0], np.float32)):
-        qp = cv2.transform(P.reshape(-1, 1, 3), M).reshape(-1, 3)
-        zp = qp[:, 2]
-        c = np.floor((qp[:, :2] / zp[:, None] - lo) * (1.0 / cell))
-        inside = (c >= 0).all(1) & (c < g).all(1)  # outside the occluders' extent: seen
-        c = np.clip(c, 0, g - 1).astype(np.int32)
-        out.append(np.where(inside, zp - zb[c[:, 1], c[:, 0]], np.float32(-1.0)))
-    return out[0], out[1]
+    zb = np.pad(zb, 1, constant_values=1e9).reshape(-1)  # a ring of "nothing hides" cells
+    qp = cv2.transform(sym.both, Mg)  # the points and their mirrors in one pass
+    cp = cv2.convertPointsFromHomogeneous(qp).reshape(-1, 2)
+    cp += 1.0
+    ci = np.clip(cp, 0, g + 1, out=cp).astype(np.int32)  # outside the grid -> the ring
+    d = qp[:, 0, 2] - zb[ci[:, 1] * (g + 2) + ci[:, 0]]
+    n = len(sym.P)
+    return d[:n], d[n:]
 
 
 def symmetry_weights(sym: Symmetry, cam_center: np.ndarray, params: SymmetryParams,
@@ -553,40 +599,32 @@ def symmetry_weights(sym: Symmetry, cam_center: np.ndarray, params: SymmetryPara
 
 
 def soft_symmetry(view: np.ndarray, cam_center: np.ndarray, sym: Symmetry, params: SymmetryParams,
-                  context_mask: np.ndarray | None = None, M: np.ndarray | None = None) -> np.ndarray:
+                  face_only: bool = False, M: np.ndarray | None = None) -> np.ndarray:
     """Blend self-occluded / foreshortened pixels with their mirror's colour, in place.
 
-    The per-pixel weights (`symmetry_weights`) are smoothed over a few pixels (the occlusion
-    test works on a coarse depth buffer) and multiplied by `sym.keep_map`, which is exactly 0
-    on the eye regions: eye-mask pixels are never changed.
+    The weights (`symmetry_weights`, on the half-resolution sample) are upsampled, smoothed
+    over a few pixels (the occlusion test works on a coarse depth buffer) and multiplied by
+    `sym.keep_map`, which is exactly 0 on the eye regions: eye-mask pixels are never changed.
 
     Args:
         view: uint8 (H, W, 3) rendered view (modified and returned).
         cam_center: float (3,) input camera centre, model frame (mm).
         sym: the table's `Symmetry`. params: weights.
-        context_mask: bool (H, W) pixels that may change (e.g. the face region in ``face``
-            context), or None for all of `sym.idx`.
+        face_only: only face pixels whose mirror is a face pixel may change (``face`` context).
         M: float (3, 4) input camera matrix K^I [R | t] (for the occlusion test).
     """
     H, W = view.shape[:2]
     w = symmetry_weights(sym, cam_center, params, M)
     if not (w > 1.0 / 512).any():
         return view
-    wmap = np.zeros(H * W, np.float32)
-    wmap[sym.idx] = w
-    wmap = cv2.GaussianBlur(wmap.reshape(H, W), (7, 7), 1.5)
-    wmap *= sym.keep_map
-    if context_mask is not None:
-        wmap *= context_mask.reshape(-1)[sym.mirror_map].reshape(H, W) & context_mask
-    i = np.flatnonzero(wmap > 1.0 / 512)
-    if not len(i):
-        return view
-    j = sym.mirror_map[i]
-    a = wmap.reshape(-1)[i][:, None]
-    flat = view.reshape(-1, view.shape[2])
-    own = flat[i].astype(np.float32)
-    other = flat[j].astype(np.float32)
-    flat[i] = (own + a * (other - own) + 0.5).astype(np.uint8)
+    small = np.zeros(sym.small[0] * sym.small[1], np.float32)
+    small[sym.idx] = w
+    wmap = cv2.resize(small.reshape(sym.small), (W, H), interpolation=cv2.INTER_LINEAR)
+    wmap = cv2.GaussianBlur(wmap, (5, 5), 1.2)
+    wmap *= sym.keep_map_face if face_only else sym.keep_map
+    mirrored = cv2.remap(view, sym.mirror_xy, None, cv2.INTER_NEAREST)
+    # (view * (1 - w) + mirrored * w) / 1: exactly `view` where w == 0 (the eyes)
+    cv2.blendLinear(view, mirrored, 1.0 - wmap, wmap, dst=view)
     return view
 
 

@@ -280,14 +280,15 @@ def parse_targets(targets, available: list[tuple[float, float, float]]) -> list[
 
 
 def choose_shapes(key: str, view: str, shapes: list[int], spec, seed: int) -> list[int]:
-    """Shape indices to render `view` of item `key` with: all, or k drawn without replacement
-    by a generator seeded from (seed, key, view) — the same on every machine and run."""
+    """Shape indices to render `view` of item `key` with: all, or the k shapes with the
+    smallest hash of (seed, key, view, shape) — a uniform draw without replacement that is the
+    same on every machine and run (and costs microseconds)."""
     if spec == "all":
         return list(shapes)
     k = min(int(spec["random"]), len(shapes))
-    h = hashlib.blake2b(f"{seed}\0{key}\0{view}".encode("utf-8", "surrogateescape"), digest_size=8).digest()
-    rng = np.random.default_rng(int.from_bytes(h, "little"))
-    return sorted(int(s) for s in rng.choice(np.asarray(shapes), size=k, replace=False))
+    base = f"{seed}\0{key}\0{view}\0".encode("utf-8", "surrogateescape")
+    ranked = sorted(shapes, key=lambda sh: hashlib.blake2b(base + str(sh).encode(), digest_size=8).digest())
+    return sorted(int(x) for x in ranked[:k])
 
 
 # --------------------------------------------------------------------------- the renderer
@@ -355,21 +356,39 @@ class Renderer:
         s = self.settings
         return cam_mod.intrinsics(width, height, s.focal, s.focal_px)
 
-    def fit(self, landmarks: np.ndarray, shape: int, K: np.ndarray, guess: cam_mod.Camera | None = None) -> cam_mod.Camera:
-        """Input camera for `shape`: PnP on the landmarks its frontal-most table sees, then
-        (refit_visible) again on those seen by its table nearest the estimated yaw."""
+    def fit(self, landmarks: np.ndarray, shape: int, K: np.ndarray, guess: cam_mod.Camera | None = None,
+            first: cam_mod.Camera | None = None) -> cam_mod.Camera:
+        """Input camera for `shape`.
+
+        From scratch: PnP on the landmarks its frontal-most table sees (or take `first`, that
+        fit done already), then (refit_visible) LM again on those seen by its table nearest
+        the estimated pose. From a `guess` (the fit of another shape to the same landmarks):
+        one LM refinement on the landmarks seen by the table nearest the guessed pose.
+        Raises ItemError ``bad_pose_fit`` (render.max_pose_error).
+        """
         tabs = self.by_shape[shape]
         s = self.settings
-        cam = cam_mod.estimate_camera(landmarks, tabs[0].landmarks3d, K, visible=tabs[0].landmarks_visible,
-                                      guess=guess)
-        if s.refit_visible and len(tabs) > 1:
-            near = min(tabs, key=lambda t: abs(t.yaw - cam.yaw) + abs(t.pitch - cam.pitch))
+
+        def nearest(c):
+            return min(tabs, key=lambda t: abs(t.yaw - c.yaw) + abs(t.pitch - c.pitch)) if s.refit_visible else tabs[0]
+
+        if guess is not None:
+            near = nearest(guess)
+            cam = cam_mod.estimate_camera(landmarks, near.landmarks3d, K, visible=near.landmarks_visible, guess=guess)
+        else:
+            cam = first or self.fit_frontal(landmarks, shape, K)
+            near = nearest(cam)
             if not np.array_equal(near.landmarks_visible, tabs[0].landmarks_visible):
                 cam = cam_mod.estimate_camera(landmarks, near.landmarks3d, K, visible=near.landmarks_visible,
                                               guess=cam)
         L3 = tabs[0].landmarks3d
         cam_mod.check_camera(cam, L3[np.isfinite(L3).all(1)], s.max_pose_error)
         return cam
+
+    def fit_frontal(self, landmarks: np.ndarray, shape: int, K: np.ndarray) -> cam_mod.Camera:
+        """PnP from scratch on the landmarks the shape's frontal-most table sees (no checks)."""
+        t = self.by_shape[shape][0]
+        return cam_mod.estimate_camera(landmarks, t.landmarks3d, K, visible=t.landmarks_visible)
 
     def targets(self, abs_yaw: float) -> list[tuple]:
         """Target poses for an input of |yaw| `abs_yaw` (baked side)."""
@@ -405,11 +424,12 @@ class Renderer:
         h, w = image.shape[:2]
         K = self.intrinsics(w, h)
         first_shape = self.shapes[0]
-        cam0 = self.fit(lm, first_shape, K)
+        cam0 = self.fit_frontal(lm, first_shape, K)  # enough to tell the side
         flipped = s.flip == "auto" and F.should_flip(cam0.yaw, self.baked_side)
         if flipped:
             image, lm = F.flip_input(image, lm)
-            cam0 = self.fit(lm, first_shape, K)
+            cam0 = self.fit_frontal(lm, first_shape, K)
+        cam0 = self.fit(lm, first_shape, K, first=cam0)
         cams = {first_shape: cam0}
         src = self.source(image)
         out_size = s.size

@@ -181,11 +181,11 @@ def test_symmetry_mirror_pixels(frontal):
     """The mirror pixel of a frontal view is (about) the horizontally mirrored pixel."""
     s = F.prepare_table(frontal).symmetry
     W = frontal.size[1]
-    x, y = s.idx % W, s.idx // W
-    mx, my = s.mirror % W, s.mirror // W
-    assert np.median(np.abs(mx - (W - 1 - x))) <= 1 and np.median(np.abs(my - y)) <= 1
-    assert not frontal.eye_mask.reshape(-1)[s.idx].any()
-    assert (s.keep_map[frontal.eye_mask] == 0).all()
+    ok = s.keep_map > 0
+    yy, xx = np.nonzero(ok)
+    assert np.median(np.abs(s.mirror_xy[yy, xx, 0] - (W - 1 - xx))) <= 1
+    assert np.median(np.abs(s.mirror_xy[yy, xx, 1] - yy)) <= 1
+    assert (s.keep_map[frontal.eye_mask] == 0).all() and (s.keep_map_face[frontal.region != REGION_FACE] == 0).all()
 
 
 def test_flip_input_mirrors_image_and_landmarks(scene):

@@ -1,0 +1,259 @@
+#!/usr/bin/env python
+"""Speed of `facesynth render` on real LFW images: render-only per view, end-to-end images/s on
+one and two workers, worker memory, and the CASIA-WebFace projection. Prints measured figures.
+
+    python scripts/bench_render.py [--tables ../tables] [--landmarks ../lfw-landmarks] [--images 700]
+
+Render-only (paper Table I: pose estimation excluded) times `functional.render_view` per view
+at 224x224 — projection of the table with K^I[R|t] + one cv2.remap + composition — on ~3 views
+per image; the per-image input preparation (out-of-image fill) is timed separately and also
+shown amortised per view. OpenCV runs single-threaded. The machine is shared: the script prints
+`uptime` and the CPU time of each section, and should be rerun when the load is low.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from facesynth import functional as F  # noqa: E402
+from facesynth import imageio, render  # noqa: E402
+
+CASIA_IMAGES = 494_414
+PAPER_CORE_HOURS = 384.0  # 4 h on 96 cores (paper Sec. VI-A)
+
+
+def load_landmarks(lfw: Path, landmarks: Path | None, n: int) -> list[tuple[str, Path, np.ndarray]]:
+    """(key, image path, (68, 2) landmarks) of the first `n` LFW View 1 images that have
+    landmarks: from a `facesynth landmarks` output / .pts folder, else detected here with dlib."""
+    images = sorted((lfw / "images").glob("*/*.jpg"))
+    keys = [f"{p.parent.name}/{p.stem}" for p in images]
+    if landmarks is not None and landmarks.exists():
+        from facesynth.landmarks import open_landmarks
+
+        store = open_landmarks(landmarks)
+        out = []
+        for k, p in zip(keys, images):
+            lm = store.get(k)
+            if lm is None:
+                faces = store.faces(k)
+                lm = store.get(faces[0]) if faces else None
+            if lm is not None:
+                out.append((k, p, np.asarray(lm, np.float32)))
+            if len(out) >= n:
+                break
+        print(f"landmarks: {landmarks} ({len(out)} of the first images)")
+        return out
+    cache = Path(tempfile.gettempdir()) / f"facesynth-bench-lfw-landmarks-{n}.npz"
+    if cache.exists():
+        z = np.load(cache)
+        print(f"landmarks: dlib (cached in {cache})")
+        return [(str(k), lfw / "images" / f"{k}.jpg", p) for k, p in zip(z["keys"], z["points"])]
+    import dlib
+    import face_recognition_models as frm
+
+    print(f"landmarks: none at {landmarks}; detecting with dlib HOG + 68-point predictor ...", flush=True)
+    det = dlib.get_frontal_face_detector()
+    pred = dlib.shape_predictor(frm.pose_predictor_model_location())
+    out = []
+    for k, p in zip(keys, images):
+        rgb = cv2.imread(str(p))[:, :, ::-1].copy()
+        faces = det(rgb, 1)
+        if faces:
+            s = pred(rgb, max(faces, key=lambda r: r.area()))
+            out.append((k, p, np.array([(q.x, q.y) for q in s.parts()], np.float32)))
+        if len(out) >= n:
+            break
+    np.savez(cache, keys=np.array([o[0] for o in out]), points=np.stack([o[2] for o in out]))
+    return out
+
+
+def stats(ms: list[float]) -> str:
+    a = np.asarray(ms)
+    return (f"median {np.median(a):.3f} ms, mean {a.mean():.3f} ms, p10 {np.percentile(a, 10):.3f}, "
+            f"p90 {np.percentile(a, 90):.3f} (n = {len(a)})")
+
+
+def render_only(tables_dir: Path, data, repeats: int = 1) -> None:
+    print("\n== render-only, 224x224, one core (pose estimation excluded) ==")
+    variants = [
+        ("head+background, bicubic", dict(context="head+background", interpolation="cubic"), False),
+        ("head+background, bilinear", dict(context="head+background", interpolation="linear"), False),
+        ("face only, bicubic", dict(context="face", interpolation="cubic"), False),
+        ("frontal + soft symmetry, bicubic", dict(context="head+background", interpolation="cubic"), True),
+    ]
+    for label, kw, sym in variants:
+        s = render.RenderSettings(targets=[0] if sym else [0, 40, 75], shapes={"random": 1}, aligned=False,
+                                  symmetry=sym, **kw)
+        r = render.Renderer.from_folder(tables_dir, s)
+        jobs = []  # (source, camera P, centre, table) with pose and prep done beforehand
+        prep = []
+        for key, path, lm in data:
+            img = imageio.read_image(path)
+            try:
+                cam0 = r.fit_frontal(lm, r.shapes[0], r.intrinsics(img.shape[1], img.shape[0]))
+                if F.should_flip(cam0.yaw, r.baked_side):
+                    img, lm = F.flip_input(img, lm)
+                K = r.intrinsics(img.shape[1], img.shape[0])
+                t0 = time.perf_counter()
+                src = r.source(img)
+                prep.append((time.perf_counter() - t0) * 1e3)
+                for pose in r.targets(0.0):
+                    shape = render.choose_shapes(key, render.pose_name(*pose), r.shapes, s.shapes, s.seed)[0]
+                    cam = r.fit(lm, shape, K)
+                    jobs.append((src, cam.P, cam.center, r.tables[pose][shape]))
+            except Exception:
+                continue
+        sp = s.symmetry_params if sym else None
+        times = []
+        c0 = time.process_time()
+        w0 = time.perf_counter()
+        for _ in range(repeats):
+            for src, P, C, t in jobs:
+                a = time.perf_counter()
+                F.render_view(src, P, t, s.context, s.interpolation, s.background, symmetry=sp, cam_center=C)
+                times.append((time.perf_counter() - a) * 1e3)
+        wall = time.perf_counter() - w0
+        cpu = time.process_time() - c0
+        per_item_views = len(jobs) / max(1, len(prep))
+        print(f"{label:34s} per view: {stats(times)}")
+        print(f"{'':34s} input prep per image: median {np.median(prep):.3f} ms -> +{np.median(prep) / per_item_views:.3f} "
+              f"ms per view amortised over {per_item_views:.1f} views; cpu/wall {cpu / wall:.2f}")
+
+
+def end_to_end_in_process(tables_dir: Path, data, landmarks_dir: Path) -> float:
+    """Stage.process (read file, landmarks, pose, 3 views + aligned, encode JPEG) on one core."""
+    from facesynth.manifest import Item
+
+    cfg = {"io": {"tables": str(tables_dir)}, "image": {},
+           "render": {"targets": [0, 40, 75], "shapes": {"random": 1}}}
+    stage = render.RenderStage(cfg, None)
+    stage.setup_worker()
+    items = [Item(key=k, path=p, subject=k.split("/")[0], landmarks=landmarks_dir / f"{k}.pts")
+             for k, p, _ in data]
+    for it in items[:20]:  # warm-up
+        try:
+            stage.process(it)
+        except Exception:
+            pass
+    ok = 0
+    c0, w0 = time.process_time(), time.perf_counter()
+    for it in items:
+        try:
+            stage.process(it)
+            ok += 1
+        except Exception:
+            pass
+    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    rate = len(items) / wall
+    print(f"\n== end-to-end, one core, in process (file + landmarks -> 3 views + aligned, JPEG q95) ==")
+    print(f"{rate:.1f} images/s ({1e3 / rate:.2f} ms per image; {ok} of {len(items)} rendered; cpu/wall {cpu / wall:.2f})")
+    return rate
+
+
+def job_rate(tables_dir: Path, data, landmarks_dir: Path, workers: int, n_small: int, n_large: int) -> float:
+    """images/s of `facesynth render` jobs in steady state: the slope between a small and a
+    large job (cancels pool start-up and table loading)."""
+    from facesynth.config import load_config
+    from facesynth.runner import RUN_SCHEMA
+
+    times = {}
+    for n in (n_small, n_large):
+        d = Path(tempfile.mkdtemp(prefix="facesynth-bench-"))
+        try:
+            rows = ["path,key,subject,landmarks"]
+            for i in range(n):
+                k, p, _ = data[i % len(data)]
+                rows.append(f"{p},{k}#{i},{k.split('/')[0]},{landmarks_dir / (k + '.pts')}")
+            (d / "m.csv").write_text("\n".join(rows) + "\n")
+            cfg = load_config({**RUN_SCHEMA, **render.SCHEMA}, overrides=["render.targets=[0, 40, 75]"], extra={
+                "io": {"manifest": str(d / "m.csv"), "tables": str(tables_dir), "out": str(d / "out")},
+                "run": {"workers": workers, "quiet": True, "shard_size": 100000}})
+            t0 = time.perf_counter()
+            res = render.run(cfg, progress=False)
+            times[n] = time.perf_counter() - t0
+            assert res["done"] + res["failed"] == n
+        finally:
+            shutil.rmtree(d, ignore_errors=True)
+    return (n_large - n_small) / (times[n_large] - times[n_small])
+
+
+def memory(tables_dir: Path, data, landmarks_dir: Path) -> None:
+    code = f"""
+import sys, json; sys.path.insert(0, {str(REPO)!r})
+import cv2; cv2.setNumThreads(1)
+from pathlib import Path
+from facesynth import render
+from facesynth.manifest import Item
+stage = render.RenderStage({{"io": {{"tables": {str(tables_dir)!r}}}, "image": {{}},
+                             "render": {{"targets": "near_view", "shapes": "all"}}}}, None)
+stage.setup_worker()
+n = sum(len(d) for d in stage.renderer.tables.values())
+for k, p in json.loads({json.dumps([(k, str(p)) for k, p, _ in data[:40]])!r}):
+    try:
+        stage.process(Item(key=k, path=Path(p), subject="s", landmarks=Path({str(landmarks_dir)!r}) / (k + ".pts")))
+    except Exception:
+        pass
+st = dict(l.split(":", 1) for l in open("/proc/self/status").read().splitlines() if ":" in l)
+kb = lambda s: int(s.split()[0]) / 1024
+print(json.dumps({{"tables": n, "rss": kb(st["VmRSS"]), "peak": kb(st["VmHWM"]),
+                  "arrays": stage.renderer.nbytes / 2**20}}))
+"""
+    out = json.loads(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                                    check=True).stdout.strip().splitlines()[-1])
+    print(f"\n== memory of one worker ==\n{out['tables']} tables loaded and prepared ({out['arrays']:.0f} MiB of "
+          f"arrays); after 40 images rendered (near_view, shapes=all): RSS {out['rss']:.0f} MiB, peak "
+          f"{out['peak']:.0f} MiB")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--tables", type=Path, default=REPO.parent / "tables")
+    ap.add_argument("--lfw", type=Path, default=REPO.parent / "shared" / "faces" / "lfw-view1")
+    ap.add_argument("--landmarks", type=Path, default=REPO.parent / "lfw-landmarks")
+    ap.add_argument("--images", type=int, default=700, help="LFW images (3 views each) for render-only")
+    ap.add_argument("--skip-jobs", action="store_true", help="skip the 1- and 2-worker job runs")
+    args = ap.parse_args()
+    cv2.setNumThreads(1)
+    print(f"uptime: {os.popen('uptime').read().strip()}")
+    print(f"OpenCV {cv2.__version__}, numpy {np.__version__}, tables {args.tables}")
+    data = load_landmarks(args.lfw, args.landmarks, args.images)
+    from facesynth import pts
+
+    lm_dir = Path(tempfile.mkdtemp(prefix="facesynth-bench-lm-"))
+    for k, _, lm in data:
+        pts.write_points(lm_dir / f"{k}.pts", lm, "pts", base=1)
+    try:
+        render_only(args.tables, data)
+        rate1 = end_to_end_in_process(args.tables, data[:400], lm_dir)
+        memory(args.tables, data, lm_dir)
+        if not args.skip_jobs:
+            print("\n== facesynth render jobs (manifest -> files on disk), steady-state rate ==")
+            r1 = job_rate(args.tables, data, lm_dir, 1, 100, 500)
+            r2 = job_rate(args.tables, data, lm_dir, 2, 100, 700)
+            print(f"--workers 1: {r1:.1f} images/s; --workers 2: {r2:.1f} images/s; speed-up {r2 / r1:.2f}x")
+            rate1 = r1
+        hours = CASIA_IMAGES / rate1 / 3600.0
+        print(f"\n== projection ==\nCASIA-WebFace, {CASIA_IMAGES:,} images x 3 views (+ aligned) at {rate1:.1f} "
+              f"images/s per core: {hours:.2f} core-hours (paper: {PAPER_CORE_HOURS:.0f} core-hours, "
+              f"{PAPER_CORE_HOURS / hours:.0f}x more)")
+    finally:
+        shutil.rmtree(lm_dir, ignore_errors=True)
+    print(f"\nuptime: {os.popen('uptime').read().strip()}")
+
+
+if __name__ == "__main__":
+    main()
