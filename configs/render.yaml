@@ -1,0 +1,60 @@
+# facesynth render: every image of a manifest rendered to the baked views (a 2D warp per view).
+#   facesynth render --config configs/render.yaml --manifest M --landmarks L --tables T --out O
+# Every key below is the default. Run options (workers, shards, resume) come from the command
+# line: --workers, --num-shards, --shard-index, --overwrite, ...
+
+io:
+  manifest: null           # (required) CSV/TSV with a path column, a plain list, or an IJB-A CSV
+  root: null               # folder relative manifest paths resolve against; null = the manifest's folder
+  landmarks: null          # a `facesynth landmarks` output folder (or one of its .npz), or a folder of .pts
+                           # files keyed by path; null = only the manifest's `landmarks` column
+  tables: null             # (required) folder of tables from `facesynth bake` (with index.json)
+  out: null                # (required) output folder
+  preview: 0               # write out/preview.png: input | aligned | each view of the first N items
+
+image:
+  max_pixels: 100000000    # refuse larger images (decompression bombs) as too_large
+
+render:
+  targets: near_view       # near_view: poses chosen from the input's |yaw| by near_view below;
+                           # or a list of baked poses: yaws [0, 40, 75] or [[yaw, pitch, roll], ...]
+  near_view:               # first rule with |input yaw| < max_yaw wins (the paper's code's choice)
+    - {max_yaw: 15.0, yaws: all}              # near-frontal input: every baked pose
+    - {max_yaw: 40.0, yaws: [40.0, 55.0, 75.0]}
+    - {max_yaw: 181.0, yaws: [55.0, 75.0]}
+  shapes: {random: 1}      # generic shapes per pose: all, or {random: k} drawn per item and view,
+                           # deterministic in (seed, key, view); the paper trains with one of ten
+  seed: 0                  # seed of that draw
+  context: head+background # head+background: head, neck and background planes; face: face on `background`
+  background: [0, 0, 0]    # BGR of pixels with nothing to show (face context; pixels no ray hit)
+  interpolation: cubic     # sampling of the input: cubic or linear
+  fill: smooth             # points projecting outside the photo: smooth (mirror fading into a blurred copy:
+                           # no holes, no streaks), reflect, replicate (streaks, the paper's code), constant
+  fill_pad: 0.25           # smooth/reflect: pad around the photo, fraction of its longer side
+  fill_fade: 0.1           # smooth: distance (same units) over which the mirror fades into the blur
+  fill_value: [127, 127, 127]  # BGR of the constant fill
+  black_borders: true      # near-black regions touching the photo's border (the empty wedges of aligned
+                           # datasets such as LFW deep-funneled) count as outside the photo and are filled
+  black_threshold: 10      # near-black: all channels <= this
+  symmetry: true           # soft symmetry on frontal targets: self-occluded / foreshortened pixels take their
+                           # mirror's colour with a smooth weight; eye regions never
+  symmetry_max_yaw: 0.0    # targets with |yaw| <= this get it (e.g. 22 to include the near-frontal view)
+  symmetry_lo: 0.0         # cos(normal, direction to the input camera) below lo: fully the mirror's colour
+  symmetry_hi: 0.3         # above hi: its own colour; smooth in between
+  symmetry_occlusion: true # also mirror pixels hidden behind the face in the photo (depth-buffer test)
+  symmetry_occlusion_tol: 15.0  # mm behind the visible surface before a pixel counts as hidden (fully at 2x)
+  eye_feather: 3.0         # pixels over which mirroring fades out towards the eye regions
+  flip: auto               # auto: mirror photos that show the other side than the baked tables; never
+  focal: 3.0               # input focal length K^I as a multiple of the photo's longer side (measured, README)
+  focal_px: null           # input focal length in pixels; overrides focal
+  max_pose_error: 0.12     # bad_pose_fit when the landmark reprojection error exceeds this x inter-ocular
+  refit_visible: true      # refit the pose on the landmarks the nearest baked view sees
+  aligned: true            # also write the in-plane aligned view (similarity to a reference layout)
+  aligned_size: null       # its side in pixels; null = the output size
+  aligned_scale: 1.0       # zoom of the reference layout (>1: a tighter crop)
+  size: null               # output side in pixels after the crop; null = the tables' size (224)
+  crop: 1.0                # central fraction of each rendered view kept before resizing
+  format: jpg              # jpg or png
+  quality: 95              # JPEG quality
+  writer: files            # files: out/<subject>/<key>__<view>.jpg; tar: WebDataset shards out/render-XXXXX.tar
+  fsync: false             # fsync every output; off: atomic renames only (safe against kills, not power cuts)
