@@ -76,26 +76,39 @@ def _fade_weights(h: int, w: int, f: int) -> tuple[np.ndarray, np.ndarray]:
     return a, (1.0 - a).astype(np.float32)
 
 
-def black_border_mask(image: np.ndarray, threshold: int = 10, grow: int = 2) -> np.ndarray | None:
-    """uint8 (H, W) mask of near-black regions connected to the image border — the empty
+def black_border_mask(image: np.ndarray, threshold: int = 10, grow: int = 2, weak: int = 28,
+                      reach: int = 3) -> np.ndarray | None:
+    """uint8 (H, W) mask of the near-black regions connected to the image border — the empty
     wedges that aligned/funnelled datasets (e.g. LFW deep-funneled: ~96 % of images, ~10 % of
     the area) carry where their warp left the original photo — or None when there are none.
 
-    Args:
-        threshold: a pixel is near-black when all channels are <= this.
-        grow: dilate the mask by this many px (covers the JPEG ringing at the wedge edge).
+    Regions of pixels <= `threshold` (all channels) touching the border, extended by up to
+    `reach` px into pixels <= `weak` (the JPEG noise at a wedge's edge), plus the pixels <=
+    `weak` of the outermost 2 px (thin seams along the border), dilated by `grow` px.
     """
-    dark = cv2.inRange(image, (0, 0, 0), (threshold, threshold, threshold))
-    if not (dark[0].any() or dark[-1].any() or dark[:, 0].any() or dark[:, -1].any()):
+    strong = cv2.inRange(image, (0, 0, 0), (threshold, threshold, threshold))
+    if not (strong[0].any() or strong[-1].any() or strong[:, 0].any() or strong[:, -1].any()):
         return None
-    n, labels = cv2.connectedComponents(dark, connectivity=4)
-    border = np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])
+    # connected components on a max-pooled half-resolution copy (4x cheaper; thin strips survive)
+    half = np.ascontiguousarray(cv2.dilate(strong, np.ones((2, 2), np.uint8))[::2, ::2])
+    n, labels = cv2.connectedComponents(half, connectivity=8)
     lut = np.zeros(n, np.uint8)
-    lut[border] = 1
+    lut[np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])] = 255
     lut[0] = 0  # label 0 is the non-dark pixels
     mask = lut[labels]
     if not mask.any():
         return None
+    h, w = strong.shape
+    mask = cv2.resize(mask, (w, h), interpolation=cv2.INTER_NEAREST) & strong
+    dark = cv2.inRange(image, (0, 0, 0), (weak, weak, weak))
+    mask = cv2.dilate(mask, np.ones((2 * reach + 1, 2 * reach + 1), np.uint8)) & dark | mask
+    # the funnelling warp also leaves thin dark seams along the border (values just above
+    # `threshold`): dark pixels of the outermost 2 px count too
+    f = 2
+    frame = np.zeros_like(mask)
+    frame[:f], frame[-f:], frame[:, :f], frame[:, -f:] = 255, 255, 255, 255
+    mask |= frame & dark
+    mask = (mask > 0).astype(np.uint8)
     if grow > 0:
         mask = cv2.dilate(mask, np.ones((2 * grow + 1, 2 * grow + 1), np.uint8))
     return mask
@@ -280,6 +293,86 @@ class Symmetry:
 
 
 @dataclass
+class Grazing:
+    """Per-table data of `destreak`: half-resolution samples of the non-face pixels (head,
+    back and side planes) with their normals, to find those the input camera sees at a grazing
+    angle — their colour comes from a thin strip of the photo and shows as streaks.
+
+    Attributes:
+        idx: int32 (N,) flat indices into the (H2, W2) half-resolution grid; small: (H2, W2).
+        n: float32 (N, 3) unit normals facing the table camera; nP, PP: float32 (N,) n.P, |P|^2;
+        P: float32 (N, 3) the points (mm).
+        allow: float32 (H, W) 1 on the pixels destreak may change, 0 on the face (exactly).
+    """
+
+    idx: np.ndarray
+    small: tuple
+    P: np.ndarray
+    n: np.ndarray
+    nP: np.ndarray
+    PP: np.ndarray
+    allow: np.ndarray
+
+    @property
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in (self.idx, self.P, self.n, self.nP, self.PP, self.allow))
+
+
+def _grazing(table: LookupTable) -> Grazing | None:
+    H, W = table.U.shape[:2]
+    U = np.asarray(table.U, np.float32)
+    region = np.asarray(table.region)
+    ok = np.isfinite(U).all(2) & np.isfinite(np.asarray(table.normal)).all(2) & (region != REGION_NONE) \
+        & (region != REGION_FACE)
+    sample = np.zeros((H, W), bool)
+    sample[::2, ::2] = ok[::2, ::2]
+    ys, xs = np.nonzero(sample)
+    if not len(ys):
+        return None
+    flat = ys * W + xs
+    P = U.reshape(-1, 3)[flat].astype(np.float32)
+    n = np.asarray(table.normal, np.float32).reshape(-1, 3)[flat].copy()
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    C = _table_camera_center(table).astype(np.float32)
+    n[((C - P) * n).sum(1) < 0] *= -1
+    W2 = (W + 1) // 2
+    return Grazing(idx=((ys // 2) * W2 + xs // 2).astype(np.int32), small=((H + 1) // 2, W2),
+                   P=np.ascontiguousarray(P), n=np.ascontiguousarray(n), nP=(n * P).sum(1).astype(np.float32),
+                   PP=(P * P).sum(1).astype(np.float32), allow=ok.astype(np.float32))
+
+
+@dataclass(frozen=True)
+class DestreakParams:
+    """Non-face pixels seen at a grazing angle in the photo (cos(normal, direction to the input
+    camera) below `hi`, fully below `lo`) fade into a blurred copy of the view (Gaussian of
+    `sigma` px): their colour comes from a thin strip of the photo and would show as streaks."""
+
+    lo: float = 0.05
+    hi: float = 0.3
+    sigma: float = 6.0
+
+
+def destreak(view: np.ndarray, cam_center: np.ndarray, g: Grazing, params: DestreakParams) -> np.ndarray:
+    """Blend grazing non-face pixels of a rendered view with its blur, in place (see
+    `DestreakParams`); face pixels are never changed. Returns `view`."""
+    H, W = view.shape[:2]
+    w = 1.0 - _smoothstep(params.lo, params.hi, _facing(g, np.asarray(cam_center, np.float32).reshape(3)))
+    if not (w > 1.0 / 512).any():
+        return view
+    small = np.zeros(g.small[0] * g.small[1], np.float32)
+    small[g.idx] = w
+    wmap = cv2.resize(small.reshape(g.small), (W, H), interpolation=cv2.INTER_LINEAR)
+    wmap *= g.allow
+    # blur on a 1/4 copy: cheap, and wide enough to wash out stripes
+    k = 4
+    tiny = cv2.resize(view, (W // k, H // k), interpolation=cv2.INTER_AREA)
+    tiny = cv2.GaussianBlur(tiny, (0, 0), params.sigma / k)
+    blurred = cv2.resize(tiny, (W, H), interpolation=cv2.INTER_LINEAR)
+    cv2.blendLinear(view, blurred, 1.0 - wmap, wmap, dst=view)
+    return view
+
+
+@dataclass
 class PreparedTable:
     """A LookupTable with everything input-independent precomputed.
 
@@ -290,6 +383,7 @@ class PreparedTable:
         landmarks2d: float32 (68, 2) where the table's camera sees the landmarks (NaN rows
             for jaw points with no fixed vertex).
         warps: context name -> Warp. symmetry: Symmetry or None (not prepared / no face).
+        grazing: Grazing (for `destreak`) or None (not prepared / nothing but face).
     """
 
     name: str
@@ -305,6 +399,7 @@ class PreparedTable:
     landmarks2d: np.ndarray
     warps: dict = field(default_factory=dict)
     symmetry: Symmetry | None = None
+    grazing: Grazing | None = None
 
     @property
     def nbytes(self) -> int:
@@ -313,6 +408,8 @@ class PreparedTable:
             n += w.U.nbytes + (w.hole.nbytes if w.hole is not None else 0)
         if self.symmetry is not None:
             n += self.symmetry.nbytes
+        if self.grazing is not None:
+            n += self.grazing.nbytes
         return n
 
 
@@ -410,7 +507,7 @@ def _symmetry(table: LookupTable, eye_feather: float, mirror_tol: float,
 
 
 def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
-                  eye_feather: float = 3.0, mirror_tol: float = 6.0) -> PreparedTable:
+                  eye_feather: float = 3.0, mirror_tol: float = 6.0, grazing: bool = False) -> PreparedTable:
     """Precompute what rendering with `table` needs and does not depend on the input.
 
     Args:
@@ -420,6 +517,7 @@ def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
         symmetry: also prepare soft symmetry (`Symmetry`).
         eye_feather: px over which the mirrored colour fades out towards the eye regions.
         mirror_tol: mm; a pixel's mirror pixel must see a point this close to its mirrored point.
+        grazing: also prepare `destreak` (`Grazing`).
     """
     U = np.asarray(table.U, np.float32)
     finite = np.isfinite(U).all(2)
@@ -439,17 +537,17 @@ def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
         shape_index=int(table.shape_index), size=(U.shape[0], U.shape[1]), region=region.copy(),
         eye_mask=np.asarray(table.eye_mask, bool).copy(), landmarks3d=L3.copy(),
         landmarks_visible=np.asarray(table.landmarks_visible, bool).copy(), landmarks2d=L2,
-        warps=warps, symmetry=_symmetry(table, eye_feather, mirror_tol) if symmetry else None)
+        warps=warps, symmetry=_symmetry(table, eye_feather, mirror_tol) if symmetry else None,
+        grazing=_grazing(table) if grazing and "head+background" in warps else None)
 
 
 # --------------------------------------------------------------------------- the render
 
 def source_matrix(cam_P: np.ndarray, source: Source) -> np.ndarray:
     """float32 (3, 4): M = K^I [R | t] followed by the shift into the padded source frame."""
-    M = np.asarray(cam_P, np.float64).copy()
-    M[0] += source.pad * M[2]
-    M[1] += source.pad * M[2]
-    return M.astype(np.float32)
+    M = np.array(cam_P, np.float32)
+    M[:2] += source.pad * M[2]
+    return M
 
 
 def project_table(warp: Warp, M: np.ndarray) -> np.ndarray:
@@ -467,13 +565,14 @@ def project_table(warp: Warp, M: np.ndarray) -> np.ndarray:
 def _to_uint8(img: np.ndarray) -> np.ndarray:
     if img.dtype == np.uint8:
         return img
-    np.clip(img, 0.0, 255.0, out=img)
-    return cv2.convertScaleAbs(img)  # rounds; values are already non-negative
+    # cubic ringing below 0 -> 0 in place, then round and saturate (> 255 -> 255) in one pass
+    cv2.threshold(img, 0.0, 0.0, cv2.THRESH_TOZERO, dst=img)
+    return cv2.convertScaleAbs(img)
 
 
 def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context: str = "head+background",
                 interpolation: str = "cubic", background=(0, 0, 0), symmetry=None,
-                cam_center: np.ndarray | None = None) -> np.ndarray:
+                cam_center: np.ndarray | None = None, destreak_params=None) -> np.ndarray:
     """Render the input to the table's view (paper Eq. 1-2).
 
     Args:
@@ -485,6 +584,8 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
         background: BGR colour of pixels with nothing to show.
         symmetry: None, or a `SymmetryParams` to apply soft symmetry (needs `cam_center`).
         cam_center: float (3,) input camera centre in the model frame (mm).
+        destreak_params: None, or `DestreakParams` to wash out streaks on grazing non-face
+            pixels (head+background context; needs `cam_center` and a prepared `grazing`).
     Returns:
         uint8 (H, W, 3) BGR view.
     """
@@ -505,6 +606,8 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
         out = np.empty((H, W, 3), np.uint8)
         out[:] = background
         out[y0:y1, x0:x1] = res
+    if destreak_params is not None and table.grazing is not None and context == "head+background":
+        destreak(out, cam_center, table.grazing, destreak_params)
     if symmetry is not None and table.symmetry is not None:
         soft_symmetry(out, cam_center, table.symmetry, symmetry, face_only=context == "face", M=cam_P)
     return out

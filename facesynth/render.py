@@ -165,6 +165,10 @@ SCHEMA = {
                                         "hidden (fully at twice this)", check=_pos),
         "eye_feather": Field(3.0, float, "pixels over which mirroring fades out towards the eye regions",
                              check=lambda v: None if v >= 0 else "must be >= 0"),
+        "destreak": Field(False, bool, "wash out streaks: head and background pixels the photo sees at a grazing "
+                          "angle (stretched from a thin strip of it) fade into a blurred copy of the view; "
+                          "face pixels are never changed (~0.4 ms a view)"),
+        "destreak_sigma": Field(6.0, float, "destreak: blur width in pixels", check=_pos),
         "flip": Field("auto", str, "auto: mirror inputs that show the other side than the baked tables; never",
                       choices=("auto", "never")),
         "focal": Field(cam_mod.DEFAULT_FOCAL, float, "input focal length K^I as a multiple of the image's longer "
@@ -220,6 +224,8 @@ class RenderSettings:
     symmetry_occlusion: bool = True
     symmetry_occlusion_tol: float = 15.0
     eye_feather: float = 3.0
+    destreak: bool = False
+    destreak_sigma: float = 6.0
     flip: str = "auto"
     focal: float = cam_mod.DEFAULT_FOCAL
     focal_px: float | None = None
@@ -327,7 +333,8 @@ class Renderer:
         for t in tables:
             if isinstance(t, LookupTable):
                 sym = sym_contexts and abs(t.yaw) <= settings.symmetry_max_yaw + 1e-6
-                t = F.prepare_table(t, contexts=(settings.context,), symmetry=sym, eye_feather=settings.eye_feather)
+                t = F.prepare_table(t, contexts=(settings.context,), symmetry=sym, eye_feather=settings.eye_feather,
+                                    grazing=settings.destreak and settings.context == "head+background")
             self.tables.setdefault(_pose_key(t.yaw, t.pitch, t.roll), {})[t.shape_index] = t
         if not self.tables:
             raise ConfigError("no tables to render with")
@@ -428,13 +435,19 @@ class Renderer:
         flipped = s.flip == "auto" and F.should_flip(cam0.yaw, self.baked_side)
         if flipped:
             image, lm = F.flip_input(image, lm)
-            cam0 = self.fit_frontal(lm, first_shape, K)
+            # the mirrored photo of a (nearly) symmetric head is seen by the mirrored camera
+            # R' = Fx R Fx, t' = Fx t (Fx = diag(-1, 1, 1)): a close start for one LM refinement
+            fx = np.diag([-1.0, 1.0, 1.0])
+            t0 = self.by_shape[first_shape][0]
+            cam0 = cam_mod.estimate_camera(lm, t0.landmarks3d, K, visible=t0.landmarks_visible,
+                                           guess=cam_mod.Camera(K=K, R=fx @ cam0.R @ fx, t=fx @ cam0.t))
         cam0 = self.fit(lm, first_shape, K, first=cam0)
         cams = {first_shape: cam0}
         src = self.source(image)
         out_size = s.size
         views = []
         sym_params = s.symmetry_params if s.symmetry else None
+        streak = F.DestreakParams(sigma=s.destreak_sigma) if s.destreak else None
         for pose in self.targets(abs(cam0.yaw)):
             pname = pose_name(*pose)
             by_shape = self.tables[pose]
@@ -445,7 +458,7 @@ class Renderer:
                 table = by_shape[shape]
                 use_sym = sym_params if (table.symmetry is not None and abs(pose[0]) <= s.symmetry_max_yaw + 1e-6) else None
                 img = F.render_view(src, cam.P, table, s.context, s.interpolation, s.background,
-                                    symmetry=use_sym, cam_center=cam.center)
+                                    symmetry=use_sym, cam_center=cam.center, destreak_params=streak)
                 img = F.finish_view(img, out_size, s.crop)
                 views.append(RenderedView(f"{pname}_s{shape:02d}", img, shape, pose, cam))
         if s.aligned:

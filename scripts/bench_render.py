@@ -94,6 +94,8 @@ def render_only(tables_dir: Path, data, repeats: int = 1) -> None:
         ("head+background, bilinear", dict(context="head+background", interpolation="linear"), False),
         ("face only, bicubic", dict(context="face", interpolation="cubic"), False),
         ("frontal + soft symmetry, bicubic", dict(context="head+background", interpolation="cubic"), True),
+        ("head+background + destreak, bicubic", dict(context="head+background", interpolation="cubic",
+                                                     destreak=True), False),
     ]
     for label, kw, sym in variants:
         s = render.RenderSettings(targets=[0] if sym else [0, 40, 75], shapes={"random": 1}, aligned=False,
@@ -124,7 +126,8 @@ def render_only(tables_dir: Path, data, repeats: int = 1) -> None:
         for _ in range(repeats):
             for src, P, C, t in jobs:
                 a = time.perf_counter()
-                F.render_view(src, P, t, s.context, s.interpolation, s.background, symmetry=sp, cam_center=C)
+                F.render_view(src, P, t, s.context, s.interpolation, s.background, symmetry=sp, cam_center=C,
+                              destreak_params=F.DestreakParams(sigma=s.destreak_sigma) if s.destreak else None)
                 times.append((time.perf_counter() - a) * 1e3)
         wall = time.perf_counter() - w0
         cpu = time.process_time() - c0

@@ -246,3 +246,24 @@ def test_finish_view_and_contact_sheet():
     assert c.shape == (112, 112, 3) and np.array_equal(c, img[56:168, 56:168])
     sheet = F.contact_sheet([[img, img[:100]], [img]], [["a", "b"], ["c"]], cell=64)
     assert sheet.dtype == np.uint8 and sheet.shape[0] > 2 * 64
+
+
+def test_destreak_smooths_grazing_background_and_keeps_the_face(scene):
+    """Frontal photo -> profile view: the side of the head and the side plane come from thin
+    strips of the photo; destreak smooths them and never touches face pixels."""
+    from facesynth.bake import bake_view
+
+    t75 = bake_view(scene, 75.0)
+    pt = F.prepare_table(t75, contexts=("head+background",), symmetry=False, grazing=True)
+    t_in, img, lm = input_view(scene, 0.0)
+    cam = camera.estimate_camera(lm, t75, t_in.K)
+    src = F.prepare_source(img)
+    plain = F.render_view(src, cam.P, pt)
+    smooth = F.render_view(src, cam.P, pt, cam_center=cam.center, destreak_params=F.DestreakParams())
+    face = t75.region == REGION_FACE
+    assert np.array_equal(plain[face], smooth[face])
+    changed = (plain != smooth).any(2) & ~face
+    assert changed.mean() > 0.05
+    # stripes are gone where it changed: less high-frequency energy there
+    lap = lambda im: np.abs(cv2.Laplacian(cv2.cvtColor(im, cv2.COLOR_BGR2GRAY), cv2.CV_32F))
+    assert lap(smooth)[changed].mean() < 0.7 * lap(plain)[changed].mean()
