@@ -37,7 +37,7 @@ import numpy as np
 from . import imageio, pts
 from .config import Field
 from .errors import ConfigError, ItemError
-from .manifest import Item, read_manifest
+from .manifest import MANIFEST_FIELDS, Item, read_manifest
 from .paths import safe_join
 from . import runner
 from .runner import Result, ShardWriter, Stage
@@ -64,10 +64,7 @@ def _nonneg(v) -> str | None:
 
 SCHEMA = {
     "io": {
-        "manifest": Field(None, str, "manifest of input images (CSV/TSV with header, plain list, or IJB-A CSV)",
-                          required=True),
-        "root": Field(None, str, "folder relative manifest paths resolve against (default: the manifest's folder)",
-                      nullable=True),
+        **MANIFEST_FIELDS,
         "out": Field(None, str, "output folder (per-shard landmarks-XXXXX.npz, shards/ journals)", required=True),
         "export": Field("none", str, "also write <out>/pts/<key>.pts 300-W files (1-based) with 'pts'",
                         choices=("none", "pts")),

@@ -16,9 +16,19 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 
+from .config import Field
 from .errors import ConfigError
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".ppm", ".pgm", ".tif", ".tiff", ".webp")
+
+
+# The ``io`` keys of every stage that reads a manifest of images.
+MANIFEST_FIELDS = {
+    "manifest": Field(None, str, "manifest of input images (CSV/TSV with header, plain list, or IJB-A CSV)",
+                      required=True),
+    "root": Field(None, str, "folder relative manifest paths resolve against (default: the manifest's folder)",
+                  nullable=True),
+}
 
 
 @dataclass(frozen=True)
