@@ -64,7 +64,12 @@ EMBED_SCHEMA = {
         "center_box": Field(0.45, float, "side of the centred fallback box as a fraction of the "
                             "image's shorter side (LFW 250x250 faces: ~0.45)",
                             check=lambda v: None if 0.05 <= v <= 1.0 else "must be in [0.05, 1]"),
+        "render_center_box": Field(0.49, float, "the same for rendered views (the default bake frames "
+                                   "the face in ~0.49 of a 224x224 view)",
+                                   check=lambda v: None if 0.05 <= v <= 1.0 else "must be in [0.05, 1]"),
         "max_pixels": Field(100_000_000, int, "refuse larger images (decompression bombs)"),
+        "flip": Field(True, bool, "average each image's features with those of its mirror image (test-time "
+                      "flip augmentation: +0.6% LFW accuracy with dlib-resnet; false halves the time)"),
         "jitters": Field(0, int, "dlib-resnet: average over this many random jitters (0 = none; slow)",
                          check=lambda v: None if v >= 0 else "must be >= 0"),
         "chip_padding": Field(0.25, float, "padding of the aligned chip around the 5 landmarks "
@@ -135,8 +140,9 @@ class FaceFinder:
             i = int(np.argmax(boxes[:, 2] * boxes[:, 3]))
         return tuple(float(v) for v in boxes[i])
 
-    def find(self, rgb: np.ndarray, box: Box | None, mode: str) -> tuple[Box, str]:
-        """(box, how) with how in {"box", "hog", "center"}; `mode` is one of FACE_MODES."""
+    def find(self, rgb: np.ndarray, box: Box | None, mode: str, center: float | None = None) -> tuple[Box, str]:
+        """(box, how) with how in {"box", "hog", "center"}; `mode` is one of FACE_MODES;
+        `center` overrides the centred box's fraction."""
         if mode not in FACE_MODES:
             raise ValueError(f"unknown face mode {mode!r}")
         if box is not None and mode in ("auto", "box"):
@@ -145,7 +151,7 @@ class FaceFinder:
             found = self._detect(rgb)
             if found is not None:
                 return found, "hog"
-        return center_box(rgb.shape, self.center_box), "center"
+        return center_box(rgb.shape, self.center_box if center is None else center), "center"
 
 
 def _rect(box: Box):
@@ -172,6 +178,7 @@ class Embedder:
         self.cfg = dict(cfg)
         self.finder = FaceFinder(int(cfg.get("upsample", 1)), str(cfg.get("select", "largest")),
                                  float(cfg.get("center_box", 0.45)))
+        self.flip = bool(cfg.get("flip", False))
 
     @property
     def dim(self) -> int:
@@ -182,13 +189,14 @@ class Embedder:
         return {}
 
     def embed(self, images: Sequence[np.ndarray], boxes: Sequence[Box | None] | None = None,
-              face: str = "auto") -> tuple[np.ndarray, list[str]]:
+              face: str = "auto", center: float | None = None) -> tuple[np.ndarray, list[str]]:
         """Features of several images.
 
         Args:
             images: uint8 BGR images (H, W, 3), any sizes.
             boxes: per-image face box (x, y, w, h) px or None (e.g. from an IJB-A manifest).
             face: face mode (FACE_MODES) applied to every image.
+            center: fraction of the centred fallback box (default: the ``center_box`` setting).
         Returns:
             ((N, D) float32 features, per image how the face was found: "box" | "hog" | "center").
         """
@@ -197,13 +205,20 @@ class Embedder:
         rgbs, found, hows = [], [], []
         for img, box in zip(images, boxes):
             rgb = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-            b, how = self.finder.find(rgb, box, face)
+            b, how = self.finder.find(rgb, box, face, center)
             rgbs.append(rgb)
             found.append(b)
             hows.append(how)
         if not rgbs:
             return np.zeros((0, self.dim), np.float32), []
-        return np.asarray(self._encode(rgbs, found), dtype=np.float32), hows
+        if not self.flip:
+            return np.asarray(self._encode(rgbs, found), dtype=np.float32), hows
+        # the mirror image with the mirrored box (no second detection), encoded in the same batch
+        mirrored = [np.ascontiguousarray(r[:, ::-1]) for r in rgbs]
+        mboxes = [(r.shape[1] - x - w, y, w, h) for r, (x, y, w, h) in zip(rgbs, found)]
+        X = np.asarray(self._encode(rgbs + mirrored, found + mboxes), dtype=np.float64)
+        n = len(rgbs)
+        return ((X[:n] + X[n:]) / 2.0).astype(np.float32), hows
 
     def _encode(self, rgbs: list[np.ndarray], boxes: list[Box]) -> np.ndarray:
         raise NotImplementedError

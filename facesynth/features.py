@@ -250,7 +250,8 @@ class FeatureStage(Stage):
             except ItemError as e:  # a missing render only loses that view
                 failed[v] = e.code
         if imgs:
-            x, how = self._embedder.embed(imgs, None, ecfg.get("render_face", "auto"))
+            x, how = self._embedder.embed(imgs, None, ecfg.get("render_face", "auto"),
+                                          ecfg.get("render_center_box"))
             names += vnames
             feats.append(x)
             faces += how

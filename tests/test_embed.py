@@ -106,3 +106,20 @@ def test_dlib_resnet_on_real_faces(lfw_dir):
     chips = e.chips([a1[:, :, ::-1].copy()], [e.finder.find(a1[:, :, ::-1].copy(), None, "auto")[0]])
     assert chips[0].shape == (150, 150, 3)
     assert e.versions()["model_sha256"] and len(e.versions()["model_sha256"]) == 64
+
+
+def test_flip_averages_the_mirror_image(tmp_path):
+    flat = tmp_path / "flat.onnx"  # no pooling: the features see where colours are
+    write_tiny_model(flat, np.random.default_rng(0).normal(size=(3 * 4 * 4, 5)), size=(4, 4), gap=False)
+    base = dict(embedder="onnx", onnx_model=str(flat), onnx_input_size=[4, 4], onnx_align="box",
+                onnx_mean=[0.0] * 3, onnx_std=[1.0] * 3)
+    img = np.zeros((40, 60, 3), np.uint8)
+    img[:, :20] = (255, 0, 0)    # blue left third
+    img[:, 20:] = (0, 0, 200)    # red elsewhere
+    box = (10, 5, 20, 20)        # half blue, half red
+    plain = make_embedder(_cfg(**base, flip=False))
+    flip = make_embedder(_cfg(**base, flip=True))
+    a = plain.embed([img], [box])[0][0]
+    m = plain.embed([np.ascontiguousarray(img[:, ::-1])], [(60 - 10 - 20, 5, 20, 20)])[0][0]
+    np.testing.assert_allclose(flip.embed([img], [box])[0][0], (a + m) / 2, atol=1e-4)
+    assert not np.allclose(a, m)  # the mirror crop sees other colours

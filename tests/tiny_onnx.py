@@ -63,13 +63,20 @@ def _attr_int(name: str, v: int) -> bytes:
     return _bytes(5, _bytes(1, name) + _int(3, v) + _int(20, 2))
 
 
-def tiny_model(W: np.ndarray, size: tuple[int, int] = (8, 8), batch: int | str = "N") -> bytes:
-    """Serialized ONNX ModelProto (opset 13) of the graph above; `W` is (3, K)."""
+def tiny_model(W: np.ndarray, size: tuple[int, int] = (8, 8), batch: int | str = "N", gap: bool = True) -> bytes:
+    """Serialized ONNX ModelProto (opset 13) of the graph above; `W` is (3, K).
+
+    With ``gap=False`` the pooling is skipped: "feat" is the whole flattened input (N, 3*H*W)
+    and `W` is (3*H*W, K), so the output depends on where colours are (not mirror invariant).
+    """
     h, w = size[1], size[0]
     k = int(W.shape[1])
-    nodes = (_bytes(1, _node("GlobalAveragePool", ["input"], ["pooled"], "gap"))
-             + _bytes(1, _node("Flatten", ["pooled"], ["feat"], "flatten", _attr_int("axis", 1)))
-             + _bytes(1, _node("MatMul", ["feat", "W"], ["proj"], "matmul")))
+    if gap:
+        nodes = (_bytes(1, _node("GlobalAveragePool", ["input"], ["pooled"], "gap"))
+                 + _bytes(1, _node("Flatten", ["pooled"], ["feat"], "flatten", _attr_int("axis", 1))))
+    else:
+        nodes = _bytes(1, _node("Flatten", ["input"], ["feat"], "flatten", _attr_int("axis", 1)))
+    nodes += _bytes(1, _node("MatMul", ["feat", "W"], ["proj"], "matmul"))
     graph = (nodes + _bytes(2, "tiny") + _bytes(5, _tensor("W", W))
              + _bytes(11, _value_info("input", [batch, 3, h, w]))
              + _bytes(12, _value_info("proj", [batch, k])))
@@ -78,7 +85,7 @@ def tiny_model(W: np.ndarray, size: tuple[int, int] = (8, 8), batch: int | str =
     return _int(1, 7) + _bytes(2, "facesynth-tests") + _bytes(7, graph) + _bytes(8, opset)
 
 
-def write_tiny_model(path, W: np.ndarray, size=(8, 8)) -> None:
+def write_tiny_model(path, W: np.ndarray, size=(8, 8), gap: bool = True) -> None:
     with open(path, "wb") as f:
-        f.write(tiny_model(np.asarray(W, np.float32), size))
+        f.write(tiny_model(np.asarray(W, np.float32), size, gap=gap))
 
