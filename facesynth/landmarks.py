@@ -320,6 +320,9 @@ def detect_faces(rgb: np.ndarray, spec: DetectorSpec, models: Models,
     raise ValueError(f"detect_faces: {spec.name!r} is not an image detector")
 
 
+WEAK_SCORE_RATIO = 0.25  # largest/center ignore faces scoring under this fraction of the best
+
+
 def select_faces(faces: list[Face], image_size: tuple[int, int], mode: str) -> list[Face]:
     """The face(s) to keep: ``largest`` box, the box nearest the image ``center``, or ``all``
     (largest first). `image_size` is (width, height)."""
@@ -328,6 +331,11 @@ def select_faces(faces: list[Face], image_size: tuple[int, int], mode: str) -> l
     by_area = sorted(faces, key=lambda f: -float(f.box[2] * f.box[3]))
     if mode == "all":
         return by_area
+    # A detection scoring far below the best one in the same image is most likely a false
+    # positive (the demo's shoulder patch: 0.05 against 1.57 for the face); never pick it.
+    scores = np.array([f.score for f in by_area], np.float64)
+    if np.isfinite(scores).all() and scores.max() > 0:
+        by_area = [f for f in by_area if f.score >= WEAK_SCORE_RATIO * scores.max()]
     if mode == "largest":
         return by_area[:1]
     if mode == "center":

@@ -359,3 +359,20 @@ def test_killed_cli_run_resumes(tmp_path, lfw_dir):
     assert not list(out.rglob(".tmp-*")) and not list((out / "shards").glob("tmp-*"))
     exported = L.open_landmarks(out / "pts")
     assert sorted(exported.keys()) == sorted(store.keys())
+
+
+def test_weak_false_positive_is_not_selected(models):
+    """Mirrored astronaut (the demo sample): HOG also fires weakly on the shoulder patch, which is
+    larger than the face; `largest` must still pick the face."""
+    from facesynth.demo import sample_images
+    from facesynth.imageio import decode_image, encode_image
+
+    bgr = decode_image(encode_image(sample_images()["astronaut_mirrored"], "jpg", 95))  # as the demo writes it
+    rgb = np.ascontiguousarray(bgr[:, :, ::-1])
+    everyone = _default(models, select="all").find(rgb)
+    (face,) = _default(models, select="largest").find(rgb)
+    assert len(everyone) >= 2
+    best = max(everyone, key=lambda f: f.score)
+    assert face.score == best.score
+    cx = face.box[0] + face.box[2] / 2
+    assert 200 < cx < 350 and face.box[1] < 200  # the face, up near the top, not the patch below
