@@ -42,24 +42,55 @@ DEFAULT_NEAR_VIEW = (
 
 # --------------------------------------------------------------------------- input side
 
-@dataclass
 class Source:
     """An input image ready to be sampled by every view.
 
+    The padded copy for the out-of-image fill is built only when a view or the aligned view
+    actually samples outside the photo (on centred crops such as LFW most views do not).
+
     Attributes:
-        image: (H + 2 pad, W + 2 pad, 3) padded image, float32 (cubic) or uint8 (linear):
-            the dtype OpenCV's remap is fastest with for that interpolation.
-        pad: pixels of fill added on each side.
-        width, height: size of the original image.
-        border: cv2 border mode for samples beyond the pad; border_value its constant colour.
+        base: (H, W, 3) the photo (black-border wedges filled), float32 for cubic, uint8 for
+            linear: the dtype OpenCV's remap is fastest with for that interpolation.
+        width, height: its size.
+        image, pad, border, border_value (built on first use): the (H + 2 pad, W + 2 pad, 3)
+            padded copy, the pad width, and the cv2 border mode (and colour) beyond it.
     """
 
-    image: np.ndarray
-    pad: int
-    width: int
-    height: int
-    border: int = cv2.BORDER_REPLICATE
-    border_value: tuple = (0.0, 0.0, 0.0)
+    def __init__(self, base: np.ndarray, build_padded):
+        self.base = base
+        self.height, self.width = base.shape[:2]
+        self._build = build_padded
+        self._padded = None
+
+    def _get(self) -> tuple:
+        if self._padded is None:
+            self._padded = self._build()
+        return self._padded
+
+    @property
+    def image(self) -> np.ndarray:
+        return self._get()[0]
+
+    @property
+    def pad(self) -> int:
+        return self._get()[1]
+
+    @property
+    def border(self) -> int:
+        return self._get()[2]
+
+    @property
+    def border_value(self) -> tuple:
+        return self._get()[3]
+
+    @property
+    def padded_built(self) -> bool:
+        return self._padded is not None
+
+    def inside(self, lo: tuple[float, float], hi: tuple[float, float]) -> bool:
+        """Whether samples with coordinates in [lo, hi] (x, y) and their cubic footprint stay
+        inside the photo."""
+        return lo[0] >= 1 and lo[1] >= 1 and hi[0] <= self.width - 3 and hi[1] <= self.height - 3
 
 
 @functools.lru_cache(maxsize=16)
@@ -146,7 +177,7 @@ def _sampling(img: np.ndarray, interpolation: str) -> np.ndarray:
 def prepare_source(image: np.ndarray, interpolation: str = "cubic", fill: str = "smooth",
                    pad: float = 0.25, fade: float = 0.1, fill_value=(0, 0, 0),
                    black_borders: bool = True, black_threshold: int = 10) -> Source:
-    """Pad an input image for sampling with the out-of-image `fill` strategy (module docs).
+    """Prepare an input image for sampling with the out-of-image `fill` strategy (module docs).
 
     Args:
         image: uint8 (H, W, 3) BGR.
@@ -165,18 +196,25 @@ def prepare_source(image: np.ndarray, interpolation: str = "cubic", fill: str = 
         mask = black_border_mask(image, black_threshold)
         if mask is not None:
             image = fill_masked(image, mask)
+    return Source(_sampling(image, interpolation),
+                  functools.partial(_pad_image, image, interpolation, fill, pad, fade, fill_value))
+
+
+def _pad_image(image: np.ndarray, interpolation: str, fill: str, pad: float, fade: float,
+               fill_value) -> tuple[np.ndarray, int, int, tuple]:
+    """(padded image in the sampling dtype, pad px, cv2 border mode, border colour)."""
     h, w = image.shape[:2]
     p = max(2, int(math.ceil(pad * max(h, w)))) if fill in ("smooth", "reflect") else 2
     if fill == "constant":
         value = tuple(float(v) for v in fill_value)
         img = cv2.copyMakeBorder(image, p, p, p, p, cv2.BORDER_CONSTANT, value=value)
-        return Source(_sampling(img, interpolation), p, w, h, cv2.BORDER_CONSTANT, value)
+        return _sampling(img, interpolation), p, cv2.BORDER_CONSTANT, value
     if fill == "replicate":
         img = cv2.copyMakeBorder(image, p, p, p, p, cv2.BORDER_REPLICATE)
-        return Source(_sampling(img, interpolation), p, w, h, cv2.BORDER_REPLICATE)
+        return _sampling(img, interpolation), p, cv2.BORDER_REPLICATE, (0.0, 0.0, 0.0)
     mirror = cv2.copyMakeBorder(image, p, p, p, p, cv2.BORDER_REFLECT_101)
     if fill == "reflect":
-        return Source(_sampling(mirror, interpolation), p, w, h, cv2.BORDER_REFLECT_101)
+        return _sampling(mirror, interpolation), p, cv2.BORDER_REFLECT_101, (0.0, 0.0, 0.0)
     # smooth: blur a 1/8 copy of the mirror (cheap; a blurred colour field is smooth anyway),
     # then blend sharp -> blurred over a band of f px around the image
     H, W = mirror.shape[:2]
@@ -195,7 +233,7 @@ def prepare_source(image: np.ndarray, interpolation: str = "cubic", fill: str = 
         dst = (slice(ys.start + o, ys.stop + o), slice(xs.start + o, xs.stop + o))
         out[dst] = cv2.blendLinear(mirror[dst], out[dst], wa[ys, xs], wb[ys, xs])
     out[p:p + h, p:p + w] = image
-    return Source(_sampling(out, interpolation), p, w, h, cv2.BORDER_REPLICATE)
+    return _sampling(out, interpolation), p, cv2.BORDER_REPLICATE, (0.0, 0.0, 0.0)
 
 
 def flip_input(image: np.ndarray, landmarks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -264,11 +302,11 @@ class Symmetry:
             face pixels whose mirror is a face pixel (``face`` context).
         mirror_xy: float32 (H, W, 2) the pixel seeing each pixel's mirrored point (itself where
             there is none), a nearest-neighbour remap map.
-        occluders: float32 (M, 1, 3) face/head points (one per pixel) splatted into a depth
+        occluders: float32 (M, 1, 3) face/head points (every 2nd pixel) splatted into a depth
             buffer in the input view to find pixels hidden behind the face (e.g. the far side
             of the head behind the nose and cheek), which normals alone cannot see.
         occluder_box: float32 (8, 1, 3) corners of the occluders' bounding box.
-        grid: cells across the occluders' extent in that depth buffer (~1.5 table px a cell).
+        grid: cells across the occluders' extent in that depth buffer (~3 table px a cell).
     """
 
     idx: np.ndarray
@@ -492,9 +530,12 @@ def _symmetry(table: LookupTable, eye_feather: float, mirror_tol: float,
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
     C = _table_camera_center(table).astype(np.float32)
     n[((C - P) * n).sum(1) < 0] *= -1  # every surface seen by the table camera faces it
-    occ = U[solid].reshape(-1, 1, 3)
+    # occluders: every second pixel of every second row, ~3 table pixels a depth-buffer cell
+    sub = np.zeros_like(solid)
+    sub[::2, ::2] = solid[::2, ::2]
+    occ = U[sub].reshape(-1, 1, 3)
     sy, sx = np.nonzero(solid)
-    grid = int(np.clip(max(np.ptp(sx), np.ptp(sy)) / 1.5, 8, 512))  # ~1.5 table pixels per cell
+    grid = int(np.clip(max(np.ptp(sx), np.ptp(sy)) / 3.0, 8, 256))
     return Symmetry(idx=((ys // 2) * W2 + xs // 2).astype(np.int32), small=(H2, W2),
                     P=np.ascontiguousarray(P), n=np.ascontiguousarray(n),
                     nP=(n * P).sum(1).astype(np.float32), PP=(P * P).sum(1).astype(np.float32),
@@ -562,6 +603,18 @@ def project_table(warp: Warp, M: np.ndarray) -> np.ndarray:
     return cv2.convertPointsFromHomogeneous(q.reshape(-1, 3)).reshape(h, w, 2)
 
 
+def sampling_maps(source: Source, maps: np.ndarray) -> tuple[np.ndarray, np.ndarray, int, tuple]:
+    """(image, maps, border mode, border colour) to remap with, for maps (h, w, 2) in the
+    photo's pixels: the photo itself when every sample is inside it, else the padded copy with
+    the maps shifted into it (in place)."""
+    flat = maps.reshape(-1, 2)
+    lo, hi = cv2.reduce(flat, 0, cv2.REDUCE_MIN)[0], cv2.reduce(flat, 0, cv2.REDUCE_MAX)[0]
+    if source.inside(lo, hi):
+        return source.base, maps, cv2.BORDER_REPLICATE, (0.0, 0.0, 0.0)
+    maps += np.float32(source.pad)
+    return source.image, maps, source.border, source.border_value
+
+
 def _to_uint8(img: np.ndarray) -> np.ndarray:
     if img.dtype == np.uint8:
         return img
@@ -593,9 +646,8 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
     H, W = table.size
     if warp is None:
         return np.full((H, W, 3), background, np.uint8)
-    maps = project_table(warp, source_matrix(cam_P, source))
-    res = cv2.remap(source.image, maps, None, INTERPOLATIONS[interpolation],
-                    borderMode=source.border, borderValue=source.border_value)
+    img, maps, border, value = sampling_maps(source, project_table(warp, np.asarray(cam_P, np.float32)))
+    res = cv2.remap(img, maps, None, INTERPOLATIONS[interpolation], borderMode=border, borderValue=value)
     res = _to_uint8(res)
     if warp.hole is not None:
         cv2.copyTo(np.full_like(res, background), warp.hole, res)  # in place, C++ masked copy
@@ -775,10 +827,17 @@ def align_inplane(source: Source, landmarks2d: np.ndarray, size: int = 224, scal
     L = np.asarray(landmarks2d, np.float64)
     ok = np.asarray(points)[np.isfinite(L[points]).all(1)]
     A = similarity_transform(L[ok], ref[ok])
-    Ap = A.copy()
-    Ap[:, 2] -= A[:, :2] @ np.array([source.pad, source.pad], np.float64)  # from the padded frame
-    res = cv2.warpAffine(source.image, Ap, (size, size), flags=INTERPOLATIONS[interpolation],
-                         borderMode=source.border, borderValue=source.border_value)
+    # where the output's corners come from: an affine map's samples are inside their hull
+    Ai = cv2.invertAffineTransform(A)
+    corners = np.array([[-1, -1, 1], [size, -1, 1], [-1, size, 1], [size, size, 1]], np.float64) @ Ai.T
+    if source.inside(corners.min(0), corners.max(0)):
+        res = cv2.warpAffine(source.base, A, (size, size), flags=INTERPOLATIONS[interpolation],
+                             borderMode=cv2.BORDER_REPLICATE)
+    else:
+        Ap = A.copy()
+        Ap[:, 2] -= A[:, :2] @ np.array([source.pad, source.pad], np.float64)  # from the padded frame
+        res = cv2.warpAffine(source.image, Ap, (size, size), flags=INTERPOLATIONS[interpolation],
+                             borderMode=source.border, borderValue=source.border_value)
     return _to_uint8(res), A
 
 

@@ -120,6 +120,16 @@ def render_only(tables_dir: Path, data, repeats: int = 1) -> None:
             except Exception:
                 continue
         sp = s.symmetry_params if sym else None
+        if label.startswith("head+background, bicubic"):
+            # the floor: one bare cv2.remap per view with the same (precomputed) maps and source
+            floor = []
+            for src, P, C, t in jobs:
+                img, maps, border, value = F.sampling_maps(src, F.project_table(t.warps[s.context],
+                                                                                np.float32(P)))
+                a = time.perf_counter()
+                cv2.remap(img, maps, None, cv2.INTER_CUBIC, borderMode=border, borderValue=value)
+                floor.append((time.perf_counter() - a) * 1e3)
+            print(f"{'bare cv2.remap (floor), bicubic':34s} per view: {stats(floor)}")
         times = []
         c0 = time.process_time()
         w0 = time.perf_counter()
