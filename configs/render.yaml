@@ -50,7 +50,7 @@ render:
   flip: auto               # auto: mirror photos that show the other side than the baked tables; never
   focal: 3.0               # input focal length K^I as a multiple of the photo's longer side (measured, README)
   focal_px: null           # input focal length in pixels; overrides focal
-  max_pose_error: 0.12     # bad_pose_fit when the landmark reprojection error exceeds this x inter-ocular
+  max_pose_error: 0.2      # bad_pose_fit when the landmark reprojection error exceeds this x inter-ocular
   refit_visible: true      # refit the pose on the landmarks the nearest baked view sees
   aligned: true            # also write the in-plane aligned view (similarity to a reference layout)
   aligned_size: null       # its side in pixels; null = the output size

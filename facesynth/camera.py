@@ -20,8 +20,11 @@ from .errors import ItemError
 # Frontal camera looking at the face: model (y up, face towards +z) -> OpenCV camera axes.
 _R_FRONT = np.diag([1.0, -1.0, -1.0])
 
-DEFAULT_FOCAL = 3.0  # x max(image width, height); chosen by measurement on LFW (README, bench_render_quality.py)
-DEFAULT_MAX_ERROR = 0.12  # mean reprojection error / inter-ocular distance for `bad_pose_fit`
+DEFAULT_FOCAL = 3.0  # x max(image width, height): measured on LFW, see README and bench_render_quality.py --focal-sweep
+# bad_pose_fit bound on the mean reprojection error / inter-ocular distance. LFW View 1 with dlib
+# landmarks: median 0.045, p99 0.10, wide-open mouths (the generic shapes are neutral) up to
+# 0.16; scrambled or inconsistent landmarks ~0.5-1.
+DEFAULT_MAX_ERROR = 0.2
 
 
 @dataclass

@@ -23,7 +23,6 @@ import csv
 import hashlib
 import io as _io
 import json
-import math
 import os
 import tarfile
 import time
@@ -35,8 +34,7 @@ import numpy as np
 
 from . import camera as cam_mod
 from . import functional as F
-from . import ibug
-from . import imageio
+from . import ibug, imageio
 from .config import Field, config_hash
 from .errors import ConfigError, ItemError, JobError
 from .manifest import Item
@@ -242,7 +240,7 @@ class RenderSettings:
     fsync: bool = False
 
     @classmethod
-    def from_config(cls, section: dict) -> "RenderSettings":
+    def from_config(cls, section: dict) -> RenderSettings:
         s = {k: f.default for k, f in SCHEMA["render"].items()}
         s.update(section or {})
         s["near_view"] = tuple(dict(r) for r in s["near_view"])
@@ -350,7 +348,7 @@ class Renderer:
                 self.by_shape.setdefault(s, []).append(t)
 
     @classmethod
-    def from_folder(cls, folder: str | os.PathLike, settings: RenderSettings = RenderSettings()) -> "Renderer":
+    def from_folder(cls, folder: str | os.PathLike, settings: RenderSettings = RenderSettings()) -> Renderer:
         return cls(load_tables(folder), settings)
 
     @property
@@ -518,7 +516,7 @@ class LandmarkIndex:
         return int.from_bytes(hashlib.blake2b(key.encode("utf-8", "surrogateescape"), digest_size=8).digest(), "little")
 
     @classmethod
-    def build(cls, items: list[Item], landmarks_path: str | os.PathLike, folder: Path) -> "LandmarkIndex":
+    def build(cls, items: list[Item], landmarks_path: str | os.PathLike, folder: Path) -> LandmarkIndex:
         from .landmarks import open_landmarks
 
         try:
@@ -778,7 +776,7 @@ class OutputReader:
             tf.close()
         self._tars.clear()
 
-    def __enter__(self) -> "OutputReader":
+    def __enter__(self) -> OutputReader:
         return self
 
     def __exit__(self, *exc) -> None:

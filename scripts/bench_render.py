@@ -29,8 +29,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from facesynth import functional as F  # noqa: E402
-from facesynth import imageio, render  # noqa: E402
+from facesynth import functional as F
+from facesynth import imageio, render
 
 CASIA_IMAGES = 494_414
 PAPER_CORE_HOURS = 384.0  # 4 h on 96 cores (paper Sec. VI-A)
@@ -172,7 +172,7 @@ def end_to_end_in_process(tables_dir: Path, data, landmarks_dir: Path) -> float:
             pass
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     rate = len(items) / wall
-    print(f"\n== end-to-end, one core, in process (file + landmarks -> 3 views + aligned, JPEG q95) ==")
+    print("\n== end-to-end, one core, in process (file + landmarks -> 3 views + aligned, JPEG q95) ==")
     print(f"{rate:.1f} images/s ({1e3 / rate:.2f} ms per image; {ok} of {len(items)} rendered; cpu/wall {cpu / wall:.2f})")
     return rate
 

@@ -29,7 +29,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "scripts"))
 
-from facesynth import camera, ibug, imageio, render  # noqa: E402
+from facesynth import camera, ibug, imageio, render
 
 
 class Dlib:

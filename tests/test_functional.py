@@ -7,7 +7,8 @@ import cv2
 import numpy as np
 import pytest
 
-from facesynth import camera, functional as F, ibug
+from facesynth import camera, ibug
+from facesynth import functional as F
 from facesynth.tables import REGION_FACE
 
 IN_SIZE = 320

@@ -21,9 +21,9 @@ import cv2
 import numpy as np
 import pytest
 
-from facesynth import camera, functional as F, ibug, pts, render
+from facesynth import camera, pts, render
 from facesynth.config import load_config
-from facesynth.imageio import decode_image, encode_image
+from facesynth.imageio import decode_image
 from facesynth.runner import RUN_SCHEMA
 
 ROOT = Path(__file__).resolve().parents[1]
