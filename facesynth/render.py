@@ -434,25 +434,30 @@ class Renderer:
         if flipped:
             image, lm = F.flip_input(image, lm)
             # the mirrored photo of a (nearly) symmetric head is seen by the mirrored camera
-            # R' = Fx R Fx, t' = Fx t (Fx = diag(-1, 1, 1)): a close start for one LM refinement
+            # R' = Fx R Fx, t' = Fx t (Fx = diag(-1, 1, 1)): a close start for each shape's LM
             fx = np.diag([-1.0, 1.0, 1.0])
-            t0 = self.by_shape[first_shape][0]
-            cam0 = cam_mod.estimate_camera(lm, t0.landmarks3d, K, visible=t0.landmarks_visible,
-                                           guess=cam_mod.Camera(K=K, R=fx @ cam0.R @ fx, t=fx @ cam0.t))
-        cam0 = self.fit(lm, first_shape, K, first=cam0)
-        cams = {first_shape: cam0}
+            guess = cam_mod.Camera(K=K, R=fx @ cam0.R @ fx, t=fx @ cam0.t)
+            guess.yaw, guess.pitch, guess.roll = cam_mod.pose_angles(guess.R)
+            cams = {}
+        else:
+            guess = cam0
+            cams = {first_shape: self.fit(lm, first_shape, K, first=cam0)}
+
+        def camera_for(shape: int) -> cam_mod.Camera:
+            if shape not in cams:
+                cams[shape] = self.fit(lm, shape, K, guess=guess)
+            return cams[shape]
+
         src = self.source(image)
         out_size = s.size
         views = []
         sym_params = s.symmetry_params if s.symmetry else None
         streak = F.DestreakParams(sigma=s.destreak_sigma) if s.destreak else None
-        for pose in self.targets(abs(cam0.yaw)):
+        for pose in self.targets(abs(guess.yaw)):
             pname = pose_name(*pose)
             by_shape = self.tables[pose]
             for shape in choose_shapes(key, pname, sorted(by_shape), s.shapes, s.seed):
-                cam = cams.get(shape)
-                if cam is None:
-                    cam = cams[shape] = self.fit(lm, shape, K, guess=cam0)
+                cam = camera_for(shape)
                 table = by_shape[shape]
                 use_sym = sym_params if (table.symmetry is not None and abs(pose[0]) <= s.symmetry_max_yaw + 1e-6) else None
                 img = F.render_view(src, cam.P, table, s.context, s.interpolation, s.background,
@@ -465,7 +470,9 @@ class Renderer:
             if flipped:  # the layout is symmetric: un-mirror to align the real, unflipped image
                 al = cv2.flip(al, 1)
             views.append(RenderedView(VIEW_ALIGNED, al))
-        return ItemRender(views=views, flipped=flipped, camera=cam0, image_size=(w, h))
+        shaped = [v.shape for v in views if v.shape is not None]
+        main = camera_for(shaped[0] if shaped else first_shape)  # the fit the index reports
+        return ItemRender(views=views, flipped=flipped, camera=main, image_size=(w, h))
 
     def _table_side(self) -> int:
         t = next(iter(next(iter(self.tables.values())).values()))
