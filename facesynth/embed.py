@@ -20,9 +20,9 @@ crop whose face HOG misses still has it in the middle.
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import cv2
 import numpy as np
@@ -57,7 +57,8 @@ EMBED_SCHEMA = {
                       "(centred box if absent); center = always the centred box", choices=FACE_MODES),
         "render_face": Field("auto", str, "the same for rendered views (they have no manifest box)",
                              choices=FACE_MODES),
-        "upsample": Field(1, int, "HOG detector upsampling (1 finds faces down to ~40 px)",
+        "upsample": Field(1, int, "HOG upsampling tried when the plain detector finds nothing (1 finds "
+                          "faces down to ~40 px; 0 = never)",
                           check=lambda v: None if 0 <= v <= 3 else "must be 0..3"),
         "select": Field("largest", str, "which detection to use when several faces are found",
                         choices=("largest", "center")),
@@ -128,7 +129,9 @@ class FaceFinder:
 
         if self._detector is None:
             self._detector = dlib.get_frontal_face_detector()
-        dets = self._detector(rgb, self.upsample)
+        dets = self._detector(rgb, 0)  # ~4x cheaper than upsampling; enough for faces >= ~80 px
+        if len(dets) == 0 and self.upsample > 0:
+            dets = self._detector(rgb, self.upsample)
         if len(dets) == 0:
             return None
         boxes = np.array([[d.left(), d.top(), d.width(), d.height()] for d in dets], dtype=np.float64)
@@ -158,7 +161,7 @@ def _rect(box: Box):
     import dlib
 
     x, y, w, h = box
-    return dlib.rectangle(int(round(x)), int(round(y)), int(round(x + w)) - 1, int(round(y + h)) - 1)
+    return dlib.rectangle(round(x), round(y), round(x + w) - 1, round(y + h) - 1)
 
 
 # --------------------------------------------------------------------------------------------

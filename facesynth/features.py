@@ -29,9 +29,9 @@ import hashlib
 import io
 import json
 import os
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence
 
 import numpy as np
 
@@ -393,7 +393,7 @@ class FeatureSet:
         u, c = np.unique(self.views, return_counts=True)
         return {str(a): int(b) for a, b in zip(u, c)}
 
-    def pool(self, tokens: Sequence[str], keys: Sequence[str], fallback: bool = True) -> "Pooled":
+    def pool(self, tokens: Sequence[str], keys: Sequence[str], fallback: bool = True) -> Pooled:
         """Element-wise mean of each key's rows whose view matches `tokens`.
 
         Args:
@@ -611,7 +611,7 @@ class Projection:
 
     @classmethod
     def fit(cls, X: np.ndarray, pca: bool = True, dims: int | None = None, whiten: bool = False,
-            alpha: float = 0.5, config: dict | None = None, eps: float = 1e-10) -> "Projection":
+            alpha: float = 0.5, config: dict | None = None, eps: float = 1e-10) -> Projection:
         """Fit on training features X (N, D).
 
         `dims` None keeps every axis with non-negligible variance (at most min(D, N - 1)).
@@ -664,7 +664,7 @@ class Projection:
         return atomic_write_bytes(Path(path), buf.getvalue())
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> "Projection":
+    def load(cls, path: str | os.PathLike) -> Projection:
         try:
             with np.load(path, allow_pickle=False) as z:
                 if str(z.get("format", "")) != "facesynth-projection-v1":

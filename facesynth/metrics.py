@@ -134,7 +134,7 @@ def tar_at_far(scores: np.ndarray, genuine: np.ndarray, far: float) -> TarAtFar:
     if len(gen) == 0:
         return TarAtFar(far, None, None, None, "no genuine pairs")
     # the epsilon keeps e.g. 0.01 * 300 = 2.9999999999999996 from losing an allowed impostor
-    k = int(math.floor(far * ni + 1e-9))
+    k = math.floor(far * ni + 1e-9)
     if k == 0:
         return TarAtFar(far, None, None, None,
                         f"{ni} impostor pairs: FAR {far:g} needs at least {math.ceil(1 / far - 1e-9)}")
@@ -310,4 +310,4 @@ def mean_std(values) -> dict:
     if len(v) == 0:
         return {"mean": None, "std": None, "sem": None, "n": 0}
     std = float(v.std(ddof=1)) if len(v) > 1 else 0.0
-    return {"mean": float(v.mean()), "std": std, "sem": std / math.sqrt(len(v)), "n": int(len(v))}
+    return {"mean": float(v.mean()), "std": std, "sem": std / math.sqrt(len(v)), "n": len(v)}

@@ -48,7 +48,7 @@ class PairSet:
         return set(self.a) | set(self.b)
 
     @staticmethod
-    def concat(sets: list["PairSet"]) -> "PairSet":
+    def concat(sets: list[PairSet]) -> PairSet:
         return PairSet([k for s in sets for k in s.a], [k for s in sets for k in s.b],
                        np.concatenate([s.same for s in sets]) if sets else np.zeros(0, bool))
 
@@ -240,6 +240,11 @@ class IjbaSplit:
                             self.train_search) if p is not None]
 
 
+def _beside(candidates: list[Path], other: Path | None) -> Path | None:
+    """The candidate in the same folder as `other`, if any."""
+    return next((c for c in candidates if other is not None and c.parent == other.parent), None)
+
+
 _SPLIT_FILE = re.compile(r"^(train|verify_metadata|verify_comparisons|search_gallery|search_probe|gallery|probe)"
                          r"_(\d+)\.csv$", re.IGNORECASE)
 
@@ -267,17 +272,12 @@ def find_ijba_splits(protocol_dir: str | os.PathLike, splits: list[int] | None =
         if splits is not None and n not in splits:
             continue
         f = found[n]
-
-        def one(kind: str) -> Path | None:
-            ps = f.get(kind, [])
-            return ps[0] if ps else None
-
-        s = IjbaSplit(n, verify_metadata=one("verify_metadata"), verify_comparisons=one("verify_comparisons"),
-                      search_gallery=one("search_gallery"), search_probe=one("search_probe"))
+        s = IjbaSplit(n, **{k: (f.get(k) or [None])[0] for k in ("verify_metadata", "verify_comparisons",
+                                                                 "search_gallery", "search_probe")})
         trains = f.get("train", [])
-        near = lambda q: next((t for t in trains if q is not None and t.parent == q.parent), None)  # noqa: E731
-        s.train = near(s.verify_metadata) or near(s.search_gallery) or (trains[0] if trains else None)
-        ts = near(s.search_gallery)
+        s.train = (_beside(trains, s.verify_metadata) or _beside(trains, s.search_gallery)
+                   or (trains[0] if trains else None))
+        ts = _beside(trains, s.search_gallery)
         s.train_search = ts if ts is not None and ts != s.train else None
         if s.train is None:
             raise ConfigError(f"IJB-A split {n} under {root}: no train_{n}.csv (PCA is fitted on it)")

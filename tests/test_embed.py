@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from tiny_onnx import write_tiny_model
 
 from facesynth.config import defaults
 from facesynth.embed import EMBED_SCHEMA, FaceFinder, OnnxEmbedder, center_box, check_embed_config, make_embedder
 from facesynth.errors import ConfigError
 from facesynth.imageio import read_image
-
-from tiny_onnx import write_tiny_model
 
 W = np.array([[1.0, 0.0, 2.0, 0.5], [0.0, 1.0, -1.0, 0.5], [0.0, 0.0, 3.0, 0.5]], np.float32)
 
@@ -98,7 +97,7 @@ def test_dlib_resnet_on_real_faces(lfw_dir):
     other = read_image(lfw_dir / "images" / "Zach_Safrin" / "Zach_Safrin_0001.jpg")
     X, how = e.embed([a1, a2, other, a1[:, ::-1].copy()])
     assert X.shape == (4, 128) and how == ["hog"] * 4
-    d = lambda i, j: float(np.linalg.norm(X[i] - X[j]))  # noqa: E731
+    d = lambda i, j: float(np.linalg.norm(X[i] - X[j]))
     assert d(0, 1) < 0.6 < d(0, 2)  # dlib's own decision distance
     assert d(0, 3) < 0.4            # a mirrored image is nearly the same face
     again, _ = e.embed([a1])

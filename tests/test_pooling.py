@@ -13,8 +13,16 @@ import pytest
 from facesynth import metrics as M
 from facesynth.errors import ConfigError
 from facesynth.evaluate import KeyFeatures, identify_templates, template_features, verify_templates
-from facesynth.features import (FeatureSet, FeatureWriter, Projection, load_feature_npz, parse_views,
-                                pool_templates, signed_power, view_matches)
+from facesynth.features import (
+    FeatureSet,
+    FeatureWriter,
+    Projection,
+    load_feature_npz,
+    parse_views,
+    pool_templates,
+    signed_power,
+    view_matches,
+)
 from facesynth.manifest import Item
 from facesynth.protocols import find_ijba_splits, read_ijba_comparisons, read_ijba_metadata
 from facesynth.runner import Result
@@ -150,7 +158,7 @@ def test_ijba_mini_protocol_templates_verification_identification(mini_ijba):
     comps = read_ijba_comparisons(split.verify_comparisons)
     assert comps == [("101", "102"), ("101", "201"), ("102", "202"), ("201", "202")]
     ver, roc = verify_templates(feats, meta, comps, None, "cosine", (0.5,))
-    cos = lambda a, b: float(a @ b / np.linalg.norm(a) / np.linalg.norm(b))  # noqa: E731
+    cos = lambda a, b: float(a @ b / np.linalg.norm(a) / np.linalg.norm(b))
     want = [cos(MANUAL["101"], MANUAL["102"]), cos(MANUAL["101"], MANUAL["201"]),
             cos(MANUAL["102"], MANUAL["202"]), cos(MANUAL["201"], MANUAL["202"])]
     labels = np.array([True, False, False, True])
@@ -165,7 +173,7 @@ def test_ijba_mini_protocol_templates_verification_identification(mini_ijba):
     # probe 102 (subject 1) vs gallery 101 / 201: cos(102,101) = 1 > cos(102,201) -> rank 1
     # probe 202 (subject 2): cos(202,201) vs cos(202,101)
     r202 = 1 + int(cos(MANUAL["202"], MANUAL["101"]) >= cos(MANUAL["202"], MANUAL["201"]))
-    assert ide["rank"]["1"] == pytest.approx(np.mean([1 <= 1, r202 <= 1]))
+    assert ide["rank"]["1"] == pytest.approx(np.mean([True, r202 == 1]))  # probe 102 is rank 1
     assert ide["rank"]["2"] == 1.0 and ide["n_mated"] == 2
 
 

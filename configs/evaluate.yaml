@@ -1,0 +1,108 @@
+# facesynth evaluate: verification (TAR@FAR, ROC, EER, AUC; LFW accuracy) and identification (CMC)
+# of several pooling variants side by side (paper Table II/III).
+#   facesynth evaluate --config configs/evaluate.yaml --out eval/ \
+#       --set evaluate.pairs=../shared/faces/lfw-view1/pairsDevTest.txt
+# The run section (workers, shards, resume) comes from the command line: --workers, --num-shards, ...
+
+io:
+  # output folder: report.json, report.md, roc.png, cmc.png, features/ (the cache)
+  out: null
+  # images of the protocol (LFW: <Name>/<Name>_NNNN.jpg, default images/ beside the pairs file;
+  # IJB-A: the folder holding img/ and frame/, default the protocol folder)
+  images: null
+  # pairs protocol: manifest of the items (keys; TEMPLATE_ID / MEDIA_ID / SUBJECT_ID for templates)
+  manifest: null
+  # pairs protocol: folder manifest paths resolve against (null: the manifest's folder)
+  root: null
+  # render output folder(s) of the protocol's images (needed by variants with rendered views)
+  renders: null
+  # projection.npz from train-features (with evaluate.projection: model)
+  model: null
+  # feature cache folder (null: <out>/features); reruns reuse or resume it
+  cache: null
+
+evaluate:
+  # lfw (pairs.txt format), ijba (IJB-A / Janus CS2 split CSVs) or pairs (generic a,b,same CSV)
+  protocol: lfw
+  # lfw: pairsDevTest.txt (View 1) or pairs.txt (View 2, 10 folds); pairs: the a,b,same CSV
+  pairs: null
+  # lfw single-set files: auto (pairsDevTrain.txt beside pairsDevTest.txt chooses the threshold and
+  # fits PCA), cv (10-fold cross validation inside the set) or a path to another pairs file
+  train_pairs: auto
+  # ijba: protocol folder with split*/train_N.csv, verify_*_N.csv, search_*_N.csv (any depth)
+  ijba_dir: null
+  # ijba: split numbers to run (null: every split found)
+  splits: null
+  # pairs: manifest of training images for projection: fit
+  train_manifest: null
+  # pairs: a and b are item keys (key) or template ids (template)
+  pairs_by: key
+  # pooling variants side by side: view specs (real, aligned, renders, all, view-name patterns
+  # joined by +) or {name: ..., views: ...}; rendered views need io.renders
+  variants: [real]
+  # similarity of two templates: correlation (as in the paper) or cosine
+  similarity: correlation
+  # fit: PCA + power normalization fitted on the protocol's training split (LFW: DevTrain or the
+  # other folds; IJB-A: train_N); model: io.model; none: raw L2-normalized features
+  projection: fit
+  # an image without any view of a variant uses all its views (counted) instead of losing its pairs
+  view_fallback: true
+  # false accept rates for TAR@FAR ("n/a" when there are fewer than 1/FAR impostor pairs)
+  fars: [0.01, 0.001, 0.0001]
+  # CMC ranks reported (the full curve is in report.json)
+  ranks: [1, 5, 10]
+  # write roc.png (log FAR axis) and cmc.png
+  plots: true
+  # title of the table and plots (null: protocol and pairs file)
+  title: null
+
+embed:
+  # feature extractor: dlib-resnet (128-D, offline, from face-recognition-models) or onnx
+  embedder: dlib-resnet
+  # face in real images: auto = manifest box (IJB-A FACE_X..), else HOG detection, else centred box
+  face: auto
+  # face in rendered views (no manifest box): HOG, else the centred box (profile renders)
+  render_face: auto
+  # HOG upsampling tried when the plain (4x cheaper) detector finds nothing (1: faces >= ~40 px; 0: never)
+  upsample: 1
+  # which detection when several faces are found: largest or center (closest to the image centre)
+  select: largest
+  # side of the centred fallback box as a fraction of the image's shorter side
+  center_box: 0.45
+  # the same for rendered views (the default bake frames the face in ~0.49 of a 224x224 view)
+  render_center_box: 0.49
+  # refuse larger images (decompression bombs)
+  max_pixels: 100000000
+  # average each image's features with its mirror image's (test-time flip augmentation; measured
+  # +0.6% LFW View 1 accuracy with dlib-resnet; false halves the embedding time)
+  flip: true
+  # dlib-resnet: average over this many random jitters (0 = none; each jitter costs one more pass)
+  jitters: 0
+  # padding of the aligned chip around the landmarks (dlib-resnet was trained with 0.25)
+  chip_padding: 0.25
+  # onnx: path of the .onnx face model (e.g. an ArcFace export)
+  onnx_model: null
+  # onnx: network input [width, height] in pixels
+  onnx_input_size: [112, 112]
+  # onnx: channel order the model expects (rgb or bgr)
+  onnx_channels: rgb
+  # onnx: input tensor layout (nchw or nhwc)
+  onnx_layout: nchw
+  # onnx: per-channel mean subtracted, 0-255 units, in the model's channel order
+  onnx_mean: [127.5, 127.5, 127.5]
+  # onnx: per-channel divisor applied after the mean
+  onnx_std: [127.5, 127.5, 127.5]
+  # onnx: name of the output tensor to read (null: the graph's output)
+  onnx_output: null
+  # onnx: alignment: arcface (5-point similarity to the ArcFace template), chip, box or none
+  onnx_align: arcface
+
+pca:
+  # fit PCA on the training features (false: only power normalization + L2)
+  enabled: true
+  # PCA dimensions kept (null: every axis with non-zero variance)
+  dims: null
+  # divide each PCA axis by its standard deviation
+  whiten: false
+  # signed power normalization sign(x)|x|^alpha after PCA, then L2 (1 = no power step)
+  power_alpha: 0.5

@@ -1,0 +1,72 @@
+# facesynth train-features: embed a training manifest (and its renders), pool each image's views,
+# fit PCA + power normalization + L2 and save <out>/projection.npz (+ train_report.json).
+#   facesynth train-features --config configs/train-features.yaml --manifest train.csv --out model/
+# The run section (workers, shards, resume) comes from the command line: --workers, --num-shards, ...
+
+io:
+  # training manifest (CSV/TSV with a path column, a plain list, or an IJB-A metadata CSV)
+  manifest: null
+  # folder relative manifest paths resolve against (null: the manifest's folder)
+  root: null
+  # render output folder(s) of the same manifest (null: real images only)
+  renders: null
+  # output folder
+  out: null
+  # feature cache folder (null: <out>/features)
+  cache: null
+
+train:
+  # views pooled per training image by element-wise mean: real, aligned, renders, all, or
+  # view-name patterns (e.g. '*y40*') joined by +
+  views: real
+
+embed:
+  # feature extractor: dlib-resnet (128-D, offline, from face-recognition-models) or onnx
+  embedder: dlib-resnet
+  # face in real images: auto = manifest box (IJB-A FACE_X..), else HOG detection, else centred box
+  face: auto
+  # face in rendered views (no manifest box): HOG, else the centred box (profile renders)
+  render_face: auto
+  # HOG upsampling tried when the plain (4x cheaper) detector finds nothing (1: faces >= ~40 px; 0: never)
+  upsample: 1
+  # which detection when several faces are found: largest or center (closest to the image centre)
+  select: largest
+  # side of the centred fallback box as a fraction of the image's shorter side
+  center_box: 0.45
+  # the same for rendered views (the default bake frames the face in ~0.49 of a 224x224 view)
+  render_center_box: 0.49
+  # refuse larger images (decompression bombs)
+  max_pixels: 100000000
+  # average each image's features with its mirror image's (test-time flip augmentation; measured
+  # +0.6% LFW View 1 accuracy with dlib-resnet; false halves the embedding time)
+  flip: true
+  # dlib-resnet: average over this many random jitters (0 = none; each jitter costs one more pass)
+  jitters: 0
+  # padding of the aligned chip around the landmarks (dlib-resnet was trained with 0.25)
+  chip_padding: 0.25
+  # onnx: path of the .onnx face model (e.g. an ArcFace export)
+  onnx_model: null
+  # onnx: network input [width, height] in pixels
+  onnx_input_size: [112, 112]
+  # onnx: channel order the model expects (rgb or bgr)
+  onnx_channels: rgb
+  # onnx: input tensor layout (nchw or nhwc)
+  onnx_layout: nchw
+  # onnx: per-channel mean subtracted, 0-255 units, in the model's channel order
+  onnx_mean: [127.5, 127.5, 127.5]
+  # onnx: per-channel divisor applied after the mean
+  onnx_std: [127.5, 127.5, 127.5]
+  # onnx: name of the output tensor to read (null: the graph's output)
+  onnx_output: null
+  # onnx: alignment: arcface (5-point similarity to the ArcFace template), chip, box or none
+  onnx_align: arcface
+
+pca:
+  # fit PCA on the training features (false: only power normalization + L2)
+  enabled: true
+  # PCA dimensions kept (null: every axis with non-zero variance)
+  dims: null
+  # divide each PCA axis by its standard deviation
+  whiten: false
+  # signed power normalization sign(x)|x|^alpha after PCA, then L2 (1 = no power step)
+  power_alpha: 0.5
