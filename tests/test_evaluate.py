@@ -383,3 +383,27 @@ def test_lfw_view2_folds_threshold_from_other_folds(tmp_path):
     bad.write_text("10\t3\nA\t1\n")
     with pytest.raises(ConfigError, match="header promises"):
         read_lfw_pairs(bad)
+
+
+def test_array_job_shards_then_report(tmp_path):
+    """Cluster use: each array task extracts one shard; the run that finds every shard done
+    writes the report, reusing the cached shards."""
+    imgs = tmp_path / "imgs"
+    keys = []
+    for s in range(4):
+        for i in range(2):
+            keys.append(f"q{s}/q{s}_{i}")
+            _png(imgs / f"{keys[-1]}.png", (40 * s + 20 + 5 * i, 200 - 40 * s, 90 + 10 * i))
+    manifest = imgs / "manifest.csv"
+    manifest.write_text("path\n" + "".join(f"{k}.png\n" for k in keys))
+    pairs = tmp_path / "pairs.csv"
+    pairs.write_text("".join(f"{a},{b},{int(a[:2] == b[:2])}\n" for i, a in enumerate(keys) for b in keys[i + 1:]))
+    base = _tiny_embed(tmp_path) + ["evaluate.protocol=pairs", f"evaluate.pairs={pairs}", f"io.manifest={manifest}",
+                                    f"io.out={tmp_path / 'out'}", "evaluate.projection=none", "run.num_shards=2",
+                                    "evaluate.fars=[0.1]"]
+    first = run(_cfg(SCHEMA, [*base, "run.shard_index=1"]), progress=False)
+    assert first["complete"] is False and "1 of 2 shards" in first["text"]
+    assert not (tmp_path / "out" / "report.json").exists()
+    last = run(_cfg(SCHEMA, base), progress=False)
+    assert last["complete"] and last["report"]["features"]["shards_skipped"] == 1
+    assert last["report"]["variants"][0]["verification"]["n_genuine"] == 4
