@@ -158,7 +158,7 @@ def main() -> None:
     ap.add_argument("--landmarks", type=Path, default=REPO.parent / "lfw-landmarks")
     ap.add_argument("--images", type=int, default=300)
     ap.add_argument("--focal-sweep", action="store_true", help="also compare input focal lengths K^I")
-    ap.add_argument("--sweep-images", type=int, default=150)
+    ap.add_argument("--sweep-images", type=int, default=60)
     args = ap.parse_args()
     cv2.setNumThreads(1)
     t0 = time.time()
