@@ -122,37 +122,42 @@ def render_only(tables_dir: Path, data, repeats: int = 1) -> None:
         sp = s.symmetry_params if sym else None
         if label.startswith("head+background, bicubic"):
             # the floor: one bare cv2.remap per view with the same (precomputed) maps and source
-            floor = []
+            floor, fcpu = [], []
             for src, P, C, t in jobs:
                 img, maps, border, value = F.sampling_maps(src, F.project_table(t.warps[s.context],
                                                                                 np.float32(P)))
-                a = time.perf_counter()
+                a, b = time.perf_counter(), time.thread_time()
                 cv2.remap(img, maps, None, cv2.INTER_CUBIC, borderMode=border, borderValue=value)
+                fcpu.append((time.thread_time() - b) * 1e3)
                 floor.append((time.perf_counter() - a) * 1e3)
-            print(f"{'bare cv2.remap (floor), bicubic':34s} per view: {stats(floor)}")
-        times = []
+            print(f"{'bare cv2.remap (floor), bicubic':34s} per view: {stats(floor)}; CPU time median "
+                  f"{np.median(fcpu):.3f} ms")
+        times, cpus = [], []
         c0 = time.process_time()
         w0 = time.perf_counter()
+        ds = F.DestreakParams(sigma=s.destreak_sigma) if s.destreak else None
         for _ in range(repeats):
             for src, P, C, t in jobs:
-                a = time.perf_counter()
+                a, b = time.perf_counter(), time.thread_time()
                 F.render_view(src, P, t, s.context, s.interpolation, s.background, symmetry=sp, cam_center=C,
-                              destreak_params=F.DestreakParams(sigma=s.destreak_sigma) if s.destreak else None)
+                              destreak_params=ds)
+                cpus.append((time.thread_time() - b) * 1e3)
                 times.append((time.perf_counter() - a) * 1e3)
         wall = time.perf_counter() - w0
         cpu = time.process_time() - c0
         per_item_views = len(jobs) / max(1, len(prep))
-        print(f"{label:34s} per view: {stats(times)}")
+        print(f"{label:34s} per view: {stats(times)}; CPU time median {np.median(cpus):.3f} ms")
         print(f"{'':34s} input prep per image: median {np.median(prep):.3f} ms -> +{np.median(prep) / per_item_views:.3f} "
               f"ms per view amortised over {per_item_views:.1f} views; cpu/wall {cpu / wall:.2f}")
 
 
-def end_to_end_in_process(tables_dir: Path, data, landmarks_dir: Path) -> float:
+def end_to_end_in_process(tables_dir: Path, data, landmarks_dir: Path, symmetry: bool = True) -> float:
     """Stage.process (read file, landmarks, pose, 3 views + aligned, encode JPEG) on one core."""
     from facesynth.manifest import Item
 
+    label = "defaults: soft symmetry on the frontal view" if symmetry else "no soft symmetry"
     cfg = {"io": {"tables": str(tables_dir)}, "image": {},
-           "render": {"targets": [0, 40, 75], "shapes": {"random": 1}}}
+           "render": {"targets": [0, 40, 75], "shapes": {"random": 1}, "symmetry": symmetry}}
     stage = render.RenderStage(cfg, None)
     stage.setup_worker()
     items = [Item(key=k, path=p, subject=k.split("/")[0], landmarks=landmarks_dir / f"{k}.pts")
@@ -172,8 +177,9 @@ def end_to_end_in_process(tables_dir: Path, data, landmarks_dir: Path) -> float:
             pass
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     rate = len(items) / wall
-    print("\n== end-to-end, one core, in process (file + landmarks -> 3 views + aligned, JPEG q95) ==")
-    print(f"{rate:.1f} images/s ({1e3 / rate:.2f} ms per image; {ok} of {len(items)} rendered; cpu/wall {cpu / wall:.2f})")
+    print(f"\n== end-to-end, one core, in process (file + landmarks -> 3 views + aligned, JPEG q95, {label}) ==")
+    print(f"{rate:.1f} images/s wall ({1e3 / rate:.2f} ms per image; {ok} of {len(items)} rendered); "
+          f"{len(items) / cpu:.1f} images/s of CPU time (cpu/wall {cpu / wall:.2f})")
     return rate
 
 
@@ -252,6 +258,7 @@ def main() -> None:
     try:
         render_only(args.tables, data)
         rate1 = end_to_end_in_process(args.tables, data[:400], lm_dir)
+        end_to_end_in_process(args.tables, data[:400], lm_dir, symmetry=False)
         memory(args.tables, data, lm_dir)
         if not args.skip_jobs:
             print("\n== facesynth render jobs (manifest -> files on disk), steady-state rate ==")
