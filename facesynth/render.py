@@ -479,6 +479,26 @@ class Renderer:
         return int(t.size[0])
 
 
+def check_tables(folder: str | os.PathLike, settings: RenderSettings) -> None:
+    """Raise ConfigError unless `folder` holds tables with every fixed target pose (from its
+    index.json when there is one, else by loading the tables)."""
+    p = Path(folder)
+    if (p / "index.json").exists():
+        try:
+            entries = load_index(p)
+            poses = sorted({_pose_key(e["yaw"], e.get("pitch", 0.0), e.get("roll", 0.0)) for e in entries})
+        except (KeyError, ValueError, TypeError) as e:
+            raise ConfigError(f"io.tables {p}: unreadable index.json ({e})") from None
+        missing = [e["file"] for e in entries if not (p / e["file"]).is_file()]
+        if missing:
+            raise ConfigError(f"io.tables {p}: index.json lists missing tables: {', '.join(missing[:5])}")
+        if not poses:
+            raise ConfigError(f"io.tables {p}: index.json lists no tables")
+        parse_targets(settings.targets, poses)
+    else:
+        Renderer(load_tables(p), settings)
+
+
 def load_tables(folder: str | os.PathLike) -> list[LookupTable]:
     """Every table listed in ``folder/index.json`` (or every ``*.npz`` when there is none)."""
     p = Path(folder)
@@ -905,8 +925,7 @@ def run(cfg: dict, progress: bool = True) -> dict:
     out = Path(io_cfg["out"])
     settings = RenderSettings.from_config(cfg.get("render", {}))
     items = read_manifest(io_cfg["manifest"], io_cfg.get("root"))
-    # validate the tables and targets before any work (workers load them again)
-    Renderer(load_tables(io_cfg["tables"]), settings)
+    check_tables(io_cfg["tables"], settings)  # before any work; each worker loads them itself
     run_cfg = cfg.get("run", {})
     index = None
     if io_cfg.get("landmarks"):

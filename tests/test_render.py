@@ -367,3 +367,20 @@ def test_real_photos_render_sensibly(lfw_job, tables_dir):
         errors.append(out.camera.error)
         assert out.views[0].image.shape == (224, 224, 3)
     assert np.median(errors) < 0.08
+
+
+def test_config_errors_before_any_work(photos, tables_dir, tmp_path):
+    from facesynth.errors import ConfigError
+
+    d, ph = photos
+    man = write_manifest(tmp_path / "m.csv", [{"path": str(ph["frontal"][0]), "key": "synth/frontal"}])
+    out = tmp_path / "out"
+    with pytest.raises(ConfigError, match="not among the baked"):
+        render.run(config(man, tables_dir, out, d / "lm", overrides=["render.targets=[30]"]), progress=False)
+    with pytest.raises(ConfigError, match="no such folder"):
+        render.run(config(man, tmp_path / "nope", out, d / "lm"), progress=False)
+    with pytest.raises(ConfigError, match="no landmarks"):
+        render.run(config(man, tables_dir, out, None), progress=False)
+    with pytest.raises(ConfigError):
+        config(man, tables_dir, out, d / "lm", overrides=["render.shapes={random: 0}"])
+    assert not (out / "shards").exists()
