@@ -285,13 +285,14 @@ class Warp:
 class Symmetry:
     """Per-table data of soft symmetry: which pixels may take their mirror's colour.
 
-    Weights are computed on a half-resolution sample of the pixels (they are smoothed anyway)
-    and applied at full resolution through `keep_map`, which is exactly 0 on the eye regions.
+    Weights are computed on a coarse sample of the pixels (every SYMMETRY_STRIDE-th; they
+    are smoothed anyway) and applied at full resolution through `keep_map`, which is exactly 0
+    on the eye regions.
 
     Attributes:
-        idx: int32 (N,) flat indices into the (H2, W2) half-resolution grid of the sample
-            pixels: face / head / back-plane pixels (2i, 2j) outside the eye regions whose
-            mirrored 3D point is seen in this view.
+        idx: int32 (N,) flat indices into the (H2, W2) coarse grid of the sample pixels:
+            face / head / back-plane pixels (s i, s j) outside the eye regions whose mirrored
+            3D point is seen in this view.
         small: (H2, W2) size of that grid.
         P, n: float32 (N, 3) their 3D points (mm) and unit normals facing the table camera.
         nP, PP: float32 (N,) n.P and |P|^2 (so the per-input work is a few mat-vecs).
@@ -477,6 +478,7 @@ def _project(P: np.ndarray, K, R, t) -> np.ndarray:
 
 
 SYMMETRY_REGIONS = (REGION_FACE, REGION_HEAD, REGION_BACK_PLANE)
+SYMMETRY_STRIDE = 2  # soft-symmetry weights are computed on every 2nd pixel of every 2nd row
 
 
 def _box_corners(P: np.ndarray) -> np.ndarray:
@@ -519,10 +521,10 @@ def _symmetry(table: LookupTable, eye_feather: float, mirror_tol: float,
     yy, xx = np.mgrid[0:H, 0:W]
     mxy = np.where(ok[..., None], np.stack([mi.reshape(H, W) % W, mi.reshape(H, W) // W], -1),
                    np.stack([xx, yy], -1)).astype(np.float32)
-    # the weights are computed on every second pixel of every second row
-    H2, W2 = (H + 1) // 2, (W + 1) // 2
+    st = SYMMETRY_STRIDE
+    H2, W2 = (H + st - 1) // st, (W + st - 1) // st
     sample = np.zeros((H, W), bool)
-    sample[::2, ::2] = ok[::2, ::2]
+    sample[::st, ::st] = ok[::st, ::st]
     ys, xs = np.nonzero(sample)
     flat = ys * W + xs
     P = flatU[flat].astype(np.float32)
@@ -536,7 +538,7 @@ def _symmetry(table: LookupTable, eye_feather: float, mirror_tol: float,
     occ = U[sub].reshape(-1, 1, 3)
     sy, sx = np.nonzero(solid)
     grid = int(np.clip(max(np.ptp(sx), np.ptp(sy)) / 3.0, 8, 256))
-    return Symmetry(idx=((ys // 2) * W2 + xs // 2).astype(np.int32), small=(H2, W2),
+    return Symmetry(idx=((ys // st) * W2 + xs // st).astype(np.int32), small=(H2, W2),
                     P=np.ascontiguousarray(P), n=np.ascontiguousarray(n),
                     nP=(n * P).sum(1).astype(np.float32), PP=(P * P).sum(1).astype(np.float32),
                     keep=keep.reshape(-1)[flat].astype(np.float32),
