@@ -210,6 +210,28 @@ def job_rate(tables_dir: Path, data, landmarks_dir: Path, workers: int, n_small:
     return (n_large - n_small) / (times[n_large] - times[n_small])
 
 
+def machine_scaling(seconds: float = 3.0) -> float:
+    """What two processes get from this machine right now: bicubic remaps/s of two concurrent
+    processes over one (1.0 = the second core is busy with someone else's work)."""
+    code = f"""
+import time, numpy as np, cv2
+cv2.setNumThreads(1)
+img = np.random.default_rng(0).random((376, 376, 3), dtype=np.float32) * 255
+yy, xx = np.mgrid[0:224, 0:224].astype(np.float32)
+m = np.dstack([xx * 0.9 + 70, yy * 0.95 + 70]).astype(np.float32)
+t = time.perf_counter(); n = 0
+while time.perf_counter() - t < {seconds}:
+    cv2.remap(img, m, None, cv2.INTER_CUBIC); n += 1
+print(n / (time.perf_counter() - t))
+"""
+    def run(k: int) -> float:
+        procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True) for _ in range(k)]
+        return sum(float(p.communicate()[0]) for p in procs)
+    one, two = run(1), run(2)
+    print(f"machine right now: {one:.0f} bicubic remaps/s in one process, {two:.0f} in two ({two / one:.2f}x)")
+    return two / one
+
+
 def memory(tables_dir: Path, data, landmarks_dir: Path) -> None:
     code = f"""
 import sys, json; sys.path.insert(0, {str(REPO)!r})
@@ -262,9 +284,11 @@ def main() -> None:
         memory(args.tables, data, lm_dir)
         if not args.skip_jobs:
             print("\n== facesynth render jobs (manifest -> files on disk), steady-state rate ==")
+            ceiling = machine_scaling()
             r1 = job_rate(args.tables, data, lm_dir, 1, 100, 500)
             r2 = job_rate(args.tables, data, lm_dir, 2, 100, 700)
-            print(f"--workers 1: {r1:.1f} images/s; --workers 2: {r2:.1f} images/s; speed-up {r2 / r1:.2f}x")
+            print(f"--workers 1: {r1:.1f} images/s; --workers 2: {r2:.1f} images/s; speed-up {r2 / r1:.2f}x "
+                  f"(machine ceiling measured just before: {ceiling:.2f}x)")
             rate1 = r1
         hours = CASIA_IMAGES / rate1 / 3600.0
         print(f"\n== projection ==\nCASIA-WebFace, {CASIA_IMAGES:,} images x 3 views (+ aligned) at {rate1:.1f} "
