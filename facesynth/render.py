@@ -37,7 +37,7 @@ from . import functional as F
 from . import ibug, imageio
 from .config import Field, config_hash
 from .errors import ConfigError, ItemError, JobError
-from .manifest import Item
+from .manifest import MANIFEST_FIELDS, Item
 from .runner import Result, ShardWriter, Stage
 from .tables import LookupTable, load_index
 
@@ -104,10 +104,7 @@ def _opt_size(v) -> str | None:
 
 SCHEMA = {
     "io": {
-        "manifest": Field(None, str, "manifest of input images (CSV/TSV with header, plain list, or IJB-A CSV)",
-                          required=True),
-        "root": Field(None, str, "folder relative manifest paths resolve against (default: the manifest's folder)",
-                      nullable=True),
+        **MANIFEST_FIELDS,
         "landmarks": Field(None, str, "landmarks: a `facesynth landmarks` output folder, one of its .npz files, "
                            "or a folder of .pts files (default: only the manifest's landmarks column)",
                            nullable=True),
