@@ -9,7 +9,8 @@ Prints measured figures:
    with ``--renders DIR`` (a `facesynth render` output of the View 1 images), for pooled renders.
 
     python scripts/bench_evaluate.py                        # throughput + real-only accuracy
-    python scripts/bench_evaluate.py --renders R --out O    # + real+aligned, real+renders, renders
+    python scripts/bench_evaluate.py --renders R --out O    # + real+aligned, real+renders, all, renders
+    python scripts/bench_evaluate.py --renders R --cv       # only DevTest rendered: CV inside it
 
 Features are cached under ``--out`` (rerunning is instant). Uses ../shared/faces/lfw-view1.
 """
@@ -54,18 +55,26 @@ def bench_throughput(n: int) -> None:
     t = time.perf_counter()
     e.embed(imgs)
     t_all = time.perf_counter() - t
+    e.flip = False
+    t = time.perf_counter()
+    e.embed(imgs)
+    t_noflip = time.perf_counter() - t
     print(f"dlib-resnet on {len(imgs)} LFW images (250x250), one process, cv2 threads 1:")
-    print(f"  HOG detection (upsample 1): {1000 * t_det / len(imgs):6.1f} ms/image")
-    print(f"  5-point shape + chip:       {1000 * t_chip / len(imgs):6.1f} ms/image")
-    print(f"  ResNet descriptor:          {1000 * t_net / len(imgs):6.1f} ms/image")
-    print(f"  embed() end to end:         {1000 * t_all / len(imgs):6.1f} ms/image = "
+    print(f"  HOG detection (plain, then upsampled if nothing found): {1000 * t_det / len(imgs):6.1f} ms/image")
+    print(f"  5-point shape + chip:    {1000 * t_chip / len(imgs):6.1f} ms/image")
+    print(f"  ResNet descriptor:       {1000 * t_net / len(imgs):6.1f} ms/image")
+    print(f"  embed() end to end, flip on (default): {1000 * t_all / len(imgs):6.1f} ms/image = "
           f"{len(imgs) / t_all:.1f} images/s per core")
+    print(f"  embed() end to end, flip off:          {1000 * t_noflip / len(imgs):6.1f} ms/image = "
+          f"{len(imgs) / t_noflip:.1f} images/s per core")
 
 
-def bench_lfw(out: Path, renders: str | None, workers: int | None) -> None:
-    variants = ["real"] + (["real+aligned", "real+renders", "renders"] if renders else [])
+def bench_lfw(out: Path, renders: str | None, workers: int | None, cv: bool) -> None:
+    variants = ["real"] + (["real+aligned", "real+renders", "all", "renders"] if renders else [])
     sets = [f"evaluate.pairs={LFW / 'pairsDevTest.txt'}", f"io.out={out}", "run.quiet=true",
             f"evaluate.variants=[{', '.join(variants)}]"]
+    if cv:
+        sets.append("evaluate.train_pairs=cv")
     if renders:
         sets.append(f"io.renders={renders}")
     if workers:
@@ -73,12 +82,13 @@ def bench_lfw(out: Path, renders: str | None, workers: int | None) -> None:
     cfg = load_config({**RUN_SCHEMA, **E.SCHEMA}, None, sets)
     t = time.time()
     res = E.run(cfg, progress=True)
-    print(f"\nLFW View 1 pairsDevTest.txt, dlib-resnet, threshold and PCA on pairsDevTrain.txt "
-          f"({time.time() - t:.0f} s incl. feature extraction):")
+    how = "10-fold cross validation inside it" if cv else "threshold and PCA on pairsDevTrain.txt"
+    print(f"\nLFW View 1 pairsDevTest.txt, dlib-resnet, {how} ({time.time() - t:.0f} s incl. feature extraction):")
     print(res["table"])
     for v in res["report"]["variants"]:
         a = v["accuracy"]
-        print(f"  {v['name']:>14}: accuracy {a['mean']:.4f} (+- {a['sem']:.4f} s.e.), "
+        spread = f"+- {a['std']:.4f} std over folds" if a.get("std") is not None else f"+- {a['sem']:.4f} s.e."
+        print(f"  {v['name']:>14}: accuracy {a['mean']:.4f} ({spread}), "
               f"EER {v['verification']['eer']:.4f}, AUC {v['verification']['auc']:.4f}, "
               f"pooled views/image {v['pooling']['mean_views']:.2f}, fallbacks {v['pooling']['fallback']}")
 
@@ -88,6 +98,8 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=100, help="images for the throughput figure")
     ap.add_argument("--out", type=Path, default=Path("/tmp/facesynth-bench-evaluate"))
     ap.add_argument("--renders", default=None, help="render output folder of the LFW View 1 images")
+    ap.add_argument("--cv", action="store_true", help="threshold and PCA by 10-fold cross validation inside "
+                    "pairsDevTest.txt (when only its images were rendered) instead of pairsDevTrain.txt")
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--skip-throughput", action="store_true")
     ap.add_argument("--skip-lfw", action="store_true")
@@ -97,7 +109,7 @@ def main() -> None:
     if not args.skip_throughput:
         bench_throughput(args.n)
     if not args.skip_lfw:
-        bench_lfw(args.out, args.renders, args.workers)
+        bench_lfw(args.out, args.renders, args.workers, args.cv)
 
 
 if __name__ == "__main__":
