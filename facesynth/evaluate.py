@@ -656,11 +656,13 @@ def plot_roc(path: Path, curves: list[tuple[str, list[M.Roc]]], title: str) -> P
     lo = min(1.0 / max(r.n_impostor for r in rs) for _, rs in curves)
     grid = np.geomspace(lo, 1.0, 400)
     fig, ax = plt.subplots(figsize=(6, 4.5), dpi=120)
-    for name, rs in curves:
-        ax.plot(grid, _mean_roc(rs, grid), label=name, lw=1.6)
+    tars = [_mean_roc(rs, grid) for _, rs in curves]
+    for (name, _), tar in zip(curves, tars):
+        ax.plot(grid, tar, label=name, lw=1.6)
     ax.set_xscale("log")
     ax.set_xlim(lo, 1.0)
-    ax.set_ylim(0.0, 1.0)
+    # zoom on the curves (their lowest TAR, rounded down to 0.05) so close variants stay apart
+    ax.set_ylim(max(0.0, np.floor(min(t.min() for t in tars) * 20) / 20 - 0.05), 1.0)
     ax.set_xlabel("False accept rate (FAR)")
     ax.set_ylabel("True accept rate (TAR)")
     ax.set_title(title)

@@ -73,10 +73,6 @@ def view_matches(view: str, tokens: Sequence[str]) -> bool:
     return False
 
 
-def needs_real(tokens: Sequence[str]) -> bool:
-    return any(view_matches(REAL, [t]) for t in tokens)
-
-
 def needs_renders(tokens: Sequence[str]) -> bool:
     return any(t != REAL for t in tokens)
 
@@ -477,16 +473,16 @@ def _fingerprint(keys: Iterable[str]) -> str:
     return h.hexdigest()[:12]
 
 
-def cache_folder(base: str | os.PathLike, embed_cfg: dict, items: Sequence[Item], real: bool,
-                 render_dirs: Sequence[str], render_tokens: Sequence[str]) -> Path:
-    """Feature cache folder for one (embedder config, views, renders, item set).
+def cache_folder(base: str | os.PathLike, embed_cfg: dict, items: Sequence[Item],
+                 render_dirs: Sequence[str]) -> Path:
+    """Feature cache folder for one (embedder config, render folders, item set).
 
-    A different embedder setting or item list gets its own folder, so cached features are
-    never mixed across configurations; rerunning the same command resumes or reuses it.
+    A different embedder setting, render folder or item list gets its own folder, so cached
+    features are never mixed across configurations; rerunning a command with other pooling
+    variants reuses it (every view is cached, see `extract_features`).
     """
-    tag = config_hash({"embed": embed_cfg, "real": real,
-                       "render_dirs": [str(Path(d).resolve()) for d in render_dirs],
-                       "render_views": list(render_tokens), "items": _fingerprint(it.key for it in items)})
+    tag = config_hash({"embed": embed_cfg, "render_dirs": [str(Path(d).resolve()) for d in render_dirs],
+                       "items": _fingerprint(it.key for it in items)})
     return Path(base) / f"{embed_cfg.get('embedder', 'dlib-resnet')}-{tag}"
 
 
@@ -510,24 +506,27 @@ def extract_features(items: Sequence[Item], embed_cfg: dict, cache_base: str | o
         embed_cfg: the ``embed`` config section.
         cache_base: folder under which the cache folder (`cache_folder`) lives.
         run_cfg: the ``run`` section (workers, shards, overwrite, ...).
-        views: view spec tokens; decide whether the real image and which renders are embedded.
+        views: view spec tokens of every variant; rendered views are embedded (all of them) only
+            when some token asks for them.
         render_dirs: render output folders whose index CSVs list the rendered views.
     Returns:
         Extraction; `complete` is False when other shards (array jobs) are still unfinished.
     """
     render_dirs = list(render_dirs or [])
-    real = needs_real(views)
-    tokens = [t for t in views if t != REAL]
-    if tokens and not render_dirs:
+    if needs_renders(views) and not render_dirs:
         raise ConfigError(f"view spec {'+'.join(views)} needs rendered views: set io.renders to the "
                           "render output folder of these images")
+    if not needs_renders(views):
+        render_dirs = []  # real images only: the render folders play no part (nor in the cache key)
     from .embed import check_embed_config
 
     check_embed_config(embed_cfg)
     items = sorted(items, key=lambda it: it.key)
-    cache = cache_folder(cache_base, embed_cfg, items, real, render_dirs, tokens)
-    stage = FeatureStage({"embed": dict(embed_cfg), "real": real, "render_dirs": render_dirs,
-                          "render_views": tokens})
+    cache = cache_folder(cache_base, embed_cfg, items, render_dirs)
+    # the real image and every rendered view are embedded, whichever the variants ask for, so one
+    # cache serves every pooling variant (the real view costs 1 of ~6 embeddings per image)
+    stage = FeatureStage({"embed": dict(embed_cfg), "real": True, "render_dirs": render_dirs,
+                          "render_views": ["all"] if render_dirs else []})
     summary = run_job(stage, list(items), cache, run_cfg, progress=progress)
     plan = json.loads((cache / "shards" / "plan.json").read_text())
     done = sorted((cache / "shards").glob("shard-*.done.json"))
