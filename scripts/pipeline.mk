@@ -1,7 +1,9 @@
-# A Makefile pipeline over one dataset: make -f scripts/pipeline.mk DATA=/data/lfw WORKERS=8
+# A Makefile pipeline over one LFW-style dataset (images/<Name>/<Name>_NNNN.jpg + a pairs file):
+#   make -f scripts/pipeline.mk DATA=/data/lfw/images PAIRS=/data/lfw/pairsDevTest.txt WORKERS=8
 # Every step is resumable, so `make` after an interruption continues where it stopped; the
 # stamp files only mark completed steps.
 DATA     ?= $(error set DATA=folder of images)
+PAIRS    ?= $(error set PAIRS=pairs file of the evaluation protocol)
 OUT      ?= pipeline-out
 WORKERS  ?= $(shell nproc)
 RUN      := --workers $(WORKERS) --log-json
@@ -23,6 +25,8 @@ $(OUT)/render.stamp: $(OUT)/manifest.txt $(OUT)/landmarks.stamp $(OUT)/tables.st
 	    --tables $(OUT)/tables --out $(OUT)/renders $(RUN) && touch $@
 
 $(OUT)/evaluate.stamp: $(OUT)/render.stamp
-	facesynth evaluate --config configs/evaluate.yaml --set io.renders=$(OUT)/renders --out $(OUT)/report $(RUN) && touch $@
+	facesynth evaluate --config configs/evaluate.yaml --images $(DATA) --renders $(OUT)/renders \
+	    --set evaluate.pairs=$(PAIRS) --set "evaluate.variants=[real, real+aligned, all]" \
+	    --out $(OUT)/report $(RUN) && touch $@
 
 .PHONY: all
