@@ -62,6 +62,7 @@ def test_shared_ground_truth_files(gt_dir):
     ("version: 1\nn_points: 1\n{\n1 2\n", "closing"),
     ("1 2\nfoo bar\n", "not numbers"),
     ("1 2 3\n", "2 values"),
+    ("1 2 3\n4\n", "2 values"),  # an even count of numbers is not enough: two per line
     ("# only a comment\n", "no points"),
     ("1 nan\n", "non-finite"),
 ])
