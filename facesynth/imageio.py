@@ -18,32 +18,30 @@ from .errors import ItemError
 DEFAULT_MAX_PIXELS = 100_000_000  # refuse decompression bombs (e.g. a 30000x30000 PNG)
 
 
+def _header(data: bytes) -> tuple[tuple[int, int] | None, bool, int]:
+    """((width, height) or None if unknown, has an alpha channel, EXIF orientation 1-8) from
+    the file header, without decoding the pixels (one PIL open)."""
+    import io
+
+    from PIL import Image
+
+    Image.MAX_IMAGE_PIXELS = None  # we apply our own limit in decode_image
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            size = im.size
+            try:
+                alpha = im.mode in ("RGBA", "LA", "PA") or (im.mode == "P" and "transparency" in im.info)
+                orientation = int(im.getexif().get(0x0112, 1) or 1)
+            except Exception:
+                alpha, orientation = False, 1
+            return size, alpha, orientation
+    except Exception:
+        return None, False, 1
+
+
 def image_size(data: bytes) -> tuple[int, int] | None:
     """(width, height) from the file header without decoding the pixels; None if unknown."""
-    import io
-
-    from PIL import Image
-
-    Image.MAX_IMAGE_PIXELS = None  # we apply our own limit below
-    try:
-        with Image.open(io.BytesIO(data)) as im:
-            return im.size
-    except Exception:
-        return None
-
-
-def _alpha_and_orientation(data: bytes) -> tuple[bool, int]:
-    """(has an alpha channel, EXIF orientation 1-8) from the header."""
-    import io
-
-    from PIL import Image
-
-    try:
-        with Image.open(io.BytesIO(data)) as im:
-            alpha = im.mode in ("RGBA", "LA", "PA") or (im.mode == "P" and "transparency" in im.info)
-            return alpha, int(im.getexif().get(0x0112, 1) or 1)
-    except Exception:
-        return False, 1
+    return _header(data)[0]
 
 
 def _apply_orientation(img: np.ndarray, orientation: int) -> np.ndarray:
@@ -62,12 +60,11 @@ def decode_image(data: bytes, name: str = "<bytes>", max_pixels: int = DEFAULT_M
     """
     if len(data) == 0:
         raise ItemError("empty_file", f"{name}: file is empty (0 bytes)")
-    size = image_size(data)
+    size, alpha, orientation = _header(data)
     if size is not None and size[0] * size[1] > max_pixels:
         raise ItemError("too_large", f"{name}: {size[0]}x{size[1]} pixels exceeds the limit of "
                         f"{max_pixels} (image.max_pixels)")
     buf = np.frombuffer(data, np.uint8)
-    alpha, orientation = _alpha_and_orientation(data)
     if alpha:
         img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
         if img is not None:
