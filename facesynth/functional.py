@@ -297,7 +297,8 @@ class Symmetry:
         P, n: float32 (N, 3) their 3D points (mm) and unit normals facing the table camera.
         nP, PP: float32 (N,) n.P and |P|^2 (so the per-input work is a few mat-vecs).
         keep: float32 (N,) 1 far from the eyes, smoothly to 0 at the (mirrored) eye mask.
-        both: float32 (2N, 1, 3) `P` followed by its mirror image (x -> -x).
+        both: float32 (L, 1, 3) `P`, its mirror image (x -> -x), then padding to a multiple
+            of BOTH_ROW points (`_both`).
         keep_map: float32 (H, W) keep on every pixel, 0 where no mirroring is allowed (eye
             regions, pixels without a valid mirror); keep_map_face: the same, restricted to
             face pixels whose mirror is a face pixel (``face`` context).
@@ -487,6 +488,19 @@ def _box_corners(P: np.ndarray) -> np.ndarray:
     return c.reshape(8, 1, 3)
 
 
+BOTH_ROW = 256  # remap-map row length of `Symmetry.both`
+
+
+def _both(P: np.ndarray) -> np.ndarray:
+    """float32 (L, 1, 3): P (N, 3), its mirror image (x -> -x), then copies of P[0] up to a
+    multiple of BOTH_ROW points (so the projected points reshape into a remap map)."""
+    both = np.concatenate([P, P * np.array([-1.0, 1.0, 1.0], np.float32)])
+    pad = (-len(both)) % BOTH_ROW
+    if pad:
+        both = np.concatenate([both, np.repeat(P[:1], pad, 0)])
+    return np.ascontiguousarray(both.reshape(-1, 1, 3), np.float32)
+
+
 def _symmetry(table: LookupTable, eye_feather: float, mirror_tol: float,
               regions=SYMMETRY_REGIONS) -> Symmetry | None:
     H, W = table.U.shape[:2]
@@ -542,8 +556,7 @@ def _symmetry(table: LookupTable, eye_feather: float, mirror_tol: float,
                     P=np.ascontiguousarray(P), n=np.ascontiguousarray(n),
                     nP=(n * P).sum(1).astype(np.float32), PP=(P * P).sum(1).astype(np.float32),
                     keep=keep.reshape(-1)[flat].astype(np.float32),
-                    both=np.ascontiguousarray(np.concatenate([P, P * np.array([-1.0, 1.0, 1.0], np.float32)])
-                                              .reshape(-1, 1, 3)),
+                    both=_both(P),
                     keep_map=keep, keep_map_face=keep_face, mirror_xy=np.ascontiguousarray(mxy),
                     occluders=np.ascontiguousarray(occ, np.float32), occluder_box=_box_corners(occ.reshape(-1, 3)),
                     grid=grid)
@@ -692,13 +705,18 @@ def _smoothstep(e0: float, e1: float, x: np.ndarray) -> np.ndarray:
     return t * t * (3.0 - 2.0 * t)
 
 
-def _facing(sym: Symmetry, C: np.ndarray) -> np.ndarray:
-    """cos of the angle between each point's normal and its direction to camera centre C."""
+def _facing(sym, C: np.ndarray) -> np.ndarray:
+    """float32 (N,) cos of the angle between each point's normal and its direction to the
+    camera centre C (3,)."""
     C = np.asarray(C, np.float32)
-    nC = sym.n @ C
-    PC = sym.P @ C
-    d2 = np.maximum(float(C @ C) - 2.0 * PC + sym.PP, 1e-6)
-    return (nC - sym.nP) / np.sqrt(d2)
+    d2 = sym.P @ (-2.0 * C)
+    d2 += sym.PP
+    d2 += float(C @ C)
+    np.maximum(d2, 1e-6, out=d2)
+    cos = sym.n @ C
+    cos -= sym.nP
+    cos /= np.sqrt(d2, out=d2)
+    return cos
 
 
 def _hidden_depth(sym: Symmetry, M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -727,13 +745,15 @@ def _hidden_depth(sym: Symmetry, M: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     # hidden only if the whole 3x3 neighbourhood is nearer: a cell on the silhouette holds
     # both the occluder's edge and what is seen just beside it
     zb = cv2.dilate(zb, np.ones((3, 3), np.uint8))
-    zb = np.pad(zb, 1, constant_values=1e9).reshape(-1)  # a ring of "nothing hides" cells
     qp = cv2.transform(sym.both, Mg)  # the points and their mirrors in one pass
-    cp = cv2.convertPointsFromHomogeneous(qp).reshape(-1, 2)
-    cp += 1.0
-    ci = np.clip(cp, 0, g + 1, out=cp).astype(np.int32)  # outside the grid -> the ring
-    d = qp[:, 0, 2] - zb[ci[:, 1] * (g + 2) + ci[:, 0]]
+    cp = cv2.convertPointsFromHomogeneous(qp)
+    cp -= np.float32(0.5)  # nearest-neighbour remap rounds; the splat above truncated
+    # look the cells up with a nearest remap (4x cheaper than numpy indexing) on rows of
+    # BOTH_ROW points; cells outside the grid read the border value "nothing hides here"
+    z = cv2.remap(zb, cp.reshape(-1, BOTH_ROW, 2), None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                  borderValue=1e9)
     n = len(sym.P)
+    d = qp[:2 * n, 0, 2] - z.reshape(-1)[:2 * n]
     return d[:n], d[n:]
 
 
@@ -774,16 +794,26 @@ def soft_symmetry(view: np.ndarray, cam_center: np.ndarray, sym: Symmetry, param
     """
     H, W = view.shape[:2]
     w = symmetry_weights(sym, cam_center, params, M)
-    if not (w > 1.0 / 512).any():
+    on = w > 1.0 / 512
+    if not on.any():
         return view
     small = np.zeros(sym.small[0] * sym.small[1], np.float32)
-    small[sym.idx] = w
+    small[sym.idx] = np.where(on, w, 0)  # weights below 1/512 would not change a uint8 pixel
     wmap = cv2.resize(small.reshape(sym.small), (W, H), interpolation=cv2.INTER_LINEAR)
-    wmap = cv2.GaussianBlur(wmap, (5, 5), 1.2)
-    wmap *= sym.keep_map_face if face_only else sym.keep_map
-    mirrored = cv2.remap(view, sym.mirror_xy, None, cv2.INTER_NEAREST)
+    # only the box around the weighted pixels changes (often a small part of the view): the
+    # upsampling spreads a cell by < 1 cell, the 5x5 blur by 2 px, so a margin of 2 cells + 2 px
+    # of zeros makes the blur inside the box exact
+    cells = sym.idx[on]
+    st, W2 = SYMMETRY_STRIDE, sym.small[1]
+    m = 2 * st + 2
+    y0, y1 = max(0, int(cells.min() // W2) * st - m), min(H, int(cells.max() // W2) * st + m + 1)
+    x0, x1 = max(0, int((cells % W2).min()) * st - m), min(W, int((cells % W2).max()) * st + m + 1)
+    box = (slice(y0, y1), slice(x0, x1))
+    wmap = cv2.GaussianBlur(wmap[box], (5, 5), 1.2)
+    wmap *= (sym.keep_map_face if face_only else sym.keep_map)[box]
+    mirrored = cv2.remap(view, sym.mirror_xy[box], None, cv2.INTER_NEAREST)
     # (view * (1 - w) + mirrored * w) / 1: exactly `view` where w == 0 (the eyes)
-    cv2.blendLinear(view, mirrored, 1.0 - wmap, wmap, dst=view)
+    view[box] = cv2.blendLinear(view[box], mirrored, 1.0 - wmap, wmap)
     return view
 
 

@@ -178,6 +178,27 @@ def test_soft_symmetry_never_touches_the_eyes(scene, frontal):
     assert (a != b).any(2).mean() < 0.01
 
 
+def test_soft_symmetry_box_equals_the_full_frame_blend(scene, frontal):
+    """soft_symmetry blends only the box around the weighted pixels: the result is the
+    full-frame blend (upsample, blur, keep map, mirror, blend) computed the plain way."""
+    t_in, img, lm = input_view(scene, 35.0)
+    pt = F.prepare_table(frontal)
+    cam = camera.estimate_camera(lm, frontal, t_in.K)
+    view = F.render_view(F.prepare_source(img), cam.P, pt)
+    sym, params = pt.symmetry, F.SymmetryParams()
+    w = F.symmetry_weights(sym, cam.center, params, cam.P)
+    small = np.zeros(sym.small[0] * sym.small[1], np.float32)
+    small[sym.idx] = np.where(w > 1.0 / 512, w, 0)
+    H, W = view.shape[:2]
+    wmap = cv2.GaussianBlur(cv2.resize(small.reshape(sym.small), (W, H), interpolation=cv2.INTER_LINEAR), (5, 5), 1.2)
+    wmap *= sym.keep_map
+    mirrored = cv2.remap(view, sym.mirror_xy, None, cv2.INTER_NEAREST)
+    expected = cv2.blendLinear(view, mirrored, 1.0 - wmap, wmap)
+    got = F.soft_symmetry(view.copy(), cam.center, sym, params, M=cam.P)
+    assert (got != view).any()
+    np.testing.assert_array_equal(got, expected)
+
+
 def test_symmetry_mirror_pixels(frontal):
     """The mirror pixel of a frontal view is (about) the horizontally mirrored pixel."""
     s = F.prepare_table(frontal).symmetry
