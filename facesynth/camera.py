@@ -9,6 +9,7 @@ degrees, so a table baked at (yaw, pitch, roll) has exactly that camera pose.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -110,11 +111,14 @@ def pose_angles(R: np.ndarray) -> tuple[float, float, float]:
 
     Pitch is in [-90, 90]; yaw and roll in (-180, 180].
     """
-    A = _R_FRONT @ np.asarray(R, np.float64)  # _R_FRONT is its own inverse
-    pitch = np.degrees(np.arcsin(np.clip(A[2, 1], -1.0, 1.0)))
-    yaw = np.degrees(np.arctan2(-A[2, 0], A[2, 2]))
-    roll = np.degrees(np.arctan2(-A[0, 1], A[1, 1]))
-    return float(yaw), float(pitch), float(roll)
+    # A = _R_FRONT @ R (_R_FRONT = diag(1, -1, -1) is its own inverse); plain floats: this runs
+    # several times per rendered image
+    (a00, a01, _), (a10, a11, _), (a20, a21, a22) = np.asarray(R, np.float64).tolist()
+    a10, a11, a20, a21, a22 = -a10, -a11, -a20, -a21, -a22
+    pitch = math.degrees(math.asin(min(1.0, max(-1.0, a21))))
+    yaw = math.degrees(math.atan2(-a20, a22))
+    roll = math.degrees(math.atan2(-a01, a11))
+    return yaw, pitch, roll
 
 
 def fit_mask(landmarks2d: np.ndarray, landmarks3d: np.ndarray, visible: np.ndarray | None = None) -> np.ndarray:
@@ -176,10 +180,10 @@ def estimate_camera(landmarks2d: np.ndarray, table_or_landmarks3d, K: np.ndarray
     R = cv2.Rodrigues(rvec)[0]
     t = tvec.reshape(3)
     cam = Camera(K=K, R=R, t=t, n_points=n)
-    proj = cam.project(L3[ok])
-    err_px = float(np.mean(np.hypot(*(proj - L2[ok]).T)))
+    proj = cv2.projectPoints(obj, rvec, tvec, K, None)[0].reshape(-1, 2)
+    err_px = float(np.linalg.norm(proj - img.reshape(-1, 2), axis=1).mean())
     box = L2[np.isfinite(L2).all(1)]
-    diag = float(np.hypot(*(box.max(0) - box.min(0)))) if len(box) else 0.0
+    diag = math.dist(box.min(0).tolist(), box.max(0).tolist()) if len(box) else 0.0
     norm = max(ibug.interocular(L2), 0.25 * diag, 1e-6)
     cam.error = err_px / norm
     cam.yaw, cam.pitch, cam.roll = pose_angles(R)

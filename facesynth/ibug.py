@@ -8,6 +8,8 @@ in a frontal photo.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 N_LANDMARKS = 68
@@ -68,8 +70,8 @@ def flip_landmarks(points: np.ndarray, width: int) -> np.ndarray:
 
 def interocular(points: np.ndarray) -> float:
     """Distance (pixels) between the outer eye corners 36 and 45 of (68, 2) points."""
-    p = np.asarray(points, np.float64)
-    return float(np.hypot(*(p[LEFT_EYE_OUTER] - p[RIGHT_EYE_OUTER])))
+    p = np.asarray(points)
+    return math.dist(p[LEFT_EYE_OUTER].tolist(), p[RIGHT_EYE_OUTER].tolist())
 
 
 # Reference layout for in-plane alignment, in units of the aligned image's side (x right,
