@@ -154,19 +154,22 @@ def _shrink(img: np.ndarray, k: int) -> np.ndarray:
     return cv2.resize(img[:hk * k, :wk * k], (wk, hk), interpolation=cv2.INTER_AREA)
 
 
-def fill_masked(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
+SHRINK = 8  # the factor of the small copies the fills are computed on
+
+
+def fill_masked(image: np.ndarray, mask: np.ndarray, return_small: bool = False):
     """Copy of `image` whose `mask` pixels are replaced by a smooth fill from the valid
-    neighbourhood (Telea inpainting on a 1/8-size copy, upsampled): cheap, and what is filled
-    is background far from the face."""
+    neighbourhood (Telea inpainting on a 1/SHRINK-size copy, upsampled): cheap, and what is
+    filled is background far from the face. With `return_small`, also that filled small copy
+    (the smooth out-of-image fill reuses it)."""
     h, w = image.shape[:2]
-    k = 8
-    small = _shrink(image, k)
-    smask = (_shrink(mask, k) > 0).astype(np.uint8)
+    small = _shrink(image, SHRINK)
+    smask = (_shrink(mask, SHRINK) > 0).astype(np.uint8)
     small = cv2.inpaint(small, smask, 2, cv2.INPAINT_TELEA)
     fill = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
     out = image.copy()
     cv2.copyTo(fill, mask, out)
-    return out
+    return (out, small) if return_small else out
 
 
 def _sampling(img: np.ndarray, interpolation: str) -> np.ndarray:
@@ -192,17 +195,19 @@ def prepare_source(image: np.ndarray, interpolation: str = "cubic", fill: str = 
     """
     if fill not in FILLS:
         raise ValueError(f"fill must be one of {FILLS}, got {fill!r}")
+    small = None
     if black_borders:
         mask = black_border_mask(image, black_threshold)
         if mask is not None:
-            image = fill_masked(image, mask)
+            image, small = fill_masked(image, mask, return_small=True)
     return Source(_sampling(image, interpolation),
-                  functools.partial(_pad_image, image, interpolation, fill, pad, fade, fill_value))
+                  functools.partial(_pad_image, image, interpolation, fill, pad, fade, fill_value, small))
 
 
 def _pad_image(image: np.ndarray, interpolation: str, fill: str, pad: float, fade: float,
-               fill_value) -> tuple[np.ndarray, int, int, tuple]:
-    """(padded image in the sampling dtype, pad px, cv2 border mode, border colour)."""
+               fill_value, small: np.ndarray | None = None) -> tuple[np.ndarray, int, int, tuple]:
+    """(padded image in the sampling dtype, pad px, cv2 border mode, border colour).
+    `small`: the image shrunk by SHRINK when already at hand (`fill_masked`)."""
     h, w = image.shape[:2]
     p = max(2, int(math.ceil(pad * max(h, w)))) if fill in ("smooth", "reflect") else 2
     if fill == "constant":
@@ -218,22 +223,25 @@ def _pad_image(image: np.ndarray, interpolation: str, fill: str, pad: float, fad
     # smooth: blur a 1/8 copy of the mirror (cheap; a blurred colour field is smooth anyway),
     # then blend sharp -> blurred over a band of f px around the image
     H, W = mirror.shape[:2]
-    k = 8
-    small = _shrink(image, k)
+    k = SHRINK
+    if small is None:
+        small = _shrink(image, k)
     sp = max(1, int(round(p / k)))
     small = cv2.copyMakeBorder(small, sp, sp, sp, sp, cv2.BORDER_REFLECT_101)
     small = cv2.GaussianBlur(small, (0, 0), sigmaX=1.5)
     out = cv2.resize(small, (W, H), interpolation=cv2.INTER_LINEAR)
+    out[p:p + h, p:p + w] = image
+    out = _sampling(out, interpolation)
     f = min(p, max(1, int(round(fade * max(h, w)))))
     wa, wb = _fade_weights(h, w, f)
     o = p - f  # the band's origin in the padded frame
-    # blend the four strips of the band around the photo; the photo itself is copied as is
+    # blend the four strips of the band around the photo (in the sampling dtype: OpenCV's
+    # float blend is 3x faster than its uint8 one); the photo itself is copied as is
     for ys, xs in ((slice(0, f), slice(0, w + 2 * f)), (slice(h + f, h + 2 * f), slice(0, w + 2 * f)),
                    (slice(f, h + f), slice(0, f)), (slice(f, h + f), slice(w + f, w + 2 * f))):
         dst = (slice(ys.start + o, ys.stop + o), slice(xs.start + o, xs.stop + o))
-        out[dst] = cv2.blendLinear(mirror[dst], out[dst], wa[ys, xs], wb[ys, xs])
-    out[p:p + h, p:p + w] = image
-    return _sampling(out, interpolation), p, cv2.BORDER_REPLICATE, (0.0, 0.0, 0.0)
+        out[dst] = cv2.blendLinear(mirror[dst].astype(out.dtype), out[dst], wa[ys, xs], wb[ys, xs])
+    return out, p, cv2.BORDER_REPLICATE, (0.0, 0.0, 0.0)
 
 
 def flip_input(image: np.ndarray, landmarks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
