@@ -131,7 +131,7 @@ def fit_mask(landmarks2d: np.ndarray, landmarks3d: np.ndarray, visible: np.ndarr
 
 def estimate_camera(landmarks2d: np.ndarray, table_or_landmarks3d, K: np.ndarray,
                     visible: np.ndarray | None = None, max_error: float | None = None,
-                    guess: Camera | None = None) -> Camera:
+                    guess: Camera | None = None, refine: bool = True) -> Camera:
     """Fit R, t of the input camera with fixed intrinsics (paper Sec. III-B).
 
     Args:
@@ -144,6 +144,9 @@ def estimate_camera(landmarks2d: np.ndarray, table_or_landmarks3d, K: np.ndarray
         max_error: when given, raise ItemError ``bad_pose_fit`` if the normalized reprojection
             error exceeds it (or the fit is degenerate).
         guess: start LM refinement from this camera instead of solving from scratch.
+        refine: run the LM refinement (minimizing the reprojection error); False gives the
+            global SQPnP solution alone (a quarter of the cost: enough to tell the face's side
+            and to start LM fits of other shapes from).
     Returns:
         Camera with pose angles, error = mean reprojection error / inter-ocular distance
         (floored at a quarter of the landmarks' bounding-box diagonal so that near-profile
@@ -176,7 +179,8 @@ def estimate_camera(landmarks2d: np.ndarray, table_or_landmarks3d, K: np.ndarray
             found, rvec, tvec = cv2.solvePnP(obj, img, K, None, flags=cv2.SOLVEPNP_EPNP)
         if not found:
             raise ItemError("bad_pose_fit", "solvePnP found no pose")
-    rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, None, rvec, tvec)
+    if refine or guess is not None:
+        rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, None, rvec, tvec)
     R = cv2.Rodrigues(rvec)[0]
     t = tvec.reshape(3)
     cam = Camera(K=K, R=R, t=t, n_points=n)

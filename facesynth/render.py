@@ -315,6 +315,9 @@ class ItemRender:
     image_size: tuple
 
 
+NEAR_VIEW_MARGIN = 6.0  # degrees: see Renderer.render
+
+
 class Renderer:
     """Worker-side state: the prepared tables, grouped by pose and shape, and the settings.
 
@@ -387,10 +390,11 @@ class Renderer:
         cam_mod.check_camera(cam, L3[np.isfinite(L3).all(1)], s.max_pose_error)
         return cam
 
-    def fit_frontal(self, landmarks: np.ndarray, shape: int, K: np.ndarray) -> cam_mod.Camera:
-        """PnP from scratch on the landmarks the shape's frontal-most table sees (no checks)."""
+    def fit_frontal(self, landmarks: np.ndarray, shape: int, K: np.ndarray, refine: bool = True) -> cam_mod.Camera:
+        """PnP from scratch on the landmarks the shape's frontal-most table sees (no checks);
+        `refine=False`: the SQPnP solution without LM refinement."""
         t = self.by_shape[shape][0]
-        return cam_mod.estimate_camera(landmarks, t.landmarks3d, K, visible=t.landmarks_visible)
+        return cam_mod.estimate_camera(landmarks, t.landmarks3d, K, visible=t.landmarks_visible, refine=refine)
 
     def targets(self, abs_yaw: float) -> list[tuple]:
         """Target poses for an input of |yaw| `abs_yaw` (baked side)."""
@@ -426,7 +430,13 @@ class Renderer:
         h, w = image.shape[:2]
         K = self.intrinsics(w, h)
         first_shape = self.shapes[0]
-        cam0 = self.fit_frontal(lm, first_shape, K)  # enough to tell the side
+        # the global SQPnP pose (no LM) tells the side and starts each used shape's LM fit; LM
+        # refines it only when its |yaw| is near a near_view rule's bound, so the targets are
+        # chosen on the refined yaw (SQPnP and LM differ by < 2 deg on 99 % of LFW, 5 at most)
+        cam0 = self.fit_frontal(lm, first_shape, K, refine=False)
+        if self.fixed_targets is None and any(abs(abs(cam0.yaw) - float(r["max_yaw"])) < NEAR_VIEW_MARGIN
+                                              for r in s.near_view):
+            cam0 = self.fit_frontal(lm, first_shape, K)
         flipped = s.flip == "auto" and F.should_flip(cam0.yaw, self.baked_side)
         if flipped:
             image, lm = F.flip_input(image, lm)
@@ -435,10 +445,9 @@ class Renderer:
             fx = np.diag([-1.0, 1.0, 1.0])
             guess = cam_mod.Camera(K=K, R=fx @ cam0.R @ fx, t=fx @ cam0.t)
             guess.yaw, guess.pitch, guess.roll = cam_mod.pose_angles(guess.R)
-            cams = {}
         else:
             guess = cam0
-            cams = {first_shape: self.fit(lm, first_shape, K, first=cam0)}
+        cams = {}
 
         def camera_for(shape: int) -> cam_mod.Camera:
             if shape not in cams:

@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 
 from facesynth import camera, pts, render
+from facesynth import functional as F
 from facesynth.config import load_config
 from facesynth.imageio import decode_image
 from facesynth.runner import RUN_SCHEMA
@@ -137,6 +138,17 @@ def test_flip_near_view_and_pose(scene, tables_dir):
     assert [v.pose[0] for v in fixed.render(img, lm, "k").views] == [0.0, 75.0]
     with pytest.raises(Exception, match="not among the baked"):
         render.Renderer.from_folder(tables_dir, render.RenderSettings(targets=[30]))
+
+
+@pytest.mark.parametrize("yaw, n_views", [(12.0, 6), (18.0, 4), (37.0, 4), (43.0, 3)])
+def test_near_view_choice_next_to_a_rule_bound(scene, tables_dir, yaw, n_views):
+    """Inputs a few degrees from the 15 / 40 degree bounds get the targets of their refined
+    yaw (the unrefined SQPnP pose alone decides only far from a bound)."""
+    r = render.Renderer.from_folder(tables_dir)
+    img, lm = photo(scene, yaw)
+    out = r.render(img, lm, "k")
+    want = F.near_view_targets(abs(out.camera.yaw), [p[0] for p in r.poses])
+    assert [v.pose[0] for v in out.views if v.pose] == want and len(out.views) == n_views
 
 
 def test_shape_choice_is_deterministic(tables_dir):
