@@ -117,9 +117,13 @@ def black_border_mask(image: np.ndarray, threshold: int = 10, grow: int = 2, wea
     `reach` px into pixels <= `weak` (the JPEG noise at a wedge's edge), plus the pixels <=
     `weak` of the outermost 2 px (thin seams along the border), dilated by `grow` px.
     """
-    strong = cv2.inRange(image, (0, 0, 0), (threshold, threshold, threshold))
-    if not (strong[0].any() or strong[-1].any() or strong[:, 0].any() or strong[:, -1].any()):
+    # no dark pixel on the border: no wedge (checked on the border alone: most photos stop here)
+    edge = np.concatenate([image[0], image[-1], image[:, 0], image[:, -1]])
+    if not (edge.max(1) <= threshold).any():
         return None
+    b, g, r = cv2.split(image)
+    brightest = cv2.max(cv2.max(b, g), r)  # a pixel is dark when its brightest channel is
+    strong = cv2.threshold(brightest, threshold, 255, cv2.THRESH_BINARY_INV)[1]
     # connected components on a max-pooled half-resolution copy (4x cheaper; thin strips survive)
     half = np.ascontiguousarray(cv2.dilate(strong, np.ones((2, 2), np.uint8))[::2, ::2])
     n, labels = cv2.connectedComponents(half, connectivity=8)
@@ -131,7 +135,7 @@ def black_border_mask(image: np.ndarray, threshold: int = 10, grow: int = 2, wea
         return None
     h, w = strong.shape
     mask = cv2.resize(mask, (w, h), interpolation=cv2.INTER_NEAREST) & strong
-    dark = cv2.inRange(image, (0, 0, 0), (weak, weak, weak))
+    dark = cv2.threshold(brightest, weak, 255, cv2.THRESH_BINARY_INV)[1]
     mask = cv2.dilate(mask, np.ones((2 * reach + 1, 2 * reach + 1), np.uint8)) & dark | mask
     # the funnelling warp also leaves thin dark seams along the border (values just above
     # `threshold`): dark pixels of the outermost 2 px count too
