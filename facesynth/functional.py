@@ -28,7 +28,44 @@ import numpy as np
 from . import ibug
 from .tables import REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_NONE, LookupTable
 
+try:  # the optional fused kernel (C, AVX2 + FMA; built by setup.py when a compiler is there)
+    from . import _warp as _kernel
+except ImportError:  # pragma: no cover - depends on the build
+    _kernel = None
+
 INTERPOLATIONS = {"cubic": cv2.INTER_CUBIC, "linear": cv2.INTER_LINEAR}
+KERNELS = ("auto", "opencv")
+# fills whose beyond-the-pad border is a clamp (what the fused kernel does)
+_KERNEL_FILLS = ("smooth", "replicate", "constant")
+
+
+def kernel_available() -> bool:
+    """Whether the fused cubic kernel (facesynth._warp) is built and this CPU runs it."""
+    return _kernel is not None and bool(_kernel.AVAILABLE)
+
+
+def _use_kernel(kernel: str, interpolation: str, source: Source) -> bool:
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
+    return kernel == "auto" and interpolation == "cubic" and source.fill in _KERNEL_FILLS and kernel_available()
+
+
+def sample_cubic(source: Source, U: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """The fused kernel: project float32 (h, w, 3) points U with the (3, 4) matrix M (into the
+    photo's pixels) and sample the photo there (cubic, rounded): uint8 (h, w, 3). Builds the
+    padded copy only when a sample's footprint leaves the photo."""
+    h, w = U.shape[:2]
+    n = h * w
+    out = np.empty((h, w, 3), np.uint8)
+    U = np.ascontiguousarray(U, np.float32)
+    M = np.ascontiguousarray(M, np.float64)
+    base = source.base4
+    H, W = base.shape[:2]
+    done = _kernel.cubic(U, M, base, H, W, None, 0, 0, 0, 0, out)
+    if done < n:
+        pad4 = source.image4
+        _kernel.cubic(U, M, base, H, W, pad4, pad4.shape[0], pad4.shape[1], source.pad, done, out)
+    return out
 FILLS = ("smooth", "reflect", "replicate", "constant")
 CONTEXTS = ("head+background", "face")
 
@@ -45,31 +82,57 @@ DEFAULT_NEAR_VIEW = (
 class Source:
     """An input image ready to be sampled by every view.
 
-    The padded copy for the out-of-image fill is built only when a view or the aligned view
-    actually samples outside the photo (on centred crops such as LFW most views do not).
+    Everything is built on first use: the sampling copies for OpenCV (`base`, `image`) or for
+    the fused kernel (`base4`, `image4`), and the padded copy for the out-of-image fill only
+    when a view or the aligned view samples outside the photo (on centred crops such as LFW
+    many views do not).
 
     Attributes:
-        base: (H, W, 3) the photo (black-border wedges filled), float32 for cubic, uint8 for
-            linear: the dtype OpenCV's remap is fastest with for that interpolation.
+        photo: uint8 (H, W, 3) BGR, the photo with its black-border wedges filled.
         width, height: its size.
-        image, pad, border, border_value (built on first use): the (H + 2 pad, W + 2 pad, 3)
-            padded copy, the pad width, and the cv2 border mode (and colour) beyond it.
+        base: (H, W, 3) the photo in OpenCV's sampling dtype: float32 for cubic, uint8 for
+            linear (what cv2.remap is fastest with for that interpolation).
+        image, pad, border, border_value: the (H + 2 pad, W + 2 pad, 3) padded copy in that
+            dtype, the pad width, and the cv2 border mode (and colour) beyond it.
+        base4, image4: uint8 BGRA copies of the photo and the padded copy (the fused kernel's
+            input: one 16-byte load per footprint row).
     """
 
-    def __init__(self, base: np.ndarray, build_padded):
-        self.base = base
-        self.height, self.width = base.shape[:2]
+    def __init__(self, photo: np.ndarray, build_padded, interpolation: str = "cubic", fill: str = "smooth"):
+        self.photo = photo
+        self.height, self.width = photo.shape[:2]
+        self.interpolation = interpolation
+        self.fill = fill
         self._build = build_padded
         self._padded = None
+        self._cache: dict[str, np.ndarray] = {}
 
     def _get(self) -> tuple:
         if self._padded is None:
             self._padded = self._build()
         return self._padded
 
+    def _cached(self, name: str, make) -> np.ndarray:
+        a = self._cache.get(name)
+        if a is None:
+            a = self._cache[name] = make()
+        return a
+
+    @property
+    def base(self) -> np.ndarray:
+        return self._cached("base", lambda: _sampling(self.photo, self.interpolation))
+
     @property
     def image(self) -> np.ndarray:
-        return self._get()[0]
+        return self._cached("image", lambda: _sampling(self._get()[0], self.interpolation))
+
+    @property
+    def base4(self) -> np.ndarray:
+        return self._cached("base4", lambda: cv2.cvtColor(self.photo, cv2.COLOR_BGR2BGRA))
+
+    @property
+    def image4(self) -> np.ndarray:
+        return self._cached("image4", lambda: cv2.cvtColor(self._get()[0], cv2.COLOR_BGR2BGRA))
 
     @property
     def pad(self) -> int:
@@ -204,26 +267,25 @@ def prepare_source(image: np.ndarray, interpolation: str = "cubic", fill: str = 
         mask = black_border_mask(image, black_threshold)
         if mask is not None:
             image, small = fill_masked(image, mask, return_small=True)
-    return Source(_sampling(image, interpolation),
-                  functools.partial(_pad_image, image, interpolation, fill, pad, fade, fill_value, small))
+    return Source(image, functools.partial(_pad_image, image, fill, pad, fade, fill_value, small), interpolation, fill)
 
 
-def _pad_image(image: np.ndarray, interpolation: str, fill: str, pad: float, fade: float,
-               fill_value, small: np.ndarray | None = None) -> tuple[np.ndarray, int, int, tuple]:
-    """(padded image in the sampling dtype, pad px, cv2 border mode, border colour).
+def _pad_image(image: np.ndarray, fill: str, pad: float, fade: float, fill_value,
+               small: np.ndarray | None = None) -> tuple[np.ndarray, int, int, tuple]:
+    """(uint8 padded image, pad px, cv2 border mode, border colour).
     `small`: the image shrunk by SHRINK when already at hand (`fill_masked`)."""
     h, w = image.shape[:2]
     p = max(2, int(math.ceil(pad * max(h, w)))) if fill in ("smooth", "reflect") else 2
     if fill == "constant":
         value = tuple(float(v) for v in fill_value)
         img = cv2.copyMakeBorder(image, p, p, p, p, cv2.BORDER_CONSTANT, value=value)
-        return _sampling(img, interpolation), p, cv2.BORDER_CONSTANT, value
+        return img, p, cv2.BORDER_CONSTANT, value
     if fill == "replicate":
         img = cv2.copyMakeBorder(image, p, p, p, p, cv2.BORDER_REPLICATE)
-        return _sampling(img, interpolation), p, cv2.BORDER_REPLICATE, (0.0, 0.0, 0.0)
+        return img, p, cv2.BORDER_REPLICATE, (0.0, 0.0, 0.0)
     mirror = cv2.copyMakeBorder(image, p, p, p, p, cv2.BORDER_REFLECT_101)
     if fill == "reflect":
-        return _sampling(mirror, interpolation), p, cv2.BORDER_REFLECT_101, (0.0, 0.0, 0.0)
+        return mirror, p, cv2.BORDER_REFLECT_101, (0.0, 0.0, 0.0)
     # smooth: blur a 1/8 copy of the mirror (cheap; a blurred colour field is smooth anyway),
     # then blend sharp -> blurred over a band of f px around the image
     H, W = mirror.shape[:2]
@@ -235,16 +297,16 @@ def _pad_image(image: np.ndarray, interpolation: str, fill: str, pad: float, fad
     small = cv2.GaussianBlur(small, (0, 0), sigmaX=1.5)
     out = cv2.resize(small, (W, H), interpolation=cv2.INTER_LINEAR)
     out[p:p + h, p:p + w] = image
-    out = _sampling(out, interpolation)
     f = min(p, max(1, int(round(fade * max(h, w)))))
     wa, wb = _fade_weights(h, w, f)
     o = p - f  # the band's origin in the padded frame
-    # blend the four strips of the band around the photo (in the sampling dtype: OpenCV's
-    # float blend is 3x faster than its uint8 one); the photo itself is copied as is
+    # blend the four strips of the band around the photo (in float: OpenCV's float blend is 3x
+    # faster than its uint8 one); the photo itself is copied as is
     for ys, xs in ((slice(0, f), slice(0, w + 2 * f)), (slice(h + f, h + 2 * f), slice(0, w + 2 * f)),
                    (slice(f, h + f), slice(0, f)), (slice(f, h + f), slice(w + f, w + 2 * f))):
         dst = (slice(ys.start + o, ys.stop + o), slice(xs.start + o, xs.stop + o))
-        out[dst] = cv2.blendLinear(mirror[dst].astype(out.dtype), out[dst], wa[ys, xs], wb[ys, xs])
+        out[dst] = cv2.convertScaleAbs(cv2.blendLinear(np.float32(mirror[dst]), np.float32(out[dst]), wa[ys, xs],
+                                                       wb[ys, xs]))
     return out, p, cv2.BORDER_REPLICATE, (0.0, 0.0, 0.0)
 
 
@@ -654,7 +716,7 @@ def _to_uint8(img: np.ndarray) -> np.ndarray:
 
 def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context: str = "head+background",
                 interpolation: str = "cubic", background=(0, 0, 0), symmetry=None,
-                cam_center: np.ndarray | None = None, destreak_params=None) -> np.ndarray:
+                cam_center: np.ndarray | None = None, destreak_params=None, kernel: str = "auto") -> np.ndarray:
     """Render the input to the table's view (paper Eq. 1-2).
 
     Args:
@@ -668,6 +730,9 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
         cam_center: float (3,) input camera centre in the model frame (mm).
         destreak_params: None, or `DestreakParams` to wash out streaks on grazing non-face
             pixels (head+background context; needs `cam_center` and a prepared `grazing`).
+        kernel: ``auto`` samples cubic views with the fused kernel (`sample_cubic`) when it is
+            built and the CPU has AVX2/FMA; ``opencv`` always uses cv2.transform + cv2.remap.
+            Both give the same view to within one grey level.
     Returns:
         uint8 (H, W, 3) BGR view.
     """
@@ -675,9 +740,12 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
     H, W = table.size
     if warp is None:
         return np.full((H, W, 3), background, np.uint8)
-    img, maps, border, value = sampling_maps(source, project_table(warp, np.asarray(cam_P, np.float32)))
-    res = cv2.remap(img, maps, None, INTERPOLATIONS[interpolation], borderMode=border, borderValue=value)
-    res = _to_uint8(res)
+    if _use_kernel(kernel, interpolation, source):
+        res = sample_cubic(source, warp.U, cam_P)
+    else:
+        img, maps, border, value = sampling_maps(source, project_table(warp, np.asarray(cam_P, np.float32)))
+        res = cv2.remap(img, maps, None, INTERPOLATIONS[interpolation], borderMode=border, borderValue=value)
+        res = _to_uint8(res)
     if warp.hole is not None:
         cv2.copyTo(np.full_like(res, background), warp.hole, res)  # in place, C++ masked copy
     y0, y1, x0, x1 = warp.box
@@ -859,13 +927,14 @@ def reference_points(size: int, scale: float = 1.0, layout: np.ndarray = ibug.RE
 
 def align_inplane(source: Source, landmarks2d: np.ndarray, size: int = 224, scale: float = 1.0,
                   interpolation: str = "cubic", points=ibug.INNER_FACE,
-                  layout: np.ndarray = ibug.REFERENCE_LAYOUT) -> tuple[np.ndarray, np.ndarray]:
+                  layout: np.ndarray = ibug.REFERENCE_LAYOUT, kernel: str = "auto") -> tuple[np.ndarray, np.ndarray]:
     """In-plane aligned view: similarity transform of the landmarks to the reference layout.
 
     Args:
         source: the prepared input; landmarks2d: float (68, 2) in the original image's pixels.
         size: output side (px); scale: zoom of the layout (see `reference_points`).
         points: landmark indices used for the fit (default: all but the pose-dependent jaw).
+        kernel: as in `render_view` (the aligned view is a warp of a pixel grid).
     Returns:
         (uint8 (size, size, 3) image, float64 (2, 3) transform original image -> output).
     """
@@ -875,6 +944,12 @@ def align_inplane(source: Source, landmarks2d: np.ndarray, size: int = 224, scal
     A = similarity_transform(L[ok], ref[ok])
     # where the output's corners come from: an affine map's samples are inside their hull
     Ai = cv2.invertAffineTransform(A)
+    if _use_kernel(kernel, interpolation, source):
+        # output pixel (x, y, 0) -> photo pixel Ai [x y 1]: a 3x4 matrix whose z column is 0
+        M = np.zeros((3, 4))
+        M[:2, [0, 1, 3]] = Ai
+        M[2, 3] = 1.0
+        return sample_cubic(source, _pixel_points(size), M), A
     corners = np.array([[-1, -1, 1], [size, -1, 1], [-1, size, 1], [size, size, 1]], np.float64) @ Ai.T
     if source.inside(corners.min(0), corners.max(0)):
         res = cv2.warpAffine(source.base, A, (size, size), flags=INTERPOLATIONS[interpolation],
@@ -885,6 +960,15 @@ def align_inplane(source: Source, landmarks2d: np.ndarray, size: int = 224, scal
         res = cv2.warpAffine(source.image, Ap, (size, size), flags=INTERPOLATIONS[interpolation],
                              borderMode=source.border, borderValue=source.border_value)
     return _to_uint8(res), A
+
+
+@functools.lru_cache(maxsize=4)
+def _pixel_points(size: int) -> np.ndarray:
+    """float32 (size, size, 3): (x, y, 0) of every pixel of a size x size image (read-only)."""
+    yy, xx = np.mgrid[0:size, 0:size].astype(np.float32)
+    g = np.ascontiguousarray(np.dstack([xx, yy, np.zeros_like(xx)]))
+    g.flags.writeable = False
+    return g
 
 
 def finish_view(img: np.ndarray, size: int | None = None, crop: float = 1.0) -> np.ndarray:

@@ -134,6 +134,9 @@ SCHEMA = {
         "background": Field([0, 0, 0], list, "BGR colour of pixels with nothing to show (face context, "
                             "pixels no table ray hit)", check=_check_color),
         "interpolation": Field("cubic", str, "sampling of the input: cubic or linear", choices=tuple(F.INTERPOLATIONS)),
+        "kernel": Field("auto", str, "cubic sampling: auto = the fused C kernel (AVX2/FMA, ~2x faster) when it "
+                        "was built and the CPU has it, else OpenCV; opencv = always cv2.remap (same views to "
+                        "within one grey level)", choices=F.KERNELS),
         "fill": Field("smooth", str, "colour of points that project outside the input image: smooth (mirror "
                       "fading into a blurred copy; no holes, no streaks), reflect, replicate (streaks, as the "
                       "paper's code), constant (fill_value)", choices=F.FILLS),
@@ -206,6 +209,7 @@ class RenderSettings:
     context: str = "head+background"
     background: tuple = (0, 0, 0)
     interpolation: str = "cubic"
+    kernel: str = "auto"
     fill: str = "smooth"
     fill_pad: float = 0.25
     fill_fade: float = 0.1
@@ -467,12 +471,13 @@ class Renderer:
                 table = by_shape[shape]
                 use_sym = sym_params if (table.symmetry is not None and abs(pose[0]) <= s.symmetry_max_yaw + 1e-6) else None
                 img = F.render_view(src, cam.P, table, s.context, s.interpolation, s.background,
-                                    symmetry=use_sym, cam_center=cam.center, destreak_params=streak)
+                                    symmetry=use_sym, cam_center=cam.center, destreak_params=streak,
+                                    kernel=s.kernel)
                 img = F.finish_view(img, out_size, s.crop)
                 views.append(RenderedView(f"{pname}_s{shape:02d}", img, shape, pose, cam))
         if s.aligned:
             size = s.aligned_size or out_size or self._table_side()
-            al, _ = F.align_inplane(src, lm, size, s.aligned_scale, s.interpolation)
+            al, _ = F.align_inplane(src, lm, size, s.aligned_scale, s.interpolation, kernel=s.kernel)
             if flipped:  # the layout is symmetric: un-mirror to align the real, unflipped image
                 al = cv2.flip(al, 1)
             views.append(RenderedView(VIEW_ALIGNED, al))
@@ -873,7 +878,9 @@ class RenderStage(Stage):
             tables_sha = hashlib.sha256(idx.read_bytes()).hexdigest()[:16]
         except OSError:
             tables_sha = None
-        return {"tables_index_sha256": tables_sha, "render_config_hash": config_hash(self.config.get("render", {}))}
+        kernel = "fused-avx2" if self.settings.kernel == "auto" and F.kernel_available() else "opencv"
+        return {"tables_index_sha256": tables_sha, "render_config_hash": config_hash(self.config.get("render", {})),
+                "render_kernel": kernel if self.settings.interpolation == "cubic" else "opencv"}
 
 
 # --------------------------------------------------------------------------- preview

@@ -112,6 +112,7 @@ def render_only(tables_dir: Path, data, repeats: int = 1) -> None:
                 K = r.intrinsics(img.shape[1], img.shape[0])
                 t0 = time.perf_counter()
                 src = r.source(img)
+                src.image  # the padded copy for samples outside the photo (built lazily in a real run)
                 prep.append((time.perf_counter() - t0) * 1e3)
                 for pose in r.targets(0.0):
                     shape = render.choose_shapes(key, render.pose_name(*pose), r.shapes, s.shapes, s.seed)[0]
@@ -147,12 +148,19 @@ def render_only(tables_dir: Path, data, repeats: int = 1) -> None:
         cpu = time.process_time() - c0
         per_item_views = len(jobs) / max(1, len(prep))
         print(f"{label:34s} per view: {stats(times)}; CPU time median {np.median(cpus):.3f} ms")
-        print(f"{'':34s} input prep per image: median {np.median(prep):.3f} ms -> +{np.median(prep) / per_item_views:.3f} "
-              f"ms per view amortised over {per_item_views:.1f} views; cpu/wall {cpu / wall:.2f}")
+        print(f"{'':34s} input prep per image (black-border fill + padded copy): median {np.median(prep):.3f} ms "
+              f"-> +{np.median(prep) / per_item_views:.3f} ms per view amortised over {per_item_views:.1f} views; "
+              f"cpu/wall {cpu / wall:.2f}")
+        if label.startswith("head+background, bicubic"):
+            print(f"{'':34s} above the bare remap: +{np.median(times) - np.median(floor):.3f} ms per view "
+                  "(projection, inside-the-photo test, rounding to uint8)")
 
 
-def end_to_end_in_process(tables_dir: Path, data, landmarks_dir: Path, symmetry: bool = True) -> float:
-    """Stage.process (read file, landmarks, pose, 3 views + aligned, encode JPEG) on one core."""
+def end_to_end_in_process(tables_dir: Path, data, landmarks_dir: Path, symmetry: bool = True,
+                          rounds: int = 3) -> float:
+    """Stage.process (read file, landmarks, pose, 3 views + aligned, encode JPEG) on one core,
+    `rounds` times over the same items (the machine is shared: rounds show its noise); returns
+    the median rate."""
     from facesynth.manifest import Item
 
     label = "defaults: soft symmetry on the frontal view" if symmetry else "no soft symmetry"
@@ -167,20 +175,35 @@ def end_to_end_in_process(tables_dir: Path, data, landmarks_dir: Path, symmetry:
             stage.process(it)
         except Exception:
             pass
-    ok = 0
-    c0, w0 = time.process_time(), time.perf_counter()
-    for it in items:
-        try:
-            stage.process(it)
-            ok += 1
-        except Exception:
-            pass
-    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
-    rate = len(items) / wall
     print(f"\n== end-to-end, one core, in process (file + landmarks -> 3 views + aligned, JPEG q95, {label}) ==")
-    print(f"{rate:.1f} images/s wall ({1e3 / rate:.2f} ms per image; {ok} of {len(items)} rendered); "
-          f"{len(items) / cpu:.1f} images/s of CPU time (cpu/wall {cpu / wall:.2f})")
-    return rate
+    rates = []
+    for rnd in range(rounds):
+        ok = 0
+        st0 = steal_ticks()
+        c0, w0 = time.process_time(), time.perf_counter()
+        for it in items:
+            try:
+                stage.process(it)
+                ok += 1
+            except Exception:
+                pass
+        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+        stolen = (steal_ticks() - st0) / os.sysconf("SC_CLK_TCK") / wall / (os.cpu_count() or 1)
+        rates.append(len(items) / wall)
+        print(f"round {rnd + 1}: {rates[-1]:.1f} images/s wall ({1e3 / rates[-1]:.2f} ms per image; {ok} of "
+              f"{len(items)} rendered); {len(items) / cpu:.1f} images/s of CPU time (cpu/wall {cpu / wall:.2f}); "
+              f"hypervisor steal {100 * stolen:.0f} % of the machine")
+    print(f"median of {rounds} rounds {np.median(rates):.1f} images/s, best {max(rates):.1f}")
+    return float(np.median(rates))
+
+
+def steal_ticks() -> int:
+    """CPU time the hypervisor gave to other guests (clock ticks, all CPUs): /proc/stat 'steal'."""
+    try:
+        with open("/proc/stat") as f:
+            return int(f.readline().split()[8])
+    except (OSError, IndexError, ValueError):
+        return 0
 
 
 def job_rate(tables_dir: Path, data, landmarks_dir: Path, workers: int, n_small: int, n_large: int) -> float:

@@ -81,6 +81,72 @@ def test_round_trip_through_a_known_camera(scene, frontal):
     assert psnr(out, direct, mask) > 32.0
     lin = F.render_view(F.prepare_source(img, "linear"), cam.P, pt, "head+background", "linear")
     assert psnr(lin, direct, mask) > 30.0
+    ocv = F.render_view(F.prepare_source(img, "cubic"), cam.P, pt, "head+background", "cubic", kernel="opencv")
+    assert psnr(ocv, direct, mask) > 32.0
+
+
+needs_kernel = pytest.mark.skipif(not F.kernel_available(),
+                                  reason="the fused kernel facesynth._warp is not built or this CPU lacks AVX2/FMA")
+
+
+@needs_kernel
+@pytest.mark.parametrize("fill", ["smooth", "replicate", "constant"])
+def test_fused_kernel_matches_opencv(scene, frontal, fill):
+    """The fused kernel and cv2.remap give the same views to within one grey level, on a
+    tight crop whose views mostly sample outside the photo (the padded copy) and on the full
+    photo, for the render and the aligned view; `reflect` (not a clamp) stays on OpenCV."""
+    t_in, img, lm = input_view(scene, 25.0, 4.0)
+    rng = np.random.default_rng(1)
+    img = cv2.add(img, rng.integers(0, 40, img.shape, np.uint8))  # high frequencies: taps matter
+    pt = F.prepare_table(frontal)
+    for crop in (None, (90, 230)):
+        photo, lm_c, K = img, lm, t_in.K.copy()
+        if crop:
+            photo, lm_c = img[crop[0]:crop[1], crop[0]:crop[1]].copy(), lm - crop[0]
+            K[:2, 2] -= crop[0]
+        cam = camera.estimate_camera(lm_c, frontal, K)
+        views = {}
+        for kernel in ("auto", "opencv"):
+            src = F.prepare_source(photo, fill=fill, fill_value=(255, 0, 255))
+            views[kernel] = (F.render_view(src, cam.P, pt, kernel=kernel),
+                             F.align_inplane(src, lm_c, 160, kernel=kernel)[0])
+        for a, b in zip(views["auto"], views["opencv"]):
+            d = np.abs(a.astype(int) - b)
+            assert d.max() <= 1 and (d > 0).mean() < 0.05
+    src = F.prepare_source(img, fill="reflect")
+    assert not F._use_kernel("auto", "cubic", src) and not F._use_kernel("auto", "linear", F.prepare_source(img))
+
+
+@needs_kernel
+def test_fused_kernel_builds_the_padded_copy_only_when_needed(scene, frontal):
+    t_in, img, lm = input_view(scene, 0.0)
+    pt = F.prepare_table(frontal)
+    cam = camera.estimate_camera(lm, frontal, t_in.K)
+    src = F.prepare_source(img)
+    F.render_view(src, cam.P, pt)  # the whole 320 px photo: every sample inside it
+    F.align_inplane(src, lm, 64, scale=2.0)
+    assert not src.padded_built
+    crop, K = img[90:230, 90:230].copy(), t_in.K.copy()
+    K[:2, 2] -= 90
+    src = F.prepare_source(crop)
+    F.render_view(src, camera.estimate_camera(lm - 90, frontal, K).P, pt)  # the planes leave the crop
+    assert src.padded_built
+
+
+@needs_kernel
+def test_fused_kernel_refuses_mismatched_buffers():
+    from facesynth import _warp
+
+    U = np.zeros((10, 3), np.float32)
+    M = np.eye(3, 4)
+    base = np.zeros((8, 8, 4), np.uint8)
+    with pytest.raises(ValueError, match="sizes"):
+        _warp.cubic(U, M, base, 8, 8, None, 0, 0, 0, 0, np.zeros((9, 3), np.uint8))
+    with pytest.raises(ValueError, match="sizes"):
+        _warp.cubic(U, M, base, 9, 8, None, 0, 0, 0, 0, np.zeros((10, 3), np.uint8))
+    out = np.zeros((10, 3), np.uint8)
+    assert _warp.cubic(U, M, base, 8, 8, None, 0, 0, 0, 0, out) == 0  # (0, 0) needs the padding
+    assert _warp.cubic(U, M, base, 8, 8, base, 8, 8, 0, 0, out) == 10
 
 
 def test_projection_gives_the_table_its_own_pixels(frontal):

@@ -1,0 +1,220 @@
+/* Fused project-and-sample kernel of the render (paper Eq. 1-2) for x86-64 with AVX2 + FMA.
+ *
+ * For each 3D point of a table: project it with the 3x4 camera matrix M, sample the photo there
+ * with cubic convolution (Keys, a = -0.75, as OpenCV's INTER_CUBIC) and round to uint8, in one
+ * pass. The projection and the cubic weights run 8 points at a time; each sample reads its 4x4
+ * footprint as 4 rows of 16 bytes from a BGRA uint8 image. This is ~2x faster than
+ * cv2.transform + convertPointsFromHomogeneous + cv2.remap(INTER_CUBIC) + rounding, whose cubic
+ * path is scalar. Results match OpenCV to within one grey level (OpenCV quantizes the sample
+ * position to 1/32 px, this kernel does not).
+ *
+ * Samples whose footprint lies inside `base` (the photo) read it; the others read `padded` (the
+ * photo with its out-of-image fill, `pad` px each side; clamped beyond it, i.e. border
+ * replicate). Without `padded`, the kernel stops at the first point that needs it and returns
+ * its index, so the caller builds the padded copy only when a view needs it and resumes there.
+ *
+ * Built as the optional extension facesynth._warp (setup.py); facesynth falls back to OpenCV
+ * when it is missing or the CPU lacks AVX2/FMA (AVAILABLE is 0).
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <stdint.h>
+
+#if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
+#define FS_X86 1
+#include <immintrin.h>
+#else
+#define FS_X86 0
+#endif
+
+#if FS_X86
+__attribute__((target("avx2,fma")))
+static Py_ssize_t cubic_avx2(const float *U, Py_ssize_t n, const double *Md, const uint8_t *base, int H, int W,
+                             const uint8_t *padded, int Hp, int Wp, int pad, Py_ssize_t start, uint8_t *out)
+{
+    const __m256 one = _mm256_set1_ps(1.0f);
+    const float a = -0.75f;
+    const __m256 A = _mm256_set1_ps(a), c5A = _mm256_set1_ps(-5.0f * a), c8A = _mm256_set1_ps(8.0f * a),
+                 c4A = _mm256_set1_ps(-4.0f * a), A2 = _mm256_set1_ps(a + 2.0f), A3 = _mm256_set1_ps(a + 3.0f);
+    const __m256 lim = _mm256_set1_ps(1e6f), nlim = _mm256_set1_ps(-1e6f);
+    const __m256i gidx = _mm256_setr_epi32(0, 3, 6, 9, 12, 15, 18, 21);
+    __m256 m[12];
+    for (int i = 0; i < 12; i++)
+        m[i] = _mm256_set1_ps((float)Md[i]);
+    const Py_ssize_t stride = (Py_ssize_t)W * 4, pstride = (Py_ssize_t)Wp * 4;
+    float WX[4][8], WY[4][8];
+    int IX[8], IY[8];
+    for (Py_ssize_t i0 = start; i0 < n; i0 += 8) {
+        int cnt = n - i0 < 8 ? (int)(n - i0) : 8;
+        __m256 X, Y, Z;
+        if (cnt == 8) {
+            X = _mm256_i32gather_ps(U + 3 * i0, gidx, 4);
+            Y = _mm256_i32gather_ps(U + 3 * i0 + 1, gidx, 4);
+            Z = _mm256_i32gather_ps(U + 3 * i0 + 2, gidx, 4);
+        } else {
+            float x[8] = {0}, y[8] = {0}, z[8] = {1, 1, 1, 1, 1, 1, 1, 1};
+            for (int k = 0; k < cnt; k++) {
+                x[k] = U[3 * (i0 + k)];
+                y[k] = U[3 * (i0 + k) + 1];
+                z[k] = U[3 * (i0 + k) + 2];
+            }
+            X = _mm256_loadu_ps(x);
+            Y = _mm256_loadu_ps(y);
+            Z = _mm256_loadu_ps(z);
+        }
+        __m256 qz = _mm256_fmadd_ps(m[8], X, _mm256_fmadd_ps(m[9], Y, _mm256_fmadd_ps(m[10], Z, m[11])));
+        __m256 iz = _mm256_div_ps(one, qz);
+        __m256 u = _mm256_mul_ps(_mm256_fmadd_ps(m[0], X, _mm256_fmadd_ps(m[1], Y, _mm256_fmadd_ps(m[2], Z, m[3]))), iz);
+        __m256 v = _mm256_mul_ps(_mm256_fmadd_ps(m[4], X, _mm256_fmadd_ps(m[5], Y, _mm256_fmadd_ps(m[6], Z, m[7]))), iz);
+        /* far (or non-finite) positions stay in int range: max/min return the bound for NaN */
+        u = _mm256_min_ps(_mm256_max_ps(u, nlim), lim);
+        v = _mm256_min_ps(_mm256_max_ps(v, nlim), lim);
+        __m256 fu = _mm256_floor_ps(u), fv = _mm256_floor_ps(v);
+        __m256 t[2] = {_mm256_sub_ps(u, fu), _mm256_sub_ps(v, fv)};
+        _mm256_storeu_si256((__m256i *)IX, _mm256_cvttps_epi32(fu));
+        _mm256_storeu_si256((__m256i *)IY, _mm256_cvttps_epi32(fv));
+        for (int d = 0; d < 2; d++) {
+            __m256 tt = t[d], t1 = _mm256_add_ps(tt, one), s = _mm256_sub_ps(one, tt);
+            __m256 w0 = _mm256_fmadd_ps(_mm256_fmadd_ps(_mm256_fmadd_ps(A, t1, c5A), t1, c8A), t1, c4A);
+            __m256 w1 = _mm256_fmadd_ps(_mm256_fmsub_ps(A2, tt, A3), _mm256_mul_ps(tt, tt), one);
+            __m256 w2 = _mm256_fmadd_ps(_mm256_fmsub_ps(A2, s, A3), _mm256_mul_ps(s, s), one);
+            __m256 w3 = _mm256_sub_ps(_mm256_sub_ps(_mm256_sub_ps(one, w0), w1), w2);
+            float(*Wd)[8] = d == 0 ? WX : WY;
+            _mm256_storeu_ps(Wd[0], w0);
+            _mm256_storeu_ps(Wd[1], w1);
+            _mm256_storeu_ps(Wd[2], w2);
+            _mm256_storeu_ps(Wd[3], w3);
+        }
+        for (int k = 0; k < cnt; k++) {
+            int ix = IX[k] - 1, iy = IY[k] - 1; /* top-left tap of the 4x4 footprint */
+            __m256 acc01 = _mm256_setzero_ps(), acc23 = _mm256_setzero_ps();
+            if (ix >= 0 && ix + 3 < W && iy >= 0 && iy + 3 < H) {
+                const uint8_t *p = base + iy * stride + (Py_ssize_t)ix * 4;
+                for (int j = 0; j < 4; j++, p += stride) {
+                    __m256 w = _mm256_set1_ps(WY[j][k]);
+                    __m128i px = _mm_loadu_si128((const __m128i *)p);
+                    acc01 = _mm256_fmadd_ps(w, _mm256_cvtepi32_ps(_mm256_cvtepu8_epi32(px)), acc01);
+                    acc23 = _mm256_fmadd_ps(w, _mm256_cvtepi32_ps(_mm256_cvtepu8_epi32(_mm_srli_si128(px, 8))), acc23);
+                }
+            } else {
+                if (padded == NULL)
+                    return i0 + k; /* the caller builds the padded copy and resumes here */
+                int cx[4];
+                ix += pad;
+                iy += pad;
+                for (int q = 0; q < 4; q++) {
+                    int c = ix + q;
+                    cx[q] = c < 0 ? 0 : (c >= Wp ? Wp - 1 : c);
+                }
+                for (int j = 0; j < 4; j++) {
+                    int r = iy + j;
+                    r = r < 0 ? 0 : (r >= Hp ? Hp - 1 : r);
+                    const uint8_t *row = padded + r * pstride;
+                    __m256 w = _mm256_set1_ps(WY[j][k]);
+                    uint32_t p0, p1, p2, p3;
+                    memcpy(&p0, row + 4 * cx[0], 4);
+                    memcpy(&p1, row + 4 * cx[1], 4);
+                    memcpy(&p2, row + 4 * cx[2], 4);
+                    memcpy(&p3, row + 4 * cx[3], 4);
+                    __m128i px = _mm_setr_epi32((int)p0, (int)p1, (int)p2, (int)p3);
+                    acc01 = _mm256_fmadd_ps(w, _mm256_cvtepi32_ps(_mm256_cvtepu8_epi32(px)), acc01);
+                    acc23 = _mm256_fmadd_ps(w, _mm256_cvtepi32_ps(_mm256_cvtepu8_epi32(_mm_srli_si128(px, 8))), acc23);
+                }
+            }
+            __m256 w01 = _mm256_set_m128(_mm_set1_ps(WX[1][k]), _mm_set1_ps(WX[0][k]));
+            __m256 w23 = _mm256_set_m128(_mm_set1_ps(WX[3][k]), _mm_set1_ps(WX[2][k]));
+            __m256 s = _mm256_fmadd_ps(acc23, w23, _mm256_mul_ps(acc01, w01));
+            __m128 r4 = _mm_add_ps(_mm256_castps256_ps128(s), _mm256_extractf128_ps(s, 1));
+            __m128i q = _mm_cvtps_epi32(r4); /* round to nearest even, then saturate to 0..255 */
+            q = _mm_packus_epi16(_mm_packs_epi32(q, q), q);
+            uint32_t b4 = (uint32_t)_mm_cvtsi128_si32(q);
+            uint8_t *o = out + 3 * (i0 + k);
+            o[0] = (uint8_t)b4;
+            o[1] = (uint8_t)(b4 >> 8);
+            o[2] = (uint8_t)(b4 >> 16);
+        }
+    }
+    return n;
+}
+#endif
+
+static int available(void)
+{
+#if FS_X86
+    __builtin_cpu_init();
+    return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+#else
+    return 0;
+#endif
+}
+
+PyDoc_STRVAR(cubic_doc,
+"cubic(U, M, base, H, W, padded, Hp, Wp, pad, start, out) -> int\n\n"
+"Project float32 points U (n x 3, contiguous bytes) with the float64 3x4 matrix M (row-major) and\n"
+"write their cubic samples of the BGRA uint8 photo `base` (H x W x 4) to out (n x 3 uint8), from\n"
+"point `start` on. Footprints leaving the photo read `padded` (Hp x Wp x 4, the photo padded by\n"
+"`pad` px; clamped beyond); when `padded` is None the call stops there. Returns the index of the\n"
+"first point not written (n when all are).");
+
+static PyObject *cubic(PyObject *self, PyObject *args)
+{
+    Py_buffer U, M, base, out, padded = {0};
+    PyObject *padded_obj;
+    int H, W, Hp, Wp, pad;
+    Py_ssize_t start;
+    if (!PyArg_ParseTuple(args, "y*y*y*iiOiiinw*", &U, &M, &base, &H, &W, &padded_obj, &Hp, &Wp, &pad, &start, &out))
+        return NULL;
+    PyObject *result = NULL;
+    int have_padded = padded_obj != Py_None;
+    if (have_padded && PyObject_GetBuffer(padded_obj, &padded, PyBUF_C_CONTIGUOUS) < 0)
+        goto done;
+    Py_ssize_t n = U.len / 12;
+    if (!available()) {
+        PyErr_SetString(PyExc_RuntimeError, "facesynth._warp.cubic needs a CPU with AVX2 and FMA");
+        goto done;
+    }
+    if (U.len % 12 || M.len != 12 * (Py_ssize_t)sizeof(double) || out.len != 3 * n || H < 4 || W < 4 ||
+        base.len != (Py_ssize_t)H * W * 4 || start < 0 || start > n ||
+        (have_padded && (Hp < 1 || Wp < 1 || pad < 0 || padded.len != (Py_ssize_t)Hp * Wp * 4))) {
+        PyErr_SetString(PyExc_ValueError, "facesynth._warp.cubic: buffer sizes do not match the shapes given");
+        goto done;
+    }
+    Py_ssize_t stop;
+#if FS_X86
+    Py_BEGIN_ALLOW_THREADS
+    stop = cubic_avx2((const float *)U.buf, n, (const double *)M.buf, (const uint8_t *)base.buf, H, W,
+                      have_padded ? (const uint8_t *)padded.buf : NULL, Hp, Wp, pad, start, (uint8_t *)out.buf);
+    Py_END_ALLOW_THREADS
+#else
+    stop = 0;
+#endif
+    result = PyLong_FromSsize_t(stop);
+done:
+    PyBuffer_Release(&U);
+    PyBuffer_Release(&M);
+    PyBuffer_Release(&base);
+    PyBuffer_Release(&out);
+    if (have_padded && padded.obj != NULL)
+        PyBuffer_Release(&padded);
+    return result;
+}
+
+static PyMethodDef methods[] = {
+    {"cubic", cubic, METH_VARARGS, cubic_doc},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "facesynth._warp",
+    "Fused project-and-sample cubic render kernel (AVX2 + FMA); see facesynth.functional.", -1, methods,
+};
+
+PyMODINIT_FUNC PyInit__warp(void)
+{
+    PyObject *mod = PyModule_Create(&module);
+    if (mod != NULL && PyModule_AddIntConstant(mod, "AVAILABLE", available()) < 0) {
+        Py_DECREF(mod);
+        return NULL;
+    }
+    return mod;
+}
