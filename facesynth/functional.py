@@ -283,31 +283,53 @@ def _pad_image(image: np.ndarray, fill: str, pad: float, fade: float, fill_value
     if fill == "replicate":
         img = cv2.copyMakeBorder(image, p, p, p, p, cv2.BORDER_REPLICATE)
         return img, p, cv2.BORDER_REPLICATE, (0.0, 0.0, 0.0)
-    mirror = cv2.copyMakeBorder(image, p, p, p, p, cv2.BORDER_REFLECT_101)
     if fill == "reflect":
-        return mirror, p, cv2.BORDER_REFLECT_101, (0.0, 0.0, 0.0)
-    # smooth: blur a 1/8 copy of the mirror (cheap; a blurred colour field is smooth anyway),
-    # then blend sharp -> blurred over a band of f px around the image
-    H, W = mirror.shape[:2]
+        return cv2.copyMakeBorder(image, p, p, p, p, cv2.BORDER_REFLECT_101), p, cv2.BORDER_REFLECT_101, (0.0, 0.0, 0.0)
+    # smooth: a blurred 1/8 copy of the mirrored photo (cheap; a blurred colour field is smooth
+    # anyway) scaled up around the photo, and the sharp mirror fading into it over a band of f px
+    H, W = h + 2 * p, w + 2 * p
     k = SHRINK
     if small is None:
         small = _shrink(image, k)
     sp = max(1, int(round(p / k)))
     small = cv2.copyMakeBorder(small, sp, sp, sp, sp, cv2.BORDER_REFLECT_101)
     small = cv2.GaussianBlur(small, (0, 0), sigmaX=1.5)
-    out = cv2.resize(small, (W, H), interpolation=cv2.INTER_LINEAR)
+    out = np.empty((H, W, 3), np.uint8)
     out[p:p + h, p:p + w] = image
+    # the far field only where it shows (the four sides of the photo): the same samples as one
+    # cv2.resize of `small` to (W, H), without scaling up the part the photo covers
+    ax, ay = small.shape[1] / W, small.shape[0] / H
+    for y0, y1, x0, x1 in ((0, p, 0, W), (p + h, H, 0, W), (p, p + h, 0, p), (p, p + h, p + w, W)):
+        A = np.array([[ax, 0.0, (x0 + 0.5) * ax - 0.5], [0.0, ay, (y0 + 0.5) * ay - 0.5]])
+        out[y0:y1, x0:x1] = cv2.warpAffine(small, A, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                           borderMode=cv2.BORDER_REPLICATE)
     f = min(p, max(1, int(round(fade * max(h, w)))))
     wa, wb = _fade_weights(h, w, f)
     o = p - f  # the band's origin in the padded frame
-    # blend the four strips of the band around the photo (in float: OpenCV's float blend is 3x
-    # faster than its uint8 one); the photo itself is copied as is
-    for ys, xs in ((slice(0, f), slice(0, w + 2 * f)), (slice(h + f, h + 2 * f), slice(0, w + 2 * f)),
-                   (slice(f, h + f), slice(0, f)), (slice(f, h + f), slice(w + f, w + 2 * f))):
+    for ys, xs, mirror in _mirror_band(image, f):
+        # blend in float: OpenCV's float blend is 3x faster than its uint8 one
         dst = (slice(ys.start + o, ys.stop + o), slice(xs.start + o, xs.stop + o))
-        out[dst] = cv2.convertScaleAbs(cv2.blendLinear(np.float32(mirror[dst]), np.float32(out[dst]), wa[ys, xs],
-                                                       wb[ys, xs]))
+        out[dst] = cv2.convertScaleAbs(cv2.blendLinear(np.float32(mirror), np.float32(out[dst]), wa[ys, xs], wb[ys, xs]))
     return out, p, cv2.BORDER_REPLICATE, (0.0, 0.0, 0.0)
+
+
+def _mirror_band(image: np.ndarray, f: int):
+    """The band of `f` px around the photo of its mirror image across the border (OpenCV
+    reflect-101) as four strips: (rows, cols) in the (h + 2f, w + 2f) frame of the photo with
+    the band, and the strip; top and bottom include the corners."""
+    h, w = image.shape[:2]
+    r = cv2.BORDER_REFLECT_101
+    if min(h, w) <= f + 1:  # a band wider than the photo: mirror it whole
+        m = cv2.copyMakeBorder(image, f, f, f, f, r)
+        strips = [m[:f], m[h + f:], m[f:h + f, :f], m[f:h + f, w + f:]]
+    else:  # mirror only the photo's edges
+        strips = [cv2.copyMakeBorder(image[:f + 1], f, 0, f, f, r)[:f],
+                  cv2.copyMakeBorder(image[h - f - 1:], 0, f, f, f, r)[f + 1:],
+                  cv2.copyMakeBorder(image[:, :f + 1], 0, 0, f, 0, r)[:, :f],
+                  cv2.copyMakeBorder(image[:, w - f - 1:], 0, 0, 0, f, r)[:, f + 1:]]
+    slices = [(slice(0, f), slice(0, w + 2 * f)), (slice(h + f, h + 2 * f), slice(0, w + 2 * f)),
+              (slice(f, h + f), slice(0, f)), (slice(f, h + f), slice(w + f, w + 2 * f))]
+    return [(ys, xs, m) for (ys, xs), m in zip(slices, strips)]
 
 
 def flip_input(image: np.ndarray, landmarks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

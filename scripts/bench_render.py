@@ -89,8 +89,15 @@ def stats(ms: list[float]) -> str:
 
 def render_only(tables_dir: Path, data, repeats: int = 1) -> None:
     print("\n== render-only, 224x224, one core (pose estimation excluded) ==")
+    for _, path, _ in data[:40]:  # warm-up (allocator, caches): the first images are not timed
+        src = F.prepare_source(imageio.read_image(path))
+        src.image, src.base, src.base4, src.image4
+    fused = F.kernel_available()
+    print(f"fused cubic kernel (facesynth._warp, AVX2/FMA): {'in use' if fused else 'not available: OpenCV'}")
     variants = [
         ("head+background, bicubic", dict(context="head+background", interpolation="cubic"), False),
+        ("head+background, bicubic, OpenCV", dict(context="head+background", interpolation="cubic",
+                                                  kernel="opencv"), False),
         ("head+background, bilinear", dict(context="head+background", interpolation="linear"), False),
         ("face only, bicubic", dict(context="face", interpolation="cubic"), False),
         ("frontal + soft symmetry, bicubic", dict(context="head+background", interpolation="cubic"), True),
@@ -112,7 +119,12 @@ def render_only(tables_dir: Path, data, repeats: int = 1) -> None:
                 K = r.intrinsics(img.shape[1], img.shape[0])
                 t0 = time.perf_counter()
                 src = r.source(img)
-                src.image  # the padded copy for samples outside the photo (built lazily in a real run)
+                # the sampling copies and the padded copy for samples outside the photo (built
+                # lazily in a real run, when a view needs them)
+                if F._use_kernel(s.kernel, s.interpolation, src):
+                    src.base4, src.image4
+                else:
+                    src.base, src.image
                 prep.append((time.perf_counter() - t0) * 1e3)
                 for pose in r.targets(0.0):
                     shape = render.choose_shapes(key, render.pose_name(*pose), r.shapes, s.shapes, s.seed)[0]
@@ -121,7 +133,7 @@ def render_only(tables_dir: Path, data, repeats: int = 1) -> None:
             except Exception:
                 continue
         sp = s.symmetry_params if sym else None
-        if label.startswith("head+background, bicubic"):
+        if label == "head+background, bicubic":
             # the floor: one bare cv2.remap per view with the same (precomputed) maps and source
             floor, fcpu = [], []
             for src, P, C, t in jobs:
@@ -141,7 +153,7 @@ def render_only(tables_dir: Path, data, repeats: int = 1) -> None:
             for src, P, C, t in jobs:
                 a, b = time.perf_counter(), time.thread_time()
                 F.render_view(src, P, t, s.context, s.interpolation, s.background, symmetry=sp, cam_center=C,
-                              destreak_params=ds)
+                              destreak_params=ds, kernel=s.kernel)
                 cpus.append((time.thread_time() - b) * 1e3)
                 times.append((time.perf_counter() - a) * 1e3)
         wall = time.perf_counter() - w0
@@ -152,8 +164,7 @@ def render_only(tables_dir: Path, data, repeats: int = 1) -> None:
               f"-> +{np.median(prep) / per_item_views:.3f} ms per view amortised over {per_item_views:.1f} views; "
               f"cpu/wall {cpu / wall:.2f}")
         if label.startswith("head+background, bicubic"):
-            print(f"{'':34s} above the bare remap: +{np.median(times) - np.median(floor):.3f} ms per view "
-                  "(projection, inside-the-photo test, rounding to uint8)")
+            print(f"{'':34s} vs the bare cv2.remap: {np.median(times) - np.median(floor):+.3f} ms per view")
 
 
 def end_to_end_in_process(tables_dir: Path, data, landmarks_dir: Path, symmetry: bool = True,
