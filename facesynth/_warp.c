@@ -2,7 +2,8 @@
  *
  * For each 3D point of a table: project it with the 3x4 camera matrix M, sample the photo there
  * with cubic convolution (Keys, a = -0.75, as OpenCV's INTER_CUBIC) and round to uint8, in one
- * pass. The projection and the cubic weights run 8 points at a time; each sample reads its 4x4
+ * pass. The points come planar (all x, all y, all z: plain vector loads); the projection and
+ * the cubic weights run 8 points at a time; each sample reads its 4x4
  * footprint as 4 rows of 16 bytes from a BGRA uint8 image. This is ~2x faster than
  * cv2.transform + convertPointsFromHomogeneous + cv2.remap(INTER_CUBIC) + rounding, whose cubic
  * path is scalar. Results match OpenCV to within one grey level (OpenCV quantizes the sample
@@ -37,7 +38,6 @@ static Py_ssize_t cubic_avx2(const float *U, Py_ssize_t n, const double *Md, con
     const __m256 A = _mm256_set1_ps(a), c5A = _mm256_set1_ps(-5.0f * a), c8A = _mm256_set1_ps(8.0f * a),
                  c4A = _mm256_set1_ps(-4.0f * a), A2 = _mm256_set1_ps(a + 2.0f), A3 = _mm256_set1_ps(a + 3.0f);
     const __m256 lim = _mm256_set1_ps(1e6f), nlim = _mm256_set1_ps(-1e6f);
-    const __m256i gidx = _mm256_setr_epi32(0, 3, 6, 9, 12, 15, 18, 21);
     __m256 m[12];
     for (int i = 0; i < 12; i++)
         m[i] = _mm256_set1_ps((float)Md[i]);
@@ -48,15 +48,15 @@ static Py_ssize_t cubic_avx2(const float *U, Py_ssize_t n, const double *Md, con
         int cnt = n - i0 < 8 ? (int)(n - i0) : 8;
         __m256 X, Y, Z;
         if (cnt == 8) {
-            X = _mm256_i32gather_ps(U + 3 * i0, gidx, 4);
-            Y = _mm256_i32gather_ps(U + 3 * i0 + 1, gidx, 4);
-            Z = _mm256_i32gather_ps(U + 3 * i0 + 2, gidx, 4);
+            X = _mm256_loadu_ps(U + i0);
+            Y = _mm256_loadu_ps(U + n + i0);
+            Z = _mm256_loadu_ps(U + 2 * n + i0);
         } else {
             float x[8] = {0}, y[8] = {0}, z[8] = {1, 1, 1, 1, 1, 1, 1, 1};
             for (int k = 0; k < cnt; k++) {
-                x[k] = U[3 * (i0 + k)];
-                y[k] = U[3 * (i0 + k) + 1];
-                z[k] = U[3 * (i0 + k) + 2];
+                x[k] = U[i0 + k];
+                y[k] = U[n + i0 + k];
+                z[k] = U[2 * n + i0 + k];
             }
             X = _mm256_loadu_ps(x);
             Y = _mm256_loadu_ps(y);
@@ -150,7 +150,7 @@ static int available(void)
 
 PyDoc_STRVAR(cubic_doc,
 "cubic(U, M, base, H, W, padded, Hp, Wp, pad, start, out) -> int\n\n"
-"Project float32 points U (n x 3, contiguous bytes) with the float64 3x4 matrix M (row-major) and\n"
+"Project float32 points U (planar: n x's, n y's, n z's) with the float64 3x4 matrix M (row-major) and\n"
 "write their cubic samples of the BGRA uint8 photo `base` (H x W x 4) to out (n x 3 uint8), from\n"
 "point `start` on. Footprints leaving the photo read `padded` (Hp x Wp x 4, the photo padded by\n"
 "`pad` px; clamped beyond); when `padded` is None the call stops there. Returns the index of the\n"

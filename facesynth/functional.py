@@ -51,10 +51,10 @@ def _use_kernel(kernel: str, interpolation: str, source: Source) -> bool:
 
 
 def sample_cubic(source: Source, U: np.ndarray, M: np.ndarray) -> np.ndarray:
-    """The fused kernel: project float32 (h, w, 3) points U with the (3, 4) matrix M (into the
-    photo's pixels) and sample the photo there (cubic, rounded): uint8 (h, w, 3). Builds the
-    padded copy only when a sample's footprint leaves the photo."""
-    h, w = U.shape[:2]
+    """The fused kernel: project float32 (3, h, w) planar points U (x, y, z planes, mm) with the
+    (3, 4) matrix M (into the photo's pixels) and sample the photo there (cubic, rounded):
+    uint8 (h, w, 3). Builds the padded copy only when a sample's footprint leaves the photo."""
+    h, w = U.shape[1:]
     n = h * w
     out = np.empty((h, w, 3), np.uint8)
     U = np.ascontiguousarray(U, np.float32)
@@ -375,6 +375,15 @@ class Warp:
     box: tuple[int, int, int, int]
     U: np.ndarray
     hole: np.ndarray | None
+    _planar: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def planar(self) -> np.ndarray:
+        """float32 (3, h, w) contiguous x, y, z planes of `U` (the fused kernel's input; made on
+        first use, so workers on the OpenCV path do not hold it)."""
+        if self._planar is None:
+            self._planar = np.ascontiguousarray(self.U.transpose(2, 0, 1))
+        return self._planar
 
 
 @dataclass
@@ -542,6 +551,7 @@ class PreparedTable:
         n = self.region.nbytes + self.eye_mask.nbytes
         for w in self.warps.values():
             n += w.U.nbytes + (w.hole.nbytes if w.hole is not None else 0)
+            n += w._planar.nbytes if w._planar is not None else 0
         if self.symmetry is not None:
             n += self.symmetry.nbytes
         if self.grazing is not None:
@@ -763,7 +773,7 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
     if warp is None:
         return np.full((H, W, 3), background, np.uint8)
     if _use_kernel(kernel, interpolation, source):
-        res = sample_cubic(source, warp.U, cam_P)
+        res = sample_cubic(source, warp.planar, cam_P)
     else:
         img, maps, border, value = sampling_maps(source, project_table(warp, np.asarray(cam_P, np.float32)))
         res = cv2.remap(img, maps, None, INTERPOLATIONS[interpolation], borderMode=border, borderValue=value)
@@ -986,9 +996,9 @@ def align_inplane(source: Source, landmarks2d: np.ndarray, size: int = 224, scal
 
 @functools.lru_cache(maxsize=4)
 def _pixel_points(size: int) -> np.ndarray:
-    """float32 (size, size, 3): (x, y, 0) of every pixel of a size x size image (read-only)."""
+    """float32 (3, size, size) planes x, y, 0 of every pixel of a size x size image (read-only)."""
     yy, xx = np.mgrid[0:size, 0:size].astype(np.float32)
-    g = np.ascontiguousarray(np.dstack([xx, yy, np.zeros_like(xx)]))
+    g = np.ascontiguousarray(np.stack([xx, yy, np.zeros_like(xx)]))
     g.flags.writeable = False
     return g
 
