@@ -1,6 +1,6 @@
-"""Builds the optional render kernel facesynth._warp (AVX2 + FMA, C); everything else is in
+"""Builds the optional render kernel facesynth._kernels (AVX2 + FMA, C); everything else is in
 pyproject.toml. Without a C compiler the install goes on and facesynth uses OpenCV instead."""
 
 from setuptools import Extension, setup
 
-setup(ext_modules=[Extension("facesynth._warp", ["facesynth/_warp.c"], extra_compile_args=["-O3"], optional=True)])
+setup(ext_modules=[Extension("facesynth._kernels", ["facesynth/_kernels.c"], extra_compile_args=["-O3"], optional=True)])

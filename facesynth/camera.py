@@ -18,6 +18,11 @@ import numpy as np
 from . import ibug
 from .errors import ItemError
 
+try:  # optional native kernels (setup.py); OpenCV's solvePnPRefineLM otherwise
+    from . import _kernels
+except ImportError:  # pragma: no cover - depends on the build
+    _kernels = None
+
 # Frontal camera looking at the face: model (y up, face towards +z) -> OpenCV camera axes.
 _R_FRONT = np.diag([1.0, -1.0, -1.0])
 
@@ -129,9 +134,35 @@ def fit_mask(landmarks2d: np.ndarray, landmarks3d: np.ndarray, visible: np.ndarr
     return ok
 
 
+def refine_pose(points3d: np.ndarray, points2d: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
+                native: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Levenberg-Marquardt refinement of a pose on the squared reprojection error.
+
+    Args:
+        points3d: float (N, 3) model points (mm); points2d: float (N, 2) their pixels.
+        K: (3, 3) intrinsics; R: (3, 3), t: (3,) the starting pose.
+        native: use facesynth's C refinement when built (same objective as
+            cv2.solvePnPRefineLM, ~15x cheaper for 50 landmarks), else OpenCV's.
+    Returns:
+        (R, t) float64 (3, 3) and (3,).
+    """
+    X = np.ascontiguousarray(points3d, np.float64).reshape(-1, 3)
+    x = np.ascontiguousarray(points2d, np.float64).reshape(-1, 2)
+    if native and _kernels is not None:
+        R = np.array(R, np.float64, order="C")
+        t = np.array(t, np.float64).reshape(3).copy()
+        k = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.float64)
+        _kernels.refine_pose(X, x, k, R, t, 100, 1e-10)
+        return R, t
+    rvec, tvec = cv2.solvePnPRefineLM(X.reshape(-1, 1, 3), x.reshape(-1, 1, 2), np.asarray(K, np.float64), None,
+                                      cv2.Rodrigues(np.asarray(R, np.float64))[0],
+                                      np.asarray(t, np.float64).reshape(3, 1).copy())
+    return cv2.Rodrigues(rvec)[0], tvec.reshape(3)
+
+
 def estimate_camera(landmarks2d: np.ndarray, table_or_landmarks3d, K: np.ndarray,
                     visible: np.ndarray | None = None, max_error: float | None = None,
-                    guess: Camera | None = None, refine: bool = True) -> Camera:
+                    guess: Camera | None = None, refine: bool = True, native: bool = True) -> Camera:
     """Fit R, t of the input camera with fixed intrinsics (paper Sec. III-B).
 
     Args:
@@ -147,6 +178,7 @@ def estimate_camera(landmarks2d: np.ndarray, table_or_landmarks3d, K: np.ndarray
         refine: run the LM refinement (minimizing the reprojection error); False gives the
             global SQPnP solution alone (a quarter of the cost: enough to tell the face's side
             and to start LM fits of other shapes from).
+        native: LM with facesynth's C refinement when built (`refine_pose`), else OpenCV's.
     Returns:
         Camera with pose angles, error = mean reprojection error / inter-ocular distance
         (floored at a quarter of the landmarks' bounding-box diagonal so that near-profile
@@ -169,8 +201,7 @@ def estimate_camera(landmarks2d: np.ndarray, table_or_landmarks3d, K: np.ndarray
     obj = np.ascontiguousarray(L3[ok]).reshape(-1, 1, 3)
     img = np.ascontiguousarray(L2[ok]).reshape(-1, 1, 2)
     if guess is not None:
-        rvec = cv2.Rodrigues(np.asarray(guess.R, np.float64))[0]
-        tvec = np.asarray(guess.t, np.float64).reshape(3, 1).copy()
+        R, t = np.asarray(guess.R, np.float64), np.asarray(guess.t, np.float64).reshape(3)
     else:
         # SQPnP: a global, non-iterative solver (no initial guess, no planar/degenerate traps)
         try:
@@ -179,12 +210,11 @@ def estimate_camera(landmarks2d: np.ndarray, table_or_landmarks3d, K: np.ndarray
             found, rvec, tvec = cv2.solvePnP(obj, img, K, None, flags=cv2.SOLVEPNP_EPNP)
         if not found:
             raise ItemError("bad_pose_fit", "solvePnP found no pose")
+        R, t = cv2.Rodrigues(rvec)[0], tvec.reshape(3)
     if refine or guess is not None:
-        rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, None, rvec, tvec)
-    R = cv2.Rodrigues(rvec)[0]
-    t = tvec.reshape(3)
+        R, t = refine_pose(obj, img, K, R, t, native)
     cam = Camera(K=K, R=R, t=t, n_points=n)
-    proj = cv2.projectPoints(obj, rvec, tvec, K, None)[0].reshape(-1, 2)
+    proj = cv2.projectPoints(obj, cv2.Rodrigues(R)[0], t.reshape(3, 1), K, None)[0].reshape(-1, 2)
     err_px = float(np.linalg.norm(proj - img.reshape(-1, 2), axis=1).mean())
     box = L2[np.isfinite(L2).all(1)]
     diag = math.dist(box.min(0).tolist(), box.max(0).tolist()) if len(box) else 0.0

@@ -29,7 +29,7 @@ from . import ibug
 from .tables import REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_NONE, LookupTable
 
 try:  # the optional fused kernel (C, AVX2 + FMA; built by setup.py when a compiler is there)
-    from . import _warp as _kernel
+    from . import _kernels as _kernel
 except ImportError:  # pragma: no cover - depends on the build
     _kernel = None
 
@@ -40,7 +40,7 @@ _KERNEL_FILLS = ("smooth", "replicate", "constant")
 
 
 def kernel_available() -> bool:
-    """Whether the fused cubic kernel (facesynth._warp) is built and this CPU runs it."""
+    """Whether the fused cubic kernel (facesynth._kernels) is built and this CPU runs it."""
     return _kernel is not None and bool(_kernel.AVAILABLE)
 
 

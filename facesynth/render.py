@@ -134,9 +134,10 @@ SCHEMA = {
         "background": Field([0, 0, 0], list, "BGR colour of pixels with nothing to show (face context, "
                             "pixels no table ray hit)", check=_check_color),
         "interpolation": Field("cubic", str, "sampling of the input: cubic or linear", choices=tuple(F.INTERPOLATIONS)),
-        "kernel": Field("auto", str, "cubic sampling: auto = the fused C kernel (AVX2/FMA, ~2x faster) when it "
-                        "was built and the CPU has it, else OpenCV; opencv = always cv2.remap (same views to "
-                        "within one grey level)", choices=F.KERNELS),
+        "kernel": Field("auto", str, "auto = facesynth's C kernels when built: the fused cubic sampler (AVX2/FMA, "
+                        "~2x faster than cv2.remap) and the pose refinement (~15x faster than "
+                        "cv2.solvePnPRefineLM); opencv = OpenCV for both (same views to within one grey level)",
+                        choices=F.KERNELS),
         "fill": Field("smooth", str, "colour of points that project outside the input image: smooth (mirror "
                       "fading into a blurred copy; no holes, no streaks), reflect, replicate (streaks, as the "
                       "paper's code), constant (fill_value)", choices=F.FILLS),
@@ -377,18 +378,20 @@ class Renderer:
         """
         tabs = self.by_shape[shape]
         s = self.settings
+        native = s.kernel == "auto"
 
         def nearest(c):
             return min(tabs, key=lambda t: abs(t.yaw - c.yaw) + abs(t.pitch - c.pitch)) if s.refit_visible else tabs[0]
 
         if guess is not None:
             near = nearest(guess)
-            cam = cam_mod.estimate_camera(landmarks, near.landmarks3d, K, visible=near.landmarks_visible, guess=guess)
+            cam = cam_mod.estimate_camera(landmarks, near.landmarks3d, K, visible=near.landmarks_visible, guess=guess,
+                                          native=native)
         else:
             cam = first or self.fit_frontal(landmarks, shape, K)
             near = nearest(cam)
             if not np.array_equal(near.landmarks_visible, tabs[0].landmarks_visible):
-                cam = cam_mod.estimate_camera(landmarks, near.landmarks3d, K, visible=near.landmarks_visible,
+                cam = cam_mod.estimate_camera(landmarks, near.landmarks3d, K, visible=near.landmarks_visible, native=native,
                                               guess=cam)
         L3 = tabs[0].landmarks3d
         cam_mod.check_camera(cam, L3[np.isfinite(L3).all(1)], s.max_pose_error)
@@ -398,7 +401,8 @@ class Renderer:
         """PnP from scratch on the landmarks the shape's frontal-most table sees (no checks);
         `refine=False`: the SQPnP solution without LM refinement."""
         t = self.by_shape[shape][0]
-        return cam_mod.estimate_camera(landmarks, t.landmarks3d, K, visible=t.landmarks_visible, refine=refine)
+        return cam_mod.estimate_camera(landmarks, t.landmarks3d, K, visible=t.landmarks_visible, refine=refine,
+                                       native=self.settings.kernel == "auto")
 
     def targets(self, abs_yaw: float) -> list[tuple]:
         """Target poses for an input of |yaw| `abs_yaw` (baked side)."""
@@ -878,9 +882,11 @@ class RenderStage(Stage):
             tables_sha = hashlib.sha256(idx.read_bytes()).hexdigest()[:16]
         except OSError:
             tables_sha = None
-        kernel = "fused-avx2" if self.settings.kernel == "auto" and F.kernel_available() else "opencv"
+        s = self.settings
+        sampling = "fused-avx2" if s.kernel == "auto" and s.interpolation == "cubic" and F.kernel_available() else "opencv"
+        pose = "native" if s.kernel == "auto" and cam_mod._kernels is not None else "opencv"
         return {"tables_index_sha256": tables_sha, "render_config_hash": config_hash(self.config.get("render", {})),
-                "render_kernel": kernel if self.settings.interpolation == "cubic" else "opencv"}
+                "render_sampling": sampling, "render_pose_refinement": pose}
 
 
 # --------------------------------------------------------------------------- preview

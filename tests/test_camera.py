@@ -65,6 +65,31 @@ def test_estimate_camera_recovers_a_known_pose(L3, pose):
     assert np.allclose(cam.center, -R.T @ t, atol=60)  # depth is the least constrained
 
 
+@pytest.mark.skipif(camera._kernels is None, reason="facesynth's C kernels are not built (no compiler at install)")
+@pytest.mark.parametrize("pose", [(0, 0, 0), (30, -8, 4), (-65, 12, -10)])
+def test_native_pose_refinement_reaches_the_opencv_optimum(L3, pose):
+    """The C refinement minimizes the same reprojection error as cv2.solvePnPRefineLM: from the
+    same rough start both land on the same cost and (to a tiny fraction of a pixel) the same
+    projection of the face."""
+    K = camera.intrinsics(320, 320, focal=3.0)
+    q, R, t = project(L3, *pose, K)
+    ok = np.isfinite(L3).all(1)
+    noisy = q[ok] + np.random.default_rng(1).normal(0, 0.5, (ok.sum(), 2))
+    R0 = camera.rotation_from_angles(pose[0] + 6, pose[1] - 4, pose[2] + 3)
+    t0 = t + np.array([4.0, -3.0, 40.0])
+    fits = {native: camera.refine_pose(L3[ok], noisy, K, R0, t0, native=native) for native in (True, False)}
+
+    def cost(Rt):
+        c = camera.Camera(K=K, R=Rt[0], t=Rt[1])
+        return float(((c.project(L3[ok]) - noisy) ** 2).sum())
+
+    assert cost(fits[True]) <= cost(fits[False]) * (1 + 1e-6)
+    pa = camera.Camera(K=K, R=fits[True][0], t=fits[True][1]).project(L3[ok])
+    pb = camera.Camera(K=K, R=fits[False][0], t=fits[False][1]).project(L3[ok])
+    assert np.abs(pa - pb).max() < 0.01
+    assert np.allclose(fits[True][0] @ fits[True][0].T, np.eye(3), atol=1e-9)  # still a rotation
+
+
 def test_uses_only_fixed_and_visible_landmarks(L3):
     K = camera.intrinsics(320, 320)
     q, _, _ = project(L3, 20, 0, 0, K)

@@ -86,7 +86,7 @@ def test_round_trip_through_a_known_camera(scene, frontal):
 
 
 needs_kernel = pytest.mark.skipif(not F.kernel_available(),
-                                  reason="the fused kernel facesynth._warp is not built or this CPU lacks AVX2/FMA")
+                                  reason="the fused kernel facesynth._kernels is not built or this CPU lacks AVX2/FMA")
 
 
 @needs_kernel
@@ -135,7 +135,7 @@ def test_fused_kernel_builds_the_padded_copy_only_when_needed(scene, frontal):
 
 @needs_kernel
 def test_fused_kernel_refuses_mismatched_buffers():
-    from facesynth import _warp
+    from facesynth import _kernels as _warp
 
     U = np.zeros((10, 3), np.float32)
     M = np.eye(3, 4)

@@ -151,6 +151,19 @@ def test_near_view_choice_next_to_a_rule_bound(scene, tables_dir, yaw, n_views):
     assert [v.pose[0] for v in out.views if v.pose] == want and len(out.views) == n_views
 
 
+def test_opencv_kernels_render_the_same_views(scene, tables_dir):
+    """render.kernel: opencv (cv2.remap, cv2.solvePnPRefineLM) and the default native kernels
+    give the same views, to rounding."""
+    img, lm = photo(scene, 28.0)
+    a = render.Renderer.from_folder(tables_dir).render(img, lm, "k")
+    b = render.Renderer.from_folder(tables_dir, render.RenderSettings(kernel="opencv")).render(img, lm, "k")
+    assert [v.view for v in a.views] == [v.view for v in b.views]
+    assert abs(a.camera.yaw - b.camera.yaw) < 0.05
+    for va, vb in zip(a.views, b.views):
+        d = np.abs(va.image.astype(int) - vb.image)
+        assert d.mean() < 0.5 and np.percentile(d, 99) <= 3
+
+
 def test_shape_choice_is_deterministic(tables_dir):
     a = render.choose_shapes("Aaron/0001", "yaw40", list(range(10)), {"random": 1}, 0)
     assert a == render.choose_shapes("Aaron/0001", "yaw40", list(range(10)), {"random": 1}, 0)

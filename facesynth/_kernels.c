@@ -14,12 +14,14 @@
  * replicate). Without `padded`, the kernel stops at the first point that needs it and returns
  * its index, so the caller builds the padded copy only when a view needs it and resumes there.
  *
- * Built as the optional extension facesynth._warp (setup.py); facesynth falls back to OpenCV
+ * Built as the optional extension facesynth._kernels (setup.py); facesynth falls back to OpenCV
  * when it is missing or the CPU lacks AVX2/FMA (AVAILABLE is 0).
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+#include <math.h>
 #include <stdint.h>
+#include <string.h>
 
 #if defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
 #define FS_X86 1
@@ -138,6 +140,192 @@ static Py_ssize_t cubic_avx2(const float *U, Py_ssize_t n, const double *Md, con
 }
 #endif
 
+/* ---------------------------------------------------------------------------------------
+ * Pose refinement: Levenberg-Marquardt on the sum of squared reprojection errors of n points
+ * (no distortion), the objective of cv2.solvePnPRefineLM, with an analytic Jacobian and a
+ * rotation update R <- exp([w]x) R. Plain C (any CPU): ~50x cheaper than the OpenCV call,
+ * whose per-iteration overhead dominates for 50 landmarks.
+ */
+static double reproj(const double *X, const double *x, int n, const double *K, const double *R, const double *t,
+                     double *r)
+{
+    double cost = 0.0;
+    for (int i = 0; i < n; i++) {
+        const double *P = X + 3 * i;
+        double a = R[0] * P[0] + R[1] * P[1] + R[2] * P[2] + t[0];
+        double b = R[3] * P[0] + R[4] * P[1] + R[5] * P[2] + t[1];
+        double c = R[6] * P[0] + R[7] * P[1] + R[8] * P[2] + t[2];
+        double ru = K[0] * a / c + K[2] - x[2 * i], rv = K[1] * b / c + K[3] - x[2 * i + 1];
+        if (r) {
+            r[2 * i] = ru;
+            r[2 * i + 1] = rv;
+        }
+        cost += ru * ru + rv * rv;
+    }
+    return cost;
+}
+
+static void rotate(const double *w, const double *R, double *out)
+{ /* out = exp([w]x) R (Rodrigues) */
+    double th = sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2]);
+    double E[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1};
+    if (th > 1e-15) {
+        double k0 = w[0] / th, k1 = w[1] / th, k2 = w[2] / th, s = sin(th), c1 = 1.0 - cos(th);
+        double Kx[9] = {0, -k2, k1, k2, 0, -k0, -k1, k0, 0};
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++) {
+                double kk = 0.0;
+                for (int m = 0; m < 3; m++)
+                    kk += Kx[3 * i + m] * Kx[3 * m + j];
+                E[3 * i + j] += s * Kx[3 * i + j] + c1 * kk;
+            }
+    }
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++)
+            out[3 * i + j] = E[3 * i] * R[j] + E[3 * i + 1] * R[3 + j] + E[3 * i + 2] * R[6 + j];
+}
+
+static int solve6(double *A, double *b)
+{ /* A x = b for symmetric positive definite 6x6 A (Cholesky, in place); 0 if not SPD */
+    for (int j = 0; j < 6; j++) {
+        double d = A[6 * j + j];
+        for (int k = 0; k < j; k++)
+            d -= A[6 * j + k] * A[6 * j + k];
+        if (!(d > 0.0))
+            return 0;
+        d = sqrt(d);
+        A[6 * j + j] = d;
+        for (int i = j + 1; i < 6; i++) {
+            double v = A[6 * i + j];
+            for (int k = 0; k < j; k++)
+                v -= A[6 * i + k] * A[6 * j + k];
+            A[6 * i + j] = v / d;
+        }
+    }
+    for (int i = 0; i < 6; i++) {
+        double v = b[i];
+        for (int k = 0; k < i; k++)
+            v -= A[6 * i + k] * b[k];
+        b[i] = v / A[6 * i + i];
+    }
+    for (int i = 5; i >= 0; i--) {
+        double v = b[i];
+        for (int k = i + 1; k < 6; k++)
+            v -= A[6 * k + i] * b[k];
+        b[i] = v / A[6 * i + i];
+    }
+    return 1;
+}
+
+static int refine_pose_c(const double *X, const double *x, int n, const double *K, double *R, double *t, int max_iter,
+                         double eps)
+{
+    double cost = reproj(X, x, n, K, R, t, NULL), lambda = 1e-3;
+    int it = 0;
+    for (; it < max_iter; it++) {
+        double H[36] = {0}, g[6] = {0};
+        for (int i = 0; i < n; i++) {
+            const double *P = X + 3 * i;
+            double q0 = R[0] * P[0] + R[1] * P[1] + R[2] * P[2], q1 = R[3] * P[0] + R[4] * P[1] + R[5] * P[2];
+            double q2 = R[6] * P[0] + R[7] * P[1] + R[8] * P[2];
+            double a = q0 + t[0], b = q1 + t[1], c = q2 + t[2], iz = 1.0 / c;
+            double ru = K[0] * a * iz + K[2] - x[2 * i], rv = K[1] * b * iz + K[3] - x[2 * i + 1];
+            /* d(a,b,c)/dw = -[q]x, d(a,b,c)/dt = I; du = fx (da/c - a dc/c^2), dv likewise */
+            double du[3] = {K[0] * iz, 0.0, -K[0] * a * iz * iz}, dv[3] = {0.0, K[1] * iz, -K[1] * b * iz * iz};
+            double Ju[6], Jv[6];
+            /* -[q]x = [[0, q2, -q1], [-q2, 0, q0], [q1, -q0, 0]] */
+            Ju[0] = du[1] * -q2 + du[2] * q1;
+            Ju[1] = du[0] * q2 + du[2] * -q0;
+            Ju[2] = du[0] * -q1 + du[1] * q0;
+            Jv[0] = dv[1] * -q2 + dv[2] * q1;
+            Jv[1] = dv[0] * q2 + dv[2] * -q0;
+            Jv[2] = dv[0] * -q1 + dv[1] * q0;
+            for (int k = 0; k < 3; k++) {
+                Ju[3 + k] = du[k];
+                Jv[3 + k] = dv[k];
+            }
+            for (int r = 0; r < 6; r++) {
+                g[r] += Ju[r] * ru + Jv[r] * rv;
+                for (int c2 = 0; c2 <= r; c2++)
+                    H[6 * r + c2] += Ju[r] * Ju[c2] + Jv[r] * Jv[c2];
+            }
+        }
+        for (int r = 0; r < 6; r++)
+            for (int c2 = r + 1; c2 < 6; c2++)
+                H[6 * r + c2] = H[6 * c2 + r];
+        int accepted = 0;
+        while (!accepted) {
+            double A[36], d[6];
+            for (int k = 0; k < 36; k++)
+                A[k] = H[k];
+            for (int k = 0; k < 6; k++) {
+                A[7 * k] += lambda * (H[7 * k] > 1e-12 ? H[7 * k] : 1e-12);
+                d[k] = -g[k];
+            }
+            if (!solve6(A, d)) {
+                lambda *= 10.0;
+                if (lambda > 1e12)
+                    return it;
+                continue;
+            }
+            double Rn[9], tn[3] = {t[0] + d[3], t[1] + d[4], t[2] + d[5]};
+            rotate(d, R, Rn);
+            double cn = reproj(X, x, n, K, Rn, tn, NULL);
+            if (cn <= cost) {
+                double drop = cost - cn;
+                memcpy(R, Rn, sizeof Rn);
+                memcpy(t, tn, sizeof tn);
+                cost = cn;
+                lambda = lambda / 10.0 > 1e-12 ? lambda / 10.0 : 1e-12;
+                accepted = 1;
+                double step = 0.0;
+                for (int k = 0; k < 6; k++)
+                    step += d[k] * d[k];
+                if (drop <= eps * cost || step < 1e-24)
+                    return it + 1;
+            } else {
+                lambda *= 10.0;
+                if (lambda > 1e12)
+                    return it + 1; /* no descent left: a minimum to working precision */
+            }
+        }
+    }
+    return it;
+}
+
+PyDoc_STRVAR(refine_pose_doc,
+"refine_pose(X, x, K, R, t, max_iter, eps) -> int\n\n"
+"Levenberg-Marquardt refinement of the camera pose R (3x3, float64, row-major; updated in place)\n"
+"and t (3, float64; in place) minimizing the squared reprojection error of the float64 points X\n"
+"(n x 3) against the pixels x (n x 2) with intrinsics K = (fx, fy, cx, cy). Stops after max_iter\n"
+"iterations or when an iteration lowers the cost by less than eps of it. Returns the iterations.");
+
+static PyObject *refine_pose(PyObject *self, PyObject *args)
+{
+    Py_buffer X, x, K, R, t;
+    int max_iter;
+    double eps;
+    if (!PyArg_ParseTuple(args, "y*y*y*w*w*id", &X, &x, &K, &R, &t, &max_iter, &eps))
+        return NULL;
+    PyObject *result = NULL;
+    Py_ssize_t n = X.len / (3 * (Py_ssize_t)sizeof(double));
+    if (X.len % (3 * sizeof(double)) || x.len != n * 2 * (Py_ssize_t)sizeof(double) || n < 3 ||
+        K.len != 4 * (Py_ssize_t)sizeof(double) || R.len != 9 * (Py_ssize_t)sizeof(double) ||
+        t.len != 3 * (Py_ssize_t)sizeof(double) || n > 1000000) {
+        PyErr_SetString(PyExc_ValueError, "facesynth._kernels.refine_pose: buffer sizes do not match");
+    } else {
+        int it = refine_pose_c((const double *)X.buf, (const double *)x.buf, (int)n, (const double *)K.buf,
+                               (double *)R.buf, (double *)t.buf, max_iter, eps);
+        result = PyLong_FromLong(it);
+    }
+    PyBuffer_Release(&X);
+    PyBuffer_Release(&x);
+    PyBuffer_Release(&K);
+    PyBuffer_Release(&R);
+    PyBuffer_Release(&t);
+    return result;
+}
+
 static int available(void)
 {
 #if FS_X86
@@ -170,13 +358,13 @@ static PyObject *cubic(PyObject *self, PyObject *args)
         goto done;
     Py_ssize_t n = U.len / 12;
     if (!available()) {
-        PyErr_SetString(PyExc_RuntimeError, "facesynth._warp.cubic needs a CPU with AVX2 and FMA");
+        PyErr_SetString(PyExc_RuntimeError, "facesynth._kernels.cubic needs a CPU with AVX2 and FMA");
         goto done;
     }
     if (U.len % 12 || M.len != 12 * (Py_ssize_t)sizeof(double) || out.len != 3 * n || H < 4 || W < 4 ||
         base.len != (Py_ssize_t)H * W * 4 || start < 0 || start > n ||
         (have_padded && (Hp < 1 || Wp < 1 || pad < 0 || padded.len != (Py_ssize_t)Hp * Wp * 4))) {
-        PyErr_SetString(PyExc_ValueError, "facesynth._warp.cubic: buffer sizes do not match the shapes given");
+        PyErr_SetString(PyExc_ValueError, "facesynth._kernels.cubic: buffer sizes do not match the shapes given");
         goto done;
     }
     Py_ssize_t stop;
@@ -201,15 +389,16 @@ done:
 
 static PyMethodDef methods[] = {
     {"cubic", cubic, METH_VARARGS, cubic_doc},
+    {"refine_pose", refine_pose, METH_VARARGS, refine_pose_doc},
     {NULL, NULL, 0, NULL},
 };
 
 static struct PyModuleDef module = {
-    PyModuleDef_HEAD_INIT, "facesynth._warp",
+    PyModuleDef_HEAD_INIT, "facesynth._kernels",
     "Fused project-and-sample cubic render kernel (AVX2 + FMA); see facesynth.functional.", -1, methods,
 };
 
-PyMODINIT_FUNC PyInit__warp(void)
+PyMODINIT_FUNC PyInit__kernels(void)
 {
     PyObject *mod = PyModule_Create(&module);
     if (mod != NULL && PyModule_AddIntConstant(mod, "AVAILABLE", available()) < 0) {
