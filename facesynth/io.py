@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
 import os
-import tempfile
 from pathlib import Path
 
 TMP_PREFIX = ".tmp-"  # temp files of interrupted writes start with this and are swept on resume
@@ -35,20 +35,53 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def atomic_write_bytes(path: str | os.PathLike, data: bytes, fsync: bool = True) -> Path:
-    """Write `data` to `path` via temp file + fsync + rename (parents created)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp_dir = _temp_dir if _temp_dir is not None else path.parent
-    fd, tmp = tempfile.mkstemp(prefix=TMP_PREFIX, dir=tmp_dir)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            if fsync:
-                f.flush()
-                os.fsync(f.fileno())
+_made_dirs: set[str] = set()  # folders this process created or found (skips a stat per write)
+_counter = itertools.count()
+
+
+def _ensure_dir(folder: str) -> None:
+    if folder not in _made_dirs:
+        os.makedirs(folder, exist_ok=True)
+        _made_dirs.add(folder)
+
+
+def _open_temp(tmp_dir: str) -> tuple[int, str]:
+    """A new temp file in `tmp_dir` (mode 0644 less the umask, unlike mkstemp's 0600): a
+    process-unique name, so no random names and no retries in the common case."""
+    for _ in range(100):
+        tmp = os.path.join(tmp_dir, f"{TMP_PREFIX}{os.getpid()}-{next(_counter)}")
         try:
-            os.replace(tmp, path)
+            return os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o644), tmp
+        except FileExistsError:  # left by an earlier process with the same pid
+            continue
+        except FileNotFoundError:  # the folder was removed (e.g. a shard's scratch folder)
+            _made_dirs.discard(tmp_dir)
+            os.makedirs(tmp_dir, exist_ok=True)
+    raise FileExistsError(f"cannot create a temp file in {tmp_dir}")
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes, fsync: bool = True) -> Path:
+    """Write `data` to `path` via temp file (+ fsync) + rename (parents created)."""
+    target = os.fspath(path)
+    parent = os.path.dirname(target) or "."
+    _ensure_dir(parent)
+    tmp_dir = os.fspath(_temp_dir) if _temp_dir is not None else parent
+    fd, tmp = _open_temp(tmp_dir)
+    try:
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(fd, view):]
+            if fsync:
+                os.fsync(fd)
+        finally:
+            os.close(fd)
+        try:
+            os.replace(tmp, target)
+        except FileNotFoundError:  # the target folder was removed since we made it
+            _made_dirs.discard(parent)
+            os.makedirs(parent, exist_ok=True)
+            os.replace(tmp, target)
         except OSError as e:
             if e.errno != 18:  # EXDEV: scratch folder on another filesystem
                 raise
@@ -58,7 +91,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes, fsync: bool = True)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-    return path
+    return Path(target)
 
 
 def atomic_write_text(path: str | os.PathLike, text: str, fsync: bool = True) -> Path:

@@ -38,3 +38,26 @@ def safe_join(root: str | os.PathLike, *parts: str) -> Path:
     if os.path.commonpath([real_root, real_out]) != real_root:
         raise ValueError(f"path for {parts!r} escapes the output folder {root_p}")
     return out
+
+
+class SafeRoot:
+    """`safe_join` for many files below one root: each distinct parent folder is resolved and
+    checked once (a job writes thousands of files per folder; realpath costs a stat per path
+    component). The file itself needs no check: an atomic rename onto a symlink replaces the
+    link, it does not follow it."""
+
+    def __init__(self, root: str | os.PathLike):
+        self.root = os.fspath(root)
+        self.real_root = os.path.realpath(self.root)
+        self._checked: set[str] = set()
+
+    def join(self, *parts: str) -> str:
+        """The path of ``root / safe_relpath(part) / ...`` (ValueError if it escapes root)."""
+        out = os.path.join(self.root, *(safe_relpath(p) for p in parts))
+        parent = os.path.dirname(out)
+        if parent not in self._checked:
+            real = os.path.realpath(parent)
+            if os.path.commonpath([self.real_root, real]) != self.real_root:
+                raise ValueError(f"path for {parts!r} escapes the output folder {self.root}")
+            self._checked.add(parent)
+        return out

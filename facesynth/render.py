@@ -694,19 +694,22 @@ class FilesWriter(ShardWriter):
     """``out/<subject>/<key>__<view>.<ext>`` per view (atomic renames) + ``index-XXXXX.csv``."""
 
     def __init__(self, out_dir: Path, shard: int, fsync: bool = False):
+        from .paths import SafeRoot
+
         self.out = Path(out_dir)
         self.shard = shard
         self.fsync = fsync
+        self.root = SafeRoot(self.out)
 
     def write(self, item: Item, result: Result) -> dict:
         from .io import atomic_write_bytes
-        from .paths import safe_join
 
         views = []
+        start = len(self.root.root) + 1
         for v in result.record["views"]:
-            path = safe_join(self.out, *output_relpath(item, v["view"], v["file"].rsplit(".", 1)[1]))
+            path = self.root.join(*output_relpath(item, v["view"], v["file"].rsplit(".", 1)[1]))
             atomic_write_bytes(path, result.blobs[v["file"]], fsync=self.fsync)
-            views.append({**v, "path": path.relative_to(self.out).as_posix()})
+            views.append({**v, "path": path[start:].replace(os.sep, "/")})
         return {"views": views}
 
     def close(self, records: list[dict]) -> None:
