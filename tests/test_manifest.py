@@ -92,3 +92,34 @@ def test_symlink_escape_refused(tmp_path):
     (out / "link").symlink_to(tmp_path)
     with pytest.raises(ValueError, match="escapes"):
         safe_join(out, "link/../x")  # '..' is neutralised, but the symlink itself points outside
+
+
+def test_safe_root_checks_each_folder_and_refuses_symlinked_ones(tmp_path):
+    from facesynth.paths import SafeRoot
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "link").symlink_to(tmp_path)
+    root = SafeRoot(out)
+    assert root.join("Aaron", "../a.jpg") == str(out / "Aaron" / "_" / "a.jpg")
+    with pytest.raises(ValueError, match="escapes"):
+        root.join("link", "x.jpg")
+    with pytest.raises(ValueError, match="escapes"):
+        root.join("link/deeper", "x.jpg")
+
+
+def test_atomic_writes_are_readable_by_others_and_leave_no_temp_files(tmp_path):
+    import os
+    import stat
+
+    from facesynth.io import TMP_PREFIX, atomic_write_bytes
+
+    p = atomic_write_bytes(tmp_path / "a" / "b.bin", b"x" * 100000, fsync=False)
+    assert p.read_bytes() == b"x" * 100000
+    old = os.umask(0o022)
+    try:
+        q = atomic_write_bytes(tmp_path / "c.bin", b"y")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(q.stat().st_mode) == 0o644
+    assert not list(tmp_path.rglob(TMP_PREFIX + "*"))
