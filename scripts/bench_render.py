@@ -244,25 +244,44 @@ def job_rate(tables_dir: Path, data, landmarks_dir: Path, workers: int, n_small:
     return (n_large - n_small) / (times[n_large] - times[n_small])
 
 
-def machine_scaling(seconds: float = 3.0) -> float:
-    """What two processes get from this machine right now: bicubic remaps/s of two concurrent
-    processes over one (1.0 = the second core is busy with someone else's work)."""
+def machine_scaling(tables_dir: Path, data, landmarks_dir: Path, seconds: float = 6.0) -> float:
+    """What two processes get from this machine right now for this very work: images/s of two
+    concurrent processes each rendering in-process (no runner) over one (2.0 = two free cores;
+    lower when the other core is busy with someone else's work or the cores share a physical one)."""
+    items = json.dumps([(k, str(p)) for k, p, _ in data[:300]])
     code = f"""
-import time, numpy as np, cv2
-cv2.setNumThreads(1)
-img = np.random.default_rng(0).random((376, 376, 3), dtype=np.float32) * 255
-yy, xx = np.mgrid[0:224, 0:224].astype(np.float32)
-m = np.dstack([xx * 0.9 + 70, yy * 0.95 + 70]).astype(np.float32)
+import sys, json, time; sys.path.insert(0, {str(REPO)!r})
+import cv2; cv2.setNumThreads(1)
+from pathlib import Path
+from facesynth import render
+from facesynth.manifest import Item
+stage = render.RenderStage({{"io": {{"tables": {str(tables_dir)!r}}}, "image": {{}},
+                             "render": {{"targets": [0, 40, 75], "shapes": {{"random": 1}}}}}}, None)
+stage.setup_worker()
+items = [Item(key=k, path=Path(p), subject="s", landmarks=Path({str(landmarks_dir)!r}) / (k + ".pts"))
+         for k, p in json.loads({items!r})]
+for it in items[:20]:
+    stage.process(it)
+print("ready", flush=True)
+sys.stdin.readline()
 t = time.perf_counter(); n = 0
 while time.perf_counter() - t < {seconds}:
-    cv2.remap(img, m, None, cv2.INTER_CUBIC); n += 1
+    stage.process(items[n % len(items)]); n += 1
 print(n / (time.perf_counter() - t))
 """
+
     def run(k: int) -> float:
-        procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True) for _ in range(k)]
-        return sum(float(p.communicate()[0]) for p in procs)
+        procs = [subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+                 for _ in range(k)]
+        for p in procs:  # start timing together, after every process has loaded its tables
+            p.stdout.readline()
+        for p in procs:
+            p.stdin.write("go\n")
+            p.stdin.flush()
+        return sum(float(p.communicate()[0].split()[-1]) for p in procs)
+
     one, two = run(1), run(2)
-    print(f"machine right now: {one:.0f} bicubic remaps/s in one process, {two:.0f} in two ({two / one:.2f}x)")
+    print(f"machine right now: {one:.1f} images/s rendering in one process, {two:.1f} in two ({two / one:.2f}x)")
     return two / one
 
 
@@ -318,11 +337,12 @@ def main() -> None:
         memory(args.tables, data, lm_dir)
         if not args.skip_jobs:
             print("\n== facesynth render jobs (manifest -> files on disk), steady-state rate ==")
-            ceiling = machine_scaling()
+            ceiling = machine_scaling(args.tables, data, lm_dir)
             r1 = job_rate(args.tables, data, lm_dir, 1, 100, 500)
             r2 = job_rate(args.tables, data, lm_dir, 2, 100, 700)
             print(f"--workers 1: {r1:.1f} images/s; --workers 2: {r2:.1f} images/s; speed-up {r2 / r1:.2f}x "
-                  f"(machine ceiling measured just before: {ceiling:.2f}x)")
+                  f"(what two processes got just before: {ceiling:.2f}x; the runner keeps "
+                  f"{100 * (r2 / r1) / ceiling:.0f} % of it)")
             rate1 = r1
         hours = CASIA_IMAGES / rate1 / 3600.0
         print(f"\n== projection ==\nCASIA-WebFace, {CASIA_IMAGES:,} images x 3 views (+ aligned) at {rate1:.1f} "
