@@ -47,7 +47,7 @@ render:
   symmetry_occlusion_tol: 15.0  # mm behind the visible surface before a pixel counts as hidden (fully at 2x)
   eye_feather: 3.0         # pixels over which mirroring fades out towards the eye regions
   destreak: false          # head/background pixels the photo sees at a grazing angle (stretched from a thin
-                           # strip of it: streaks) fade into a blurred copy of the view; face never (~0.4 ms/view)
+                           # strip of it: streaks) fade into a blurred copy of the view; face never (~1 ms/view)
   destreak_sigma: 6.0      # its blur width in pixels
   flip: auto               # auto: mirror photos that show the other side than the baked tables; never
   focal: 3.0               # input focal length K^I as a multiple of the photo's longer side (measured, README)

@@ -166,7 +166,7 @@ SCHEMA = {
                              check=lambda v: None if v >= 0 else "must be >= 0"),
         "destreak": Field(False, bool, "wash out streaks: head and background pixels the photo sees at a grazing "
                           "angle (stretched from a thin strip of it) fade into a blurred copy of the view; "
-                          "face pixels are never changed (~0.4 ms a view)"),
+                          "face pixels are never changed (~1 ms a view)"),
         "destreak_sigma": Field(6.0, float, "destreak: blur width in pixels", check=_pos),
         "flip": Field("auto", str, "auto: mirror inputs that show the other side than the baked tables; never",
                       choices=("auto", "never")),
