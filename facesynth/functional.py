@@ -387,20 +387,60 @@ class Warp:
 
 
 @dataclass
-class Symmetry:
+class SurfaceSamples:
+    """Every `stride`-th pixel (of every stride-th row) of a table's chosen region, with its 3D
+    point and normal: what per-input tests of how the input camera sees the surface need
+    (`_facing`), precomputed so that each is a few mat-vecs.
+
+    Attributes:
+        idx: int32 (N,) flat indices of the samples into the (H2, W2) = ceil((H, W) / stride)
+            coarse grid; small: (H2, W2).
+        P: float32 (N, 3) their 3D points (mm); n: float32 (N, 3) unit normals facing the
+            table camera; nP, PP: float32 (N,) n.P and |P|^2.
+    """
+
+    idx: np.ndarray
+    small: tuple
+    P: np.ndarray
+    n: np.ndarray
+    nP: np.ndarray
+    PP: np.ndarray
+
+    @property
+    def nbytes(self) -> int:
+        return sum(v.nbytes for v in vars(self).values() if isinstance(v, np.ndarray))
+
+
+def _surface_samples(table: LookupTable, mask: np.ndarray, stride: int) -> tuple[dict, np.ndarray]:
+    """(SurfaceSamples fields, int (N,) flat pixel indices) of the `mask` pixels on the
+    stride grid."""
+    H, W = mask.shape
+    sample = np.zeros((H, W), bool)
+    sample[::stride, ::stride] = mask[::stride, ::stride]
+    ys, xs = np.nonzero(sample)
+    flat = ys * W + xs
+    P = np.asarray(table.U, np.float32).reshape(-1, 3)[flat]
+    n = np.asarray(table.normal, np.float32).reshape(-1, 3)[flat]
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    C = _table_camera_center(table).astype(np.float32)
+    n[((C - P) * n).sum(1) < 0] *= -1  # every surface seen by the table camera faces it
+    W2 = (W + stride - 1) // stride
+    fields = dict(idx=((ys // stride) * W2 + xs // stride).astype(np.int32), small=((H + stride - 1) // stride, W2),
+                  P=np.ascontiguousarray(P), n=np.ascontiguousarray(n), nP=(n * P).sum(1).astype(np.float32),
+                  PP=(P * P).sum(1).astype(np.float32))
+    return fields, flat
+
+
+@dataclass
+class Symmetry(SurfaceSamples):
     """Per-table data of soft symmetry: which pixels may take their mirror's colour.
 
     Weights are computed on a coarse sample of the pixels (every SYMMETRY_STRIDE-th; they
     are smoothed anyway) and applied at full resolution through `keep_map`, which is exactly 0
     on the eye regions.
 
-    Attributes:
-        idx: int32 (N,) flat indices into the (H2, W2) coarse grid of the sample pixels:
-            face / head / back-plane pixels (s i, s j) outside the eye regions whose mirrored
-            3D point is seen in this view.
-        small: (H2, W2) size of that grid.
-        P, n: float32 (N, 3) their 3D points (mm) and unit normals facing the table camera.
-        nP, PP: float32 (N,) n.P and |P|^2 (so the per-input work is a few mat-vecs).
+    Attributes (besides the `SurfaceSamples`: face / head / back-plane pixels outside the eye
+    regions whose mirrored 3D point is seen in this view):
         keep: float32 (N,) 1 far from the eyes, smoothly to 0 at the (mirrored) eye mask.
         both: float32 (L, 1, 3) `P`, its mirror image (x -> -x), then padding to a multiple
             of BOTH_ROW points (`_both`).
@@ -416,12 +456,6 @@ class Symmetry:
         grid: cells across the occluders' extent in that depth buffer (~3 table px a cell).
     """
 
-    idx: np.ndarray
-    small: tuple
-    P: np.ndarray
-    n: np.ndarray
-    nP: np.ndarray
-    PP: np.ndarray
     keep: np.ndarray
     both: np.ndarray
     keep_map: np.ndarray
@@ -431,36 +465,18 @@ class Symmetry:
     occluder_box: np.ndarray
     grid: int
 
-    @property
-    def nbytes(self) -> int:
-        return sum(getattr(self, k).nbytes for k in ("idx", "P", "n", "nP", "PP", "keep", "both", "keep_map",
-                                                     "keep_map_face", "mirror_xy", "occluders", "occluder_box"))
-
 
 @dataclass
-class Grazing:
+class Grazing(SurfaceSamples):
     """Per-table data of `destreak`: half-resolution samples of the non-face pixels (head,
     back and side planes) with their normals, to find those the input camera sees at a grazing
     angle — their colour comes from a thin strip of the photo and shows as streaks.
 
-    Attributes:
-        idx: int32 (N,) flat indices into the (H2, W2) half-resolution grid; small: (H2, W2).
-        n: float32 (N, 3) unit normals facing the table camera; nP, PP: float32 (N,) n.P, |P|^2;
-        P: float32 (N, 3) the points (mm).
+    Attributes (besides the `SurfaceSamples`, stride 2):
         allow: float32 (H, W) 1 on the pixels destreak may change, 0 on the face (exactly).
     """
 
-    idx: np.ndarray
-    small: tuple
-    P: np.ndarray
-    n: np.ndarray
-    nP: np.ndarray
-    PP: np.ndarray
     allow: np.ndarray
-
-    @property
-    def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self.idx, self.P, self.n, self.nP, self.PP, self.allow))
 
 
 def _grazing(table: LookupTable) -> Grazing | None:
@@ -469,21 +485,10 @@ def _grazing(table: LookupTable) -> Grazing | None:
     region = np.asarray(table.region)
     ok = np.isfinite(U).all(2) & np.isfinite(np.asarray(table.normal)).all(2) & (region != REGION_NONE) \
         & (region != REGION_FACE)
-    sample = np.zeros((H, W), bool)
-    sample[::2, ::2] = ok[::2, ::2]
-    ys, xs = np.nonzero(sample)
-    if not len(ys):
+    fields, flat = _surface_samples(table, ok, 2)
+    if not len(flat):
         return None
-    flat = ys * W + xs
-    P = U.reshape(-1, 3)[flat].astype(np.float32)
-    n = np.asarray(table.normal, np.float32).reshape(-1, 3)[flat].copy()
-    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-    C = _table_camera_center(table).astype(np.float32)
-    n[((C - P) * n).sum(1) < 0] *= -1
-    W2 = (W + 1) // 2
-    return Grazing(idx=((ys // 2) * W2 + xs // 2).astype(np.int32), small=((H + 1) // 2, W2),
-                   P=np.ascontiguousarray(P), n=np.ascontiguousarray(n), nP=(n * P).sum(1).astype(np.float32),
-                   PP=(P * P).sum(1).astype(np.float32), allow=ok.astype(np.float32))
+    return Grazing(**fields, allow=ok.astype(np.float32))
 
 
 @dataclass(frozen=True)
@@ -641,28 +646,14 @@ def _symmetry(table: LookupTable, eye_feather: float, mirror_tol: float,
     yy, xx = np.mgrid[0:H, 0:W]
     mxy = np.where(ok[..., None], np.stack([mi.reshape(H, W) % W, mi.reshape(H, W) // W], -1),
                    np.stack([xx, yy], -1)).astype(np.float32)
-    st = SYMMETRY_STRIDE
-    H2, W2 = (H + st - 1) // st, (W + st - 1) // st
-    sample = np.zeros((H, W), bool)
-    sample[::st, ::st] = ok[::st, ::st]
-    ys, xs = np.nonzero(sample)
-    flat = ys * W + xs
-    P = flatU[flat].astype(np.float32)
-    n = np.asarray(table.normal, np.float32).reshape(-1, 3)[flat].copy()
-    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-    C = _table_camera_center(table).astype(np.float32)
-    n[((C - P) * n).sum(1) < 0] *= -1  # every surface seen by the table camera faces it
+    fields, flat = _surface_samples(table, ok, SYMMETRY_STRIDE)
     # occluders: every second pixel of every second row, ~3 table pixels a depth-buffer cell
     sub = np.zeros_like(solid)
     sub[::2, ::2] = solid[::2, ::2]
     occ = U[sub].reshape(-1, 1, 3)
     sy, sx = np.nonzero(solid)
     grid = int(np.clip(max(np.ptp(sx), np.ptp(sy)) / 3.0, 8, 256))
-    return Symmetry(idx=((ys // st) * W2 + xs // st).astype(np.int32), small=(H2, W2),
-                    P=np.ascontiguousarray(P), n=np.ascontiguousarray(n),
-                    nP=(n * P).sum(1).astype(np.float32), PP=(P * P).sum(1).astype(np.float32),
-                    keep=keep.reshape(-1)[flat].astype(np.float32),
-                    both=_both(P),
+    return Symmetry(**fields, keep=keep.reshape(-1)[flat].astype(np.float32), both=_both(fields["P"]),
                     keep_map=keep, keep_map_face=keep_face, mirror_xy=np.ascontiguousarray(mxy),
                     occluders=np.ascontiguousarray(occ, np.float32), occluder_box=_box_corners(occ.reshape(-1, 3)),
                     grid=grid)
