@@ -4,6 +4,8 @@ Rendering a view is a 2D warp: project the baked table's 3D points with the inpu
 M = K^I [R | t] (Eq. 2) and sample the input image there with one ``cv2.remap`` (H x W maps).
 Everything that does not depend on the input is computed once per table (`prepare_table`);
 everything that depends on the input but not on the view once per image (`prepare_source`).
+Cubic views go through facesynth's fused C kernel when it is built (`sample_cubic`: projection
+and sampling in one pass, ~2x faster); `kernel="opencv"` and linear views use cv2.remap.
 
 Out-of-image fill (``fill``): points of the head and background planes often project outside
 the input photo. The input is padded once per image and sampled in the padded frame:
@@ -28,7 +30,7 @@ import numpy as np
 from . import ibug
 from .tables import REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_NONE, LookupTable
 
-try:  # the optional fused kernel (C, AVX2 + FMA; built by setup.py when a compiler is there)
+try:  # the optional C kernels (setup.py builds them when a compiler is there)
     from . import _kernels as _kernel
 except ImportError:  # pragma: no cover - depends on the build
     _kernel = None
@@ -38,34 +40,6 @@ KERNELS = ("auto", "opencv")
 # fills whose beyond-the-pad border is a clamp (what the fused kernel does)
 _KERNEL_FILLS = ("smooth", "replicate", "constant")
 
-
-def kernel_available() -> bool:
-    """Whether the fused cubic kernel (facesynth._kernels) is built and this CPU runs it."""
-    return _kernel is not None and bool(_kernel.AVAILABLE)
-
-
-def _use_kernel(kernel: str, interpolation: str, source: Source) -> bool:
-    if kernel not in KERNELS:
-        raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
-    return kernel == "auto" and interpolation == "cubic" and source.fill in _KERNEL_FILLS and kernel_available()
-
-
-def sample_cubic(source: Source, U: np.ndarray, M: np.ndarray) -> np.ndarray:
-    """The fused kernel: project float32 (3, h, w) planar points U (x, y, z planes, mm) with the
-    (3, 4) matrix M (into the photo's pixels) and sample the photo there (cubic, rounded):
-    uint8 (h, w, 3). Builds the padded copy only when a sample's footprint leaves the photo."""
-    h, w = U.shape[1:]
-    n = h * w
-    out = np.empty((h, w, 3), np.uint8)
-    U = np.ascontiguousarray(U, np.float32)
-    M = np.ascontiguousarray(M, np.float64)
-    base = source.base4
-    H, W = base.shape[:2]
-    done = _kernel.cubic(U, M, base, H, W, None, 0, 0, 0, 0, out)
-    if done < n:
-        pad4 = source.image4
-        _kernel.cubic(U, M, base, H, W, pad4, pad4.shape[0], pad4.shape[1], source.pad, done, out)
-    return out
 FILLS = ("smooth", "reflect", "replicate", "constant")
 CONTEXTS = ("head+background", "face")
 
@@ -727,6 +701,35 @@ def sampling_maps(source: Source, maps: np.ndarray) -> tuple[np.ndarray, np.ndar
         return source.base, maps, cv2.BORDER_REPLICATE, (0.0, 0.0, 0.0)
     maps += np.float32(source.pad)
     return source.image, maps, source.border, source.border_value
+
+
+def kernel_available() -> bool:
+    """Whether the fused cubic kernel (facesynth._kernels) is built and this CPU runs it."""
+    return _kernel is not None and bool(_kernel.AVAILABLE)
+
+
+def _use_kernel(kernel: str, interpolation: str, source: Source) -> bool:
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
+    return kernel == "auto" and interpolation == "cubic" and source.fill in _KERNEL_FILLS and kernel_available()
+
+
+def sample_cubic(source: Source, U: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """The fused kernel: project float32 (3, h, w) planar points U (x, y, z planes, mm) with the
+    (3, 4) matrix M (into the photo's pixels) and sample the photo there (cubic, rounded):
+    uint8 (h, w, 3). Builds the padded copy only when a sample's footprint leaves the photo."""
+    h, w = U.shape[1:]
+    n = h * w
+    out = np.empty((h, w, 3), np.uint8)
+    U = np.ascontiguousarray(U, np.float32)
+    M = np.ascontiguousarray(M, np.float64)
+    base = source.base4
+    H, W = base.shape[:2]
+    done = _kernel.cubic(U, M, base, H, W, None, 0, 0, 0, 0, out)
+    if done < n:
+        pad4 = source.image4
+        _kernel.cubic(U, M, base, H, W, pad4, pad4.shape[0], pad4.shape[1], source.pad, done, out)
+    return out
 
 
 def _to_uint8(img: np.ndarray) -> np.ndarray:
