@@ -298,7 +298,8 @@ PyDoc_STRVAR(refine_pose_doc,
 "Levenberg-Marquardt refinement of the camera pose R (3x3, float64, row-major; updated in place)\n"
 "and t (3, float64; in place) minimizing the squared reprojection error of the float64 points X\n"
 "(n x 3) against the pixels x (n x 2) with intrinsics K = (fx, fy, cx, cy). Stops after max_iter\n"
-"iterations or when an iteration lowers the cost by less than eps of it. Returns the iterations.");
+"iterations or when an iteration lowers the cost by less than eps of it. Returns (iterations,\n"
+"mean reprojection error in pixels).");
 
 static PyObject *refine_pose(PyObject *self, PyObject *args)
 {
@@ -316,7 +317,15 @@ static PyObject *refine_pose(PyObject *self, PyObject *args)
     } else {
         int it = refine_pose_c((const double *)X.buf, (const double *)x.buf, (int)n, (const double *)K.buf,
                                (double *)R.buf, (double *)t.buf, max_iter, eps);
-        result = PyLong_FromLong(it);
+        /* the mean (not squared) reprojection error of the result, in pixels */
+        const double *Xp = X.buf, *xp = x.buf, *Kp = K.buf, *Rp = R.buf, *tp = t.buf;
+        double err = 0.0;
+        for (Py_ssize_t i = 0; i < n; i++) {
+            double r2[2];
+            reproj(Xp + 3 * i, xp + 2 * i, 1, Kp, Rp, tp, r2);
+            err += sqrt(r2[0] * r2[0] + r2[1] * r2[1]);
+        }
+        result = Py_BuildValue("id", it, err / (double)n);
     }
     PyBuffer_Release(&X);
     PyBuffer_Release(&x);

@@ -135,7 +135,7 @@ def fit_mask(landmarks2d: np.ndarray, landmarks3d: np.ndarray, visible: np.ndarr
 
 
 def refine_pose(points3d: np.ndarray, points2d: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
-                native: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                native: bool = True) -> tuple[np.ndarray, np.ndarray, float]:
     """Levenberg-Marquardt refinement of a pose on the squared reprojection error.
 
     Args:
@@ -144,7 +144,7 @@ def refine_pose(points3d: np.ndarray, points2d: np.ndarray, K: np.ndarray, R: np
         native: use facesynth's C refinement when built (same objective as
             cv2.solvePnPRefineLM, ~15x cheaper for 50 landmarks), else OpenCV's.
     Returns:
-        (R, t) float64 (3, 3) and (3,).
+        (R, t, error): float64 (3, 3) and (3,), and the mean reprojection error (pixels).
     """
     X = np.ascontiguousarray(points3d, np.float64).reshape(-1, 3)
     x = np.ascontiguousarray(points2d, np.float64).reshape(-1, 2)
@@ -152,12 +152,19 @@ def refine_pose(points3d: np.ndarray, points2d: np.ndarray, K: np.ndarray, R: np
         R = np.array(R, np.float64, order="C")
         t = np.array(t, np.float64).reshape(3).copy()
         k = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.float64)
-        _kernels.refine_pose(X, x, k, R, t, 100, 1e-10)
-        return R, t
-    rvec, tvec = cv2.solvePnPRefineLM(X.reshape(-1, 1, 3), x.reshape(-1, 1, 2), np.asarray(K, np.float64), None,
+        _, err = _kernels.refine_pose(X, x, k, R, t, 100, 1e-10)
+        return R, t, err
+    K = np.asarray(K, np.float64)
+    rvec, tvec = cv2.solvePnPRefineLM(X.reshape(-1, 1, 3), x.reshape(-1, 1, 2), K, None,
                                       cv2.Rodrigues(np.asarray(R, np.float64))[0],
                                       np.asarray(t, np.float64).reshape(3, 1).copy())
-    return cv2.Rodrigues(rvec)[0], tvec.reshape(3)
+    return cv2.Rodrigues(rvec)[0], tvec.reshape(3), _mean_error(X, x, K, rvec, tvec)
+
+
+def _mean_error(X: np.ndarray, x: np.ndarray, K: np.ndarray, rvec: np.ndarray, tvec: np.ndarray) -> float:
+    """Mean reprojection error (pixels) of points X (N, 3) against x (N, 2)."""
+    proj = cv2.projectPoints(X.reshape(-1, 1, 3), rvec, tvec.reshape(3, 1), K, None)[0].reshape(-1, 2)
+    return float(np.linalg.norm(proj - x.reshape(-1, 2), axis=1).mean())
 
 
 def estimate_camera(landmarks2d: np.ndarray, table_or_landmarks3d, K: np.ndarray,
@@ -211,11 +218,12 @@ def estimate_camera(landmarks2d: np.ndarray, table_or_landmarks3d, K: np.ndarray
         if not found:
             raise ItemError("bad_pose_fit", "solvePnP found no pose")
         R, t = cv2.Rodrigues(rvec)[0], tvec.reshape(3)
+        err_px = None
     if refine or guess is not None:
-        R, t = refine_pose(obj, img, K, R, t, native)
+        R, t, err_px = refine_pose(obj, img, K, R, t, native)
+    if err_px is None:
+        err_px = _mean_error(obj, img, K, rvec, tvec)
     cam = Camera(K=K, R=R, t=t, n_points=n)
-    proj = cv2.projectPoints(obj, cv2.Rodrigues(R)[0], t.reshape(3, 1), K, None)[0].reshape(-1, 2)
-    err_px = float(np.linalg.norm(proj - img.reshape(-1, 2), axis=1).mean())
     box = L2[np.isfinite(L2).all(1)]
     diag = math.dist(box.min(0).tolist(), box.max(0).tolist()) if len(box) else 0.0
     norm = max(ibug.interocular(L2), 0.25 * diag, 1e-6)

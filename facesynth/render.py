@@ -351,6 +351,9 @@ class Renderer:
         for p in self.poses:
             for s, t in self.tables[p].items():
                 self.by_shape.setdefault(s, []).append(t)
+        # per shape: float (M, 3) its landmarks with a fixed 3D point (all but the jaw)
+        self.fixed_landmarks = {s: t[0].landmarks3d[np.isfinite(t[0].landmarks3d).all(1)]
+                                for s, t in self.by_shape.items()}
 
     @classmethod
     def from_folder(cls, folder: str | os.PathLike, settings: RenderSettings = RenderSettings()) -> Renderer:
@@ -393,8 +396,7 @@ class Renderer:
             if not np.array_equal(near.landmarks_visible, tabs[0].landmarks_visible):
                 cam = cam_mod.estimate_camera(landmarks, near.landmarks3d, K, visible=near.landmarks_visible, native=native,
                                               guess=cam)
-        L3 = tabs[0].landmarks3d
-        cam_mod.check_camera(cam, L3[np.isfinite(L3).all(1)], s.max_pose_error)
+        cam_mod.check_camera(cam, self.fixed_landmarks[shape], s.max_pose_error)
         return cam
 
     def fit_frontal(self, landmarks: np.ndarray, shape: int, K: np.ndarray, refine: bool = True) -> cam_mod.Camera:

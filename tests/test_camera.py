@@ -88,6 +88,8 @@ def test_native_pose_refinement_reaches_the_opencv_optimum(L3, pose):
     pb = camera.Camera(K=K, R=fits[False][0], t=fits[False][1]).project(L3[ok])
     assert np.abs(pa - pb).max() < 0.01
     assert np.allclose(fits[True][0] @ fits[True][0].T, np.eye(3), atol=1e-9)  # still a rotation
+    for native in (True, False):  # the mean reprojection error each returns is that of its pose
+        assert abs(fits[native][2] - np.linalg.norm((pa if native else pb) - noisy, axis=1).mean()) < 1e-6
 
 
 def test_uses_only_fixed_and_visible_landmarks(L3):
