@@ -711,7 +711,8 @@ def kernel_available() -> bool:
 def _use_kernel(kernel: str, interpolation: str, source: Source) -> bool:
     if kernel not in KERNELS:
         raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
-    return kernel == "auto" and interpolation == "cubic" and source.fill in _KERNEL_FILLS and kernel_available()
+    return (kernel == "auto" and interpolation == "cubic" and source.fill in _KERNEL_FILLS and kernel_available()
+            and min(source.width, source.height) >= 4)  # the kernel reads 4 x 4 footprints of the photo
 
 
 def sample_cubic(source: Source, U: np.ndarray, M: np.ndarray) -> np.ndarray:

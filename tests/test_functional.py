@@ -115,6 +115,9 @@ def test_fused_kernel_matches_opencv(scene, frontal, fill):
             assert d.max() <= 1 and (d > 0).mean() < 0.05
     src = F.prepare_source(img, fill="reflect")
     assert not F._use_kernel("auto", "cubic", src) and not F._use_kernel("auto", "linear", F.prepare_source(img))
+    tiny = F.prepare_source(img[:3, :3].copy())  # a photo smaller than a cubic footprint: OpenCV
+    assert not F._use_kernel("auto", "cubic", tiny)
+    assert F.render_view(tiny, cam.P, pt).shape == (224, 224, 3)
 
 
 @needs_kernel
