@@ -183,8 +183,8 @@ def estimate_camera(landmarks2d: np.ndarray, table_or_landmarks3d, K: np.ndarray
             error exceeds it (or the fit is degenerate).
         guess: start LM refinement from this camera instead of solving from scratch.
         refine: run the LM refinement (minimizing the reprojection error); False gives the
-            global SQPnP solution alone (a quarter of the cost: enough to tell the face's side
-            and to start LM fits of other shapes from).
+            global SQPnP solution alone (enough to tell the face's side and to start the LM fit
+            of each shape from).
         native: LM with facesynth's C refinement when built (`refine_pose`), else OpenCV's.
     Returns:
         Camera with pose angles, error = mean reprojection error / inter-ocular distance
