@@ -134,6 +134,11 @@ def fit_mask(landmarks2d: np.ndarray, landmarks3d: np.ndarray, visible: np.ndarr
     return ok
 
 
+def native_refinement_available() -> bool:
+    """Whether facesynth's C pose refinement (facesynth._kernels) is built."""
+    return _kernels is not None
+
+
 def refine_pose(points3d: np.ndarray, points2d: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
                 native: bool = True) -> tuple[np.ndarray, np.ndarray, float]:
     """Levenberg-Marquardt refinement of a pose on the squared reprojection error.

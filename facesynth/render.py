@@ -889,7 +889,7 @@ class RenderStage(Stage):
             tables_sha = None
         s = self.settings
         sampling = "fused-avx2" if s.kernel == "auto" and s.interpolation == "cubic" and F.kernel_available() else "opencv"
-        pose = "native" if s.kernel == "auto" and cam_mod._kernels is not None else "opencv"
+        pose = "native" if s.kernel == "auto" and cam_mod.native_refinement_available() else "opencv"
         return {"tables_index_sha256": tables_sha, "render_config_hash": config_hash(self.config.get("render", {})),
                 "render_sampling": sampling, "render_pose_refinement": pose}
 

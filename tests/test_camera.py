@@ -65,7 +65,7 @@ def test_estimate_camera_recovers_a_known_pose(L3, pose):
     assert np.allclose(cam.center, -R.T @ t, atol=60)  # depth is the least constrained
 
 
-@pytest.mark.skipif(camera._kernels is None, reason="facesynth's C kernels are not built (no compiler at install)")
+@pytest.mark.skipif(not camera.native_refinement_available(), reason="facesynth's C kernels are not built (no compiler at install)")
 @pytest.mark.parametrize("pose", [(0, 0, 0), (30, -8, 4), (-65, 12, -10)])
 def test_native_pose_refinement_reaches_the_opencv_optimum(L3, pose):
     """The C refinement minimizes the same reprojection error as cv2.solvePnPRefineLM: from the
