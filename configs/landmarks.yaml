@@ -36,5 +36,5 @@ landmarks:
   file_base: auto             # file: 0 | 1 | auto (1 for 300-W .pts with a { } block, else 0)
 
 run:
-  # workers: null             # worker processes (default: all cores); each loads the models once
+  # workers: null             # processes, the main one included (default: all cores); each loads the models once
   shard_size: 1000            # items per shard (or --num-shards / --shard-index, SLURM arrays)

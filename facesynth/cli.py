@@ -40,7 +40,7 @@ COMMANDS = [
 ]
 
 RUN_OPTIONS = [  # (option, run key, click type, help)
-    ("--workers", "workers", int, "worker processes (default: all cores of this job)"),
+    ("--workers", "workers", int, "processes working on items, this one included (default: all cores of this job)"),
     ("--num-shards", "num_shards", int, "split into N shards (default: SLURM array size, else by --shard-size)"),
     ("--shard-index", "shard_index", int, "run only shard I (default: SLURM_ARRAY_TASK_ID, else all)"),
     ("--shard-size", "shard_size", int, "items per shard (default 1000)"),
@@ -179,7 +179,7 @@ for _spec in COMMANDS:
 @main.command("demo")
 @click.option("--out", type=click.Path(file_okay=False), default="sample-out", show_default=True,
               help="folder for the sample inputs, tables, landmarks and renders")
-@click.option("--workers", type=int, default=None, help="worker processes (default: all cores)")
+@click.option("--workers", type=int, default=None, help="processes working on items, this one included (default: all cores)")
 def demo(out: str, workers: int | None) -> None:
     """Run the whole render pipeline on a built-in sample face (from scikit-image's data).
 

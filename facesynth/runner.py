@@ -12,9 +12,11 @@ Layout of a job's output folder::
       ...                           whatever the stage's ShardWriter writes
 
 A killed shard resumes from its journal (items journaled are not redone; the writer's
-`resume` restores its state); a finished shard is skipped. Items are processed in a pool of
-worker processes, each set up once (`Stage.setup_worker`); results come back to the main
-process, which alone writes outputs and the journal, so a shard's files have one writer.
+`resume` restores its state); a finished shard is skipped. With ``workers: N`` the items are
+processed by N processes, each set up once (`Stage.setup_worker`): N - 1 spawned workers and
+the main process, which alone writes outputs and the journal (so a shard's files have one
+writer) and works on items itself when it has nothing to write. A worker that dies is replaced
+and the item that killed it is failed (``worker_crashed``); the job goes on.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ import json
 import multiprocessing as mp
 import os
 import platform
+import queue
 import shutil
 import sys
 import time
@@ -44,7 +47,8 @@ from .shards import plan, shard_bounds
 
 RUN_SCHEMA = {
     "run": {
-        "workers": Field(None, int, "worker processes (default: CPU cores available to this job)",
+        "workers": Field(None, int, "processes working on items, the main one included (default: the CPU cores "
+                         "available to this job)",
                          nullable=True, check=lambda v: None if v is None or v >= 1 else "must be >= 1"),
         "num_shards": Field(None, int, "split the manifest into this many shards (default: from "
                             "SLURM_ARRAY_TASK_COUNT, else ceil(items / shard_size))", nullable=True),
@@ -97,6 +101,9 @@ class Stage:
     until `setup_worker`, which loads heavy things once per process."""
 
     name = "stage"
+    #: False for per-item code that may take the interpreter down with it (an untrusted native
+    #: decoder, say): the main process then only writes, and only workers, replaceable, process.
+    main_process_works = True
 
     def __init__(self, config: dict):
         self.config = config
@@ -181,6 +188,31 @@ def _worker_init(stage: Stage) -> None:
     stage.setup_worker()
 
 
+class WorkerSetupError(Exception):
+    """A worker process's `Stage.setup_worker` failed (raised to the main process with each batch)."""
+
+
+_SETUP_DONE = False
+
+
+def _child_init(stage: Stage) -> None:
+    """Initializer of a worker process: cannot fail (set-up errors come back with the first batch)."""
+    global _STAGE
+    _pin_threads()
+    _STAGE = stage
+
+
+def _child_setup() -> None:
+    global _SETUP_DONE
+    if not _SETUP_DONE:
+        assert _STAGE is not None
+        try:
+            _STAGE.setup_worker()
+        except Exception as e:
+            raise WorkerSetupError(f"{type(e).__name__}: {e}") from None
+        _SETUP_DONE = True
+
+
 def _pin_threads() -> None:
     """One thread per worker: the pool gives the parallelism."""
     try:
@@ -206,36 +238,153 @@ def _run_item(item: Item) -> tuple:
         return (item.key, "failed", "error", f"{type(e).__name__}: {e}{where}")
 
 
+def _run_batch(items: list[Item]) -> list[tuple]:
+    _child_setup()
+    return [_run_item(it) for it in items]
+
+
+WORKER_CRASHED = "worker_crashed"
+MAX_RESTARTS_WITHOUT_RESULT = 3
+
+
 class _Pool:
-    """Items -> results, in-process for one worker, else a spawn pool set up once per job."""
+    """Items -> results (unordered), with `workers` processes doing the work.
+
+    One worker: everything in this process. N > 1: N - 1 spawned worker processes, set up once
+    per job, plus this process, which between writing results works on an item itself whenever
+    every worker has work queued and no result is waiting -- N busy processes on N cores rather
+    than N + 1 competing for them (unless the stage sets ``main_process_works = False``).
+
+    A worker process that dies (a crash in native code, the OOM killer) does not hang or stop
+    the job: the pool is restarted, the items that were in flight are retried one at a time,
+    and the one that kills a worker on its own is failed as ``worker_crashed``.
+    """
 
     def __init__(self, stage: Stage, workers: int):
+        self.stage = stage
         self.workers = workers
-        self.pool = None
-        if workers <= 1:
-            _worker_init(stage)
-        else:
+        self.executor = None
+        self.restarts = 0
+        self.main_works = workers <= 1 or stage.main_process_works
+        if workers > 1:
             for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
                 os.environ.setdefault(var, "1")
-            ctx = mp.get_context("spawn")
-            self.pool = ctx.Pool(workers, initializer=_worker_init, initargs=(stage,))
+            self._start()  # the workers set up while this process does
+        if self.main_works:
+            _worker_init(stage)
+
+    def _start(self) -> None:
+        from concurrent.futures import ProcessPoolExecutor
+
+        n = self.workers - 1 if self.main_works else self.workers
+        self.executor = ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"), initializer=_child_init,
+                                            initargs=(self.stage,))
+        self.children = n
+        for _ in range(n):  # processes start on demand: start (and set up) them all now
+            self.executor.submit(_child_setup)
 
     def map(self, items: list[Item]) -> Iterator[tuple]:
-        if self.pool is None:
+        if self.executor is None:
             for it in items:
                 yield _run_item(it)
-        else:
-            chunk = max(1, min(8, len(items) // (self.workers * 8)))
-            yield from self.pool.imap_unordered(_run_item, items, chunksize=chunk)
+            return
+        from concurrent.futures.process import BrokenProcessPool
+
+        todo = collections.deque(items)
+        suspects: collections.deque = collections.deque()  # in flight when a worker died
+        inflight: dict = {}  # future -> its items
+        finished: "queue.SimpleQueue" = queue.SimpleQueue()
+        queued_per_worker = 2  # one running, one waiting: a worker never idles for want of work
+        while todo or suspects or inflight:
+            if suspects:  # one at a time, so a crash names its item
+                if not inflight and not self._submit([suspects.popleft()], inflight, finished, suspects):
+                    self._restart(inflight, [])
+            else:
+                while todo and len(inflight) < queued_per_worker * self.children:
+                    # smaller batches near the end keep the processes finishing together
+                    n = max(1, min(8, len(todo) // (2 * self.workers)))
+                    if not self._submit([todo.popleft() for _ in range(n)], inflight, finished, todo):
+                        if not inflight:  # else their futures report the break below
+                            self._restart(inflight, [])
+                        break
+            done = []
+            while not finished.empty():
+                done.append(finished.get())
+            if not done:
+                if todo and self.main_works and not suspects:
+                    yield _run_item(todo.popleft())
+                    continue
+                if not inflight:  # the pool was just restarted: submit again
+                    continue
+                done.append(finished.get())
+            broken = []
+            for fut in done:
+                batch = inflight.pop(fut, None)
+                if batch is None:  # of a pool restarted since; its items are suspects already
+                    continue
+                try:
+                    results = fut.result()
+                    self.restarts = 0
+                    yield from results
+                except BrokenProcessPool:
+                    broken.append(batch)
+                except WorkerSetupError as e:
+                    raise JobError(f"a worker process could not set up ({e}); nothing of this shard's "
+                                   "remaining work was done: fix it and rerun to resume") from None
+                except Exception as e:  # e.g. a result that cannot be pickled
+                    for it in batch:
+                        yield (it.key, "failed", "error", f"{type(e).__name__} returning the result: {e}")
+            if broken:
+                alone = len(broken) == 1 and len(broken[0]) == 1 and not inflight
+                self._restart(inflight, broken)
+                if alone:
+                    self.restarts = 0  # the restart named its item: progress
+                    it = broken[0][0]
+                    yield (it.key, "failed", WORKER_CRASHED,
+                           f"{it.path}: the worker process died while working on it (a crash in native "
+                           "code or the out-of-memory killer); the other items went on")
+                else:
+                    suspects.extend(it for batch in broken for it in batch)
+
+    def _submit(self, batch: list[Item], inflight: dict, finished, source: collections.deque) -> bool:
+        """Hand `batch` to a worker; False (batch put back at the front of `source`) if the pool broke."""
+        from concurrent.futures.process import BrokenProcessPool
+
+        try:
+            fut = self.executor.submit(_run_batch, batch)
+        except BrokenProcessPool:
+            source.extendleft(reversed(batch))
+            return False
+        inflight[fut] = batch
+        fut.add_done_callback(finished.put)
+        return True
+
+    def _restart(self, inflight: dict, broken: list) -> None:
+        """A worker died: every future of the old pool fails; start a new pool."""
+        self.restarts += 1
+        if self.restarts > MAX_RESTARTS_WITHOUT_RESULT:
+            raise JobError(f"worker processes died {self.restarts - 1} times in a row without finishing any "
+                           "work (see the errors above: a failure while they load their models?)")
+        for fut in list(inflight):
+            try:
+                fut.result()
+            except Exception:
+                pass
+            broken.append(inflight.pop(fut))
+        self._shutdown(terminate=True)
+        self._start()
+
+    def _shutdown(self, terminate: bool) -> None:
+        ex, self.executor = self.executor, None
+        if ex is None:
+            return
+        if terminate:
+            for proc in list((getattr(ex, "_processes", None) or {}).values()):
+                proc.terminate()
+        ex.shutdown(wait=True, cancel_futures=terminate)
 
     def close(self, terminate: bool = False) -> None:
-        if self.pool is not None:
-            if terminate:
-                self.pool.terminate()
-            else:
-                self.pool.close()
-            self.pool.join()
-            self.pool = None
+        self._shutdown(terminate)
 
 
 def default_workers() -> int:

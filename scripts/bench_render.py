@@ -21,6 +21,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -217,31 +218,74 @@ def steal_ticks() -> int:
         return 0
 
 
-def job_rate(tables_dir: Path, data, landmarks_dir: Path, workers: int, n_small: int, n_large: int) -> float:
+def job_rate(tables_dir: Path, data, landmarks_dir: Path, workers: int, n_small: int, n_large: int,
+             keep: Path) -> float:
     """images/s of `facesynth render` jobs in steady state: the slope between a small and a
-    large job (cancels pool start-up and table loading)."""
+    large job (cancels pool start-up and table loading). Outputs go under `keep`, deleted by the
+    caller only after every job: ext4 skips recently freed inodes when it creates a file, so a job
+    right after thousands of deletions pays for file creation what no real run pays."""
     from facesynth.config import load_config
     from facesynth.runner import RUN_SCHEMA
 
-    times = {}
+    times, cpus = {}, {}
     for n in (n_small, n_large):
-        d = Path(tempfile.mkdtemp(prefix="facesynth-bench-"))
-        try:
-            rows = ["path,key,subject,landmarks"]
-            for i in range(n):
-                k, p, _ = data[i % len(data)]
-                rows.append(f"{p},{k}#{i},{k.split('/')[0]},{landmarks_dir / (k + '.pts')}")
-            (d / "m.csv").write_text("\n".join(rows) + "\n")
-            cfg = load_config({**RUN_SCHEMA, **render.SCHEMA}, overrides=["render.targets=[0, 40, 75]"], extra={
-                "io": {"manifest": str(d / "m.csv"), "tables": str(tables_dir), "out": str(d / "out")},
-                "run": {"workers": workers, "quiet": True, "shard_size": 100000}})
-            t0 = time.perf_counter()
-            res = render.run(cfg, progress=False)
-            times[n] = time.perf_counter() - t0
-            assert res["done"] + res["failed"] == n
-        finally:
-            shutil.rmtree(d, ignore_errors=True)
-    return (n_large - n_small) / (times[n_large] - times[n_small])
+        d = Path(tempfile.mkdtemp(prefix=f"w{workers}-n{n}-", dir=keep))
+        rows = ["path,key,subject,landmarks"]
+        for i in range(n):
+            k, p, _ = data[i % len(data)]
+            rows.append(f"{p},{k}#{i},{k.split('/')[0]},{landmarks_dir / (k + '.pts')}")
+        (d / "m.csv").write_text("\n".join(rows) + "\n")
+        cfg = load_config({**RUN_SCHEMA, **render.SCHEMA}, overrides=["render.targets=[0, 40, 75]"], extra={
+            "io": {"manifest": str(d / "m.csv"), "tables": str(tables_dir), "out": str(d / "out")},
+            "run": {"workers": workers, "quiet": True, "shard_size": 100000}})
+        t0, c0 = time.perf_counter(), cpu_seconds()
+        res = render.run(cfg, progress=False)
+        times[n], cpus[n] = time.perf_counter() - t0, cpu_seconds() - c0
+        assert res["done"] + res["failed"] == n
+    wall, cpu = times[n_large] - times[n_small], cpus[n_large] - cpus[n_small]
+    return JobRate((n_large - n_small) / wall, 1e3 * cpu / (n_large - n_small), cpu / wall / workers)
+
+
+@dataclass
+class JobRate:
+    rate: float  # images/s, steady state
+    cpu_ms: float  # CPU time of all the job's processes per image
+    busy: float  # CPU time / (wall time x workers): 1.0 = every worker's core busy all along
+
+
+def cpu_seconds() -> float:
+    """CPU time of this process and of its finished children (the job's worker processes)."""
+    import resource
+
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def job_speedup(tables_dir: Path, data, landmarks_dir: Path, rounds: int = 5) -> float:
+    """--workers 1 and --workers 2 jobs, interleaved over `rounds` rounds so that the machine's
+    drift (it is shared) hits both alike; prints each round's rates and returns the median
+    one-worker rate. The speed-up is the median of the rounds' ratios."""
+    keep = Path(tempfile.mkdtemp(prefix="facesynth-bench-jobs-"))
+    one, two = [], []
+    try:
+        for rnd in range(rounds):
+            one.append(job_rate(tables_dir, data, landmarks_dir, 1, 100, 500, keep))
+            two.append(job_rate(tables_dir, data, landmarks_dir, 2, 100, 800, keep))
+            a, b = one[-1], two[-1]
+            print(f"round {rnd + 1}: --workers 1 {a.rate:.1f} images/s ({a.cpu_ms:.2f} ms CPU an image), "
+                  f"--workers 2 {b.rate:.1f} images/s ({b.cpu_ms:.2f} ms CPU an image, cores busy "
+                  f"{100 * b.busy:.0f} %): {b.rate / a.rate:.2f}x", flush=True)
+    finally:
+        shutil.rmtree(keep, ignore_errors=True)
+    ratios = [b.rate / a.rate for a, b in zip(one, two)]
+    cpu_growth = [b.cpu_ms / a.cpu_ms for a, b in zip(one, two)]
+    print(f"median of {rounds} rounds: --workers 1 {np.median([a.rate for a in one]):.1f} images/s; --workers 2 "
+          f"{np.median([b.rate for b in two]):.1f} images/s; speed-up {np.median(ratios):.2f}x (rounds: "
+          f"{', '.join(f'{r:.2f}' for r in ratios)})")
+    print(f"  where the rest goes: with 2 workers the cores were busy {100 * np.median([b.busy for b in two]):.0f} % "
+          f"of the time, and an image took {100 * (np.median(cpu_growth) - 1):+.0f} % CPU time (runner "
+          "overhead plus the two cores slowing each other down)")
+    return float(np.median([a.rate for a in one]))
 
 
 def machine_scaling(tables_dir: Path, data, landmarks_dir: Path, seconds: float = 6.0) -> float:
@@ -320,6 +364,8 @@ def main() -> None:
     ap.add_argument("--landmarks", type=Path, default=REPO.parent / "lfw-landmarks")
     ap.add_argument("--images", type=int, default=700, help="LFW images (3 views each) for render-only")
     ap.add_argument("--skip-jobs", action="store_true", help="skip the 1- and 2-worker job runs")
+    ap.add_argument("--only-jobs", action="store_true", help="run only the job runs (and the projection)")
+    ap.add_argument("--rounds", type=int, default=5, help="interleaved rounds of 1- and 2-worker jobs")
     args = ap.parse_args()
     cv2.setNumThreads(1)
     print(f"uptime: {os.popen('uptime').read().strip()}")
@@ -331,19 +377,16 @@ def main() -> None:
     for k, _, lm in data:
         pts.write_points(lm_dir / f"{k}.pts", lm, "pts", base=1)
     try:
-        render_only(args.tables, data)
-        rate1 = end_to_end_in_process(args.tables, data[:400], lm_dir)
-        end_to_end_in_process(args.tables, data[:400], lm_dir, symmetry=False)
-        memory(args.tables, data, lm_dir)
-        if not args.skip_jobs:
+        if not args.only_jobs:
+            render_only(args.tables, data)
+            rate1 = end_to_end_in_process(args.tables, data[:400], lm_dir)
+            end_to_end_in_process(args.tables, data[:400], lm_dir, symmetry=False)
+            memory(args.tables, data, lm_dir)
+        if args.only_jobs or not args.skip_jobs:
             print("\n== facesynth render jobs (manifest -> files on disk), steady-state rate ==")
-            ceiling = machine_scaling(args.tables, data, lm_dir)
-            r1 = job_rate(args.tables, data, lm_dir, 1, 100, 500)
-            r2 = job_rate(args.tables, data, lm_dir, 2, 100, 700)
-            print(f"--workers 1: {r1:.1f} images/s; --workers 2: {r2:.1f} images/s; speed-up {r2 / r1:.2f}x "
-                  f"(what two processes got just before: {ceiling:.2f}x; the runner keeps "
-                  f"{100 * (r2 / r1) / ceiling:.0f} % of it)")
-            rate1 = r1
+            machine_scaling(args.tables, data, lm_dir)
+            rate1 = job_speedup(args.tables, data, lm_dir, args.rounds)
+            machine_scaling(args.tables, data, lm_dir)
         hours = CASIA_IMAGES / rate1 / 3600.0
         print(f"\n== projection ==\nCASIA-WebFace, {CASIA_IMAGES:,} images x 3 views (+ aligned) at {rate1:.1f} "
               f"images/s per core: {hours:.2f} core-hours (paper: {PAPER_CORE_HOURS:.0f} core-hours, "

@@ -7,6 +7,7 @@ Run as a script (spawn workers re-import it): python job_driver.py OUT N [--slee
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -39,10 +40,22 @@ class SlowStage(Stage):
         every = self.config.get("fail_every", 0)
         if every and n % every == 0:
             raise ItemError("injected", f"{item.key}: failure injected for the test")
-        return Result({"n": n}, {"text": (f"item {n}\n" * 50).encode()})
+        if n in self.config.get("crash", ()):
+            os._exit(3)  # a worker dying in native code: no exception, no result
+        return Result({"n": n, "pid": os.getpid()}, {"text": (f"item {n}\n" * 50).encode()})
 
     def make_writer(self, out_dir, shard):
         return FileWriter(out_dir)
+
+
+class CrashingStage(SlowStage):
+    """Kills its worker process on the items in config["crash"]; runs only in workers."""
+
+    main_process_works = False
+
+    def setup_worker(self):
+        if self.config.get("fail_setup"):
+            raise RuntimeError("cannot load the models (injected)")
 
 
 def items(n: int) -> list[Item]:

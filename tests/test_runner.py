@@ -58,6 +58,35 @@ def test_failures_recorded_rest_complete(tmp_path):
     assert "injected (10)" in s.text()
 
 
+def test_two_workers_are_this_process_and_one_more(tmp_path):
+    # --workers 2 on 2 cores: the main process works between writes, so 2 processes, not 3, compete
+    s = run_job(job_driver.SlowStage({"sleep": 0.01}), job_driver.items(120), tmp_path,
+                {"workers": 2, "quiet": True}, progress=False)
+    assert s.done == 120
+    pids = {r["pid"] for r in s.records}
+    assert os.getpid() in pids and len(pids) == 2
+
+
+def test_a_dying_worker_fails_its_item_and_the_rest_complete(tmp_path):
+    stage = job_driver.CrashingStage({"crash": [7, 23]})
+    s = run_job(stage, job_driver.items(40), tmp_path, {"workers": 2, "shard_size": 20,
+                                                       "max_failure_rate": 1.0}, progress=False)
+    assert s.done == 38 and s.failed == 2
+    assert s.failure_counts == {"worker_crashed": 2}
+    assert sorted(f["key"] for f in s.failures) == ["subj2/item_7", "subj3/item_23"]
+    assert "worker process died" in s.failures[0]["message"]
+    assert os.getpid() not in {r["pid"] for r in s.records}  # main_process_works = False
+    assert len(list((tmp_path / "items").rglob("*.txt"))) == 38
+    keys = _journal_keys(tmp_path)
+    assert len(keys) == 40 and len(set(keys)) == 40
+
+
+def test_a_worker_failing_its_setup_is_a_job_error(tmp_path):
+    with pytest.raises(JobError, match="could not set up.*cannot load the models"):
+        run_job(job_driver.CrashingStage({"fail_setup": True}), job_driver.items(10), tmp_path,
+                {"workers": 2}, progress=False)
+
+
 def test_max_failure_rate_fails_loudly(tmp_path):
     stage = job_driver.SlowStage({"fail_every": 1})
     with pytest.raises(JobError, match="max_failure_rate"):
