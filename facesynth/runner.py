@@ -31,6 +31,7 @@ import os
 import platform
 import queue
 import shutil
+import signal
 import sys
 import time
 import traceback
@@ -198,6 +199,9 @@ _SETUP_DONE = False
 def _child_init(stage: Stage) -> None:
     """Initializer of a worker process: cannot fail (set-up errors come back with the first batch)."""
     global _STAGE
+    # Ctrl-C reaches the whole process group: the main process alone handles it (and stops
+    # the workers), so the terminal shows one message, not a traceback per worker
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     _pin_threads()
     _STAGE = stage
 

@@ -266,29 +266,32 @@ def job_speedup(tables_dir: Path, data, landmarks_dir: Path, rounds: int = 5) ->
     drift (it is shared) hits both alike; prints each round's rates and returns the median
     one-worker rate. The speed-up is the median of the rounds' ratios."""
     keep = Path(tempfile.mkdtemp(prefix="facesynth-bench-jobs-"))
-    one, two = [], []
+    one, two, machine = [], [], []
     try:
         for rnd in range(rounds):
             one.append(job_rate(tables_dir, data, landmarks_dir, 1, 100, 500, keep))
             two.append(job_rate(tables_dir, data, landmarks_dir, 2, 100, 800, keep))
+            machine.append(machine_scaling(tables_dir, data, landmarks_dir, verbose=False))
             a, b = one[-1], two[-1]
             print(f"round {rnd + 1}: --workers 1 {a.rate:.1f} images/s ({a.cpu_ms:.2f} ms CPU an image), "
                   f"--workers 2 {b.rate:.1f} images/s ({b.cpu_ms:.2f} ms CPU an image, cores busy "
-                  f"{100 * b.busy:.0f} %): {b.rate / a.rate:.2f}x", flush=True)
+                  f"{100 * b.busy:.0f} %): {b.rate / a.rate:.2f}x; two independent renderers right after: "
+                  f"{machine[-1]:.2f}x of one", flush=True)
     finally:
         shutil.rmtree(keep, ignore_errors=True)
     ratios = [b.rate / a.rate for a, b in zip(one, two)]
     cpu_growth = [b.cpu_ms / a.cpu_ms for a, b in zip(one, two)]
     print(f"median of {rounds} rounds: --workers 1 {np.median([a.rate for a in one]):.1f} images/s; --workers 2 "
           f"{np.median([b.rate for b in two]):.1f} images/s; speed-up {np.median(ratios):.2f}x (rounds: "
-          f"{', '.join(f'{r:.2f}' for r in ratios)})")
+          f"{', '.join(f'{r:.2f}' for r in ratios)}); two independent renderers, median "
+          f"{np.median(machine):.2f}x")
     print(f"  where the rest goes: with 2 workers the cores were busy {100 * np.median([b.busy for b in two]):.0f} % "
           f"of the time, and an image took {100 * (np.median(cpu_growth) - 1):+.0f} % CPU time (runner "
           "overhead plus the two cores slowing each other down)")
     return float(np.median([a.rate for a in one]))
 
 
-def machine_scaling(tables_dir: Path, data, landmarks_dir: Path, seconds: float = 6.0) -> float:
+def machine_scaling(tables_dir: Path, data, landmarks_dir: Path, seconds: float = 4.0, verbose: bool = True) -> float:
     """What two processes get from this machine right now for this very work: images/s of two
     concurrent processes each rendering in-process (no runner) over one (2.0 = two free cores;
     lower when the other core is busy with someone else's work or the cores share a physical one)."""
@@ -325,7 +328,8 @@ print(n / (time.perf_counter() - t))
         return sum(float(p.communicate()[0].split()[-1]) for p in procs)
 
     one, two = run(1), run(2)
-    print(f"machine right now: {one:.1f} images/s rendering in one process, {two:.1f} in two ({two / one:.2f}x)")
+    if verbose:
+        print(f"machine right now: {one:.1f} images/s rendering in one process, {two:.1f} in two ({two / one:.2f}x)")
     return two / one
 
 
@@ -384,9 +388,7 @@ def main() -> None:
             memory(args.tables, data, lm_dir)
         if args.only_jobs or not args.skip_jobs:
             print("\n== facesynth render jobs (manifest -> files on disk), steady-state rate ==")
-            machine_scaling(args.tables, data, lm_dir)
             rate1 = job_speedup(args.tables, data, lm_dir, args.rounds)
-            machine_scaling(args.tables, data, lm_dir)
         hours = CASIA_IMAGES / rate1 / 3600.0
         print(f"\n== projection ==\nCASIA-WebFace, {CASIA_IMAGES:,} images x 3 views (+ aligned) at {rate1:.1f} "
               f"images/s per core: {hours:.2f} core-hours (paper: {PAPER_CORE_HOURS:.0f} core-hours, "

@@ -14,7 +14,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from facesynth.errors import ItemError  # noqa: E402
+from facesynth.errors import ItemError, JobError  # noqa: E402
 from facesynth.io import atomic_write_bytes  # noqa: E402
 from facesynth.manifest import Item  # noqa: E402
 from facesynth.paths import safe_join  # noqa: E402
@@ -72,7 +72,11 @@ if __name__ == "__main__":
     ap.add_argument("--shard-size", type=int, default=50)
     ap.add_argument("--fail-every", type=int, default=0)
     a = ap.parse_args()
-    s = run_job(SlowStage({"sleep": a.sleep, "fail_every": a.fail_every}), items(a.n), Path(a.out),
-                {"workers": a.workers, "shard_size": a.shard_size, "quiet": True, "max_failure_rate": 1.0},
-                progress=False)
+    try:
+        s = run_job(SlowStage({"sleep": a.sleep, "fail_every": a.fail_every}), items(a.n), Path(a.out),
+                    {"workers": a.workers, "shard_size": a.shard_size, "quiet": True, "max_failure_rate": 1.0},
+                    progress=False)
+    except JobError as e:  # as the CLI does
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(130 if "interrupted" in str(e) else 3)
     print(f"done={s.done} skipped={s.skipped} failed={s.failed} locked={s.shards_locked}", flush=True)

@@ -156,6 +156,24 @@ def test_kill_and_resume(tmp_path):
         assert p.read_bytes() == (f"item {i}\n" * 50).encode()
 
 
+def test_ctrl_c_stops_cleanly_and_resumes(tmp_path):
+    out = tmp_path / "job"
+    cmd = [sys.executable, str(DRIVER), str(out), "200", "--sleep", "0.02", "--workers", "2",
+           "--shard-size", "200"]
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while time.time() < deadline and len(_journal_keys(out) if (out / "shards").exists() else []) < 20:
+        time.sleep(0.02)
+    os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal sends
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "Traceback" not in err
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    keys = _journal_keys(out)
+    assert len(keys) == 200 and len(set(keys)) == 200
+
+
 def test_two_concurrent_runs_do_not_share_a_shard(tmp_path):
     out = tmp_path / "job"
     cmd = [sys.executable, str(DRIVER), str(out), "80", "--sleep", "0.02", "--workers", "1",
