@@ -10,8 +10,8 @@
  * position to 1/32 px, this kernel does not).
  *
  * Samples whose footprint lies inside `base` (the photo) read it; the others read `padded` (the
- * photo with its out-of-image fill, `pad` px each side; clamped beyond it, i.e. border
- * replicate). Without `padded`, the kernel stops at the first point that needs it and returns
+ * photo with its out-of-image fill, `pad` px each side), with the same 16-byte row loads while
+ * the footprint lies inside it and each tap clamped beyond it (border replicate). Without `padded`, the kernel stops at the first point that needs it and returns
  * its index, so the caller builds the padded copy only when a view needs it and resumes there.
  *
  * Built as the optional extension facesynth._kernels (setup.py); facesynth falls back to OpenCV
@@ -90,20 +90,29 @@ static Py_ssize_t cubic_avx2(const float *U, Py_ssize_t n, const double *Md, con
         for (int k = 0; k < cnt; k++) {
             int ix = IX[k] - 1, iy = IY[k] - 1; /* top-left tap of the 4x4 footprint */
             __m256 acc01 = _mm256_setzero_ps(), acc23 = _mm256_setzero_ps();
+            const uint8_t *p = NULL; /* the footprint's top-left pixel when it lies in one image */
+            Py_ssize_t pstep = stride;
             if (ix >= 0 && ix + 3 < W && iy >= 0 && iy + 3 < H) {
-                const uint8_t *p = base + iy * stride + (Py_ssize_t)ix * 4;
-                for (int j = 0; j < 4; j++, p += stride) {
+                p = base + iy * stride + (Py_ssize_t)ix * 4;
+            } else {
+                if (padded == NULL)
+                    return i0 + k; /* the caller builds the padded copy and resumes here */
+                ix += pad;
+                iy += pad;
+                if (ix >= 0 && ix + 3 < Wp && iy >= 0 && iy + 3 < Hp) {
+                    p = padded + iy * pstride + (Py_ssize_t)ix * 4;
+                    pstep = pstride;
+                }
+            }
+            if (p != NULL) {
+                for (int j = 0; j < 4; j++, p += pstep) {
                     __m256 w = _mm256_set1_ps(WY[j][k]);
                     __m128i px = _mm_loadu_si128((const __m128i *)p);
                     acc01 = _mm256_fmadd_ps(w, _mm256_cvtepi32_ps(_mm256_cvtepu8_epi32(px)), acc01);
                     acc23 = _mm256_fmadd_ps(w, _mm256_cvtepi32_ps(_mm256_cvtepu8_epi32(_mm_srli_si128(px, 8))), acc23);
                 }
-            } else {
-                if (padded == NULL)
-                    return i0 + k; /* the caller builds the padded copy and resumes here */
+            } else { /* beyond the padded copy: clamp each tap to it (border replicate) */
                 int cx[4];
-                ix += pad;
-                iy += pad;
                 for (int q = 0; q < 4; q++) {
                     int c = ix + q;
                     cx[q] = c < 0 ? 0 : (c >= Wp ? Wp - 1 : c);

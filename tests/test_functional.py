@@ -121,6 +121,25 @@ def test_fused_kernel_matches_opencv(scene, frontal, fill):
 
 
 @needs_kernel
+@pytest.mark.parametrize("fill", ["smooth", "replicate"])
+def test_fused_kernel_inside_the_photo_the_padded_copy_and_beyond(fill):
+    """Sample positions over the photo, its padded copy and far beyond both (clamped) give
+    what cv2.remap gives on the padded copy with border replicate, to within one grey level."""
+    rng = np.random.default_rng(3)
+    photo = cv2.GaussianBlur(rng.integers(0, 256, (40, 52, 3), np.uint8), (3, 3), 0)
+    src = F.prepare_source(photo, fill=fill, black_borders=False)
+    ys, xs = np.mgrid[-70:110:0.73, -80:130:0.81].astype(np.float32)
+    U = np.stack([xs, ys, np.ones_like(xs)])  # (3, h, w): with M = [I | 0] a point is its position
+    M = np.hstack([np.eye(3), np.zeros((3, 1))])
+    got = F.sample_cubic(src, U, M)
+    p = src.pad
+    ref = cv2.remap(src.image, xs + p, ys + p, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+    ref = np.clip(np.rint(ref), 0, 255).astype(np.uint8)
+    d = np.abs(got.astype(int) - ref)
+    assert d.max() <= 1 and (d > 0).mean() < 0.05
+
+
+@needs_kernel
 def test_fused_kernel_builds_the_padded_copy_only_when_needed(scene, frontal):
     t_in, img, lm = input_view(scene, 0.0)
     pt = F.prepare_table(frontal)
