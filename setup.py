@@ -1,5 +1,6 @@
-"""Builds the optional render kernel facesynth._kernels (AVX2 + FMA, C); everything else is in
-pyproject.toml. Without a C compiler the install goes on and facesynth uses OpenCV instead."""
+"""Builds the optional render kernel facesynth._kernels (C; AVX2 + FMA, and AVX-512 chosen at
+run time); everything else is in pyproject.toml. Without a C compiler the install goes on and
+facesynth uses OpenCV instead."""
 
 from setuptools import Extension, setup
 

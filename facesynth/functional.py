@@ -37,6 +37,9 @@ except ImportError:  # pragma: no cover - depends on the build
 
 INTERPOLATIONS = {"cubic": cv2.INTER_CUBIC, "linear": cv2.INTER_LINEAR}
 KERNELS = ("auto", "opencv")
+KERNEL_ISAS = {1: "avx2", 2: "avx512"}  # the fused kernel's variants (identical results)
+# which variant sample_cubic runs: 0 = the best this CPU has (tests pin each in turn)
+kernel_isa = 0
 # fills whose beyond-the-pad border is a clamp (what the fused kernel does)
 _KERNEL_FILLS = ("smooth", "replicate", "constant")
 
@@ -708,6 +711,13 @@ def kernel_available() -> bool:
     return _kernel is not None and bool(_kernel.AVAILABLE)
 
 
+def kernel_isas() -> list[str]:
+    """The fused kernel's variants this CPU runs, slowest first (``[]`` without the kernel)."""
+    if not kernel_available():
+        return []
+    return [name for level, name in KERNEL_ISAS.items() if level <= int(getattr(_kernel, "ISA_LEVEL", 1))]
+
+
 def _use_kernel(kernel: str, interpolation: str, source: Source) -> bool:
     if kernel not in KERNELS:
         raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
@@ -726,10 +736,10 @@ def sample_cubic(source: Source, U: np.ndarray, M: np.ndarray) -> np.ndarray:
     M = np.ascontiguousarray(M, np.float64)
     base = source.base4
     H, W = base.shape[:2]
-    done = _kernel.cubic(U, M, base, H, W, None, 0, 0, 0, 0, out)
+    done = _kernel.cubic(U, M, base, H, W, None, 0, 0, 0, 0, out, kernel_isa)
     if done < n:
         pad4 = source.image4
-        _kernel.cubic(U, M, base, H, W, pad4, pad4.shape[0], pad4.shape[1], source.pad, done, out)
+        _kernel.cubic(U, M, base, H, W, pad4, pad4.shape[0], pad4.shape[1], source.pad, done, out, kernel_isa)
     return out
 
 
@@ -758,7 +768,7 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
         destreak_params: None, or `DestreakParams` to wash out streaks on grazing non-face
             pixels (head+background context; needs `cam_center` and a prepared `grazing`).
         kernel: ``auto`` samples cubic views with the fused kernel (`sample_cubic`) when it is
-            built and the CPU has AVX2/FMA; ``opencv`` always uses cv2.transform + cv2.remap.
+            built and the CPU has AVX2/FMA (AVX-512 used where present); ``opencv`` always uses cv2.transform + cv2.remap.
             Both give the same view to within one grey level.
     Returns:
         uint8 (H, W, 3) BGR view.

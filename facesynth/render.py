@@ -134,7 +134,7 @@ SCHEMA = {
         "background": Field([0, 0, 0], list, "BGR colour of pixels with nothing to show (face context, "
                             "pixels no table ray hit)", check=_check_color),
         "interpolation": Field("cubic", str, "sampling of the input: cubic or linear", choices=tuple(F.INTERPOLATIONS)),
-        "kernel": Field("auto", str, "auto = facesynth's C kernels when built: the fused cubic sampler (AVX2/FMA, "
+        "kernel": Field("auto", str, "auto = facesynth's C kernels when built: the fused cubic sampler (AVX2/FMA or AVX-512, "
                         "~2x faster than cv2.remap) and the pose refinement (~15x faster than "
                         "cv2.solvePnPRefineLM); opencv = OpenCV for both (same views to within one grey level)",
                         choices=F.KERNELS),
@@ -888,7 +888,8 @@ class RenderStage(Stage):
         except OSError:
             tables_sha = None
         s = self.settings
-        sampling = "fused-avx2" if s.kernel == "auto" and s.interpolation == "cubic" and F.kernel_available() else "opencv"
+        fused = s.kernel == "auto" and s.interpolation == "cubic" and F.kernel_available()
+        sampling = f"fused-{F.kernel_isas()[-1]}" if fused else "opencv"
         pose = "native" if s.kernel == "auto" and cam_mod.native_refinement_available() else "opencv"
         return {"tables_index_sha256": tables_sha, "render_config_hash": config_hash(self.config.get("render", {})),
                 "render_sampling": sampling, "render_pose_refinement": pose}

@@ -94,7 +94,8 @@ def render_only(tables_dir: Path, data, repeats: int = 1) -> None:
         src = F.prepare_source(imageio.read_image(path))
         src.image, src.base, src.base4, src.image4
     fused = F.kernel_available()
-    print(f"fused cubic kernel (facesynth._kernels, AVX2/FMA): {'in use' if fused else 'not available: OpenCV'}")
+    print(f"fused cubic kernel (facesynth._kernels): "
+          f"{'in use, ' + F.kernel_isas()[-1] if fused else 'not available: OpenCV'}")
     variants = [
         ("head+background, bicubic", dict(context="head+background", interpolation="cubic"), False),
         ("head+background, bicubic, OpenCV", dict(context="head+background", interpolation="cubic",

@@ -89,9 +89,17 @@ needs_kernel = pytest.mark.skipif(not F.kernel_available(),
                                   reason="the fused kernel facesynth._kernels is not built or this CPU lacks AVX2/FMA")
 
 
+@pytest.fixture(params=F.kernel_isas() or ["none"])
+def each_isa(request, monkeypatch):
+    """Runs a kernel test once per variant of the fused kernel this CPU has (AVX2, AVX-512)."""
+    if request.param != "none":
+        monkeypatch.setattr(F, "kernel_isa", {v: k for k, v in F.KERNEL_ISAS.items()}[request.param])
+    return request.param
+
+
 @needs_kernel
 @pytest.mark.parametrize("fill", ["smooth", "replicate", "constant"])
-def test_fused_kernel_matches_opencv(scene, frontal, fill):
+def test_fused_kernel_matches_opencv(scene, frontal, fill, each_isa):
     """The fused kernel and cv2.remap give the same views to within one grey level, on a
     tight crop whose views mostly sample outside the photo (the padded copy) and on the full
     photo, for the render and the aligned view; `reflect` (not a clamp) stays on OpenCV."""
@@ -122,7 +130,7 @@ def test_fused_kernel_matches_opencv(scene, frontal, fill):
 
 @needs_kernel
 @pytest.mark.parametrize("fill", ["smooth", "replicate"])
-def test_fused_kernel_inside_the_photo_the_padded_copy_and_beyond(fill):
+def test_fused_kernel_inside_the_photo_the_padded_copy_and_beyond(fill, each_isa):
     """Sample positions over the photo, its padded copy and far beyond both (clamped) give
     what cv2.remap gives on the padded copy with border replicate, to within one grey level."""
     rng = np.random.default_rng(3)
@@ -137,6 +145,22 @@ def test_fused_kernel_inside_the_photo_the_padded_copy_and_beyond(fill):
     ref = np.clip(np.rint(ref), 0, 255).astype(np.uint8)
     d = np.abs(got.astype(int) - ref)
     assert d.max() <= 1 and (d > 0).mean() < 0.05
+
+
+@needs_kernel
+@pytest.mark.skipif(len(F.kernel_isas()) < 2, reason="this CPU runs one variant of the fused kernel only")
+def test_fused_kernel_variants_are_bit_identical(scene, frontal, monkeypatch):
+    t_in, img, lm = input_view(scene, 30.0, 5.0)
+    img = cv2.add(img, np.random.default_rng(2).integers(0, 40, img.shape, np.uint8))
+    pt = F.prepare_table(frontal)
+    crop, K = img[80:240, 80:240].copy(), t_in.K.copy()
+    K[:2, 2] -= 80
+    cam = camera.estimate_camera(lm - 80, frontal, K)
+    views = []
+    for level in F.KERNEL_ISAS:
+        monkeypatch.setattr(F, "kernel_isa", level)
+        views.append(F.render_view(F.prepare_source(crop), cam.P, pt))
+    assert np.array_equal(views[0], views[1])
 
 
 @needs_kernel
@@ -169,6 +193,8 @@ def test_fused_kernel_refuses_mismatched_buffers():
     out = np.zeros((10, 3), np.uint8)
     assert _warp.cubic(U, M, base, 8, 8, None, 0, 0, 0, 0, out) == 0  # (0, 0) needs the padding
     assert _warp.cubic(U, M, base, 8, 8, base, 8, 8, 0, 0, out) == 10
+    with pytest.raises(ValueError, match="isa 9 is not available"):
+        _warp.cubic(U, M, base, 8, 8, base, 8, 8, 0, 0, out, 9)
 
 
 def test_projection_gives_the_table_its_own_pixels(frontal):
