@@ -4,4 +4,4 @@ facesynth uses OpenCV instead."""
 
 from setuptools import Extension, setup
 
-setup(ext_modules=[Extension("facesynth._kernels", ["facesynth/_kernels.c"], extra_compile_args=["-O3"], optional=True)])
+setup(ext_modules=[Extension("facesynth._kernels", ["facesynth/_kernels.c"], extra_compile_args=["-O3", "-fno-math-errno", "-fno-trapping-math"], optional=True)])

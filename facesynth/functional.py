@@ -795,7 +795,7 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
     if destreak_params is not None and table.grazing is not None and context == "head+background":
         destreak(out, cam_center, table.grazing, destreak_params)
     if symmetry is not None and table.symmetry is not None:
-        soft_symmetry(out, cam_center, table.symmetry, symmetry, face_only=context == "face", M=cam_P)
+        soft_symmetry(out, cam_center, table.symmetry, symmetry, face_only=context == "face", M=cam_P, kernel=kernel)
     return out
 
 
@@ -874,15 +874,32 @@ def _hidden_depth(sym: Symmetry, M: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return d[:n], d[n:]
 
 
+def symmetry_native_available() -> bool:
+    """Whether facesynth's C soft-symmetry passes (facesynth._kernels, any CPU) are built."""
+    return _kernel is not None and hasattr(_kernel, "mirror_blend")
+
+
 def symmetry_weights(sym: Symmetry, cam_center: np.ndarray, params: SymmetryParams,
-                     M: np.ndarray | None = None) -> np.ndarray:
+                     M: np.ndarray | None = None, native: bool | None = None) -> np.ndarray:
     """float32 (N,) weight of the mirrored colour for each of `sym.idx` (0 = own colour).
 
     Args:
         cam_center: float (3,) input camera centre, model frame (mm).
         M: float (3, 4) input camera matrix (needed for `params.occlusion`).
+        native: the C pass (one loop instead of ~25 numpy passes; equal to float rounding);
+            None = when built.
     """
     C = np.asarray(cam_center, np.float32).reshape(3)
+    if native is None:
+        native = symmetry_native_available()
+    if native:
+        dp = dm = None
+        if params.occlusion and M is not None:
+            dp, dm = _hidden_depth(sym, np.asarray(M, np.float32))
+        w = np.empty(len(sym.P), np.float32)
+        _kernel.symmetry_weights(sym.P, sym.n, sym.PP, sym.nP, sym.keep, float(C[0]), float(C[1]), float(C[2]),
+                                 params.lo, params.hi, dp, dm, params.occlusion_tol, w)
+        return w
     bad_p = 1.0 - _smoothstep(params.lo, params.hi, _facing(sym, C))
     bad_m = 1.0 - _smoothstep(params.lo, params.hi, _facing(sym, C * np.array([-1, 1, 1], np.float32)))
     if params.occlusion and M is not None:
@@ -895,7 +912,7 @@ def symmetry_weights(sym: Symmetry, cam_center: np.ndarray, params: SymmetryPara
 
 
 def soft_symmetry(view: np.ndarray, cam_center: np.ndarray, sym: Symmetry, params: SymmetryParams,
-                  face_only: bool = False, M: np.ndarray | None = None) -> np.ndarray:
+                  face_only: bool = False, M: np.ndarray | None = None, kernel: str = "auto") -> np.ndarray:
     """Blend self-occluded / foreshortened pixels with their mirror's colour, in place.
 
     The weights (`symmetry_weights`, on the half-resolution sample) are upsampled, smoothed
@@ -908,9 +925,12 @@ def soft_symmetry(view: np.ndarray, cam_center: np.ndarray, sym: Symmetry, param
         sym: the table's `Symmetry`. params: weights.
         face_only: only face pixels whose mirror is a face pixel may change (``face`` context).
         M: float (3, 4) input camera matrix K^I [R | t] (for the occlusion test).
+        kernel: ``auto`` = facesynth's C passes when built (the same views to within one grey
+            level), ``opencv`` = numpy and OpenCV.
     """
     H, W = view.shape[:2]
-    w = symmetry_weights(sym, cam_center, params, M)
+    native = kernel == "auto" and symmetry_native_available()
+    w = symmetry_weights(sym, cam_center, params, M, native=native)
     on = w > 1.0 / 512
     if not on.any():
         return view
@@ -927,7 +947,11 @@ def soft_symmetry(view: np.ndarray, cam_center: np.ndarray, sym: Symmetry, param
     x0, x1 = max(0, int((cells % W2).min()) * st - m), min(W, int((cells % W2).max()) * st + m + 1)
     box = (slice(y0, y1), slice(x0, x1))
     wmap = cv2.GaussianBlur(wmap[box], (5, 5), 1.2)
-    wmap *= (sym.keep_map_face if face_only else sym.keep_map)[box]
+    keep_map = sym.keep_map_face if face_only else sym.keep_map
+    if native and view.flags.c_contiguous:
+        _kernel.mirror_blend(view, H, W, y0, y1, x0, x1, wmap, keep_map, sym.mirror_xy)
+        return view
+    wmap *= keep_map[box]
     mirrored = cv2.remap(view, sym.mirror_xy[box], None, cv2.INTER_NEAREST)
     # (view * (1 - w) + mirrored * w) / 1: exactly `view` where w == 0 (the eyes)
     view[box] = cv2.blendLinear(view[box], mirrored, 1.0 - wmap, wmap)

@@ -135,8 +135,9 @@ SCHEMA = {
                             "pixels no table ray hit)", check=_check_color),
         "interpolation": Field("cubic", str, "sampling of the input: cubic or linear", choices=tuple(F.INTERPOLATIONS)),
         "kernel": Field("auto", str, "auto = facesynth's C kernels when built: the fused cubic sampler (AVX2/FMA or AVX-512, "
-                        "~2x faster than cv2.remap) and the pose refinement (~15x faster than "
-                        "cv2.solvePnPRefineLM); opencv = OpenCV for both (same views to within one grey level)",
+                        "~2x faster than cv2.remap), the pose refinement (~15x faster than "
+                        "cv2.solvePnPRefineLM) and the soft-symmetry passes (~1.5x); opencv = numpy and OpenCV "
+                        "for all three (same views to within one grey level)",
                         choices=F.KERNELS),
         "fill": Field("smooth", str, "colour of points that project outside the input image: smooth (mirror "
                       "fading into a blurred copy; no holes, no streaks), reflect, replicate (streaks, as the "
@@ -891,8 +892,9 @@ class RenderStage(Stage):
         fused = s.kernel == "auto" and s.interpolation == "cubic" and F.kernel_available()
         sampling = f"fused-{F.kernel_isas()[-1]}" if fused else "opencv"
         pose = "native" if s.kernel == "auto" and cam_mod.native_refinement_available() else "opencv"
+        symmetry = "native" if s.kernel == "auto" and F.symmetry_native_available() else "opencv"
         return {"tables_index_sha256": tables_sha, "render_config_hash": config_hash(self.config.get("render", {})),
-                "render_sampling": sampling, "render_pose_refinement": pose}
+                "render_sampling": sampling, "render_pose_refinement": pose, "render_soft_symmetry": symmetry}
 
 
 # --------------------------------------------------------------------------- preview

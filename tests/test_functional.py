@@ -313,6 +313,30 @@ def test_soft_symmetry_box_equals_the_full_frame_blend(scene, frontal):
     np.testing.assert_array_equal(got, expected)
 
 
+@pytest.mark.skipif(not F.symmetry_native_available(), reason="facesynth._kernels is not built")
+@pytest.mark.parametrize("yaw", [20.0, 35.0, -30.0])
+def test_native_soft_symmetry_matches_numpy_and_opencv(scene, frontal, yaw):
+    """The C passes (weights, mirror blend) give the numpy weights to float rounding and the
+    OpenCV-blended view to within one grey level, on every weighted pixel and nowhere else."""
+    t_in, img, lm = input_view(scene, yaw)
+    pt = F.prepare_table(frontal)
+    cam = camera.estimate_camera(lm, frontal, t_in.K)
+    view = F.render_view(F.prepare_source(img), cam.P, pt)
+    sym = pt.symmetry
+    for params in (F.SymmetryParams(), F.SymmetryParams(occlusion=False)):
+        a = F.symmetry_weights(sym, cam.center, params, cam.P, native=True)
+        b = F.symmetry_weights(sym, cam.center, params, cam.P, native=False)
+        np.testing.assert_allclose(a, b, atol=2e-5)
+        assert (b > 0.01).sum() > 50  # the test sees weighted pixels
+        for face_only in (False, True):
+            got = F.soft_symmetry(view.copy(), cam.center, sym, params, face_only, cam.P, kernel="auto")
+            ref = F.soft_symmetry(view.copy(), cam.center, sym, params, face_only, cam.P, kernel="opencv")
+            d = np.abs(got.astype(int) - ref)
+            assert d.max() <= 1 and (d > 0).mean() < 0.001
+            assert (got != view).any()
+            assert np.array_equal(got[frontal.eye_mask], view[frontal.eye_mask])
+
+
 def test_symmetry_mirror_pixels(frontal):
     """The mirror pixel of a frontal view is (about) the horizontally mirrored pixel."""
     s = F.prepare_table(frontal).symmetry
