@@ -1,21 +1,24 @@
-/* Fused project-and-sample kernel of the render (paper Eq. 1-2) for x86-64 with AVX2 + FMA.
+/* facesynth's optional C kernels (see facesynth.functional and facesynth.camera).
  *
- * For each 3D point of a table: project it with the 3x4 camera matrix M, sample the photo there
- * with cubic convolution (Keys, a = -0.75, as OpenCV's INTER_CUBIC) and round to uint8, in one
- * pass. The points come planar (all x, all y, all z: plain vector loads); the projection and
- * the cubic weights run 8 points at a time; each sample reads its 4x4
- * footprint as 4 rows of 16 bytes from a BGRA uint8 image. This is ~2x faster than
- * cv2.transform + convertPointsFromHomogeneous + cv2.remap(INTER_CUBIC) + rounding, whose cubic
- * path is scalar. Results match OpenCV to within one grey level (OpenCV quantizes the sample
- * position to 1/32 px, this kernel does not).
+ * Fused project-and-sample kernel of the render (paper Eq. 1-2), for x86-64 with AVX2 + FMA
+ * and an AVX-512 variant chosen at run time. For each 3D point of a table: project it with the
+ * 3x4 camera matrix M, sample the photo there with cubic convolution (Keys, a = -0.75, as
+ * OpenCV's INTER_CUBIC) and round to uint8, in one pass. The points come planar (all x, all y,
+ * all z: plain vector loads); the projection and the cubic weights run 8 points at a time; each
+ * sample reads its 4x4 footprint as 4 rows of 16 bytes from a BGRA uint8 image. This is ~2x
+ * faster than cv2.transform + convertPointsFromHomogeneous + cv2.remap(INTER_CUBIC) + rounding,
+ * whose cubic path is scalar. Results match OpenCV to within one grey level (OpenCV quantizes
+ * the sample position to 1/32 px, this kernel does not).
  *
  * Samples whose footprint lies inside `base` (the photo) read it; the others read `padded` (the
  * photo with its out-of-image fill, `pad` px each side), with the same 16-byte row loads while
- * the footprint lies inside it and each tap clamped beyond it (border replicate). Without `padded`, the kernel stops at the first point that needs it and returns
- * its index, so the caller builds the padded copy only when a view needs it and resumes there.
+ * the footprint lies inside it and each tap clamped beyond it (border replicate). Without
+ * `padded`, the kernel stops at the first point that needs it and returns its index, so the
+ * caller builds the padded copy only when a view needs it and resumes there.
  *
- * Built as the optional extension facesynth._kernels (setup.py); facesynth falls back to OpenCV
- * when it is missing or the CPU lacks AVX2/FMA (AVAILABLE is 0).
+ * Also: Levenberg-Marquardt pose refinement and the soft-symmetry passes (plain C, any CPU).
+ * Built as the optional extension facesynth._kernels (setup.py); facesynth falls back to
+ * numpy/OpenCV when it is missing, and for the sampler when the CPU lacks AVX2/FMA (AVAILABLE 0).
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
