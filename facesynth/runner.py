@@ -368,7 +368,7 @@ class _Pool:
         self.restarts += 1
         if self.restarts > MAX_RESTARTS_WITHOUT_RESULT:
             raise JobError(f"worker processes died {self.restarts - 1} times in a row without finishing any "
-                           "work (see the errors above: a failure while they load their models?)")
+                           "work (see the errors above: do they crash as they start?)")
         for fut in list(inflight):
             try:
                 fut.result()

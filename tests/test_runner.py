@@ -60,9 +60,10 @@ def test_failures_recorded_rest_complete(tmp_path):
 
 def test_two_workers_are_this_process_and_one_more(tmp_path):
     # --workers 2 on 2 cores: the main process works between writes, so 2 processes, not 3, compete
-    s = run_job(job_driver.SlowStage({"sleep": 0.01}), job_driver.items(120), tmp_path,
+    # long enough that the spawned worker (~1 s to start) takes part on a slow machine too
+    s = run_job(job_driver.SlowStage({"sleep": 0.02}), job_driver.items(200), tmp_path,
                 {"workers": 2, "quiet": True}, progress=False)
-    assert s.done == 120
+    assert s.done == 200
     pids = {r["pid"] for r in s.records}
     assert os.getpid() in pids and len(pids) == 2
 
