@@ -768,8 +768,9 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
         destreak_params: None, or `DestreakParams` to wash out streaks on grazing non-face
             pixels (head+background context; needs `cam_center` and a prepared `grazing`).
         kernel: ``auto`` samples cubic views with the fused kernel (`sample_cubic`) when it is
-            built and the CPU has AVX2/FMA (AVX-512 used where present); ``opencv`` always uses cv2.transform + cv2.remap.
-            Both give the same view to within one grey level.
+            built and the CPU has AVX2/FMA (AVX-512 used where present), and the C soft-symmetry
+            passes; ``opencv`` always uses cv2.transform + cv2.remap (and numpy/OpenCV for the
+            symmetry). Both give the same view to within one grey level.
     Returns:
         uint8 (H, W, 3) BGR view.
     """
