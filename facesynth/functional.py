@@ -891,20 +891,19 @@ def symmetry_weights(sym: Symmetry, cam_center: np.ndarray, params: SymmetryPara
             None = when built.
     """
     C = np.asarray(cam_center, np.float32).reshape(3)
+    dp = dm = None
+    if params.occlusion and M is not None:
+        dp, dm = _hidden_depth(sym, np.asarray(M, np.float32))
     if native is None:
         native = symmetry_native_available()
     if native:
-        dp = dm = None
-        if params.occlusion and M is not None:
-            dp, dm = _hidden_depth(sym, np.asarray(M, np.float32))
         w = np.empty(len(sym.P), np.float32)
         _kernel.symmetry_weights(sym.P, sym.n, sym.PP, sym.nP, sym.keep, float(C[0]), float(C[1]), float(C[2]),
                                  params.lo, params.hi, dp, dm, params.occlusion_tol, w)
         return w
     bad_p = 1.0 - _smoothstep(params.lo, params.hi, _facing(sym, C))
     bad_m = 1.0 - _smoothstep(params.lo, params.hi, _facing(sym, C * np.array([-1, 1, 1], np.float32)))
-    if params.occlusion and M is not None:
-        dp, dm = _hidden_depth(sym, np.asarray(M, np.float32))
+    if dp is not None:
         tol = params.occlusion_tol
         bad_p = np.maximum(bad_p, _smoothstep(tol, 2 * tol, dp))
         bad_m = np.maximum(bad_m, _smoothstep(tol, 2 * tol, dm))

@@ -35,6 +35,8 @@ import signal
 import sys
 import time
 import traceback
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Iterator
@@ -182,10 +184,14 @@ class _Log:
 _STAGE: Stage | None = None
 
 
-def _worker_init(stage: Stage) -> None:
+def _bind(stage: Stage) -> None:
     global _STAGE
     _pin_threads()
     _STAGE = stage
+
+
+def _worker_init(stage: Stage) -> None:
+    _bind(stage)
     stage.setup_worker()
 
 
@@ -198,12 +204,10 @@ _SETUP_DONE = False
 
 def _child_init(stage: Stage) -> None:
     """Initializer of a worker process: cannot fail (set-up errors come back with the first batch)."""
-    global _STAGE
     # Ctrl-C reaches the whole process group: the main process alone handles it (and stops
     # the workers), so the terminal shows one message, not a traceback per worker
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _pin_threads()
-    _STAGE = stage
+    _bind(stage)
 
 
 def _child_setup() -> None:
@@ -278,8 +282,6 @@ class _Pool:
             _worker_init(stage)
 
     def _start(self) -> None:
-        from concurrent.futures import ProcessPoolExecutor
-
         n = self.workers - 1 if self.main_works else self.workers
         self.executor = ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"), initializer=_child_init,
                                             initargs=(self.stage,))
@@ -292,8 +294,6 @@ class _Pool:
             for it in items:
                 yield _run_item(it)
             return
-        from concurrent.futures.process import BrokenProcessPool
-
         todo = collections.deque(items)
         suspects: collections.deque = collections.deque()  # in flight when a worker died
         inflight: dict = {}  # future -> its items
@@ -352,8 +352,6 @@ class _Pool:
 
     def _submit(self, batch: list[Item], inflight: dict, finished, source: collections.deque) -> bool:
         """Hand `batch` to a worker; False (batch put back at the front of `source`) if the pool broke."""
-        from concurrent.futures.process import BrokenProcessPool
-
         try:
             fut = self.executor.submit(_run_batch, batch)
         except BrokenProcessPool:

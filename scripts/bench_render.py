@@ -220,7 +220,7 @@ def steal_ticks() -> int:
 
 
 def job_rate(tables_dir: Path, data, landmarks_dir: Path, workers: int, n_small: int, n_large: int,
-             keep: Path) -> float:
+             keep: Path) -> "JobRate":
     """images/s of `facesynth render` jobs in steady state: the slope between a small and a
     large job (cancels pool start-up and table loading). Outputs go under `keep`, deleted by the
     caller only after every job: ext4 skips recently freed inodes when it creates a file, so a job
