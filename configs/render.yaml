@@ -29,8 +29,8 @@ render:
   background: [0, 0, 0]    # BGR of pixels with nothing to show (face context; pixels no ray hit)
   interpolation: cubic     # sampling of the input: cubic or linear
   kernel: auto             # auto = facesynth's C kernels when built (cubic sampling ~2x, pose refinement
-                           # ~15x, soft symmetry ~1.5x faster); opencv = numpy and OpenCV for all three
-                           # (same views to within one grey level)
+                           # ~15x, soft symmetry ~1.5x, input preparation ~2x faster); opencv = numpy and
+                           # OpenCV for all four (same views to within one grey level)
   fill: smooth             # points projecting outside the photo: smooth (mirror fading into a blurred copy:
                            # no holes, no streaks), reflect, replicate (streaks, the paper's code), constant
   fill_pad: 0.25           # smooth/reflect: pad around the photo, fraction of its longer side

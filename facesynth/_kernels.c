@@ -16,7 +16,8 @@
  * `padded`, the kernel stops at the first point that needs it and returns its index, so the
  * caller builds the padded copy only when a view needs it and resumes there.
  *
- * Also: Levenberg-Marquardt pose refinement and the soft-symmetry passes (plain C, any CPU).
+ * Also: Levenberg-Marquardt pose refinement, the soft-symmetry passes and the input preparation
+ * (black-border mask, smooth pad), in plain C for any CPU.
  * Built as the optional extension facesynth._kernels (setup.py); facesynth falls back to
  * numpy/OpenCV when it is missing, and for the sampler when the CPU lacks AVX2/FMA (AVAILABLE 0).
  */
@@ -559,6 +560,440 @@ done:
     return result;
 }
 
+/* ---------------------------------------------------------------------------------------
+ * Input preparation (plain C, any CPU): the black-border mask of facesynth.functional in one
+ * call instead of ~25 numpy/OpenCV passes, each of which costs more in call overhead than in
+ * work on a 250 x 250 photo.
+ */
+
+/* d[i] |= s[i] for i < n (its own function so that GCC vectorizes it) */
+static void or_into(uint8_t *restrict d, const uint8_t *restrict s, Py_ssize_t n)
+{
+    for (Py_ssize_t i = 0; i < n; i++)
+        d[i] |= s[i];
+}
+
+/* d[i] = max(s[i], s[i + 1], s[i + 2]) for i < n */
+static void max3_bytes(const uint8_t *restrict s, Py_ssize_t n, uint8_t *restrict d)
+{
+    for (Py_ssize_t i = 0; i < n; i++) {
+        uint8_t a = s[i] > s[i + 1] ? s[i] : s[i + 1];
+        d[i] = a > s[i + 2] ? a : s[i + 2];
+    }
+}
+
+/* d[i] = s[i] <= v */
+static void at_most(const uint8_t *restrict s, Py_ssize_t n, uint8_t v, uint8_t *restrict d)
+{
+    for (Py_ssize_t i = 0; i < n; i++)
+        d[i] = s[i] <= v;
+}
+
+/* d[i] = a[i] & b[i] */
+static void and_into(uint8_t *restrict d, const uint8_t *restrict a, const uint8_t *restrict b, Py_ssize_t n)
+{
+    for (Py_ssize_t i = 0; i < n; i++)
+        d[i] = a[i] & b[i];
+}
+
+/* d[i] |= a[i] & b[i] */
+static void and_or_into(uint8_t *restrict d, const uint8_t *restrict a, const uint8_t *restrict b, Py_ssize_t n)
+{
+    for (Py_ssize_t i = 0; i < n; i++)
+        d[i] |= a[i] & b[i];
+}
+
+/* out = square dilation of the 0/1 mask m (H x W) by r px (out-of-image pixels ignored, as
+ * cv2.dilate); tmp: H x W scratch. Each pass ORs whole shifted copies of the image (long
+ * vectorized runs); the horizontal one then redoes the r columns at each side of a row, where
+ * the shifted copy wrapped into the neighbouring row. */
+static void dilate_square(const uint8_t *restrict m, int H, int W, int r, uint8_t *restrict tmp,
+                          uint8_t *restrict out)
+{
+    const Py_ssize_t n = (Py_ssize_t)H * W;
+    memcpy(tmp, m, n);
+    for (int k = 1; k <= r && k < W; k++) {
+        or_into(tmp + k, m, n - k);
+        or_into(tmp, m + k, n - k);
+    }
+    for (int y = 0; y < H; y++) {
+        const uint8_t *s = m + (Py_ssize_t)y * W;
+        uint8_t *d = tmp + (Py_ssize_t)y * W;
+        for (int x = 0; x < W; x++) {
+            if (x == r && x < W - r) {
+                x = W - r - 1; /* the middle of the row is right */
+                continue;
+            }
+            int x0 = x - r < 0 ? 0 : x - r, x1 = x + r >= W ? W - 1 : x + r;
+            uint8_t v = 0;
+            for (int q = x0; q <= x1; q++)
+                v |= s[q];
+            d[x] = v;
+        }
+    }
+    memcpy(out, tmp, n);
+    for (int k = 1; k <= r && k < H; k++) {
+        or_into(out + (Py_ssize_t)k * W, tmp, n - (Py_ssize_t)k * W);
+        or_into(out, tmp + (Py_ssize_t)k * W, n - (Py_ssize_t)k * W);
+    }
+}
+
+static inline uint8_t brightest(const uint8_t *p)
+{
+    uint8_t m = p[0] > p[1] ? p[0] : p[1];
+    return m > p[2] ? m : p[2];
+}
+
+/* 1 and the mask in out (0/1, H x W), 0 when there is none (out untouched), -1 out of memory */
+static int border_mask_c(const uint8_t *img, int H, int W, int thr, int weak, int reach, int frame, int grow,
+                         uint8_t *out)
+{
+    int edge = 0; /* a dark pixel on the border at all? (most photos stop here) */
+    for (int x = 0; x < W && !edge; x++)
+        edge = brightest(img + 3 * x) <= thr || brightest(img + 3 * ((Py_ssize_t)(H - 1) * W + x)) <= thr;
+    for (int y = 0; y < H && !edge; y++)
+        edge = brightest(img + 3 * (Py_ssize_t)y * W) <= thr || brightest(img + 3 * ((Py_ssize_t)y * W + W - 1)) <= thr;
+    if (!edge)
+        return 0;
+    const Py_ssize_t n = (Py_ssize_t)H * W;
+    const int hh = (H + 1) / 2, hw = (W + 1) / 2;
+    const Py_ssize_t nh = (Py_ssize_t)hh * hw;
+    /* scratch: the flood fill's stack, 4 (H, W) maps, the half-resolution grid and its fill
+     * (`half` doubles as a 3W-byte row buffer before it is used) */
+    const Py_ssize_t nhb = nh > 3 * (Py_ssize_t)W ? nh : 3 * (Py_ssize_t)W;
+    int32_t *stack = PyMem_RawMalloc(sizeof(int32_t) * (size_t)nh + (size_t)(4 * n + nhb + nh));
+    if (stack == NULL)
+        return -1;
+    uint8_t *strong = (uint8_t *)(stack + nh), *dark = strong + n, *mask = dark + n, *tmp = mask + n,
+            *half = tmp + n, *seen = half + nhb;
+    for (int y = 0; y < H; y++) {
+        /* brightest channel: a max over 3 consecutive bytes of the row (vectorized), read at
+         * every third byte; then the two thresholds (vectorized) */
+        const uint8_t *row = img + (Py_ssize_t)y * W * 3;
+        max3_bytes(row, 3 * (Py_ssize_t)W - 2, half);
+        uint8_t *sr = strong + (Py_ssize_t)y * W, *dr = dark + (Py_ssize_t)y * W;
+        for (int x = 0; x < W; x++)
+            mask[x] = half[3 * x];
+        at_most(mask, W, (uint8_t)thr, sr);
+        at_most(mask, W, (uint8_t)weak, dr);
+    }
+    /* a max-pooled half-resolution copy (cell (i, j) = rows 2i-1..2i, cols 2j-1..2j: a 2x2
+     * cv2.dilate sampled at even pixels), whose 8-connected regions touching the border are the
+     * wedges: a flood fill from the border cells */
+    for (int i = 0; i < hh; i++) {
+        /* rows 2i-1 and 2i OR-ed into tmp, then pairs of columns */
+        const int y0 = 2 * i - 1 < 0 ? 0 : 2 * i - 1, y1 = 2 * i < H ? 2 * i : H - 1;
+        memcpy(tmp, strong + (Py_ssize_t)y0 * W, W);
+        if (y1 != y0)
+            or_into(tmp, strong + (Py_ssize_t)y1 * W, W);
+        uint8_t *hr = half + (Py_ssize_t)i * hw;
+        hr[0] = tmp[0];
+        for (int j = 1; j < hw; j++)
+            hr[j] = tmp[2 * j - 1] | (2 * j < W ? tmp[2 * j] : 0);
+    }
+    memset(seen, 0, nh);
+    Py_ssize_t top = 0, found = 0;
+    for (int i = 0; i < hh; i++)
+        for (int j = 0; j < hw; j++) {
+            Py_ssize_t c = (Py_ssize_t)i * hw + j;
+            if ((i == 0 || i == hh - 1 || j == 0 || j == hw - 1) && half[c] && !seen[c]) {
+                seen[c] = 1;
+                stack[top++] = (int32_t)c;
+            }
+        }
+    while (top > 0) {
+        int32_t c = stack[--top];
+        found++;
+        int i = c / hw, j = c % hw;
+        for (int di = -1; di <= 1; di++)
+            for (int dj = -1; dj <= 1; dj++) {
+                int a = i + di, b = j + dj;
+                if (a < 0 || a >= hh || b < 0 || b >= hw)
+                    continue;
+                Py_ssize_t q = (Py_ssize_t)a * hw + b;
+                if (half[q] && !seen[q]) {
+                    seen[q] = 1;
+                    stack[top++] = (int32_t)q;
+                }
+            }
+    }
+    if (found == 0) {
+        PyMem_RawFree(stack);
+        return 0;
+    }
+    for (int y = 0; y < H; y++) {
+        if (!(y & 1)) { /* this half row's cells, one per pixel column */
+            const uint8_t *sr = seen + (Py_ssize_t)(y >> 1) * hw;
+            for (int x = 0; x < W; x++)
+                tmp[x] = sr[x >> 1];
+        }
+        and_into(mask + (Py_ssize_t)y * W, tmp, strong + (Py_ssize_t)y * W, W);
+    }
+    /* reach into the weakly dark pixels next to a wedge (its JPEG-noisy edge), then the dark
+     * seams of the outermost `frame` px */
+    dilate_square(mask, H, W, reach, tmp, out);
+    for (int y = 0; y < H; y++) {
+        Py_ssize_t o = (Py_ssize_t)y * W;
+        if (y < frame || y >= H - frame) {
+            or_into(mask + o, dark + o, W);
+            continue;
+        }
+        and_or_into(mask + o, out + o, dark + o, W);
+        for (int x = 0; x < frame && x < W; x++) {
+            mask[o + x] |= dark[o + x];
+            mask[o + W - 1 - x] |= dark[o + W - 1 - x];
+        }
+    }
+    if (grow > 0)
+        dilate_square(mask, H, W, grow, tmp, out);
+    else
+        memcpy(out, mask, n);
+    PyMem_RawFree(stack);
+    return 1;
+}
+
+PyDoc_STRVAR(black_border_mask_doc,
+"black_border_mask(image, H, W, threshold, weak, reach, frame, grow, out) -> bool\n\n"
+"The mask of facesynth.functional.black_border_mask for the uint8 (H, W, 3) image, written 0/1 to\n"
+"out (uint8 (H, W)); False (out untouched) when there is none.");
+
+static PyObject *black_border_mask(PyObject *self, PyObject *args)
+{
+    Py_buffer img, out;
+    int H, W, thr, weak, reach, frame, grow;
+    if (!PyArg_ParseTuple(args, "y*iiiiiiiw*", &img, &H, &W, &thr, &weak, &reach, &frame, &grow, &out))
+        return NULL;
+    PyObject *result = NULL;
+    if (H < 1 || W < 1 || img.len != (Py_ssize_t)H * W * 3 || out.len != (Py_ssize_t)H * W || reach < 0 ||
+        frame < 0 || grow < 0) {
+        PyErr_SetString(PyExc_ValueError, "facesynth._kernels.black_border_mask: buffer sizes do not match");
+        goto done;
+    }
+    int r;
+    Py_BEGIN_ALLOW_THREADS
+    r = border_mask_c(img.buf, H, W, thr, weak, reach, frame, grow, out.buf);
+    Py_END_ALLOW_THREADS
+    if (r < 0)
+        PyErr_NoMemory();
+    else
+        result = PyBool_FromLong(r);
+done:
+    PyBuffer_Release(&img);
+    PyBuffer_Release(&out);
+    return result;
+}
+
+/* OpenCV's borderInterpolate for BORDER_REFLECT_101 */
+static inline int reflect101(int i, int n)
+{
+    if (n == 1)
+        return 0;
+    while (i < 0 || i >= n)
+        i = i < 0 ? -i : 2 * n - 2 - i;
+    return i;
+}
+
+/* a BGRA pixel as 4 floats, and back (rounded to nearest even, saturated) */
+#if FS_X86
+typedef __m128 px4;
+static inline px4 px_load3(const uint8_t *q) { return _mm_setr_ps(q[0], q[1], q[2], 255.0f); }
+static inline px4 px_lerp(px4 a, px4 b, float t)
+{
+    return _mm_add_ps(_mm_mul_ps(a, _mm_set1_ps(1.0f - t)), _mm_mul_ps(b, _mm_set1_ps(t)));
+}
+static inline px4 px_load4(const uint8_t *q)
+{
+    uint32_t b4;
+    memcpy(&b4, q, 4);
+    return _mm_cvtepi32_ps(_mm_unpacklo_epi16(_mm_unpacklo_epi8(_mm_cvtsi32_si128((int)b4), _mm_setzero_si128()),
+                                              _mm_setzero_si128()));
+}
+static inline px4 px_mix(px4 m, float a, px4 q, float b)
+{
+    return _mm_add_ps(_mm_mul_ps(m, _mm_set1_ps(a)), _mm_mul_ps(q, _mm_set1_ps(b)));
+}
+static inline void px_store(uint8_t *o, px4 v)
+{
+    __m128i q = _mm_cvtps_epi32(v);
+    q = _mm_packus_epi16(_mm_packs_epi32(q, q), q);
+    uint32_t b4 = (uint32_t)_mm_cvtsi128_si32(q);
+    memcpy(o, &b4, 4);
+}
+#else
+typedef struct { float v[4]; } px4;
+static inline px4 px_load3(const uint8_t *q) { return (px4){{q[0], q[1], q[2], 255.0f}}; }
+static inline px4 px_lerp(px4 a, px4 b, float t)
+{
+    px4 r;
+    for (int c = 0; c < 4; c++)
+        r.v[c] = a.v[c] * (1.0f - t) + b.v[c] * t;
+    return r;
+}
+static inline px4 px_load4(const uint8_t *q) { return (px4){{q[0], q[1], q[2], q[3]}}; }
+static inline px4 px_mix(px4 m, float a, px4 q, float b)
+{
+    px4 r;
+    for (int c = 0; c < 4; c++)
+        r.v[c] = m.v[c] * a + q.v[c] * b;
+    return r;
+}
+static inline void px_store(uint8_t *o, px4 v)
+{
+    for (int c = 0; c < 4; c++) {
+        int r = (int)lrintf(v.v[c]);
+        o[c] = (uint8_t)(r < 0 ? 0 : (r > 255 ? 255 : r));
+    }
+}
+#endif
+
+/* o[X] for X in [x0, x1): the far field between the scaled rows A and B (weight t of B) */
+static void far_row(const px4 *A, const px4 *B, float t, int x0, int x1, uint8_t *o)
+{
+    int X = x0;
+#if FS_X86
+    const __m128 ta = _mm_set1_ps(1.0f - t), tb = _mm_set1_ps(t);
+    for (; X + 4 <= x1; X += 4) { /* 4 pixels: 16 values rounded and packed into one store */
+        __m128i q[4];
+        for (int k = 0; k < 4; k++)
+            q[k] = _mm_cvtps_epi32(_mm_add_ps(_mm_mul_ps(A[X + k], ta), _mm_mul_ps(B[X + k], tb)));
+        __m128i v = _mm_packus_epi16(_mm_packs_epi32(q[0], q[1]), _mm_packs_epi32(q[2], q[3]));
+        _mm_storeu_si128((__m128i *)(o + 4 * (Py_ssize_t)X), v);
+    }
+#endif
+    for (; X < x1; X++)
+        px_store(o + 4 * (Py_ssize_t)X, px_lerp(A[X], B[X], t));
+}
+
+/* the bilinear source taps of output index i of n for a source of m samples (pixel centres
+ * aligned, border replicate): lo, hi and the weight of hi */
+static inline void linear_taps(int i, int n, int m, int *lo, int *hi, float *t)
+{
+    double u = (i + 0.5) * ((double)m / n) - 0.5;
+    int a = (int)floor(u);
+    *t = (float)(u - a);
+    *lo = a < 0 ? 0 : (a >= m ? m - 1 : a);
+    *hi = a + 1 < 0 ? 0 : (a + 1 >= m ? m - 1 : a + 1);
+}
+
+static int smooth_pad_c(const uint8_t *photo, int h, int w, const uint8_t *far, int fh, int fw, int p, int f,
+                        uint8_t *out)
+{
+    const int H = h + 2 * p, W = w + 2 * p, nf = (f + 1) * (f + 1);
+    /* scratch: `far` as float pixels and scaled to out's width (fh rows of W pixels); the
+     * column taps; the fade's weights by (dy, dx) px outside the photo; the band's mirror
+     * columns */
+    px4 *rows = PyMem_RawMalloc(sizeof(px4) * ((size_t)fh * W + (size_t)fh * fw));
+    int *cols = PyMem_RawMalloc(sizeof(int) * (3 * (size_t)W));
+    float *ct = PyMem_RawMalloc(sizeof(float) * ((size_t)W + 3 * (size_t)nf));
+    if (rows == NULL || cols == NULL || ct == NULL) {
+        PyMem_RawFree(rows);
+        PyMem_RawFree(cols);
+        PyMem_RawFree(ct);
+        return -1;
+    }
+    px4 *farf = rows + (Py_ssize_t)fh * W;
+    int *mcol = cols + 2 * W;
+    float *fade = ct + W, *wm = fade + nf, *wf = wm + nf;
+    for (int dy = 0; dy <= f; dy++)
+        for (int dx = 0; dx <= f; dx++) {
+            const int i = dy * (f + 1) + dx;
+            float a = 1.0f - hypotf((float)dx, (float)dy) / (float)(f > 1 ? f : 1);
+            a = a < 0.0f ? 0.0f : (a > 1.0f ? 1.0f : a);
+            a = a * a * (3.0f - 2.0f * a);
+            /* the blend (m a + q b) / (a + b + 1e-5) of cv2.blendLinear, as two products */
+            const float b = 1.0f - a, den = a + b + 1e-5f;
+            fade[i] = a;
+            wm[i] = a / den;
+            wf[i] = b / den;
+        }
+    for (int X = 0; X < W; X++) {
+        linear_taps(X, W, fw, cols + 2 * X, cols + 2 * X + 1, ct + X);
+        mcol[X] = reflect101(X - p, w);
+    }
+    for (Py_ssize_t i = 0; i < (Py_ssize_t)fh * fw; i++)
+        farf[i] = px_load3(far + 3 * i);
+    for (int r = 0; r < fh; r++) {
+        const px4 *src = farf + (Py_ssize_t)r * fw;
+        px4 *dst = rows + (Py_ssize_t)r * W;
+        for (int X = 0; X < W; X++)
+            dst[X] = px_lerp(src[cols[2 * X]], src[cols[2 * X + 1]], ct[X]);
+    }
+    for (int Y = 0; Y < H; Y++) {
+        int ra, rb;
+        float t;
+        linear_taps(Y, H, fh, &ra, &rb, &t);
+        const px4 *A = rows + (Py_ssize_t)ra * W, *B = rows + (Py_ssize_t)rb * W;
+        uint8_t *o = out + (Py_ssize_t)Y * W * 4;
+        const int y = Y - p, in_row = y >= 0 && y < h;
+        if (in_row) { /* the far field left and right of the photo row, and the row */
+            far_row(A, B, t, 0, p, o);
+            memcpy(o + 4 * (Py_ssize_t)p, photo + (Py_ssize_t)y * w * 4, 4 * (size_t)w);
+            far_row(A, B, t, p + w, W, o);
+        } else {
+            far_row(A, B, t, 0, W, o);
+        }
+        /* the band of f px around the photo: its mirror fading into the far field */
+        const int dy = y < 0 ? -y : (y > h - 1 ? y - (h - 1) : 0);
+        if (dy > f)
+            continue;
+        const uint8_t *mrow = photo + (Py_ssize_t)reflect101(y, h) * w * 4;
+        const float *am = wm + dy * (f + 1), *af = wf + dy * (f + 1), *aa = fade + dy * (f + 1);
+        for (int X = p - f; X < p + w + f; X++) {
+            const int x = X - p;
+            if (dy == 0 && x == 0) { /* inside the photo */
+                X = p + w - 1;
+                continue;
+            }
+            const int dx = x < 0 ? -x : (x > w - 1 ? x - (w - 1) : 0);
+            if (!(aa[dx] > 0.0f))
+                continue; /* the far field alone */
+            uint8_t *q = o + 4 * X;
+            px_store(q, px_mix(px_load4(mrow + 4 * (Py_ssize_t)mcol[X]), am[dx], px_load4(q), af[dx]));
+        }
+    }
+    PyMem_RawFree(rows);
+    PyMem_RawFree(cols);
+    PyMem_RawFree(ct);
+    return 0;
+}
+
+PyDoc_STRVAR(smooth_pad_doc,
+"smooth_pad(photo, h, w, far, fh, fw, p, f, out) -> None\n\n"
+"The ``smooth`` out-of-image fill of facesynth.functional in one pass: out (uint8 (h + 2p, w + 2p, 4),\n"
+"BGRA) is the BGRA photo (h, w, 4) at (p, p), its reflect-101 mirror fading over the f px around it\n"
+"into `far` (uint8 (fh, fw, 3) BGR, the blurred small copy) scaled bilinearly to out's size, and\n"
+"that scaled copy beyond.");
+
+static PyObject *smooth_pad(PyObject *self, PyObject *args)
+{
+    Py_buffer photo, far, out;
+    int h, w, fh, fw, p, f;
+    if (!PyArg_ParseTuple(args, "y*iiy*iiiiw*", &photo, &h, &w, &far, &fh, &fw, &p, &f, &out))
+        return NULL;
+    PyObject *result = NULL;
+    if (h < 1 || w < 1 || fh < 1 || fw < 1 || p < 0 || f < 1 || f > p ||
+        photo.len != (Py_ssize_t)h * w * 4 || far.len != (Py_ssize_t)fh * fw * 3 ||
+        out.len != (Py_ssize_t)(h + 2 * p) * (w + 2 * p) * 4) {
+        PyErr_SetString(PyExc_ValueError, "facesynth._kernels.smooth_pad: buffer sizes do not match");
+        goto done;
+    }
+    int r;
+    Py_BEGIN_ALLOW_THREADS
+    r = smooth_pad_c(photo.buf, h, w, far.buf, fh, fw, p, f, out.buf);
+    Py_END_ALLOW_THREADS
+    if (r < 0)
+        PyErr_NoMemory();
+    else {
+        Py_INCREF(Py_None);
+        result = Py_None;
+    }
+done:
+    PyBuffer_Release(&photo);
+    PyBuffer_Release(&far);
+    PyBuffer_Release(&out);
+    return result;
+}
+
 PyDoc_STRVAR(cubic_doc,
 "cubic(U, M, base, H, W, padded, Hp, Wp, pad, start, out, isa=0) -> int\n\n"
 "Project float32 points U (planar: n x's, n y's, n z's) with the float64 3x4 matrix M (row-major) and\n"
@@ -625,6 +1060,8 @@ static PyMethodDef methods[] = {
     {"cubic", cubic, METH_VARARGS, cubic_doc},
     {"symmetry_weights", symmetry_weights, METH_VARARGS, symmetry_weights_doc},
     {"mirror_blend", mirror_blend, METH_VARARGS, mirror_blend_doc},
+    {"black_border_mask", black_border_mask, METH_VARARGS, black_border_mask_doc},
+    {"smooth_pad", smooth_pad, METH_VARARGS, smooth_pad_doc},
     {"refine_pose", refine_pose, METH_VARARGS, refine_pose_doc},
     {NULL, NULL, 0, NULL},
 };

@@ -73,6 +73,8 @@ class Source:
             dtype, the pad width, and the cv2 border mode (and colour) beyond it.
         base4, image4: uint8 BGRA copies of the photo and the padded copy (the fused kernel's
             input: one 16-byte load per footprint row).
+
+    `build_padded(source)` returns (uint8 padded copy, BGR or BGRA; pad; border; colour).
     """
 
     def __init__(self, photo: np.ndarray, build_padded, interpolation: str = "cubic", fill: str = "smooth"):
@@ -86,7 +88,7 @@ class Source:
 
     def _get(self) -> tuple:
         if self._padded is None:
-            self._padded = self._build()
+            self._padded = self._build(self)
         return self._padded
 
     def _cached(self, name: str, make) -> np.ndarray:
@@ -101,7 +103,7 @@ class Source:
 
     @property
     def image(self) -> np.ndarray:
-        return self._cached("image", lambda: _sampling(self._get()[0], self.interpolation))
+        return self._cached("image", lambda: _sampling(_channels(self._get()[0], 3), self.interpolation))
 
     @property
     def base4(self) -> np.ndarray:
@@ -109,7 +111,7 @@ class Source:
 
     @property
     def image4(self) -> np.ndarray:
-        return self._cached("image4", lambda: cv2.cvtColor(self._get()[0], cv2.COLOR_BGR2BGRA))
+        return self._cached("image4", lambda: _channels(self._get()[0], 4))
 
     @property
     def pad(self) -> int:
@@ -133,6 +135,19 @@ class Source:
         return lo[0] >= 1 and lo[1] >= 1 and hi[0] <= self.width - 3 and hi[1] <= self.height - 3
 
 
+def _channels(img: np.ndarray, n: int) -> np.ndarray:
+    """uint8 BGR (n = 3) or BGRA (n = 4) view of a BGR or BGRA image (converted if need be)."""
+    if img.shape[2] == n:
+        return img
+    return cv2.cvtColor(img, cv2.COLOR_BGR2BGRA if n == 4 else cv2.COLOR_BGRA2BGR)
+
+
+def prep_native_available() -> bool:
+    """Whether facesynth's C input-preparation passes (black-border mask, smooth pad; any CPU)
+    are built."""
+    return _kernel is not None and hasattr(_kernel, "smooth_pad")
+
+
 @functools.lru_cache(maxsize=16)
 def _fade_weights(h: int, w: int, f: int) -> tuple[np.ndarray, np.ndarray]:
     """float32 (h + 2f, w + 2f) weights of the sharp mirror and of the blurred copy: 1 / 0
@@ -148,7 +163,7 @@ def _fade_weights(h: int, w: int, f: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def black_border_mask(image: np.ndarray, threshold: int = 10, grow: int = 2, weak: int = 28,
-                      reach: int = 3) -> np.ndarray | None:
+                      reach: int = 3, native: bool | None = None) -> np.ndarray | None:
     """uint8 (H, W) mask of the near-black regions connected to the image border — the empty
     wedges that aligned/funnelled datasets (e.g. LFW deep-funneled: ~96 % of images, ~10 % of
     the area) carry where their warp left the original photo — or None when there are none.
@@ -156,7 +171,18 @@ def black_border_mask(image: np.ndarray, threshold: int = 10, grow: int = 2, wea
     Regions of pixels <= `threshold` (all channels) touching the border, extended by up to
     `reach` px into pixels <= `weak` (the JPEG noise at a wedge's edge), plus the pixels <=
     `weak` of the outermost 2 px (thin seams along the border), dilated by `grow` px.
+
+    `native`: facesynth's C pass (bit-identical, ~2x faster; None = when built), else OpenCV.
     """
+    frame = 2  # the outermost px whose weakly dark pixels count (thin seams)
+    if native is None:
+        native = prep_native_available()
+    if native:
+        h, w = image.shape[:2]
+        out = np.empty((h, w), np.uint8)
+        found = _kernel.black_border_mask(np.ascontiguousarray(image), h, w, int(threshold), int(weak), int(reach),
+                                          frame, int(grow), out)
+        return out if found else None
     # no dark pixel on the border: no wedge (checked on the border alone: most photos stop here)
     edge = np.concatenate([image[0], image[-1], image[:, 0], image[:, -1]])
     if not (edge.max(1) <= threshold).any():
@@ -179,10 +205,10 @@ def black_border_mask(image: np.ndarray, threshold: int = 10, grow: int = 2, wea
     mask = cv2.dilate(mask, np.ones((2 * reach + 1, 2 * reach + 1), np.uint8)) & dark | mask
     # the funnelling warp also leaves thin dark seams along the border (values just above
     # `threshold`): dark pixels of the outermost 2 px count too
-    f = 2
-    frame = np.zeros_like(mask)
-    frame[:f], frame[-f:], frame[:, :f], frame[:, -f:] = 255, 255, 255, 255
-    mask |= frame & dark
+    f = frame
+    edge = np.zeros_like(mask)
+    edge[:f], edge[-f:], edge[:, :f], edge[:, -f:] = 255, 255, 255, 255
+    mask |= edge & dark
     mask = (mask > 0).astype(np.uint8)
     if grow > 0:
         mask = cv2.dilate(mask, np.ones((2 * grow + 1, 2 * grow + 1), np.uint8))
@@ -223,7 +249,7 @@ def _sampling(img: np.ndarray, interpolation: str) -> np.ndarray:
 
 def prepare_source(image: np.ndarray, interpolation: str = "cubic", fill: str = "smooth",
                    pad: float = 0.25, fade: float = 0.1, fill_value=(0, 0, 0),
-                   black_borders: bool = True, black_threshold: int = 10) -> Source:
+                   black_borders: bool = True, black_threshold: int = 10, native: bool | None = None) -> Source:
     """Prepare an input image for sampling with the out-of-image `fill` strategy (module docs).
 
     Args:
@@ -236,21 +262,35 @@ def prepare_source(image: np.ndarray, interpolation: str = "cubic", fill: str = 
         black_borders: treat near-black regions touching the border (`black_border_mask`) as
             outside the photo and fill them smoothly first (`fill_masked`).
         black_threshold: the near-black level for that.
+        native: facesynth's C passes for the black-border mask (bit-identical) and the
+            ``smooth`` pad (BGRA for the fused kernel; within one grey level of OpenCV's);
+            None = when built. False: numpy/OpenCV (``render.kernel: opencv``).
     """
     if fill not in FILLS:
         raise ValueError(f"fill must be one of {FILLS}, got {fill!r}")
+    if native is None:
+        native = prep_native_available()
     small = None
     if black_borders:
-        mask = black_border_mask(image, black_threshold)
+        mask = black_border_mask(image, black_threshold, native=native)
         if mask is not None:
             image, small = fill_masked(image, mask, return_small=True)
-    return Source(image, functools.partial(_pad_image, image, fill, pad, fade, fill_value, small), interpolation, fill)
+    # the C pad writes BGRA from the BGRA photo: what the fused cubic kernel samples
+    native_pad = bool(native) and fill == "smooth" and interpolation == "cubic"
+    build = functools.partial(_pad_source, fill, pad, fade, fill_value, small, native_pad)
+    return Source(image, build, interpolation, fill)
+
+
+def _pad_source(fill: str, pad: float, fade: float, fill_value, small, native: bool, source: Source) -> tuple:
+    return _pad_image(source.photo, fill, pad, fade, fill_value, small, source if native else None)
 
 
 def _pad_image(image: np.ndarray, fill: str, pad: float, fade: float, fill_value,
-               small: np.ndarray | None = None) -> tuple[np.ndarray, int, int, tuple]:
+               small: np.ndarray | None = None, native: Source | None = None) -> tuple[np.ndarray, int, int, tuple]:
     """(uint8 padded image, pad px, cv2 border mode, border colour).
-    `small`: the image shrunk by SHRINK when already at hand (`fill_masked`)."""
+    `small`: the image shrunk by SHRINK when already at hand (`fill_masked`).
+    `native`: for ``smooth``, build the BGRA padded copy with the C pass from that source's
+    BGRA photo."""
     h, w = image.shape[:2]
     p = max(2, int(math.ceil(pad * max(h, w)))) if fill in ("smooth", "reflect") else 2
     if fill == "constant":
@@ -271,6 +311,11 @@ def _pad_image(image: np.ndarray, fill: str, pad: float, fade: float, fill_value
     sp = max(1, int(round(p / k)))
     small = cv2.copyMakeBorder(small, sp, sp, sp, sp, cv2.BORDER_REFLECT_101)
     small = cv2.GaussianBlur(small, (0, 0), sigmaX=1.5)
+    f = min(p, max(1, int(round(fade * max(h, w)))))
+    if native is not None:
+        out = np.empty((H, W, 4), np.uint8)
+        _kernel.smooth_pad(native.base4, h, w, small, small.shape[0], small.shape[1], p, f, out)
+        return out, p, cv2.BORDER_REPLICATE, (0.0, 0.0, 0.0)
     out = np.empty((H, W, 3), np.uint8)
     out[p:p + h, p:p + w] = image
     # the far field only where it shows (the four sides of the photo): the same samples as one
@@ -280,7 +325,6 @@ def _pad_image(image: np.ndarray, fill: str, pad: float, fade: float, fill_value
         A = np.array([[ax, 0.0, (x0 + 0.5) * ax - 0.5], [0.0, ay, (y0 + 0.5) * ay - 0.5]])
         out[y0:y1, x0:x1] = cv2.warpAffine(small, A, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                            borderMode=cv2.BORDER_REPLICATE)
-    f = min(p, max(1, int(round(fade * max(h, w)))))
     wa, wb = _fade_weights(h, w, f)
     o = p - f  # the band's origin in the padded frame
     for ys, xs, mirror in _mirror_band(image, f):

@@ -136,8 +136,9 @@ SCHEMA = {
         "interpolation": Field("cubic", str, "sampling of the input: cubic or linear", choices=tuple(F.INTERPOLATIONS)),
         "kernel": Field("auto", str, "auto = facesynth's C kernels when built: the fused cubic sampler (AVX2/FMA or AVX-512, "
                         "~2x faster than cv2.remap), the pose refinement (~15x faster than "
-                        "cv2.solvePnPRefineLM) and the soft-symmetry passes (~1.5x); opencv = numpy and OpenCV "
-                        "for all three (same views to within one grey level)",
+                        "cv2.solvePnPRefineLM), the soft-symmetry passes (~1.5x) and the input preparation "
+                        "(black-border mask and smooth pad, ~2x); opencv = numpy and OpenCV for all four (same "
+                        "views to within one grey level)",
                         choices=F.KERNELS),
         "fill": Field("smooth", str, "colour of points that project outside the input image: smooth (mirror "
                       "fading into a blurred copy; no holes, no streaks), reflect, replicate (streaks, as the "
@@ -418,7 +419,7 @@ class Renderer:
         """The input prepared for sampling with the configured fill."""
         s = self.settings
         return F.prepare_source(image, s.interpolation, s.fill, s.fill_pad, s.fill_fade, s.fill_value,
-                                s.black_borders, s.black_threshold)
+                                s.black_borders, s.black_threshold, native=None if s.kernel == "auto" else False)
 
     # ----------------------------------------------------------------- one item
 
@@ -893,8 +894,10 @@ class RenderStage(Stage):
         sampling = f"fused-{F.kernel_isas()[-1]}" if fused else "opencv"
         pose = "native" if s.kernel == "auto" and cam_mod.native_refinement_available() else "opencv"
         symmetry = "native" if s.kernel == "auto" and F.symmetry_native_available() else "opencv"
+        prep = "native" if s.kernel == "auto" and F.prep_native_available() else "opencv"
         return {"tables_index_sha256": tables_sha, "render_config_hash": config_hash(self.config.get("render", {})),
-                "render_sampling": sampling, "render_pose_refinement": pose, "render_soft_symmetry": symmetry}
+                "render_sampling": sampling, "render_pose_refinement": pose, "render_soft_symmetry": symmetry,
+                "render_input_prep": prep}
 
 
 # --------------------------------------------------------------------------- preview

@@ -268,6 +268,88 @@ def test_black_border_wedges_are_filled():
     assert F.black_border_mask(np.full((50, 50, 3), 100, np.uint8)) is None
 
 
+needs_prep = pytest.mark.skipif(not F.prep_native_available(), reason="facesynth._kernels is not built")
+
+
+def wedged_photos(n: int = 60, seed: int = 0) -> list[np.ndarray]:
+    """Noisy photos of many sizes (odd, tiny) with what funnelled datasets carry: black
+    wedges at the border with JPEG-noisy edges, dark seams along it, dark content inside."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        h, w = (int(v) for v in rng.integers(1, 90, 2)) if i % 4 else (int(v) for v in rng.integers(60, 260, 2))
+        img = rng.integers(30, 256, (h, w, 3)).astype(np.uint8)
+        yy, xx = np.mgrid[:h, :w]
+        for _ in range(int(rng.integers(0, 4))):  # wedges: half-planes through a border point
+            a, c = rng.normal(size=2)
+            wedge = a * (xx - rng.integers(0, w)) + c * (yy - rng.integers(0, h)) > abs(a * w + c * h) * 0.3
+            img[wedge] = rng.integers(0, 12, (int(wedge.sum()), 3))
+        img[rng.random((h, w)) < 0.05] = rng.integers(0, 40, 3)  # dark specks, seams, noise
+        if h > 10 and w > 10:
+            img[h // 2 - 3:h // 2 + 3, w // 2 - 3:w // 2 + 3] = 0  # dark content inside
+        out.append(img)
+    return out
+
+
+@needs_prep
+def test_native_black_border_mask_is_the_opencv_one():
+    """The C pass gives the numpy/OpenCV mask bit for bit, for every parameter setting,
+    on odd and tiny sizes; and None exactly when that does."""
+    found = 0
+    for i, img in enumerate(wedged_photos()):
+        for threshold, grow, weak, reach in ((10, 2, 28, 3), (20, 0, 20, 0), (5, 4, 60, 1)):
+            a = F.black_border_mask(img, threshold, grow, weak, reach, native=False)
+            b = F.black_border_mask(img, threshold, grow, weak, reach, native=True)
+            assert (a is None) == (b is None), (i, img.shape, threshold)
+            if a is not None:
+                found += 1
+                assert b.dtype == np.uint8 and np.array_equal(a, b), (i, img.shape, threshold)
+    assert found > 60  # most photos do have wedges
+
+
+@needs_prep
+def test_native_black_border_mask_on_lfw(lfw_dir):
+    paths = sorted(lfw_dir.rglob("*.jpg"))[:200]
+    masks = 0
+    for p in paths:
+        img = cv2.imread(str(p))
+        a, b = F.black_border_mask(img, native=False), F.black_border_mask(img, native=True)
+        assert (a is None) == (b is None) and (a is None or np.array_equal(a, b)), p.name
+        masks += a is not None
+    assert masks > 0.8 * len(paths)  # deep-funneled LFW: most images carry wedges
+
+
+def _native_and_opencv_pads(img: np.ndarray, pad: float, fade: float):
+    """(native padded BGR, OpenCV padded BGR, pad px, the photo with its wedges filled)."""
+    a = F.prepare_source(img, "cubic", "smooth", pad, fade, native=True)
+    b = F.prepare_source(img, "cubic", "smooth", pad, fade, native=False)
+    assert np.array_equal(a.photo, b.photo)
+    assert a.image4.shape == b.image4.shape and a.pad == b.pad
+    return a.image4[..., :3], b.image4[..., :3], a.pad, a.photo
+
+
+@needs_prep
+@pytest.mark.parametrize("pad,fade", [(0.25, 0.1), (0.5, 0.3), (0.05, 0.05)])
+def test_native_smooth_pad_matches_opencv(pad, fade):
+    """The C smooth pad is the OpenCV one to within one grey level (OpenCV's bilinear upscale
+    of the far field is fixed-point), and the photo itself is copied exactly; tiny photos
+    whose fade band is wider than they are included."""
+    for img in wedged_photos(40, seed=1):
+        h, w = img.shape[:2]
+        a, b, p, photo = _native_and_opencv_pads(img, pad, fade)
+        d = np.abs(a.astype(int) - b)
+        assert d.max() <= 1 and (d > 0).mean() < 0.03, (img.shape, d.max(), (d > 0).mean())
+        assert np.array_equal(a[p:p + h, p:p + w], photo)
+
+
+@needs_prep
+def test_native_smooth_pad_on_lfw(lfw_dir):
+    for path in sorted(lfw_dir.rglob("*.jpg"))[:60]:
+        a, b, _, _ = _native_and_opencv_pads(cv2.imread(str(path)), 0.25, 0.1)
+        d = np.abs(a.astype(int) - b)
+        assert d.max() <= 1 and (d > 0).mean() < 0.02, path.name
+
+
 def test_soft_symmetry_never_touches_the_eyes(scene, frontal):
     t_in, img, lm = input_view(scene, 35.0)
     pt = F.prepare_table(frontal)
