@@ -994,6 +994,63 @@ done:
     return result;
 }
 
+/* d[i] += s[i] */
+static void add_u8_into(uint32_t *restrict d, const uint8_t *restrict s, Py_ssize_t n)
+{
+    for (Py_ssize_t i = 0; i < n; i++)
+        d[i] += s[i];
+}
+
+PyDoc_STRVAR(shrink_area_doc,
+"shrink_area(image, h, w, c, k, out) -> None\n\n"
+"out (uint8 (h // k, w // k, c)) = the means of the k x k blocks of the uint8 (h, w, c) image, rounded\n"
+"to nearest even: what cv2.resize(INTER_AREA) gives for an integer factor (its fast path).");
+
+static PyObject *shrink_area(PyObject *self, PyObject *args)
+{
+    Py_buffer img, out;
+    int h, w, c, k;
+    if (!PyArg_ParseTuple(args, "y*iiiiw*", &img, &h, &w, &c, &k, &out))
+        return NULL;
+    PyObject *result = NULL;
+    if (h < 1 || w < 1 || c < 1 || k < 1 || h < k || w < k || img.len != (Py_ssize_t)h * w * c ||
+        out.len != (Py_ssize_t)(h / k) * (w / k) * c) {
+        PyErr_SetString(PyExc_ValueError, "facesynth._kernels.shrink_area: buffer sizes do not match");
+        goto done;
+    }
+    const int oh = h / k, ow = w / k, rowlen = ow * k * c;
+    uint32_t *acc = PyMem_RawMalloc(sizeof(uint32_t) * (size_t)rowlen);
+    if (acc == NULL) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    Py_BEGIN_ALLOW_THREADS
+    const uint8_t *src = img.buf;
+    uint8_t *dst = out.buf;
+    const float scale = 1.0f / (float)(k * k);
+    for (int i = 0; i < oh; i++) {
+        memset(acc, 0, sizeof(uint32_t) * (size_t)rowlen);
+        for (int r = 0; r < k; r++) /* the block rows, summed over whole rows (vectorized) */
+            add_u8_into(acc, src + ((Py_ssize_t)i * k + r) * w * c, rowlen);
+        for (int j = 0; j < ow; j++)
+            for (int ch = 0; ch < c; ch++) {
+                uint32_t sum = 0;
+                for (int q = 0; q < k; q++)
+                    sum += acc[(j * k + q) * c + ch];
+                int v = round_even((float)sum * scale);
+                dst[((Py_ssize_t)i * ow + j) * c + ch] = (uint8_t)(v > 255 ? 255 : v);
+            }
+    }
+    Py_END_ALLOW_THREADS
+    PyMem_RawFree(acc);
+    Py_INCREF(Py_None);
+    result = Py_None;
+done:
+    PyBuffer_Release(&img);
+    PyBuffer_Release(&out);
+    return result;
+}
+
 PyDoc_STRVAR(cubic_doc,
 "cubic(U, M, base, H, W, padded, Hp, Wp, pad, start, out, isa=0) -> int\n\n"
 "Project float32 points U (planar: n x's, n y's, n z's) with the float64 3x4 matrix M (row-major) and\n"
@@ -1062,6 +1119,7 @@ static PyMethodDef methods[] = {
     {"mirror_blend", mirror_blend, METH_VARARGS, mirror_blend_doc},
     {"black_border_mask", black_border_mask, METH_VARARGS, black_border_mask_doc},
     {"smooth_pad", smooth_pad, METH_VARARGS, smooth_pad_doc},
+    {"shrink_area", shrink_area, METH_VARARGS, shrink_area_doc},
     {"refine_pose", refine_pose, METH_VARARGS, refine_pose_doc},
     {NULL, NULL, 0, NULL},
 };

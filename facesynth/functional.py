@@ -143,9 +143,9 @@ def _channels(img: np.ndarray, n: int) -> np.ndarray:
 
 
 def prep_native_available() -> bool:
-    """Whether facesynth's C input-preparation passes (black-border mask, smooth pad; any CPU)
-    are built."""
-    return _kernel is not None and hasattr(_kernel, "smooth_pad")
+    """Whether facesynth's C input-preparation passes (black-border mask, block mean, smooth
+    pad; any CPU) are built."""
+    return _kernel is not None and hasattr(_kernel, "shrink_area")
 
 
 @functools.lru_cache(maxsize=16)
@@ -215,26 +215,34 @@ def black_border_mask(image: np.ndarray, threshold: int = 10, grow: int = 2, wea
     return mask
 
 
-def _shrink(img: np.ndarray, k: int) -> np.ndarray:
-    """Area-average by an integer factor k (crops the remainder: OpenCV's fast path)."""
+def _shrink(img: np.ndarray, k: int, native: bool = False) -> np.ndarray:
+    """Area-average by an integer factor k (crops the remainder: OpenCV's fast path).
+    `native`: facesynth's C block mean (bit-identical for k > 2; OpenCV's k = 2 path rounds
+    half up, so that stays on OpenCV)."""
     h, w = img.shape[:2]
     hk, wk = max(1, h // k), max(1, w // k)
     if h < k or w < k:
         return cv2.resize(img, (wk, hk), interpolation=cv2.INTER_AREA)
+    if native and k > 2 and img.dtype == np.uint8:
+        c = img.shape[2] if img.ndim == 3 else 1
+        out = np.empty((hk, wk) + img.shape[2:], np.uint8)
+        _kernel.shrink_area(np.ascontiguousarray(img), h, w, c, k, out)
+        return out
     return cv2.resize(img[:hk * k, :wk * k], (wk, hk), interpolation=cv2.INTER_AREA)
 
 
 SHRINK = 8  # the factor of the small copies the fills are computed on
 
 
-def fill_masked(image: np.ndarray, mask: np.ndarray, return_small: bool = False):
+def fill_masked(image: np.ndarray, mask: np.ndarray, return_small: bool = False, native: bool = False):
     """Copy of `image` whose `mask` pixels are replaced by a smooth fill from the valid
     neighbourhood (Telea inpainting on a 1/SHRINK-size copy, upsampled): cheap, and what is
     filled is background far from the face. With `return_small`, also that filled small copy
-    (the smooth out-of-image fill reuses it)."""
+    (the smooth out-of-image fill reuses it). `native`: shrink with the C block mean (the
+    same result)."""
     h, w = image.shape[:2]
-    small = _shrink(image, SHRINK)
-    smask = (_shrink(mask, SHRINK) > 0).astype(np.uint8)
+    small = _shrink(image, SHRINK, native)
+    smask = (_shrink(mask, SHRINK, native) > 0).astype(np.uint8)
     small = cv2.inpaint(small, smask, 2, cv2.INPAINT_TELEA)
     fill = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
     out = image.copy()
@@ -274,7 +282,7 @@ def prepare_source(image: np.ndarray, interpolation: str = "cubic", fill: str = 
     if black_borders:
         mask = black_border_mask(image, black_threshold, native=native)
         if mask is not None:
-            image, small = fill_masked(image, mask, return_small=True)
+            image, small = fill_masked(image, mask, return_small=True, native=native)
     # the C pad writes BGRA from the BGRA photo: what the fused cubic kernel samples
     native_pad = bool(native) and fill == "smooth" and interpolation == "cubic"
     build = functools.partial(_pad_source, fill, pad, fade, fill_value, small, native_pad)
@@ -307,7 +315,7 @@ def _pad_image(image: np.ndarray, fill: str, pad: float, fade: float, fill_value
     H, W = h + 2 * p, w + 2 * p
     k = SHRINK
     if small is None:
-        small = _shrink(image, k)
+        small = _shrink(image, k, native is not None)
     sp = max(1, int(round(p / k)))
     small = cv2.copyMakeBorder(small, sp, sp, sp, sp, cv2.BORDER_REFLECT_101)
     small = cv2.GaussianBlur(small, (0, 0), sigmaX=1.5)

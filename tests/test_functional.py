@@ -319,6 +319,19 @@ def test_native_black_border_mask_on_lfw(lfw_dir):
     assert masks > 0.8 * len(paths)  # deep-funneled LFW: most images carry wedges
 
 
+@needs_prep
+def test_native_block_mean_is_opencvs_area_shrink():
+    rng = np.random.default_rng(3)
+    for i in range(80):
+        k = int(rng.integers(3, 10)) if i % 4 else F.SHRINK
+        h, w = (int(v) for v in rng.integers(k, 200, 2))
+        img = rng.integers(0, 256, (h, w, 3) if i % 2 else (h, w), dtype=np.uint8)
+        assert np.array_equal(F._shrink(img, k, native=True), F._shrink(img, k)), (h, w, k)
+    img = rng.integers(0, 256, (50, 50, 3), dtype=np.uint8)  # k = 2 and tiny stay on OpenCV
+    assert np.array_equal(F._shrink(img, 2, native=True), F._shrink(img, 2))
+    assert F._shrink(img[:5, :5], 8, native=True).shape == (1, 1, 3)
+
+
 def _native_and_opencv_pads(img: np.ndarray, pad: float, fade: float):
     """(native padded BGR, OpenCV padded BGR, pad px, the photo with its wedges filled)."""
     a = F.prepare_source(img, "cubic", "smooth", pad, fade, native=True)
