@@ -49,6 +49,7 @@ static Py_ssize_t NAME(const float *U, Py_ssize_t n, const double *Md, const uin
     const __m256 A = _mm256_set1_ps(a), c5A = _mm256_set1_ps(-5.0f * a), c8A = _mm256_set1_ps(8.0f * a), \
                  c4A = _mm256_set1_ps(-4.0f * a), A2 = _mm256_set1_ps(a + 2.0f), A3 = _mm256_set1_ps(a + 3.0f); \
     const __m256 lim = _mm256_set1_ps(1e6f), nlim = _mm256_set1_ps(-1e6f);                               \
+    const __m256 xlo = _mm256_set1_ps(1.0f), xhi = _mm256_set1_ps((float)(W - 3)), yhi = _mm256_set1_ps((float)(H - 3)); \
     __m256 m[12];                                                                                        \
     for (int i = 0; i < 12; i++)                                                                         \
         m[i] = _mm256_set1_ps((float)Md[i]);                                                             \
@@ -95,6 +96,33 @@ static Py_ssize_t NAME(const float *U, Py_ssize_t n, const double *Md, const uin
             _mm256_storeu_ps(Wd[1], w1);                                                                 \
             _mm256_storeu_ps(Wd[2], w2);                                                                 \
             _mm256_storeu_ps(Wd[3], w3);                                                                 \
+        }                                                                                                \
+        __m256 ok = _mm256_and_ps(_mm256_and_ps(_mm256_cmp_ps(fu, xlo, _CMP_GE_OQ), _mm256_cmp_ps(fu, xhi, _CMP_LE_OQ)), \
+                                  _mm256_and_ps(_mm256_cmp_ps(fv, xlo, _CMP_GE_OQ), _mm256_cmp_ps(fv, yhi, _CMP_LE_OQ))); \
+        /* all 8 footprints inside the photo (most groups): no per-point bounds checks */          \
+        if (cnt == 8 && _mm256_movemask_ps(ok) == 0xFF) {                                                \
+            for (int k = 0; k < 8; k++) {                                                                \
+                ZERO                                                                                     \
+                const uint8_t *p = base + (IY[k] - 1) * stride + (Py_ssize_t)(IX[k] - 1) * 4;            \
+                for (int j = 0; j < 4; j++, p += stride) {                                               \
+                    __m128i px = _mm_loadu_si128((const __m128i *)p);                                    \
+                    ROW(px, WY[j][k])                                                                    \
+                }                                                                                        \
+                __m128 r4;                                                                               \
+                SUM(r4, k)                                                                               \
+                __m128i q = _mm_cvtps_epi32(r4);                                                         \
+                q = _mm_packus_epi16(_mm_packs_epi32(q, q), q);                                          \
+                uint32_t b4 = (uint32_t)_mm_cvtsi128_si32(q);                                            \
+                uint8_t *o = out + 3 * (i0 + k);                                                         \
+                if (i0 + k + 1 < n) {                                                                    \
+                    memcpy(o, &b4, 4);                                                                   \
+                } else {                                                                                 \
+                    o[0] = (uint8_t)b4;                                                                  \
+                    o[1] = (uint8_t)(b4 >> 8);                                                           \
+                    o[2] = (uint8_t)(b4 >> 16);                                                          \
+                }                                                                                        \
+            }                                                                                            \
+            continue;                                                                                    \
         }                                                                                                \
         for (int k = 0; k < cnt; k++) {                                                                  \
             int ix = IX[k] - 1, iy = IY[k] - 1; /* top-left tap of the 4x4 footprint */                  \
