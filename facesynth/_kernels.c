@@ -49,7 +49,10 @@ static Py_ssize_t NAME(const float *U, Py_ssize_t n, const double *Md, const uin
     const __m256 A = _mm256_set1_ps(a), c5A = _mm256_set1_ps(-5.0f * a), c8A = _mm256_set1_ps(8.0f * a), \
                  c4A = _mm256_set1_ps(-4.0f * a), A2 = _mm256_set1_ps(a + 2.0f), A3 = _mm256_set1_ps(a + 3.0f); \
     const __m256 lim = _mm256_set1_ps(1e6f), nlim = _mm256_set1_ps(-1e6f);                               \
-    const __m256 xlo = _mm256_set1_ps(1.0f), xhi = _mm256_set1_ps((float)(W - 3)), yhi = _mm256_set1_ps((float)(H - 3)); \
+    /* the floor(u), floor(v) whose 4x4 footprint lies inside the photo, and the padded copy */      \
+    const __m256 blo = _mm256_set1_ps(1.0f), bhx = _mm256_set1_ps((float)(W - 3)), bhy = _mm256_set1_ps((float)(H - 3)); \
+    const __m256 plo = _mm256_set1_ps(1.0f - pad), phx = _mm256_set1_ps((float)(Wp - 3 - pad)),          \
+                 phy = _mm256_set1_ps((float)(Hp - 3 - pad));                                            \
     __m256 m[12];                                                                                        \
     for (int i = 0; i < 12; i++)                                                                         \
         m[i] = _mm256_set1_ps((float)Md[i]);                                                             \
@@ -97,14 +100,32 @@ static Py_ssize_t NAME(const float *U, Py_ssize_t n, const double *Md, const uin
             _mm256_storeu_ps(Wd[2], w2);                                                                 \
             _mm256_storeu_ps(Wd[3], w3);                                                                 \
         }                                                                                                \
-        __m256 ok = _mm256_and_ps(_mm256_and_ps(_mm256_cmp_ps(fu, xlo, _CMP_GE_OQ), _mm256_cmp_ps(fu, xhi, _CMP_LE_OQ)), \
-                                  _mm256_and_ps(_mm256_cmp_ps(fv, xlo, _CMP_GE_OQ), _mm256_cmp_ps(fv, yhi, _CMP_LE_OQ))); \
-        /* all 8 footprints inside the photo (most groups): no per-point bounds checks */          \
-        if (cnt == 8 && _mm256_movemask_ps(ok) == 0xFF) {                                                \
+        /* all 8 footprints inside the photo (most groups), or all inside the padded copy (whose   \
+         * interior is the photo: the same samples): no per-point bounds checks */                  \
+        const uint8_t *gimg = NULL;                                                                      \
+        Py_ssize_t gstep = stride;                                                                       \
+        int gpad = 0;                                                                                    \
+        if (cnt == 8) {                                                                                  \
+            if (_mm256_movemask_ps(_mm256_and_ps(_mm256_and_ps(_mm256_cmp_ps(fu, blo, _CMP_GE_OQ),          \
+                                                               _mm256_cmp_ps(fu, bhx, _CMP_LE_OQ)),         \
+                                                 _mm256_and_ps(_mm256_cmp_ps(fv, blo, _CMP_GE_OQ),          \
+                                                               _mm256_cmp_ps(fv, bhy, _CMP_LE_OQ)))) == 0xFF) { \
+                gimg = base;                                                                             \
+            } else if (padded != NULL &&                                                                 \
+                       _mm256_movemask_ps(_mm256_and_ps(_mm256_and_ps(_mm256_cmp_ps(fu, plo, _CMP_GE_OQ),   \
+                                                                      _mm256_cmp_ps(fu, phx, _CMP_LE_OQ)),  \
+                                                        _mm256_and_ps(_mm256_cmp_ps(fv, plo, _CMP_GE_OQ),   \
+                                                                      _mm256_cmp_ps(fv, phy, _CMP_LE_OQ)))) == 0xFF) { \
+                gimg = padded;                                                                           \
+                gstep = pstride;                                                                         \
+                gpad = pad;                                                                              \
+            }                                                                                            \
+        }                                                                                                \
+        if (gimg != NULL) {                                                                              \
             for (int k = 0; k < 8; k++) {                                                                \
                 ZERO                                                                                     \
-                const uint8_t *p = base + (IY[k] - 1) * stride + (Py_ssize_t)(IX[k] - 1) * 4;            \
-                for (int j = 0; j < 4; j++, p += stride) {                                               \
+                const uint8_t *p = gimg + (IY[k] - 1 + gpad) * gstep + (Py_ssize_t)(IX[k] - 1 + gpad) * 4; \
+                for (int j = 0; j < 4; j++, p += gstep) {                                                \
                     __m128i px = _mm_loadu_si128((const __m128i *)p);                                    \
                     ROW(px, WY[j][k])                                                                    \
                 }                                                                                        \
