@@ -166,6 +166,16 @@ def refine_pose(points3d: np.ndarray, points2d: np.ndarray, K: np.ndarray, R: np
     return cv2.Rodrigues(rvec)[0], tvec.reshape(3), _mean_error(X, x, K, rvec, tvec)
 
 
+def landmark_scale(landmarks2d: np.ndarray) -> float:
+    """The length (pixels) reprojection errors are normalized by: the inter-ocular distance,
+    floored at a quarter of the finite landmarks' bounding-box diagonal (near-profile faces,
+    whose eye corners almost coincide, are not over-penalised)."""
+    L2 = np.asarray(landmarks2d, np.float64)
+    box = L2[np.isfinite(L2).all(1)]
+    diag = math.dist(box.min(0).tolist(), box.max(0).tolist()) if len(box) else 0.0
+    return max(ibug.interocular(L2), 0.25 * diag, 1e-6)
+
+
 def _mean_error(X: np.ndarray, x: np.ndarray, K: np.ndarray, rvec: np.ndarray, tvec: np.ndarray) -> float:
     """Mean reprojection error (pixels) of points X (N, 3) against x (N, 2)."""
     proj = cv2.projectPoints(X.reshape(-1, 1, 3), rvec, tvec.reshape(3, 1), K, None)[0].reshape(-1, 2)
@@ -174,7 +184,8 @@ def _mean_error(X: np.ndarray, x: np.ndarray, K: np.ndarray, rvec: np.ndarray, t
 
 def estimate_camera(landmarks2d: np.ndarray, table_or_landmarks3d, K: np.ndarray,
                     visible: np.ndarray | None = None, max_error: float | None = None,
-                    guess: Camera | None = None, refine: bool = True, native: bool = True) -> Camera:
+                    guess: Camera | None = None, refine: bool = True, native: bool = True,
+                    scale: float | None = None) -> Camera:
     """Fit R, t of the input camera with fixed intrinsics (paper Sec. III-B).
 
     Args:
@@ -191,10 +202,10 @@ def estimate_camera(landmarks2d: np.ndarray, table_or_landmarks3d, K: np.ndarray
             global SQPnP solution alone (enough to tell the face's side and to start the LM fit
             of each shape from).
         native: LM with facesynth's C refinement when built (`refine_pose`), else OpenCV's.
+        scale: `landmark_scale(landmarks2d)` when already at hand (one image fits several
+            shapes to the same landmarks).
     Returns:
-        Camera with pose angles, error = mean reprojection error / inter-ocular distance
-        (floored at a quarter of the landmarks' bounding-box diagonal so that near-profile
-        faces, whose eye corners almost coincide, are not over-penalised).
+        Camera with pose angles, error = mean reprojection error / `landmark_scale`.
     """
     if hasattr(table_or_landmarks3d, "landmarks3d"):
         L3 = np.asarray(table_or_landmarks3d.landmarks3d, np.float64)
@@ -227,12 +238,14 @@ def estimate_camera(landmarks2d: np.ndarray, table_or_landmarks3d, K: np.ndarray
     if refine or guess is not None:
         R, t, err_px = refine_pose(obj, img, K, R, t, native)
     if err_px is None:
-        err_px = _mean_error(obj, img, K, rvec, tvec)
+        if native and _kernels is not None:  # zero LM iterations: the error of the pose as it is
+            k = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.float64)
+            err_px = _kernels.refine_pose(obj.reshape(-1, 3), img.reshape(-1, 2), k, np.array(R, order="C"),
+                                          t.copy(), 0, 0.0)[1]
+        else:
+            err_px = _mean_error(obj, img, K, rvec, tvec)
     cam = Camera(K=K, R=R, t=t, n_points=n)
-    box = L2[np.isfinite(L2).all(1)]
-    diag = math.dist(box.min(0).tolist(), box.max(0).tolist()) if len(box) else 0.0
-    norm = max(ibug.interocular(L2), 0.25 * diag, 1e-6)
-    cam.error = err_px / norm
+    cam.error = err_px / (landmark_scale(L2) if scale is None else scale)
     cam.yaw, cam.pitch, cam.roll = pose_angles(R)
     if max_error is not None:
         check_camera(cam, L3[ok], max_error)

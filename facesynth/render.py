@@ -372,13 +372,14 @@ class Renderer:
         return cam_mod.intrinsics(width, height, s.focal, s.focal_px)
 
     def fit(self, landmarks: np.ndarray, shape: int, K: np.ndarray, guess: cam_mod.Camera | None = None,
-            first: cam_mod.Camera | None = None) -> cam_mod.Camera:
+            first: cam_mod.Camera | None = None, scale: float | None = None) -> cam_mod.Camera:
         """Input camera for `shape`.
 
         From scratch: PnP on the landmarks its frontal-most table sees (or take `first`, that
         fit done already), then (refit_visible) LM again on those seen by its table nearest
         the estimated pose. From a `guess` (the fit of another shape to the same landmarks):
         one LM refinement on the landmarks seen by the table nearest the guessed pose.
+        `scale`: `camera.landmark_scale(landmarks)` when at hand.
         Raises ItemError ``bad_pose_fit`` (render.max_pose_error).
         """
         tabs = self.by_shape[shape]
@@ -391,22 +392,23 @@ class Renderer:
         if guess is not None:
             near = nearest(guess)
             cam = cam_mod.estimate_camera(landmarks, near.landmarks3d, K, visible=near.landmarks_visible, guess=guess,
-                                          native=native)
+                                          native=native, scale=scale)
         else:
-            cam = first or self.fit_frontal(landmarks, shape, K)
+            cam = first or self.fit_frontal(landmarks, shape, K, scale=scale)
             near = nearest(cam)
             if not np.array_equal(near.landmarks_visible, tabs[0].landmarks_visible):
                 cam = cam_mod.estimate_camera(landmarks, near.landmarks3d, K, visible=near.landmarks_visible, native=native,
-                                              guess=cam)
+                                              guess=cam, scale=scale)
         cam_mod.check_camera(cam, self.fixed_landmarks[shape], s.max_pose_error)
         return cam
 
-    def fit_frontal(self, landmarks: np.ndarray, shape: int, K: np.ndarray, refine: bool = True) -> cam_mod.Camera:
+    def fit_frontal(self, landmarks: np.ndarray, shape: int, K: np.ndarray, refine: bool = True,
+                    scale: float | None = None) -> cam_mod.Camera:
         """PnP from scratch on the landmarks the shape's frontal-most table sees (no checks);
         `refine=False`: the SQPnP solution without LM refinement."""
         t = self.by_shape[shape][0]
         return cam_mod.estimate_camera(landmarks, t.landmarks3d, K, visible=t.landmarks_visible, refine=refine,
-                                       native=self.settings.kernel == "auto")
+                                       native=self.settings.kernel == "auto", scale=scale)
 
     def targets(self, abs_yaw: float) -> list[tuple]:
         """Target poses for an input of |yaw| `abs_yaw` (baked side)."""
@@ -445,13 +447,15 @@ class Renderer:
         # the global SQPnP pose (no LM) tells the side and starts each used shape's LM fit; LM
         # refines it only when its |yaw| is near a near_view rule's bound, so the targets are
         # chosen on the refined yaw (SQPnP and LM differ by < 2 deg on 99 % of LFW, 5 at most)
-        cam0 = self.fit_frontal(lm, first_shape, K, refine=False)
+        scale = cam_mod.landmark_scale(lm)  # each fit below normalizes its error by it
+        cam0 = self.fit_frontal(lm, first_shape, K, refine=False, scale=scale)
         if self.fixed_targets is None and any(abs(abs(cam0.yaw) - float(r["max_yaw"])) < NEAR_VIEW_MARGIN
                                               for r in s.near_view):
-            cam0 = self.fit_frontal(lm, first_shape, K)
+            cam0 = self.fit_frontal(lm, first_shape, K, scale=scale)
         flipped = s.flip == "auto" and F.should_flip(cam0.yaw, self.baked_side)
         if flipped:
             image, lm = F.flip_input(image, lm)
+            scale = cam_mod.landmark_scale(lm)
             # the mirrored photo of a (nearly) symmetric head is seen by the mirrored camera
             # R' = Fx R Fx, t' = Fx t (Fx = diag(-1, 1, 1)): a close start for each shape's LM
             fx = np.diag([-1.0, 1.0, 1.0])
@@ -463,7 +467,7 @@ class Renderer:
 
         def camera_for(shape: int) -> cam_mod.Camera:
             if shape not in cams:
-                cams[shape] = self.fit(lm, shape, K, guess=guess)
+                cams[shape] = self.fit(lm, shape, K, guess=guess, scale=scale)
             return cams[shape]
 
         src = self.source(image)

@@ -92,6 +92,21 @@ def test_native_pose_refinement_reaches_the_opencv_optimum(L3, pose):
         assert abs(fits[native][2] - np.linalg.norm((pa if native else pb) - noisy, axis=1).mean()) < 1e-6
 
 
+@pytest.mark.skipif(not camera.native_refinement_available(), reason="facesynth's C kernels are not built (no compiler at install)")
+def test_unrefined_error_and_given_scale_are_the_same_numbers(L3):
+    """The SQPnP pose's error (no LM) computed in C equals OpenCV's projectPoints; passing
+    the landmark scale (what the renderer does once per image) gives the same camera."""
+    K = camera.intrinsics(320, 320)
+    q, _, _ = project(L3, 25, -5, 3, K)
+    q = q + np.random.default_rng(2).normal(0, 0.8, q.shape)
+    a = camera.estimate_camera(q, L3, K, refine=False, native=True)
+    b = camera.estimate_camera(q, L3, K, refine=False, native=False)
+    assert np.allclose(a.R, b.R) and a.error > 0 and abs(a.error - b.error) < 1e-9 * b.error
+    c = camera.estimate_camera(q, L3, K, scale=camera.landmark_scale(q))
+    d = camera.estimate_camera(q, L3, K)
+    assert c.error == d.error and np.array_equal(c.R, d.R)
+
+
 def test_uses_only_fixed_and_visible_landmarks(L3):
     K = camera.intrinsics(320, 320)
     q, _, _ = project(L3, 20, 0, 0, K)
