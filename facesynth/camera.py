@@ -255,8 +255,8 @@ def estimate_camera(landmarks2d: np.ndarray, table_or_landmarks3d, K: np.ndarray
 def check_camera(cam: Camera, points3d: np.ndarray, max_error: float) -> None:
     """Raise ItemError ``bad_pose_fit`` when `cam` puts any of `points3d` (N, 3) behind it or
     its normalized reprojection error exceeds `max_error`."""
-    depth = (np.asarray(points3d, np.float64).reshape(-1, 3) @ cam.R.T + cam.t)[:, 2]
-    if not np.all(depth > 0):
+    depth = np.asarray(points3d, np.float64).reshape(-1, 3) @ cam.R[2] + cam.t[2]  # camera z of each
+    if not depth.min() > 0:
         raise ItemError("bad_pose_fit", "PnP put the face behind the camera")
     if not np.isfinite(cam.error) or cam.error > max_error:
         raise ItemError("bad_pose_fit", f"landmark reprojection error {cam.error:.3f} x inter-ocular "
