@@ -253,6 +253,7 @@ def _run_batch(items: list[Item]) -> list[tuple]:
 
 WORKER_CRASHED = "worker_crashed"
 MAX_RESTARTS_WITHOUT_RESULT = 3
+MAX_START_FAILURES = 2  # pools in a row whose every worker died before it could start
 
 
 class _Pool:
@@ -273,6 +274,8 @@ class _Pool:
         self.workers = workers
         self.executor = None
         self.restarts = 0
+        self.start_failures = 0
+        self.started = False  # a worker of the current pool came up
         self.main_works = workers <= 1 or stage.main_process_works
         if workers > 1:
             for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -286,8 +289,15 @@ class _Pool:
         self.executor = ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"), initializer=_child_init,
                                             initargs=(self.stage,))
         self.children = n
+        self.started = False
         for _ in range(n):  # processes start on demand: start (and set up) them all now
-            self.executor.submit(_child_setup)
+            self.executor.submit(_child_setup).add_done_callback(self._warmed_up)
+
+    def _warmed_up(self, fut) -> None:
+        # a worker ran its first task: it imported, unpickled the stage and started (its set-up
+        # errors, if any, come back with its first batch)
+        if not fut.cancelled() and not isinstance(fut.exception(), BrokenProcessPool):
+            self.started = True
 
     def map(self, items: list[Item]) -> Iterator[tuple]:
         if self.executor is None:
@@ -364,6 +374,11 @@ class _Pool:
     def _restart(self, inflight: dict, broken: list) -> None:
         """A worker died: every future of the old pool fails; start a new pool."""
         self.restarts += 1
+        self.start_failures = 0 if self.started else self.start_failures + 1
+        if self.start_failures >= MAX_START_FAILURES:
+            raise JobError(f"worker processes die as they start, before any work ({self.start_failures} pools in a "
+                           "row; their own error output is above). Spawned workers import the main module again: "
+                           "code that starts a job from a script must sit under `if __name__ == \"__main__\":`")
         if self.restarts > MAX_RESTARTS_WITHOUT_RESULT:
             raise JobError(f"worker processes died {self.restarts - 1} times in a row without finishing any "
                            "work (see the errors above: do they crash as they start?)")

@@ -58,6 +58,20 @@ class CrashingStage(SlowStage):
             raise RuntimeError("cannot load the models (injected)")
 
 
+class StillbornStage(SlowStage):
+    """Its worker processes die as they start (as with a script that starts a job without an
+    ``if __name__ == "__main__":`` guard): unpickling it in another process exits."""
+
+    def __init__(self, config):
+        super().__init__(config)
+        self.origin = os.getpid()
+
+    def __setstate__(self, state):
+        if os.getpid() != state["origin"]:
+            os._exit(1)
+        self.__dict__.update(state)
+
+
 def items(n: int) -> list[Item]:
     return [Item(key=f"subj{i % 5}/item_{i}", path=Path(f"/nonexistent/{i}.jpg"), subject=f"subj{i % 5}")
             for i in range(n)]

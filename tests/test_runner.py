@@ -88,6 +88,13 @@ def test_a_worker_failing_its_setup_is_a_job_error(tmp_path):
                 {"workers": 2}, progress=False)
 
 
+def test_workers_that_die_as_they_start_are_a_job_error(tmp_path):
+    """Not an endless restart loop with every item failing: a clear error naming the usual cause."""
+    with pytest.raises(JobError, match="die as they start.*__main__"):
+        run_job(job_driver.StillbornStage({"sleep": 0.05}), job_driver.items(400), tmp_path, {"workers": 2},
+                progress=False)
+
+
 def test_max_failure_rate_fails_loudly(tmp_path):
     stage = job_driver.SlowStage({"fail_every": 1})
     with pytest.raises(JobError, match="max_failure_rate"):
