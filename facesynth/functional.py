@@ -177,7 +177,7 @@ def black_border_mask(image: np.ndarray, threshold: int = 10, grow: int = 2, wea
     frame = 2  # the outermost px whose weakly dark pixels count (thin seams)
     if native is None:
         native = prep_native_available()
-    if native:
+    if native and image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3:
         h, w = image.shape[:2]
         out = np.empty((h, w), np.uint8)
         found = _kernel.black_border_mask(np.ascontiguousarray(image), h, w, int(threshold), int(weak), int(reach),
@@ -270,9 +270,9 @@ def prepare_source(image: np.ndarray, interpolation: str = "cubic", fill: str = 
         black_borders: treat near-black regions touching the border (`black_border_mask`) as
             outside the photo and fill them smoothly first (`fill_masked`).
         black_threshold: the near-black level for that.
-        native: facesynth's C passes for the black-border mask (bit-identical) and the
-            ``smooth`` pad (BGRA for the fused kernel; within one grey level of OpenCV's);
-            None = when built. False: numpy/OpenCV (``render.kernel: opencv``).
+        native: facesynth's C passes for the black-border mask and the 1/8 copies
+            (bit-identical) and the ``smooth`` pad (BGRA for the fused kernel; within one grey
+            level of OpenCV's); None = when built. False: numpy/OpenCV (``render.kernel: opencv``).
     """
     if fill not in FILLS:
         raise ValueError(f"fill must be one of {FILLS}, got {fill!r}")
@@ -290,15 +290,15 @@ def prepare_source(image: np.ndarray, interpolation: str = "cubic", fill: str = 
 
 
 def _pad_source(fill: str, pad: float, fade: float, fill_value, small, native: bool, source: Source) -> tuple:
-    return _pad_image(source.photo, fill, pad, fade, fill_value, small, source if native else None)
+    return _pad_image(source.photo, fill, pad, fade, fill_value, small, source.base4 if native else None)
 
 
 def _pad_image(image: np.ndarray, fill: str, pad: float, fade: float, fill_value,
-               small: np.ndarray | None = None, native: Source | None = None) -> tuple[np.ndarray, int, int, tuple]:
+               small: np.ndarray | None = None, photo4: np.ndarray | None = None) -> tuple[np.ndarray, int, int, tuple]:
     """(uint8 padded image, pad px, cv2 border mode, border colour).
     `small`: the image shrunk by SHRINK when already at hand (`fill_masked`).
-    `native`: for ``smooth``, build the BGRA padded copy with the C pass from that source's
-    BGRA photo."""
+    `photo4`: the photo as uint8 BGRA (H, W, 4): build the ``smooth`` padded copy with the C
+    pass, as BGRA (the fused kernel's input)."""
     h, w = image.shape[:2]
     p = max(2, int(math.ceil(pad * max(h, w)))) if fill in ("smooth", "reflect") else 2
     if fill == "constant":
@@ -315,14 +315,14 @@ def _pad_image(image: np.ndarray, fill: str, pad: float, fade: float, fill_value
     H, W = h + 2 * p, w + 2 * p
     k = SHRINK
     if small is None:
-        small = _shrink(image, k, native is not None)
+        small = _shrink(image, k, photo4 is not None)
     sp = max(1, int(round(p / k)))
     small = cv2.copyMakeBorder(small, sp, sp, sp, sp, cv2.BORDER_REFLECT_101)
     small = cv2.GaussianBlur(small, (0, 0), sigmaX=1.5)
     f = min(p, max(1, int(round(fade * max(h, w)))))
-    if native is not None:
+    if photo4 is not None:
         out = np.empty((H, W, 4), np.uint8)
-        _kernel.smooth_pad(native.base4, h, w, small, small.shape[0], small.shape[1], p, f, out)
+        _kernel.smooth_pad(photo4, h, w, small, small.shape[0], small.shape[1], p, f, out)
         return out, p, cv2.BORDER_REPLICATE, (0.0, 0.0, 0.0)
     out = np.empty((H, W, 3), np.uint8)
     out[p:p + h, p:p + w] = image
