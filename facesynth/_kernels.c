@@ -459,6 +459,66 @@ static inline int round_even(float x)
 #endif
 }
 
+/* a BGRA pixel as 4 floats, and back (rounded to nearest even, saturated) */
+#if FS_X86
+typedef __m128 px4;
+static inline px4 px_load3(const uint8_t *q) { return _mm_setr_ps(q[0], q[1], q[2], 255.0f); }
+static inline px4 px_lerp(px4 a, px4 b, float t)
+{
+    return _mm_add_ps(_mm_mul_ps(a, _mm_set1_ps(1.0f - t)), _mm_mul_ps(b, _mm_set1_ps(t)));
+}
+static inline px4 px_load4(const uint8_t *q)
+{
+    uint32_t b4;
+    memcpy(&b4, q, 4);
+    return _mm_cvtepi32_ps(_mm_unpacklo_epi16(_mm_unpacklo_epi8(_mm_cvtsi32_si128((int)b4), _mm_setzero_si128()),
+                                              _mm_setzero_si128()));
+}
+static inline px4 px_mix(px4 m, float a, px4 q, float b)
+{
+    return _mm_add_ps(_mm_mul_ps(m, _mm_set1_ps(a)), _mm_mul_ps(q, _mm_set1_ps(b)));
+}
+static inline px4 px_div(px4 v, float d) { return _mm_div_ps(v, _mm_set1_ps(d)); }
+static inline void px_store(uint8_t *o, px4 v)
+{
+    __m128i q = _mm_cvtps_epi32(v);
+    q = _mm_packus_epi16(_mm_packs_epi32(q, q), q);
+    uint32_t b4 = (uint32_t)_mm_cvtsi128_si32(q);
+    memcpy(o, &b4, 4);
+}
+#else
+typedef struct { float v[4]; } px4;
+static inline px4 px_load3(const uint8_t *q) { return (px4){{q[0], q[1], q[2], 255.0f}}; }
+static inline px4 px_lerp(px4 a, px4 b, float t)
+{
+    px4 r;
+    for (int c = 0; c < 4; c++)
+        r.v[c] = a.v[c] * (1.0f - t) + b.v[c] * t;
+    return r;
+}
+static inline px4 px_load4(const uint8_t *q) { return (px4){{q[0], q[1], q[2], q[3]}}; }
+static inline px4 px_mix(px4 m, float a, px4 q, float b)
+{
+    px4 r;
+    for (int c = 0; c < 4; c++)
+        r.v[c] = m.v[c] * a + q.v[c] * b;
+    return r;
+}
+static inline px4 px_div(px4 v, float d)
+{
+    for (int c = 0; c < 4; c++)
+        v.v[c] /= d;
+    return v;
+}
+static inline void px_store(uint8_t *o, px4 v)
+{
+    for (int c = 0; c < 4; c++) {
+        int r = (int)lrintf(v.v[c]);
+        o[c] = (uint8_t)(r < 0 ? 0 : (r > 255 ? 255 : r));
+    }
+}
+#endif
+
 static inline float smoothstep(float e0, float e1, float x)
 {
     float d = e1 - e0;
@@ -590,10 +650,9 @@ static PyObject *mirror_blend(PyObject *self, PyObject *args)
                 const uint8_t *m = (mxi >= 0 && mxi < W && myi >= 0 && myi < H) ? src + ((Py_ssize_t)myi * W + mxi) * 3
                                                                                  : black;
                 float w1 = 1.0f - w, den = w1 + w + 1e-5f;
-                for (int c = 0; c < 3; c++) {
-                    int r = round_even((src[3 * i + c] * w1 + m[c] * w) / den);
-                    v[3 * i + c] = (uint8_t)(r < 0 ? 0 : (r > 255 ? 255 : r));
-                }
+                uint8_t q[4];
+                px_store(q, px_div(px_mix(px_load3(src + 3 * i), w1, px_load3(m), w), den));
+                memcpy(v + 3 * i, q, 3);
             }
         }
         Py_END_ALLOW_THREADS
@@ -841,59 +900,6 @@ static inline int reflect101(int i, int n)
         i = i < 0 ? -i : 2 * n - 2 - i;
     return i;
 }
-
-/* a BGRA pixel as 4 floats, and back (rounded to nearest even, saturated) */
-#if FS_X86
-typedef __m128 px4;
-static inline px4 px_load3(const uint8_t *q) { return _mm_setr_ps(q[0], q[1], q[2], 255.0f); }
-static inline px4 px_lerp(px4 a, px4 b, float t)
-{
-    return _mm_add_ps(_mm_mul_ps(a, _mm_set1_ps(1.0f - t)), _mm_mul_ps(b, _mm_set1_ps(t)));
-}
-static inline px4 px_load4(const uint8_t *q)
-{
-    uint32_t b4;
-    memcpy(&b4, q, 4);
-    return _mm_cvtepi32_ps(_mm_unpacklo_epi16(_mm_unpacklo_epi8(_mm_cvtsi32_si128((int)b4), _mm_setzero_si128()),
-                                              _mm_setzero_si128()));
-}
-static inline px4 px_mix(px4 m, float a, px4 q, float b)
-{
-    return _mm_add_ps(_mm_mul_ps(m, _mm_set1_ps(a)), _mm_mul_ps(q, _mm_set1_ps(b)));
-}
-static inline void px_store(uint8_t *o, px4 v)
-{
-    __m128i q = _mm_cvtps_epi32(v);
-    q = _mm_packus_epi16(_mm_packs_epi32(q, q), q);
-    uint32_t b4 = (uint32_t)_mm_cvtsi128_si32(q);
-    memcpy(o, &b4, 4);
-}
-#else
-typedef struct { float v[4]; } px4;
-static inline px4 px_load3(const uint8_t *q) { return (px4){{q[0], q[1], q[2], 255.0f}}; }
-static inline px4 px_lerp(px4 a, px4 b, float t)
-{
-    px4 r;
-    for (int c = 0; c < 4; c++)
-        r.v[c] = a.v[c] * (1.0f - t) + b.v[c] * t;
-    return r;
-}
-static inline px4 px_load4(const uint8_t *q) { return (px4){{q[0], q[1], q[2], q[3]}}; }
-static inline px4 px_mix(px4 m, float a, px4 q, float b)
-{
-    px4 r;
-    for (int c = 0; c < 4; c++)
-        r.v[c] = m.v[c] * a + q.v[c] * b;
-    return r;
-}
-static inline void px_store(uint8_t *o, px4 v)
-{
-    for (int c = 0; c < 4; c++) {
-        int r = (int)lrintf(v.v[c]);
-        o[c] = (uint8_t)(r < 0 ? 0 : (r > 255 ? 255 : r));
-    }
-}
-#endif
 
 /* o[X] for X in [x0, x1): the far field between the scaled rows A and B (weight t of B) */
 static void far_row(const px4 *A, const px4 *B, float t, int x0, int x1, uint8_t *o)
