@@ -228,7 +228,7 @@ def job_rate(tables_dir: Path, data, landmarks_dir: Path, workers: int, n_small:
     from facesynth.config import load_config
     from facesynth.runner import RUN_SCHEMA
 
-    times, cpus = {}, {}
+    times, cpus, steals = {}, {}, {}
     for n in (n_small, n_large):
         d = Path(tempfile.mkdtemp(prefix=f"w{workers}-n{n}-", dir=keep))
         rows = ["path,key,subject,landmarks"]
@@ -239,12 +239,13 @@ def job_rate(tables_dir: Path, data, landmarks_dir: Path, workers: int, n_small:
         cfg = load_config({**RUN_SCHEMA, **render.SCHEMA}, overrides=["render.targets=[0, 40, 75]"], extra={
             "io": {"manifest": str(d / "m.csv"), "tables": str(tables_dir), "out": str(d / "out")},
             "run": {"workers": workers, "quiet": True, "shard_size": 100000}})
-        t0, c0 = time.perf_counter(), cpu_seconds()
+        t0, c0, s0 = time.perf_counter(), cpu_seconds(), steal_ticks()
         res = render.run(cfg, progress=False)
-        times[n], cpus[n] = time.perf_counter() - t0, cpu_seconds() - c0
+        times[n], cpus[n], steals[n] = time.perf_counter() - t0, cpu_seconds() - c0, steal_ticks() - s0
         assert res["done"] + res["failed"] == n
     wall, cpu = times[n_large] - times[n_small], cpus[n_large] - cpus[n_small]
-    return JobRate((n_large - n_small) / wall, 1e3 * cpu / (n_large - n_small), cpu / wall / workers)
+    stolen = (steals[n_large] - steals[n_small]) / os.sysconf("SC_CLK_TCK") / wall / (os.cpu_count() or 1)
+    return JobRate((n_large - n_small) / wall, 1e3 * cpu / (n_large - n_small), cpu / wall / workers, max(0.0, stolen))
 
 
 @dataclass
@@ -252,6 +253,7 @@ class JobRate:
     rate: float  # images/s, steady state
     cpu_ms: float  # CPU time of all the job's processes per image
     busy: float  # CPU time / (wall time x workers): 1.0 = every worker's core busy all along
+    steal: float  # share of the machine's CPU time the hypervisor gave to other guests meanwhile
 
 
 def cpu_seconds() -> float:
@@ -276,7 +278,8 @@ def job_speedup(tables_dir: Path, data, landmarks_dir: Path, rounds: int = 5) ->
             a, b = one[-1], two[-1]
             print(f"round {rnd + 1}: --workers 1 {a.rate:.1f} images/s ({a.cpu_ms:.2f} ms CPU an image), "
                   f"--workers 2 {b.rate:.1f} images/s ({b.cpu_ms:.2f} ms CPU an image, cores busy "
-                  f"{100 * b.busy:.0f} %): {b.rate / a.rate:.2f}x; two independent renderers right after: "
+                  f"{100 * b.busy:.0f} %, hypervisor steal {100 * b.steal:.0f} %): {b.rate / a.rate:.2f}x; "
+                  "two independent renderers right after: "
                   f"{machine[-1]:.2f}x of one", flush=True)
     finally:
         shutil.rmtree(keep, ignore_errors=True)
