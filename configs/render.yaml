@@ -28,8 +28,8 @@ render:
   context: head+background # head+background: head, neck and background planes; face: face on `background`
   background: [0, 0, 0]    # BGR of pixels with nothing to show (face context; pixels no ray hit)
   interpolation: cubic     # sampling of the input: cubic or linear
-  kernel: auto             # auto = facesynth's C kernels when built (cubic sampling ~2x, pose refinement
-                           # ~15x, soft symmetry ~1.5x, input preparation ~2x faster); opencv = numpy and
+  kernel: auto             # auto = facesynth's C kernels when built (cubic sampling 2-3x, pose refinement
+                           # ~15x, soft symmetry ~1.5x, input preparation ~1.3x faster); opencv = numpy and
                            # OpenCV for all four (same views to within one grey level)
   fill: smooth             # points projecting outside the photo: smooth (mirror fading into a blurred copy:
                            # no holes, no streaks), reflect, replicate (streaks, the paper's code), constant

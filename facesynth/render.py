@@ -135,9 +135,9 @@ SCHEMA = {
                             "pixels no table ray hit)", check=_check_color),
         "interpolation": Field("cubic", str, "sampling of the input: cubic or linear", choices=tuple(F.INTERPOLATIONS)),
         "kernel": Field("auto", str, "auto = facesynth's C kernels when built: the fused cubic sampler (AVX2/FMA or AVX-512, "
-                        "~2x faster than cv2.remap), the pose refinement (~15x faster than "
+                        "2-3x faster than cv2.remap), the pose refinement (~15x faster than "
                         "cv2.solvePnPRefineLM), the soft-symmetry passes (~1.5x) and the input preparation "
-                        "(black-border mask and smooth pad, ~2x); opencv = numpy and OpenCV for all four (same "
+                        "(black-border mask and smooth pad, ~1.3x); opencv = numpy and OpenCV for all four (same "
                         "views to within one grey level)",
                         choices=F.KERNELS),
         "fill": Field("smooth", str, "colour of points that project outside the input image: smooth (mirror "
