@@ -164,6 +164,19 @@ def test_opencv_kernels_render_the_same_views(scene, tables_dir):
         assert d.mean() < 0.5 and np.percentile(d, 99) <= 3
 
 
+def test_versions_record_which_kernels_render(tables_dir):
+    """done.json says which path made the pixels: the C kernels by default, OpenCV on request."""
+    auto = render.RenderStage({"io": {"tables": str(tables_dir)}, "render": {}}).versions()
+    ocv = render.RenderStage({"io": {"tables": str(tables_dir)}, "render": {"kernel": "opencv"}}).versions()
+    keys = ("render_sampling", "render_pose_refinement", "render_soft_symmetry", "render_input_prep")
+    assert all(ocv[k] == "opencv" for k in keys)
+    assert auto["render_input_prep"] == ("native" if F.prep_native_available() else "opencv")
+    assert auto["render_soft_symmetry"] == ("native" if F.symmetry_native_available() else "opencv")
+    assert auto["render_pose_refinement"] == ("native" if camera.native_refinement_available() else "opencv")
+    assert auto["render_sampling"].startswith("fused-") == F.kernel_available()
+    assert auto["tables_index_sha256"] and auto["render_config_hash"] != ocv["render_config_hash"]
+
+
 def test_shape_choice_is_deterministic(tables_dir):
     a = render.choose_shapes("Aaron/0001", "yaw40", list(range(10)), {"random": 1}, 0)
     assert a == render.choose_shapes("Aaron/0001", "yaw40", list(range(10)), {"random": 1}, 0)
