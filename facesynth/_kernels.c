@@ -669,9 +669,9 @@ done:
 }
 
 /* ---------------------------------------------------------------------------------------
- * Input preparation (plain C, any CPU): the black-border mask of facesynth.functional in one
- * call instead of ~25 numpy/OpenCV passes, each of which costs more in call overhead than in
- * work on a 250 x 250 photo.
+ * Input preparation (plain C, any CPU): the black-border mask, the smooth pad and the 1/8 block
+ * means of facesynth.functional, each in one call instead of many numpy/OpenCV passes, which
+ * on a 250 x 250 photo cost more in call overhead than in work.
  */
 
 /* d[i] |= s[i] for i < n (its own function so that GCC vectorizes it) */
