@@ -140,7 +140,7 @@ def native_refinement_available() -> bool:
 
 
 def refine_pose(points3d: np.ndarray, points2d: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
-                native: bool = True) -> tuple[np.ndarray, np.ndarray, float]:
+                native: bool = True, iterations: int = 100) -> tuple[np.ndarray, np.ndarray, float]:
     """Levenberg-Marquardt refinement of a pose on the squared reprojection error.
 
     Args:
@@ -148,6 +148,7 @@ def refine_pose(points3d: np.ndarray, points2d: np.ndarray, K: np.ndarray, R: np
         K: (3, 3) intrinsics; R: (3, 3), t: (3,) the starting pose.
         native: use facesynth's C refinement when built (same objective as
             cv2.solvePnPRefineLM, ~15x cheaper for 50 landmarks), else OpenCV's.
+        iterations: at most this many LM steps (native); 0 = no refinement, only the error.
     Returns:
         (R, t, error): float64 (3, 3) and (3,), and the mean reprojection error (pixels).
     """
@@ -157,9 +158,12 @@ def refine_pose(points3d: np.ndarray, points2d: np.ndarray, K: np.ndarray, R: np
         R = np.array(R, np.float64, order="C")
         t = np.array(t, np.float64).reshape(3).copy()
         k = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.float64)
-        _, err = _kernels.refine_pose(X, x, k, R, t, 100, 1e-10)
+        _, err = _kernels.refine_pose(X, x, k, R, t, int(iterations), 1e-10)
         return R, t, err
     K = np.asarray(K, np.float64)
+    if iterations <= 0:
+        R = np.asarray(R, np.float64)
+        return R, np.asarray(t, np.float64).reshape(3), _mean_error(X, x, K, cv2.Rodrigues(R)[0], np.asarray(t, np.float64))
     rvec, tvec = cv2.solvePnPRefineLM(X.reshape(-1, 1, 3), x.reshape(-1, 1, 2), K, None,
                                       cv2.Rodrigues(np.asarray(R, np.float64))[0],
                                       np.asarray(t, np.float64).reshape(3, 1).copy())
@@ -237,13 +241,8 @@ def estimate_camera(landmarks2d: np.ndarray, table_or_landmarks3d, K: np.ndarray
         err_px = None
     if refine or guess is not None:
         R, t, err_px = refine_pose(obj, img, K, R, t, native)
-    if err_px is None:
-        if native and _kernels is not None:  # zero LM iterations: the error of the pose as it is
-            k = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.float64)
-            err_px = _kernels.refine_pose(obj.reshape(-1, 3), img.reshape(-1, 2), k, np.array(R, order="C"),
-                                          t.copy(), 0, 0.0)[1]
-        else:
-            err_px = _mean_error(obj, img, K, rvec, tvec)
+    if err_px is None:  # the SQPnP pose as it is: its error alone
+        err_px = refine_pose(obj, img, K, R, t, native, iterations=0)[2]
     cam = Camera(K=K, R=R, t=t, n_points=n)
     cam.error = err_px / (landmark_scale(L2) if scale is None else scale)
     cam.yaw, cam.pitch, cam.roll = pose_angles(R)
