@@ -23,6 +23,10 @@ train:
 embed:
   # feature extractor: dlib-resnet (128-D, offline, from face-recognition-models) or onnx
   embedder: dlib-resnet
+  # dlib-resnet: what runs the network: auto (dlib's weights converted once to ONNX under
+  # $FACESYNTH_CACHE and run by onnxruntime, else OpenCV DNN; dlib with a logged reason if neither
+  # loads), onnxruntime, opencv, or dlib (the reference; needed for jitters)
+  engine: auto
   # face in real images: auto = manifest box (IJB-A FACE_X..), else HOG detection, else centred box
   face: auto
   # face in rendered views (no manifest box): HOG, else the centred box (profile renders)
@@ -38,9 +42,9 @@ embed:
   # refuse larger images (decompression bombs)
   max_pixels: 100000000
   # average each image's features with its mirror image's (test-time flip augmentation; measured
-  # +0.6% LFW View 1 accuracy with dlib-resnet; false halves the embedding time)
+  # +0.6% LFW View 1 accuracy with dlib-resnet; false saves a chip and a network pass per image)
   flip: true
-  # dlib-resnet: average over this many random jitters (0 = none; each jitter costs one more pass)
+  # dlib-resnet: average over this many random jitters (0 = none; > 0 runs on dlib, one more pass each)
   jitters: 0
   # padding of the aligned chip around the landmarks (dlib-resnet was trained with 0.25)
   chip_padding: 0.25

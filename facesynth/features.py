@@ -227,34 +227,32 @@ class FeatureStage(Stage):
         ecfg = self.config["embed"]
         max_px = int(ecfg.get("max_pixels", 100_000_000))
         names: list[str] = []
-        feats: list[np.ndarray] = []
-        faces: list[str] = []
+        imgs, boxes, modes, centers = [], [], [], []  # every view of the item: one network batch
         failed: dict[str, str] = {}
         if self.config.get("real", True):
-            img = read_image(item.path, max_px)  # a bad real image fails the item
-            x, how = self._embedder.embed([img], [item.box], ecfg.get("face", "auto"))
+            imgs.append(read_image(item.path, max_px))  # a bad real image fails the item
             names.append(REAL)
-            feats.append(x)
-            faces += how
+            boxes.append(item.box)
+            modes.append(ecfg.get("face", "auto"))
+            centers.append(None)
         tokens = self.config.get("render_views") or ()
-        views = [(v, p) for v, p in self._renders.by_key.get(item.key, []) if view_matches(v, tokens)]
-        imgs, vnames = [], []
-        for v, p in views:
+        for v, p in self._renders.by_key.get(item.key, []):
+            if not view_matches(v, tokens):
+                continue
             try:
                 imgs.append(self._reader.read(p))
-                vnames.append(v)
             except ItemError as e:  # a missing render only loses that view
                 failed[v] = e.code
-        if imgs:
-            x, how = self._embedder.embed(imgs, None, ecfg.get("render_face", "auto"),
-                                          ecfg.get("render_center_box"))
-            names += vnames
-            feats.append(x)
-            faces += how
+                continue
+            names.append(v)
+            boxes.append(None)
+            modes.append(ecfg.get("render_face", "auto"))
+            centers.append(ecfg.get("render_center_box"))
         if not names:
             raise ItemError("no_views", f"{item.key}: no real image requested and no rendered view found "
                             "in the render index")
-        X = np.ascontiguousarray(np.concatenate(feats).astype(np.float32))
+        x, faces = self._embedder.embed(imgs, boxes, modes, centers)
+        X = np.ascontiguousarray(x, dtype=np.float32)
         rec = {"views": names, "faces": faces, "rows": int(X.shape[0]), "dim": int(X.shape[1])}
         if failed:
             rec["failed_views"] = failed
@@ -276,9 +274,12 @@ def embedder_versions(ecfg: dict) -> dict:
         if ecfg.get("embedder", "dlib-resnet") == "dlib-resnet":
             import face_recognition_models as frm
 
+            from .embed import engine_versions
+
             v = {"embedder": "dlib-resnet",
                  "model_sha256": file_sha256(frm.face_recognition_model_location()),
-                 "shape_predictor_sha256": file_sha256(frm.pose_predictor_five_point_model_location())}
+                 "shape_predictor_sha256": file_sha256(frm.pose_predictor_five_point_model_location()),
+                 **engine_versions(ecfg)}
         else:
             p = ecfg.get("onnx_model")
             v = {"embedder": "onnx", "model_sha256": file_sha256(p) if p and Path(p).is_file() else None}
@@ -518,9 +519,10 @@ def extract_features(items: Sequence[Item], embed_cfg: dict, cache_base: str | o
                           "render output folder of these images")
     if not needs_renders(views):
         render_dirs = []  # real images only: the render folders play no part (nor in the cache key)
-    from .embed import check_embed_config
+    from .embed import check_embed_config, resolved_embed_config
 
     check_embed_config(embed_cfg)
+    embed_cfg = resolved_embed_config(embed_cfg)  # engine auto -> the one running here (cache key)
     items = sorted(items, key=lambda it: it.key)
     cache = cache_folder(cache_base, embed_cfg, items, render_dirs)
     # the real image and every rendered view are embedded, whichever the variants ask for, so one

@@ -1,42 +1,44 @@
-"""Face embedders: one image (and optionally a face box) in, one feature vector out.
+"""Face embedders: images (and optionally face boxes) in, one feature vector per image out.
 
-Two backends behind one `Embedder` interface (config section ``embed``):
+Two embedders behind one `Embedder` interface (config section ``embed``):
 
 - ``dlib-resnet`` (default): dlib's ResNet face model from the ``face-recognition-models``
   package (128-D, trained with a metric loss so cosine/correlation works directly), on a 150x150
   chip aligned with dlib's own 5-point predictor (``get_face_chip``), exactly as dlib prepares
-  its training faces. Fully offline.
+  its training faces. Fully offline. ``embed.engine`` chooses what runs the network: ``auto``
+  (default) the same weights converted once to ONNX and run by onnxruntime (else OpenCV DNN),
+  see `engine`; ``dlib`` dlib itself (the reference, and the fallback when the fast engine
+  cannot load: the reason is logged and recorded in the versions).
 - ``onnx``: any ONNX face model through ``cv2.dnn`` (ArcFace-style and friends). Path, input
   size, channel order, layout, per-channel mean/std (in 0-255 pixel units) and the output layer
   are configurable; the face is aligned to the ArcFace 5-point template (eye centres, nose tip,
   mouth corners from dlib's 68-point predictor), to a dlib chip, to the face box, or not at all.
 
-Where the face is (`FaceFinder`): the manifest's box when given (IJB-A style), else dlib's HOG
-detector, else a centred square box. The centred fallback is what makes crops work: a rendered
-224x224 profile view has no detectable face but is framed the same way every time, and an LFW
-crop whose face HOG misses still has it in the middle.
+Where the face is: `faces.FaceFinder`. One `Embedder.embed` call puts every image it is given
+(and their mirror images, with ``flip``) through the network as one batch.
 """
 
 from __future__ import annotations
 
 import hashlib
+import logging
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from .config import Field
-from .errors import ConfigError
+from ..config import Field
+from ..errors import ConfigError
+from .align import CHIP_SIZE, FivePointAligner, dlib_rect
+from .faces import FACE_MODES, Box, FaceFinder
 
-Box = tuple[float, float, float, float]  # x, y, w, h in pixels
+log = logging.getLogger(__name__)
+ENGINES = ("auto", "onnxruntime", "opencv", "dlib")
 
 # ArcFace / InsightFace reference points at 112x112: eye centres, nose tip, mouth corners.
 ARCFACE_TEMPLATE_112 = np.array([[38.2946, 51.6963], [73.5318, 51.5014], [56.0252, 71.7366],
                                  [41.5493, 92.3655], [70.7299, 92.2041]], dtype=np.float64)
-
-FACE_MODES = ("auto", "detect", "box", "center")
 
 
 def _list_of(n: int, kind=(int, float)):
@@ -52,6 +54,10 @@ EMBED_SCHEMA = {
     "embed": {
         "embedder": Field("dlib-resnet", str, "feature extractor: dlib's 128-D ResNet or an ONNX model",
                           choices=("dlib-resnet", "onnx")),
+        "engine": Field("auto", str, "dlib-resnet: what runs the network: auto = dlib's weights converted "
+                        "once to ONNX and run by onnxruntime (else OpenCV DNN), falling back to dlib with a "
+                        "logged reason; onnxruntime / opencv = that runtime or an error; dlib = dlib itself "
+                        "(the reference)", choices=ENGINES),
         "face": Field("auto", str, "where the face is in real images: auto = manifest box, else HOG "
                       "detection, else a centred box; detect = HOG then centred box; box = manifest box "
                       "(centred box if absent); center = always the centred box", choices=FACE_MODES),
@@ -70,8 +76,10 @@ EMBED_SCHEMA = {
                                    check=lambda v: None if 0.05 <= v <= 1.0 else "must be in [0.05, 1]"),
         "max_pixels": Field(100_000_000, int, "refuse larger images (decompression bombs)"),
         "flip": Field(True, bool, "average each image's features with those of its mirror image (test-time "
-                      "flip augmentation: +0.6% LFW accuracy with dlib-resnet; false halves the time)"),
-        "jitters": Field(0, int, "dlib-resnet: average over this many random jitters (0 = none; slow)",
+                      "flip augmentation: +0.6% LFW accuracy with dlib-resnet; false saves a chip and a network "
+                      "pass per image)"),
+        "jitters": Field(0, int, "dlib-resnet: average over this many random jitters (0 = none; > 0 runs on "
+                         "dlib: slow)",
                          check=lambda v: None if v >= 0 else "must be >= 0"),
         "chip_padding": Field(0.25, float, "padding of the aligned chip around the 5 landmarks "
                               "(dlib-resnet was trained with 0.25)"),
@@ -102,69 +110,6 @@ def file_sha256(path: str | Path) -> str:
 
 
 # --------------------------------------------------------------------------------------------
-# where is the face
-
-
-def center_box(shape: tuple[int, ...], fraction: float) -> Box:
-    """Square box of side `fraction` * min(H, W), centred in an image of `shape` (H, W, ...)."""
-    h, w = shape[:2]
-    side = fraction * min(h, w)
-    return ((w - side) / 2.0, (h - side) / 2.0, side, side)
-
-
-@dataclass
-class FaceFinder:
-    """Chooses the face box of an image: manifest box, HOG detection or centred box.
-
-    Attributes mirror the ``embed`` config keys (upsample, select, center_box).
-    """
-
-    upsample: int = 1
-    select: str = "largest"
-    center_box: float = 0.45
-    _detector: object = None
-
-    def _detect(self, rgb: np.ndarray) -> Box | None:
-        import dlib
-
-        if self._detector is None:
-            self._detector = dlib.get_frontal_face_detector()
-        dets = self._detector(rgb, 0)  # ~4x cheaper than upsampling; enough for faces >= ~80 px
-        if len(dets) == 0 and self.upsample > 0:
-            dets = self._detector(rgb, self.upsample)
-        if len(dets) == 0:
-            return None
-        boxes = np.array([[d.left(), d.top(), d.width(), d.height()] for d in dets], dtype=np.float64)
-        if self.select == "center":
-            h, w = rgb.shape[:2]
-            c = boxes[:, :2] + boxes[:, 2:] / 2.0
-            i = int(np.argmin(np.hypot(c[:, 0] - w / 2.0, c[:, 1] - h / 2.0)))
-        else:
-            i = int(np.argmax(boxes[:, 2] * boxes[:, 3]))
-        return tuple(float(v) for v in boxes[i])
-
-    def find(self, rgb: np.ndarray, box: Box | None, mode: str, center: float | None = None) -> tuple[Box, str]:
-        """(box, how) with how in {"box", "hog", "center"}; `mode` is one of FACE_MODES;
-        `center` overrides the centred box's fraction."""
-        if mode not in FACE_MODES:
-            raise ValueError(f"unknown face mode {mode!r}")
-        if box is not None and mode in ("auto", "box"):
-            return tuple(float(v) for v in box), "box"
-        if mode in ("auto", "detect"):
-            found = self._detect(rgb)
-            if found is not None:
-                return found, "hog"
-        return center_box(rgb.shape, self.center_box if center is None else center), "center"
-
-
-def _rect(box: Box):
-    import dlib
-
-    x, y, w, h = box
-    return dlib.rectangle(round(x), round(y), round(x + w) - 1, round(y + h) - 1)
-
-
-# --------------------------------------------------------------------------------------------
 # embedders
 
 
@@ -192,23 +137,27 @@ class Embedder:
         return {}
 
     def embed(self, images: Sequence[np.ndarray], boxes: Sequence[Box | None] | None = None,
-              face: str = "auto", center: float | None = None) -> tuple[np.ndarray, list[str]]:
-        """Features of several images.
+              face: str | Sequence[str] = "auto", center: float | None | Sequence[float | None] = None
+              ) -> tuple[np.ndarray, list[str]]:
+        """Features of several images, all through the network as one batch.
 
         Args:
             images: uint8 BGR images (H, W, 3), any sizes.
             boxes: per-image face box (x, y, w, h) px or None (e.g. from an IJB-A manifest).
-            face: face mode (FACE_MODES) applied to every image.
-            center: fraction of the centred fallback box (default: the ``center_box`` setting).
+            face: face mode (FACE_MODES) of every image, or one per image.
+            center: fraction of the centred fallback box (None: the ``center_box`` setting),
+                for every image or one per image.
         Returns:
             ((N, D) float32 features, per image how the face was found: "box" | "hog" | "center").
         """
-        if boxes is None:
-            boxes = [None] * len(images)
+        n = len(images)
+        boxes = [None] * n if boxes is None else list(boxes)
+        faces = [face] * n if isinstance(face, str) else list(face)
+        centers = list(center) if isinstance(center, (list, tuple)) else [center] * n
         rgbs, found, hows = [], [], []
-        for img, box in zip(images, boxes):
+        for img, box, mode, c in zip(images, boxes, faces, centers):
             rgb = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-            b, how = self.finder.find(rgb, box, face, center)
+            b, how = self.finder.find(rgb, box, mode, c)
             rgbs.append(rgb)
             found.append(b)
             hows.append(how)
@@ -220,7 +169,6 @@ class Embedder:
         mirrored = [np.ascontiguousarray(r[:, ::-1]) for r in rgbs]
         mboxes = [(r.shape[1] - x - w, y, w, h) for r, (x, y, w, h) in zip(rgbs, found)]
         X = np.asarray(self._encode(rgbs + mirrored, found + mboxes), dtype=np.float64)
-        n = len(rgbs)
         return ((X[:n] + X[n:]) / 2.0).astype(np.float32), hows
 
     def _encode(self, rgbs: list[np.ndarray], boxes: list[Box]) -> np.ndarray:
@@ -228,45 +176,124 @@ class Embedder:
 
 
 class DlibResNetEmbedder(Embedder):
-    """dlib's ResNet (``dlib_face_recognition_resnet_model_v1.dat``) on 5-point-aligned chips."""
+    """dlib's ResNet (``dlib_face_recognition_resnet_model_v1.dat``) on 5-point-aligned chips,
+    run by the engine ``embed.engine`` chooses (`load_engine`)."""
 
     name = "dlib-resnet"
-    CHIP_SIZE = 150  # the network's input size
+    CHIP_SIZE = CHIP_SIZE  # the network's input size
 
     def __init__(self, cfg: dict):
         super().__init__(cfg)
-        import dlib
         import face_recognition_models as frm
 
         self.model_path = Path(frm.face_recognition_model_location())
-        self.sp_path = Path(frm.pose_predictor_five_point_model_location())
         self.jitters = int(cfg.get("jitters", 0))
         self.padding = float(cfg.get("chip_padding", 0.25))
-        self._net = dlib.face_recognition_model_v1(str(self.model_path))
-        self._sp = dlib.shape_predictor(str(self.sp_path))
+        self.aligner = FivePointAligner(size=self.CHIP_SIZE, padding=self.padding)
+        self.sp_path = self.aligner.path
+        self.engine, self.engine_note = load_engine(str(cfg.get("engine", "auto")), self.jitters)
+        self._dlib_net = None
 
     @property
     def dim(self) -> int:
         return 128
 
+    @property
+    def _net(self):
+        """dlib's own network (loaded on first use: the reference and the fallback)."""
+        if self._dlib_net is None:
+            import dlib
+
+            self._dlib_net = dlib.face_recognition_model_v1(str(self.model_path))
+        return self._dlib_net
+
+    @property
+    def engine_name(self) -> str:
+        return self.engine.backend if self.engine is not None else "dlib"
+
     def versions(self) -> dict:
-        return {"embedder": self.name, "model_sha256": file_sha256(self.model_path),
-                "shape_predictor_sha256": file_sha256(self.sp_path)}
+        v = {"embedder": self.name, "model_sha256": file_sha256(self.model_path),
+             "shape_predictor_sha256": file_sha256(self.sp_path), "engine": self.engine_name}
+        if self.engine is not None:
+            v.update(self.engine.versions())
+        if self.engine_note:
+            v["engine_note"] = self.engine_note
+        return v
 
     def chips(self, rgbs: list[np.ndarray], boxes: list[Box]) -> list[np.ndarray]:
         """150x150 RGB chips aligned on dlib's 5 landmarks inside each box."""
-        import dlib
+        return list(self.aligner.chips(rgbs, boxes))
 
-        out = []
-        for rgb, box in zip(rgbs, boxes):
-            shape = self._sp(rgb, _rect(box))
-            out.append(dlib.get_face_chip(rgb, shape, size=self.CHIP_SIZE, padding=self.padding))
-        return out
+    def descriptors(self, chips: Sequence[np.ndarray]) -> np.ndarray:
+        """(N, 128) float32 descriptors of aligned chips, all in one batch."""
+        if not len(chips):
+            return np.zeros((0, 128), np.float32)
+        if self.engine is not None:
+            return self.engine.embed_chips(np.asarray(chips))
+        descs = self._net.compute_face_descriptor(list(chips), self.jitters)
+        return np.array([np.asarray(d) for d in descs], dtype=np.float32)
 
     def _encode(self, rgbs: list[np.ndarray], boxes: list[Box]) -> np.ndarray:
-        chips = self.chips(rgbs, boxes)
-        descs = self._net.compute_face_descriptor(chips, self.jitters)  # batched over the chips
-        return np.array([np.asarray(d) for d in descs], dtype=np.float32)
+        return self.descriptors(self.aligner.chips(rgbs, boxes))
+
+
+_ENGINES: dict[tuple, tuple] = {}  # (engine setting, jitters > 0) -> (engine or None, note), per process
+
+
+def load_engine(setting: str, jitters: int = 0):
+    """The fast engine for ``embed.engine`` = `setting`, or None for dlib (cached per process).
+
+    Returns:
+        (ResNetEngine or None, note): the note says why dlib runs although the setting is
+        ``auto`` ("" otherwise); the reason is also logged as a warning, once.
+    Raises:
+        ConfigError for an unknown setting, for jitters with an explicit fast engine, or when an
+        explicitly named runtime cannot load.
+    """
+    if setting not in ENGINES:
+        raise ConfigError(f"embed.engine: unknown engine {setting!r} (expected {', '.join(ENGINES)})")
+    key = (setting, jitters > 0)
+    if key in _ENGINES:
+        return _ENGINES[key]
+    from .engine import EngineUnavailable, ResNetEngine
+
+    engine, note = None, ""
+    if setting == "dlib":
+        pass
+    elif jitters > 0:
+        if setting != "auto":
+            raise ConfigError(f"embed.jitters {jitters}: random jitters run on dlib only; set embed.engine to "
+                              "auto or dlib")
+        note = "embed.jitters > 0 runs on dlib (its own random jitter)"
+    else:
+        try:
+            engine = ResNetEngine(setting)
+        except EngineUnavailable as e:
+            if setting != "auto":
+                raise ConfigError(f"embed.engine {setting}: cannot load the converted network: {e}") from None
+            note = f"fast engine unavailable, using dlib: {e}"
+    if note:
+        log.warning("dlib-resnet: %s", note)
+    _ENGINES[key] = (engine, note)
+    return engine, note
+
+
+def engine_versions(cfg: dict) -> dict:
+    """``engine`` (what runs the network: onnxruntime | opencv | dlib) and its model checksum /
+    fallback note for an ``embed`` section; {} for embedders other than dlib-resnet."""
+    if cfg.get("embedder", "dlib-resnet") != "dlib-resnet":
+        return {}
+    engine, note = load_engine(str(cfg.get("engine", "auto")), int(cfg.get("jitters", 0)))
+    v = engine.versions() if engine is not None else {"engine": "dlib"}
+    return {**v, "engine_note": note} if note else v
+
+
+def resolved_embed_config(cfg: dict) -> dict:
+    """`cfg` with ``engine: auto`` replaced by the engine that runs here, so that the feature
+    cache key names it and every worker runs the same one."""
+    if cfg.get("embedder", "dlib-resnet") != "dlib-resnet":
+        return dict(cfg)
+    return {**cfg, "engine": engine_versions(cfg)["engine"]}
 
 
 class OnnxEmbedder(Embedder):
@@ -330,7 +357,7 @@ class OnnxEmbedder(Embedder):
             dst = np.float32([[0, 0], [w, 0], [0, h]])
             return cv2.warpAffine(rgb, cv2.getAffineTransform(src, dst), (w, h), flags=cv2.INTER_LINEAR,
                                   borderMode=cv2.BORDER_REPLICATE)
-        shape = self._predictor()(rgb, _rect(box))
+        shape = self._predictor()(rgb, dlib_rect(box))
         if self.align == "chip":
             import dlib
 
