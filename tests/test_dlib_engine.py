@@ -210,6 +210,12 @@ def test_converted_model_cache_is_checked_and_rebuilt(tmp_path, monkeypatch):
     assert converted_model(MODEL, cache)[1] == record and engine._sha256(path) == record["onnx_sha256"]
     monkeypatch.setattr(engine, "CONVERTER_VERSION", engine.CONVERTER_VERSION + 1)
     assert converted_model(MODEL, cache)[1]["converter"] == engine.CONVERTER_VERSION  # newer converter
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    eng = ResNetEngine("opencv", cache=blocker / "cache")  # cache folder cannot be made: in memory
+    assert "converted in memory, not cached" in eng.versions()["engine_cache"]
+    assert eng.versions()["engine_model_sha256"] == record["onnx_sha256"]  # the same graph
+    assert eng.embed_chips(np.zeros((1, 150, 150, 3), np.uint8)).shape == (1, 128)
 
 
 # ------------------------------------------------------------------ the embed.engine switch

@@ -78,11 +78,17 @@ def converted_model(source: str | os.PathLike | None = None, cache: str | os.Pat
             return onnx_path, record
     except (OSError, ValueError):
         pass  # missing or unreadable record: convert
-    data = face_resnet_onnx(read_dlib_net(src), str(src))
-    record = {**want, "onnx_sha256": hashlib.sha256(data).hexdigest()}
+    data, record = convert(src, src_sha)
     atomic_write_bytes(onnx_path, data)
     atomic_write_text(record_path, json.dumps(record, indent=1, sort_keys=True) + "\n")
     return onnx_path, record
+
+
+def convert(source: Path, source_sha256: str | None = None) -> tuple[bytes, dict]:
+    """(ONNX bytes, record) of a dlib face ResNet file, not cached."""
+    data = face_resnet_onnx(read_dlib_net(source), str(source))
+    return data, {"source": source.name, "source_sha256": source_sha256 or _sha256(source),
+                  "converter": CONVERTER_VERSION, "onnx_sha256": hashlib.sha256(data).hexdigest()}
 
 
 class ResNetEngine:
@@ -99,8 +105,14 @@ class ResNetEngine:
                  cache: str | os.PathLike | None = None):
         if backend not in ("auto", *BACKENDS):
             raise ValueError(f"unknown engine backend {backend!r} (expected auto, {', '.join(BACKENDS)})")
+        self.note = ""
         try:
-            self.model_path, self.record = converted_model(source, cache)
+            try:
+                path, self.record = converted_model(source, cache)
+                self._model: str | bytes = str(path)
+            except OSError as e:  # e.g. a read-only cache folder: convert in memory (every time)
+                self._model, self.record = convert(Path(source) if source is not None else dlib_model_path())
+                self.note = f"converted in memory, not cached ({e})"
         except (FacesynthError, OSError) as e:
             raise EngineUnavailable(f"cannot convert dlib's ResNet: {e}") from None
         reasons = []
@@ -123,13 +135,14 @@ class ResNetEngine:
         so.inter_op_num_threads = 1
         so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         so.log_severity_level = 3
-        sess = ort.InferenceSession(str(self.model_path), so, providers=["CPUExecutionProvider"])
+        sess = ort.InferenceSession(self._model, so, providers=["CPUExecutionProvider"])
         return lambda x: sess.run([OUTPUT], {INPUT: x})[0]
 
     def _load_opencv(self):
         import cv2
 
-        net = cv2.dnn.readNetFromONNX(str(self.model_path))
+        model = self._model
+        net = cv2.dnn.readNetFromONNX(model if isinstance(model, str) else np.frombuffer(model, np.uint8))
 
         def run(x):
             net.setInput(x)
@@ -137,8 +150,9 @@ class ResNetEngine:
         return run
 
     def versions(self) -> dict:
-        return {"engine": self.backend, "engine_model_sha256": self.record["onnx_sha256"],
-                "engine_converter": self.record["converter"]}
+        v = {"engine": self.backend, "engine_model_sha256": self.record["onnx_sha256"],
+             "engine_converter": self.record["converter"]}
+        return {**v, "engine_cache": self.note} if self.note else v
 
     def embed_chips(self, chips: np.ndarray | list) -> np.ndarray:
         """(N, 150, 150, 3) uint8 RGB aligned chips -> (N, 128) float32 descriptors (dlib's)."""
