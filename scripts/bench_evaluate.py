@@ -1,23 +1,33 @@
 #!/usr/bin/env python
-"""Benchmark of the recognition side: embedding throughput and LFW View 1 accuracy.
+"""Benchmark of the recognition side: the embedding engines, end-to-end extraction, LFW View 1.
 
-Prints measured figures:
-1. dlib-resnet throughput on one core (HOG detection, 5-point chip, ResNet descriptor, and the
-   whole `Embedder.embed` call) over `--n` LFW images;
-2. LFW View 1 ``pairsDevTest.txt`` with ``dlib-resnet``: accuracy with the threshold chosen and
-   PCA fitted on ``pairsDevTrain.txt`` (never View 2), TAR@FAR, EER, AUC, for the real images and,
-   with ``--renders DIR`` (a `facesynth render` output of the View 1 images), for pooled renders.
+Prints measured figures, one process, one thread per engine (cv2.setNumThreads(1),
+onnxruntime intra_op_num_threads=1); every speed comparison runs dlib and the fast engines
+interleaved in the same rounds, so the ratios hold on a shared machine:
 
-    python scripts/bench_evaluate.py                        # throughput + real-only accuracy
-    python scripts/bench_evaluate.py --renders R --out O    # + real+aligned, real+renders, all, renders
-    python scripts/bench_evaluate.py --renders R --cv       # only DevTest rendered: CV inside it
+1. engines: parity of the converted network with dlib's own (cosine and largest coordinate
+   difference over ``--parity-chips`` LFW chips) and the ResNet pass in ms per chip (batches of
+   12 and of 1) for dlib, onnxruntime and OpenCV DNN;
+2. end to end: ``Embedder.embed`` per photo (JPEG decode, HOG, 5-point chips, network; flip
+   on) over ``--n`` LFW images, dlib vs the fast engine, and where the fast path's time goes;
+3. rendered views: one ``embed`` call per item of its 6 rendered views (batched, flip on), views/s
+   (renders from ``--renders``, else made here once from LFW images under ``--out``);
+4. LFW View 1 ``pairsDevTest.txt`` per engine (``--lfw-engines``): accuracy with threshold and
+   PCA from ``pairsDevTrain.txt``, and the feature extraction rate of the run per core.
 
-Features are cached under ``--out`` (rerunning is instant). Uses ../shared/faces/lfw-view1.
+    python scripts/bench_evaluate.py                       # everything (dlib's LFW run is slow)
+    python scripts/bench_evaluate.py --skip-lfw            # engines, end to end, renders
+    python scripts/bench_evaluate.py --lfw-engines auto --renders R   # + pooled renders variants
+
+Features are cached under ``--out`` (rerunning is instant). Uses $FACESYNTH_SHARED/faces/lfw-view1
+(default ../shared).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -25,54 +35,177 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import cv2
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
 
-from facesynth import evaluate as E
-from facesynth.config import defaults, load_config
-from facesynth.embed import EMBED_SCHEMA, make_embedder
-from facesynth.imageio import read_image
-from facesynth.runner import RUN_SCHEMA
+from facesynth import evaluate as E  # noqa: E402
+from facesynth.config import defaults, load_config  # noqa: E402
+from facesynth.embed import EMBED_SCHEMA, ResNetEngine, make_embedder  # noqa: E402
+from facesynth.imageio import read_image  # noqa: E402
+from facesynth.runner import RUN_SCHEMA  # noqa: E402
 
-LFW = ROOT.parent / "shared" / "faces" / "lfw-view1"
+LFW = Path(os.environ.get("FACESYNTH_SHARED", ROOT.parent / "shared")) / "faces" / "lfw-view1"
 
 
-def bench_throughput(n: int) -> None:
-    cv2.setNumThreads(1)
-    paths = sorted((LFW / "images").glob("*/*.jpg"))[:: max(1, 4992 // n)][:n]
-    imgs = [read_image(p) for p in paths]
-    e = make_embedder(defaults(EMBED_SCHEMA)["embed"])
-    e.embed(imgs[:2])  # warm up
-    rgbs = [cv2.cvtColor(im, cv2.COLOR_BGR2RGB) for im in imgs]
+def _cfg(**kw) -> dict:
+    return {**defaults(EMBED_SCHEMA)["embed"], **kw}
+
+
+def _lfw_paths(n: int) -> list[Path]:
+    paths = sorted((LFW / "images").glob("*/*.jpg"))
+    return paths[:: max(1, len(paths) // n)][:n]
+
+
+def _timed(fn, *args) -> float:
     t = time.perf_counter()
-    boxes = [e.finder.find(r, None, "auto")[0] for r in rgbs]
-    t_det = time.perf_counter() - t
-    t = time.perf_counter()
-    chips = e.chips(rgbs, boxes)
-    t_chip = time.perf_counter() - t
-    t = time.perf_counter()
-    e._net.compute_face_descriptor(chips, 0)
-    t_net = time.perf_counter() - t
-    t = time.perf_counter()
-    e.embed(imgs)
-    t_all = time.perf_counter() - t
-    e.flip = False
-    t = time.perf_counter()
-    e.embed(imgs)
-    t_noflip = time.perf_counter() - t
-    print(f"dlib-resnet on {len(imgs)} LFW images (250x250), one process, cv2 threads 1:")
-    print(f"  HOG detection (plain, then upsampled if nothing found): {1000 * t_det / len(imgs):6.1f} ms/image")
-    print(f"  5-point shape + chip:    {1000 * t_chip / len(imgs):6.1f} ms/image")
-    print(f"  ResNet descriptor:       {1000 * t_net / len(imgs):6.1f} ms/image")
-    print(f"  embed() end to end, flip on (default): {1000 * t_all / len(imgs):6.1f} ms/image = "
-          f"{len(imgs) / t_all:.1f} images/s per core")
-    print(f"  embed() end to end, flip off:          {1000 * t_noflip / len(imgs):6.1f} ms/image = "
-          f"{len(imgs) / t_noflip:.1f} images/s per core")
+    fn(*args)
+    return time.perf_counter() - t
 
 
-def bench_lfw(out: Path, renders: str | None, workers: int | None, cv: bool) -> None:
+def _rounds(runs: dict, rounds: int) -> dict[str, list[float]]:
+    """Interleaved timing: each round calls every fn once, in turn; seconds per call."""
+    out: dict[str, list[float]] = {k: [] for k in runs}
+    for _ in range(rounds):
+        for k, fn in runs.items():
+            out[k].append(_timed(fn))
+    return out
+
+
+def _ratio(times: dict, a: str, b: str) -> float:
+    return statistics.median(x / y for x, y in zip(times[a], times[b]))
+
+
+def bench_engines(n_chips: int, rounds: int) -> None:
+    dl = make_embedder(_cfg(engine="dlib"))
+    rgbs = [cv2.cvtColor(read_image(p), cv2.COLOR_BGR2RGB) for p in _lfw_paths(n_chips)]
+    chips = np.stack(dl.chips(rgbs, [dl.finder.find(r, None, "auto")[0] for r in rgbs]))
+    engines = {b: ResNetEngine(b) for b in ("onnxruntime", "opencv")}
+    print(f"1. engines: dlib {__import__('dlib').__version__} (BLAS {__import__('dlib').DLIB_USE_BLAS}), "
+          f"the converted network on {', '.join(engines)}; {len(chips)} LFW chips")
+    t = time.perf_counter()
+    ref = dl.descriptors(list(chips))
+    print(f"  dlib on all chips: {1000 * (time.perf_counter() - t) / len(chips):.1f} ms/chip")
+    for name, eng in engines.items():
+        got = eng.embed_chips(chips)
+        cos = (got * ref).sum(1) / np.linalg.norm(got, axis=1) / np.linalg.norm(ref, axis=1)
+        norm = np.median(np.linalg.norm(ref, axis=1))
+        print(f"  parity {name:>11}: cosine to dlib min {cos.min():.7f} median {np.median(cos):.7f}; "
+              f"largest coordinate difference {np.abs(got - ref).max():.2e} (descriptor norm ~{norm:.2f})")
+    b12 = chips[:12]
+    runs = {"dlib": lambda: dl.descriptors(list(b12))}
+    for name, eng in engines.items():
+        runs[name] = lambda eng=eng: eng.embed_chips(b12)
+        runs[f"{name} (batch 1)"] = lambda eng=eng: eng.embed_chips(b12[:1])
+    for fn in runs.values():
+        fn()  # warm up
+    times = _rounds(runs, rounds)
+    print(f"  ResNet pass, {rounds} interleaved rounds, median ms per chip (batch 12 unless said):")
+    for k, v in times.items():
+        per = [x / (1 if "batch 1" in k else 12) for x in v]
+        times[k] = per
+        extra = f" = {_ratio(times, 'dlib', k):.1f}x faster than dlib in the same rounds" if k != "dlib" else ""
+        print(f"    {k:>23}: {1000 * statistics.median(per):6.1f} ms (range {1000 * min(per):.1f}-"
+              f"{1000 * max(per):.1f}){extra}")
+
+
+def bench_end_to_end(n: int, rounds: int) -> None:
+    paths = _lfw_paths(n)
+    fast, dl = make_embedder(_cfg()), make_embedder(_cfg(engine="dlib"))
+    print(f"\n2. end to end: embed() per photo (read JPEG, HOG, 5-point chips, network, flip on) over {n} LFW "
+          f"photos; fast engine = {fast.engine_name}")
+
+    def per_photo(e):
+        return lambda: [e.embed([read_image(p)]) for p in paths]
+    fast.embed([read_image(paths[0])])
+    times = _rounds({"dlib": per_photo(dl), "fast": per_photo(fast)}, rounds)
+    for k, v in times.items():
+        each = ", ".join(f"{n / x:.1f}" for x in v)
+        print(f"  {k:>5}: {n / statistics.median(v):5.1f} photos/s per core (rounds {each})")
+    print(f"  fast / dlib: {_ratio(times, 'dlib', 'fast'):.1f}x")
+    # where the fast path's time goes (the same steps embed() runs, timed one by one)
+    t_read, t_hog, t_chip, t_net, hows = 0.0, 0.0, 0.0, 0.0, []
+    for p in paths:
+        t = time.perf_counter()
+        rgb = cv2.cvtColor(read_image(p), cv2.COLOR_BGR2RGB)
+        t_read += time.perf_counter() - t
+        t = time.perf_counter()
+        (x, y, w, h), how = fast.finder.find(rgb, None, "auto")
+        t_hog += time.perf_counter() - t
+        hows.append(how)
+        t = time.perf_counter()
+        mir = np.ascontiguousarray(rgb[:, ::-1])
+        chips = fast.chips([rgb, mir], [(x, y, w, h), (rgb.shape[1] - x - w, y, w, h)])
+        t_chip += time.perf_counter() - t
+        t_net += _timed(fast.descriptors, chips)
+    total = t_read + t_hog + t_chip + t_net
+    print(f"  fast path per photo: {1000 * total / n:.1f} ms = read+decode {1000 * t_read / n:.1f} + face finding "
+          f"{1000 * t_hog / n:.1f} (HOG; {hows.count('center')} of {n} found none, then upsampled HOG) + 2 chips "
+          f"{1000 * t_chip / n:.1f} + network (2 chips) {1000 * t_net / n:.1f}")
+
+
+def _make_renders(out: Path, n: int) -> Path:
+    """Render the first `n` LFW photos once (default bake, landmarks, render) under `out`."""
+    from facesynth import bake, landmarks, render
+    from facesynth.manifest import Item, write_manifest
+
+    r_out = out / "renders"
+    if (r_out / "index-00000.csv").exists():
+        return r_out
+    items = [Item(key=f"{p.parent.name}/{p.stem}", path=p, subject=p.parent.name) for p in _lfw_paths(n)]
+    manifest = write_manifest(items, out / "render-manifest.csv")
+    run = {"workers": 1, "quiet": True}
+    bake.run(load_config(bake.SCHEMA, extra={"io": {"out": str(out / "tables")}}))
+    landmarks.run(load_config({**RUN_SCHEMA, **landmarks.SCHEMA}, extra={
+        "io": {"manifest": str(manifest), "out": str(out / "landmarks")}, "run": run}))
+    render.run(load_config({**RUN_SCHEMA, **render.SCHEMA}, extra={
+        "io": {"manifest": str(manifest), "landmarks": str(out / "landmarks"), "tables": str(out / "tables"),
+               "out": str(r_out)}, "run": run}))
+    return r_out
+
+
+def bench_render_views(render_dir: Path, max_items: int, rounds: int) -> None:
+    from facesynth.features import RenderReader, read_render_index
+
+    index = read_render_index(render_dir)
+    reader = RenderReader(100_000_000)
+    rows = [(v, loc) for r in index.by_key.values() for v, loc in r][:6 * max_items]
+    views = [reader.read(loc) for _, loc in rows]
+    items = [views[i:i + 6] for i in range(0, len(views) - 5, 6)]  # batches of 6 (mixed poses)
+    if not items:
+        print(f"\n3. rendered views: fewer than 6 views in {render_dir}")
+        return
+    poses = sorted({v.split("_")[0] for v, _ in rows})
+    fast, dl = make_embedder(_cfg()), make_embedder(_cfg(engine="dlib"))
+    n = 6 * len(items)
+    print(f"\n3. rendered views: {len(items)} batches of 6 views ({', '.join(poses)}; {render_dir}), one embed() "
+          "call per batch (render_face auto: HOG, else the centred box), flip on")
+
+    def per_item(e, face="auto"):
+        return lambda: [e.embed(v, None, face, 0.49) for v in items]
+    fast.embed(items[0], None, "auto", 0.49)
+    chips = np.stack(fast.chips([cv2.cvtColor(v, cv2.COLOR_BGR2RGB) for v in items[0]],
+                                [(57.0, 57.0, 110.0, 110.0)] * 6) * 2)
+    runs = {"dlib": per_item(dl), "fast": per_item(fast), "fast, render_face center": per_item(fast, "center"),
+            "fast, network only (12 chips)": lambda: [fast.descriptors(chips) for _ in items]}
+    times = _rounds(runs, rounds)
+    for k, v in times.items():
+        print(f"  {k:>29}: {n / statistics.median(v):6.1f} views/s per core")
+    print(f"  fast / dlib: {_ratio(times, 'dlib', 'fast'):.1f}x")
+    t_hog, found = 0.0, 0
+    for views in items:
+        for v in views:
+            rgb = cv2.cvtColor(v, cv2.COLOR_BGR2RGB)
+            t = time.perf_counter()
+            found += fast.finder.find(rgb, None, "auto", 0.49)[1] == "hog"
+            t_hog += time.perf_counter() - t
+    print(f"  face finding alone: {1000 * t_hog / n:.1f} ms/view (HOG found {found} of {n} views; the rest "
+          "also pay the upsampled HOG before the centred box)")
+
+
+def bench_lfw(out: Path, engine: str, renders: str | None, workers: int | None, cv: bool) -> None:
     variants = ["real"] + (["real+aligned", "real+renders", "all", "renders"] if renders else [])
-    sets = [f"evaluate.pairs={LFW / 'pairsDevTest.txt'}", f"io.out={out}", "run.quiet=true",
-            f"evaluate.variants=[{', '.join(variants)}]"]
+    sets = [f"evaluate.pairs={LFW / 'pairsDevTest.txt'}", f"io.out={out / ('lfw-' + engine)}", "run.quiet=true",
+            f"evaluate.variants=[{', '.join(variants)}]", f"embed.engine={engine}", f"io.cache={out / 'features'}"]
     if cv:
         sets.append("evaluate.train_pairs=cv")
     if renders:
@@ -82,8 +215,16 @@ def bench_lfw(out: Path, renders: str | None, workers: int | None, cv: bool) -> 
     cfg = load_config({**RUN_SCHEMA, **E.SCHEMA}, None, sets)
     t = time.time()
     res = E.run(cfg, progress=True)
+    feats = res["report"]["features"]
     how = "10-fold cross validation inside it" if cv else "threshold and PCA on pairsDevTrain.txt"
-    print(f"\nLFW View 1 pairsDevTest.txt, dlib-resnet, {how} ({time.time() - t:.0f} s incl. feature extraction):")
+    print(f"\n4. LFW View 1 pairsDevTest.txt, engine {engine} = {res['report']['embedder']['engine']}, {how} "
+          f"({time.time() - t:.0f} s incl. feature extraction):")
+    if feats["done"]:
+        w = workers or len(os.sched_getaffinity(0))
+        print(f"  feature extraction: {feats['done']} photos in {feats['seconds']:.0f} s with {w} workers = "
+              f"{feats['done'] / feats['seconds'] / w:.1f} photos/s per core")
+    else:
+        print("  (features from the cache: rerun with a fresh --out for the extraction rate)")
     print(res["table"])
     for v in res["report"]["variants"]:
         a = v["accuracy"]
@@ -95,21 +236,33 @@ def bench_lfw(out: Path, renders: str | None, workers: int | None, cv: bool) -> 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--n", type=int, default=100, help="images for the throughput figure")
+    ap.add_argument("--parity-chips", type=int, default=500, help="LFW chips compared with dlib")
+    ap.add_argument("--n", type=int, default=60, help="LFW photos of the end-to-end figure")
+    ap.add_argument("--rounds", type=int, default=5, help="interleaved timing rounds")
+    ap.add_argument("--render-items", type=int, default=20, help="batches of 6 rendered views timed (and LFW "
+                    "photos rendered when --renders is not given)")
     ap.add_argument("--out", type=Path, default=Path("/tmp/facesynth-bench-evaluate"))
     ap.add_argument("--renders", default=None, help="render output folder of the LFW View 1 images")
+    ap.add_argument("--lfw-engines", default="auto,dlib", help="engines whose LFW View 1 accuracy is measured")
     ap.add_argument("--cv", action="store_true", help="threshold and PCA by 10-fold cross validation inside "
                     "pairsDevTest.txt (when only its images were rendered) instead of pairsDevTrain.txt")
     ap.add_argument("--workers", type=int, default=None)
-    ap.add_argument("--skip-throughput", action="store_true")
-    ap.add_argument("--skip-lfw", action="store_true")
+    for part in ("engines", "end-to-end", "renders", "lfw"):
+        ap.add_argument(f"--skip-{part}", action="store_true")
     args = ap.parse_args()
     if not LFW.is_dir():
         sys.exit(f"LFW View 1 not found at {LFW}")
-    if not args.skip_throughput:
-        bench_throughput(args.n)
+    cv2.setNumThreads(1)
+    if not args.skip_engines:
+        bench_engines(args.parity_chips, args.rounds)
+    if not args.skip_end_to_end:
+        bench_end_to_end(args.n, args.rounds)
+    if not args.skip_renders:
+        rdir = Path(args.renders) if args.renders else _make_renders(args.out / "render-sample", args.render_items)
+        bench_render_views(rdir, args.render_items, args.rounds)
     if not args.skip_lfw:
-        bench_lfw(args.out, args.renders, args.workers, args.cv)
+        for engine in args.lfw_engines.split(","):
+            bench_lfw(args.out, engine.strip(), args.renders, args.workers, args.cv)
 
 
 if __name__ == "__main__":
