@@ -20,7 +20,6 @@ Where the face is: `faces.FaceFinder`. One `Embedder.embed` call puts every imag
 
 from __future__ import annotations
 
-import hashlib
 import logging
 from collections.abc import Sequence
 from pathlib import Path
@@ -30,6 +29,7 @@ import numpy as np
 
 from ..config import Field
 from ..errors import ConfigError
+from ..model import sha256_file as file_sha256
 from .align import CHIP_SIZE, FivePointAligner, dlib_rect
 from .faces import FACE_MODES, Box, FaceFinder
 
@@ -99,14 +99,6 @@ EMBED_SCHEMA = {
                             "none = the whole image resized", choices=("arcface", "chip", "box", "none")),
     }
 }
-
-
-def file_sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 # --------------------------------------------------------------------------------------------

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import FacesynthError
+from ..model import sha256_file as _sha256
 from .dlib_format import read_dlib_net
 from .dlib_resnet import INPUT, OUTPUT, face_resnet_onnx
 
@@ -35,12 +36,6 @@ CHIP_SIZE = 150
 
 class EngineUnavailable(FacesynthError):
     """The fast engine cannot run here (runtime missing, model unconvertible); says why."""
-
-
-def _sha256(path: Path) -> str:
-    from ..model import sha256_file
-
-    return sha256_file(path)
 
 
 def dlib_model_path() -> Path:
