@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -56,23 +55,44 @@ def _lfw_paths(n: int) -> list[Path]:
     return paths[:: max(1, len(paths) // n)][:n]
 
 
-def _timed(fn, *args) -> float:
-    t = time.perf_counter()
-    fn(*args)
-    return time.perf_counter() - t
+class Clock:
+    """Wall and CPU seconds of this process (every engine runs one thread: CPU time is the per-core
+    cost even while other jobs share the cores; wall time is what a quiet machine would show)."""
+
+    def __init__(self):
+        self.wall = self.cpu = 0.0
+
+    def __enter__(self):
+        self._w, self._c = time.perf_counter(), time.process_time()
+        return self
+
+    def __exit__(self, *exc):
+        self.wall += time.perf_counter() - self._w
+        self.cpu += time.process_time() - self._c
 
 
-def _rounds(runs: dict, rounds: int) -> dict[str, list[float]]:
-    """Interleaved timing: each round calls every fn once, in turn; seconds per call."""
-    out: dict[str, list[float]] = {k: [] for k in runs}
+def _rounds(runs: dict, rounds: int) -> dict[str, np.ndarray]:
+    """Interleaved timing: each round calls every fn once, in turn. name -> (rounds, 2) seconds
+    per call, columns wall and CPU."""
+    out: dict[str, list] = {k: [] for k in runs}
     for _ in range(rounds):
         for k, fn in runs.items():
-            out[k].append(_timed(fn))
-    return out
+            with Clock() as c:
+                fn()
+            out[k].append((c.wall, c.cpu))
+    return {k: np.array(v) for k, v in out.items()}
 
 
-def _ratio(times: dict, a: str, b: str) -> float:
-    return statistics.median(x / y for x, y in zip(times[a], times[b]))
+def _rate(times: np.ndarray, n: int, unit: str) -> str:
+    """Per-core rate from the median wall and CPU times of `n` units."""
+    w, c = np.median(times, axis=0)
+    return f"{n / c:6.1f} {unit}/s per core by CPU time ({n / w:.1f} by wall time)"
+
+
+def _ratio(times: dict, a: str, b: str) -> str:
+    """Median over rounds of time(a) / time(b), by CPU and by wall time."""
+    r = np.median(times[a] / times[b], axis=0)
+    return f"{r[1]:.1f}x by CPU time ({r[0]:.1f}x by wall time)"
 
 
 def bench_engines(n_chips: int, rounds: int) -> None:
@@ -82,9 +102,9 @@ def bench_engines(n_chips: int, rounds: int) -> None:
     engines = {b: ResNetEngine(b) for b in ("onnxruntime", "opencv")}
     print(f"1. engines: dlib {__import__('dlib').__version__} (BLAS {__import__('dlib').DLIB_USE_BLAS}), "
           f"the converted network on {', '.join(engines)}; {len(chips)} LFW chips")
-    t = time.perf_counter()
-    ref = dl.descriptors(list(chips))
-    print(f"  dlib on all chips: {1000 * (time.perf_counter() - t) / len(chips):.1f} ms/chip")
+    with Clock() as c:
+        ref = dl.descriptors(list(chips))
+    print(f"  dlib on all chips: {1000 * c.cpu / len(chips):.1f} CPU ms/chip ({1000 * c.wall / len(chips):.1f} wall)")
     for name, eng in engines.items():
         got = eng.embed_chips(chips)
         cos = (got * ref).sum(1) / np.linalg.norm(got, axis=1) / np.linalg.norm(ref, axis=1)
@@ -99,13 +119,12 @@ def bench_engines(n_chips: int, rounds: int) -> None:
     for fn in runs.values():
         fn()  # warm up
     times = _rounds(runs, rounds)
-    print(f"  ResNet pass, {rounds} interleaved rounds, median ms per chip (batch 12 unless said):")
-    for k, v in times.items():
-        per = [x / (1 if "batch 1" in k else 12) for x in v]
-        times[k] = per
-        extra = f" = {_ratio(times, 'dlib', k):.1f}x faster than dlib in the same rounds" if k != "dlib" else ""
-        print(f"    {k:>23}: {1000 * statistics.median(per):6.1f} ms (range {1000 * min(per):.1f}-"
-              f"{1000 * max(per):.1f}){extra}")
+    print(f"  ResNet pass, {rounds} interleaved rounds, median CPU (wall) ms per chip, batches of 12 unless said:")
+    for k in times:
+        times[k] = times[k] / (1 if "batch 1" in k else 12)
+        w, c = 1000 * np.median(times[k], axis=0)
+        extra = f"; dlib / this: {_ratio(times, 'dlib', k)}" if k != "dlib" else ""
+        print(f"    {k:>23}: {c:6.1f} ms ({w:.1f}){extra}")
 
 
 def bench_end_to_end(n: int, rounds: int) -> None:
@@ -119,28 +138,27 @@ def bench_end_to_end(n: int, rounds: int) -> None:
     fast.embed([read_image(paths[0])])
     times = _rounds({"dlib": per_photo(dl), "fast": per_photo(fast)}, rounds)
     for k, v in times.items():
-        each = ", ".join(f"{n / x:.1f}" for x in v)
-        print(f"  {k:>5}: {n / statistics.median(v):5.1f} photos/s per core (rounds {each})")
-    print(f"  fast / dlib: {_ratio(times, 'dlib', 'fast'):.1f}x")
+        print(f"  {k:>5}: {_rate(v, n, 'photos')}")
+    print(f"  fast / dlib: {_ratio(times, 'dlib', 'fast')}")
     # where the fast path's time goes (the same steps embed() runs, timed one by one)
-    t_read, t_hog, t_chip, t_net, hows = 0.0, 0.0, 0.0, 0.0, []
+    read, hog, chip, net, hows = Clock(), Clock(), Clock(), Clock(), []
     for p in paths:
-        t = time.perf_counter()
-        rgb = cv2.cvtColor(read_image(p), cv2.COLOR_BGR2RGB)
-        t_read += time.perf_counter() - t
-        t = time.perf_counter()
-        (x, y, w, h), how = fast.finder.find(rgb, None, "auto")
-        t_hog += time.perf_counter() - t
+        with read:
+            rgb = cv2.cvtColor(read_image(p), cv2.COLOR_BGR2RGB)
+        with hog:
+            (x, y, w, h), how = fast.finder.find(rgb, None, "auto")
         hows.append(how)
-        t = time.perf_counter()
-        mir = np.ascontiguousarray(rgb[:, ::-1])
-        chips = fast.chips([rgb, mir], [(x, y, w, h), (rgb.shape[1] - x - w, y, w, h)])
-        t_chip += time.perf_counter() - t
-        t_net += _timed(fast.descriptors, chips)
-    total = t_read + t_hog + t_chip + t_net
-    print(f"  fast path per photo: {1000 * total / n:.1f} ms = read+decode {1000 * t_read / n:.1f} + face finding "
-          f"{1000 * t_hog / n:.1f} (HOG; {hows.count('center')} of {n} found none, then upsampled HOG) + 2 chips "
-          f"{1000 * t_chip / n:.1f} + network (2 chips) {1000 * t_net / n:.1f}")
+        with chip:
+            mir = np.ascontiguousarray(rgb[:, ::-1])
+            chips = fast.chips([rgb, mir], [(x, y, w, h), (rgb.shape[1] - x - w, y, w, h)])
+        with net:
+            fast.descriptors(chips)
+    parts = {"read+decode": read, "face finding (HOG)": hog, "5-point shape + chip, x2": chip,
+             "network, 2 chips": net}
+    total = sum(c.cpu for c in parts.values())
+    print(f"  fast path per photo, CPU ms: {1000 * total / n:.1f} = " + " + ".join(
+        f"{k} {1000 * c.cpu / n:.1f} ({100 * c.cpu / total:.0f} %)" for k, c in parts.items())
+          + f"; {hows.count('center')} of {n} photos had no HOG face (those also ran the upsampled HOG)")
 
 
 def _make_renders(out: Path, n: int) -> Path:
@@ -189,17 +207,23 @@ def bench_render_views(render_dir: Path, max_items: int, rounds: int) -> None:
             "fast, network only (12 chips)": lambda: [fast.descriptors(chips) for _ in items]}
     times = _rounds(runs, rounds)
     for k, v in times.items():
-        print(f"  {k:>29}: {n / statistics.median(v):6.1f} views/s per core")
-    print(f"  fast / dlib: {_ratio(times, 'dlib', 'fast'):.1f}x")
-    t_hog, found = 0.0, 0
+        print(f"  {k:>29}: {_rate(v, n, 'views')}")
+    print(f"  fast / dlib: {_ratio(times, 'dlib', 'fast')}")
+    hog, found = Clock(), 0
     for views in items:
         for v in views:
             rgb = cv2.cvtColor(v, cv2.COLOR_BGR2RGB)
-            t = time.perf_counter()
-            found += fast.finder.find(rgb, None, "auto", 0.49)[1] == "hog"
-            t_hog += time.perf_counter() - t
-    print(f"  face finding alone: {1000 * t_hog / n:.1f} ms/view (HOG found {found} of {n} views; the rest "
-          "also pay the upsampled HOG before the centred box)")
+            with hog:
+                found += fast.finder.find(rgb, None, "auto", 0.49)[1] == "hog"
+    print(f"  face finding alone: {1000 * hog.cpu / n:.1f} CPU ms/view (HOG found {found} of {n} views; the "
+          "rest also ran the upsampled HOG before the centred box)")
+
+
+def _cpu_seconds() -> float:
+    import resource
+
+    return sum(resource.getrusage(who).ru_utime + resource.getrusage(who).ru_stime
+               for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
 
 
 def bench_lfw(out: Path, engine: str, renders: str | None, workers: int | None, cv: bool) -> None:
@@ -214,7 +238,9 @@ def bench_lfw(out: Path, engine: str, renders: str | None, workers: int | None, 
         sets.append(f"run.workers={workers}")
     cfg = load_config({**RUN_SCHEMA, **E.SCHEMA}, None, sets)
     t = time.time()
+    cpu0 = _cpu_seconds()
     res = E.run(cfg, progress=True)
+    cpu = _cpu_seconds() - cpu0  # this process and its (finished) worker processes
     feats = res["report"]["features"]
     how = "10-fold cross validation inside it" if cv else "threshold and PCA on pairsDevTrain.txt"
     print(f"\n4. LFW View 1 pairsDevTest.txt, engine {engine} = {res['report']['embedder']['engine']}, {how} "
@@ -222,7 +248,8 @@ def bench_lfw(out: Path, engine: str, renders: str | None, workers: int | None, 
     if feats["done"]:
         w = workers or len(os.sched_getaffinity(0))
         print(f"  feature extraction: {feats['done']} photos in {feats['seconds']:.0f} s with {w} workers = "
-              f"{feats['done'] / feats['seconds'] / w:.1f} photos/s per core")
+              f"{feats['done'] / feats['seconds'] / w:.1f} photos/s per core by wall time; {cpu:.0f} CPU s in all "
+              f"= {feats['done'] / cpu:.1f} photos per CPU second (runner, decoding and evaluation included)")
     else:
         print("  (features from the cache: rerun with a fresh --out for the extraction rate)")
     print(res["table"])

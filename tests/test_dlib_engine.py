@@ -208,8 +208,9 @@ def test_converted_model_cache_is_checked_and_rebuilt(tmp_path, monkeypatch):
     assert path.stat().st_mtime_ns != stamp
     path.write_bytes(path.read_bytes()[:1000])  # truncated model: rebuilt
     assert converted_model(MODEL, cache)[1] == record and engine._sha256(path) == record["onnx_sha256"]
-    monkeypatch.setattr(engine, "CONVERTER_VERSION", engine.CONVERTER_VERSION + 1)
-    assert converted_model(MODEL, cache)[1]["converter"] == engine.CONVERTER_VERSION  # newer converter
+    assert record["converter"] == engine.converter_version() and len(record["converter"]) == 16
+    monkeypatch.setattr(engine, "converter_version", lambda: "another")
+    assert converted_model(MODEL, cache)[1]["converter"] == "another"  # a changed converter: rebuilt
     blocker = tmp_path / "a-file"
     blocker.write_text("")
     eng = ResNetEngine("opencv", cache=blocker / "cache")  # cache folder cannot be made: in memory

@@ -2,9 +2,9 @@
 
 `converted_model` turns dlib's ``dlib_face_recognition_resnet_model_v1.dat`` into an ONNX
 model (`dlib_resnet.face_resnet_onnx`) at first use and caches it under
-``$FACESYNTH_CACHE/dlib-resnet/`` beside a JSON record of the source's sha256, the converter
-version and the ONNX file's own sha256. A cache whose record does not match (another source
-file, an older converter, a truncated or edited model) is rebuilt; writes are atomic, so workers
+``$FACESYNTH_CACHE/dlib-resnet/`` beside a JSON record of the source's sha256, the converter's
+(a digest of its source files) and the ONNX file's own sha256. A cache whose record does not
+match (another source file, another converter, a truncated or edited model) is rebuilt; writes are atomic, so workers
 converting at once never see a partial file.
 
 `ResNetEngine` runs that model with onnxruntime (one intra-op thread) or OpenCV's DNN module
@@ -16,6 +16,7 @@ against dlib in one run); both agree with dlib to float rounding.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -25,17 +26,28 @@ import numpy as np
 
 from ..errors import FacesynthError
 from ..model import sha256_file as _sha256
+from .align import CHIP_SIZE
+from . import dlib_format, dlib_resnet, onnx_proto
 from .dlib_format import read_dlib_net
-from .dlib_resnet import INPUT, OUTPUT, face_resnet_onnx
+from .dlib_resnet import FACE_RESNET, INPUT, OUTPUT, face_resnet_onnx
 
-CONVERTER_VERSION = 1  # bump when the converted graph changes: old caches are rebuilt
 BACKENDS = ("onnxruntime", "opencv")
 MAX_BATCH = 32  # chips per forward pass (bounds the activations' memory, ~25 MB at 32)
-CHIP_SIZE = 150
+DIM = FACE_RESNET[-1][1]  # descriptor length: the outputs of the fc layer (128)
 
 
 class EngineUnavailable(FacesynthError):
     """The fast engine cannot run here (runtime missing, model unconvertible); says why."""
+
+
+@functools.lru_cache(maxsize=1)
+def converter_version() -> str:
+    """sha256 (16 hex digits) of the converter's own source files: any change to the reader or
+    the graph makes older cached conversions stale, with no version number to forget."""
+    h = hashlib.sha256()
+    for mod in (dlib_format, dlib_resnet, onnx_proto):
+        h.update(Path(mod.__file__).read_bytes())
+    return h.hexdigest()[:16]
 
 
 def dlib_model_path() -> Path:
@@ -65,7 +77,7 @@ def converted_model(source: str | os.PathLike | None = None, cache: str | os.Pat
     src_sha = _sha256(src)
     onnx_path = folder / f"{src.stem}-{src_sha[:16]}.onnx"
     record_path = onnx_path.with_suffix(".json")
-    want = {"source": src.name, "source_sha256": src_sha, "converter": CONVERTER_VERSION}
+    want = {"source": src.name, "source_sha256": src_sha, "converter": converter_version()}
     try:
         record = json.loads(record_path.read_text())
         if ({k: record.get(k) for k in want} == want and onnx_path.is_file()
@@ -83,7 +95,7 @@ def convert(source: Path, source_sha256: str | None = None) -> tuple[bytes, dict
     """(ONNX bytes, record) of a dlib face ResNet file, not cached."""
     data = face_resnet_onnx(read_dlib_net(source), str(source))
     return data, {"source": source.name, "source_sha256": source_sha256 or _sha256(source),
-                  "converter": CONVERTER_VERSION, "onnx_sha256": hashlib.sha256(data).hexdigest()}
+                  "converter": converter_version(), "onnx_sha256": hashlib.sha256(data).hexdigest()}
 
 
 class ResNetEngine:
@@ -150,11 +162,14 @@ class ResNetEngine:
         return {**v, "engine_cache": self.note} if self.note else v
 
     def embed_chips(self, chips: np.ndarray | list) -> np.ndarray:
-        """(N, 150, 150, 3) uint8 RGB aligned chips -> (N, 128) float32 descriptors (dlib's)."""
+        """(N, 150, 150, 3) uint8 RGB aligned chips -> (N, 128) float32 descriptors (dlib's).
+
+        Chips as `align.face_chip` / `align.FivePointAligner` make them (dlib's get_face_chip).
+        """
         chips = np.asarray(chips)
         if chips.ndim != 4 or chips.shape[1:] != (CHIP_SIZE, CHIP_SIZE, 3):
             raise ValueError(f"expected (N, {CHIP_SIZE}, {CHIP_SIZE}, 3) RGB chips, got {chips.shape}")
-        out = np.zeros((len(chips), 128), np.float32)
+        out = np.zeros((len(chips), DIM), np.float32)
         for s in range(0, len(chips), MAX_BATCH):
             x = np.ascontiguousarray(chips[s:s + MAX_BATCH].transpose(0, 3, 1, 2), dtype=np.float32)
             out[s:s + len(x)] = self._run(x)
