@@ -146,6 +146,8 @@ class Embedder:
         boxes = [None] * n if boxes is None else list(boxes)
         faces = [face] * n if isinstance(face, str) else list(face)
         centers = list(center) if isinstance(center, (list, tuple)) else [center] * n
+        if not len(boxes) == len(faces) == len(centers) == n:
+            raise ValueError(f"{n} images but {len(boxes)} boxes, {len(faces)} face modes, {len(centers)} centres")
         rgbs, found, hows = [], [], []
         for img, box, mode, c in zip(images, boxes, faces, centers):
             rgb = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
