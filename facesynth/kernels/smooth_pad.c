@@ -1,0 +1,232 @@
+/* Input preparation, part 2 (facesynth.render.source), plain C (any CPU): the ``smooth``
+ * out-of-image fill written straight as the BGRA padded copy the fused sampler reads, and the
+ * 1/8 block means (cv2.INTER_AREA for an integer factor) that fill and the black-border fill
+ * start from.
+ */
+#include "kernels.h"
+
+/* OpenCV's borderInterpolate for BORDER_REFLECT_101 */
+static inline int reflect101(int i, int n)
+{
+    if (n == 1)
+        return 0;
+    while (i < 0 || i >= n)
+        i = i < 0 ? -i : 2 * n - 2 - i;
+    return i;
+}
+
+/* o[X] for X in [x0, x1): the far field between the scaled rows A and B (weight t of B) */
+static void far_row(const px4 *A, const px4 *B, float t, int x0, int x1, uint8_t *o)
+{
+    int X = x0;
+#if FS_X86
+    const __m128 ta = _mm_set1_ps(1.0f - t), tb = _mm_set1_ps(t);
+    for (; X + 4 <= x1; X += 4) { /* 4 pixels: 16 values rounded and packed into one store */
+        __m128i q[4];
+        for (int k = 0; k < 4; k++)
+            q[k] = _mm_cvtps_epi32(_mm_add_ps(_mm_mul_ps(A[X + k], ta), _mm_mul_ps(B[X + k], tb)));
+        __m128i v = _mm_packus_epi16(_mm_packs_epi32(q[0], q[1]), _mm_packs_epi32(q[2], q[3]));
+        _mm_storeu_si128((__m128i *)(o + 4 * (Py_ssize_t)X), v);
+    }
+#endif
+    for (; X < x1; X++)
+        px_store(o + 4 * (Py_ssize_t)X, px_lerp(A[X], B[X], t));
+}
+
+/* the bilinear source taps of output index i of n for a source of m samples (pixel centres
+ * aligned, border replicate): lo, hi and the weight of hi */
+static inline void linear_taps(int i, int n, int m, int *lo, int *hi, float *t)
+{
+    double u = (i + 0.5) * ((double)m / n) - 0.5;
+    int a = (int)floor(u);
+    *t = (float)(u - a);
+    *lo = a < 0 ? 0 : (a >= m ? m - 1 : a);
+    *hi = a + 1 < 0 ? 0 : (a + 1 >= m ? m - 1 : a + 1);
+}
+
+static int smooth_pad_c(const uint8_t *photo, int h, int w, const uint8_t *far, int fh, int fw, int p, int f,
+                        uint8_t *out)
+{
+    const int H = h + 2 * p, W = w + 2 * p, nf = (f + 1) * (f + 1);
+    /* scratch: `far` as float pixels and scaled to out's width (fh rows of W pixels); the
+     * column taps; the fade's weights by (dy, dx) px outside the photo; the band's mirror
+     * columns */
+    px4 *rows = PyMem_RawMalloc(sizeof(px4) * ((size_t)fh * W + (size_t)fh * fw));
+    int *cols = PyMem_RawMalloc(sizeof(int) * (3 * (size_t)W));
+    float *ct = PyMem_RawMalloc(sizeof(float) * ((size_t)W + 3 * (size_t)nf));
+    if (rows == NULL || cols == NULL || ct == NULL) {
+        PyMem_RawFree(rows);
+        PyMem_RawFree(cols);
+        PyMem_RawFree(ct);
+        return -1;
+    }
+    px4 *farf = rows + (Py_ssize_t)fh * W;
+    int *mcol = cols + 2 * W;
+    float *fade = ct + W, *wm = fade + nf, *wf = wm + nf;
+    for (int dy = 0; dy <= f; dy++)
+        for (int dx = 0; dx <= f; dx++) {
+            const int i = dy * (f + 1) + dx;
+            float a = 1.0f - hypotf((float)dx, (float)dy) / (float)(f > 1 ? f : 1);
+            a = a < 0.0f ? 0.0f : (a > 1.0f ? 1.0f : a);
+            a = a * a * (3.0f - 2.0f * a);
+            /* the blend (m a + q b) / (a + b + 1e-5) of cv2.blendLinear, as two products */
+            const float b = 1.0f - a, den = a + b + 1e-5f;
+            fade[i] = a;
+            wm[i] = a / den;
+            wf[i] = b / den;
+        }
+    for (int X = 0; X < W; X++) {
+        linear_taps(X, W, fw, cols + 2 * X, cols + 2 * X + 1, ct + X);
+        mcol[X] = reflect101(X - p, w);
+    }
+    for (Py_ssize_t i = 0; i < (Py_ssize_t)fh * fw; i++)
+        farf[i] = px_load3(far + 3 * i);
+    for (int r = 0; r < fh; r++) {
+        const px4 *src = farf + (Py_ssize_t)r * fw;
+        px4 *dst = rows + (Py_ssize_t)r * W;
+        for (int X = 0; X < W; X++)
+            dst[X] = px_lerp(src[cols[2 * X]], src[cols[2 * X + 1]], ct[X]);
+    }
+    for (int Y = 0; Y < H; Y++) {
+        int ra, rb;
+        float t;
+        linear_taps(Y, H, fh, &ra, &rb, &t);
+        const px4 *A = rows + (Py_ssize_t)ra * W, *B = rows + (Py_ssize_t)rb * W;
+        uint8_t *o = out + (Py_ssize_t)Y * W * 4;
+        const int y = Y - p, in_row = y >= 0 && y < h;
+        if (in_row) { /* the far field left and right of the photo row, and the row */
+            far_row(A, B, t, 0, p, o);
+            memcpy(o + 4 * (Py_ssize_t)p, photo + (Py_ssize_t)y * w * 4, 4 * (size_t)w);
+            far_row(A, B, t, p + w, W, o);
+        } else {
+            far_row(A, B, t, 0, W, o);
+        }
+        /* the band of f px around the photo: its mirror fading into the far field */
+        const int dy = y < 0 ? -y : (y > h - 1 ? y - (h - 1) : 0);
+        if (dy > f)
+            continue;
+        const uint8_t *mrow = photo + (Py_ssize_t)reflect101(y, h) * w * 4;
+        const float *am = wm + dy * (f + 1), *af = wf + dy * (f + 1), *aa = fade + dy * (f + 1);
+        for (int X = p - f; X < p + w + f; X++) {
+            const int x = X - p;
+            if (dy == 0 && x == 0) { /* inside the photo */
+                X = p + w - 1;
+                continue;
+            }
+            const int dx = x < 0 ? -x : (x > w - 1 ? x - (w - 1) : 0);
+            if (!(aa[dx] > 0.0f))
+                continue; /* the far field alone */
+            uint8_t *q = o + 4 * X;
+            px_store(q, px_mix(px_load4(mrow + 4 * (Py_ssize_t)mcol[X]), am[dx], px_load4(q), af[dx]));
+        }
+    }
+    PyMem_RawFree(rows);
+    PyMem_RawFree(cols);
+    PyMem_RawFree(ct);
+    return 0;
+}
+
+PyDoc_STRVAR(smooth_pad_doc,
+"smooth_pad(photo, h, w, far, fh, fw, p, f, out) -> None\n\n"
+"The ``smooth`` out-of-image fill of facesynth.render.source in one pass: out (uint8 (h + 2p, w + 2p, 4),\n"
+"BGRA) is the BGRA photo (h, w, 4) at (p, p), its reflect-101 mirror fading over the f px around it\n"
+"into `far` (uint8 (fh, fw, 3) BGR, the blurred small copy) scaled bilinearly to out's size, and\n"
+"that scaled copy beyond.");
+
+static PyObject *smooth_pad(PyObject *self, PyObject *args)
+{
+    Py_buffer photo, far, out;
+    int h, w, fh, fw, p, f;
+    if (!PyArg_ParseTuple(args, "y*iiy*iiiiw*", &photo, &h, &w, &far, &fh, &fw, &p, &f, &out))
+        return NULL;
+    PyObject *result = NULL;
+    if (h < 1 || w < 1 || fh < 1 || fw < 1 || p < 0 || f < 1 || f > p ||
+        photo.len != (Py_ssize_t)h * w * 4 || far.len != (Py_ssize_t)fh * fw * 3 ||
+        out.len != (Py_ssize_t)(h + 2 * p) * (w + 2 * p) * 4) {
+        PyErr_SetString(PyExc_ValueError, "facesynth._kernels.smooth_pad: buffer sizes do not match");
+        goto done;
+    }
+    int r;
+    Py_BEGIN_ALLOW_THREADS
+    r = smooth_pad_c(photo.buf, h, w, far.buf, fh, fw, p, f, out.buf);
+    Py_END_ALLOW_THREADS
+    if (r < 0)
+        PyErr_NoMemory();
+    else {
+        Py_INCREF(Py_None);
+        result = Py_None;
+    }
+done:
+    PyBuffer_Release(&photo);
+    PyBuffer_Release(&far);
+    PyBuffer_Release(&out);
+    return result;
+}
+
+/* d[i] += s[i] */
+static void add_u8_into(uint32_t *restrict d, const uint8_t *restrict s, Py_ssize_t n)
+{
+    for (Py_ssize_t i = 0; i < n; i++)
+        d[i] += s[i];
+}
+
+PyDoc_STRVAR(shrink_area_doc,
+"shrink_area(image, h, w, c, k, out) -> None\n\n"
+"out (uint8 (h // k, w // k, c)) = the means of the k x k blocks of the uint8 (h, w, c) image, rounded\n"
+"to nearest even: what cv2.resize(INTER_AREA) gives for an integer factor (its fast path).");
+
+static PyObject *shrink_area(PyObject *self, PyObject *args)
+{
+    Py_buffer img, out;
+    int h, w, c, k;
+    if (!PyArg_ParseTuple(args, "y*iiiiw*", &img, &h, &w, &c, &k, &out))
+        return NULL;
+    PyObject *result = NULL;
+    if (h < 1 || w < 1 || c < 1 || k < 1 || h < k || w < k || img.len != (Py_ssize_t)h * w * c ||
+        out.len != (Py_ssize_t)(h / k) * (w / k) * c) {
+        PyErr_SetString(PyExc_ValueError, "facesynth._kernels.shrink_area: buffer sizes do not match");
+        goto done;
+    }
+    const int oh = h / k, ow = w / k, rowlen = ow * k * c;
+    uint32_t *acc = PyMem_RawMalloc(sizeof(uint32_t) * (size_t)rowlen);
+    if (acc == NULL) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    Py_BEGIN_ALLOW_THREADS
+    const uint8_t *src = img.buf;
+    uint8_t *dst = out.buf;
+    const float scale = 1.0f / (float)(k * k);
+    for (int i = 0; i < oh; i++) {
+        memset(acc, 0, sizeof(uint32_t) * (size_t)rowlen);
+        for (int r = 0; r < k; r++) /* the block rows, summed over whole rows (vectorized) */
+            add_u8_into(acc, src + ((Py_ssize_t)i * k + r) * w * c, rowlen);
+        for (int j = 0; j < ow; j++)
+            for (int ch = 0; ch < c; ch++) {
+                uint32_t sum = 0;
+                for (int q = 0; q < k; q++)
+                    sum += acc[(j * k + q) * c + ch];
+                int v = round_even((float)sum * scale);
+                dst[((Py_ssize_t)i * ow + j) * c + ch] = (uint8_t)(v > 255 ? 255 : v);
+            }
+    }
+    Py_END_ALLOW_THREADS
+    PyMem_RawFree(acc);
+    Py_INCREF(Py_None);
+    result = Py_None;
+done:
+    PyBuffer_Release(&img);
+    PyBuffer_Release(&out);
+    return result;
+}
+
+static PyMethodDef methods[] = {
+    {"smooth_pad", smooth_pad, METH_VARARGS, smooth_pad_doc},
+    {"shrink_area", shrink_area, METH_VARARGS, shrink_area_doc},
+    {NULL, NULL, 0, NULL},
+};
+
+int fs_add_smooth_pad(PyObject *module)
+{
+    return PyModule_AddFunctions(module, methods);
+}
