@@ -3,18 +3,22 @@
 Each stage declares its section as ``{key: Field(...)}``; a command's schema is a dict
 ``{section: {key: Field}}``. `load_config` merges defaults < YAML file < ``--set`` overrides and
 rejects unknown keys, wrong types and missing required values *before* any work starts,
-naming the key, where it came from and what was expected.
+naming the key, where it came from and what was expected. `settings_class` turns a section into
+a typed, frozen `Settings` class for the code that reads it: the schema is the one place where
+a setting's default, type and checks are written.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
+import functools
 import hashlib
 import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, ClassVar, Mapping, Union
 
 import yaml
 
@@ -150,28 +154,80 @@ def load_config(schema: Schema, path: str | os.PathLike | None = None,
 
     for section, fields in schema.items():
         for key, f in fields.items():
-            value = cfg[section][key]
-            source = given.get((section, key), "default")
-            where = f"{section}.{key} (from {source})"
             if f.required and (section, key) not in given:
                 raise ConfigError(f"{section}.{key} is required: {f.help}")
-            if value is None:
-                if f.nullable or f.required is False and f.default is None:
-                    continue
-                raise ConfigError(f"{where}: must not be null; expected {_type_name(f.type)}")
-            if not _type_ok(value, f.type):
-                raise ConfigError(f"{where}: expected {_type_name(f.type)}, got {value!r} "
-                                  f"({type(value).__name__})")
-            if f.type is float or (isinstance(f.type, tuple) and float in f.type and int not in f.type):
-                if isinstance(value, int):
-                    cfg[section][key] = value = float(value)
-            if f.choices is not None and value not in f.choices:
-                raise ConfigError(f"{where}: {value!r} is not one of {', '.join(map(str, f.choices))}")
-            if f.check is not None:
-                err = f.check(value)
-                if err:
-                    raise ConfigError(f"{where}: {err}")
+            source = given.get((section, key), "default")
+            cfg[section][key] = checked(f, cfg[section][key], f"{section}.{key} (from {source})")
     return cfg
+
+
+def checked(f: Field, value: Any, where: str) -> Any:
+    """`value` validated against its field (null, type, choices, check) and typed (an integer
+    given for a float field becomes a float). Raises ConfigError starting with `where`."""
+    if value is None:
+        if f.nullable or f.required is False and f.default is None:
+            return None
+        raise ConfigError(f"{where}: must not be null; expected {_type_name(f.type)}")
+    if not _type_ok(value, f.type):
+        raise ConfigError(f"{where}: expected {_type_name(f.type)}, got {value!r} ({type(value).__name__})")
+    if f.type is float or (isinstance(f.type, tuple) and float in f.type and int not in f.type):
+        if isinstance(value, int):
+            value = float(value)
+    if f.choices is not None and value not in f.choices:
+        raise ConfigError(f"{where}: {value!r} is not one of {', '.join(map(str, f.choices))}")
+    if f.check is not None:
+        err = f.check(value)
+        if err:
+            raise ConfigError(f"{where}: {err}")
+    return value
+
+
+class Settings:
+    """One config section as a typed, frozen object. `settings_class` generates a subclass per
+    schema section, so its fields, defaults and checks are the schema's: one source for each.
+
+    `from_config` takes a section of a `load_config` result (or a partial section written in
+    code: the keys it does not give take their schema default) and refuses keys the schema does
+    not know; every value is checked as `load_config` checks it.
+    """
+
+    SECTION: ClassVar[str] = ""
+    FIELDS: ClassVar[Mapping[str, Field]] = {}
+
+    def __post_init__(self) -> None:
+        for key, f in self.FIELDS.items():
+            object.__setattr__(self, key, checked(f, getattr(self, key), f"{self.SECTION}.{key}"))
+
+    @classmethod
+    def from_config(cls, section: Mapping[str, Any] | None) -> Any:
+        values = dict(section or {})
+        unknown = [k for k in values if k not in cls.FIELDS]
+        if unknown:
+            raise ConfigError(f"unknown key {cls.SECTION}.{unknown[0]} (known keys in {cls.SECTION}: "
+                              f"{', '.join(cls.FIELDS)})")
+        return cls(**values)
+
+    def to_config(self) -> dict:
+        """The section as a plain dict of every key."""
+        return {k: getattr(self, k) for k in self.FIELDS}
+
+
+def settings_class(section: str, fields: Mapping[str, Field], name: str | None = None) -> type:
+    """A frozen dataclass (base `Settings`) with one field per key of a schema section: the key's
+    default (lists and mappings copied for each instance), type and checks."""
+    spec = []
+    for key, f in fields.items():
+        if isinstance(f.default, (list, dict)):
+            default = dataclasses.field(default_factory=functools.partial(copy.deepcopy, f.default))
+        else:
+            default = dataclasses.field(default=f.default)
+        ts = f.type if isinstance(f.type, tuple) else (f.type,)
+        spec.append((key, Union[ts + ((type(None),) if f.nullable else ())], default))
+    name = name or "".join(w.title() for w in section.replace("-", "_").split("_")) + "Settings"
+    return dataclasses.make_dataclass(name, spec, bases=(Settings,), frozen=True,
+                                      namespace={"SECTION": section, "FIELDS": dict(fields),
+                                                 "__doc__": f"The ``{section}`` section, typed:\n\n"
+                                                 + schema_help({section: fields})})
 
 
 def config_hash(section: Mapping[str, Any]) -> str:

@@ -13,9 +13,19 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .config import Field, settings_class
 from .errors import ItemError
 
 DEFAULT_MAX_PIXELS = 100_000_000  # refuse decompression bombs (e.g. a 30000x30000 PNG)
+
+# the ``image`` section of every stage that decodes images
+IMAGE_SCHEMA = {
+    "image": {
+        "max_pixels": Field(DEFAULT_MAX_PIXELS, int, "refuse images with more pixels than this "
+                            "(decompression bombs) as too_large", check=lambda v: None if v > 0 else "must be > 0"),
+    },
+}
+ImageSettings = settings_class("image", IMAGE_SCHEMA["image"])
 
 
 def _header(data: bytes) -> tuple[tuple[int, int] | None, bool, int]:

@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 
 from . import imageio, pts
-from .config import Field
+from .config import Field, settings_class
 from .errors import ConfigError, ItemError
 from .manifest import MANIFEST_FIELDS, Item, read_manifest
 from .paths import safe_join
@@ -69,10 +69,7 @@ SCHEMA = {
         "export": Field("none", str, "also write <out>/pts/<key>.pts 300-W files (1-based) with 'pts'",
                         choices=("none", "pts")),
     },
-    "image": {
-        "max_pixels": Field(imageio.DEFAULT_MAX_PIXELS, int, "refuse images with more pixels than this "
-                            "(decompression bombs) as too_large", check=lambda v: None if v > 0 else "must be > 0"),
-    },
+    **imageio.IMAGE_SCHEMA,
     "landmarks": {
         "detector": Field("dlib-hog", str, "first detector of the chain", choices=DETECTORS),
         "upsample": Field(0, int, "times the first detector upsamples the image (finds faces smaller than "
@@ -104,6 +101,8 @@ SCHEMA = {
                            ".pts with a { } block, 0 for x y rows and CSV", choices=("auto", 0, 1)),
     },
 }
+
+LandmarksSettings = settings_class("landmarks", SCHEMA["landmarks"])
 
 
 # --------------------------------------------------------------------------- detector chain
@@ -415,8 +414,7 @@ class FaceLandmarker:
     @classmethod
     def from_config(cls, section: dict, models: Models | None = None) -> "FaceLandmarker":
         """From a ``landmarks`` config section (missing keys take the schema defaults)."""
-        s = {k: f.default for k, f in SCHEMA["landmarks"].items()}
-        s.update(section)
+        s = LandmarksSettings.from_config(section).to_config()
         return cls(parse_chain(s), s["select"], s["min_face_size"], s["min_image_size"], s["box_scale"],
                    s["center_box_size"], s["file_format"], s["file_base"], models)
 
@@ -512,10 +510,9 @@ class LandmarkStage(Stage):
 
     def __init__(self, config: dict):
         super().__init__(config)
-        section = {k: f.default for k, f in SCHEMA["landmarks"].items()}
-        section.update(config.get("landmarks", {}))
+        section = LandmarksSettings.from_config(config.get("landmarks")).to_config()
         self.section = section
-        self.max_pixels = int(config.get("image", {}).get("max_pixels", imageio.DEFAULT_MAX_PIXELS))
+        self.max_pixels = imageio.ImageSettings.from_config(config.get("image")).max_pixels
         self.export = (config.get("io", {}).get("export") or "none")
         FaceLandmarker.from_config(section)  # reject a bad chain before any work starts
         self._landmarker: FaceLandmarker | None = None

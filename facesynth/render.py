@@ -26,7 +26,7 @@ import json
 import os
 import tarfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -35,10 +35,10 @@ import numpy as np
 from . import camera as cam_mod
 from . import functional as F
 from . import ibug, imageio
-from .config import Field, config_hash
+from .config import Field, config_hash, settings_class
 from .errors import ConfigError, ItemError, JobError
 from .manifest import MANIFEST_FIELDS, Item
-from .runner import Result, ShardWriter, Stage
+from .runner import Result, RunSettings, ShardWriter, Stage
 from .tables import LookupTable, load_index
 
 VIEW_ALIGNED = "aligned"
@@ -114,10 +114,7 @@ SCHEMA = {
         "preview": Field(0, int, "write preview.png: a contact sheet (input | aligned | each view) of the first "
                          "N rendered items", check=lambda v: None if 0 <= v <= 200 else "expected 0..200"),
     },
-    "image": {
-        "max_pixels": Field(imageio.DEFAULT_MAX_PIXELS, int, "refuse images with more pixels than this "
-                            "(decompression bombs) as too_large", check=_pos),
-    },
+    **imageio.IMAGE_SCHEMA,
     "render": {
         "targets": Field("near_view", (str, list), "target poses: 'near_view' (chosen from the input's |yaw| by "
                          "render.near_view) or a list of baked yaws / [yaw, pitch, roll]", check=_check_targets),
@@ -201,56 +198,8 @@ SCHEMA = {
 }
 
 
-@dataclass(frozen=True)
-class RenderSettings:
-    """The ``render`` section, typed (see SCHEMA for meanings)."""
-
-    targets: object = "near_view"
-    near_view: tuple = F.DEFAULT_NEAR_VIEW
-    shapes: object = field(default_factory=lambda: {"random": 1})
-    seed: int = 0
-    context: str = "head+background"
-    background: tuple = (0, 0, 0)
-    interpolation: str = "cubic"
-    kernel: str = "auto"
-    fill: str = "smooth"
-    fill_pad: float = 0.25
-    fill_fade: float = 0.1
-    fill_value: tuple = (127, 127, 127)
-    black_borders: bool = True
-    black_threshold: int = 10
-    symmetry: bool = True
-    symmetry_max_yaw: float = 0.0
-    symmetry_lo: float = 0.0
-    symmetry_hi: float = 0.3
-    symmetry_occlusion: bool = True
-    symmetry_occlusion_tol: float = 15.0
-    eye_feather: float = 3.0
-    destreak: bool = False
-    destreak_sigma: float = 6.0
-    flip: str = "auto"
-    focal: float = cam_mod.DEFAULT_FOCAL
-    focal_px: float | None = None
-    max_pose_error: float = cam_mod.DEFAULT_MAX_ERROR
-    refit_visible: bool = True
-    aligned: bool = True
-    aligned_size: int | None = None
-    aligned_scale: float = 1.0
-    size: int | None = None
-    crop: float = 1.0
-    format: str = "jpg"
-    quality: int = 95
-    writer: str = "files"
-    fsync: bool = False
-
-    @classmethod
-    def from_config(cls, section: dict) -> RenderSettings:
-        s = {k: f.default for k, f in SCHEMA["render"].items()}
-        s.update(section or {})
-        s["near_view"] = tuple(dict(r) for r in s["near_view"])
-        s["background"] = tuple(int(c) for c in s["background"])
-        s["fill_value"] = tuple(int(c) for c in s["fill_value"])
-        return cls(**{k: v for k, v in s.items() if k in cls.__dataclass_fields__})
+class RenderSettings(settings_class("render", SCHEMA["render"])):
+    """The ``render`` section, typed: generated from SCHEMA (the meaning of each key is there)."""
 
     @property
     def symmetry_params(self) -> F.SymmetryParams:
@@ -420,7 +369,8 @@ class Renderer:
     def source(self, image: np.ndarray) -> F.Source:
         """The input prepared for sampling with the configured fill."""
         s = self.settings
-        return F.prepare_source(image, s.interpolation, s.fill, s.fill_pad, s.fill_fade, s.fill_value,
+        fill_value = [int(c) for c in s.fill_value]  # whole grey levels (the schema takes any number 0..255)
+        return F.prepare_source(image, s.interpolation, s.fill, s.fill_pad, s.fill_fade, fill_value,
                                 s.black_borders, s.black_threshold, native=None if s.kernel == "auto" else False)
 
     # ----------------------------------------------------------------- one item
@@ -853,7 +803,8 @@ class RenderStage(Stage):
     def __init__(self, config: dict, landmark_index: LandmarkIndex | None = None):
         super().__init__(config)
         self.landmark_index = landmark_index
-        self.settings = RenderSettings.from_config(config.get("render", {}))
+        self.settings = RenderSettings.from_config(config.get("render"))
+        self.max_pixels = imageio.ImageSettings.from_config(config.get("image")).max_pixels
         self.renderer: Renderer | None = None
 
     def __getstate__(self):
@@ -869,8 +820,7 @@ class RenderStage(Stage):
         if self.renderer is None:
             self.setup_worker()
         s = self.settings
-        image = imageio.read_image(item.path, self.config.get("image", {}).get("max_pixels",
-                                                                               imageio.DEFAULT_MAX_PIXELS))
+        image = imageio.read_image(item.path, self.max_pixels)
         lm = item_landmarks(item, self.landmark_index)
         r = self.renderer.render(image, lm, item.key)
         ext = s.format
@@ -944,8 +894,8 @@ def _job_items(items: list[Item], run_cfg: dict) -> list[Item]:
     """The items of the shards this process will run (so the landmark index holds only those)."""
     from .shards import plan, shard_bounds
 
-    num_shards, todo = plan(len(items), run_cfg.get("num_shards"), run_cfg.get("shard_index"),
-                            run_cfg.get("shard_size") or 1000)
+    run = RunSettings.from_config(run_cfg)
+    num_shards, todo = plan(len(items), run.num_shards, run.shard_index, run.shard_size)
     bounds = shard_bounds(len(items), num_shards)
     return [it for i in todo for it in items[bounds[i][0]:bounds[i][1]]]
 
@@ -957,7 +907,7 @@ def run(cfg: dict, progress: bool = True) -> dict:
 
     io_cfg = cfg["io"]
     out = Path(io_cfg["out"])
-    settings = RenderSettings.from_config(cfg.get("render", {}))
+    settings = RenderSettings.from_config(cfg.get("render"))
     items = read_manifest(io_cfg["manifest"], io_cfg.get("root"))
     check_tables(io_cfg["tables"], settings)  # before any work; each worker loads them itself
     run_cfg = cfg.get("run", {})

@@ -43,7 +43,7 @@ from typing import Any, Iterable, Iterator
 
 from . import __version__
 from . import io as fio
-from .config import Field
+from .config import Field, settings_class
 from .errors import ConfigError, ItemError, JobError
 from .manifest import Item
 from .shards import plan, shard_bounds
@@ -68,6 +68,7 @@ RUN_SCHEMA = {
         "log_json": Field(False, bool, "structured JSON log lines on stderr (for cluster logs)"),
     }
 }
+RunSettings = settings_class("run", RUN_SCHEMA["run"])
 
 MIN_ITEMS_FOR_FAILURE_RATE = 20
 
@@ -518,8 +519,7 @@ def run_job(stage: Stage, items: list[Item], out_dir: str | os.PathLike, run_cfg
     Returns a JobSummary; item failures are counted, not raised. Raises ConfigError for a bad
     plan, JobError for system errors or a failure rate above ``run.max_failure_rate``.
     """
-    cfg = {k: f.default for k, f in RUN_SCHEMA["run"].items()}
-    cfg.update({k: v for k, v in (run_cfg or {}).items() if k in cfg})
+    cfg = RunSettings.from_config(run_cfg).to_config()
     out = Path(out_dir)
     log = _Log(bool(cfg["log_json"]), bool(cfg["quiet"]) or not progress)
     t0 = time.time()

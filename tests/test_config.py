@@ -95,3 +95,46 @@ def test_resolved_config_round_trip_and_hash(tmp_path):
     again = load_config(SCHEMA, p)
     assert again == cfg
     assert config_hash(cfg["render"]) == config_hash(dict(reversed(list(cfg["render"].items()))))
+
+
+def test_settings_class_is_the_schema_section():
+    """A generated settings class has the schema's keys, defaults and checks, and refuses a key
+    the schema does not know (it never drops one silently)."""
+    from facesynth.config import settings_class
+
+    S = settings_class("render", SCHEMA["render"])
+    s = S()
+    assert s.to_config() == {k: f.default for k, f in SCHEMA["render"].items()}
+    assert S.from_config({"size": 160}).size == 160 and S.from_config(None) == s
+    assert S.from_config({"alpha": 1}).alpha == 1.0 and isinstance(S.from_config({"alpha": 1}).alpha, float)
+    assert S().yaws is not S().yaws  # list defaults are not shared between instances
+    with pytest.raises(ConfigError, match=r"unknown key render.sise .*size"):
+        S.from_config({"sise": 3})
+    with pytest.raises(ConfigError, match="render.quality: must be 1..100"):
+        S(quality=0)
+    with pytest.raises(ConfigError, match="render.interpolation: 'nearest' is not one of cubic, linear"):
+        S.from_config({"interpolation": "nearest"})
+    cfg = load_config(SCHEMA, None, ["io.out=o", "render.size=100"])
+    assert S.from_config(cfg["render"]).to_config() == cfg["render"]
+
+
+@pytest.mark.parametrize("command", ["bake", "landmarks", "render", "train-features", "evaluate"])
+def test_shipped_config_file_is_the_schema_defaults(command):
+    """configs/<command>.yaml (the commented defaults users copy) names every key of the stage's
+    schema with exactly its default: the schema stays the one source of each default."""
+    from pathlib import Path
+
+    from facesynth import cli
+    from facesynth.config import defaults
+
+    spec = next(c for c in cli.COMMANDS if c[0] == command)
+    schema = cli._schema(*spec[1:3], spec[4])
+    path = Path(__file__).resolve().parents[1] / "configs" / f"{command}.yaml"
+    required = {k: "x" for k, f in schema["io"].items() if f.required}
+    cfg = load_config(schema, path, extra={"io": required})
+    want = defaults(schema)
+    want["io"].update(required)
+    assert cfg == want
+    file = load_yaml(path)
+    for section in set(schema) - {"io", "run"}:  # run options and paths mostly come from the command line
+        assert set(file[section]) == set(schema[section]), section
