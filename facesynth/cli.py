@@ -85,9 +85,11 @@ def _make_command(name: str, module_name: str, schema_attr: str, run_attr: str, 
     try:
         schema = _schema(module_name, schema_attr, uses_runner)
     except ImportError as e:  # keep the rest of the CLI usable if one stage's deps are broken
-        @click.command(name, help=f"{short}\n\nUnavailable: {e}")
+        why = str(e)  # `e` itself is unbound once the except block ends
+
+        @click.command(name, help=f"{short}\n\nUnavailable: {why}")
         def broken() -> None:
-            raise click.ClickException(f"{name} is unavailable: {e}")
+            raise click.ClickException(f"{name} is unavailable: {why}")
         return broken
 
     io_fields: dict[str, Field] = dict(schema.get("io", {}))

@@ -42,10 +42,10 @@ from .features import (
     extract_features,
     parse_views,
     pool_templates,
-    read_render_index,
 )
 from .io import atomic_write_bytes, atomic_write_text
 from .manifest import Item, read_manifest
+from .render.outputs import read_render_index
 from .protocols import (
     PairSet,
     TemplateSet,

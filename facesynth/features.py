@@ -23,7 +23,6 @@ pooling before the power step; we pool raw features and project the pooled vecto
 
 from __future__ import annotations
 
-import csv
 import fnmatch
 import hashlib
 import io
@@ -41,10 +40,11 @@ from .errors import ConfigError, ItemError, JobError
 from .imageio import read_image
 from .io import atomic_write_bytes
 from .manifest import Item
+from .render.outputs import VIEW_ALIGNED, OutputReader, read_render_index
 from .runner import Result, ShardWriter, Stage, run_job, shard_name
 
 REAL = "real"
-ALIGNED = "aligned"
+ALIGNED = VIEW_ALIGNED
 SPECIAL_TOKENS = ("real", "aligned", "renders", "all")
 
 
@@ -78,131 +78,6 @@ def needs_renders(tokens: Sequence[str]) -> bool:
 
 
 # --------------------------------------------------------------------------------------------
-# the render stage's index
-
-
-@dataclass
-class RenderIndex:
-    """Rendered views per key: ``by_key[key] = [(view, location), ...]``.
-
-    A location is an absolute file path (``files`` writer) or ``<absolute tar path>:<member>``
-    (``tar`` writer, as the render index writes it: ``render-XXXXX.tar:<member>``).
-    """
-
-    by_key: dict = field(default_factory=dict)
-    files: list = field(default_factory=list)
-
-    @property
-    def views(self) -> list[str]:
-        return sorted({v for rows in self.by_key.values() for v, _ in rows})
-
-    def __len__(self) -> int:
-        return sum(len(v) for v in self.by_key.values())
-
-
-PATH_COLUMNS = ("path", "output", "output_path", "file")
-TAR_SEP = ".tar:"
-
-
-def _index_csvs(folder: Path) -> list[Path]:
-    """The render index CSVs of a render folder: ``index-*.csv`` (what `facesynth render`
-    writes per shard), else any CSV below it whose header has key, view and a path column."""
-    top = sorted(folder.glob("index-*.csv"))
-    if top:
-        return top
-    out = []
-    for p in sorted(folder.rglob("*.csv")):
-        try:
-            with open(p, newline="", encoding="utf-8") as f:
-                header = next(csv.reader(f), [])
-        except (OSError, UnicodeDecodeError):
-            continue
-        cols = {h.strip().lower() for h in header}
-        if {"key", "view"} <= cols and cols & set(PATH_COLUMNS):
-            out.append(p)
-    return out
-
-
-def read_render_index(folders: str | os.PathLike | Sequence[str | os.PathLike] | None) -> RenderIndex:
-    """Read every index CSV of one or more render output folders.
-
-    Each row names a key, a view and the output (a path relative to the render folder, or a
-    ``render-XXXXX.tar:member`` of the tar writer). Raises ConfigError when a folder is missing
-    or holds no index, or when a path would leave its folder.
-    """
-    from .paths import safe_join
-
-    index = RenderIndex()
-    if folders is None:
-        return index
-    if isinstance(folders, (str, os.PathLike)):
-        folders = [folders]
-    for folder in folders:
-        root = Path(folder).absolute()
-        if not root.is_dir():
-            raise ConfigError(f"render folder {root} does not exist")
-        files = _index_csvs(root)
-        if not files:
-            raise ConfigError(f"render folder {root}: no index-XXXXX.csv (columns key, view, path) found; "
-                              "run `facesynth render --out` there first")
-        for p in files:
-            with open(p, newline="", encoding="utf-8") as f:
-                reader = csv.DictReader(f)
-                names = {n.strip().lower(): n for n in reader.fieldnames or []}
-                if not ({"key", "view"} <= set(names) and set(names) & set(PATH_COLUMNS)):
-                    raise ConfigError(f"{p}: not a render index (needs columns key, view, path)")
-                pcol = next(names[c] for c in PATH_COLUMNS if c in names)
-                kcol, vcol = names["key"], names["view"]
-                for row in reader:
-                    rel = (row.get(pcol) or "").strip()
-                    if not rel:
-                        continue
-                    try:
-                        if TAR_SEP in rel:
-                            tar, member = rel.split(TAR_SEP, 1)
-                            loc = f"{safe_join(root, tar + '.tar')}:{member}"
-                        else:
-                            loc = rel if os.path.isabs(rel) else str(safe_join(root, rel))
-                    except ValueError as e:
-                        raise ConfigError(f"{p}: {e}") from None
-                    index.by_key.setdefault(row[kcol], []).append((row[vcol], loc))
-            index.files.append(str(p))
-    for key, rows in index.by_key.items():  # deterministic order, one location per view
-        index.by_key[key] = sorted(dict(rows).items())
-    return index
-
-
-class RenderReader:
-    """Reads rendered views by location; tar shards are opened once and their members indexed."""
-
-    def __init__(self, max_pixels: int):
-        self.max_pixels = max_pixels
-        self._tars: dict[str, tuple] = {}
-
-    def read(self, loc: str) -> np.ndarray:
-        from .imageio import decode_image
-
-        if TAR_SEP not in loc:
-            return read_image(loc, self.max_pixels)
-        tar, member = loc.split(TAR_SEP, 1)
-        tar += ".tar"
-        if tar not in self._tars:
-            import tarfile
-
-            try:
-                tf = tarfile.open(tar)
-            except (OSError, tarfile.TarError) as e:
-                raise ItemError("missing_file", f"{tar}: cannot open ({e})") from None
-            self._tars[tar] = (tf, {m.name: m for m in tf.getmembers()})
-        tf, members = self._tars[tar]
-        m = members.get(member)
-        f = tf.extractfile(m) if m is not None else None
-        if f is None:
-            raise ItemError("missing_file", f"{tar}: no member {member}")
-        return decode_image(f.read(), f"{tar}:{member}", self.max_pixels)
-
-
-# --------------------------------------------------------------------------------------------
 # the stage
 
 
@@ -221,7 +96,7 @@ class FeatureStage(Stage):
 
         self._embedder = make_embedder(self.config["embed"])
         self._renders = read_render_index(self.config.get("render_dirs") or None)
-        self._reader = RenderReader(int(self.config["embed"].get("max_pixels", 100_000_000)))
+        self._reader = OutputReader()
 
     def process(self, item: Item) -> Result:
         ecfg = self.config["embed"]
@@ -240,7 +115,7 @@ class FeatureStage(Stage):
             if not view_matches(v, tokens):
                 continue
             try:
-                imgs.append(self._reader.read(p))
+                imgs.append(self._reader.read_image(p, max_px))
             except ItemError as e:  # a missing render only loses that view
                 failed[v] = e.code
                 continue

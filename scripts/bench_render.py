@@ -4,7 +4,7 @@ one and two workers, worker memory, and the CASIA-WebFace projection. Prints mea
 
     python scripts/bench_render.py [--tables ../tables] [--landmarks ../lfw-landmarks] [--images 700]
 
-Render-only (paper Table I: pose estimation excluded) times `functional.render_view` per view
+Render-only (paper Table I: pose estimation excluded) times `render.warp.render_view` per view
 at 224x224 — projection of the table with K^I[R|t] + one cv2.remap + composition — on ~3 views
 per image; the per-image input preparation (out-of-image fill) is timed separately and also
 shown amortised per view. OpenCV runs single-threaded. The machine is shared: the script prints
@@ -30,8 +30,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from facesynth import functional as F
 from facesynth import imageio, render
+from facesynth.render import destreak, native, source, targets, warp
 
 CASIA_IMAGES = 494_414
 PAPER_CORE_HOURS = 384.0  # 4 h on 96 cores (paper Sec. VI-A)
@@ -91,11 +91,11 @@ def stats(ms: list[float]) -> str:
 def render_only(tables_dir: Path, data, repeats: int = 1) -> None:
     print("\n== render-only, 224x224, one core (pose estimation excluded) ==")
     for _, path, _ in data[:40]:  # warm-up (allocator, caches): the first images are not timed
-        src = F.prepare_source(imageio.read_image(path))
+        src = source.prepare_source(imageio.read_image(path))
         src.image, src.base, src.base4, src.image4
-    fused = F.kernel_available()
-    print(f"fused cubic kernel (facesynth._kernels): "
-          f"{'in use, ' + F.kernel_isas()[-1] if fused else 'not available: OpenCV'}")
+    fused = native.available("sampling")
+    print(f"fused cubic kernel (facesynth.render._kernels): "
+          f"{'in use, ' + native.sampler_isas()[-1] if fused else 'not available: OpenCV'}")
     variants = [
         ("head+background, bicubic", dict(context="head+background", interpolation="cubic"), False),
         ("head+background, bicubic, OpenCV", dict(context="head+background", interpolation="cubic",
@@ -115,22 +115,22 @@ def render_only(tables_dir: Path, data, repeats: int = 1) -> None:
         for key, path, lm in data:
             img = imageio.read_image(path)
             try:
-                cam0 = r.fit_frontal(lm, r.shapes[0], r.intrinsics(img.shape[1], img.shape[0]))
-                if F.should_flip(cam0.yaw, r.baked_side):
-                    img, lm = F.flip_input(img, lm)
+                cam0 = r.fitter.frontal(lm, r.shapes[0], r.intrinsics(img.shape[1], img.shape[0]))
+                if source.should_flip(cam0.yaw, r.baked_side):
+                    img, lm = source.flip_input(img, lm)
                 K = r.intrinsics(img.shape[1], img.shape[0])
                 t0 = time.perf_counter()
                 src = r.source(img)
                 # the sampling copies and the padded copy for samples outside the photo (built
                 # lazily in a real run, when a view needs them)
-                if F._use_kernel(s.kernel, s.interpolation, src):
+                if warp.uses_fused_sampler(s.kernel, s.interpolation, src):
                     src.base4, src.image4
                 else:
                     src.base, src.image
                 prep.append((time.perf_counter() - t0) * 1e3)
                 for pose in r.targets(0.0):
-                    shape = render.choose_shapes(key, render.pose_name(*pose), r.shapes, s.shapes, s.seed)[0]
-                    cam = r.fit(lm, shape, K)
+                    shape = targets.choose_shapes(key, targets.pose_name(*pose), r.shapes, s.shapes, s.seed)[0]
+                    cam = r.fitter.fit(lm, shape, K)
                     jobs.append((src, cam.P, cam.center, r.tables[pose][shape]))
             except Exception:
                 continue
@@ -139,8 +139,7 @@ def render_only(tables_dir: Path, data, repeats: int = 1) -> None:
             # the floor: one bare cv2.remap per view with the same (precomputed) maps and source
             floor, fcpu = [], []
             for src, P, C, t in jobs:
-                img, maps, border, value = F.sampling_maps(src, F.project_table(t.warps[s.context],
-                                                                                np.float32(P)))
+                img, maps, border, value = warp.sampling_maps(src, t.warps[s.context], np.float32(P))
                 a, b = time.perf_counter(), time.thread_time()
                 cv2.remap(img, maps, None, cv2.INTER_CUBIC, borderMode=border, borderValue=value)
                 fcpu.append((time.thread_time() - b) * 1e3)
@@ -150,12 +149,12 @@ def render_only(tables_dir: Path, data, repeats: int = 1) -> None:
         times, cpus = [], []
         c0 = time.process_time()
         w0 = time.perf_counter()
-        ds = F.DestreakParams(sigma=s.destreak_sigma) if s.destreak else None
+        ds = destreak.DestreakParams(sigma=s.destreak_sigma) if s.destreak else None
         for _ in range(repeats):
             for src, P, C, t in jobs:
                 a, b = time.perf_counter(), time.thread_time()
-                F.render_view(src, P, t, s.context, s.interpolation, s.background, symmetry=sp, cam_center=C,
-                              destreak_params=ds, kernel=s.kernel)
+                warp.render_view(src, P, t, s.context, s.interpolation, s.background, symmetry=sp, cam_center=C,
+                                 destreak_params=ds, kernel=s.kernel)
                 cpus.append((time.thread_time() - b) * 1e3)
                 times.append((time.perf_counter() - a) * 1e3)
         wall = time.perf_counter() - w0

@@ -29,7 +29,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "scripts"))
 
-from facesynth import camera, ibug, imageio, render
+from facesynth import ibug, imageio, render
+from facesynth.render import camera
 
 
 class Dlib:

@@ -119,7 +119,7 @@ def test_target_camera_conventions():
 
 
 def test_angles_match_pose_estimation():
-    camera = pytest.importorskip("facesynth.camera")
+    camera = pytest.importorskip("facesynth.render.camera")
     for pose in [(0, 0, 0), (22, 0, 0), (75, 10, -5), (-40, -15, 20)]:
         R = bake.pose_rotation(*pose)
         assert np.allclose(R, camera.rotation_from_angles(*pose))

@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from facesynth import camera, ibug
+from facesynth import ibug
+from facesynth.render import camera
+from facesynth.render.native import available
 from facesynth.errors import ItemError
 
 
@@ -65,7 +67,7 @@ def test_estimate_camera_recovers_a_known_pose(L3, pose):
     assert np.allclose(cam.center, -R.T @ t, atol=60)  # depth is the least constrained
 
 
-@pytest.mark.skipif(not camera.native_refinement_available(), reason="facesynth's C kernels are not built (no compiler at install)")
+@pytest.mark.skipif(not available("pose"), reason="facesynth's C kernels are not built (no compiler at install)")
 @pytest.mark.parametrize("pose", [(0, 0, 0), (30, -8, 4), (-65, 12, -10)])
 def test_native_pose_refinement_reaches_the_opencv_optimum(L3, pose):
     """The C refinement minimizes the same reprojection error as cv2.solvePnPRefineLM: from the
@@ -77,7 +79,7 @@ def test_native_pose_refinement_reaches_the_opencv_optimum(L3, pose):
     noisy = q[ok] + np.random.default_rng(1).normal(0, 0.5, (ok.sum(), 2))
     R0 = camera.rotation_from_angles(pose[0] + 6, pose[1] - 4, pose[2] + 3)
     t0 = t + np.array([4.0, -3.0, 40.0])
-    fits = {native: camera.refine_pose(L3[ok], noisy, K, R0, t0, native=native) for native in (True, False)}
+    fits = {c: camera.refine_pose(L3[ok], noisy, K, R0, t0, kernel="auto" if c else "opencv") for c in (True, False)}
 
     def cost(Rt):
         c = camera.Camera(K=K, R=Rt[0], t=Rt[1])
@@ -92,15 +94,15 @@ def test_native_pose_refinement_reaches_the_opencv_optimum(L3, pose):
         assert abs(fits[native][2] - np.linalg.norm((pa if native else pb) - noisy, axis=1).mean()) < 1e-6
 
 
-@pytest.mark.skipif(not camera.native_refinement_available(), reason="facesynth's C kernels are not built (no compiler at install)")
+@pytest.mark.skipif(not available("pose"), reason="facesynth's C kernels are not built (no compiler at install)")
 def test_unrefined_error_and_given_scale_are_the_same_numbers(L3):
     """The SQPnP pose's error (no LM) computed in C equals OpenCV's projectPoints; passing
     the landmark scale (what the renderer does once per image) gives the same camera."""
     K = camera.intrinsics(320, 320)
     q, _, _ = project(L3, 25, -5, 3, K)
     q = q + np.random.default_rng(2).normal(0, 0.8, q.shape)
-    a = camera.estimate_camera(q, L3, K, refine=False, native=True)
-    b = camera.estimate_camera(q, L3, K, refine=False, native=False)
+    a = camera.estimate_camera(q, L3, K, refine=False, kernel="auto")
+    b = camera.estimate_camera(q, L3, K, refine=False, kernel="opencv")
     assert np.allclose(a.R, b.R) and a.error > 0 and abs(a.error - b.error) < 1e-9 * b.error
     c = camera.estimate_camera(q, L3, K, scale=camera.landmark_scale(q))
     d = camera.estimate_camera(q, L3, K)

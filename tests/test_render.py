@@ -21,10 +21,10 @@ import cv2
 import numpy as np
 import pytest
 
-from facesynth import camera, pts, render
-from facesynth import functional as F
+from facesynth import pts, render
 from facesynth.config import load_config
 from facesynth.imageio import decode_image
+from facesynth.render import camera, native, targets
 from facesynth.runner import RUN_SCHEMA
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -147,7 +147,7 @@ def test_near_view_choice_next_to_a_rule_bound(scene, tables_dir, yaw, n_views):
     r = render.Renderer.from_folder(tables_dir)
     img, lm = photo(scene, yaw)
     out = r.render(img, lm, "k")
-    want = F.near_view_targets(abs(out.camera.yaw), [p[0] for p in r.poses])
+    want = targets.near_view_targets(abs(out.camera.yaw), [p[0] for p in r.poses])
     assert [v.pose[0] for v in out.views if v.pose] == want and len(out.views) == n_views
 
 
@@ -170,20 +170,20 @@ def test_versions_record_which_kernels_render(tables_dir):
     ocv = render.RenderStage({"io": {"tables": str(tables_dir)}, "render": {"kernel": "opencv"}}).versions()
     keys = ("render_sampling", "render_pose_refinement", "render_soft_symmetry", "render_input_prep")
     assert all(ocv[k] == "opencv" for k in keys)
-    assert auto["render_input_prep"] == ("native" if F.prep_native_available() else "opencv")
-    assert auto["render_soft_symmetry"] == ("native" if F.symmetry_native_available() else "opencv")
-    assert auto["render_pose_refinement"] == ("native" if camera.native_refinement_available() else "opencv")
-    assert auto["render_sampling"].startswith("fused-") == F.kernel_available()
+    assert auto["render_input_prep"] == ("native" if native.available("prep") else "opencv")
+    assert auto["render_soft_symmetry"] == ("native" if native.available("symmetry") else "opencv")
+    assert auto["render_pose_refinement"] == ("native" if native.available("pose") else "opencv")
+    assert auto["render_sampling"].startswith("fused-") == native.available("sampling")
     assert auto["tables_index_sha256"] and auto["render_config_hash"] != ocv["render_config_hash"]
 
 
 def test_shape_choice_is_deterministic(tables_dir):
-    a = render.choose_shapes("Aaron/0001", "yaw40", list(range(10)), {"random": 1}, 0)
-    assert a == render.choose_shapes("Aaron/0001", "yaw40", list(range(10)), {"random": 1}, 0)
-    picks = {tuple(render.choose_shapes(f"k{i}", "yaw40", list(range(10)), {"random": 1}, 0)) for i in range(60)}
+    a = targets.choose_shapes("Aaron/0001", "yaw40", list(range(10)), {"random": 1}, 0)
+    assert a == targets.choose_shapes("Aaron/0001", "yaw40", list(range(10)), {"random": 1}, 0)
+    picks = {tuple(targets.choose_shapes(f"k{i}", "yaw40", list(range(10)), {"random": 1}, 0)) for i in range(60)}
     assert len(picks) >= 6  # spread over the shapes
-    assert render.choose_shapes("k", "v", [0, 1, 2], "all", 0) == [0, 1, 2]
-    two = render.choose_shapes("k", "v", list(range(10)), {"random": 2}, 5)
+    assert targets.choose_shapes("k", "v", [0, 1, 2], "all", 0) == [0, 1, 2]
+    two = targets.choose_shapes("k", "v", list(range(10)), {"random": 2}, 5)
     assert len(set(two)) == 2
     r = render.Renderer.from_folder(tables_dir, render.RenderSettings(targets=[0, 40], shapes="all",
                                                                        aligned=False))

@@ -1,4 +1,5 @@
-"""Input camera of a face photo (paper Sec. III-B): fixed intrinsics K^I, pose by PnP.
+"""Input camera of a face photo (paper Sec. III-B): fixed intrinsics K^I, pose by PnP, and the
+fits the render needs per generic shape (`PoseFitter`) and after mirroring the photo (`mirrored`).
 
 Conventions: OpenCV pinhole camera (x right, y down, z forward, pixel centres at integer
 coordinates); 3D points in the model frame of the tables (mm, y up, face looking towards +z).
@@ -15,18 +16,14 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from . import ibug
-from .errors import ItemError
-
-try:  # optional native kernels (setup.py); OpenCV's solvePnPRefineLM otherwise
-    from . import _kernels
-except ImportError:  # pragma: no cover - depends on the build
-    _kernels = None
+from .. import ibug
+from ..errors import ItemError
+from . import native
 
 # Frontal camera looking at the face: model (y up, face towards +z) -> OpenCV camera axes.
 _R_FRONT = np.diag([1.0, -1.0, -1.0])
 
-DEFAULT_FOCAL = 3.0  # x max(image width, height): measured on LFW, see README and bench_render_quality.py --focal-sweep
+DEFAULT_FOCAL = 3.0  # x max(image width, height): measured on LFW (bench_render_quality.py --focal-sweep)
 # bad_pose_fit bound on the mean reprojection error / inter-ocular distance. LFW View 1 with dlib
 # landmarks: median 0.045, p99 0.10, wide-open mouths (the generic shapes are neutral) up to
 # 0.16; scrambled or inconsistent landmarks ~0.5-1.
@@ -134,31 +131,26 @@ def fit_mask(landmarks2d: np.ndarray, landmarks3d: np.ndarray, visible: np.ndarr
     return ok
 
 
-def native_refinement_available() -> bool:
-    """Whether facesynth's C pose refinement (facesynth._kernels) is built."""
-    return _kernels is not None
-
-
 def refine_pose(points3d: np.ndarray, points2d: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
-                native: bool = True, iterations: int = 100) -> tuple[np.ndarray, np.ndarray, float]:
+                kernel: str = "auto", iterations: int = 100) -> tuple[np.ndarray, np.ndarray, float]:
     """Levenberg-Marquardt refinement of a pose on the squared reprojection error.
 
     Args:
         points3d: float (N, 3) model points (mm); points2d: float (N, 2) their pixels.
         K: (3, 3) intrinsics; R: (3, 3), t: (3,) the starting pose.
-        native: use facesynth's C refinement when built (same objective as
-            cv2.solvePnPRefineLM, ~15x cheaper for 50 landmarks), else OpenCV's.
-        iterations: at most this many LM steps (native); 0 = no refinement, only the error.
+        kernel: ``auto`` = facesynth's C refinement where built (the objective of
+            cv2.solvePnPRefineLM, without its per-call overhead), ``opencv`` = OpenCV's.
+        iterations: at most this many LM steps (C); 0 = no refinement, only the error.
     Returns:
         (R, t, error): float64 (3, 3) and (3,), and the mean reprojection error (pixels).
     """
     X = np.ascontiguousarray(points3d, np.float64).reshape(-1, 3)
     x = np.ascontiguousarray(points2d, np.float64).reshape(-1, 2)
-    if native and _kernels is not None:
+    if native.use(kernel, "pose"):
         R = np.array(R, np.float64, order="C")
         t = np.array(t, np.float64).reshape(3).copy()
         k = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.float64)
-        _, err = _kernels.refine_pose(X, x, k, R, t, int(iterations), 1e-10)
+        err = native.refine_pose(X, x, k, R, t, iterations, 1e-10)  # R, t refined in place
         return R, t, err
     K = np.asarray(K, np.float64)
     if iterations <= 0:
@@ -188,7 +180,7 @@ def _mean_error(X: np.ndarray, x: np.ndarray, K: np.ndarray, rvec: np.ndarray, t
 
 def estimate_camera(landmarks2d: np.ndarray, table_or_landmarks3d, K: np.ndarray,
                     visible: np.ndarray | None = None, max_error: float | None = None,
-                    guess: Camera | None = None, refine: bool = True, native: bool = True,
+                    guess: Camera | None = None, refine: bool = True, kernel: str = "auto",
                     scale: float | None = None) -> Camera:
     """Fit R, t of the input camera with fixed intrinsics (paper Sec. III-B).
 
@@ -205,7 +197,7 @@ def estimate_camera(landmarks2d: np.ndarray, table_or_landmarks3d, K: np.ndarray
         refine: run the LM refinement (minimizing the reprojection error); False gives the
             global SQPnP solution alone (enough to tell the face's side and to start the LM fit
             of each shape from).
-        native: LM with facesynth's C refinement when built (`refine_pose`), else OpenCV's.
+        kernel: the LM refinement's (`refine_pose`).
         scale: `landmark_scale(landmarks2d)` when already at hand (one image fits several
             shapes to the same landmarks).
     Returns:
@@ -240,9 +232,9 @@ def estimate_camera(landmarks2d: np.ndarray, table_or_landmarks3d, K: np.ndarray
         R, t = cv2.Rodrigues(rvec)[0], tvec.reshape(3)
         err_px = None
     if refine or guess is not None:
-        R, t, err_px = refine_pose(obj, img, K, R, t, native)
+        R, t, err_px = refine_pose(obj, img, K, R, t, kernel)
     if err_px is None:  # the SQPnP pose as it is: its error alone
-        err_px = refine_pose(obj, img, K, R, t, native, iterations=0)[2]
+        err_px = refine_pose(obj, img, K, R, t, kernel, iterations=0)[2]
     cam = Camera(K=K, R=R, t=t, n_points=n)
     cam.error = err_px / (landmark_scale(L2) if scale is None else scale)
     cam.yaw, cam.pitch, cam.roll = pose_angles(R)
@@ -260,3 +252,73 @@ def check_camera(cam: Camera, points3d: np.ndarray, max_error: float) -> None:
     if not np.isfinite(cam.error) or cam.error > max_error:
         raise ItemError("bad_pose_fit", f"landmark reprojection error {cam.error:.3f} x inter-ocular "
                         f"distance exceeds render.max_pose_error = {max_error}")
+
+
+def mirrored(cam: Camera) -> Camera:
+    """The camera that sees the mirrored photo of a (nearly) symmetric head as `cam` sees the
+    photo: R' = Fx R Fx, t' = Fx t (Fx = diag(-1, 1, 1)); its pose angles set, error and points
+    not (a start for a fit, not a fit)."""
+    fx = np.diag([-1.0, 1.0, 1.0])
+    out = Camera(K=cam.K, R=fx @ cam.R @ fx, t=fx @ cam.t)
+    out.yaw, out.pitch, out.roll = pose_angles(out.R)
+    return out
+
+
+class PoseFitter:
+    """Input cameras for each generic shape of a set of baked views.
+
+    Args:
+        views: shape index -> its views, frontal-most first: objects with ``landmarks3d``,
+            ``landmarks_visible``, ``yaw`` and ``pitch`` (the render's prepared tables).
+        refit_visible: refit on the landmarks seen by the view nearest the first estimate (drops
+            the far-side points of turned faces); else always those of the frontal-most view.
+        max_error: `check_camera` bound of `fit` (``render.max_pose_error``).
+        kernel: the LM refinement's (`refine_pose`).
+    """
+
+    def __init__(self, views: dict, refit_visible: bool = True, max_error: float = DEFAULT_MAX_ERROR,
+                 kernel: str = "auto"):
+        self.views = views
+        self.refit_visible = refit_visible
+        self.max_error = max_error
+        self.kernel = kernel
+        # per shape: float (M, 3) its landmarks with a fixed 3D point (all but the jaw)
+        self.fixed_landmarks = {s: v[0].landmarks3d[np.isfinite(v[0].landmarks3d).all(1)] for s, v in views.items()}
+
+    def frontal(self, landmarks: np.ndarray, shape: int, K: np.ndarray, refine: bool = True,
+                scale: float | None = None) -> Camera:
+        """PnP from scratch on the landmarks the shape's frontal-most view sees (no checks);
+        `refine=False`: the SQPnP solution without LM refinement."""
+        t = self.views[shape][0]
+        return estimate_camera(landmarks, t.landmarks3d, K, visible=t.landmarks_visible, refine=refine,
+                               kernel=self.kernel, scale=scale)
+
+    def fit(self, landmarks: np.ndarray, shape: int, K: np.ndarray, guess: Camera | None = None,
+            scale: float | None = None) -> Camera:
+        """Input camera for `shape`.
+
+        From scratch: PnP on the landmarks its frontal-most view sees, then (refit_visible) LM
+        again on those seen by its view nearest the estimated pose. From a `guess` (the fit of
+        another shape to the same landmarks): one LM refinement on the landmarks seen by the
+        view nearest the guessed pose. `scale`: `landmark_scale(landmarks)` when at hand.
+        Raises ItemError ``bad_pose_fit`` (`max_error`).
+        """
+        tabs = self.views[shape]
+
+        def nearest(c):
+            if not self.refit_visible:
+                return tabs[0]
+            return min(tabs, key=lambda t: abs(t.yaw - c.yaw) + abs(t.pitch - c.pitch))
+
+        if guess is not None:
+            near = nearest(guess)
+            cam = estimate_camera(landmarks, near.landmarks3d, K, visible=near.landmarks_visible, guess=guess,
+                                  kernel=self.kernel, scale=scale)
+        else:
+            cam = self.frontal(landmarks, shape, K, scale=scale)
+            near = nearest(cam)
+            if not np.array_equal(near.landmarks_visible, tabs[0].landmarks_visible):
+                cam = estimate_camera(landmarks, near.landmarks3d, K, visible=near.landmarks_visible,
+                                      kernel=self.kernel, guess=cam, scale=scale)
+        check_camera(cam, self.fixed_landmarks[shape], self.max_error)
+        return cam

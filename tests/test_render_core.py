@@ -1,5 +1,6 @@
-"""The pure render core on a synthetic head (no download): round trip through a known camera,
-projection, fills, soft symmetry and its eye mask, in-plane alignment, target choice."""
+"""The render's functional core (facesynth.render: source, prepared, warp, symmetry, aligned, ...)
+on a synthetic head (no download): round trip through a known camera, projection, fills, soft
+symmetry and its eye mask, in-plane alignment, target choice."""
 
 from __future__ import annotations
 
@@ -7,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from facesynth import camera, ibug
-from facesynth import functional as F
+from facesynth import ibug
+from facesynth.render import aligned, camera, destreak, native, prepared, source, stage, symmetry, targets, warp
 from facesynth.tables import REGION_FACE
 
 IN_SIZE = 320
@@ -70,30 +71,31 @@ def test_round_trip_through_a_known_camera(scene, frontal):
     """Photo at yaw 25: the pose comes back within 2 deg and the frontal render matches a
     direct frontal render of the same texture on the face pixels the photo shows."""
     t_in, img, lm = input_view(scene, 25.0, 4.0)
-    pt = F.prepare_table(frontal)
+    pt = prepared.prepare_table(frontal)
     cam = camera.estimate_camera(lm, frontal, t_in.K, max_error=0.05)
     assert abs(cam.yaw - 25.0) < 2.0 and abs(cam.pitch - 4.0) < 2.0 and abs(cam.roll) < 2.0
-    src = F.prepare_source(img, "cubic")
-    out = F.render_view(src, cam.P, pt, "head+background", "cubic")
+    src = source.prepare_source(img, "cubic")
+    out = warp.render_view(src, cam.P, pt, "head+background", "cubic")
     direct = texture(frontal.U)
     mask = (frontal.region == REGION_FACE) & visible_in(t_in, frontal.U)
     assert mask.sum() > 5000
     assert psnr(out, direct, mask) > 32.0
-    lin = F.render_view(F.prepare_source(img, "linear"), cam.P, pt, "head+background", "linear")
+    lin = warp.render_view(source.prepare_source(img, "linear"), cam.P, pt, "head+background", "linear")
     assert psnr(lin, direct, mask) > 30.0
-    ocv = F.render_view(F.prepare_source(img, "cubic"), cam.P, pt, "head+background", "cubic", kernel="opencv")
+    ocv = warp.render_view(source.prepare_source(img, "cubic"), cam.P, pt, "head+background", "cubic",
+                           kernel="opencv")
     assert psnr(ocv, direct, mask) > 32.0
 
 
-needs_kernel = pytest.mark.skipif(not F.kernel_available(),
-                                  reason="the fused kernel facesynth._kernels is not built or this CPU lacks AVX2/FMA")
+needs_kernel = pytest.mark.skipif(not native.available("sampling"), reason="the fused kernel (facesynth.render."
+                                  "_kernels) is not built or this CPU lacks AVX2/FMA")
 
 
-@pytest.fixture(params=F.kernel_isas() or ["none"])
+@pytest.fixture(params=native.sampler_isas() or ["none"])
 def each_isa(request, monkeypatch):
     """Runs a kernel test once per variant of the fused kernel this CPU has (AVX2, AVX-512)."""
     if request.param != "none":
-        monkeypatch.setattr(F, "kernel_isa", {v: k for k, v in F.KERNEL_ISAS.items()}[request.param])
+        monkeypatch.setattr(native, "sampler_isa", {v: k for k, v in native.SAMPLER_ISAS.items()}[request.param])
     return request.param
 
 
@@ -106,7 +108,7 @@ def test_fused_kernel_matches_opencv(scene, frontal, fill, each_isa):
     t_in, img, lm = input_view(scene, 25.0, 4.0)
     rng = np.random.default_rng(1)
     img = cv2.add(img, rng.integers(0, 40, img.shape, np.uint8))  # high frequencies: taps matter
-    pt = F.prepare_table(frontal)
+    pt = prepared.prepare_table(frontal)
     for crop in (None, (90, 230)):
         photo, lm_c, K = img, lm, t_in.K.copy()
         if crop:
@@ -115,17 +117,18 @@ def test_fused_kernel_matches_opencv(scene, frontal, fill, each_isa):
         cam = camera.estimate_camera(lm_c, frontal, K)
         views = {}
         for kernel in ("auto", "opencv"):
-            src = F.prepare_source(photo, fill=fill, fill_value=(255, 0, 255))
-            views[kernel] = (F.render_view(src, cam.P, pt, kernel=kernel),
-                             F.align_inplane(src, lm_c, 160, kernel=kernel)[0])
+            src = source.prepare_source(photo, fill=fill, fill_value=(255, 0, 255))
+            views[kernel] = (warp.render_view(src, cam.P, pt, kernel=kernel),
+                             aligned.align_inplane(src, lm_c, 160, kernel=kernel)[0])
         for a, b in zip(views["auto"], views["opencv"]):
             d = np.abs(a.astype(int) - b)
             assert d.max() <= 1 and (d > 0).mean() < 0.05
-    src = F.prepare_source(img, fill="reflect")
-    assert not F._use_kernel("auto", "cubic", src) and not F._use_kernel("auto", "linear", F.prepare_source(img))
-    tiny = F.prepare_source(img[:3, :3].copy())  # a photo smaller than a cubic footprint: OpenCV
-    assert not F._use_kernel("auto", "cubic", tiny)
-    assert F.render_view(tiny, cam.P, pt).shape == (224, 224, 3)
+    src = source.prepare_source(img, fill="reflect")
+    assert not warp.uses_fused_sampler("auto", "cubic", src) and not warp.uses_fused_sampler(
+        "auto", "linear", source.prepare_source(img))
+    tiny = source.prepare_source(img[:3, :3].copy())  # a photo smaller than a cubic footprint: OpenCV
+    assert not warp.uses_fused_sampler("auto", "cubic", tiny)
+    assert warp.render_view(tiny, cam.P, pt).shape == (224, 224, 3)
 
 
 @needs_kernel
@@ -135,11 +138,11 @@ def test_fused_kernel_inside_the_photo_the_padded_copy_and_beyond(fill, each_isa
     what cv2.remap gives on the padded copy with border replicate, to within one grey level."""
     rng = np.random.default_rng(3)
     photo = cv2.GaussianBlur(rng.integers(0, 256, (40, 52, 3), np.uint8), (3, 3), 0)
-    src = F.prepare_source(photo, fill=fill, black_borders=False)
+    src = source.prepare_source(photo, fill=fill, black_borders=False)
     ys, xs = np.mgrid[-70:110:0.73, -80:130:0.81].astype(np.float32)
     U = np.stack([xs, ys, np.ones_like(xs)])  # (3, h, w): with M = [I | 0] a point is its position
     M = np.hstack([np.eye(3), np.zeros((3, 1))])
-    got = F.sample_cubic(src, U, M)
+    got = warp.sample_cubic(src, U, M)
     p = src.pad
     ref = cv2.remap(src.image, xs + p, ys + p, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
     ref = np.clip(np.rint(ref), 0, 255).astype(np.uint8)
@@ -148,40 +151,40 @@ def test_fused_kernel_inside_the_photo_the_padded_copy_and_beyond(fill, each_isa
 
 
 @needs_kernel
-@pytest.mark.skipif(len(F.kernel_isas()) < 2, reason="this CPU runs one variant of the fused kernel only")
+@pytest.mark.skipif(len(native.sampler_isas()) < 2, reason="this CPU runs one variant of the fused kernel only")
 def test_fused_kernel_variants_are_bit_identical(scene, frontal, monkeypatch):
     t_in, img, lm = input_view(scene, 30.0, 5.0)
     img = cv2.add(img, np.random.default_rng(2).integers(0, 40, img.shape, np.uint8))
-    pt = F.prepare_table(frontal)
+    pt = prepared.prepare_table(frontal)
     crop, K = img[80:240, 80:240].copy(), t_in.K.copy()
     K[:2, 2] -= 80
     cam = camera.estimate_camera(lm - 80, frontal, K)
     views = []
-    for level in F.KERNEL_ISAS:
-        monkeypatch.setattr(F, "kernel_isa", level)
-        views.append(F.render_view(F.prepare_source(crop), cam.P, pt))
+    for level in native.SAMPLER_ISAS:
+        monkeypatch.setattr(native, "sampler_isa", level)
+        views.append(warp.render_view(source.prepare_source(crop), cam.P, pt))
     assert np.array_equal(views[0], views[1])
 
 
 @needs_kernel
 def test_fused_kernel_builds_the_padded_copy_only_when_needed(scene, frontal):
     t_in, img, lm = input_view(scene, 0.0)
-    pt = F.prepare_table(frontal)
+    pt = prepared.prepare_table(frontal)
     cam = camera.estimate_camera(lm, frontal, t_in.K)
-    src = F.prepare_source(img)
-    F.render_view(src, cam.P, pt)  # the whole 320 px photo: every sample inside it
-    F.align_inplane(src, lm, 64, scale=2.0)
+    src = source.prepare_source(img)
+    warp.render_view(src, cam.P, pt)  # the whole 320 px photo: every sample inside it
+    aligned.align_inplane(src, lm, 64, scale=2.0)
     assert not src.padded_built
     crop, K = img[90:230, 90:230].copy(), t_in.K.copy()
     K[:2, 2] -= 90
-    src = F.prepare_source(crop)
-    F.render_view(src, camera.estimate_camera(lm - 90, frontal, K).P, pt)  # the planes leave the crop
+    src = source.prepare_source(crop)
+    warp.render_view(src, camera.estimate_camera(lm - 90, frontal, K).P, pt)  # the planes leave the crop
     assert src.padded_built
 
 
 @needs_kernel
 def test_fused_kernel_refuses_mismatched_buffers():
-    from facesynth import _kernels as _warp
+    from facesynth.render import _kernels as _warp
 
     U = np.zeros((10, 3), np.float32)
     M = np.eye(3, 4)
@@ -199,10 +202,10 @@ def test_fused_kernel_refuses_mismatched_buffers():
 
 def test_projection_gives_the_table_its_own_pixels(frontal):
     """With the table's own camera as the input camera the maps are the identity."""
-    pt = F.prepare_table(frontal, contexts=("head+background",))
+    pt = prepared.prepare_table(frontal, contexts=("head+background",))
     w = pt.warps["head+background"]
     M = (frontal.K @ np.hstack([frontal.R, frontal.t.reshape(3, 1)])).astype(np.float32)
-    maps = F.project_table(w, M)
+    maps = warp.project_table(w, M)
     y0, y1, x0, x1 = w.box
     yy, xx = np.mgrid[y0:y1, x0:x1]
     ok = np.isfinite(frontal.U[y0:y1, x0:x1]).all(2)
@@ -213,9 +216,9 @@ def test_projection_gives_the_table_its_own_pixels(frontal):
 
 def test_face_context_is_the_face_on_a_constant_background(scene, frontal):
     t_in, img, lm = input_view(scene, 10.0)
-    pt = F.prepare_table(frontal)
+    pt = prepared.prepare_table(frontal)
     cam = camera.estimate_camera(lm, frontal, t_in.K)
-    out = F.render_view(F.prepare_source(img), cam.P, pt, "face", background=(7, 200, 33))
+    out = warp.render_view(source.prepare_source(img), cam.P, pt, "face", background=(7, 200, 33))
     face = frontal.region == REGION_FACE
     assert (out[~face] == (7, 200, 33)).all()
     assert not (out[face] == (7, 200, 33)).all(1).any()
@@ -231,13 +234,13 @@ def test_points_outside_the_photo_get_no_holes(scene, frontal, fill):
     K = t_in.K.copy()
     K[0, 2] -= 90
     K[1, 2] -= 90
-    pt = F.prepare_table(frontal)
+    pt = prepared.prepare_table(frontal)
     cam = camera.estimate_camera(lm_c, frontal, K)
-    out = F.render_view(F.prepare_source(crop, fill=fill), cam.P, pt)
+    out = warp.render_view(source.prepare_source(crop, fill=fill), cam.P, pt)
     q = cam.project(np.nan_to_num(frontal.U.reshape(-1, 3))).reshape(224, 224, 2)
     outside = ~((q[..., 0] > 0) & (q[..., 0] < 139) & (q[..., 1] > 0) & (q[..., 1] < 139))
     assert outside.mean() > 0.3
-    const = F.render_view(F.prepare_source(crop, fill="constant", fill_value=(255, 0, 255)), cam.P, pt)
+    const = warp.render_view(source.prepare_source(crop, fill="constant", fill_value=(255, 0, 255)), cam.P, pt)
     assert (const[outside] == (255, 0, 255)).all(1).mean() > 0.9  # the debugging fill shows the holes
     assert not (out[outside] == (255, 0, 255)).all(1).any()
     assert (out[outside].max(1) > 20).mean() > 0.99  # no black holes either
@@ -248,10 +251,10 @@ def test_smooth_fill_has_no_streaks():
     the replicate border's stripes."""
     rng = np.random.default_rng(0)
     img = rng.integers(0, 256, (100, 100, 3), dtype=np.uint8)
-    s = F.prepare_source(img, "linear", "smooth", pad=0.5)
+    s = source.prepare_source(img, "linear", "smooth", pad=0.5)
     band = s.image[:, :20].astype(np.float32)  # left edge of the pad, 30+ px outside the photo
     assert np.abs(np.diff(band, axis=0)).mean() < 3.0
-    r = F.prepare_source(img, "linear", "replicate")
+    r = source.prepare_source(img, "linear", "replicate")
     assert np.abs(np.diff(r.image[:, :2].astype(np.float32), axis=0)).mean() > 30.0
     inside = s.image[s.pad:s.pad + 100, s.pad:s.pad + 100]
     assert np.array_equal(inside, img)  # the photo itself is untouched
@@ -261,14 +264,14 @@ def test_black_border_wedges_are_filled():
     img = np.full((120, 120, 3), 180, np.uint8)
     img[:30, :30][np.tri(30, dtype=bool)[::-1]] = 0  # a black wedge in a corner (LFW deep-funneled)
     img[60:64, 60:64] = 0  # a dark spot inside the photo is content, not border
-    mask = F.black_border_mask(img)
+    mask = source.black_border_mask(img)
     assert mask is not None and mask[0, 0] and not mask[62, 62] and not mask[100, 100]
-    filled = F.fill_masked(img, mask)
+    filled = source.fill_masked(img, mask)
     assert filled[2, 2].min() > 150 and (filled[62, 62] == 0).all()
-    assert F.black_border_mask(np.full((50, 50, 3), 100, np.uint8)) is None
+    assert source.black_border_mask(np.full((50, 50, 3), 100, np.uint8)) is None
 
 
-needs_prep = pytest.mark.skipif(not F.prep_native_available(), reason="facesynth._kernels is not built")
+needs_prep = pytest.mark.skipif(not native.available("prep"), reason="facesynth.render._kernels is not built")
 
 
 def wedged_photos(n: int = 60, seed: int = 0) -> list[np.ndarray]:
@@ -298,8 +301,8 @@ def test_native_black_border_mask_is_the_opencv_one():
     found = 0
     for i, img in enumerate(wedged_photos()):
         for threshold, grow, weak, reach in ((10, 2, 28, 3), (20, 0, 20, 0), (5, 4, 60, 1)):
-            a = F.black_border_mask(img, threshold, grow, weak, reach, native=False)
-            b = F.black_border_mask(img, threshold, grow, weak, reach, native=True)
+            a = source.black_border_mask(img, threshold, grow, weak, reach, kernel="opencv")
+            b = source.black_border_mask(img, threshold, grow, weak, reach, kernel="auto")
             assert (a is None) == (b is None), (i, img.shape, threshold)
             if a is not None:
                 found += 1
@@ -313,7 +316,7 @@ def test_native_black_border_mask_on_lfw(lfw_dir):
     masks = 0
     for p in paths:
         img = cv2.imread(str(p))
-        a, b = F.black_border_mask(img, native=False), F.black_border_mask(img, native=True)
+        a, b = source.black_border_mask(img, kernel="opencv"), source.black_border_mask(img, kernel="auto")
         assert (a is None) == (b is None) and (a is None or np.array_equal(a, b)), p.name
         masks += a is not None
     assert masks > 0.8 * len(paths)  # deep-funneled LFW: most images carry wedges
@@ -323,19 +326,19 @@ def test_native_black_border_mask_on_lfw(lfw_dir):
 def test_native_block_mean_is_opencvs_area_shrink():
     rng = np.random.default_rng(3)
     for i in range(80):
-        k = int(rng.integers(3, 10)) if i % 4 else F.SHRINK
+        k = int(rng.integers(3, 10)) if i % 4 else source.SHRINK
         h, w = (int(v) for v in rng.integers(k, 200, 2))
         img = rng.integers(0, 256, (h, w, 3) if i % 2 else (h, w), dtype=np.uint8)
-        assert np.array_equal(F._shrink(img, k, native=True), F._shrink(img, k)), (h, w, k)
+        assert np.array_equal(source._shrink(img, k, kernel="auto"), source._shrink(img, k, kernel="opencv")), (h, w, k)
     img = rng.integers(0, 256, (50, 50, 3), dtype=np.uint8)  # k = 2 and tiny stay on OpenCV
-    assert np.array_equal(F._shrink(img, 2, native=True), F._shrink(img, 2))
-    assert F._shrink(img[:5, :5], 8, native=True).shape == (1, 1, 3)
+    assert np.array_equal(source._shrink(img, 2, kernel="auto"), source._shrink(img, 2, kernel="opencv"))
+    assert source._shrink(img[:5, :5], 8, kernel="auto").shape == (1, 1, 3)
 
 
 def _native_and_opencv_pads(img: np.ndarray, pad: float, fade: float):
     """(native padded BGR, OpenCV padded BGR, pad px, the photo with its wedges filled)."""
-    a = F.prepare_source(img, "cubic", "smooth", pad, fade, native=True)
-    b = F.prepare_source(img, "cubic", "smooth", pad, fade, native=False)
+    a = source.prepare_source(img, "cubic", "smooth", pad, fade, kernel="auto")
+    b = source.prepare_source(img, "cubic", "smooth", pad, fade, kernel="opencv")
     assert np.array_equal(a.photo, b.photo)
     assert a.image4.shape == b.image4.shape and a.pad == b.pad
     return a.image4[..., :3], b.image4[..., :3], a.pad, a.photo
@@ -365,11 +368,11 @@ def test_native_smooth_pad_on_lfw(lfw_dir):
 
 def test_soft_symmetry_never_touches_the_eyes(scene, frontal):
     t_in, img, lm = input_view(scene, 35.0)
-    pt = F.prepare_table(frontal)
+    pt = prepared.prepare_table(frontal)
     cam = camera.estimate_camera(lm, frontal, t_in.K)
-    src = F.prepare_source(img)
-    plain = F.render_view(src, cam.P, pt)
-    sym = F.render_view(src, cam.P, pt, symmetry=F.SymmetryParams(), cam_center=cam.center)
+    src = source.prepare_source(img)
+    plain = warp.render_view(src, cam.P, pt)
+    sym = warp.render_view(src, cam.P, pt, symmetry=symmetry.SymmetryParams(), cam_center=cam.center)
     eye = frontal.eye_mask
     assert eye.sum() > 100
     assert np.array_equal(sym[eye], plain[eye])
@@ -381,9 +384,9 @@ def test_soft_symmetry_never_touches_the_eyes(scene, frontal):
     # on a frontal photo nothing is hidden: (almost) nothing changes
     t0, img0, lm0 = input_view(scene, 0.0)
     cam0 = camera.estimate_camera(lm0, frontal, t0.K)
-    src0 = F.prepare_source(img0)
-    a = F.render_view(src0, cam0.P, pt)
-    b = F.render_view(src0, cam0.P, pt, symmetry=F.SymmetryParams(), cam_center=cam0.center)
+    src0 = source.prepare_source(img0)
+    a = warp.render_view(src0, cam0.P, pt)
+    b = warp.render_view(src0, cam0.P, pt, symmetry=symmetry.SymmetryParams(), cam_center=cam0.center)
     assert (a != b).any(2).mean() < 0.01
 
 
@@ -391,11 +394,11 @@ def test_soft_symmetry_box_equals_the_full_frame_blend(scene, frontal):
     """soft_symmetry blends only the box around the weighted pixels: the result is the
     full-frame blend (upsample, blur, keep map, mirror, blend) computed the plain way."""
     t_in, img, lm = input_view(scene, 35.0)
-    pt = F.prepare_table(frontal)
+    pt = prepared.prepare_table(frontal)
     cam = camera.estimate_camera(lm, frontal, t_in.K)
-    view = F.render_view(F.prepare_source(img), cam.P, pt)
-    sym, params = pt.symmetry, F.SymmetryParams()
-    w = F.symmetry_weights(sym, cam.center, params, cam.P)
+    view = warp.render_view(source.prepare_source(img), cam.P, pt)
+    sym, params = pt.symmetry, symmetry.SymmetryParams()
+    w = symmetry.symmetry_weights(sym, cam.center, params, cam.P)
     small = np.zeros(sym.small[0] * sym.small[1], np.float32)
     small[sym.idx] = np.where(w > 1.0 / 512, w, 0)
     H, W = view.shape[:2]
@@ -403,29 +406,29 @@ def test_soft_symmetry_box_equals_the_full_frame_blend(scene, frontal):
     wmap *= sym.keep_map
     mirrored = cv2.remap(view, sym.mirror_xy, None, cv2.INTER_NEAREST)
     expected = cv2.blendLinear(view, mirrored, 1.0 - wmap, wmap)
-    got = F.soft_symmetry(view.copy(), cam.center, sym, params, M=cam.P)
+    got = symmetry.soft_symmetry(view.copy(), cam.center, sym, params, M=cam.P)
     assert (got != view).any()
     np.testing.assert_array_equal(got, expected)
 
 
-@pytest.mark.skipif(not F.symmetry_native_available(), reason="facesynth._kernels is not built")
+@pytest.mark.skipif(not native.available("symmetry"), reason="facesynth.render._kernels is not built")
 @pytest.mark.parametrize("yaw", [20.0, 35.0, -30.0])
 def test_native_soft_symmetry_matches_numpy_and_opencv(scene, frontal, yaw):
     """The C passes (weights, mirror blend) give the numpy weights to float rounding and the
     OpenCV-blended view to within one grey level, on every weighted pixel and nowhere else."""
     t_in, img, lm = input_view(scene, yaw)
-    pt = F.prepare_table(frontal)
+    pt = prepared.prepare_table(frontal)
     cam = camera.estimate_camera(lm, frontal, t_in.K)
-    view = F.render_view(F.prepare_source(img), cam.P, pt)
+    view = warp.render_view(source.prepare_source(img), cam.P, pt)
     sym = pt.symmetry
-    for params in (F.SymmetryParams(), F.SymmetryParams(occlusion=False)):
-        a = F.symmetry_weights(sym, cam.center, params, cam.P, native=True)
-        b = F.symmetry_weights(sym, cam.center, params, cam.P, native=False)
+    for params in (symmetry.SymmetryParams(), symmetry.SymmetryParams(occlusion=False)):
+        a = symmetry.symmetry_weights(sym, cam.center, params, cam.P, kernel="auto")
+        b = symmetry.symmetry_weights(sym, cam.center, params, cam.P, kernel="opencv")
         np.testing.assert_allclose(a, b, atol=2e-5)
         assert (b > 0.01).sum() > 50  # the test sees weighted pixels
         for face_only in (False, True):
-            got = F.soft_symmetry(view.copy(), cam.center, sym, params, face_only, cam.P, kernel="auto")
-            ref = F.soft_symmetry(view.copy(), cam.center, sym, params, face_only, cam.P, kernel="opencv")
+            got = symmetry.soft_symmetry(view.copy(), cam.center, sym, params, face_only, cam.P, kernel="auto")
+            ref = symmetry.soft_symmetry(view.copy(), cam.center, sym, params, face_only, cam.P, kernel="opencv")
             d = np.abs(got.astype(int) - ref)
             assert d.max() <= 1 and (d > 0).mean() < 0.001
             assert (got != view).any()
@@ -434,7 +437,7 @@ def test_native_soft_symmetry_matches_numpy_and_opencv(scene, frontal, yaw):
 
 def test_symmetry_mirror_pixels(frontal):
     """The mirror pixel of a frontal view is (about) the horizontally mirrored pixel."""
-    s = F.prepare_table(frontal).symmetry
+    s = prepared.prepare_table(frontal).symmetry
     W = frontal.size[1]
     ok = s.keep_map > 0
     yy, xx = np.nonzero(ok)
@@ -445,32 +448,32 @@ def test_symmetry_mirror_pixels(frontal):
 
 def test_flip_input_mirrors_image_and_landmarks(scene):
     t_in, img, lm = input_view(scene, 30.0)
-    f_img, f_lm = F.flip_input(img, lm)
+    f_img, f_lm = source.flip_input(img, lm)
     assert np.array_equal(f_img, img[:, ::-1])
     assert np.allclose(f_lm, ibug.flip_landmarks(lm, IN_SIZE))
     c = camera.estimate_camera(lm, scene.landmarks3d, t_in.K)
     cf = camera.estimate_camera(f_lm, scene.landmarks3d, t_in.K)
     assert abs(c.yaw + cf.yaw) < 2.0  # the mirrored photo shows the other side
-    assert F.should_flip(-20.0, +1) and not F.should_flip(20.0, +1) and not F.should_flip(-20.0, 0)
+    assert source.should_flip(-20.0, +1) and not source.should_flip(20.0, +1) and not source.should_flip(-20.0, 0)
 
 
 def test_near_view_targets():
     avail = [0, 22, 40, 55, 75]
-    assert F.near_view_targets(5, avail) == [0, 22, 40, 55, 75]
-    assert F.near_view_targets(20, avail) == [40, 55, 75]
-    assert F.near_view_targets(40, avail) == [55, 75]
-    assert F.near_view_targets(80, avail) == [55, 75]
+    assert targets.near_view_targets(5, avail) == [0, 22, 40, 55, 75]
+    assert targets.near_view_targets(20, avail) == [40, 55, 75]
+    assert targets.near_view_targets(40, avail) == [55, 75]
+    assert targets.near_view_targets(80, avail) == [55, 75]
     rules = [{"max_yaw": 30, "yaws": [0, 22]}, {"max_yaw": 90, "yaws": "all"}]
-    assert F.near_view_targets(10, avail, rules) == [0, 22]
-    assert F.near_view_targets(10, [0, 40], rules) == [0]  # unbaked poses are left out
+    assert targets.near_view_targets(10, avail, rules) == [0, 22]
+    assert targets.near_view_targets(10, [0, 40], rules) == [0]  # unbaked poses are left out
 
 
 def test_align_inplane_puts_landmarks_on_the_reference(scene):
     t_in, img, lm = input_view(scene, 0.0, 0.0, 20.0)  # rolled 20 deg in the image
-    src = F.prepare_source(img)
-    out, A = F.align_inplane(src, lm, size=160)
+    src = source.prepare_source(img)
+    out, A = aligned.align_inplane(src, lm, size=160)
     assert out.shape == (160, 160, 3) and out.dtype == np.uint8
-    ref = F.reference_points(160)
+    ref = aligned.reference_points(160)
     moved = lm[ibug.INNER_FACE] @ A[:, :2].T + A[:, 2]
     ok = np.isfinite(scene.landmarks3d[ibug.INNER_FACE]).all(1)
     assert np.median(np.linalg.norm(moved[ok] - ref[ibug.INNER_FACE][ok], axis=1)) < 6.0
@@ -489,17 +492,17 @@ def test_similarity_transform_is_exact_on_a_similarity():
     a = np.radians(17)
     A = 1.3 * np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
     Q = P @ A.T + [5.0, -7.0]
-    T = F.similarity_transform(P, Q)
+    T = aligned.similarity_transform(P, Q)
     assert np.allclose(T[:, :2], A) and np.allclose(T[:, 2], [5.0, -7.0])
 
 
 def test_finish_view_and_contact_sheet():
     img = np.random.default_rng(0).integers(0, 256, (224, 224, 3), dtype=np.uint8)
-    assert F.finish_view(img).shape == (224, 224, 3)
-    assert F.finish_view(img, 160).shape == (160, 160, 3)
-    c = F.finish_view(img, None, crop=0.5)
+    assert warp.finish_view(img).shape == (224, 224, 3)
+    assert warp.finish_view(img, 160).shape == (160, 160, 3)
+    c = warp.finish_view(img, None, crop=0.5)
     assert c.shape == (112, 112, 3) and np.array_equal(c, img[56:168, 56:168])
-    sheet = F.contact_sheet([[img, img[:100]], [img]], [["a", "b"], ["c"]], cell=64)
+    sheet = stage.contact_sheet([[img, img[:100]], [img]], [["a", "b"], ["c"]], cell=64)
     assert sheet.dtype == np.uint8 and sheet.shape[0] > 2 * 64
 
 
@@ -509,12 +512,12 @@ def test_destreak_smooths_grazing_background_and_keeps_the_face(scene):
     from facesynth.bake import bake_view
 
     t75 = bake_view(scene, 75.0)
-    pt = F.prepare_table(t75, contexts=("head+background",), symmetry=False, grazing=True)
+    pt = prepared.prepare_table(t75, contexts=("head+background",), symmetry=False, grazing=True)
     t_in, img, lm = input_view(scene, 0.0)
     cam = camera.estimate_camera(lm, t75, t_in.K)
-    src = F.prepare_source(img)
-    plain = F.render_view(src, cam.P, pt)
-    smooth = F.render_view(src, cam.P, pt, cam_center=cam.center, destreak_params=F.DestreakParams())
+    src = source.prepare_source(img)
+    plain = warp.render_view(src, cam.P, pt)
+    smooth = warp.render_view(src, cam.P, pt, cam_center=cam.center, destreak_params=destreak.DestreakParams())
     face = t75.region == REGION_FACE
     assert np.array_equal(plain[face], smooth[face])
     changed = (plain != smooth).any(2) & ~face

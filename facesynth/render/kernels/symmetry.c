@@ -42,7 +42,7 @@ static PyObject *symmetry_weights(PyObject *self, PyObject *args)
     Py_ssize_t n = keep.len / 4;
     if (keep.len % 4 || P.len != 12 * n || nb.len != 12 * n || PP.len != 4 * n || nP.len != 4 * n ||
         out.len != 4 * n || (occ && (dp.len != 4 * n || dm.len != 4 * n))) {
-        PyErr_SetString(PyExc_ValueError, "facesynth._kernels.symmetry_weights: buffer sizes do not match");
+        PyErr_SetString(PyExc_ValueError, "facesynth.render._kernels.symmetry_weights: buffer sizes do not match");
         goto done;
     }
     {
@@ -109,7 +109,7 @@ static PyObject *mirror_blend(PyObject *self, PyObject *args)
     if (H < 1 || W < 1 || view.len != (Py_ssize_t)H * W * 3 || y0 < 0 || y1 > H || y0 > y1 || x0 < 0 || x1 > W ||
         x0 > x1 || wmap.len != (Py_ssize_t)(y1 - y0) * (x1 - x0) * 4 || keep.len != (Py_ssize_t)H * W * 4 ||
         mir.len != (Py_ssize_t)H * W * 8) {
-        PyErr_SetString(PyExc_ValueError, "facesynth._kernels.mirror_blend: buffer sizes do not match");
+        PyErr_SetString(PyExc_ValueError, "facesynth.render._kernels.mirror_blend: buffer sizes do not match");
         goto done;
     }
     {

@@ -205,7 +205,7 @@ static PyObject *black_border_mask(PyObject *self, PyObject *args)
     PyObject *result = NULL;
     if (H < 1 || W < 1 || img.len != (Py_ssize_t)H * W * 3 || out.len != (Py_ssize_t)H * W || reach < 0 ||
         frame < 0 || grow < 0) {
-        PyErr_SetString(PyExc_ValueError, "facesynth._kernels.black_border_mask: buffer sizes do not match");
+        PyErr_SetString(PyExc_ValueError, "facesynth.render._kernels.black_border_mask: buffer sizes do not match");
         goto done;
     }
     int r;

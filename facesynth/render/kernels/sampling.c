@@ -256,11 +256,12 @@ static PyObject *cubic(PyObject *self, PyObject *args)
         goto done;
     Py_ssize_t n = U.len / 12;
     if (!available()) {
-        PyErr_SetString(PyExc_RuntimeError, "facesynth._kernels.cubic needs a CPU with AVX2 and FMA");
+        PyErr_SetString(PyExc_RuntimeError, "facesynth.render._kernels.cubic needs a CPU with AVX2 and FMA");
         goto done;
     }
     if (isa < 0 || isa > isa_level()) {
-        PyErr_Format(PyExc_ValueError, "facesynth._kernels.cubic: isa %d is not available on this CPU (best: %d)", isa,
+        PyErr_Format(PyExc_ValueError,
+                     "facesynth.render._kernels.cubic: isa %d is not available on this CPU (best: %d)", isa,
                      isa_level());
         goto done;
     }
@@ -269,7 +270,8 @@ static PyObject *cubic(PyObject *self, PyObject *args)
     if (U.len % 12 || M.len != 12 * (Py_ssize_t)sizeof(double) || out.len != 3 * n || H < 4 || W < 4 ||
         base.len != (Py_ssize_t)H * W * 4 || start < 0 || start > n ||
         (have_padded && (Hp < 1 || Wp < 1 || pad < 0 || padded.len != (Py_ssize_t)Hp * Wp * 4))) {
-        PyErr_SetString(PyExc_ValueError, "facesynth._kernels.cubic: buffer sizes do not match the shapes given");
+        PyErr_SetString(PyExc_ValueError,
+                        "facesynth.render._kernels.cubic: buffer sizes do not match the shapes given");
         goto done;
     }
     Py_ssize_t stop;

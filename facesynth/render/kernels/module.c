@@ -1,11 +1,11 @@
-/* The module facesynth._kernels: facesynth's optional C kernels, one source each (see kernels.h),
+/* The module facesynth.render._kernels: facesynth's optional C kernels, one source each (see kernels.h),
  * registered here. Only facesynth.render.native imports it; facesynth falls back to numpy/OpenCV
  * when it is not built (setup.py builds it where a C compiler is found).
  */
 #include "kernels.h"
 
 static struct PyModuleDef module = {
-    PyModuleDef_HEAD_INIT, "facesynth._kernels",
+    PyModuleDef_HEAD_INIT, "facesynth.render._kernels",
     "facesynth's optional C kernels (fused cubic sampling, pose refinement, soft symmetry, input preparation); "
     "see facesynth.render.native.", -1, NULL,
 };

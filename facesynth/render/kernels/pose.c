@@ -172,7 +172,7 @@ static PyObject *refine_pose(PyObject *self, PyObject *args)
     if (X.len % (3 * sizeof(double)) || x.len != n * 2 * (Py_ssize_t)sizeof(double) || n < 3 ||
         K.len != 4 * (Py_ssize_t)sizeof(double) || R.len != 9 * (Py_ssize_t)sizeof(double) ||
         t.len != 3 * (Py_ssize_t)sizeof(double) || n > 1000000) {
-        PyErr_SetString(PyExc_ValueError, "facesynth._kernels.refine_pose: buffer sizes do not match");
+        PyErr_SetString(PyExc_ValueError, "facesynth.render._kernels.refine_pose: buffer sizes do not match");
     } else {
         int it = refine_pose_c((const double *)X.buf, (const double *)x.buf, (int)n, (const double *)K.buf,
                                (double *)R.buf, (double *)t.buf, max_iter, eps);

@@ -1,7 +1,7 @@
-/* Shared by the C sources of facesynth's optional extension facesynth._kernels (one source per
- * kernel: sampling.c, pose.c, symmetry.c, border_mask.c, smooth_pad.c; module.c registers them):
- * the includes, the x86 switch, rounding, and the 4-lane BGRA pixel helpers that symmetry.c and
- * smooth_pad.c both use. Everything here is static inline, so each source compiles its own copy.
+/* Shared by the C sources of facesynth's optional extension facesynth.render._kernels (one source
+ * per kernel: sampling.c, pose.c, symmetry.c, border_mask.c, smooth_pad.c; module.c registers
+ * them): the includes, the x86 switch, rounding, and the 4-lane BGRA pixel helpers that
+ * symmetry.c and smooth_pad.c both use. All static inline: each source compiles its own copy.
  */
 #ifndef FACESYNTH_KERNELS_H
 #define FACESYNTH_KERNELS_H

@@ -143,7 +143,7 @@ static PyObject *smooth_pad(PyObject *self, PyObject *args)
     if (h < 1 || w < 1 || fh < 1 || fw < 1 || p < 0 || f < 1 || f > p ||
         photo.len != (Py_ssize_t)h * w * 4 || far.len != (Py_ssize_t)fh * fw * 3 ||
         out.len != (Py_ssize_t)(h + 2 * p) * (w + 2 * p) * 4) {
-        PyErr_SetString(PyExc_ValueError, "facesynth._kernels.smooth_pad: buffer sizes do not match");
+        PyErr_SetString(PyExc_ValueError, "facesynth.render._kernels.smooth_pad: buffer sizes do not match");
         goto done;
     }
     int r;
@@ -184,7 +184,7 @@ static PyObject *shrink_area(PyObject *self, PyObject *args)
     PyObject *result = NULL;
     if (h < 1 || w < 1 || c < 1 || k < 1 || h < k || w < k || img.len != (Py_ssize_t)h * w * c ||
         out.len != (Py_ssize_t)(h / k) * (w / k) * c) {
-        PyErr_SetString(PyExc_ValueError, "facesynth._kernels.shrink_area: buffer sizes do not match");
+        PyErr_SetString(PyExc_ValueError, "facesynth.render._kernels.shrink_area: buffer sizes do not match");
         goto done;
     }
     const int oh = h / k, ow = w / k, rowlen = ow * k * c;

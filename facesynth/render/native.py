@@ -1,0 +1,119 @@
+"""facesynth's optional C kernels behind one switch; the only module that imports `_kernels`.
+
+Every render function with a C path takes ``kernel`` (``render.kernel`` in the config):
+``"auto"`` runs the C kernel where it is built for this CPU, ``"opencv"`` always the
+numpy/OpenCV path. Both give the same results to within one grey level (bit-identical where a
+function says so). `available(part)` says whether a part is built here, `use(kernel, part)`
+whether a call runs it. The wrappers below are the C calling convention (buffers and their
+shapes) in one place.
+
+Parts: ``sampling`` (the fused project-and-sample cubic kernel, x86-64 with AVX2 + FMA, with an
+AVX-512 variant where the CPU has it), ``pose`` (Levenberg-Marquardt pose refinement),
+``symmetry`` (soft-symmetry weights and mirror blend), ``prep`` (black-border mask, block
+means, smooth pad). Sources: ``facesynth/render/kernels/`` (one per part), built by setup.py.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+try:  # built by setup.py where a C compiler is found; optional
+    from . import _kernels as _lib
+except ImportError:  # pragma: no cover - depends on the build
+    _lib = None
+
+KERNELS = ("auto", "opencv")
+PARTS = ("sampling", "pose", "symmetry", "prep")
+SAMPLER_ISAS = {1: "avx2", 2: "avx512"}  # the sampler's variants (bit-identical results)
+# The variant `cubic` runs: 0 = the best this CPU has. The render's one process-wide switch, for
+# tests and benchmarks that pin each variant in turn; the render itself never changes it.
+sampler_isa = 0
+
+
+def available(part: str) -> bool:
+    """Whether the C kernel of `part` (one of PARTS) is built and runs on this CPU."""
+    if part not in PARTS:
+        raise ValueError(f"part must be one of {PARTS}, got {part!r}")
+    if _lib is None:
+        return False
+    return bool(_lib.AVAILABLE) if part == "sampling" else True
+
+
+def use(kernel: str, part: str) -> bool:
+    """Whether a call with this `kernel` setting runs the C kernel of `part`."""
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
+    return kernel == "auto" and available(part)
+
+
+def sampler_isas() -> list[str]:
+    """The sampler's variants this CPU runs, slowest first (``[]`` without the sampler)."""
+    if not available("sampling"):
+        return []
+    return [name for level, name in SAMPLER_ISAS.items() if level <= int(_lib.ISA_LEVEL)]
+
+
+# --------------------------------------------------------------------------- the calls
+
+def cubic(U: np.ndarray, M: np.ndarray, base: np.ndarray, padded: np.ndarray | None, pad: int, start: int,
+          out: np.ndarray) -> int:
+    """Project float32 planar points U (3, n) with the float64 (3, 4) M and write their cubic
+    samples of the uint8 BGRA photo `base` (H, W, 4) into `out` (uint8 (n, 3)), from point
+    `start` on. Footprints leaving the photo read `padded` (the photo padded by `pad` px, BGRA);
+    with `padded` None the call stops there. Returns the index of the first point not written."""
+    H, W = base.shape[:2]
+    if padded is None:
+        return _lib.cubic(U, M, base, H, W, None, 0, 0, 0, start, out, sampler_isa)
+    return _lib.cubic(U, M, base, H, W, padded, padded.shape[0], padded.shape[1], pad, start, out, sampler_isa)
+
+
+def refine_pose(X: np.ndarray, x: np.ndarray, k: np.ndarray, R: np.ndarray, t: np.ndarray, iterations: int,
+                eps: float) -> float:
+    """LM refinement of R (float64 (3, 3), C order) and t (float64 (3,)), both updated in place,
+    on float64 points X (n, 3) and pixels x (n, 2) with intrinsics k = (fx, fy, cx, cy); returns
+    the mean reprojection error (pixels) of the result."""
+    return _lib.refine_pose(X, x, k, R, t, int(iterations), eps)[1]
+
+
+def symmetry_weights(P: np.ndarray, n: np.ndarray, PP: np.ndarray, nP: np.ndarray, keep: np.ndarray, C: np.ndarray,
+                     lo: float, hi: float, dp: np.ndarray | None, dm: np.ndarray | None, tol: float) -> np.ndarray:
+    """float32 (N,) mirror weight of each point (see symmetry.symmetry_weights)."""
+    w = np.empty(len(P), np.float32)
+    _lib.symmetry_weights(P, n, PP, nP, keep, float(C[0]), float(C[1]), float(C[2]), lo, hi, dp, dm, tol, w)
+    return w
+
+
+def mirror_blend(view: np.ndarray, box: tuple[int, int, int, int], wmap: np.ndarray, keep_map: np.ndarray,
+                 mirror_xy: np.ndarray) -> None:
+    """Writes into the uint8 (H, W, 3) C-contiguous `view`: over box (y0, y1, x0, x1), each pixel
+    with weight wmap * keep_map > 0 blends in its mirror pixel's colour."""
+    H, W = view.shape[:2]
+    _lib.mirror_blend(view, H, W, *box, wmap, keep_map, mirror_xy)
+
+
+def black_border_mask(image: np.ndarray, threshold: int, weak: int, reach: int, frame: int,
+                      grow: int) -> np.ndarray | None:
+    """uint8 (H, W) 0/1 mask of the near-black wedges of a uint8 BGR image, or None."""
+    h, w = image.shape[:2]
+    out = np.empty((h, w), np.uint8)
+    found = _lib.black_border_mask(np.ascontiguousarray(image), h, w, int(threshold), int(weak), int(reach), frame,
+                                   int(grow), out)
+    return out if found else None
+
+
+def shrink_area(img: np.ndarray, k: int) -> np.ndarray:
+    """uint8 (h // k, w // k[, c]): the means of the k x k blocks of a uint8 image."""
+    h, w = img.shape[:2]
+    c = img.shape[2] if img.ndim == 3 else 1
+    out = np.empty((h // k, w // k) + img.shape[2:], np.uint8)
+    _lib.shrink_area(np.ascontiguousarray(img), h, w, c, k, out)
+    return out
+
+
+def smooth_pad(photo4: np.ndarray, far: np.ndarray, p: int, f: int) -> np.ndarray:
+    """uint8 BGRA (h + 2p, w + 2p, 4): the BGRA photo (h, w, 4) at (p, p), its mirror fading over
+    f px into `far` (uint8 BGR, the blurred small copy) scaled up, and that beyond."""
+    h, w = photo4.shape[:2]
+    out = np.empty((h + 2 * p, w + 2 * p, 4), np.uint8)
+    _lib.smooth_pad(photo4, h, w, far, far.shape[0], far.shape[1], p, f, out)
+    return out

@@ -1,0 +1,135 @@
+"""The table side of the render: a baked `LookupTable` with everything that does not depend on
+the input computed once per worker (`prepare_table`): per context the 3D points a view samples
+(`Warp`), and the data of soft symmetry and destreak."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..tables import REGION_FACE, REGION_NONE, LookupTable
+from .destreak import Grazing, prepare_grazing
+from .surface import project_points
+from .symmetry import Symmetry, prepare_symmetry
+
+CONTEXTS = ("head+background", "face")
+
+
+@dataclass
+class Warp:
+    """The part of a table one context samples: its bounding box and 3D points.
+
+    Attributes:
+        box: (y0, y1, x0, x1) bounding box of the context's pixels in the table frame.
+        U: float32 (y1 - y0, x1 - x0, 3) contiguous 3D points (mm); pixels outside the
+            context hold the context's mean point so the map stays finite and coherent.
+        hole: uint8 (same h, w) 1 on pixels of the box outside the context (they get the
+            background colour), or None when there are none.
+    """
+
+    box: tuple[int, int, int, int]
+    U: np.ndarray
+    hole: np.ndarray | None
+    _planar: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def planar(self) -> np.ndarray:
+        """float32 (3, h, w) contiguous x, y, z planes of `U` (the fused kernel's input; made on
+        first use, so workers on the OpenCV path do not hold it)."""
+        if self._planar is None:
+            self._planar = np.ascontiguousarray(self.U.transpose(2, 0, 1))
+        return self._planar
+
+
+@dataclass
+class PreparedTable:
+    """A LookupTable with everything input-independent precomputed.
+
+    Attributes:
+        name, yaw, pitch, roll, shape_index: from the table.
+        size: (H, W) of the view. region: uint8 (H, W); eye_mask: bool (H, W).
+        landmarks3d, landmarks_visible: the shape's landmarks and this view's visibility.
+        landmarks2d: float32 (68, 2) where the table's camera sees the landmarks (NaN rows
+            for jaw points with no fixed vertex).
+        warps: context name -> Warp. symmetry: Symmetry or None (not prepared / no face).
+        grazing: Grazing (for `destreak`) or None (not prepared / nothing but face).
+    """
+
+    name: str
+    yaw: float
+    pitch: float
+    roll: float
+    shape_index: int
+    size: tuple[int, int]
+    region: np.ndarray
+    eye_mask: np.ndarray
+    landmarks3d: np.ndarray
+    landmarks_visible: np.ndarray
+    landmarks2d: np.ndarray
+    warps: dict = field(default_factory=dict)
+    symmetry: Symmetry | None = None
+    grazing: Grazing | None = None
+
+    @property
+    def nbytes(self) -> int:
+        n = self.region.nbytes + self.eye_mask.nbytes
+        for w in self.warps.values():
+            n += w.U.nbytes + (w.hole.nbytes if w.hole is not None else 0)
+            n += w._planar.nbytes if w._planar is not None else 0
+        if self.symmetry is not None:
+            n += self.symmetry.nbytes
+        if self.grazing is not None:
+            n += self.grazing.nbytes
+        return n
+
+
+def _warp(U: np.ndarray, mask: np.ndarray) -> Warp | None:
+    if not mask.any():
+        return None
+    ys, xs = np.nonzero(mask)
+    y0, y1, x0, x1 = int(ys.min()), int(ys.max()) + 1, int(xs.min()), int(xs.max()) + 1
+    sub = U[y0:y1, x0:x1].astype(np.float32)
+    m = mask[y0:y1, x0:x1]
+    hole = None
+    if not m.all():
+        sub = sub.copy()
+        sub[~m] = sub[m].mean(0)
+        hole = (~m).astype(np.uint8)
+    return Warp((y0, y1, x0, x1), np.ascontiguousarray(sub), hole)
+
+
+def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
+                  eye_feather: float = 3.0, mirror_tol: float = 6.0, grazing: bool = False) -> PreparedTable:
+    """Precompute what rendering with `table` needs and does not depend on the input.
+
+    Args:
+        table: a baked LookupTable.
+        contexts: which of ``head+background`` (every pixel with a 3D point) and ``face``
+            (face region only) to prepare.
+        symmetry: also prepare soft symmetry (`Symmetry`).
+        eye_feather: px over which the mirrored colour fades out towards the eye regions.
+        mirror_tol: mm; a pixel's mirror pixel must see a point this close to its mirrored point.
+        grazing: also prepare `destreak` (`Grazing`).
+    """
+    U = np.asarray(table.U, np.float32)
+    finite = np.isfinite(U).all(2)
+    region = np.asarray(table.region, np.uint8)
+    masks = {"head+background": finite & (region != REGION_NONE), "face": finite & (region == REGION_FACE)}
+    warps = {}
+    for c in contexts:
+        if c not in masks:
+            raise ValueError(f"context must be one of {CONTEXTS}, got {c!r}")
+        w = _warp(U, masks[c])
+        if w is not None:
+            warps[c] = w
+    L3 = np.asarray(table.landmarks3d, np.float32)
+    L2 = project_points(L3, table.K, table.R, table.t).astype(np.float32)
+    return PreparedTable(
+        name=table.name, yaw=float(table.yaw), pitch=float(table.pitch), roll=float(table.roll),
+        shape_index=int(table.shape_index), size=(U.shape[0], U.shape[1]), region=region.copy(),
+        eye_mask=np.asarray(table.eye_mask, bool).copy(), landmarks3d=L3.copy(),
+        landmarks_visible=np.asarray(table.landmarks_visible, bool).copy(), landmarks2d=L2,
+        warps=warps, symmetry=prepare_symmetry(table, eye_feather, mirror_tol) if symmetry else None,
+        grazing=prepare_grazing(table) if grazing and "head+background" in warps else None)
+

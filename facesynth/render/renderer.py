@@ -1,0 +1,229 @@
+"""Per-item orchestration of the render (paper Sec. III-B, IV-B, V-A): `Renderer` holds a
+worker's prepared tables and settings; `Renderer.render` turns one photo and its 68 landmarks
+into its views: fit the input camera (`camera`), mirror the photo to the baked side
+(`source.flip_input`), choose the views (`targets`), prepare the photo once (`source`), warp it
+into each view (`warp`), add the in-plane aligned view (`aligned`) and finish them to the
+output size."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .. import ibug
+from ..errors import ConfigError, ItemError
+from ..tables import LookupTable, load_index
+from . import camera
+from .aligned import align_inplane
+from .camera import Camera
+from .destreak import DestreakParams
+from .outputs import VIEW_ALIGNED
+from .prepared import PreparedTable, prepare_table
+from .settings import RenderSettings
+from .source import Source, flip_input, prepare_source, should_flip
+from .targets import choose_shapes, near_view_targets, parse_targets, pose_key, pose_name
+from .warp import finish_view, render_view
+
+
+@dataclass
+class RenderedView:
+    """One output image of an item."""
+
+    view: str                  # output view name, e.g. yaw40_s03 or aligned
+    image: np.ndarray          # uint8 (S, S, 3) BGR
+    shape: int | None = None
+    pose: tuple | None = None  # target (yaw, pitch, roll)
+    camera: Camera | None = None
+
+
+@dataclass
+class ItemRender:
+    """All outputs of one item plus what was measured on the way."""
+
+    views: list
+    flipped: bool
+    camera: Camera              # input camera fitted on the first shape used
+    image_size: tuple
+
+
+NEAR_VIEW_MARGIN = 6.0  # degrees: see Renderer.render
+
+
+class Renderer:
+    """Worker-side state: the prepared tables, grouped by pose and shape, and the settings.
+
+    `render(image, landmarks, key)` is the per-item work of the stage (and of the benches).
+    """
+
+    def __init__(self, tables: list[LookupTable] | list[PreparedTable], settings: RenderSettings = RenderSettings()):
+        self.settings = settings
+        self.tables: dict[tuple, dict[int, PreparedTable]] = {}
+        sym_contexts = settings.symmetry
+        for t in tables:
+            if isinstance(t, LookupTable):
+                sym = sym_contexts and abs(t.yaw) <= settings.symmetry_max_yaw + 1e-6
+                t = prepare_table(t, contexts=(settings.context,), symmetry=sym, eye_feather=settings.eye_feather,
+                                  grazing=settings.destreak and settings.context == "head+background")
+            self.tables.setdefault(pose_key(t.yaw, t.pitch, t.roll), {})[t.shape_index] = t
+        if not self.tables:
+            raise ConfigError("no tables to render with")
+        self.poses = sorted(self.tables, key=lambda p: (abs(p[0]), p[1], p[2]))
+        self.shapes = sorted({s for d in self.tables.values() for s in d})
+        yaws = [p[0] for p in self.poses if p[0] != 0]
+        self.baked_side = 0 if not yaws else (1 if min(yaws) > 0 else (-1 if max(yaws) < 0 else 0))
+        self.fixed_targets = parse_targets(settings.targets, self.poses)
+        # per shape: its tables sorted by |yaw| (frontal first) for the PnP visibility masks
+        by_shape: dict[int, list[PreparedTable]] = {}
+        for p in self.poses:
+            for s, t in self.tables[p].items():
+                by_shape.setdefault(s, []).append(t)
+        self.fitter = camera.PoseFitter(by_shape, settings.refit_visible, settings.max_pose_error, settings.kernel)
+
+    @classmethod
+    def from_folder(cls, folder: str | os.PathLike, settings: RenderSettings = RenderSettings()) -> Renderer:
+        return cls(load_tables(folder), settings)
+
+    @property
+    def nbytes(self) -> int:
+        return sum(t.nbytes for d in self.tables.values() for t in d.values())
+
+    # ----------------------------------------------------------------- pieces
+
+    def intrinsics(self, width: int, height: int) -> np.ndarray:
+        s = self.settings
+        return camera.intrinsics(width, height, s.focal, s.focal_px)
+
+    def targets(self, abs_yaw: float) -> list[tuple]:
+        """Target poses for an input of |yaw| `abs_yaw` (baked side)."""
+        if self.fixed_targets is not None:
+            return list(self.fixed_targets)
+        yaws = near_view_targets(abs_yaw, [p[0] for p in self.poses], self.settings.near_view)
+        return [p for p in self.poses if any(abs(p[0] - y) < 0.51 for y in yaws)]
+
+    def source(self, image: np.ndarray) -> Source:
+        """The input prepared for sampling with the configured fill."""
+        s = self.settings
+        fill_value = [int(c) for c in s.fill_value]  # whole grey levels (the schema takes any number 0..255)
+        return prepare_source(image, s.interpolation, s.fill, s.fill_pad, s.fill_fade, fill_value,
+                              s.black_borders, s.black_threshold, kernel=s.kernel)
+
+    # ----------------------------------------------------------------- one item
+
+    def render(self, image: np.ndarray, landmarks: np.ndarray, key: str = "") -> ItemRender:
+        """Render one image.
+
+        Args:
+            image: uint8 (H, W, 3) BGR. landmarks: float (68, 2) pixels. key: item key (seeds
+                the random shape choice).
+        Returns:
+            ItemRender with the target views (and the aligned view when enabled), finished to
+            the output size.
+        Raises:
+            ItemError ``bad_landmarks`` / ``bad_pose_fit``.
+        """
+        s = self.settings
+        lm = np.asarray(landmarks, np.float32)
+        if lm.shape != (ibug.N_LANDMARKS, 2) or not np.isfinite(lm[ibug.INNER_FACE]).all():
+            raise ItemError("bad_landmarks", f"expected 68 finite (x, y) landmarks, got shape {lm.shape}")
+        h, w = image.shape[:2]
+        K = self.intrinsics(w, h)
+        first_shape = self.shapes[0]
+        # the global SQPnP pose (no LM) tells the side and starts each used shape's LM fit; LM
+        # refines it only when its |yaw| is near a near_view rule's bound, so the targets are
+        # chosen on the refined yaw (SQPnP and LM differ by < 2 deg on 99 % of LFW, 5 at most)
+        scale = camera.landmark_scale(lm)  # each fit below normalizes its error by it
+        cam0 = self.fitter.frontal(lm, first_shape, K, refine=False, scale=scale)
+        if self.fixed_targets is None and any(abs(abs(cam0.yaw) - float(r["max_yaw"])) < NEAR_VIEW_MARGIN
+                                              for r in s.near_view):
+            cam0 = self.fitter.frontal(lm, first_shape, K, scale=scale)
+        flipped = s.flip == "auto" and should_flip(cam0.yaw, self.baked_side)
+        if flipped:
+            image, lm = flip_input(image, lm)
+            scale = camera.landmark_scale(lm)
+            guess = camera.mirrored(cam0)  # a close start for each shape's LM fit
+        else:
+            guess = cam0
+        cams = {}
+
+        def camera_for(shape: int) -> Camera:
+            if shape not in cams:
+                cams[shape] = self.fitter.fit(lm, shape, K, guess=guess, scale=scale)
+            return cams[shape]
+
+        src = self.source(image)
+        out_size = s.size
+        views = []
+        sym_params = s.symmetry_params if s.symmetry else None
+        streak = DestreakParams(sigma=s.destreak_sigma) if s.destreak else None
+        for pose in self.targets(abs(guess.yaw)):
+            pname = pose_name(*pose)
+            by_shape = self.tables[pose]
+            for shape in choose_shapes(key, pname, sorted(by_shape), s.shapes, s.seed):
+                cam = camera_for(shape)
+                table = by_shape[shape]
+                use_sym = sym_params if (table.symmetry is not None and abs(pose[0]) <= s.symmetry_max_yaw + 1e-6) else None
+                img = render_view(src, cam.P, table, s.context, s.interpolation, s.background,
+                                  symmetry=use_sym, cam_center=cam.center, destreak_params=streak, kernel=s.kernel)
+                img = finish_view(img, out_size, s.crop)
+                views.append(RenderedView(f"{pname}_s{shape:02d}", img, shape, pose, cam))
+        if s.aligned:
+            size = s.aligned_size or out_size or self._table_side()
+            al, _ = align_inplane(src, lm, size, s.aligned_scale, s.interpolation, kernel=s.kernel)
+            if flipped:  # the layout is symmetric: un-mirror to align the real, unflipped image
+                al = cv2.flip(al, 1)
+            views.append(RenderedView(VIEW_ALIGNED, al))
+        shaped = [v.shape for v in views if v.shape is not None]
+        main = camera_for(shaped[0] if shaped else first_shape)  # the fit the index reports
+        return ItemRender(views=views, flipped=flipped, camera=main, image_size=(w, h))
+
+    def _table_side(self) -> int:
+        t = next(iter(next(iter(self.tables.values())).values()))
+        return int(t.size[0])
+
+
+def check_tables(folder: str | os.PathLike, settings: RenderSettings) -> None:
+    """Raise ConfigError unless `folder` holds tables with every fixed target pose (from its
+    index.json when there is one, else by loading the tables)."""
+    p = Path(folder)
+    if (p / "index.json").exists():
+        try:
+            entries = load_index(p)
+            poses = sorted({pose_key(e["yaw"], e.get("pitch", 0.0), e.get("roll", 0.0)) for e in entries})
+        except (KeyError, ValueError, TypeError) as e:
+            raise ConfigError(f"io.tables {p}: unreadable index.json ({e})") from None
+        missing = [e["file"] for e in entries if not (p / e["file"]).is_file()]
+        if missing:
+            raise ConfigError(f"io.tables {p}: index.json lists missing tables: {', '.join(missing[:5])}")
+        if not poses:
+            raise ConfigError(f"io.tables {p}: index.json lists no tables")
+        parse_targets(settings.targets, poses)
+    else:
+        Renderer(load_tables(p), settings)
+
+
+def load_tables(folder: str | os.PathLike) -> list[LookupTable]:
+    """Every table listed in ``folder/index.json`` (or every ``*.npz`` when there is none)."""
+    p = Path(folder)
+    if not p.is_dir():
+        raise ConfigError(f"io.tables {p}: no such folder (bake tables with `facesynth bake --out {p}`)")
+    try:
+        files = [p / e["file"] for e in load_index(p)]
+    except FileNotFoundError:
+        files = sorted(p.glob("*.npz"))
+    except (KeyError, ValueError, TypeError) as e:
+        raise ConfigError(f"io.tables {p}: unreadable index.json ({e})") from None
+    if not files:
+        raise ConfigError(f"io.tables {p}: no tables (index.json or *.npz) found")
+    out = []
+    for f in files:
+        try:
+            out.append(LookupTable.load(f))
+        except (OSError, KeyError, ValueError) as e:
+            raise ConfigError(f"io.tables: cannot load table {f} ({e})") from None
+    return out
+
+

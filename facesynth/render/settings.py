@@ -1,0 +1,174 @@
+"""The ``render`` command's settings: its schema (the one place where each setting's default,
+type, check and help are written; configs/render.yaml, ``--help`` and the README follow it) and
+`RenderSettings`, the typed object generated from it that the render code reads."""
+
+from __future__ import annotations
+
+from ..config import Field, settings_class
+from ..imageio import IMAGE_SCHEMA
+from ..manifest import MANIFEST_FIELDS
+from .camera import DEFAULT_FOCAL, DEFAULT_MAX_ERROR
+from .native import KERNELS
+from .prepared import CONTEXTS
+from .source import FILLS
+from .symmetry import SymmetryParams
+from .targets import DEFAULT_NEAR_VIEW
+from .warp import INTERPOLATIONS
+
+
+def _check_targets(v) -> str | None:
+    if v == "near_view":
+        return None
+    if not isinstance(v, list) or not v:
+        return "expected 'near_view' or a non-empty list of yaws / [yaw, pitch, roll] poses"
+    for p in v:
+        if isinstance(p, bool):
+            return f"bad pose {p!r}"
+        if isinstance(p, (int, float)):
+            continue
+        if not (isinstance(p, list) and 1 <= len(p) <= 3 and all(isinstance(a, (int, float)) and not isinstance(a, bool)
+                                                               for a in p)):
+            return f"bad pose {p!r}: expected a yaw or [yaw, pitch, roll] in degrees"
+    return None
+
+
+def _check_near_view(v) -> str | None:
+    if not isinstance(v, list) or not v:
+        return "expected a list of {max_yaw: deg, yaws: all | [deg, ...]} rules"
+    for r in v:
+        if not isinstance(r, dict) or set(r) != {"max_yaw", "yaws"}:
+            return f"bad rule {r!r}: expected exactly the keys max_yaw and yaws"
+        if not isinstance(r["max_yaw"], (int, float)) or isinstance(r["max_yaw"], bool):
+            return f"bad rule {r!r}: max_yaw must be a number of degrees"
+        ys = r["yaws"]
+        if ys != "all" and not (isinstance(ys, list) and all(isinstance(y, (int, float)) and not isinstance(y, bool)
+                                                               for y in ys)):
+            return f"bad rule {r!r}: yaws must be 'all' or a list of degrees"
+    return None
+
+
+def _check_shapes(v) -> str | None:
+    if v == "all":
+        return None
+    if isinstance(v, dict) and set(v) == {"random"} and isinstance(v["random"], int) \
+            and not isinstance(v["random"], bool) and v["random"] >= 1:
+        return None
+    return "expected 'all' or {random: k} with k >= 1"
+
+
+def _check_color(v) -> str | None:
+    if isinstance(v, list) and len(v) == 3 and all(isinstance(c, (int, float)) and 0 <= c <= 255 for c in v):
+        return None
+    return "expected [B, G, R] with values in 0..255"
+
+
+def _pos(v) -> str | None:
+    return None if v > 0 else "must be > 0"
+
+
+def _opt_size(v) -> str | None:
+    return None if v is None or 16 <= v <= 4096 else "expected null or 16..4096 pixels"
+
+
+SCHEMA = {
+    "io": {
+        **MANIFEST_FIELDS,
+        "landmarks": Field(None, str, "landmarks: a `facesynth landmarks` output folder, one of its .npz files, "
+                           "or a folder of .pts files (default: only the manifest's landmarks column)",
+                           nullable=True),
+        "tables": Field(None, str, "folder of baked tables (with index.json) from `facesynth bake`", required=True),
+        "out": Field(None, str, "output folder (images or tar shards, index-XXXXX.csv, preview.png, shards/)",
+                     required=True),
+        "preview": Field(0, int, "write preview.png: a contact sheet (input | aligned | each view) of the first "
+                         "N rendered items", check=lambda v: None if 0 <= v <= 200 else "expected 0..200"),
+    },
+    **IMAGE_SCHEMA,
+    "render": {
+        "targets": Field("near_view", (str, list), "target poses: 'near_view' (chosen from the input's |yaw| by "
+                         "render.near_view) or a list of baked yaws / [yaw, pitch, roll]", check=_check_targets),
+        "near_view": Field([dict(r) for r in DEFAULT_NEAR_VIEW], list,
+                           "near_view rules, first match wins: |input yaw| < max_yaw -> yaws ('all' = every "
+                           "baked yaw); default as the paper's code: <15 all, 15-40 -> 40,55,75, >40 -> 55,75",
+                           check=_check_near_view),
+        "shapes": Field({"random": 1}, (str, dict), "generic shapes per target pose: 'all', or {random: k} "
+                        "(k shapes drawn per item and view, deterministic in key and seed; the paper uses 1)",
+                        check=_check_shapes),
+        "seed": Field(0, int, "seed of the random shape choice"),
+        "context": Field("head+background", str, "'head+background': head, neck and background planes; "
+                         "'face': the face region on a constant background", choices=CONTEXTS),
+        "background": Field([0, 0, 0], list, "BGR colour of pixels with nothing to show (face context, "
+                            "pixels no table ray hit)", check=_check_color),
+        "interpolation": Field("cubic", str, "sampling of the input: cubic or linear", choices=tuple(INTERPOLATIONS)),
+        "kernel": Field("auto", str, "auto = facesynth's C kernels where built: the fused cubic sampler (AVX2/FMA "
+                        "or AVX-512), the pose refinement, the soft-symmetry passes and the input preparation "
+                        "(black-border mask and smooth pad); opencv = numpy and OpenCV for all four (the same "
+                        "views to within one grey level)", choices=KERNELS),
+        "fill": Field("smooth", str, "colour of points that project outside the input image: smooth (mirror "
+                      "fading into a blurred copy; no holes, no streaks), reflect, replicate (streaks, as the "
+                      "paper's code), constant (fill_value)", choices=FILLS),
+        "fill_pad": Field(0.25, float, "smooth/reflect: pad width around the input, fraction of its longer side",
+                          check=lambda v: None if 0 <= v <= 2 else "expected 0..2"),
+        "fill_fade": Field(0.1, float, "smooth: distance (fraction of the longer side) over which the mirror "
+                           "fades into the blurred colour", check=lambda v: None if 0 < v <= 2 else "expected (0, 2]"),
+        "fill_value": Field([127, 127, 127], list, "constant fill colour (BGR)", check=_check_color),
+        "black_borders": Field(True, bool, "treat near-black regions touching the image border (the empty "
+                               "wedges of aligned datasets such as LFW deep-funneled) as outside the photo and "
+                               "fill them smoothly from their surroundings"),
+        "black_threshold": Field(10, int, "near-black level (all channels <= this) for black_borders",
+                                 check=lambda v: None if 0 <= v <= 64 else "expected 0..64"),
+        "symmetry": Field(True, bool, "soft symmetry on frontal targets: self-occluded / foreshortened pixels "
+                          "take their mirror's colour (eye regions never)"),
+        "symmetry_max_yaw": Field(0.0, float, "soft symmetry for targets with |yaw| <= this (0: frontal only; "
+                                  "e.g. 22 to include near-frontal)", check=lambda v: None if v >= 0 else "must be >= 0"),
+        "symmetry_lo": Field(0.0, float, "a pixel whose normal makes cos < lo with the direction to the input "
+                             "camera is fully replaced by its mirror"),
+        "symmetry_hi": Field(0.3, float, "... and cos > hi keeps its own colour (smooth in between)"),
+        "symmetry_occlusion": Field(True, bool, "also mirror pixels hidden behind the face in the input view "
+                                    "(depth-buffer test), e.g. the far side of the head"),
+        "symmetry_occlusion_tol": Field(15.0, float, "mm behind the visible surface before a pixel counts as "
+                                        "hidden (fully at twice this)", check=_pos),
+        "eye_feather": Field(3.0, float, "pixels over which mirroring fades out towards the eye regions",
+                             check=lambda v: None if v >= 0 else "must be >= 0"),
+        "destreak": Field(False, bool, "wash out streaks: head and background pixels the photo sees at a grazing "
+                          "angle (stretched from a thin strip of it) fade into a blurred copy of the view; "
+                          "face pixels are never changed"),
+        "destreak_sigma": Field(6.0, float, "destreak: blur width in pixels", check=_pos),
+        "flip": Field("auto", str, "auto: mirror inputs that show the other side than the baked tables; never",
+                      choices=("auto", "never")),
+        "focal": Field(DEFAULT_FOCAL, float, "input focal length K^I as a multiple of the image's longer "
+                       "side (measured default, see README)", check=_pos),
+        "focal_px": Field(None, float, "input focal length in pixels (overrides focal)", nullable=True,
+                          check=lambda v: None if v is None or v > 0 else "must be > 0"),
+        "max_pose_error": Field(DEFAULT_MAX_ERROR, float, "fail an item as bad_pose_fit when the mean "
+                                "landmark reprojection error exceeds this fraction of the inter-ocular distance",
+                                check=_pos),
+        "refit_visible": Field(True, bool, "refit the pose with the landmarks visible in the baked view nearest "
+                               "the first estimate (drops far-side points of turned faces)"),
+        "aligned": Field(True, bool, "also write the in-plane aligned view (similarity transform to a reference "
+                         "layout)"),
+        "aligned_size": Field(None, int, "side of the aligned view in pixels (null: the output size)",
+                              nullable=True, check=_opt_size),
+        "aligned_scale": Field(1.0, float, "zoom of the aligned view's reference layout (>1: tighter crop)",
+                               check=_pos),
+        "size": Field(None, int, "output side in pixels after crop (null: the tables' size, e.g. 224)",
+                      nullable=True, check=_opt_size),
+        "crop": Field(1.0, float, "keep this central fraction of each rendered view before resizing",
+                      check=lambda v: None if 0.1 <= v <= 1.0 else "expected 0.1..1"),
+        "format": Field("jpg", str, "output image format", choices=("jpg", "png")),
+        "quality": Field(95, int, "JPEG quality", check=lambda v: None if 1 <= v <= 100 else "expected 1..100"),
+        "writer": Field("files", str, "files: out/<subject>/<key>__<view>.jpg; tar: WebDataset-style tar "
+                        "shards out/render-XXXXX.tar", choices=("files", "tar")),
+        "fsync": Field(False, bool, "fsync every output file (files writer) / every item (tar); off: atomic "
+                       "renames only, which survive a killed job but not a power cut"),
+    },
+}
+
+
+class RenderSettings(settings_class("render", SCHEMA["render"])):
+    """The ``render`` section, typed: generated from SCHEMA (the meaning of each key is there)."""
+
+    @property
+    def symmetry_params(self) -> SymmetryParams:
+        return SymmetryParams(lo=self.symmetry_lo, hi=self.symmetry_hi, occlusion=self.symmetry_occlusion,
+                                occlusion_tol=self.symmetry_occlusion_tol)
+

@@ -1,0 +1,325 @@
+"""The input side of the render: an input photo prepared once for every view to sample it.
+
+`prepare_source` fills the near-black wedges aligned datasets leave at the border
+(`black_border_mask`, `fill_masked`) and returns a `Source`, which builds on first use the
+copies the samplers read and, only when a view samples outside the photo, the padded copy for
+the out-of-image fill (``fill``):
+
+- ``smooth`` (default): the image mirrored across its border (OpenCV reflect-101) fading,
+  over ``fade`` of the image size, into a heavily blurred copy of that mirror, and the blurred
+  colour replicated beyond the pad. No holes, no replicate streaks, and no sharp mirrored
+  second face far from the border.
+- ``reflect``: the plain mirror (sharp, may duplicate features near tight crops).
+- ``replicate``: OpenCV border replicate (the paper's behaviour: streaks).
+- ``constant``: a constant ``fill_value`` (visible holes; for debugging / masks).
+
+`flip_input` / `should_flip`: the photo mirrored to the side the tables were baked for.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import cv2
+import numpy as np
+
+from .. import ibug
+from . import native
+
+FILLS = ("smooth", "reflect", "replicate", "constant")
+SHRINK = 8  # the factor of the small copies the fills are computed on
+
+
+class Source:
+    """An input image ready to be sampled by every view.
+
+    Everything is built on first use: the sampling copies for OpenCV (`base`, `image`) or for
+    the fused kernel (`base4`, `image4`), and the padded copy for the out-of-image fill only
+    when a view or the aligned view samples outside the photo (on centred crops such as LFW
+    many views do not).
+
+    Attributes:
+        photo: uint8 (H, W, 3) BGR, the photo with its black-border wedges filled.
+        width, height: its size.
+        base: (H, W, 3) the photo in OpenCV's sampling dtype: float32 for cubic, uint8 for
+            linear (what cv2.remap is fastest with for that interpolation).
+        image, pad, border, border_value: the (H + 2 pad, W + 2 pad, 3) padded copy in that
+            dtype, the pad width, and the cv2 border mode (and colour) beyond it.
+        base4, image4: uint8 BGRA copies of the photo and the padded copy (the fused kernel's
+            input: one 16-byte load per footprint row).
+
+    `build_padded(source)` returns (uint8 padded copy, BGR or BGRA; pad; border; colour).
+    """
+
+    def __init__(self, photo: np.ndarray, build_padded, interpolation: str = "cubic", fill: str = "smooth"):
+        self.photo = photo
+        self.height, self.width = photo.shape[:2]
+        self.interpolation = interpolation
+        self.fill = fill
+        self._build = build_padded
+        self._padded = None
+        self._cache: dict[str, np.ndarray] = {}
+
+    def _get(self) -> tuple:
+        if self._padded is None:
+            self._padded = self._build(self)
+        return self._padded
+
+    def _cached(self, name: str, make) -> np.ndarray:
+        a = self._cache.get(name)
+        if a is None:
+            a = self._cache[name] = make()
+        return a
+
+    @property
+    def base(self) -> np.ndarray:
+        return self._cached("base", lambda: _sampling(self.photo, self.interpolation))
+
+    @property
+    def image(self) -> np.ndarray:
+        return self._cached("image", lambda: _sampling(_channels(self._get()[0], 3), self.interpolation))
+
+    @property
+    def base4(self) -> np.ndarray:
+        return self._cached("base4", lambda: cv2.cvtColor(self.photo, cv2.COLOR_BGR2BGRA))
+
+    @property
+    def image4(self) -> np.ndarray:
+        return self._cached("image4", lambda: _channels(self._get()[0], 4))
+
+    @property
+    def pad(self) -> int:
+        return self._get()[1]
+
+    @property
+    def border(self) -> int:
+        return self._get()[2]
+
+    @property
+    def border_value(self) -> tuple:
+        return self._get()[3]
+
+    @property
+    def padded_built(self) -> bool:
+        return self._padded is not None
+
+    def inside(self, lo: tuple[float, float], hi: tuple[float, float]) -> bool:
+        """Whether samples with coordinates in [lo, hi] (x, y) and their cubic footprint stay
+        inside the photo."""
+        return lo[0] >= 1 and lo[1] >= 1 and hi[0] <= self.width - 3 and hi[1] <= self.height - 3
+
+
+def _channels(img: np.ndarray, n: int) -> np.ndarray:
+    """uint8 BGR (n = 3) or BGRA (n = 4) view of a BGR or BGRA image (converted if need be)."""
+    if img.shape[2] == n:
+        return img
+    return cv2.cvtColor(img, cv2.COLOR_BGR2BGRA if n == 4 else cv2.COLOR_BGRA2BGR)
+
+
+@functools.lru_cache(maxsize=16)
+def _fade_weights(h: int, w: int, f: int) -> tuple[np.ndarray, np.ndarray]:
+    """float32 (h + 2f, w + 2f) weights of the sharp mirror and of the blurred copy: 1 / 0
+    inside the image, smoothly to 0 / 1 at `f` px outside it."""
+    ys = np.arange(h + 2 * f, dtype=np.float32) - f
+    xs = np.arange(w + 2 * f, dtype=np.float32) - f
+    dy = np.maximum(np.maximum(-ys, ys - (h - 1)), 0)
+    dx = np.maximum(np.maximum(-xs, xs - (w - 1)), 0)
+    d = np.hypot(dy[:, None], dx[None, :])
+    a = np.clip(1.0 - d / max(f, 1), 0.0, 1.0)
+    a = (a * a * (3.0 - 2.0 * a)).astype(np.float32)
+    return a, (1.0 - a).astype(np.float32)
+
+
+def black_border_mask(image: np.ndarray, threshold: int = 10, grow: int = 2, weak: int = 28,
+                      reach: int = 3, kernel: str = "auto") -> np.ndarray | None:
+    """uint8 (H, W) mask of the near-black regions connected to the image border — the empty
+    wedges that aligned/funnelled datasets (e.g. LFW deep-funneled: ~96 % of images, ~10 % of
+    the area) carry where their warp left the original photo — or None when there are none.
+
+    Regions of pixels <= `threshold` (all channels) touching the border, extended by up to
+    `reach` px into pixels <= `weak` (the JPEG noise at a wedge's edge), plus the pixels <=
+    `weak` of the outermost 2 px (thin seams along the border), dilated by `grow` px.
+
+    `kernel`: ``auto`` = facesynth's C pass where built (bit-identical), ``opencv``.
+    """
+    frame = 2  # the outermost px whose weakly dark pixels count (thin seams)
+    if native.use(kernel, "prep") and image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3:
+        return native.black_border_mask(image, threshold, weak, reach, frame, grow)
+    # no dark pixel on the border: no wedge (checked on the border alone: most photos stop here)
+    edge = np.concatenate([image[0], image[-1], image[:, 0], image[:, -1]])
+    if not (edge.max(1) <= threshold).any():
+        return None
+    b, g, r = cv2.split(image)
+    brightest = cv2.max(cv2.max(b, g), r)  # a pixel is dark when its brightest channel is
+    strong = cv2.threshold(brightest, threshold, 255, cv2.THRESH_BINARY_INV)[1]
+    # connected components on a max-pooled half-resolution copy (4x cheaper; thin strips survive)
+    half = np.ascontiguousarray(cv2.dilate(strong, np.ones((2, 2), np.uint8))[::2, ::2])
+    n, labels = cv2.connectedComponents(half, connectivity=8)
+    lut = np.zeros(n, np.uint8)
+    lut[np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])] = 255
+    lut[0] = 0  # label 0 is the non-dark pixels
+    mask = lut[labels]
+    if not mask.any():
+        return None
+    h, w = strong.shape
+    mask = cv2.resize(mask, (w, h), interpolation=cv2.INTER_NEAREST) & strong
+    dark = cv2.threshold(brightest, weak, 255, cv2.THRESH_BINARY_INV)[1]
+    mask = cv2.dilate(mask, np.ones((2 * reach + 1, 2 * reach + 1), np.uint8)) & dark | mask
+    # the funnelling warp also leaves thin dark seams along the border (values just above
+    # `threshold`): dark pixels of the outermost 2 px count too
+    f = frame
+    edge = np.zeros_like(mask)
+    edge[:f], edge[-f:], edge[:, :f], edge[:, -f:] = 255, 255, 255, 255
+    mask |= edge & dark
+    mask = (mask > 0).astype(np.uint8)
+    if grow > 0:
+        mask = cv2.dilate(mask, np.ones((2 * grow + 1, 2 * grow + 1), np.uint8))
+    return mask
+
+
+def _shrink(img: np.ndarray, k: int, kernel: str = "auto") -> np.ndarray:
+    """Area-average by an integer factor k (crops the remainder: OpenCV's fast path).
+    `kernel`: ``auto`` = facesynth's C block mean where built (bit-identical for k > 2; OpenCV's
+    k = 2 path rounds half up, so that stays on OpenCV), ``opencv``."""
+    h, w = img.shape[:2]
+    hk, wk = max(1, h // k), max(1, w // k)
+    if h < k or w < k:
+        return cv2.resize(img, (wk, hk), interpolation=cv2.INTER_AREA)
+    if native.use(kernel, "prep") and k > 2 and img.dtype == np.uint8:
+        return native.shrink_area(img, k)
+    return cv2.resize(img[:hk * k, :wk * k], (wk, hk), interpolation=cv2.INTER_AREA)
+
+
+def fill_masked(image: np.ndarray, mask: np.ndarray, return_small: bool = False, kernel: str = "auto"):
+    """Copy of `image` whose `mask` pixels are replaced by a smooth fill from the valid
+    neighbourhood (Telea inpainting on a 1/SHRINK-size copy, upsampled): cheap, and what is
+    filled is background far from the face. With `return_small`, also that filled small copy
+    (the smooth out-of-image fill reuses it). `kernel`: as in `_shrink` (the same result)."""
+    h, w = image.shape[:2]
+    small = _shrink(image, SHRINK, kernel)
+    smask = (_shrink(mask, SHRINK, kernel) > 0).astype(np.uint8)
+    small = cv2.inpaint(small, smask, 2, cv2.INPAINT_TELEA)
+    fill = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+    out = image.copy()
+    cv2.copyTo(fill, mask, out)
+    return (out, small) if return_small else out
+
+
+def _sampling(img: np.ndarray, interpolation: str) -> np.ndarray:
+    # cubic remap is fastest on float32 in OpenCV (no fixed-point path); linear on uint8
+    return img.astype(np.float32) if interpolation == "cubic" else img
+
+
+def prepare_source(image: np.ndarray, interpolation: str = "cubic", fill: str = "smooth",
+                   pad: float = 0.25, fade: float = 0.1, fill_value=(0, 0, 0),
+                   black_borders: bool = True, black_threshold: int = 10, kernel: str = "auto") -> Source:
+    """Prepare an input image for sampling with the out-of-image `fill` strategy (module docs).
+
+    Args:
+        image: uint8 (H, W, 3) BGR.
+        interpolation: ``cubic`` or ``linear`` (decides the sampling dtype).
+        fill: ``smooth`` | ``reflect`` | ``replicate`` | ``constant``.
+        pad: pad width as a fraction of max(H, W) (``smooth`` and ``reflect``).
+        fade: ``smooth`` fade-out width as a fraction of max(H, W) (at most `pad`).
+        fill_value: BGR colour for ``constant``.
+        black_borders: treat near-black regions touching the border (`black_border_mask`) as
+            outside the photo and fill them smoothly first (`fill_masked`).
+        black_threshold: the near-black level for that.
+        kernel: ``auto`` = facesynth's C passes where built for the black-border mask and the
+            1/8 copies (bit-identical) and the ``smooth`` pad (BGRA for the fused kernel; within
+            one grey level of OpenCV's); ``opencv`` = numpy/OpenCV (``render.kernel: opencv``).
+    """
+    if fill not in FILLS:
+        raise ValueError(f"fill must be one of {FILLS}, got {fill!r}")
+    small = None
+    if black_borders:
+        mask = black_border_mask(image, black_threshold, kernel=kernel)
+        if mask is not None:
+            image, small = fill_masked(image, mask, return_small=True, kernel=kernel)
+    # the C pad writes BGRA from the BGRA photo: what the fused cubic kernel samples
+    native_pad = native.use(kernel, "prep") and fill == "smooth" and interpolation == "cubic"
+    build = functools.partial(_pad_source, fill, pad, fade, fill_value, small, native_pad)
+    return Source(image, build, interpolation, fill)
+
+
+def _pad_source(fill: str, pad: float, fade: float, fill_value, small, native_pad: bool, source: Source) -> tuple:
+    return _pad_image(source.photo, fill, pad, fade, fill_value, small, source.base4 if native_pad else None)
+
+
+def _pad_image(image: np.ndarray, fill: str, pad: float, fade: float, fill_value,
+               small: np.ndarray | None = None, photo4: np.ndarray | None = None) -> tuple[np.ndarray, int, int, tuple]:
+    """(uint8 padded image, pad px, cv2 border mode, border colour).
+    `small`: the image shrunk by SHRINK when already at hand (`fill_masked`).
+    `photo4`: the photo as uint8 BGRA (H, W, 4): build the ``smooth`` padded copy with the C
+    pass, as BGRA (the fused kernel's input)."""
+    h, w = image.shape[:2]
+    p = max(2, int(math.ceil(pad * max(h, w)))) if fill in ("smooth", "reflect") else 2
+    if fill == "constant":
+        value = tuple(float(v) for v in fill_value)
+        img = cv2.copyMakeBorder(image, p, p, p, p, cv2.BORDER_CONSTANT, value=value)
+        return img, p, cv2.BORDER_CONSTANT, value
+    if fill == "replicate":
+        img = cv2.copyMakeBorder(image, p, p, p, p, cv2.BORDER_REPLICATE)
+        return img, p, cv2.BORDER_REPLICATE, (0.0, 0.0, 0.0)
+    if fill == "reflect":
+        return cv2.copyMakeBorder(image, p, p, p, p, cv2.BORDER_REFLECT_101), p, cv2.BORDER_REFLECT_101, (0.0, 0.0, 0.0)
+    # smooth: a blurred 1/8 copy of the mirrored photo (cheap; a blurred colour field is smooth
+    # anyway) scaled up around the photo, and the sharp mirror fading into it over a band of f px
+    H, W = h + 2 * p, w + 2 * p
+    k = SHRINK
+    if small is None:
+        small = _shrink(image, k, "auto" if photo4 is not None else "opencv")
+    sp = max(1, int(round(p / k)))
+    small = cv2.copyMakeBorder(small, sp, sp, sp, sp, cv2.BORDER_REFLECT_101)
+    small = cv2.GaussianBlur(small, (0, 0), sigmaX=1.5)
+    f = min(p, max(1, int(round(fade * max(h, w)))))
+    if photo4 is not None:
+        return native.smooth_pad(photo4, small, p, f), p, cv2.BORDER_REPLICATE, (0.0, 0.0, 0.0)
+    out = np.empty((H, W, 3), np.uint8)
+    out[p:p + h, p:p + w] = image
+    # the far field only where it shows (the four sides of the photo): the same samples as one
+    # cv2.resize of `small` to (W, H), without scaling up the part the photo covers
+    ax, ay = small.shape[1] / W, small.shape[0] / H
+    for y0, y1, x0, x1 in ((0, p, 0, W), (p + h, H, 0, W), (p, p + h, 0, p), (p, p + h, p + w, W)):
+        A = np.array([[ax, 0.0, (x0 + 0.5) * ax - 0.5], [0.0, ay, (y0 + 0.5) * ay - 0.5]])
+        out[y0:y1, x0:x1] = cv2.warpAffine(small, A, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                           borderMode=cv2.BORDER_REPLICATE)
+    wa, wb = _fade_weights(h, w, f)
+    o = p - f  # the band's origin in the padded frame
+    for ys, xs, mirror in _mirror_band(image, f):
+        # blend in float: OpenCV's float blend is 3x faster than its uint8 one
+        dst = (slice(ys.start + o, ys.stop + o), slice(xs.start + o, xs.stop + o))
+        out[dst] = cv2.convertScaleAbs(cv2.blendLinear(np.float32(mirror), np.float32(out[dst]), wa[ys, xs], wb[ys, xs]))
+    return out, p, cv2.BORDER_REPLICATE, (0.0, 0.0, 0.0)
+
+
+def _mirror_band(image: np.ndarray, f: int):
+    """The band of `f` px around the photo of its mirror image across the border (OpenCV
+    reflect-101) as four strips: (rows, cols) in the (h + 2f, w + 2f) frame of the photo with
+    the band, and the strip; top and bottom include the corners."""
+    h, w = image.shape[:2]
+    r = cv2.BORDER_REFLECT_101
+    if min(h, w) <= f + 1:  # a band wider than the photo: mirror it whole
+        m = cv2.copyMakeBorder(image, f, f, f, f, r)
+        strips = [m[:f], m[h + f:], m[f:h + f, :f], m[f:h + f, w + f:]]
+    else:  # mirror only the photo's edges
+        strips = [cv2.copyMakeBorder(image[:f + 1], f, 0, f, f, r)[:f],
+                  cv2.copyMakeBorder(image[h - f - 1:], 0, f, f, f, r)[f + 1:],
+                  cv2.copyMakeBorder(image[:, :f + 1], 0, 0, f, 0, r)[:, :f],
+                  cv2.copyMakeBorder(image[:, w - f - 1:], 0, 0, 0, f, r)[:, f + 1:]]
+    slices = [(slice(0, f), slice(0, w + 2 * f)), (slice(h + f, h + 2 * f), slice(0, w + 2 * f)),
+              (slice(f, h + f), slice(0, f)), (slice(f, h + f), slice(w + f, w + 2 * f))]
+    return [(ys, xs, m) for (ys, xs), m in zip(slices, strips)]
+
+
+def flip_input(image: np.ndarray, landmarks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mirror an image and its (68, 2) landmarks (with the iBUG left/right permutation)."""
+    return cv2.flip(image, 1), ibug.flip_landmarks(landmarks, image.shape[1])
+
+
+def should_flip(input_yaw: float, baked_side: int) -> bool:
+    """Flip when the face shows the other side than the baked tables (`baked_side` +1 / -1,
+    0 when tables cover both sides)."""
+    return baked_side != 0 and input_yaw * baked_side < 0
+

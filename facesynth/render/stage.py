@@ -1,0 +1,188 @@
+"""``facesynth render`` on the job runner: `RenderStage` (per worker: load the tables once; per
+item: read the photo and its landmarks, render, encode), `write_preview` (the contact sheet of the
+first items) and `run` (the whole command)."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .. import imageio
+from ..config import config_hash
+from ..errors import ConfigError, ItemError
+from ..io import atomic_write_bytes
+from ..manifest import Item, read_manifest
+from ..runner import Result, RunSettings, ShardWriter, Stage, run_job
+from ..shards import plan, shard_bounds
+from . import native
+from .landmark_index import LandmarkIndex, item_landmarks
+from .outputs import VIEW_ALIGNED, FilesWriter, OutputReader, TarWriter
+from .renderer import ItemRender, Renderer, check_tables
+from .settings import RenderSettings
+
+
+class RenderStage(Stage):
+    """Runner stage: per worker loads all tables once; per item reads image + landmarks,
+    renders and encodes its views."""
+
+    name = "render"
+
+    def __init__(self, config: dict, landmark_index: LandmarkIndex | None = None):
+        super().__init__(config)
+        self.landmark_index = landmark_index
+        self.settings = RenderSettings.from_config(config.get("render"))
+        self.max_pixels = imageio.ImageSettings.from_config(config.get("image")).max_pixels
+        self.renderer: Renderer | None = None
+
+    def __getstate__(self):
+        d = dict(self.__dict__)
+        d["renderer"] = None  # built in each worker (setup_worker)
+        return d
+
+    def setup_worker(self) -> None:
+        self.renderer = Renderer.from_folder(self.config["io"]["tables"], self.settings)
+
+    def process(self, item: Item) -> Result:
+        if self.renderer is None:
+            self.setup_worker()
+        s = self.settings
+        image = imageio.read_image(item.path, self.max_pixels)
+        lm = item_landmarks(item, self.landmark_index)
+        r = self.renderer.render(image, lm, item.key)
+        ext = s.format
+        blobs = {f"{v.view}.{ext}": imageio.encode_image(v.image, ext, s.quality) for v in r.views}
+        c = r.camera
+        record = {"subject": item.subject, "path": str(item.path), "flipped": bool(r.flipped),
+                  "image_size": list(r.image_size), "input_yaw": round(c.yaw, 3), "input_pitch": round(c.pitch, 3),
+                  "input_roll": round(c.roll, 3), "reprojection_error": round(float(c.error), 5),
+                  "views": view_records(item, r, ext)}
+        return Result(record=record, blobs=blobs)
+
+    def make_writer(self, out_dir: Path, shard: int) -> ShardWriter:
+        if self.settings.writer == "tar":
+            return TarWriter(out_dir, shard, self.settings.fsync)
+        return FilesWriter(out_dir, shard, self.settings.fsync)
+
+    def versions(self) -> dict:
+        idx = Path(self.config["io"]["tables"]) / "index.json"
+        try:
+            tables_sha = hashlib.sha256(idx.read_bytes()).hexdigest()[:16]
+        except OSError:
+            tables_sha = None
+        s = self.settings
+        fused = native.use(s.kernel, "sampling") and s.interpolation == "cubic"
+        sampling = f"fused-{native.sampler_isas()[-1]}" if fused else "opencv"
+        pose, symmetry, prep = ("native" if native.use(s.kernel, part) else "opencv"
+                                for part in ("pose", "symmetry", "prep"))
+        return {"tables_index_sha256": tables_sha, "render_config_hash": config_hash(self.config.get("render", {})),
+                "render_sampling": sampling, "render_pose_refinement": pose, "render_soft_symmetry": symmetry,
+                "render_input_prep": prep}
+
+
+def view_records(item: Item, r: ItemRender, ext: str) -> list[dict]:
+    """JSON-able description of each output view (one index row each)."""
+    out = []
+    for v in r.views:
+        c = v.camera or r.camera
+        out.append({
+            "view": v.view, "file": f"{v.view}.{ext}", "shape": v.shape,
+            "target_yaw": v.pose[0] if v.pose else None, "target_pitch": v.pose[1] if v.pose else None,
+            "target_roll": v.pose[2] if v.pose else None,
+            "input_yaw": round(c.yaw, 3), "input_pitch": round(c.pitch, 3), "input_roll": round(c.roll, 3),
+            "reprojection_error": round(float(c.error), 5),
+        })
+    return out
+
+
+def write_preview(out_dir: Path, records: list[dict], n: int, cell: int = 128) -> Path | None:
+    """``out/preview.png``: one row per item (input as rendered — mirrored when flipped — with
+    its landmarks | aligned | each view) for the first `n` OK records."""
+    rows, labels = [], []
+    reader = OutputReader(out_dir)
+    for r in records[:n]:
+        try:
+            img = imageio.read_image(r["path"])
+        except ItemError:
+            continue
+        if r.get("flipped"):
+            img = cv2.flip(img, 1)
+        row = [img]
+        lab = [f"{'flipped ' if r.get('flipped') else ''}yaw {r.get('input_yaw', 0):.0f}"]
+        views = sorted(r.get("views", []), key=lambda v: (v["view"] != VIEW_ALIGNED, v.get("target_yaw") or 0))
+        for v in views:
+            try:
+                row.append(reader.read_image(v["path"]))
+                lab.append(v["view"])
+            except (OSError, ItemError, KeyError):
+                continue
+        rows.append(row)
+        labels.append(lab)
+    reader.close()
+    if not rows:
+        return None
+    sheet = contact_sheet(rows, labels, cell=cell)
+    return atomic_write_bytes(Path(out_dir) / "preview.png", imageio.encode_image(sheet, "png"))
+
+
+def contact_sheet(rows: list[list[np.ndarray]], labels: list[list[str]] | None = None,
+                  cell: int = 160, gap: int = 4) -> np.ndarray:
+    """uint8 BGR image with one row per item, each image scaled to `cell` px height and
+    labelled below (e.g. input | aligned | each view)."""
+    label_h = 16 if labels else 0
+    scaled_rows = []
+    for r in rows:
+        scaled_rows.append([cv2.resize(im, (max(1, round(im.shape[1] * cell / im.shape[0])), cell),
+                                       interpolation=cv2.INTER_AREA if im.shape[0] > cell else cv2.INTER_CUBIC)
+                            for im in r])
+    width = max(sum(im.shape[1] + gap for im in r) + gap for r in scaled_rows) if scaled_rows else cell
+    height = len(rows) * (cell + label_h + gap) + gap
+    sheet = np.full((height, width, 3), 255, np.uint8)
+    y = gap
+    for ri, r in enumerate(scaled_rows):
+        x = gap
+        for ci, im in enumerate(r):
+            sheet[y:y + cell, x:x + im.shape[1]] = im
+            if labels:
+                text = labels[ri][ci] if ci < len(labels[ri]) else ""
+                cv2.putText(sheet, text[:max(4, im.shape[1] // 7)], (x + 2, y + cell + 12),
+                            cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1, cv2.LINE_AA)
+            x += im.shape[1] + gap
+        y += cell + label_h + gap
+    return sheet
+
+
+def _job_items(items: list[Item], run_cfg: dict) -> list[Item]:
+    """The items of the shards this process will run (so the landmark index holds only those)."""
+    run = RunSettings.from_config(run_cfg)
+    num_shards, todo = plan(len(items), run.num_shards, run.shard_index, run.shard_size)
+    bounds = shard_bounds(len(items), num_shards)
+    return [it for i in todo for it in items[bounds[i][0]:bounds[i][1]]]
+
+
+def run(cfg: dict, progress: bool = True) -> dict:
+    """``facesynth render``: the whole command on an effective config (see settings.SCHEMA)."""
+    io_cfg = cfg["io"]
+    out = Path(io_cfg["out"])
+    settings = RenderSettings.from_config(cfg.get("render"))
+    items = read_manifest(io_cfg["manifest"], io_cfg.get("root"))
+    check_tables(io_cfg["tables"], settings)  # before any work; each worker loads them itself
+    run_cfg = cfg.get("run", {})
+    index = None
+    if io_cfg.get("landmarks"):
+        index = LandmarkIndex.build(_job_items(items, run_cfg), io_cfg["landmarks"], out / "shards")
+    elif not any(it.landmarks is not None for it in items):
+        raise ConfigError("no landmarks: give io.landmarks (--landmarks: a `facesynth landmarks` output or a "
+                          "folder of .pts files) or a landmarks column in the manifest")
+    stage = RenderStage(cfg, index)
+    summary = run_job(stage, items, out, run_cfg, progress=progress)
+    result = summary.to_dict()
+    n_prev = int(io_cfg.get("preview") or 0)
+    if n_prev:
+        p = write_preview(out, summary.records, n_prev)
+        if p is not None:
+            result["preview"] = str(p)
+            result["text"] += f"\ncontact sheet of the first {n_prev} items: {p}"
+    return result

@@ -1,0 +1,147 @@
+"""One view of the render (paper Sec. IV-B, Eq. 1-2): the prepared table's 3D points projected
+with the input camera M = K^I [R | t] and the photo sampled there, as one 2D warp.
+
+Cubic views go through facesynth's fused C kernel where it is built (`sample_cubic`: projection
+and sampling in one pass); ``kernel: opencv`` and linear views use cv2.transform + one
+cv2.remap on H x W maps. Soft symmetry and destreak then touch up the view (`render_view`).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from . import native
+from .destreak import destreak_inplace
+from .prepared import PreparedTable, Warp
+from .source import Source
+from .symmetry import soft_symmetry_inplace
+
+INTERPOLATIONS = {"cubic": cv2.INTER_CUBIC, "linear": cv2.INTER_LINEAR}
+# fills whose beyond-the-pad border is a clamp (what the fused kernel does)
+_KERNEL_FILLS = ("smooth", "replicate", "constant")
+
+
+def project_table(warp: Warp, M: np.ndarray) -> np.ndarray:
+    """Project a warp's 3D points with a 3x4 matrix (Eq. 2) into remap maps.
+
+    cv2.transform applies the 3x4 matrix to the 3-vectors as [x y z 1] (the homogeneous 1 is
+    implicit, so U needs no fourth channel); the division is one C++ pass too.
+    Returns float32 (h, w, 2) pixel coordinates (x, y) in the frame M maps to.
+    """
+    h, w = warp.U.shape[:2]
+    q = cv2.transform(warp.U, M)
+    return cv2.convertPointsFromHomogeneous(q.reshape(-1, 3)).reshape(h, w, 2)
+
+
+def sampling_maps(source: Source, warp: Warp, M: np.ndarray) -> tuple[np.ndarray, np.ndarray, int, tuple]:
+    """(image, maps, border mode, border colour) to remap with: the warp's points projected with
+    the (3, 4) M (`project_table`, in the photo's pixels), on the photo itself when every sample
+    is inside it, else shifted into the padded copy."""
+    maps = project_table(warp, M)
+    # one SIMD min/max over x and y together (10x cheaper than per-axis reductions): exact for
+    # square photos, conservative otherwise (the padded copy is used a little more often)
+    gmin, gmax = cv2.minMaxLoc(maps.reshape(maps.shape[0], -1))[:2]
+    side = min(source.width, source.height)
+    if gmin >= 1 and gmax <= side - 3:
+        return source.base, maps, cv2.BORDER_REPLICATE, (0.0, 0.0, 0.0)
+    maps += np.float32(source.pad)  # the maps made above, shifted in place
+    return source.image, maps, source.border, source.border_value
+
+
+def uses_fused_sampler(kernel: str, interpolation: str, source: Source) -> bool:
+    """Whether a view of `source` with these settings is sampled by the fused C kernel."""
+    return (native.use(kernel, "sampling") and interpolation == "cubic" and source.fill in _KERNEL_FILLS
+            and min(source.width, source.height) >= 4)  # the kernel reads 4 x 4 footprints of the photo
+
+
+def sample_cubic(source: Source, U: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """The fused kernel: project float32 (3, h, w) planar points U (x, y, z planes, mm) with the
+    (3, 4) matrix M (into the photo's pixels) and sample the photo there (cubic, rounded):
+    uint8 (h, w, 3). Builds the padded copy only when a sample's footprint leaves the photo."""
+    h, w = U.shape[1:]
+    n = h * w
+    out = np.empty((h, w, 3), np.uint8)
+    U = np.ascontiguousarray(U, np.float32)
+    M = np.ascontiguousarray(M, np.float64)
+    base = source.base4
+    done = native.cubic(U, M, base, None, 0, 0, out)
+    if done < n:
+        native.cubic(U, M, base, source.image4, source.pad, done, out)
+    return out
+
+
+def to_uint8(img: np.ndarray) -> np.ndarray:
+    """uint8 of a sampler's float32 result, rounded and saturated; clips `img` itself on the way
+    (callers pass a result they just made)."""
+    if img.dtype == np.uint8:
+        return img
+    # cubic ringing below 0 -> 0 in place, then round and saturate (> 255 -> 255) in one pass
+    cv2.threshold(img, 0.0, 0.0, cv2.THRESH_TOZERO, dst=img)
+    return cv2.convertScaleAbs(img)
+
+
+def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context: str = "head+background",
+                interpolation: str = "cubic", background=(0, 0, 0), symmetry=None,
+                cam_center: np.ndarray | None = None, destreak_params=None, kernel: str = "auto") -> np.ndarray:
+    """Render the input to the table's view (paper Eq. 1-2).
+
+    Args:
+        source: the prepared input (`prepare_source`).
+        cam_P: float (3, 4) input camera M = K^I [R | t] for this table's shape.
+        table: a PreparedTable with `context` prepared.
+        context: ``head+background`` or ``face`` (face region on a constant `background`).
+        interpolation: ``cubic`` or ``linear``.
+        background: BGR colour of pixels with nothing to show.
+        symmetry: None, or a `SymmetryParams` to apply soft symmetry (needs `cam_center`).
+        cam_center: float (3,) input camera centre in the model frame (mm).
+        destreak_params: None, or `DestreakParams` to wash out streaks on grazing non-face
+            pixels (head+background context; needs `cam_center` and a prepared `grazing`).
+        kernel: ``auto`` samples cubic views with the fused kernel (`sample_cubic`) when it is
+            built and the CPU has AVX2/FMA (AVX-512 used where present), and the C soft-symmetry
+            passes; ``opencv`` always uses cv2.transform + cv2.remap (and numpy/OpenCV for the
+            symmetry). Both give the same view to within one grey level.
+    Returns:
+        uint8 (H, W, 3) BGR view.
+    """
+    warp = table.warps.get(context)
+    H, W = table.size
+    if warp is None:
+        return np.full((H, W, 3), background, np.uint8)
+    if uses_fused_sampler(kernel, interpolation, source):
+        res = sample_cubic(source, warp.planar, cam_P)
+    else:
+        img, maps, border, value = sampling_maps(source, warp, np.asarray(cam_P, np.float32))
+        res = cv2.remap(img, maps, None, INTERPOLATIONS[interpolation], borderMode=border, borderValue=value)
+        res = to_uint8(res)
+    if warp.hole is not None:
+        cv2.copyTo(np.full_like(res, background), warp.hole, res)  # in place, C++ masked copy
+    y0, y1, x0, x1 = warp.box
+    if (y0, y1, x0, x1) == (0, H, 0, W):
+        out = res
+    else:
+        out = np.empty((H, W, 3), np.uint8)
+        out[:] = background
+        out[y0:y1, x0:x1] = res
+    if destreak_params is not None and table.grazing is not None and context == "head+background":
+        destreak_inplace(out, cam_center, table.grazing, destreak_params)
+    if symmetry is not None and table.symmetry is not None:
+        soft_symmetry_inplace(out, cam_center, table.symmetry, symmetry, face_only=context == "face", M=cam_P,
+                              kernel=kernel)
+    return out
+
+
+def finish_view(img: np.ndarray, size: int | None = None, crop: float = 1.0) -> np.ndarray:
+    """Keep the central `crop` fraction of a view and resize it to `size` x `size` px
+    (None: keep the size). Area interpolation when shrinking, cubic when enlarging."""
+    h, w = img.shape[:2]
+    if crop < 1.0:
+        ch, cw = max(1, int(round(h * crop))), max(1, int(round(w * crop)))
+        y0, x0 = (h - ch) // 2, (w - cw) // 2
+        img = img[y0:y0 + ch, x0:x0 + cw]
+        h, w = ch, cw
+    if size is not None and (h, w) != (size, size):
+        inter = cv2.INTER_AREA if size < max(h, w) else cv2.INTER_CUBIC
+        img = cv2.resize(img, (size, size), interpolation=inter)
+    return np.ascontiguousarray(img)
+
