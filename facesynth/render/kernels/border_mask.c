@@ -191,12 +191,12 @@ static int border_mask_c(const uint8_t *img, int H, int W, int thr, int weak, in
     return 1;
 }
 
-PyDoc_STRVAR(black_border_mask_doc,
+const char black_border_mask_doc[] = PyDoc_STR(
 "black_border_mask(image, H, W, threshold, weak, reach, frame, grow, out) -> bool\n\n"
 "The mask of facesynth.render.source.black_border_mask for the uint8 (H, W, 3) image, written 0/1 to\n"
 "out (uint8 (H, W)); False (out untouched) when there is none.");
 
-static PyObject *black_border_mask(PyObject *self, PyObject *args)
+PyObject *black_border_mask(PyObject *self, PyObject *args)
 {
     Py_buffer img, out;
     int H, W, thr, weak, reach, frame, grow;
@@ -220,14 +220,4 @@ done:
     PyBuffer_Release(&img);
     PyBuffer_Release(&out);
     return result;
-}
-
-static PyMethodDef methods[] = {
-    {"black_border_mask", black_border_mask, METH_VARARGS, black_border_mask_doc},
-    {NULL, NULL, 0, NULL},
-};
-
-int fs_add_border_mask(PyObject *module)
-{
-    return PyModule_AddFunctions(module, methods);
 }

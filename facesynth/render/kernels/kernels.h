@@ -1,7 +1,8 @@
 /* Shared by the C sources of facesynth's optional extension facesynth.render._kernels (one source
  * per kernel: sampling.c, pose.c, symmetry.c, border_mask.c, smooth_pad.c; module.c registers
- * them): the includes, the x86 switch, rounding, and the 4-lane BGRA pixel helpers that
- * symmetry.c and smooth_pad.c both use. All static inline: each source compiles its own copy.
+ * them): the includes, the x86 switch, rounding and the 4-lane BGRA pixel helpers that
+ * symmetry.c and smooth_pad.c both use (static inline: each source compiles its own copy), and
+ * the entry points each source defines.
  */
 #ifndef FACESYNTH_KERNELS_H
 #define FACESYNTH_KERNELS_H
@@ -89,11 +90,16 @@ static inline void px_store(uint8_t *o, px4 v)
 }
 #endif
 
-/* Each source adds its functions (and constants) to the module: 0, or -1 with an exception set. */
-int fs_add_sampling(PyObject *module);
-int fs_add_pose(PyObject *module);
-int fs_add_symmetry(PyObject *module);
-int fs_add_border_mask(PyObject *module);
-int fs_add_smooth_pad(PyObject *module);
+/* The Python entry points and their doc strings (module.c registers them), by source */
+#define FS_ENTRY(name)                              \
+    PyObject *name(PyObject *self, PyObject *args); \
+    extern const char name##_doc[];
+FS_ENTRY(cubic)                                   /* sampling.c */
+FS_ENTRY(refine_pose)                             /* pose.c */
+FS_ENTRY(symmetry_weights) FS_ENTRY(mirror_blend) /* symmetry.c */
+FS_ENTRY(black_border_mask)                       /* border_mask.c */
+FS_ENTRY(smooth_pad) FS_ENTRY(shrink_area)        /* smooth_pad.c */
+/* the best sampler variant this CPU runs: 2 AVX-512, 1 AVX2 + FMA, 0 none (sampling.c) */
+int fs_sampling_isa(void);
 
 #endif

@@ -152,7 +152,7 @@ static int refine_pose_c(const double *X, const double *x, int n, const double *
     return it;
 }
 
-PyDoc_STRVAR(refine_pose_doc,
+const char refine_pose_doc[] = PyDoc_STR(
 "refine_pose(X, x, K, R, t, max_iter, eps) -> int\n\n"
 "Levenberg-Marquardt refinement of the camera pose R (3x3, float64, row-major; updated in place)\n"
 "and t (3, float64; in place) minimizing the squared reprojection error of the float64 points X\n"
@@ -160,7 +160,7 @@ PyDoc_STRVAR(refine_pose_doc,
 "iterations or when an iteration lowers the cost by less than eps of it. Returns (iterations,\n"
 "mean reprojection error in pixels).");
 
-static PyObject *refine_pose(PyObject *self, PyObject *args)
+PyObject *refine_pose(PyObject *self, PyObject *args)
 {
     Py_buffer X, x, K, R, t;
     int max_iter;
@@ -192,14 +192,4 @@ static PyObject *refine_pose(PyObject *self, PyObject *args)
     PyBuffer_Release(&R);
     PyBuffer_Release(&t);
     return result;
-}
-
-static PyMethodDef methods[] = {
-    {"refine_pose", refine_pose, METH_VARARGS, refine_pose_doc},
-    {NULL, NULL, 0, NULL},
-};
-
-int fs_add_pose(PyObject *module)
-{
-    return PyModule_AddFunctions(module, methods);
 }

@@ -18,6 +18,22 @@
 #include "kernels.h"
 
 #if FS_X86
+/* Point i's BGRA sums r4 written to out as its 3 bytes (in the kernel body below) */
+#define FS_STORE_POINT(r4, i)                                                                            \
+    {                                                                                                    \
+        __m128i q = _mm_cvtps_epi32(r4); /* round to nearest even, then saturate to 0..255 */            \
+        q = _mm_packus_epi16(_mm_packs_epi32(q, q), q);                                                  \
+        uint32_t b4 = (uint32_t)_mm_cvtsi128_si32(q);                                                    \
+        uint8_t *o = out + 3 * (i);                                                                      \
+        if ((i) + 1 < n) { /* one 4-byte store: its 4th byte is the next point's, written next */        \
+            memcpy(o, &b4, 4);                                                                           \
+        } else {                                                                                         \
+            o[0] = (uint8_t)b4;                                                                          \
+            o[1] = (uint8_t)(b4 >> 8);                                                                   \
+            o[2] = (uint8_t)(b4 >> 16);                                                                  \
+        }                                                                                                \
+    }
+
 /* The kernel body, shared by the ISA variants below. They differ only in how a footprint's four
  * 16-byte rows (4 taps x BGRA) are weighted and summed: ZERO declares the accumulator, ROW(px, w)
  * adds row px (an __m128i) times its vertical weight w, SUM(r4, k) weights the four taps of
@@ -114,17 +130,7 @@ static Py_ssize_t NAME(const float *U, Py_ssize_t n, const double *Md, const uin
                 }                                                                                        \
                 __m128 r4;                                                                               \
                 SUM(r4, k)                                                                               \
-                __m128i q = _mm_cvtps_epi32(r4);                                                         \
-                q = _mm_packus_epi16(_mm_packs_epi32(q, q), q);                                          \
-                uint32_t b4 = (uint32_t)_mm_cvtsi128_si32(q);                                            \
-                uint8_t *o = out + 3 * (i0 + k);                                                         \
-                if (i0 + k + 1 < n) {                                                                    \
-                    memcpy(o, &b4, 4);                                                                   \
-                } else {                                                                                 \
-                    o[0] = (uint8_t)b4;                                                                  \
-                    o[1] = (uint8_t)(b4 >> 8);                                                           \
-                    o[2] = (uint8_t)(b4 >> 16);                                                          \
-                }                                                                                        \
+                FS_STORE_POINT(r4, i0 + k)                                                               \
             }                                                                                            \
             continue;                                                                                    \
         }                                                                                                \
@@ -171,17 +177,7 @@ static Py_ssize_t NAME(const float *U, Py_ssize_t n, const double *Md, const uin
             }                                                                                            \
             __m128 r4;                                                                                   \
             SUM(r4, k)                                                                                   \
-            __m128i q = _mm_cvtps_epi32(r4); /* round to nearest even, then saturate to 0..255 */       \
-            q = _mm_packus_epi16(_mm_packs_epi32(q, q), q);                                              \
-            uint32_t b4 = (uint32_t)_mm_cvtsi128_si32(q);                                                \
-            uint8_t *o = out + 3 * (i0 + k);                                                             \
-            if (i0 + k + 1 < n) { /* one 4-byte store: its 4th byte is the next point's, written next */ \
-                memcpy(o, &b4, 4);                                                                       \
-            } else {                                                                                     \
-                o[0] = (uint8_t)b4;                                                                      \
-                o[1] = (uint8_t)(b4 >> 8);                                                               \
-                o[2] = (uint8_t)(b4 >> 16);                                                              \
-            }                                                                                            \
+            FS_STORE_POINT(r4, i0 + k)                                                                   \
         }                                                                                                \
     }                                                                                                    \
     return n;                                                                                            \
@@ -232,7 +228,7 @@ static int isa_level(void)
 
 static int available(void) { return isa_level() > 0; }
 
-PyDoc_STRVAR(cubic_doc,
+const char cubic_doc[] = PyDoc_STR(
 "cubic(U, M, base, H, W, padded, Hp, Wp, pad, start, out, isa=0) -> int\n\n"
 "Project float32 points U (planar: n x's, n y's, n z's) with the float64 3x4 matrix M (row-major) and\n"
 "write their cubic samples of the BGRA uint8 photo `base` (H x W x 4) to out (n x 3 uint8), from\n"
@@ -241,7 +237,7 @@ PyDoc_STRVAR(cubic_doc,
 "first point not written (n when all are). `isa`: 0 the best this CPU runs, 1 AVX2 + FMA, 2 AVX-512\n"
 "(the variants give identical results).");
 
-static PyObject *cubic(PyObject *self, PyObject *args)
+PyObject *cubic(PyObject *self, PyObject *args)
 {
     Py_buffer U, M, base, out, padded = {0};
     PyObject *padded_obj;
@@ -296,15 +292,4 @@ done:
     return result;
 }
 
-static PyMethodDef methods[] = {
-    {"cubic", cubic, METH_VARARGS, cubic_doc},
-    {NULL, NULL, 0, NULL},
-};
-
-int fs_add_sampling(PyObject *module)
-{
-    if (PyModule_AddFunctions(module, methods) < 0 || PyModule_AddIntConstant(module, "AVAILABLE", available()) < 0 ||
-        PyModule_AddIntConstant(module, "ISA_LEVEL", isa_level()) < 0)
-        return -1;
-    return 0;
-}
+int fs_sampling_isa(void) { return isa_level(); }

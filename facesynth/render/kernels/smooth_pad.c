@@ -126,14 +126,14 @@ static int smooth_pad_c(const uint8_t *photo, int h, int w, const uint8_t *far, 
     return 0;
 }
 
-PyDoc_STRVAR(smooth_pad_doc,
+const char smooth_pad_doc[] = PyDoc_STR(
 "smooth_pad(photo, h, w, far, fh, fw, p, f, out) -> None\n\n"
 "The ``smooth`` out-of-image fill of facesynth.render.source in one pass: out (uint8 (h + 2p, w + 2p, 4),\n"
 "BGRA) is the BGRA photo (h, w, 4) at (p, p), its reflect-101 mirror fading over the f px around it\n"
 "into `far` (uint8 (fh, fw, 3) BGR, the blurred small copy) scaled bilinearly to out's size, and\n"
 "that scaled copy beyond.");
 
-static PyObject *smooth_pad(PyObject *self, PyObject *args)
+PyObject *smooth_pad(PyObject *self, PyObject *args)
 {
     Py_buffer photo, far, out;
     int h, w, fh, fw, p, f;
@@ -170,12 +170,12 @@ static void add_u8_into(uint32_t *restrict d, const uint8_t *restrict s, Py_ssiz
         d[i] += s[i];
 }
 
-PyDoc_STRVAR(shrink_area_doc,
-"shrink_area(image, h, w, c, k, out) -> None\n\n"
-"out (uint8 (h // k, w // k, c)) = the means of the k x k blocks of the uint8 (h, w, c) image, rounded\n"
-"to nearest even: what cv2.resize(INTER_AREA) gives for an integer factor (its fast path).");
+const char shrink_area_doc[] = PyDoc_STR("shrink_area(image, h, w, c, k, out) -> None\n\n"
+                                         "out (uint8 (h // k, w // k, c)) = the means of the k x k blocks of the "
+                                         "uint8 (h, w, c) image, rounded to nearest even: what "
+                                         "cv2.resize(INTER_AREA) gives for an integer factor (its fast path).");
 
-static PyObject *shrink_area(PyObject *self, PyObject *args)
+PyObject *shrink_area(PyObject *self, PyObject *args)
 {
     Py_buffer img, out;
     int h, w, c, k;
@@ -218,15 +218,4 @@ done:
     PyBuffer_Release(&img);
     PyBuffer_Release(&out);
     return result;
-}
-
-static PyMethodDef methods[] = {
-    {"smooth_pad", smooth_pad, METH_VARARGS, smooth_pad_doc},
-    {"shrink_area", shrink_area, METH_VARARGS, shrink_area_doc},
-    {NULL, NULL, 0, NULL},
-};
-
-int fs_add_smooth_pad(PyObject *module)
-{
-    return PyModule_AddFunctions(module, methods);
 }

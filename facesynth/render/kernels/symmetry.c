@@ -19,14 +19,14 @@ static inline float facing(const float *P, const float *nrm, float PP, float nP,
     return (nrm[0] * C[0] + nrm[1] * C[1] + nrm[2] * C[2] - nP) / sqrtf(d2);
 }
 
-PyDoc_STRVAR(symmetry_weights_doc,
+const char symmetry_weights_doc[] = PyDoc_STR(
 "symmetry_weights(P, n, PP, nP, keep, cx, cy, cz, lo, hi, dp, dm, tol, out) -> None\n\n"
 "The mirror weight of each of N points (facesynth.render.symmetry.symmetry_weights): P, n float32\n"
 "(N, 3) points and normals (mm), PP = |P|^2, nP = n.P, keep float32 (N,); (cx, cy, cz) the camera\n"
 "centre; lo, hi the facing ramp; dp, dm float32 (N,) depth behind the occluders of each point and its\n"
 "mirror (None: no occlusion test) with ramp tol..2 tol. Writes float32 (N,) out.");
 
-static PyObject *symmetry_weights(PyObject *self, PyObject *args)
+PyObject *symmetry_weights(PyObject *self, PyObject *args)
 {
     Py_buffer P, nb, PP, nP, keep, out, dp = {0}, dm = {0};
     PyObject *dp_obj, *dm_obj;
@@ -92,14 +92,14 @@ done:
     return result;
 }
 
-PyDoc_STRVAR(mirror_blend_doc,
+const char mirror_blend_doc[] = PyDoc_STR(
 "mirror_blend(view, H, W, y0, y1, x0, x1, wmap, keep_map, mirror_xy) -> None\n\n"
 "In place on uint8 (H, W, 3) view, over rows y0..y1 and columns x0..x1: each pixel with weight\n"
 "w = wmap * keep_map > 0 becomes (1 - w) view + w view[mirror] (rounded), mirror = the nearest pixel\n"
 "to mirror_xy (float32 (H, W, 2); outside the view reads black), as cv2.remap(INTER_NEAREST) +\n"
 "cv2.blendLinear do. wmap: float32 (y1 - y0, x1 - x0); keep_map: float32 (H, W).");
 
-static PyObject *mirror_blend(PyObject *self, PyObject *args)
+PyObject *mirror_blend(PyObject *self, PyObject *args)
 {
     Py_buffer view, wmap, keep, mir;
     int H, W, y0, y1, x0, x1;
@@ -151,15 +151,4 @@ done:
     PyBuffer_Release(&keep);
     PyBuffer_Release(&mir);
     return result;
-}
-
-static PyMethodDef methods[] = {
-    {"symmetry_weights", symmetry_weights, METH_VARARGS, symmetry_weights_doc},
-    {"mirror_blend", mirror_blend, METH_VARARGS, mirror_blend_doc},
-    {NULL, NULL, 0, NULL},
-};
-
-int fs_add_symmetry(PyObject *module)
-{
-    return PyModule_AddFunctions(module, methods);
 }
