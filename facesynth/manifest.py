@@ -197,12 +197,6 @@ def _check_duplicates(items: list[Item], mpath: Path) -> None:
         raise ConfigError(f"manifest {mpath}: duplicate keys: {shown} (give a 'key' column to disambiguate)")
 
 
-def list_images(folder: str | os.PathLike) -> list[Path]:
-    """Every image file below `folder`, sorted (for building a manifest from a tree)."""
-    root = Path(folder)
-    return sorted(p for p in root.rglob("*") if p.suffix.lower() in IMAGE_EXTENSIONS and p.is_file())
-
-
 def write_manifest(items_or_paths, path: str | os.PathLike) -> Path:
     """Write a CSV manifest with a ``path`` column (and key/subject for Items)."""
     from .io import atomic_write_text

@@ -39,7 +39,7 @@ from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any, Iterator
 
 from . import __version__
 from . import io as fio
@@ -713,9 +713,3 @@ def _lib_versions() -> dict:
         except Exception:
             pass
     return out
-
-
-def iter_shard_done(out_dir: str | os.PathLike) -> Iterable[dict]:
-    """The done.json of every finished shard in a job folder."""
-    for p in sorted((Path(out_dir) / "shards").glob("shard-*.done.json")):
-        yield json.loads(p.read_text())
