@@ -24,11 +24,10 @@ pooling before the power step; we pool raw features and project the pooled vecto
 from __future__ import annotations
 
 import fnmatch
-import hashlib
 import io
 import json
 import os
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -36,6 +35,7 @@ import numpy as np
 
 from . import __version__
 from .config import config_hash
+from .digest import file_sha256, keys_sha256
 from .errors import ConfigError, ItemError, JobError
 from .imageio import read_image
 from .io import atomic_write_bytes
@@ -144,8 +144,6 @@ def embedder_versions(ecfg: dict) -> dict:
     """Model file checksums without loading the model (cached per process)."""
     key = json.dumps(ecfg, sort_keys=True, default=str)
     if key not in _VERSIONS:
-        from .embed import file_sha256
-
         if ecfg.get("embedder", "dlib-resnet") == "dlib-resnet":
             import face_recognition_models as frm
 
@@ -342,13 +340,6 @@ def load_features(cache_dir: str | os.PathLike) -> FeatureSet:
                                       for s in sets]))
 
 
-def _fingerprint(keys: Iterable[str]) -> str:
-    h = hashlib.sha256()
-    for k in keys:
-        h.update(k.encode("utf-8", "surrogateescape") + b"\n")
-    return h.hexdigest()[:12]
-
-
 def cache_folder(base: str | os.PathLike, embed_cfg: dict, items: Sequence[Item],
                  render_dirs: Sequence[str]) -> Path:
     """Feature cache folder for one (embedder config, render folders, item set).
@@ -358,7 +349,7 @@ def cache_folder(base: str | os.PathLike, embed_cfg: dict, items: Sequence[Item]
     variants reuses it (every view is cached, see `extract_features`).
     """
     tag = config_hash({"embed": embed_cfg, "render_dirs": [str(Path(d).resolve()) for d in render_dirs],
-                       "items": _fingerprint(it.key for it in items)})
+                       "items": keys_sha256(it.key for it in items)[:12]})
     return Path(base) / f"{embed_cfg.get('embedder', 'dlib-resnet')}-{tag}"
 
 

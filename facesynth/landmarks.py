@@ -20,7 +20,6 @@ Coordinates are 0-based pixels of the image as decoded (EXIF orientation applied
 from __future__ import annotations
 
 import base64
-import hashlib
 import io as _io
 import json
 import math
@@ -36,6 +35,7 @@ import numpy as np
 
 from . import imageio, pts
 from .config import Field, settings_class
+from .digest import file_sha256
 from .errors import ConfigError, ItemError
 from .manifest import MANIFEST_FIELDS, Item, read_manifest
 from .paths import safe_join
@@ -183,14 +183,6 @@ def model_paths() -> dict[str, Path]:
                           f"face-recognition-models): {e}") from None
     return {"shape_predictor_68": Path(frm.pose_predictor_model_location()),
             "mmod_cnn": Path(frm.cnn_face_detector_model_location())}
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 class Models:
@@ -519,7 +511,6 @@ class LandmarkStage(Stage):
         self._versions: dict | None = None
 
     def setup_worker(self) -> None:
-        cv2.setNumThreads(1)
         self._landmarker = FaceLandmarker.from_config(self.section)
         self._landmarker.models.predictor  # load the 100 MB predictor once, before the first item
 
@@ -554,7 +545,7 @@ class LandmarkStage(Stage):
 
             paths = model_paths()
             self._versions = {"dlib": dlib.__version__,
-                              **{f"{k}_sha256": _sha256(p) for k, p in paths.items() if p.is_file()}}
+                              **{f"{k}_sha256": file_sha256(p) for k, p in paths.items() if p.is_file()}}
         return self._versions
 
 

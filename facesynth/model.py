@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .digest import file_sha256
 from .errors import ConfigError, JobError
 
 UPSTREAM_URL = "https://raw.githubusercontent.com/patrikhuber/eos/master/share/"
@@ -90,14 +91,6 @@ def cache_dir() -> Path:
     return Path(env).expanduser() if env else Path.home() / ".cache" / "facesynth"
 
 
-def sha256_file(path: str | os.PathLike) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def _source_url(name: str) -> tuple[str, str]:
     """(url or local path, description) of where `name` comes from."""
     mirror = os.environ.get("FACESYNTH_MIRROR", "").strip()
@@ -128,7 +121,7 @@ def fetch(name: str) -> Path:
         raise ValueError(f"unknown model file {name!r}")
     want = SHA256[name]
     dest = cache_dir() / "sfm" / name
-    if dest.is_file() and sha256_file(dest) == want:
+    if dest.is_file() and file_sha256(dest) == want:
         return dest
     src, origin = _source_url(name)
     dest.parent.mkdir(parents=True, exist_ok=True)
@@ -153,7 +146,7 @@ def fetch(name: str) -> Path:
                                            + _how_to_provide(list(SHA256))) from None
             out.flush()
             os.fsync(out.fileno())
-        got = sha256_file(tmp)
+        got = file_sha256(tmp)
         if got != want:
             raise ChecksumMismatch(f"{name} from {src} ({origin}) has sha256 {got}, expected {want}; "
                                    "refusing to use it (corrupt or different file). "

@@ -24,7 +24,6 @@ from __future__ import annotations
 import collections
 import errno
 import fcntl
-import hashlib
 import json
 import multiprocessing as mp
 import os
@@ -44,6 +43,7 @@ from typing import Any, Iterator
 from . import __version__
 from . import io as fio
 from .config import Field, settings_class
+from .digest import keys_sha256
 from .errors import ConfigError, ItemError, JobError
 from .manifest import Item
 from .shards import plan, shard_bounds
@@ -476,16 +476,9 @@ def read_journal(path: Path) -> list[dict]:
     return out
 
 
-def _fingerprint(items: list[Item]) -> str:
-    h = hashlib.sha256()
-    for it in items:
-        h.update(it.key.encode("utf-8", "surrogateescape") + b"\n")
-    return h.hexdigest()[:16]
-
-
 def _check_plan(shard_dir: Path, items: list[Item], num_shards: int, overwrite: bool) -> None:
     """Refuse to resume into a folder made from another manifest or shard count."""
-    want = {"items": len(items), "num_shards": num_shards, "keys_sha256": _fingerprint(items)}
+    want = {"items": len(items), "num_shards": num_shards, "keys_sha256": keys_sha256(it.key for it in items)[:16]}
     p = shard_dir / "plan.json"
     if p.exists() and not overwrite:
         try:

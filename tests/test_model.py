@@ -10,6 +10,7 @@ import pytest
 import trimesh
 
 from facesynth import model
+from facesynth.digest import file_sha256
 from facesynth.errors import ConfigError
 from facesynth.synthetic import synthetic_face
 
@@ -30,12 +31,12 @@ def mirror_copy(sfm_env, tmp_path, monkeypatch):
 def test_mirror_folder_fills_cache(mirror_copy):
     p = model.fetch(model.MODEL_FILE)
     assert p.parent == model.cache_dir() / "sfm"
-    assert model.sha256_file(p) == model.SHA256[model.MODEL_FILE]
+    assert file_sha256(p) == model.SHA256[model.MODEL_FILE]
 
 
 def test_file_url_mirror(mirror_copy, monkeypatch):
     monkeypatch.setenv("FACESYNTH_MIRROR", mirror_copy.as_uri())
-    assert model.sha256_file(model.fetch(model.MAPPING_FILE)) == model.SHA256[model.MAPPING_FILE]
+    assert file_sha256(model.fetch(model.MAPPING_FILE)) == model.SHA256[model.MAPPING_FILE]
 
 
 def test_checksum_mismatch_is_refused(mirror_copy):
@@ -52,7 +53,7 @@ def test_corrupt_cache_is_replaced(mirror_copy):
     dest = model.cache_dir() / "sfm" / model.MODEL_FILE
     dest.parent.mkdir(parents=True)
     dest.write_bytes(b"truncated download")
-    assert model.sha256_file(model.fetch(model.MODEL_FILE)) == model.SHA256[model.MODEL_FILE]
+    assert file_sha256(model.fetch(model.MODEL_FILE)) == model.SHA256[model.MODEL_FILE]
 
 
 def test_no_network_message_names_mirror(tmp_path, monkeypatch):

@@ -29,7 +29,7 @@ import numpy as np
 
 from ..config import Field
 from ..errors import ConfigError
-from ..model import sha256_file as file_sha256
+from ..digest import file_sha256
 from .align import CHIP_SIZE, FivePointAligner, dlib_rect
 from .faces import FACE_MODES, Box, FaceFinder
 
