@@ -14,7 +14,7 @@ import trimesh
 
 from facesynth import bake, config
 from facesynth.errors import ConfigError
-from facesynth.synthetic import synthetic_face, synthetic_scene
+from synthetic import synthetic_face, synthetic_scene
 from facesynth.tables import (REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_NONE, REGION_SIDE_PLANE,
                               LookupTable, load_index)
 

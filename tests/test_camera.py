@@ -13,7 +13,7 @@ from facesynth.errors import ItemError
 
 def synthetic_landmarks3d() -> np.ndarray:
     """The synthetic face's 68 landmarks (mm), NaN for the jaw contour like the SFM."""
-    from facesynth.synthetic import synthetic_scene
+    from synthetic import synthetic_scene
 
     return synthetic_scene(context="face").landmarks3d.astype(np.float64)
 

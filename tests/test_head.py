@@ -9,7 +9,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from facesynth import head
-from facesynth.synthetic import synthetic_face
+from synthetic import synthetic_face
 from facesynth.tables import REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_SIDE_PLANE
 
 

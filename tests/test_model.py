@@ -12,7 +12,7 @@ import trimesh
 from facesynth import model
 from facesynth.digest import file_sha256
 from facesynth.errors import ConfigError
-from facesynth.synthetic import synthetic_face
+from synthetic import synthetic_face
 
 UNREACHABLE = "http://127.0.0.1:9/eos/share/"  # discard port: connection refused at once
 

@@ -40,7 +40,7 @@ def texture(U: np.ndarray) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def scene():
-    from facesynth.synthetic import synthetic_scene
+    from synthetic import synthetic_scene
 
     return synthetic_scene()
 

@@ -27,7 +27,7 @@ def texture(U: np.ndarray, bg=(90, 110, 130)) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def scene():
-    from facesynth.synthetic import synthetic_scene
+    from synthetic import synthetic_scene
 
     return synthetic_scene()
 

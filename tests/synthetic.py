@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .model import N_LANDMARKS, FaceShape
+from facesynth.bake import scene_from_shape
+from facesynth.model import N_LANDMARKS, FaceShape
 
 SYNTHETIC_SOURCE = "synthetic-ellipsoid-v1"
 
@@ -66,6 +67,4 @@ def synthetic_face(rings: int = 36, sectors: int = 96, index: int = 0) -> FaceSh
 def synthetic_scene(context: str = "head+background", ears: bool = True):
     """`bake.Scene` of the synthetic face (stitched into the generic head with background
     planes, or alone with ``context="face"``); builds in well under a second."""
-    from .bake import scene_from_shape
-
     return scene_from_shape(synthetic_face(), context=context, ears=ears)[0]
