@@ -16,6 +16,7 @@ import functools
 import hashlib
 import json
 import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, ClassVar, Mapping, Union
@@ -214,7 +215,9 @@ class Settings:
 
 def settings_class(section: str, fields: Mapping[str, Field], name: str | None = None) -> type:
     """A frozen dataclass (base `Settings`) with one field per key of a schema section: the key's
-    default (lists and mappings copied for each instance), type and checks."""
+    default (lists and mappings copied for each instance), type and checks. Its module is the
+    caller's and its name `name` (default ``<Section>Settings``): assign it to that name there
+    (or subclass it) so that its instances pickle, e.g. to worker processes."""
     spec = []
     for key, f in fields.items():
         if isinstance(f.default, (list, dict)):
@@ -224,10 +227,9 @@ def settings_class(section: str, fields: Mapping[str, Field], name: str | None =
         ts = f.type if isinstance(f.type, tuple) else (f.type,)
         spec.append((key, Union[ts + ((type(None),) if f.nullable else ())], default))
     name = name or "".join(w.title() for w in section.replace("-", "_").split("_")) + "Settings"
-    return dataclasses.make_dataclass(name, spec, bases=(Settings,), frozen=True,
-                                      namespace={"SECTION": section, "FIELDS": dict(fields),
-                                                 "__doc__": f"The ``{section}`` section, typed:\n\n"
-                                                 + schema_help({section: fields})})
+    namespace = {"SECTION": section, "FIELDS": dict(fields), "__module__": sys._getframe(1).f_globals["__name__"],
+                 "__doc__": f"The ``{section}`` section, typed:\n\n" + schema_help({section: fields})}
+    return dataclasses.make_dataclass(name, spec, bases=(Settings,), frozen=True, namespace=namespace)
 
 
 def config_hash(section: Mapping[str, Any]) -> str:

@@ -138,3 +138,13 @@ def test_shipped_config_file_is_the_schema_defaults(command):
     file = load_yaml(path)
     for section in set(schema) - {"io", "run"}:  # run options and paths mostly come from the command line
         assert set(file[section]) == set(schema[section]), section
+
+
+def test_generated_settings_pickle_to_worker_processes():
+    import pickle
+
+    from facesynth.render.settings import RenderSettings
+    from facesynth.runner import RunSettings
+
+    for s in (RunSettings(workers=2), RenderSettings(size=160, targets=[0, 40])):
+        assert pickle.loads(pickle.dumps(s)) == s

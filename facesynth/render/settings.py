@@ -164,7 +164,7 @@ SCHEMA = {
 }
 
 
-class RenderSettings(settings_class("render", SCHEMA["render"])):
+class RenderSettings(settings_class("render", SCHEMA["render"], "RenderSettingsFields")):
     """The ``render`` section, typed: generated from SCHEMA (the meaning of each key is there)."""
 
     @property
