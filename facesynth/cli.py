@@ -33,7 +33,7 @@ COMMANDS = [
      "Detect faces and their 68 iBUG landmarks over a manifest (or import given ones)."),
     ("render", "facesynth.render", "SCHEMA", "run", True,
      "Render every image of a manifest to new 3D views with the baked tables (a 2D warp)."),
-    ("train-features", "facesynth.evaluate", "TRAIN_SCHEMA", "run_train", True,
+    ("train-features", "facesynth.train_features", "SCHEMA", "run", True,
      "Extract face features and fit PCA + power normalization on a training split."),
     ("evaluate", "facesynth.evaluate", "SCHEMA", "run", True,
      "Verification (TAR@FAR, ROC) and identification (CMC) on LFW, IJB-A/CS2 or generic pairs."),

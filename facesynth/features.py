@@ -1,84 +1,47 @@
-"""Feature extraction on the runner, view and template pooling, PCA + power normalization.
+"""Feature extraction on the runner (`FeatureStage`, `extract_features`) and its cache.
 
-Extraction (`FeatureStage`, `extract_features`): one item is one real image; the stage embeds
-the image itself (view ``real``) and every rendered view of the same key found in the render
-index (views named by the render stage, e.g. ``aligned``, ``s00_y40_p00``). Results are cached
-per shard as ``<cache>/vectors/shard-XXXXX.npz`` (no pickle): arrays ``keys`` (R,), ``views``
-(R,), ``faces`` (R,) and ``X`` (R, D) float32, one row per (key, view). While a shard runs its
-rows are appended to ``shard-XXXXX.part.f32`` (fsynced before the journal line is written), so
-a killed shard resumes without redoing or losing items.
-
-Pooling (paper Sec. V-B): a *view spec* such as ``real+aligned`` or ``renders`` selects rows per
-image, pooled by element-wise mean (`FeatureSet.pool`). Tokens:
-``real`` (the input image), ``aligned`` (the in-plane aligned view), ``renders`` (every rendered
-pose, i.e. all views but real and aligned), ``all``, or an fnmatch pattern over view names
-(``*y40*``). Templates (IJB-A) are *flattened* by `pool_templates`: mean over the frames of each
-video (rows sharing MEDIA_ID), then mean over the template's media.
-
-Projection (`Projection`): PCA fitted on training features (optionally whitened), signed power
-normalization ``sign(x)|x|^alpha`` and L2 normalization, saved as a small npz without pickle.
-Because PCA is affine, pooling raw features and then projecting equals projecting and then
-pooling before the power step; we pool raw features and project the pooled vector.
+One item is one real image; the stage embeds the image itself (view ``real``) and every
+rendered view of the same key found in the render index (views named by the render stage, e.g.
+``aligned``, ``yaw40_s03``). Results are cached per shard as ``<cache>/vectors/shard-XXXXX.npz``
+(no pickle): arrays ``keys`` (R,), ``views`` (R,), ``faces`` (R,) and ``X`` (R, D) float32, one
+row per (key, view). While a shard runs its rows are appended to ``shard-XXXXX.part.f32``
+(fsynced before the journal line is written), so a killed shard resumes without redoing or
+losing items. Pooling the rows is `pooling`'s job, projecting them `projection`'s.
 """
 
 from __future__ import annotations
 
-import fnmatch
 import io
 import json
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from . import __version__
-from .config import config_hash
+from .config import Field, config_hash
 from .digest import file_sha256, keys_sha256
+from .embed import EmbedSettings, check_embed_config, engine_versions, make_embedder, resolved_embed_config
 from .errors import ConfigError, ItemError, JobError
 from .imageio import read_image
 from .io import atomic_write_bytes
 from .manifest import Item
-from .render.outputs import VIEW_ALIGNED, OutputReader, read_render_index
+from .pooling import REAL, FeatureSet, needs_renders, view_matches
+from .render.outputs import OutputReader, read_render_index
 from .runner import Result, ShardWriter, Stage, run_job, shard_name
 
-REAL = "real"
-ALIGNED = VIEW_ALIGNED
-SPECIAL_TOKENS = ("real", "aligned", "renders", "all")
+# io.renders of train-features and evaluate
+RENDERS_FIELD = Field(None, (str, list), "render output folder(s) whose index CSVs list the rendered "
+                      "views (joined by key); a list via --set io.renders='[a, b]'", nullable=True)
 
 
-# --------------------------------------------------------------------------------------------
-# view specs
-
-
-def parse_views(spec: str | Sequence[str]) -> tuple[str, ...]:
-    """``"real+aligned"`` or ``["real", "aligned"]`` -> ("real", "aligned"); validated."""
-    tokens = spec.split("+") if isinstance(spec, str) else list(spec)
-    tokens = tuple(t.strip() for t in tokens if str(t).strip())
-    if not tokens:
-        raise ConfigError(f"empty view spec {spec!r} (use e.g. real, real+aligned, renders)")
-    return tokens
-
-
-def view_matches(view: str, tokens: Sequence[str]) -> bool:
-    """Whether a row of view name `view` belongs to the spec `tokens`."""
-    for t in tokens:
-        if t == "all" or t == view:
-            return True
-        if t == "renders" and view not in (REAL, ALIGNED):
-            return True
-        if t not in SPECIAL_TOKENS and fnmatch.fnmatchcase(view, t):
-            return True
-    return False
-
-
-def needs_renders(tokens: Sequence[str]) -> bool:
-    return any(t != REAL for t in tokens)
-
-
-# --------------------------------------------------------------------------------------------
-# the stage
+def render_dirs(value: str | list | None) -> list[str]:
+    """The render folders of an ``io.renders`` value (None, a folder, or a list)."""
+    if value is None:
+        return []
+    return [str(v) for v in (value if isinstance(value, list) else [value])]
 
 
 class FeatureStage(Stage):
@@ -91,16 +54,18 @@ class FeatureStage(Stage):
 
     name = "features"
 
-    def setup_worker(self) -> None:
-        from .embed import make_embedder
+    def __init__(self, config: dict):
+        super().__init__(config)
+        self.embed = EmbedSettings.from_config(config["embed"])
 
+    def setup_worker(self) -> None:
         self._embedder = make_embedder(self.config["embed"])
         self._renders = read_render_index(self.config.get("render_dirs") or None)
         self._reader = OutputReader()
 
     def process(self, item: Item) -> Result:
-        ecfg = self.config["embed"]
-        max_px = int(ecfg.get("max_pixels", 100_000_000))
+        emb = self.embed
+        max_px = emb.max_pixels
         names: list[str] = []
         imgs, boxes, modes, centers = [], [], [], []  # every view of the item: one network batch
         failed: dict[str, str] = {}
@@ -108,7 +73,7 @@ class FeatureStage(Stage):
             imgs.append(read_image(item.path, max_px))  # a bad real image fails the item
             names.append(REAL)
             boxes.append(item.box)
-            modes.append(ecfg.get("face", "auto"))
+            modes.append(emb.face)
             centers.append(None)
         tokens = self.config.get("render_views") or ()
         for v, p in self._renders.by_key.get(item.key, []):
@@ -121,8 +86,8 @@ class FeatureStage(Stage):
                 continue
             names.append(v)
             boxes.append(None)
-            modes.append(ecfg.get("render_face", "auto"))
-            centers.append(ecfg.get("render_center_box"))
+            modes.append(emb.render_face)
+            centers.append(emb.render_center_box)
         if not names:
             raise ItemError("no_views", f"{item.key}: no real image requested and no rendered view found "
                             "in the render index")
@@ -144,17 +109,16 @@ def embedder_versions(ecfg: dict) -> dict:
     """Model file checksums without loading the model (cached per process)."""
     key = json.dumps(ecfg, sort_keys=True, default=str)
     if key not in _VERSIONS:
-        if ecfg.get("embedder", "dlib-resnet") == "dlib-resnet":
+        e = EmbedSettings.from_config(ecfg)
+        if e.embedder == "dlib-resnet":
             import face_recognition_models as frm
-
-            from .embed import engine_versions
 
             v = {"embedder": "dlib-resnet",
                  "model_sha256": file_sha256(frm.face_recognition_model_location()),
                  "shape_predictor_sha256": file_sha256(frm.pose_predictor_five_point_model_location()),
                  **engine_versions(ecfg)}
         else:
-            p = ecfg.get("onnx_model")
+            p = e.onnx_model
             v = {"embedder": "onnx", "model_sha256": file_sha256(p) if p and Path(p).is_file() else None}
         _VERSIONS[key] = v
     return dict(_VERSIONS[key])
@@ -242,86 +206,6 @@ class FeatureWriter(ShardWriter):
         self.part.unlink(missing_ok=True)
 
 
-# --------------------------------------------------------------------------------------------
-# loading and pooling
-
-
-@dataclass
-class FeatureSet:
-    """Rows of (key, view) features: keys (R,), views (R,), X (R, D) float32, faces (R,)."""
-
-    keys: np.ndarray
-    views: np.ndarray
-    X: np.ndarray
-    faces: np.ndarray | None = None
-
-    @property
-    def dim(self) -> int:
-        return int(self.X.shape[1]) if self.X.ndim == 2 else 0
-
-    def view_counts(self) -> dict[str, int]:
-        u, c = np.unique(self.views, return_counts=True)
-        return {str(a): int(b) for a, b in zip(u, c)}
-
-    def pool(self, tokens: Sequence[str], keys: Sequence[str], fallback: bool = True) -> Pooled:
-        """Element-wise mean of each key's rows whose view matches `tokens`.
-
-        Args:
-            tokens: parsed view spec (`parse_views`).
-            keys: the keys wanted, in output order.
-            fallback: a key with none of the wanted views takes the mean of all its rows (e.g.
-                ``renders`` for an image whose pose fit failed falls back to its real view);
-                otherwise it is missing.
-        Returns:
-            Pooled with X (K, D) (zeros where missing), ok (K,), n_views (K,), fallback (K,).
-        """
-        keys = np.asarray(list(keys), dtype=str)
-        k = len(keys)
-        d = self.dim
-        uv, vinv = np.unique(self.views, return_inverse=True)
-        vmask = np.array([view_matches(str(v), tokens) for v in uv], bool)[vinv] if len(uv) else np.zeros(0, bool)
-        # map each row's key to its position in `keys` (-1: not wanted)
-        order = np.argsort(keys, kind="stable")
-        pos = np.searchsorted(keys[order], self.keys)
-        pos = np.clip(pos, 0, max(k - 1, 0))
-        hit = (keys[order][pos] == self.keys) if k else np.zeros(len(self.keys), bool)
-        row_key = np.where(hit, order[pos] if k else 0, -1)
-
-        def mean_rows(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            m = mask & (row_key >= 0)
-            sums = np.zeros((k, d), np.float64)
-            np.add.at(sums, row_key[m], self.X[m].astype(np.float64))
-            cnt = np.bincount(row_key[m], minlength=k)
-            return sums, cnt
-
-        sums, cnt = mean_rows(vmask)
-        used_fallback = np.zeros(k, bool)
-        if fallback and np.any(cnt == 0):
-            s_all, c_all = mean_rows(np.ones(len(self.keys), bool))
-            fb = (cnt == 0) & (c_all > 0)
-            sums[fb], cnt[fb], used_fallback = s_all[fb], c_all[fb], fb
-        ok = cnt > 0
-        X = np.zeros((k, d), np.float32)
-        X[ok] = (sums[ok] / cnt[ok, None]).astype(np.float32)
-        return Pooled(list(keys), X, ok, cnt.astype(int), used_fallback)
-
-
-@dataclass
-class Pooled:
-    """Per-key pooled features (see `FeatureSet.pool`)."""
-
-    keys: list
-    X: np.ndarray
-    ok: np.ndarray
-    n_views: np.ndarray
-    fallback: np.ndarray
-
-    def summary(self) -> dict:
-        ok = self.ok
-        return {"images": len(self.keys), "missing": int((~ok).sum()), "fallback": int(self.fallback.sum()),
-                "mean_views": float(self.n_views[ok].mean()) if ok.any() else 0.0}
-
-
 def load_feature_npz(path: str | os.PathLike) -> FeatureSet:
     with np.load(path, allow_pickle=False) as z:
         return FeatureSet(z["keys"], z["views"], z["X"], z["faces"] if "faces" in z.files else None)
@@ -350,7 +234,7 @@ def cache_folder(base: str | os.PathLike, embed_cfg: dict, items: Sequence[Item]
     """
     tag = config_hash({"embed": embed_cfg, "render_dirs": [str(Path(d).resolve()) for d in render_dirs],
                        "items": keys_sha256(it.key for it in items)[:12]})
-    return Path(base) / f"{embed_cfg.get('embedder', 'dlib-resnet')}-{tag}"
+    return Path(base) / f"{EmbedSettings.from_config(embed_cfg).embedder}-{tag}"
 
 
 @dataclass
@@ -385,8 +269,6 @@ def extract_features(items: Sequence[Item], embed_cfg: dict, cache_base: str | o
                           "render output folder of these images")
     if not needs_renders(views):
         render_dirs = []  # real images only: the render folders play no part (nor in the cache key)
-    from .embed import check_embed_config, resolved_embed_config
-
     check_embed_config(embed_cfg)
     embed_cfg = resolved_embed_config(embed_cfg)  # engine auto -> the one running here (cache key)
     items = sorted(items, key=lambda it: it.key)
@@ -404,139 +286,3 @@ def extract_features(items: Sequence[Item], embed_cfg: dict, cache_base: str | o
     return Extraction(cache, load_features(cache) if complete else None, info, complete)
 
 
-# --------------------------------------------------------------------------------------------
-# templates
-
-
-def pool_templates(X: np.ndarray, template_ids: Sequence, media_ids: Sequence | None = None
-                   ) -> tuple[np.ndarray, np.ndarray]:
-    """Flatten templates: video pooling (mean over rows of one media) then media pooling.
-
-    Args:
-        X: (N, D) features, one row per (template, image) membership.
-        template_ids: (N,) template of each row.
-        media_ids: (N,) media (video or still) of each row; None: every row its own media.
-    Returns:
-        (template ids (T,) sorted as strings, (T, D) float64 pooled features).
-    """
-    X = np.asarray(X, dtype=np.float64)
-    t = np.asarray([str(v) for v in template_ids])
-    if media_ids is None:
-        m = np.arange(len(t)).astype(str)
-    else:
-        m = np.asarray([str(v) for v in media_ids])
-    tids, tinv = np.unique(t, return_inverse=True)
-    mids, mcode = np.unique(m, return_inverse=True)
-    # media groups are (template, media) pairs: a video in two templates is pooled per template
-    pair = tinv.astype(np.int64) * max(len(mids), 1) + mcode
-    _, first, minv = np.unique(pair, return_index=True, return_inverse=True)
-    msum = np.zeros((len(first), X.shape[1]))
-    np.add.at(msum, minv, X)
-    mmean = msum / np.bincount(minv, minlength=len(first))[:, None]
-    mt = tinv[first]  # template of each media group
-    tsum = np.zeros((len(tids), X.shape[1]))
-    np.add.at(tsum, mt, mmean)
-    return tids, tsum / np.bincount(mt, minlength=len(tids))[:, None]
-
-
-# --------------------------------------------------------------------------------------------
-# projection
-
-
-def signed_power(x: np.ndarray, alpha: float) -> np.ndarray:
-    """``sign(x) * |x| ** alpha`` element-wise (alpha = 1: identity)."""
-    return np.sign(x) * np.abs(x) ** alpha
-
-
-@dataclass
-class Projection:
-    """x -> L2(signed_power((x - mean) @ components.T * scale, alpha)).
-
-    Attributes:
-        mean: (D,) training mean (zeros when PCA is off).
-        components: (K, D) principal axes as rows, by decreasing variance (identity when off).
-        scale: (K,) 1/sqrt(variance) when whitened, else ones.
-        explained_variance: (K,) variance along each axis on the training set.
-        alpha: power normalization exponent.
-        config: the settings that produced it (JSON-able), plus training counts.
-    """
-
-    mean: np.ndarray
-    components: np.ndarray
-    scale: np.ndarray
-    explained_variance: np.ndarray
-    alpha: float = 0.5
-    config: dict = field(default_factory=dict)
-
-    @property
-    def in_dim(self) -> int:
-        return int(self.components.shape[1])
-
-    @property
-    def out_dim(self) -> int:
-        return int(self.components.shape[0])
-
-    @classmethod
-    def fit(cls, X: np.ndarray, pca: bool = True, dims: int | None = None, whiten: bool = False,
-            alpha: float = 0.5, config: dict | None = None, eps: float = 1e-10) -> Projection:
-        """Fit on training features X (N, D).
-
-        `dims` None keeps every axis with non-negligible variance (at most min(D, N - 1)).
-        Axis signs are fixed (largest-magnitude loading positive) so fits are reproducible.
-        """
-        X = np.asarray(X, dtype=np.float64)
-        n, d = X.shape
-        cfg = dict(config or {})
-        cfg.update({"pca": pca, "dims": dims, "whiten": whiten, "alpha": alpha, "n_train": int(n)})
-        if not pca:
-            return cls(np.zeros(d), np.eye(d), np.ones(d), X.var(axis=0) if n else np.ones(d), alpha, cfg)
-        if n < 2:
-            raise ConfigError(f"PCA needs at least 2 training features, got {n}")
-        mean = X.mean(axis=0)
-        Xc = X - mean
-        cov = Xc.T @ Xc / (n - 1)
-        w, V = np.linalg.eigh(cov)
-        w, V = w[::-1], V[:, ::-1]
-        keep = int(np.sum(w > eps * max(w[0], eps)))
-        keep = min(keep, n - 1, d)
-        if dims is not None:
-            if dims < 1:
-                raise ConfigError(f"PCA dims must be >= 1, got {dims}")
-            keep = min(keep, int(dims))
-        w, V = w[:keep], V[:, :keep]
-        sign = np.sign(V[np.argmax(np.abs(V), axis=0), np.arange(keep)])
-        V = V * np.where(sign == 0, 1.0, sign)
-        scale = 1.0 / np.sqrt(w) if whiten else np.ones(keep)
-        cfg["dims_kept"] = keep
-        return cls(mean, V.T.copy(), scale, w, alpha, cfg)
-
-    def project(self, X: np.ndarray) -> np.ndarray:
-        """(N, D) raw features -> (N, K) float64 normalized features."""
-        X = np.atleast_2d(np.asarray(X, dtype=np.float64))
-        if X.shape[1] != self.in_dim:
-            raise ConfigError(f"features have {X.shape[1]} dimensions but the projection expects "
-                              f"{self.in_dim} (trained with another embedder?)")
-        Y = (X - self.mean) @ self.components.T * self.scale
-        Y = signed_power(Y, self.alpha)
-        n = np.linalg.norm(Y, axis=1, keepdims=True)
-        return Y / np.maximum(n, 1e-12)
-
-    def save(self, path: str | os.PathLike) -> Path:
-        """Atomic npz without pickle: arrays plus the config as a JSON string."""
-        buf = io.BytesIO()
-        np.savez(buf, mean=self.mean, components=self.components, scale=self.scale,
-                 explained_variance=self.explained_variance, alpha=np.array(float(self.alpha)),
-                 config=np.array(json.dumps(self.config, sort_keys=True, default=str)),
-                 format=np.array("facesynth-projection-v1"))
-        return atomic_write_bytes(Path(path), buf.getvalue())
-
-    @classmethod
-    def load(cls, path: str | os.PathLike) -> Projection:
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                if str(z.get("format", "")) != "facesynth-projection-v1":
-                    raise ConfigError(f"{path}: not a facesynth projection file (train-features output)")
-                return cls(z["mean"], z["components"], z["scale"], z["explained_variance"],
-                           float(z["alpha"]), json.loads(str(z["config"])))
-        except (OSError, ValueError, KeyError) as e:
-            raise ConfigError(f"{path}: cannot read the projection ({e})") from None

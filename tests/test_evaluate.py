@@ -15,10 +15,14 @@ from tiny_onnx import write_tiny_model
 from facesynth import metrics as M
 from facesynth.config import load_config
 from facesynth.errors import ConfigError
-from facesynth.evaluate import SCHEMA, TRAIN_SCHEMA, run, run_train
-from facesynth.features import Projection, load_features, pool_templates
+from facesynth.evaluate import SCHEMA, run
+from facesynth.features import load_features
+from facesynth.pooling import pool_templates
+from facesynth.projection import Projection
 from facesynth.protocols import read_lfw_pairs
 from facesynth.runner import RUN_SCHEMA
+from facesynth.train_features import SCHEMA as TRAIN_SCHEMA
+from facesynth.train_features import run as run_train
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -344,8 +348,8 @@ def test_configs_load_and_cli_help():
 
 
 def test_lfw_view2_folds_threshold_from_other_folds(tmp_path):
-    from facesynth.evaluate import KeyFeatures, ProjectionRule, lfw_protocol
-    from facesynth.features import FeatureSet
+    from facesynth.pooling import FeatureSet
+    from facesynth.scoring import KeyFeatures, ProjectionRule, lfw_protocol
 
     rng = np.random.default_rng(5)
     people = [f"P{i:02d}" for i in range(40)]

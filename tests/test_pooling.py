@@ -12,17 +12,10 @@ import pytest
 
 from facesynth import metrics as M
 from facesynth.errors import ConfigError
-from facesynth.evaluate import KeyFeatures, identify_templates, template_features, verify_templates
-from facesynth.features import (
-    FeatureSet,
-    FeatureWriter,
-    Projection,
-    load_feature_npz,
-    parse_views,
-    pool_templates,
-    signed_power,
-    view_matches,
-)
+from facesynth.features import FeatureWriter, load_feature_npz
+from facesynth.pooling import FeatureSet, parse_views, pool_templates, view_matches
+from facesynth.projection import Projection, signed_power
+from facesynth.scoring import KeyFeatures, identify_templates, template_features, verify_templates
 from facesynth.manifest import Item
 from facesynth.protocols import find_ijba_splits, read_ijba_comparisons, read_ijba_metadata
 from facesynth.runner import Result

@@ -19,6 +19,7 @@ from .embedders import (
     ARCFACE_TEMPLATE_112,
     EMBED_SCHEMA,
     ENGINES,
+    EmbedSettings,
     DlibResNetEmbedder,
     Embedder,
     OnnxEmbedder,
@@ -34,7 +35,7 @@ from .faces import FACE_MODES, Box, FaceFinder, center_box
 
 __all__ = [
     "ARCFACE_TEMPLATE_112", "CHIP_PADDING", "CHIP_SIZE", "EMBED_SCHEMA", "ENGINES", "FACE_MODES", "Box",
-    "DlibFormatError", "DlibResNetEmbedder", "Embedder", "EngineUnavailable", "FaceFinder", "FivePointAligner",
+    "DlibFormatError", "DlibResNetEmbedder", "EmbedSettings", "Embedder", "EngineUnavailable", "FaceFinder", "FivePointAligner",
     "OnnxEmbedder", "ResNetEngine", "center_box", "check_embed_config", "converted_model", "engine_versions",
     "face_chip", "file_sha256", "load_engine", "make_embedder", "read_dlib_net", "resolved_embed_config",
 ]

@@ -27,7 +27,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..config import Field
+from ..config import Field, settings_class
 from ..errors import ConfigError
 from ..digest import file_sha256
 from .align import CHIP_SIZE, FivePointAligner, dlib_rect
@@ -99,6 +99,7 @@ EMBED_SCHEMA = {
                             "none = the whole image resized", choices=("arcface", "chip", "box", "none")),
     }
 }
+EmbedSettings = settings_class("embed", EMBED_SCHEMA["embed"])
 
 
 # --------------------------------------------------------------------------------------------

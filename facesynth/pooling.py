@@ -1,0 +1,158 @@
+"""View and template pooling (paper Sec. V-B).
+
+A *view spec* such as ``real+aligned`` or ``renders`` selects rows per image, pooled by
+element-wise mean (`FeatureSet.pool`). Tokens: ``real`` (the input image), ``aligned`` (the
+in-plane aligned view), ``renders`` (every rendered pose, i.e. all views but real and aligned),
+``all``, or an fnmatch pattern over view names (``*y40*``). Templates (IJB-A) are *flattened*
+by `pool_templates`: mean over the frames of each video (rows sharing MEDIA_ID), then mean over
+the template's media.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import ConfigError
+from .render.outputs import VIEW_ALIGNED
+
+REAL = "real"
+ALIGNED = VIEW_ALIGNED
+SPECIAL_TOKENS = ("real", "aligned", "renders", "all")
+
+
+def parse_views(spec: str | Sequence[str]) -> tuple[str, ...]:
+    """``"real+aligned"`` or ``["real", "aligned"]`` -> ("real", "aligned"); validated."""
+    tokens = spec.split("+") if isinstance(spec, str) else list(spec)
+    tokens = tuple(t.strip() for t in tokens if str(t).strip())
+    if not tokens:
+        raise ConfigError(f"empty view spec {spec!r} (use e.g. real, real+aligned, renders)")
+    return tokens
+
+
+def view_matches(view: str, tokens: Sequence[str]) -> bool:
+    """Whether a row of view name `view` belongs to the spec `tokens`."""
+    for t in tokens:
+        if t == "all" or t == view:
+            return True
+        if t == "renders" and view not in (REAL, ALIGNED):
+            return True
+        if t not in SPECIAL_TOKENS and fnmatch.fnmatchcase(view, t):
+            return True
+    return False
+
+
+def needs_renders(tokens: Sequence[str]) -> bool:
+    return any(t != REAL for t in tokens)
+
+
+@dataclass
+class FeatureSet:
+    """Rows of (key, view) features: keys (R,), views (R,), X (R, D) float32, faces (R,)."""
+
+    keys: np.ndarray
+    views: np.ndarray
+    X: np.ndarray
+    faces: np.ndarray | None = None
+
+    @property
+    def dim(self) -> int:
+        return int(self.X.shape[1]) if self.X.ndim == 2 else 0
+
+    def view_counts(self) -> dict[str, int]:
+        u, c = np.unique(self.views, return_counts=True)
+        return {str(a): int(b) for a, b in zip(u, c)}
+
+    def pool(self, tokens: Sequence[str], keys: Sequence[str], fallback: bool = True) -> Pooled:
+        """Element-wise mean of each key's rows whose view matches `tokens`.
+
+        Args:
+            tokens: parsed view spec (`parse_views`).
+            keys: the keys wanted, in output order.
+            fallback: a key with none of the wanted views takes the mean of all its rows (e.g.
+                ``renders`` for an image whose pose fit failed falls back to its real view);
+                otherwise it is missing.
+        Returns:
+            Pooled with X (K, D) (zeros where missing), ok (K,), n_views (K,), fallback (K,).
+        """
+        keys = np.asarray(list(keys), dtype=str)
+        k = len(keys)
+        d = self.dim
+        uv, vinv = np.unique(self.views, return_inverse=True)
+        vmask = np.array([view_matches(str(v), tokens) for v in uv], bool)[vinv] if len(uv) else np.zeros(0, bool)
+        # map each row's key to its position in `keys` (-1: not wanted)
+        order = np.argsort(keys, kind="stable")
+        pos = np.searchsorted(keys[order], self.keys)
+        pos = np.clip(pos, 0, max(k - 1, 0))
+        hit = (keys[order][pos] == self.keys) if k else np.zeros(len(self.keys), bool)
+        row_key = np.where(hit, order[pos] if k else 0, -1)
+
+        def mean_rows(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            m = mask & (row_key >= 0)
+            sums = np.zeros((k, d), np.float64)
+            np.add.at(sums, row_key[m], self.X[m].astype(np.float64))
+            cnt = np.bincount(row_key[m], minlength=k)
+            return sums, cnt
+
+        sums, cnt = mean_rows(vmask)
+        used_fallback = np.zeros(k, bool)
+        if fallback and np.any(cnt == 0):
+            s_all, c_all = mean_rows(np.ones(len(self.keys), bool))
+            fb = (cnt == 0) & (c_all > 0)
+            sums[fb], cnt[fb], used_fallback = s_all[fb], c_all[fb], fb
+        ok = cnt > 0
+        X = np.zeros((k, d), np.float32)
+        X[ok] = (sums[ok] / cnt[ok, None]).astype(np.float32)
+        return Pooled(list(keys), X, ok, cnt.astype(int), used_fallback)
+
+
+@dataclass
+class Pooled:
+    """Per-key pooled features (see `FeatureSet.pool`)."""
+
+    keys: list
+    X: np.ndarray
+    ok: np.ndarray
+    n_views: np.ndarray
+    fallback: np.ndarray
+
+    def summary(self) -> dict:
+        ok = self.ok
+        return {"images": len(self.keys), "missing": int((~ok).sum()), "fallback": int(self.fallback.sum()),
+                "mean_views": float(self.n_views[ok].mean()) if ok.any() else 0.0}
+
+
+def pool_templates(X: np.ndarray, template_ids: Sequence, media_ids: Sequence | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Flatten templates: video pooling (mean over rows of one media) then media pooling.
+
+    Args:
+        X: (N, D) features, one row per (template, image) membership.
+        template_ids: (N,) template of each row.
+        media_ids: (N,) media (video or still) of each row; None: every row its own media.
+    Returns:
+        (template ids (T,) sorted as strings, (T, D) float64 pooled features).
+    """
+    X = np.asarray(X, dtype=np.float64)
+    t = np.asarray([str(v) for v in template_ids])
+    if media_ids is None:
+        m = np.arange(len(t)).astype(str)
+    else:
+        m = np.asarray([str(v) for v in media_ids])
+    tids, tinv = np.unique(t, return_inverse=True)
+    mids, mcode = np.unique(m, return_inverse=True)
+    # media groups are (template, media) pairs: a video in two templates is pooled per template
+    pair = tinv.astype(np.int64) * max(len(mids), 1) + mcode
+    _, first, minv = np.unique(pair, return_index=True, return_inverse=True)
+    msum = np.zeros((len(first), X.shape[1]))
+    np.add.at(msum, minv, X)
+    mmean = msum / np.bincount(minv, minlength=len(first))[:, None]
+    mt = tinv[first]  # template of each media group
+    tsum = np.zeros((len(tids), X.shape[1]))
+    np.add.at(tsum, mt, mmean)
+    return tids, tsum / np.bincount(mt, minlength=len(tids))[:, None]
+
+
