@@ -20,7 +20,9 @@ import click
 
 from . import __version__
 from .config import Field, dump_config, load_config, schema_help
+from .demo import run_demo
 from .errors import ConfigError, FacesynthError, JobError
+from .runner import RUN_SCHEMA
 
 MODEL_LICENSE = ("The default 3D model is the Surrey Face Model (downloaded on first use), free for "
                  "non-commercial use only; see README.")
@@ -55,8 +57,6 @@ RUN_FLAGS = [
 
 
 def _schema(module_name: str, attr: str, uses_runner: bool) -> dict:
-    from .runner import RUN_SCHEMA
-
     mod = importlib.import_module(module_name)
     schema = dict(getattr(mod, attr))
     if uses_runner:
@@ -188,8 +188,6 @@ def demo(out: str, workers: int | None) -> None:
     Bakes the default tables (downloads the Surrey Face Model on first use, or reads
     $FACESYNTH_MIRROR), detects landmarks, renders every view and writes a contact sheet.
     """
-    from .demo import run_demo
-
     try:
         result = run_demo(Path(out), workers=workers)
     except FacesynthError as e:

@@ -24,6 +24,7 @@ from typing import Any, Callable, ClassVar, Mapping, Union
 import yaml
 
 from .errors import ConfigError
+from .io import atomic_write_bytes
 
 Schema = Mapping[str, Mapping[str, "Field"]]
 
@@ -240,8 +241,6 @@ def config_hash(section: Mapping[str, Any]) -> str:
 
 def dump_config(cfg: Mapping[str, Any], path: str | os.PathLike) -> Path:
     """Write the effective config as YAML (atomically) so the run can be repeated."""
-    from .io import atomic_write_bytes
-
     text = "# effective configuration of this run (facesynth writes this file; reuse with --config)\n"
     text += yaml.safe_dump(json.loads(json.dumps(cfg, default=str)), sort_keys=False)
     return atomic_write_bytes(Path(path), text.encode())

@@ -12,6 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from . import bake, landmarks, render
 from .config import load_config
 from .io import atomic_write_bytes
 from .imageio import encode_image
@@ -45,8 +46,6 @@ def write_sample(folder: Path) -> Path:
 
 def run_demo(out: Path, workers: int | None = None) -> dict:
     """Bake default tables, detect landmarks, render and write a contact sheet under `out`."""
-    from . import bake, landmarks, render
-
     out = Path(out)
     manifest = write_sample(out)
     run = {"workers": workers, "quiet": False} if workers else {"quiet": False}

@@ -111,7 +111,7 @@ def embedder_versions(ecfg: dict) -> dict:
     if key not in _VERSIONS:
         e = EmbedSettings.from_config(ecfg)
         if e.embedder == "dlib-resnet":
-            import face_recognition_models as frm
+            import face_recognition_models as frm  # here, not at the top: it loads pkg_resources (slow)
 
             v = {"embedder": "dlib-resnet",
                  "model_sha256": file_sha256(frm.face_recognition_model_location()),

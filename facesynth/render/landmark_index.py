@@ -13,6 +13,7 @@ import numpy as np
 from .. import ibug
 from ..errors import ConfigError, ItemError
 from ..io import atomic_write_bytes
+from ..landmarks import open_landmarks
 from ..manifest import Item
 from ..pts import read_points
 
@@ -38,8 +39,6 @@ class LandmarkIndex:
 
     @classmethod
     def build(cls, items: list[Item], landmarks_path: str | os.PathLike, folder: Path) -> LandmarkIndex:
-        from ..landmarks import open_landmarks  # here, not at the top: landmarks loads dlib's models' package
-
         try:
             store = open_landmarks(landmarks_path)
         except FileNotFoundError as e:
