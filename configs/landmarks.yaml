@@ -15,10 +15,10 @@ image:
 
 landmarks:
   # First detector of the chain: dlib-hog (fast frontal HOG), dlib-cnn (MMOD CNN, pose-robust,
-  # ~40x slower), boxes (manifest face_x/face_y/face_w/face_h or IJB-A FACE_X..., predictor only),
+  # much slower: docs/benchmarks.md), boxes (manifest face_x/face_y/face_w/face_h or IJB-A FACE_X..., predictor only),
   # file (manifest `landmarks` column: .pts / x y rows / CSV), center-box (assume a centred face).
   detector: dlib-hog
-  upsample: 0                 # upsampling steps of the first detector (0 finds faces >= ~80 px; +1: >= ~40 px, 4x cost)
+  upsample: 0                 # upsampling steps of the first detector (0 finds faces >= ~80 px; +1: >= ~40 px, slower)
   threshold: 0.0              # score threshold of the first detector (HOG adjust_threshold / CNN confidence)
   detect_max_side: 800        # detect on a copy downscaled to this longer side (box mapped back); 0: never
   # Tried in order when the steps before found no usable face; a name or a mapping

@@ -28,9 +28,9 @@ render:
   context: head+background # head+background: head, neck and background planes; face: face on `background`
   background: [0, 0, 0]    # BGR of pixels with nothing to show (face context; pixels no ray hit)
   interpolation: cubic     # sampling of the input: cubic or linear
-  kernel: auto             # auto = facesynth's C kernels when built (cubic sampling 2-3x, pose refinement
-                           # ~15x, soft symmetry ~1.5x, input preparation ~1.3x faster); opencv = numpy and
-                           # OpenCV for all four (same views to within one grey level)
+  kernel: auto             # auto = facesynth's C kernels where built (fused cubic sampling, pose refinement,
+                           # soft symmetry, input preparation; see docs/benchmarks.md); opencv = numpy and
+                           # OpenCV for all four (the same views to within one grey level)
   fill: smooth             # points projecting outside the photo: smooth (mirror fading into a blurred copy:
                            # no holes, no streaks), reflect, replicate (streaks, the paper's code), constant
   fill_pad: 0.25           # smooth/reflect: pad around the photo, fraction of its longer side
@@ -48,10 +48,10 @@ render:
   symmetry_occlusion_tol: 15.0  # mm behind the visible surface before a pixel counts as hidden (fully at 2x)
   eye_feather: 3.0         # pixels over which mirroring fades out towards the eye regions
   destreak: false          # head/background pixels the photo sees at a grazing angle (stretched from a thin
-                           # strip of it: streaks) fade into a blurred copy of the view; face never (~1 ms/view)
+                           # strip of it: streaks) fade into a blurred copy of the view; face pixels never
   destreak_sigma: 6.0      # its blur width in pixels
   flip: auto               # auto: mirror photos that show the other side than the baked tables; never
-  focal: 3.0               # input focal length K^I as a multiple of the photo's longer side (measured, README)
+  focal: 3.0               # input focal length K^I as a multiple of the photo's longer side (measured on LFW)
   focal_px: null           # input focal length in pixels; overrides focal
   max_pose_error: 0.2      # bad_pose_fit when the landmark reprojection error exceeds this x inter-ocular
   refit_visible: true      # refit the pose on the landmarks the nearest baked view sees

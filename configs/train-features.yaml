@@ -31,7 +31,7 @@ embed:
   face: auto
   # face in rendered views (no manifest box): HOG, else the centred box (profile renders)
   render_face: auto
-  # HOG upsampling tried when the plain (4x cheaper) detector finds nothing (1: faces >= ~40 px; 0: never)
+  # HOG upsampling tried when the plain (faster) detector finds nothing (1: faces >= ~40 px; 0: never)
   upsample: 1
   # which detection when several faces are found: largest or center (closest to the image centre)
   select: largest

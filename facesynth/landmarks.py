@@ -73,7 +73,7 @@ SCHEMA = {
     "landmarks": {
         "detector": Field("dlib-hog", str, "first detector of the chain", choices=DETECTORS),
         "upsample": Field(0, int, "times the first detector upsamples the image (finds faces smaller than "
-                          "~80 px with dlib-hog; each step costs ~4x)",
+                          "~80 px with dlib-hog; each step makes detection slower)",
                           check=lambda v: None if 0 <= v <= 4 else "must be in 0..4"),
         "threshold": Field(0.0, float, "score threshold of the first detector (dlib-hog adjust_threshold, "
                            "dlib-cnn minimum confidence); lower finds more faces and more false ones"),

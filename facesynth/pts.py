@@ -114,7 +114,7 @@ def parse_points(text: str, name: str = "<text>", base: int | str = "auto", fmt:
 
 def _fast_pairs(lines: list[str]) -> np.ndarray | None:
     """float64 (N, 2) when every line is exactly two numbers separated by blanks (the common
-    case, parsed in one C call: ~10x faster than line by line); None otherwise, and the
+    case, parsed in one C call instead of line by line); None otherwise, and the
     line-by-line parser gives the precise error."""
     text = "\n".join(lines)
     if "#" in text or "," in text or ";" in text:

@@ -163,15 +163,16 @@ def _job_items(items: list[Item], run_cfg: dict) -> list[Item]:
 
 
 def run(cfg: dict, progress: bool = True) -> dict:
-    """``facesynth render``: the whole command on an effective config (see settings.SCHEMA)."""
+    """``facesynth render``: the whole command on a `load_config` result (settings.SCHEMA plus the
+    runner's RUN_SCHEMA)."""
     io_cfg = cfg["io"]
     out = Path(io_cfg["out"])
-    settings = RenderSettings.from_config(cfg.get("render"))
-    items = read_manifest(io_cfg["manifest"], io_cfg.get("root"))
+    settings = RenderSettings.from_config(cfg["render"])
+    items = read_manifest(io_cfg["manifest"], io_cfg["root"])
     check_tables(io_cfg["tables"], settings)  # before any work; each worker loads them itself
-    run_cfg = cfg.get("run", {})
+    run_cfg = cfg["run"]
     index = None
-    if io_cfg.get("landmarks"):
+    if io_cfg["landmarks"]:
         index = LandmarkIndex.build(_job_items(items, run_cfg), io_cfg["landmarks"], out / "shards")
     elif not any(it.landmarks is not None for it in items):
         raise ConfigError("no landmarks: give io.landmarks (--landmarks: a `facesynth landmarks` output or a "
@@ -179,7 +180,7 @@ def run(cfg: dict, progress: bool = True) -> dict:
     stage = RenderStage(cfg, index)
     summary = run_job(stage, items, out, run_cfg, progress=progress)
     result = summary.to_dict()
-    n_prev = int(io_cfg.get("preview") or 0)
+    n_prev = io_cfg["preview"]
     if n_prev:
         p = write_preview(out, summary.records, n_prev)
         if p is not None:
