@@ -249,6 +249,36 @@ def test_tar_writer_members_decode_and_match_index(photos, tables_dir, tmp_path)
 
 
 @pytest.mark.parametrize("writer", ["files", "tar"])
+def test_one_reader_for_every_output(photos, tables_dir, tmp_path, writer):
+    """render.outputs is the one reader of the format: an output folder's rows (read_index), the
+    views by key over folders (read_render_index, what the features stage reads), and the bytes
+    or image of any row's path (OutputReader, relative to the folder, which it never leaves, or
+    absolute); a missing tar member is an ItemError the features stage counts per view."""
+    from facesynth.errors import ItemError
+    from facesynth.render.outputs import OutputReader, read_index, read_render_index
+
+    d, ph = photos
+    man = write_manifest(tmp_path / "m.csv", [{"path": f"synth/{n}.png"} for n in ph])
+    out = tmp_path / "out"
+    render.run(config(man, tables_dir, out, d / "lm", root=d / "images",
+                      overrides=[f"render.writer={writer}", "render.targets=[0, 40]"]), progress=False)
+    rows = read_index(out)
+    index = read_render_index(out)
+    assert sum(len(v) for v in index.by_key.values()) == len(rows) == len(index)
+    with OutputReader(out) as rel, OutputReader() as absolute:
+        for r in rows:
+            loc = dict(index.by_key[r["key"]])[r["view"]]
+            assert rel.read(r["path"]) == absolute.read(loc)
+            assert np.array_equal(rel.read_image(r["path"]), decode_image(rel.read(r["path"])))
+        if writer == "tar":
+            with pytest.raises(ItemError) as e:
+                absolute.read_image(loc.rsplit(":", 1)[0] + ":no/such__member.jpg")
+            assert e.value.code == "missing_file"
+        with pytest.raises(FileNotFoundError):  # ../ is neutralised: never the manifest beside out/
+            rel.read("../m.csv")
+
+
+@pytest.mark.parametrize("writer", ["files", "tar"])
 def test_hostile_keys_stay_inside_out(photos, tables_dir, tmp_path, writer):
     d, ph = photos
     img = str(ph["frontal"][0])

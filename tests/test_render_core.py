@@ -200,6 +200,24 @@ def test_fused_kernel_refuses_mismatched_buffers():
         _warp.cubic(U, M, base, 8, 8, base, 8, 8, 0, 0, out, 9)
 
 
+def test_one_kernel_switch(scene, frontal):
+    """Every function with a C path takes kernel='auto'|'opencv' and nothing else; native.use
+    is the one decision, native.available the one build predicate."""
+    t_in, img, lm = input_view(scene, 10.0)
+    pt = prepared.prepare_table(frontal)
+    cam = camera.estimate_camera(lm, frontal, t_in.K)
+    src = source.prepare_source(img)
+    for call in (lambda: warp.render_view(src, cam.P, pt, kernel="native"),
+                 lambda: source.prepare_source(img, kernel="fast"),
+                 lambda: camera.estimate_camera(lm, frontal, t_in.K, kernel="c"),
+                 lambda: native.use("auto", "everything")):
+        with pytest.raises(ValueError):
+            call()
+    for part in native.PARTS:
+        assert native.use("opencv", part) is False
+        assert native.use("auto", part) == native.available(part)
+
+
 def test_projection_gives_the_table_its_own_pixels(frontal):
     """With the table's own camera as the input camera the maps are the identity."""
     pt = prepared.prepare_table(frontal, contexts=("head+background",))
