@@ -90,13 +90,20 @@ def parse_override(text: str) -> tuple[str, str, Any]:
     return parts[0], parts[1], value
 
 
+def read_text(path: str | os.PathLike, what: str, encoding: str = "utf-8") -> str:
+    """The text of a file the user named (a config, a protocol file); ConfigError
+    ``<what> <path>: cannot read (<reason>)`` when it cannot be read."""
+    p = Path(path)
+    try:
+        return p.read_text(encoding=encoding)
+    except OSError as e:
+        raise ConfigError(f"{what} {p}: cannot read ({e.strerror or e})") from None
+
+
 def load_yaml(path: str | os.PathLike) -> dict:
     """Safe-load a YAML mapping; errors name the file."""
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as e:
-        raise ConfigError(f"config file {p}: cannot read ({e.strerror or e})") from None
+    text = read_text(p, "config file")
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as e:

@@ -62,7 +62,7 @@ class Projection:
     components: np.ndarray
     scale: np.ndarray
     explained_variance: np.ndarray
-    alpha: float = 0.5
+    alpha: float  # fit() and load() always give it (no second copy of the pca section's default here)
     config: dict = field(default_factory=dict)
 
     @property

@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .config import read_text
 from .errors import ConfigError
 from .manifest import Item, ijba_key, read_manifest
 
@@ -68,10 +69,7 @@ def read_lfw_pairs(path: str | os.PathLike) -> list[PairSet]:
     Raises ConfigError on a malformed file (naming the line).
     """
     p = Path(path)
-    try:
-        lines = [ln.rstrip("\r\n") for ln in p.read_text(encoding="utf-8").splitlines()]
-    except OSError as e:
-        raise ConfigError(f"LFW pairs file {p}: cannot read ({e.strerror or e})") from None
+    lines = [ln.rstrip("\r\n") for ln in read_text(p, "LFW pairs file").splitlines()]
     lines = [ln for ln in lines if ln.strip()]
     if not lines:
         raise ConfigError(f"LFW pairs file {p}: empty")
@@ -177,10 +175,7 @@ def read_ijba_metadata(path: str | os.PathLike, root: str | os.PathLike) -> Temp
     """Template membership and items of an IJB-A/CS2 metadata CSV (images under `root`)."""
     p = Path(path)
     items = {it.key: it for it in read_manifest(p, root)}
-    try:
-        text = p.read_text(encoding="utf-8-sig")
-    except OSError as e:
-        raise ConfigError(f"IJB-A metadata {p}: cannot read ({e.strerror or e})") from None
+    text = read_text(p, "IJB-A metadata", "utf-8-sig")
     reader = csv.DictReader(io.StringIO(text))
     reader.fieldnames = [f.strip().upper() for f in reader.fieldnames or []]
     missing = {"TEMPLATE_ID", "SUBJECT_ID", "FILE"} - set(reader.fieldnames)
@@ -206,10 +201,7 @@ def read_ijba_metadata(path: str | os.PathLike, root: str | os.PathLike) -> Temp
 def read_ijba_comparisons(path: str | os.PathLike) -> list[tuple[str, str]]:
     """``template_a,template_b`` rows (no header) of a verify_comparisons file."""
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8-sig")
-    except OSError as e:
-        raise ConfigError(f"IJB-A comparisons {p}: cannot read ({e.strerror or e})") from None
+    text = read_text(p, "IJB-A comparisons", "utf-8-sig")
     out = []
     for n, row in enumerate(csv.reader(io.StringIO(text)), 1):
         row = [c.strip() for c in row if c.strip()]
@@ -308,10 +300,7 @@ _HEADER_NAMES = {"a", "b", "key_a", "key_b", "a_key", "b_key", "template_a", "te
 def read_pairs_csv(path: str | os.PathLike) -> PairSet:
     """A generic ``a,b,same`` CSV (or TSV); a header line is recognised and skipped."""
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8-sig")
-    except OSError as e:
-        raise ConfigError(f"pairs file {p}: cannot read ({e.strerror or e})") from None
+    text = read_text(p, "pairs file", "utf-8-sig")
     lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
     delim = "\t" if lines and "\t" in lines[0] else ","
     a, b, same = [], [], []
