@@ -182,12 +182,12 @@ def _make_renders(out: Path, n: int) -> Path:
 
 
 def bench_render_views(render_dir: Path, max_items: int, rounds: int) -> None:
-    from facesynth.features import RenderReader, read_render_index
+    from facesynth.render.outputs import OutputReader, read_render_index
 
     index = read_render_index(render_dir)
-    reader = RenderReader(100_000_000)
+    reader = OutputReader()
     rows = [(v, loc) for r in index.by_key.values() for v, loc in r][:6 * max_items]
-    views = [reader.read(loc) for _, loc in rows]
+    views = [reader.read_image(loc) for _, loc in rows]
     items = [views[i:i + 6] for i in range(0, len(views) - 5, 6)]  # batches of 6 (mixed poses)
     if not items:
         print(f"\n3. rendered views: fewer than 6 views in {render_dir}")
