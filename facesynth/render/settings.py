@@ -99,10 +99,9 @@ SCHEMA = {
         "background": Field([0, 0, 0], list, "BGR colour of pixels with nothing to show (face context, "
                             "pixels no table ray hit)", check=_check_color),
         "interpolation": Field("cubic", str, "sampling of the input: cubic or linear", choices=tuple(INTERPOLATIONS)),
-        "kernel": Field("auto", str, "auto = facesynth's C kernels where built: the fused cubic sampler (AVX2/FMA "
-                        "or AVX-512), the pose refinement, the soft-symmetry passes and the input preparation "
-                        "(black-border mask and smooth pad); opencv = numpy and OpenCV for all four (the same "
-                        "views to within one grey level)", choices=KERNELS),
+        "kernel": Field("auto", str, "auto = facesynth's C kernels where built: fused cubic sampling (AVX2/FMA or "
+                        "AVX-512), pose refinement, soft symmetry, input preparation; opencv = numpy and OpenCV "
+                        "for all four (the same views to within one grey level)", choices=KERNELS),
         "fill": Field("smooth", str, "colour of points that project outside the input image: smooth (mirror "
                       "fading into a blurred copy; no holes, no streaks), reflect, replicate (streaks, as the "
                       "paper's code), constant (fill_value)", choices=FILLS),
