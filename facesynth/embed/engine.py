@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..digest import file_sha256 as _sha256
 from ..errors import FacesynthError
-from ..digest import file_sha256
 from .align import CHIP_SIZE
 from . import dlib_format, dlib_resnet, onnx_proto
 from .dlib_format import read_dlib_net
@@ -74,14 +74,14 @@ def converted_model(source: str | os.PathLike | None = None, cache: str | os.Pat
 
     src = Path(source) if source is not None else dlib_model_path()
     folder = Path(cache) if cache is not None else cache_dir() / "dlib-resnet"
-    src_sha = file_sha256(src)
+    src_sha = _sha256(src)
     onnx_path = folder / f"{src.stem}-{src_sha[:16]}.onnx"
     record_path = onnx_path.with_suffix(".json")
     want = {"source": src.name, "source_sha256": src_sha, "converter": converter_version()}
     try:
         record = json.loads(record_path.read_text())
         if ({k: record.get(k) for k in want} == want and onnx_path.is_file()
-                and file_sha256(onnx_path) == record.get("onnx_sha256")):
+                and _sha256(onnx_path) == record.get("onnx_sha256")):
             return onnx_path, record
     except (OSError, ValueError):
         pass  # missing or unreadable record: convert
@@ -94,7 +94,7 @@ def converted_model(source: str | os.PathLike | None = None, cache: str | os.Pat
 def convert(source: Path, source_sha256: str | None = None) -> tuple[bytes, dict]:
     """(ONNX bytes, record) of a dlib face ResNet file, not cached."""
     data = face_resnet_onnx(read_dlib_net(source), str(source))
-    return data, {"source": source.name, "source_sha256": source_sha256 or file_sha256(source),
+    return data, {"source": source.name, "source_sha256": source_sha256 or _sha256(source),
                   "converter": converter_version(), "onnx_sha256": hashlib.sha256(data).hexdigest()}
 
 
