@@ -28,8 +28,8 @@ import cv2
 import numpy as np
 
 from ..config import Field, settings_class
-from ..errors import ConfigError
 from ..digest import file_sha256
+from ..errors import ConfigError
 from .align import CHIP_SIZE, FivePointAligner, dlib_rect
 from .faces import FACE_MODES, Box, FaceFinder
 
