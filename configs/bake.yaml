@@ -9,9 +9,10 @@ bake:
   spread: 1.0              # sample spread in standard deviations of each PCA component (0 = all the mean)
   components: 10           # PCA components varied by the samples (the SFM has 63; the first 10 hold most variance)
   seed: 0                  # seed of the samples: the same seed gives the same shapes on every machine
-  context: head+background # head+background: face stitched into a generic head with a back and a side plane;
-                           # face: the face alone on an empty background
-  ears: true               # give the generic head ears
+  context: head+background # head+background: face stitched into a generic head, a back plane through the
+                           # head (and a side plane on views turned 60 deg or more); face: the face alone
+  ears: false              # give the generic head ears (off: the hair volume covers where they are)
+  hair: 16.0               # mm of hair volume around the generic skull, so that the photo's hair lands on the head
   belt: 20.0               # radius r (mm) of the soft blending belt between face and head (paper: 2 cm)
   size: [224, 224]         # output size [height, width] in pixels
   focal: 750.0             # target focal length in pixels (scale at the orbit centre: focal/distance px per mm)

@@ -8,7 +8,8 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from facesynth import head
+from facesynth.bake import head
+from facesynth.bake.mesh import REGION_COLORS, write_ply
 from synthetic import synthetic_face
 from facesynth.tables import REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_SIDE_PLANE
 
@@ -55,7 +56,7 @@ def _check_seam(shape, ears: bool = False):
     _, before, _ = head.closest_points(asm.head, shape.vertices[asm.boundary])
     assert before.max() < 2.0
     # weights: 0 on the boundary, 1 beyond the belt radius, Eq. 3 in between
-    d, _ = cKDTree(head._densify(shape.vertices[asm.boundary], 0.5)).query(shape.vertices)
+    d, _ = cKDTree(head.densify(shape.vertices[asm.boundary], 0.5)).query(shape.vertices)
     d[asm.boundary] = 0
     assert np.all(asm.belt_weight[asm.boundary] == 0)
     assert np.all(asm.belt_weight[d >= head.BELT_RADIUS] == 1)
@@ -114,7 +115,8 @@ def test_head_is_cut_where_the_face_is():
         assert regions[0] == REGION_FACE
         assert (loc[order][regions == REGION_HEAD][:, 2] < -150).all()
     parts = np.bincount(asm.tri_region, minlength=5)
-    assert parts[REGION_HEAD] > 1000 and parts[REGION_BACK_PLANE] == 2 and parts[REGION_SIDE_PLANE] == 2
+    # the assembly holds the frontal background: the back plane alone
+    assert parts[REGION_HEAD] > 1000 and parts[REGION_BACK_PLANE] == 2 and parts[REGION_SIDE_PLANE] == 0
 
 
 def test_head_is_sized_to_the_face(sfm_faces):
@@ -122,8 +124,10 @@ def test_head_is_sized_to_the_face(sfm_faces):
         loops = head.boundary_loops(shape.faces)
         size = head.head_size(shape.vertices, loops[0])
         width = np.ptp(shape.vertices[:, 0]) / 2
-        assert 0.95 * width < size.width < 1.1 * width
-        assert 170 < size.front + size.back < 230  # head length: ~19-20 cm
+        assert 0.95 * width < size.width - head.HAIR < 1.1 * width  # the skull; hair around it
+        assert np.isclose(head.head_size(shape.vertices, loops[0], hair=0.0).width, size.width - head.HAIR)
+        # head length ~17-20 cm (the full dome meets the forehead with a shorter front radius)
+        assert 160 < size.front + size.back < 230
         assert size.y_top > shape.vertices[:, 1].max() + 30
         assert size.neck_front < size.front
 
@@ -134,17 +138,28 @@ def test_planes_and_face_context():
     m = asm.mesh
     body = m.vertices[np.unique(m.faces[asm.tri_region <= REGION_HEAD])]
     back = m.triangles[asm.tri_region == REGION_BACK_PLANE].reshape(-1, 3)
-    side = m.triangles[asm.tri_region == REGION_SIDE_PLANE].reshape(-1, 3)
-    assert np.ptp(back[:, 2]) == 0 and back[0, 2] < body[:, 2].min()
-    assert np.ptp(side[:, 0]) == 0 and side[0, 0] > body[:, 0].max()
+    # one back plane facing the frontal camera, behind the face but through the head
+    assert np.ptp(back[:, 2]) == 0 and back[0, 2] < face.vertices[:, 2].min() and back[0, 2] > body[:, 2].min()
     assert np.allclose(m.face_normals[asm.tri_region == REGION_BACK_PLANE], [0, 0, 1])
-    assert np.allclose(m.face_normals[asm.tri_region == REGION_SIDE_PLANE], [-1, 0, 0])
-    left = head.assemble(face.vertices, face.faces, side=-1.0)
-    lside = left.mesh.triangles[left.tri_region == REGION_SIDE_PLANE].reshape(-1, 3)
-    assert lside[0, 0] < body[:, 0].min()
-    assert np.allclose(left.mesh.face_normals[left.tri_region == REGION_SIDE_PLANE], [1, 0, 0])
+    assert (asm.tri_region != REGION_SIDE_PLANE).all()
+    # no part of the head in front of the plane sticks out of its outline on the plane
+    lo, hi = asm.head.bounds
+    front = asm.head.vertices[asm.head.vertices[:, 2] >= back[0, 2]]
+    section = asm.head.vertices[np.abs(asm.head.vertices[:, 2] - back[0, 2]) < 3.0]
+    assert front[:, 0].max() < section[:, 0].max() + 1.0 and front[:, 0].min() > section[:, 0].min() - 1.0
+    bg = asm.background
+    for yaw in (0, 22, 40, 55):
+        assert bg.planes(yaw)[2].tolist() == [REGION_BACK_PLANE] * 2
+    # turned far enough, a side plane folds forward on the far side at half the yaw
+    for yaw, sign in ((75, 1.0), (-75, -1.0)):
+        V, F, R = bg.planes(yaw)
+        n = trimesh.Trimesh(V, F, process=False).face_normals[R == REGION_SIDE_PLANE]
+        beta = np.radians(37.5)
+        assert np.allclose(n, [-sign * np.sin(beta), 0, np.cos(beta)])
+        side = V[np.unique(F[R == REGION_SIDE_PLANE])]
+        assert (sign * side[:, 0] > sign * (body[:, 0].max() if sign > 0 else body[:, 0].min())).all()
     only = head.assemble(face.vertices, face.faces, context="face")
-    assert set(np.unique(only.tri_region)) == {REGION_FACE} and only.head is None
+    assert set(np.unique(only.tri_region)) == {REGION_FACE} and only.head is None and only.background is None
     with pytest.raises(ValueError):
         head.assemble(face.vertices, face.faces, context="room")
 
@@ -159,9 +174,9 @@ def test_closed_mesh_is_used_as_a_whole_head():
 def test_write_ply(tmp_path):
     face = synthetic_face()
     asm = head.assemble(face.vertices, face.faces)
-    p = head.write_ply(tmp_path / "heads" / "shape00.ply", asm.mesh, asm.tri_region)
+    p = write_ply(tmp_path / "heads" / "shape00.ply", asm.mesh, asm.tri_region)
     back = trimesh.load(p, process=False)
     assert len(back.faces) == len(asm.mesh.faces) and len(back.vertices) == len(asm.mesh.vertices)
     colors = back.visual.face_colors[:, :3]
-    assert tuple(colors[0]) == head.REGION_COLORS[REGION_FACE]
-    assert tuple(colors[-1]) == head.REGION_COLORS[REGION_SIDE_PLANE]
+    assert tuple(colors[0]) == REGION_COLORS[REGION_FACE]
+    assert tuple(colors[-1]) == REGION_COLORS[REGION_BACK_PLANE]

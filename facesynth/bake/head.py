@@ -1,36 +1,35 @@
 """Generic 3D head around a face, stitched with soft boundary blending (paper Sec. IV-C).
 
 The morphable face covers only the face. Here each face gets the project's own generic head:
-a lofted cranium + neck surface sized from the face's outer boundary (optionally with two ears),
+a lofted cranium + neck surface sized from the face's outer boundary (optionally with ears),
 is bent so that it passes through that boundary, and the face is merged onto it with the
 paper's soft blending over an overlap belt of radius r (2 cm):
 
     w = 1/2 - 1/2 cos(pi d / r),   X' = w X + (1 - w) P_X
 
 where d is a face vertex's distance to the face boundary and P_X the closest point of the
-head. Head triangles covered by the face are removed. Two background planes are added: one
-just behind the head, and one perpendicular to it on the head's +x side (the far side of a
-view with positive yaw), which is the background of near-profile views.
+head. Head triangles covered by the face are removed. The head carries a hair volume (`HAIR`)
+so that its outline is the average outline of a head with hair in a photo: the photo's hair
+lands on the head, not on the background. The background (`background.Background`) is added
+per view.
 
 All coordinates: millimetres, model frame (y up, face towards +z).
 """
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from .tables import REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_SIDE_PLANE
+from ..tables import REGION_FACE, REGION_HEAD
+from .background import BACK_GAP, Background
+
+from .mesh import boundary_loops, closest_points, densify, fill_holes, smoothstep
 
 BELT_RADIUS = 20.0  # mm, the paper's r = 2 cm
-PLANE_EXTENT = 1500.0  # mm; large enough to fill the frame of every default view
-BACK_GAP = 15.0  # mm between the back of the head and the back plane
-SIDE_GAP = 60.0  # mm between the widest point of the head (ears) and the side plane
 
 
 @dataclass
@@ -45,6 +44,8 @@ class Assembly:
         boundary: int64 (B,) the face's outer boundary loop (vertex indices, ordered).
         belt_weight: float64 (N,) blending weight w per face vertex (1 outside the belt).
         head: trimesh.Trimesh the full head before its facial part was cut out (or None).
+        background: the `Background` of the views (None for the ``face`` context); `mesh`
+            holds its frontal planes.
     """
 
     mesh: trimesh.Trimesh
@@ -53,166 +54,65 @@ class Assembly:
     boundary: np.ndarray
     belt_weight: np.ndarray
     head: trimesh.Trimesh | None
-
-
-# --------------------------------------------------------------------------- mesh utilities
-
-
-def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
-    """Ordered vertex loops of the mesh's open boundary, longest first."""
-    faces = np.asarray(faces, np.int64)
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    key = np.sort(e, axis=1)
-    _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    directed = e[counts[inv.ravel()] == 1]  # boundary edges keep the triangle's direction
-    nxt = dict(zip(directed[:, 0].tolist(), directed[:, 1].tolist()))
-    loops, seen = [], set()
-    for start in nxt:
-        if start in seen:
-            continue
-        loop, v = [], start
-        while v not in seen and v in nxt:
-            seen.add(v)
-            loop.append(v)
-            v = nxt[v]
-        if len(loop) >= 3:
-            loops.append(np.array(loop, np.int64))
-    return sorted(loops, key=len, reverse=True)
-
-
-def fill_holes(vertices: np.ndarray, faces: np.ndarray, loops: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """Close each loop with a fan around its centroid (e.g. the SFM's open mouth).
-
-    Returns the extended vertices and faces; new triangles keep the mesh's orientation.
-    """
-    V, F = [np.asarray(vertices, np.float64)], [np.asarray(faces, np.int64)]
-    n = len(vertices)
-    for loop in loops:
-        V.append(np.asarray(vertices)[loop].mean(0, keepdims=True))
-        # boundary edges run a->b in the mesh's winding, the cap must run b->a
-        F.append(np.stack([np.roll(loop, -1), loop, np.full(len(loop), n)], 1))
-        n += 1
-    return np.vstack(V), np.vstack(F)
-
-
-def closest_points(mesh: trimesh.Trimesh, points: np.ndarray, k: int = 24) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Closest point of `mesh` to each point (exact among the `k` triangles nearest by centroid).
-
-    Returns: float64 (P, 3) closest points, float64 (P,) distances, int64 (P,) triangle index.
-    """
-    pts = np.asarray(points, np.float64)
-    tri = mesh.triangles
-    tree = getattr(mesh, "_facesynth_ctree", None)
-    if tree is None:
-        tree = cKDTree(tri.mean(1))
-        mesh._facesynth_ctree = tree  # cache on the (unchanging) mesh object
-    k = min(k, len(tri))
-    _, cand = tree.query(pts, k=k)
-    cand = cand.reshape(len(pts), k)
-    best = _closest_on_triangles(np.repeat(pts, k, 0), tri[cand.ravel()]).reshape(len(pts), k, 3)
-    d = np.linalg.norm(best - pts[:, None], axis=2)
-    j = np.argmin(d, axis=1)
-    r = np.arange(len(pts))
-    return best[r, j], d[r, j], cand[r, j]
-
-
-def _closest_on_triangles(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
-    """Closest point on triangle tri[i] (M, 3, 3) to p[i] (M, 3), vectorized (Ericson 5.1.5)."""
-    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
-    ab, ac, ap = b - a, c - a, p - a
-    d1, d2 = (ab * ap).sum(1), (ac * ap).sum(1)
-    bp = p - b
-    d3, d4 = (ab * bp).sum(1), (ac * bp).sum(1)
-    cp = p - c
-    d5, d6 = (ab * cp).sum(1), (ac * cp).sum(1)
-    va = d3 * d6 - d5 * d4
-    vb = d5 * d2 - d1 * d6
-    vc = d1 * d4 - d3 * d2
-    with np.errstate(divide="ignore", invalid="ignore"):
-        denom = va + vb + vc
-        v = vb / denom
-        w = vc / denom
-        out = a + ab * v[:, None] + ac * w[:, None]  # interior
-        # edges (order matters: vertices override edges below)
-        t_ab = d1 / (d1 - d3)
-        m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
-        out[m] = a[m] + ab[m] * t_ab[m, None]
-        t_ac = d2 / (d2 - d6)
-        m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
-        out[m] = a[m] + ac[m] * t_ac[m, None]
-        t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-        m = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
-        out[m] = b[m] + (c[m] - b[m]) * t_bc[m, None]
-    m = (d1 <= 0) & (d2 <= 0)
-    out[m] = a[m]
-    m = (d3 >= 0) & (d4 <= d3)
-    out[m] = b[m]
-    m = (d6 >= 0) & (d5 <= d6)
-    out[m] = c[m]
-    bad = ~np.isfinite(out).all(1)  # degenerate triangles: nearest vertex
-    if bad.any():
-        cands = tri[bad]
-        j = np.argmin(np.linalg.norm(cands - p[bad, None], axis=2), axis=1)
-        out[bad] = cands[np.arange(len(j)), j]
-    return out
-
-
-def _densify(points: np.ndarray, step: float = 1.0) -> np.ndarray:
-    """Points along the closed polyline `points` every ~`step` mm."""
-    a, b = points, np.roll(points, -1, axis=0)
-    n = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / step).astype(int))
-    t = np.concatenate([np.arange(k) / k for k in n])
-    i = np.repeat(np.arange(len(a)), n)
-    return a[i] + (b[i] - a[i]) * t[:, None]
-
-
-def _smoothstep(u: np.ndarray) -> np.ndarray:
-    u = np.clip(u, 0.0, 1.0)
-    return u * u * (3 - 2 * u)
-
-
-# --------------------------------------------------------------------------- head
+    background: "Background | None" = None
 
 
 @dataclass(frozen=True)
 class HeadSize:
-    """Measurements of the generic head (mm), derived from the face boundary by `head_size`."""
+    """Measurements of the generic head (mm), derived from the face by `head_size`."""
 
     x_mid: float  # the head's mid-sagittal plane
-    axis_z: float  # z of the head's vertical axis
-    width: float  # half-width of the cranium
+    axis_z: float  # z of the head's vertical axis (its widest horizontal section)
+    width: float  # half-width of the head at its widest, hair included
     front: float  # cranium radius towards +z (forehead)
     back: float  # cranium radius towards -z (occiput)
-    y_widest: float  # height of the widest section
-    y_top: float  # top of the skull
+    y_widest: float  # height of the widest section (the eyes)
+    y_top: float  # top of the head, hair included
     y_neck: float  # where the neck section is reached (below the chin)
     y_bottom: float  # bottom of the neck
     neck_width: float
     neck_front: float
     neck_back: float
+    dome: float = 2.6  # superellipse exponent of the dome's vertical outline (2: an ellipse)
 
 
-def head_size(face_vertices: np.ndarray, boundary: np.ndarray) -> HeadSize:
-    """Size a head to a face from its outer boundary loop (see `HeadSize`)."""
+# mm of hair volume around the skull. The mean of 300 aligned LFW photos has a head outline
+# (hair included) ~1.9 outer-eye-corner distances wide at the eyes, its top ~1.27 of them
+# above the eyes: on the SFM that is the skull plus ~11 mm; 16 is detected a little more often
+# by dlib on turned views (bench_render_quality), and real hair beyond the outline lands on
+# the back plane right beside the head, where it still looks like hair.
+HAIR = 16.0
+
+
+def head_size(face_vertices: np.ndarray, boundary: np.ndarray, y_eyes: float | None = None,
+              hair: float = HAIR) -> HeadSize:
+    """Size a head to a face from its outer boundary loop (see `HeadSize`).
+
+    The skull passes just outside the face's outline; `hair` mm of hair volume are added
+    around it (sides and top), so that the photo's hair lands on the head and not on the
+    background. `y_eyes`: height of the eyes (default: the boundary beside the ears).
+    """
     B = np.asarray(face_vertices, np.float64)[boundary]
     x_mid = 0.5 * (B[:, 0].max() + B[:, 0].min())
     half = 0.5 * (B[:, 0].max() - B[:, 0].min())
     y_chin, y_fore = B[:, 1].min(), B[:, 1].max()
     face_h = y_fore - y_chin
     side = np.abs(B[:, 0] - x_mid) > 0.9 * half  # boundary beside the ears
-    axis_z = float(B[side, 2].mean() - 0.07 * half)
-    y_widest = float(B[side, 1].mean())
-    width = half + 2.0
+    axis_z = float(B[side, 2].mean() - 0.07 * half)  # the skull's axis, at the ears
+    y_widest = float(B[side, 1].mean()) if y_eyes is None else float(y_eyes)
+    skull = half + 2.0
+    width = skull + hair
     y_top = y_fore + 0.25 * face_h
-    # forehead: the boundary's top middle point lies on the cranium ellipsoid
+    # forehead: the boundary's top middle point lies on the cranium
     mid = B[np.argmin(np.abs(B[:, 0] - x_mid) + 10.0 * (B[:, 1] < y_fore - 0.1 * face_h))]
-    s = np.sqrt(max(1e-3, 1.0 - ((mid[1] - y_widest) / (y_top - y_widest)) ** 2))
-    front = float(np.clip((mid[2] - axis_z) / s, 0.9 * width, 1.6 * width))
-    return HeadSize(x_mid=float(x_mid), axis_z=axis_z, width=float(width), front=front, back=1.38 * width,
+    u = np.clip((mid[1] - y_widest) / (y_top - y_widest), 0.0, 0.999)
+    s = (1.0 - u ** 2.6) ** (1.0 / 2.6)
+    front = float(np.clip((mid[2] - axis_z) / s, 0.9 * skull, 1.6 * skull))
+    return HeadSize(x_mid=float(x_mid), axis_z=axis_z, width=float(width), front=front, back=1.38 * skull,
                     y_widest=y_widest, y_top=float(y_top), y_neck=float(y_chin - 0.1 * face_h),
-                    y_bottom=float(y_chin - 1.1 * face_h), neck_width=0.74 * width,
+                    y_bottom=float(y_chin - 1.1 * face_h), neck_width=0.74 * skull,
                     # the throat is ~5 cm behind the chin, the nape ~5 cm behind the ears
-                    neck_front=0.42 * width, neck_back=0.98 * width)
+                    neck_front=0.42 * skull, neck_back=0.98 * skull)
 
 
 def _section_radius(a: np.ndarray, bf: np.ndarray, bb: np.ndarray, theta: np.ndarray, n: float = 2.4) -> np.ndarray:
@@ -224,21 +124,25 @@ def _section_radius(a: np.ndarray, bf: np.ndarray, bb: np.ndarray, theta: np.nda
 def build_head(size: HeadSize, step: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
     """Lofted cranium + neck: horizontal superelliptic sections around a vertical axis.
 
-    Returns vertices float64 (N, 3), faces int64 (F, 3) of a closed surface (top pole, capped
-    neck), ordered as a grid of levels x angles plus the two cap centres.
+    The dome above the widest section has a superelliptic vertical outline (`size.dome`): a
+    round, full head outline rather than a pointed cap. Returns vertices float64 (N, 3), faces
+    int64 (F, 3) of a closed surface (top pole, capped neck), ordered as a grid of levels x
+    angles plus the two cap centres.
     """
     n_ang = int(np.ceil(2 * np.pi * size.width / step / 4)) * 4
     theta = np.arange(n_ang) * (2 * np.pi / n_ang)
-    # neck and jaw: uniform steps in y; cranium dome: uniform steps in latitude
+    # neck and jaw: uniform steps in y; dome: uniform steps along its outline's parameter
     y_low = np.arange(size.y_bottom, size.y_widest, step)
     h = size.y_top - size.y_widest
     n_lat = int(np.ceil(0.5 * np.pi * h / step))
     lat = np.linspace(0, 0.5 * np.pi, n_lat + 1)[:-1]
-    u = _smoothstep((size.y_widest - y_low) / (size.y_widest - size.y_neck))
-    a = np.concatenate([size.width + (size.neck_width - size.width) * u, size.width * np.cos(lat)])
-    bf = np.concatenate([size.front + (size.neck_front - size.front) * u, size.front * np.cos(lat)])
-    bb = np.concatenate([size.back + (size.neck_back - size.back) * u, size.back * np.cos(lat)])
-    ys = np.concatenate([y_low, size.y_widest + h * np.sin(lat)])
+    e = 2.0 / size.dome  # superellipse (cos^e, sin^e) parametrisation
+    cw, sw = np.cos(lat) ** e, np.sin(lat) ** e
+    u = smoothstep((size.y_widest - y_low) / (size.y_widest - size.y_neck))
+    a = np.concatenate([size.width + (size.neck_width - size.width) * u, size.width * cw])
+    bf = np.concatenate([size.front + (size.neck_front - size.front) * u, size.front * cw])
+    bb = np.concatenate([size.back + (size.neck_back - size.back) * u, size.back * cw])
+    ys = np.concatenate([y_low, size.y_widest + h * sw])
     r = _section_radius(a[:, None], bf[:, None], bb[:, None], theta[None, :])
     X = size.x_mid + r * np.cos(theta)
     Z = size.axis_z + r * np.sin(theta)
@@ -337,7 +241,7 @@ def blend_onto_head(face_v: np.ndarray, boundary: np.ndarray, head: trimesh.Trim
         blended vertices float64 (N, 3) and the weights w float64 (N,) (1 outside the belt).
     """
     V = np.asarray(face_v, np.float64)
-    d, _ = cKDTree(_densify(V[boundary], step=0.5)).query(V)
+    d, _ = cKDTree(densify(V[boundary], step=0.5)).query(V)
     d[boundary] = 0.0
     w = np.ones(len(V))
     belt = d < radius
@@ -361,51 +265,28 @@ def cut_face_region(head: trimesh.Trimesh, face: trimesh.Trimesh, boundary: np.n
     covered = np.zeros(len(Vh), bool)
     if near.any():
         P, _, _ = closest_points(face, Vh[near], k=8)
-        line = _densify(face.vertices[boundary], step=0.25)
+        line = densify(face.vertices[boundary], step=0.25)
         db, _ = cKDTree(line).query(P)
         covered[near] = db > 0.5
     return ~covered[head.faces].all(1)
 
 
-def background_planes(bounds: np.ndarray, extent: float = PLANE_EXTENT, back_gap: float = BACK_GAP,
-                      side_gap: float = SIDE_GAP, side: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The back plane (z = const, facing +z) and the side plane (x = const, facing the head).
-
-    Args:
-        bounds: float (2, 3) min/max corner of the head (with ears).
-        side: +1 puts the side plane on the +x side of the head (background of views with
-            positive yaw), -1 on the -x side.
-    Returns vertices (8, 3), faces (4, 3), regions (4,) uint8: two triangles per plane. The
-    planes meet at a corner behind the head, like two walls of a room.
-    """
-    lo, hi = np.asarray(bounds, np.float64)
-    zb = lo[2] - back_gap
-    xs = hi[0] + side_gap if side > 0 else lo[0] - side_gap
-    xfar = xs - side * extent
-    y0, y1 = lo[1] - extent, hi[1] + extent
-    zf = zb + extent
-    V = np.array([[xfar, y0, zb], [xs, y0, zb], [xs, y1, zb], [xfar, y1, zb],   # back
-                  [xs, y0, zb], [xs, y0, zf], [xs, y1, zf], [xs, y1, zb]])     # side
-    # back plane faces +z; the side plane faces the head (-x when it is on the +x side)
-    if side > 0:
-        F = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]])
-    else:
-        F = np.array([[0, 2, 1], [0, 3, 2], [4, 6, 5], [4, 7, 6]])
-    return V, F, np.array([REGION_BACK_PLANE] * 2 + [REGION_SIDE_PLANE] * 2, np.uint8)
-
-
-def assemble(face_v: np.ndarray, face_f: np.ndarray, context: str = "head+background", ears: bool = True,
-             landmark_vertices: np.ndarray | None = None, side: float = 1.0,
-             belt_radius: float = BELT_RADIUS) -> Assembly:
-    """Merge a face into a generic head with background planes (or the face alone).
+def assemble(face_v: np.ndarray, face_f: np.ndarray, context: str = "head+background", ears: bool = False,
+             landmark_vertices: np.ndarray | None = None, belt_radius: float = BELT_RADIUS,
+             hair: float = HAIR) -> Assembly:
+    """Merge a face into a generic head with a background (or the face alone).
 
     Args:
         face_v, face_f: the face mesh (open surface; inner holes such as an open mouth are
             filled). A closed mesh (no boundary) is used as a whole head as is.
         context: ``face`` (face only, empty background) or ``head+background``.
         ears: add ears to the head.
-        landmark_vertices: int (68,) landmark vertices (-1 = none), used to place the ears.
-        side: which side the side plane goes (+1: +x, for yaw >= 0).
+        landmark_vertices: int (68,) landmark vertices (-1 = none): the eyes' height sizes the
+            head and places the ears.
+        belt_radius: the soft blending belt (mm).
+        hair: mm of hair volume around the skull.
+    Returns an Assembly whose mesh holds the frontal view's background (`Assembly.background`
+    makes the background of any other view).
     """
     if context not in ("face", "head+background"):
         raise ValueError(f"context must be 'face' or 'head+background', got {context!r}")
@@ -419,10 +300,15 @@ def assemble(face_v: np.ndarray, face_f: np.ndarray, context: str = "head+backgr
         regions = [np.full(len(F), REGION_FACE if len(outer) else REGION_HEAD, np.uint8)]
         head_full = None
         head_bounds = np.array([V.min(0), V.max(0)])
+        z_back = float(V[:, 2].min() - BACK_GAP)
     else:
-        size = head_size(V, outer)
+        y_eyes = None
+        if landmark_vertices is not None and (np.asarray(landmark_vertices)[36:48] >= 0).any():
+            lv = np.asarray(landmark_vertices)[36:48]
+            y_eyes = float(V[lv[lv >= 0], 1].mean())
+        size = head_size(V, outer, y_eyes=y_eyes, hair=hair)
         Hv, Hf = build_head(size)
-        Hv = fit_head_to_boundary(Hv, size, _densify(V[outer], step=2.0))
+        Hv = fit_head_to_boundary(Hv, size, densify(V[outer], step=2.0))
         head_full = trimesh.Trimesh(Hv, Hf, process=False)
         Vb, w_face = blend_onto_head(V[:n_face_v], outer, head_full, belt_radius)
         V = V.copy()
@@ -436,35 +322,20 @@ def assemble(face_v: np.ndarray, face_f: np.ndarray, context: str = "head+backgr
         parts_v, parts_f = [V, Hv], [F, Hf[keep] + len(V)]
         regions = [np.full(len(F), REGION_FACE, np.uint8), np.full(int(keep.sum()), REGION_HEAD, np.uint8)]
         if ears:
-            if landmark_vertices is not None and (np.asarray(landmark_vertices)[36:48] >= 0).any():
-                lv = np.asarray(landmark_vertices)[36:48]
-                y_eyes = float(V[lv[lv >= 0], 1].mean())
-            else:
-                y_eyes = size.y_widest
-            Ev, Ef = build_ears(size, y_eyes)
+            Ev, Ef = build_ears(size, size.y_widest if y_eyes is None else y_eyes)
             parts_v.append(Ev)
             parts_f.append(Ef + sum(len(p) for p in parts_v[:-1]))
             regions.append(np.full(len(Ef), REGION_HEAD, np.uint8))
         allv = np.vstack(parts_v)
         head_bounds = np.array([allv.min(0), allv.max(0)])
+        z_back = float(V[:n_face_v, 2].min() - BACK_GAP)
+    background = None
     if context == "head+background":
-        Pv, Pf, Pr = background_planes(head_bounds, side=side)
+        background = Background(z=z_back, bounds=head_bounds)
+        Pv, Pf, Pr = background.planes(0.0)
         parts_f.append(Pf + sum(len(p) for p in parts_v))
         parts_v.append(Pv)
         regions.append(Pr)
     mesh = trimesh.Trimesh(np.vstack(parts_v), np.vstack(parts_f), process=False)
     return Assembly(mesh=mesh, tri_region=np.concatenate(regions), face_vertices=V[:n_face_v],
-                    boundary=outer, belt_weight=w, head=head_full)
-
-
-REGION_COLORS = {  # RGB, for PLY export and previews
-    0: (0, 0, 0), 1: (230, 180, 150), 2: (120, 150, 210), 3: (160, 160, 160), 4: (130, 190, 130)}
-
-
-def write_ply(path: str | os.PathLike, mesh: trimesh.Trimesh, tri_region: np.ndarray) -> Path:
-    """Binary PLY with per-face colours by region, written atomically."""
-    from .io import atomic_write_bytes
-
-    colors = np.array([REGION_COLORS[int(r)] + (255,) for r in range(5)], np.uint8)[tri_region]
-    m = trimesh.Trimesh(mesh.vertices, mesh.faces, face_colors=colors, process=False)
-    return atomic_write_bytes(Path(path), m.export(file_type="ply"))
+                    boundary=outer, belt_weight=w, head=head_full, background=background)
