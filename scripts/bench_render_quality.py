@@ -1,24 +1,36 @@
 #!/usr/bin/env python
-"""Quality of `facesynth render` on LFW View 1, the numbers every future change is held to:
+"""Quality of `facesynth render` on LFW View 1, the numbers every future change is held to.
 
-(a) landmark consistency: dlib's 68-point predictor on the rendered frontal and 22 deg views vs
-    where the table says those landmarks are (NME: mean point-to-point error over the landmarks
-    with a fixed 3D point that the view sees, / the table's outer-eye-corner distance);
-(b) identity preservation: dlib ResNet embedding distance between each real image and its
-    rendered frontal view (lower is better; dlib's same-person threshold is 0.6), next to the
-    distance between real images of different people for scale;
-(c) --focal-sweep: the same measures (and PnP reprojection error, yaw stability under 1.5 px
-    landmark noise) for several input focal lengths K^I — how the default was chosen.
+On `--images` photos spread evenly over LFW View 1's sorted file list (their landmarks from
+dlib's HOG detector + 68-point predictor, cached), every baked yaw, defaults (head+background,
+one random shape of ten per view):
 
-    python scripts/bench_render_quality.py [--tables ../tables] [--landmarks ../lfw-landmarks]
-                                           [--images 300] [--focal-sweep]
+(a) face detection: the share of views in which dlib's HOG detector (upsample 1) finds a face,
+    per target yaw — a view that no longer looks like a face is not found;
+(b) identity preservation: dlib ResNet embedding distance between each photo and each of its
+    views, median per target yaw (lower is better; dlib's same-person threshold is 0.6), next to
+    the distance between photos of different people for scale;
+(c) landmark consistency at 0 and 22 deg: dlib's 68-point predictor on the view vs where the
+    table says those landmarks are (NME: mean point-to-point error over the landmarks with a
+    fixed 3D point that the view sees, / the table's outer-eye-corner distance);
+(d) a contact sheet (photo | every view) of `--sheet-images` of the photos, for a person to
+    look at (written to `--sheet`, never committed);
+(e) --focal-sweep: (c) and (b) at 0 deg and the PnP reprojection error / yaw stability under
+    1.5 px landmark noise for several input focal lengths K^I — how the default was chosen.
+
+    python scripts/bench_render_quality.py [--tables DIR] [--images 300] [--sheet PATH]
+                                           [--set render.KEY=VALUE ...] [--focal-sweep]
+
+Without --tables the default tables are baked into a cache folder first.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -27,10 +39,10 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "scripts"))
 
 from facesynth import ibug, imageio, render
 from facesynth.render import camera
+from facesynth.render.stage import contact_sheet
 
 
 class Dlib:
@@ -46,8 +58,9 @@ class Dlib:
         self.rec = dlib.face_recognition_model_v1(frm.face_recognition_model_location())
 
     def shape(self, bgr: np.ndarray, box_hint: np.ndarray | None = None):
-        """Predictor shape on the largest detected face; if none, on the box of `box_hint`
-        ((N, 2) points) like the landmarks stage's `boxes` mode. Returns (shape, detected)."""
+        """Predictor shape on the largest face HOG finds (upsample 1); if none, on the box of
+        `box_hint` ((N, 2) points) like the landmarks stage's `boxes` mode. Returns (shape,
+        detected)."""
         rgb = np.ascontiguousarray(bgr[:, :, ::-1])
         faces = self.det(rgb, 1)
         if faces:
@@ -67,6 +80,41 @@ class Dlib:
         return np.asarray(self.rec.compute_face_descriptor(rgb, shape), np.float64)
 
 
+def spread_photos(lfw: Path, n: int) -> list[Path]:
+    """`n` photos spread evenly over LFW's sorted file list (every k-th file): many people,
+    hair styles, backgrounds; the first files alone are few people."""
+    images = sorted((lfw / "images").glob("*/*.jpg"))
+    if not images:
+        raise SystemExit(f"no LFW images under {lfw / 'images'}")
+    step = max(1, len(images) // n)
+    return images[::step][:n]
+
+
+def load_photos(lfw: Path, n: int, dl: Dlib) -> list[dict]:
+    """Per photo: key, path, (68, 2) landmarks and the photo's embedding (dlib on the photo;
+    photos where HOG finds no face are left out). Cached in the temp folder."""
+    photos = spread_photos(lfw, n)
+    tag = hashlib.sha1("\n".join(str(p) for p in photos).encode()).hexdigest()[:12]
+    cache = Path(tempfile.gettempdir()) / f"facesynth-quality-lfw-{n}-{tag}.npz"
+    if cache.exists():
+        z = np.load(cache)
+        print(f"photos: {len(z['keys'])} of {len(photos)} (dlib landmarks cached in {cache})")
+        return [{"key": str(k), "path": lfw / "images" / f"{k}.jpg", "lm": p, "emb": e}
+                for k, p, e in zip(z["keys"], z["points"], z["embeddings"])]
+    out = []
+    for p in photos:
+        img = imageio.read_image(p)
+        s, found = dl.shape(img)
+        if not found:
+            continue
+        out.append({"key": f"{p.parent.name}/{p.stem}", "path": p, "lm": dl.points(s).astype(np.float32),
+                    "emb": dl.embedding(img, s)})
+    np.savez(cache, keys=np.array([o["key"] for o in out]), points=np.stack([o["lm"] for o in out]),
+             embeddings=np.stack([o["emb"] for o in out]))
+    print(f"photos: {len(out)} of {len(photos)} with a face found by dlib HOG (cached in {cache})")
+    return out
+
+
 def nme_view(pred: np.ndarray, table) -> float:
     """NME of predicted (68, 2) points vs the table's landmarks (fixed and visible only)."""
     ref = table.landmarks2d.astype(np.float64)
@@ -75,72 +123,75 @@ def nme_view(pred: np.ndarray, table) -> float:
     return float(np.mean(np.hypot(*(pred[ok] - ref[ok]).T)) / iod)
 
 
-def evaluate(tables: Path, data, dl: Dlib, settings: render.RenderSettings, shape: int | None = 0) -> dict:
-    """NME on the frontal and 22 deg views and identity distance real <-> frontal."""
+def evaluate(tables: Path, data: list[dict], dl: Dlib, settings: render.RenderSettings,
+             sheet_every: int = 0) -> dict:
+    """Per target yaw: detections, identity distances, NME (0 and 22 deg); contact-sheet rows
+    of every `sheet_every`-th photo."""
     r = render.Renderer.from_folder(tables, settings)
-    poses = {p[0]: p for p in r.poses if p[1] == 0 and p[2] == 0}
-    res = {"nme0": [], "nme22": [], "det0": 0, "det22": 0, "dist": [], "n": 0, "err": []}
-    for key, path, lm in data:
-        img = imageio.read_image(path)
-        s_real, found = dl.shape(img, lm)
-        if s_real is None:
-            continue
+    poses = {p[0]: p for p in r.poses}
+    res = {"n": 0, "err": [], "yaw": {y: {"det": 0, "n": 0, "dist": [], "nme": []} for y in poses},
+           "rows": [], "labels": []}
+    for i, d in enumerate(data):
+        img = imageio.read_image(d["path"])
         try:
-            out = r.render(img, lm, key)
+            out = r.render(img, d["lm"], d["key"])
         except Exception:
             continue
         res["n"] += 1
         res["err"].append(out.camera.error)
-        views = {v.pose[0]: v for v in out.views if v.pose is not None}
-        for yaw, name in ((0.0, "0"), (22.0, "22")):
-            v = views.get(yaw)
-            if v is None:
-                continue
-            t = r.tables[poses[yaw]][v.shape]
-            s_v, det = dl.shape(v.image, t.landmarks2d[np.isfinite(t.landmarks2d).all(1)])
-            res["det" + name] += int(det)
-            res["nme" + name].append(nme_view(dl.points(s_v), t))
-            if yaw == 0.0:
-                e_real = dl.embedding(img, s_real)
-                res["dist"].append(float(np.linalg.norm(dl.embedding(v.image, s_v) - e_real)))
-                res.setdefault("real_emb", []).append((key.split("/")[0], e_real))
+        row, lab = [img], [f"yaw {out.camera.yaw:+.0f}{' flip' if out.flipped else ''}"]
+        for v in sorted((v for v in out.views if v.pose is not None), key=lambda v: v.pose[0]):
+            t = r.tables[poses[v.pose[0]]][v.shape]
+            box = t.landmarks2d[np.isfinite(t.landmarks2d).all(1)]
+            s_v, det = dl.shape(v.image, box)
+            m = res["yaw"][v.pose[0]]
+            m["n"] += 1
+            m["det"] += int(det)
+            m["dist"].append(float(np.linalg.norm(dl.embedding(v.image, s_v) - d["emb"])))
+            if v.pose[0] in (0.0, 22.0):
+                m["nme"].append(nme_view(dl.points(s_v), t))
+            row.append(v.image)
+            lab.append(f"{v.view} {'' if det else 'no face'}")
+        if sheet_every and i % sheet_every == 0:
+            res["rows"].append(row)
+            res["labels"].append(lab)
     return res
 
 
-def impostor_distances(embs: list[tuple[str, np.ndarray]], n: int = 2000, seed: int = 0) -> np.ndarray:
+def impostor_distances(data: list[dict], n: int = 2000, seed: int = 0) -> np.ndarray:
     rng = np.random.default_rng(seed)
     out = []
     for _ in range(n * 3):
-        i, j = rng.integers(0, len(embs), 2)
-        if embs[i][0] != embs[j][0]:
-            out.append(np.linalg.norm(embs[i][1] - embs[j][1]))
+        i, j = rng.integers(0, len(data), 2)
+        if data[i]["key"].split("/")[0] != data[j]["key"].split("/")[0]:
+            out.append(np.linalg.norm(data[i]["emb"] - data[j]["emb"]))
         if len(out) >= n:
             break
     return np.asarray(out)
 
 
 def report(label: str, res: dict) -> None:
-    n = res["n"]
-    d = np.asarray(res["dist"])
-    print(f"{label}: {n} images")
-    for name in ("0", "22"):
-        a = np.asarray(res["nme" + name])
-        if len(a):
-            print(f"  landmark NME, {name:>2s} deg view: mean {a.mean():.4f}, median {np.median(a):.4f} "
-                  f"(dlib HOG found the face in {res['det' + name]}/{len(a)}; else predictor on the table's box)")
-    if len(d):
-        print(f"  identity distance real <-> frontal render: mean {d.mean():.4f}, median {np.median(d):.4f}, "
-              f"{(d < 0.6).mean() * 100:.1f} % below dlib's 0.6 same-person threshold")
+    print(f"{label}: {res['n']} photos rendered")
+    print("  yaw  | HOG finds a face | identity distance median (mean, < 0.6) | landmark NME mean (median)")
+    for yaw in sorted(res["yaw"]):
+        m = res["yaw"][yaw]
+        if not m["n"]:
+            continue
+        d = np.asarray(m["dist"])
+        nme = np.asarray(m["nme"])
+        nme_s = f"{nme.mean():.4f} ({np.median(nme):.4f})" if len(nme) else "-"
+        print(f"  {yaw:4.0f} | {100 * m['det'] / m['n']:5.1f} % of {m['n']:<4d}  | {np.median(d):.3f} "
+              f"({d.mean():.3f}, {100 * (d < 0.6).mean():5.1f} %)          | {nme_s}")
     print(f"  input PnP reprojection error / inter-ocular: median {np.median(res['err']):.4f}")
 
 
-def pose_stability(data, L3: np.ndarray, focal: float, n: int = 200, seed: int = 1) -> tuple[float, float]:
+def pose_stability(data: list[dict], L3: np.ndarray, focal: float, n: int = 200, seed: int = 1) -> tuple[float, float]:
     """(median reprojection error, mean std of yaw under 1.5 px landmark noise) at a focal."""
     rng = np.random.default_rng(seed)
     errs, stds = [], []
-    for _, path, lm in data[:n]:
-        h, w = 250, 250
-        K = camera.intrinsics(w, h, focal=focal)
+    for d in data[:n]:
+        lm = d["lm"]
+        K = camera.intrinsics(250, 250, focal=focal)
         try:
             errs.append(camera.estimate_camera(lm, L3, K).error)
             stds.append(np.std([camera.estimate_camera(lm + rng.normal(0, 1.5, lm.shape), L3, K).yaw
@@ -150,46 +201,90 @@ def pose_stability(data, L3: np.ndarray, focal: float, n: int = 200, seed: int =
     return float(np.median(errs)), float(np.mean(stds))
 
 
-def main() -> None:
-    from bench_render import load_landmarks
+def default_tables() -> Path:
+    """The default tables, baked into the cache on first use (one folder per config hash)."""
+    from facesynth import bake
+    from facesynth.config import load_config
+    from facesynth.model import cache_dir
 
+    cfg = load_config(bake.SCHEMA, extra={"io": {"out": "-"}})
+    out = cache_dir() / "bench-tables" / bake.bake_config_hash(cfg["bake"])
+    cfg["io"]["out"] = str(out)
+    cfg["bake"]["previews"] = True
+    res = bake.run(cfg, progress=False)
+    print(f"tables: default bake in {out} ({res['baked']} baked, {res['skipped']} kept)")
+    return out
+
+
+def parse_sets(sets: list[str]) -> dict:
+    import yaml
+
+    out = {}
+    for s in sets:
+        k, _, v = s.partition("=")
+        k = k.removeprefix("render.")
+        if k not in render.RenderSettings.__dataclass_fields__:
+            raise SystemExit(f"--set {s}: not a render setting")
+        out[k] = yaml.safe_load(v)
+    return out
+
+
+def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--tables", type=Path, default=REPO.parent / "tables")
-    ap.add_argument("--lfw", type=Path, default=REPO.parent / "shared" / "faces" / "lfw-view1")
-    ap.add_argument("--landmarks", type=Path, default=REPO.parent / "lfw-landmarks")
+    ap.add_argument("--tables", type=Path, default=None, help="baked tables (default: bake the defaults)")
+    shared = Path(os.environ.get("FACESYNTH_SHARED", REPO.parent / "shared"))
+    ap.add_argument("--lfw", type=Path, default=shared / "faces" / "lfw-view1")
     ap.add_argument("--images", type=int, default=300)
+    ap.add_argument("--subset", type=int, default=0, help="measure only this many of the photos, spread evenly "
+                    "(quick looks; report figures on all)")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="render.KEY=VALUE",
+                    help="render setting to change (repeatable)")
+    ap.add_argument("--sheet", type=Path, default=Path(tempfile.gettempdir()) / "facesynth-quality-sheet.png",
+                    help="contact sheet path (photo | every view)")
+    ap.add_argument("--sheet-images", type=int, default=30, help="photos on the contact sheet (0: none)")
+    ap.add_argument("--without-symmetry", action="store_true", help="also measure with soft symmetry off")
     ap.add_argument("--focal-sweep", action="store_true", help="also compare input focal lengths K^I")
     ap.add_argument("--sweep-images", type=int, default=60)
     args = ap.parse_args()
     cv2.setNumThreads(1)
     t0 = time.time()
     print(f"uptime: {os.popen('uptime').read().strip()}")
-    data = load_landmarks(args.lfw, args.landmarks, args.images)
-    # spread over the set (the first images are few people)
+    tables = args.tables or default_tables()
     dl = Dlib()
-    base = dict(targets=[0, 22], shapes={"random": 1}, aligned=False)
-    res = evaluate(args.tables, data, dl, render.RenderSettings(**base))
-    report(f"default render (head+background, cubic, soft symmetry, focal {camera.DEFAULT_FOCAL:g})", res)
-    imp = impostor_distances(res.pop("real_emb"))
-    print(f"  for scale: real images of different people: mean distance {imp.mean():.4f} "
+    data = load_photos(args.lfw, args.images, dl)
+    if args.subset:
+        data = data[::max(1, len(data) // args.subset)][:args.subset]
+    sets = parse_sets(args.sets)
+    base = dict(targets="near_view", near_view=({"max_yaw": 181.0, "yaws": "all"},), shapes={"random": 1},
+                aligned=False)
+    base.update(sets)
+    every = max(1, len(data) // args.sheet_images) if args.sheet_images else 0
+    res = evaluate(tables, data, dl, render.RenderSettings(**base), sheet_every=every)
+    extra = ", ".join(f"{k}={v}" for k, v in sets.items())
+    report(f"render defaults (every baked yaw, one random shape a view{'; ' + extra if extra else ''})", res)
+    imp = impostor_distances(data)
+    print(f"  for scale: photos of different people: median distance {np.median(imp):.3f} "
           f"({(imp < 0.6).mean() * 100:.1f} % below 0.6), n = {len(imp)}")
-    res_ns = evaluate(args.tables, data, dl, render.RenderSettings(**base, symmetry=False))
-    res_ns.pop("real_emb", None)
-    report("without soft symmetry", res_ns)
+    if res["rows"]:
+        sheet = contact_sheet(res["rows"], res["labels"], cell=128)
+        args.sheet.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(args.sheet), sheet)
+        print(f"  contact sheet of {len(res['rows'])} photos: {args.sheet}")
+    if args.without_symmetry:
+        report("without soft symmetry", evaluate(tables, data, dl, render.RenderSettings(**{**base, "symmetry": False})))
     if args.focal_sweep:
         sub = data[:args.sweep_images]
-        tabs = render.load_tables(args.tables)
+        tabs = render.load_tables(tables)
         L3 = next(t for t in tabs if t.shape_index == 0 and t.yaw == 0).landmarks3d
-        print(f"\n== input focal K^I sweep ({len(sub)} images; focal x the image's longer side) ==")
-        print("focal  pnp_err  yaw_std  |yaw|med  nme0    nme22   id_dist  id<0.6")
+        print(f"\n== input focal K^I sweep ({len(sub)} photos; focal x the image's longer side) ==")
+        print("focal  pnp_err  yaw_std  |yaw|med  nme0    nme22   id_dist0")
         for f in (1.0, 1.5, 2.0, 3.0, 5.0, 10.0):
             e, sd = pose_stability(sub, L3, f)
-            r = evaluate(args.tables, sub, dl, render.RenderSettings(**base, focal=f))
-            d = np.asarray(r["dist"])
+            r = evaluate(tables, sub, dl, render.RenderSettings(**{**base, "targets": [0, 22], "focal": f}))
             K = camera.intrinsics(250, 250, focal=f)
-            yaws = [abs(camera.estimate_camera(lm, L3, K).yaw) for _, _, lm in sub]
-            print(f"{f:5.1f}  {e:.4f}   {sd:.2f}     {np.median(yaws):5.1f}    {np.mean(r['nme0']):.4f}  "
-                  f"{np.mean(r['nme22']):.4f}  {d.mean():.4f}   {(d < 0.6).mean() * 100:5.1f} %")
+            yaws = [abs(camera.estimate_camera(d["lm"], L3, K).yaw) for d in sub]
+            print(f"{f:5.1f}  {e:.4f}   {sd:.2f}     {np.median(yaws):5.1f}    {np.mean(r['yaw'][0.0]['nme']):.4f}  "
+                  f"{np.mean(r['yaw'][22.0]['nme']):.4f}  {np.median(r['yaw'][0.0]['dist']):.4f}")
     print(f"\n{time.time() - t0:.0f} s; uptime: {os.popen('uptime').read().strip()}")
 
 
