@@ -27,6 +27,9 @@ from scipy.spatial import cKDTree
 from ..tables import REGION_FACE, REGION_HEAD
 from .background import BACK_GAP, Background
 
+DOME_TOP_BEHIND = 15.0  # mm the top of the head lies behind the back plane
+DOME = 3.0  # superellipse exponent of the dome's outline: a full, round head, not a pointed cap
+
 from .mesh import boundary_loops, closest_points, densify, fill_holes, smoothstep
 
 BELT_RADIUS = 20.0  # mm, the paper's r = 2 cm
@@ -73,14 +76,15 @@ class HeadSize:
     neck_width: float
     neck_front: float
     neck_back: float
-    dome: float = 2.6  # superellipse exponent of the dome's vertical outline (2: an ellipse)
+    dome: float = 2.0  # superellipse exponent of the dome's vertical outline (2: an ellipse)
+    dome_back: float = 0.0  # mm the dome's sections move back from the axis up to its top
 
 
 # mm of hair volume around the skull. The mean of 300 aligned LFW photos has a head outline
-# (hair included) ~1.9 outer-eye-corner distances wide at the eyes, its top ~1.27 of them
-# above the eyes: on the SFM that is the skull plus ~11 mm; 16 is detected a little more often
-# by dlib on turned views (bench_render_quality), and real hair beyond the outline lands on
-# the back plane right beside the head, where it still looks like hair.
+# (hair included) ~1.9 outer-eye-corner distances d wide at the eyes and its top ~1.27 d above
+# them (the paper's tables: 1.90 d and 1.27 d); with 16 mm the SFM heads' frontal outline is
+# 1.85 d wide at the eyes and 1.25 d high. Real hair beyond the outline lands on the back plane
+# right beside the head, where it still looks like hair.
 HAIR = 16.0
 
 
@@ -99,20 +103,25 @@ def head_size(face_vertices: np.ndarray, boundary: np.ndarray, y_eyes: float | N
     face_h = y_fore - y_chin
     side = np.abs(B[:, 0] - x_mid) > 0.9 * half  # boundary beside the ears
     axis_z = float(B[side, 2].mean() - 0.07 * half)  # the skull's axis, at the ears
+    # the dome's top lies behind the back plane: seen from a little below, the head in front of
+    # the plane must not reach above the plane's own cut of it (that would hide part of the plane)
+    z_plane = float(np.asarray(face_vertices)[:, 2].min()) - BACK_GAP
+    dome_back = max(0.0, axis_z - z_plane + DOME_TOP_BEHIND)
     y_widest = float(B[side, 1].mean()) if y_eyes is None else float(y_eyes)
     skull = half + 2.0
     width = skull + hair
-    y_top = y_fore + 0.25 * face_h
+    y_top = y_fore + 0.25 * face_h + 0.6 * hair
+    dome = DOME
     # forehead: the boundary's top middle point lies on the cranium
     mid = B[np.argmin(np.abs(B[:, 0] - x_mid) + 10.0 * (B[:, 1] < y_fore - 0.1 * face_h))]
     u = np.clip((mid[1] - y_widest) / (y_top - y_widest), 0.0, 0.999)
-    s = (1.0 - u ** 2.6) ** (1.0 / 2.6)
+    s = (1.0 - u ** dome) ** (1.0 / dome)
     front = float(np.clip((mid[2] - axis_z) / s, 0.9 * skull, 1.6 * skull))
     return HeadSize(x_mid=float(x_mid), axis_z=axis_z, width=float(width), front=front, back=1.38 * skull,
                     y_widest=y_widest, y_top=float(y_top), y_neck=float(y_chin - 0.1 * face_h),
                     y_bottom=float(y_chin - 1.1 * face_h), neck_width=0.74 * skull,
                     # the throat is ~5 cm behind the chin, the nape ~5 cm behind the ears
-                    neck_front=0.42 * skull, neck_back=0.98 * skull)
+                    neck_front=0.42 * skull, neck_back=0.98 * skull, dome=dome, dome_back=dome_back)
 
 
 def _section_radius(a: np.ndarray, bf: np.ndarray, bb: np.ndarray, theta: np.ndarray, n: float = 2.4) -> np.ndarray:
@@ -140,18 +149,22 @@ def build_head(size: HeadSize, step: float = 3.0) -> tuple[np.ndarray, np.ndarra
     cw, sw = np.cos(lat) ** e, np.sin(lat) ** e
     u = smoothstep((size.y_widest - y_low) / (size.y_widest - size.y_neck))
     a = np.concatenate([size.width + (size.neck_width - size.width) * u, size.width * cw])
-    bf = np.concatenate([size.front + (size.neck_front - size.front) * u, size.front * cw])
+    bf = np.concatenate([size.front + (size.neck_front - size.front) * u,
+                         size.front * cw + size.dome_back * (sw - sw * sw)])
     bb = np.concatenate([size.back + (size.neck_back - size.back) * u, size.back * cw])
     ys = np.concatenate([y_low, size.y_widest + h * sw])
+    # the dome's sections move back with height (their front a little, mostly near the top), so
+    # that its top and upper sides lie behind the back plane
+    zc = size.axis_z - size.dome_back * np.concatenate([np.zeros(len(y_low)), sw])
     r = _section_radius(a[:, None], bf[:, None], bb[:, None], theta[None, :])
     X = size.x_mid + r * np.cos(theta)
-    Z = size.axis_z + r * np.sin(theta)
+    Z = zc[:, None] + r * np.sin(theta)
     Y = np.broadcast_to(ys[:, None], r.shape)
     grid = np.stack([X, Y, Z], -1).reshape(-1, 3)
     n_lev = len(ys)
     top = n_lev * n_ang
     bottom = top + 1
-    V = np.vstack([grid, [[size.x_mid, size.y_top, size.axis_z]], [[size.x_mid, size.y_bottom, size.axis_z]]])
+    V = np.vstack([grid, [[size.x_mid, size.y_top, size.axis_z - size.dome_back]], [[size.x_mid, size.y_bottom, size.axis_z]]])
     i, j = np.meshgrid(np.arange(n_lev - 1), np.arange(n_ang), indexing="ij")
     i, j = i.ravel(), j.ravel()
     v00, v01 = i * n_ang + j, i * n_ang + (j + 1) % n_ang
@@ -167,14 +180,16 @@ def build_head(size: HeadSize, step: float = 3.0) -> tuple[np.ndarray, np.ndarra
 
 
 def fit_head_to_boundary(head_v: np.ndarray, size: HeadSize, boundary_pts: np.ndarray,
-                         sigma: float = 6.0, falloff: float = 50.0) -> np.ndarray:
+                         sigma: float = 6.0, falloff: float = 25.0, falloff_chin: float = 50.0) -> np.ndarray:
     """Bend the head radially (about its axis) so that it passes through the face boundary.
 
     Head vertices and boundary points are compared in the head's cylindrical parameters
     (height, arc length around the axis), so a boundary point pulls the head vertex "under" it
     however far apart they are radially. Each head vertex moves by a Gaussian-weighted average
     (`sigma`, mm) of the nearby boundary points' radial mismatch, fading out smoothly within
-    `falloff` mm of the boundary; the rest of the head keeps its shape, and the pole stays put.
+    `falloff` mm of the boundary (soon enough that the hair volume is back beside the eyes),
+    `falloff_chin` mm towards the chin (where the face's underside meets the neck steeply);
+    the rest of the head keeps its shape, and the pole stays put.
     """
     V = head_v.copy()
 
@@ -192,7 +207,8 @@ def fit_head_to_boundary(head_v: np.ndarray, size: HeadSize, boundary_pts: np.nd
     k = min(12, len(boundary_pts))
     d, idx = cKDTree(bq).query(q, k=k)
     wts = np.exp(-(d ** 2 - d[:, :1] ** 2) / (2 * sigma ** 2))
-    fade = np.clip(1.0 - (d[:, 0] / falloff) ** 2, 0.0, 1.0) ** 2
+    reach = falloff + (falloff_chin - falloff) * smoothstep((size.y_widest - V[:, 1]) / (size.y_widest - size.y_neck))
+    fade = np.clip(1.0 - (d[:, 0] / reach) ** 2, 0.0, 1.0) ** 2
     delta = (wts * mismatch[idx]).sum(1) / wts.sum(1) * fade * np.clip(r / 20.0, 0.0, 1.0)
     scale = np.where(r > 1e-6, (r + delta) / np.maximum(r, 1e-6), 1.0)
     V[:, 0] = size.x_mid + rel[:, 0] * scale
