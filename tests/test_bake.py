@@ -324,3 +324,41 @@ def test_default_tables_depth_order(default_bake):
     for yaw in DEFAULT_YAWS:
         t = LookupTable.load(out / f"shape07_yaw{yaw:02d}_pitch00.npz")
         assert_depth_order(scene, t)
+
+
+def test_default_tables_region_shares_and_depth_layout(default_bake):
+    """The context of the default bake (issue 13): one back plane parallel to the frontal image
+    plane, through the head ~12 cm behind the nose tip; a side plane only on the 75 deg view; a
+    head outline with hair volume. So a later change cannot bring the streaks back unnoticed."""
+    out, _, _ = default_bake
+    for e in load_index(out):
+        t = LookupTable.load(out / e["file"])
+        share = np.bincount(t.region.ravel(), minlength=5) / t.region.size
+        assert share[REGION_NONE] == 0  # every pixel sees something
+        if t.yaw < 55:
+            assert share[REGION_SIDE_PLANE] <= 0.15, f"{t.name}: {share[REGION_SIDE_PLANE]:.0%} side plane"
+        if t.yaw < 60:
+            assert share[REGION_SIDE_PLANE] == 0 and share[REGION_BACK_PLANE] > 0.45
+        else:
+            assert 0.2 < share[REGION_SIDE_PLANE] < 0.6 and share[REGION_FACE] > 0.12
+        back = t.U[t.region == REGION_BACK_PLANE].astype(np.float64)
+        assert np.ptp(back[:, 2]) < 1e-3  # one plane at a constant depth ...
+        assert np.allclose(t.normal[t.region == REGION_BACK_PLANE], [0, 0, 1], atol=1e-5)  # ... facing a frontal photo
+        z = back[0, 2]
+        assert 100 < t.landmarks3d[30, 2] - z < 150  # behind the nose tip (the paper's tables: 122 mm)
+        face = t.U[t.region == REGION_FACE]
+        assert face[:, 2].min() > z  # behind the face ...
+        head = t.U[t.region == REGION_HEAD]
+        assert (np.abs(head[:, 2] - z) < 3.0).any()  # ... and through the head
+        if t.yaw >= 60:  # folded forward at half the yaw, beyond the head on the far side
+            n = t.normal[t.region == REGION_SIDE_PLANE]
+            beta = np.radians(t.yaw / 2)
+            assert np.allclose(n, [-np.sin(beta), 0, np.cos(beta)], atol=1e-5)
+        if t.yaw == 0:  # the outline includes the hair volume (mean LFW head with hair: 1.9 d wide)
+            q = project(t, t.landmarks3d[[36, 45]])
+            d = float(np.hypot(*(q[1] - q[0])))
+            row = np.isin(t.region[int(round(q[:, 1].mean()))], (REGION_FACE, REGION_HEAD))
+            cols = np.flatnonzero(row)
+            assert 1.75 * d < cols.max() - cols.min() + 1 < 2.1 * d
+            top = np.flatnonzero(np.isin(t.region, (REGION_FACE, REGION_HEAD)).any(1)).min()
+            assert 1.1 * d < q[:, 1].mean() - top < 1.45 * d
