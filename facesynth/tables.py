@@ -24,7 +24,7 @@ class LookupTable:
 
     Attributes:
         U: float32 (H, W, 3) 3D point (mm, model frame) seen at each pixel; NaN where no hit.
-        region: uint8 (H, W) 0 none, 1 face, 2 head/neck/ears, 3 back plane, 4 side plane.
+        region: uint8 (H, W) 0 none, 1 face, 2 head/neck (and ears), 3 back plane, 4 side plane.
         normal: float32 (H, W, 3) unit surface normal at the hit (model frame); NaN where no hit.
         eye_mask: bool (H, W) eye regions in this view (never mirrored by soft symmetry).
         landmarks3d: float32 (68, 3) iBUG landmarks on this shape (mm); NaN rows for points

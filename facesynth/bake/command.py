@@ -91,8 +91,9 @@ SCHEMA = {
         "components": Field(10, int, "PCA components varied when sampling shapes (the SFM has 63)",
                             check=lambda v: None if 1 <= v <= 63 else "expected 1..63"),
         "seed": Field(0, int, "random seed of the shape samples (same seed = same shapes everywhere)"),
-        "context": Field("head+background", str, "'head+background': face stitched into a generic head with "
-                         "back and side planes; 'face': the face alone on an empty background",
+        "context": Field("head+background", str, "'head+background': face stitched into a generic head, a back "
+                         "plane through the head (and a side plane on views turned 60 deg or more); 'face': the "
+                         "face alone on an empty background",
                          choices=("head+background", "face")),
         "ears": Field(False, bool, "give the generic head ears (off: the hair volume covers where they are; "
                       "ears sampled from hair or cheek show as dark ovals on turned views)"),
@@ -127,9 +128,13 @@ SCHEMA = {
 _NOT_HASHED = ("previews", "meshes_dir")
 
 
+# bumped when the same config bakes different geometry, so that existing tables are rebaked
+GEOMETRY_VERSION = 2  # 2: the back plane through the head, hair volume, side plane from 60 deg
+
+
 def bake_config_hash(bake_cfg: dict) -> str:
     """Hash of everything that determines the tables' content."""
-    return config_hash({k: v for k, v in bake_cfg.items() if k not in _NOT_HASHED})
+    return config_hash({**{k: v for k, v in bake_cfg.items() if k not in _NOT_HASHED}, "geometry": GEOMETRY_VERSION})
 
 
 def _existing_meta(path: Path) -> dict | None:
@@ -226,7 +231,7 @@ def run(cfg: dict, progress: bool = True) -> dict:
     index = {"tables": entries, "config_hash": chash, "model_sha256": sorted({s.source for s in shapes}),
              "facesynth_version": __version__, "size": list(view.size), "context": bc["context"],
              "poses": [list(p) for p in poses], "shapes": [{"index": s.index, "name": s.name} for s in shapes],
-             "meshes": str(meshes_dir), "conventions": "see facesynth/bake.py: yaw > 0 turns the face towards the "
+             "meshes": str(meshes_dir), "conventions": "see facesynth/bake/views.py: yaw > 0 turns the face towards the "
              "image's right; R = diag(1,-1,-1) Rz(roll) Rx(pitch) Ry(yaw)"}
     atomic_write_text(out / "index.json", json.dumps(index, indent=1))
     return {"tables": len(entries), "baked": baked, "skipped": skipped,
