@@ -5,8 +5,10 @@ On `--images` photos spread evenly over LFW View 1's sorted file list (their lan
 dlib's HOG detector + 68-point predictor, cached), every baked yaw, defaults (head+background,
 one random shape of ten per view):
 
-(a) face detection: the share of views in which dlib's HOG detector (upsample 1) finds a face,
-    per target yaw — a view that no longer looks like a face is not found;
+(a) face detection: the share of views in which dlib's HOG detector (upsample 1) finds the
+    rendered face (a detection whose box holds the centre of the face's landmarks in the view;
+    other people in the background do not count), per target yaw — a view that no longer looks
+    like a face is not found;
 (b) identity preservation: dlib ResNet embedding distance between each photo and each of its
     views, median per target yaw (lower is better; dlib's same-person threshold is 0.6), next to
     the distance between photos of different people for scale;
@@ -58,11 +60,16 @@ class Dlib:
         self.rec = dlib.face_recognition_model_v1(frm.face_recognition_model_location())
 
     def shape(self, bgr: np.ndarray, box_hint: np.ndarray | None = None):
-        """Predictor shape on the largest face HOG finds (upsample 1); if none, on the box of
-        `box_hint` ((N, 2) points) like the landmarks stage's `boxes` mode. Returns (shape,
-        detected)."""
+        """Predictor shape on the face HOG finds (upsample 1): the largest one, or with `box_hint`
+        ((N, 2) points where the rendered face is) the largest one whose box holds their centre —
+        a view may also show other people of the photo's background, and finding one of them
+        is not finding the rendered face. If there is none, the predictor runs on the box of
+        `box_hint`, like the landmarks stage's `boxes` mode. Returns (shape, detected)."""
         rgb = np.ascontiguousarray(bgr[:, :, ::-1])
-        faces = self.det(rgb, 1)
+        faces = list(self.det(rgb, 1))
+        if box_hint is not None:
+            cx, cy = np.nanmean(box_hint, 0)
+            faces = [f for f in faces if f.left() <= cx <= f.right() and f.top() <= cy <= f.bottom()]
         if faces:
             r = max(faces, key=lambda f: f.area())
             return self.pred(rgb, r), True
