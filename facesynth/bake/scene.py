@@ -34,6 +34,8 @@ class Scene:
             (a face pixel whose 3D point lies inside one is in ``eye_mask``).
         shape_index: which generic shape (table names, index.json).
         meta: provenance copied into each table's meta (e.g. ``model_sha256``, ``context``).
+        background: the `background.Background` that makes each view's planes (`for_yaw`;
+            `mesh` holds the frontal view's), or None when `mesh`'s planes serve every view.
     """
 
     mesh: trimesh.Trimesh
@@ -43,8 +45,9 @@ class Scene:
     eye_radii: np.ndarray
     shape_index: int = 0
     meta: dict = field(default_factory=dict)
-    background: object = None  # head.Background: the planes of each view (None: `mesh`'s serve all)
+    background: object = None
     _views: dict = field(default_factory=dict, init=False, repr=False)
+    _base: "Scene | None" = field(default=None, init=False, repr=False)  # the scene a view's copy came from
 
     def intersector(self):
         """Embree ray intersector of `mesh` (built once per mesh)."""
@@ -57,9 +60,11 @@ class Scene:
         return it
 
     def for_yaw(self, yaw: float) -> "Scene":
-        """This scene with the background of a view of this yaw (`head.Background`: the side
-        plane, when the view needs one, on the far side); the scene itself when its planes
-        serve every view (no `background`, or a view that needs no side plane)."""
+        """This scene with the background of a view of this yaw (`background.Background`: the
+        side plane, when the view needs one, on the far side); the scene itself when its planes
+        serve the view (no `background`, or a view that needs no side plane)."""
+        if self._base is not None:
+            return self._base.for_yaw(yaw)
         bg = self.background
         if bg is None:
             return self
@@ -71,8 +76,10 @@ class Scene:
             Pv, Pf, Pr = bg.planes(key)
             V = np.vstack([self.mesh.vertices, Pv])
             F = np.vstack([self.mesh.faces[body], Pf + len(self.mesh.vertices)])
-            self._views[key] = replace(self, mesh=trimesh.Trimesh(V, F, process=False),
-                                       tri_region=np.concatenate([self.tri_region[body], Pr]))
+            view = replace(self, mesh=trimesh.Trimesh(V, F, process=False),
+                           tri_region=np.concatenate([self.tri_region[body], Pr]))
+            view._base = self
+            self._views[key] = view
         return self._views[key]
 
 
