@@ -12,7 +12,7 @@ import pytest
 
 from facesynth import bake, render
 from facesynth.bake.views import pixel_rays
-from facesynth.synthetic import synthetic_scene
+from synthetic import synthetic_scene
 from facesynth.tables import REGION_BACK_PLANE, REGION_SIDE_PLANE
 
 HEAD_BGR = (40.0, 40.0, 220.0)  # the head and face: red; the plane's texture has red 25
