@@ -262,7 +262,7 @@ def main() -> None:
     if args.subset:
         data = data[::max(1, len(data) // args.subset)][:args.subset]
     sets = parse_sets(args.sets)
-    base = dict(targets="near_view", near_view=({"max_yaw": 181.0, "yaws": "all"},), shapes={"random": 1},
+    base = dict(targets="near_view", near_view=[{"max_yaw": 181.0, "yaws": "all"}], shapes={"random": 1},
                 aligned=False)
     base.update(sets)
     every = max(1, len(data) // args.sheet_images) if args.sheet_images else 0
