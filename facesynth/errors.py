@@ -19,6 +19,15 @@ class JobError(FacesynthError):
     """A system-level failure of a job (disk full, permission denied, too many failures)."""
 
 
+class JobInterrupted(JobError):
+    """The job was stopped by a signal (`signum`: SIGINT from Ctrl-C, SIGTERM from a scheduler's
+    preemption or time limit); finished work is kept."""
+
+    def __init__(self, signum: int, message: str):
+        super().__init__(message)
+        self.signum = signum
+
+
 class ItemError(FacesynthError):
     """One item failed; `code` is a short machine-readable reason such as ``no_face``.
 
@@ -31,3 +40,15 @@ class ItemError(FacesynthError):
         super().__init__(f"{code}: {message}")
         self.code = code
         self.message = message
+
+
+def excerpt(text: str | bytes, limit: int = 40) -> str:
+    """A short, escaped quote of untrusted input for an error message: at most `limit`
+    characters of it, control and non-ASCII characters escaped (``repr`` style), so a message
+    never carries a file's content or a terminal escape sequence."""
+    if isinstance(text, bytes):
+        text = text.decode("utf-8", "backslashreplace")
+    short = text[:limit]
+    quoted = short.encode("ascii", "backslashreplace").decode("ascii")
+    quoted = "".join(c if c.isprintable() else f"\\x{ord(c):02x}" for c in quoted)
+    return f"'{quoted}'" + ("..." if len(text) > limit else "")

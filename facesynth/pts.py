@@ -22,11 +22,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ItemError
+from .errors import ItemError, excerpt
 
 FORMATS = ("pts", "xy", "csv")
 DEFAULT_BASE = {"pts": 1, "xy": 0, "csv": 0}
 _SPLIT = re.compile(r"[\s,;]+")
+MAX_FILE_BYTES = 1 << 20  # a 68-point file is ~1 kB; anything this big is not one
 
 
 def _base(base: int | str, fmt: str) -> int:
@@ -100,7 +101,7 @@ def parse_points(text: str, name: str = "<text>", base: int | str = "auto", fmt:
         if vals is None:
             if fmt == "csv" and not rows:  # a header line such as "x,y"
                 continue
-            raise ItemError("bad_landmarks", f"{name}: line {n} is not numbers: {s[:60]!r}")
+            raise ItemError("bad_landmarks", f"{name}: line {n} is not numbers: {excerpt(s, 16)}")
         rows.append(vals)
     if fmt == "csv" and len(rows) == 1 and len(rows[0]) > 2 and len(rows[0]) % 2 == 0:
         rows = [rows[0][i:i + 2] for i in range(0, len(rows[0]), 2)]  # one row x0,y0,x1,y1,...
@@ -144,13 +145,17 @@ def read_points(path: str | os.PathLike, base: int | str = "auto", fmt: str = "a
 
     Raises ItemError ``missing_file`` or ``bad_landmarks``.
     """
+    from .io import read_regular_file
+
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise ItemError("missing_file", f"{p}: no such landmark file") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise ItemError("bad_landmarks", f"{p}: cannot read ({getattr(e, 'strerror', None) or e})") from None
+        text = read_regular_file(p, MAX_FILE_BYTES, "landmark file").decode("utf-8-sig")
+    except ItemError as e:
+        if e.code == "missing_file":
+            raise ItemError("missing_file", f"{p}: no such landmark file") from None
+        raise ItemError("bad_landmarks", e.message) from None
+    except UnicodeDecodeError:
+        raise ItemError("bad_landmarks", f"{p}: not UTF-8 text") from None
     return parse_points(text, str(p), base=base, fmt=fmt, n_points=n_points)
 
 
