@@ -15,9 +15,10 @@ import io
 import os
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
+from typing import Iterator
 
 from .config import Field
-from .errors import ConfigError
+from .errors import ConfigError, excerpt
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".ppm", ".pgm", ".tif", ".tiff", ".webp")
 
@@ -43,6 +44,8 @@ class Item:
         landmarks: per-item landmark file (manifest column ``landmarks``), or None.
         box: face box (x, y, w, h) in pixels, or None.
         extra: every other manifest column, as strings (e.g. TEMPLATE_ID, MEDIA_ID).
+        row: where the item is in its manifest (line number of a list, row number of a table,
+            counting the header), for messages; None when not from a file.
     """
 
     key: str
@@ -51,16 +54,37 @@ class Item:
     landmarks: Path | None = None
     box: tuple[float, float, float, float] | None = None
     extra: dict = field(default_factory=dict, compare=False, hash=False)
+    row: int | None = field(default=None, compare=False, hash=False)
 
 
-def default_key(path: str, root: Path) -> str:
-    """Path relative to `root` (POSIX, without extension); the path itself if outside root."""
-    p = Path(path)
-    try:
-        rel = p.resolve().relative_to(root.resolve()) if p.is_absolute() else Path(path)
-    except ValueError:
-        rel = Path(*p.parts[1:]) if p.is_absolute() else p
-    return str(PurePosixPath(*rel.parts).with_suffix(""))
+def default_key(path: str, root: str | os.PathLike) -> str:
+    """Key of a manifest path: the path as written when relative (so it does not depend on how
+    `root` is spelled), else relative to `root` (POSIX, without extension).
+
+    An absolute path is compared with `root` as written and with `root` and the path's folder
+    resolved (symlinked roots; the file itself is not resolved: a symlinked image keeps its own
+    name); outside root it is the path without its leading ``/``.
+    """
+    p = os.path.normpath(os.path.expanduser(path))
+    if not os.path.isabs(p):
+        rel = p
+    else:
+        rel = None
+        root_abs = os.path.abspath(root)
+        candidates = [(p, root_abs)]
+        try:
+            root_real = os.path.realpath(root_abs)
+            candidates += [(p, root_real), (os.path.join(os.path.realpath(os.path.dirname(p)), os.path.basename(p)),
+                                            root_real)]
+        except OSError:
+            pass
+        for q, r in candidates:
+            if q == r or q.startswith(r.rstrip(os.sep) + os.sep):
+                rel = os.path.relpath(q, r)
+                break
+        if rel is None:
+            rel = p.lstrip(os.sep)
+    return str(PurePosixPath(*Path(rel).parts).with_suffix("")) if rel not in ("", ".") else "_"
 
 
 def ijba_key(file: str, sighting_id: str | None) -> str:
@@ -77,7 +101,7 @@ def _resolve(path: str, root: Path) -> Path:
 
 def _check_text(value: str, where: str) -> str:
     if "\x00" in value:
-        raise ConfigError(f"{where}: NUL byte in value {value!r}")
+        raise ConfigError(f"{where}: NUL byte in value {excerpt(value)}")
     return value
 
 
@@ -88,7 +112,8 @@ def _box(row: dict, names: tuple[str, str, str, str], where: str) -> tuple[float
     try:
         x, y, w, h = (float(v) for v in vals)
     except (TypeError, ValueError):
-        raise ConfigError(f"{where}: face box columns {', '.join(names)} must be numbers, got {vals}") from None
+        raise ConfigError(f"{where}: face box columns {', '.join(names)} must be numbers, got "
+                          f"{', '.join(excerpt(v or '', 20) for v in vals)}") from None
     return (x, y, w, h)
 
 
@@ -105,70 +130,76 @@ def read_manifest(path: str | os.PathLike, root: str | os.PathLike | None = None
             (all listed).
     """
     mpath = Path(path)
-    root_p = Path(root) if root is not None else mpath.resolve().parent
+    root_p = Path(os.path.abspath(root)) if root is not None else mpath.resolve().parent
     try:
         text = mpath.read_text(encoding="utf-8-sig")
     except OSError as e:
         raise ConfigError(f"manifest {mpath}: cannot read ({e.strerror or e})") from None
     except UnicodeDecodeError:
         raise ConfigError(f"manifest {mpath}: not UTF-8 text") from None
-    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
-    if not lines:
+    # lines end at \n (or \r\n) only: str.splitlines() would also split file names holding
+    # U+0085, U+2028, form feeds, ... into bogus items
+    numbered = [(n, ln[:-1] if ln.endswith("\r") else ln) for n, ln in enumerate(text.split("\n"), 1)]
+    numbered = [(n, ln) for n, ln in numbered if ln.strip() and not ln.lstrip().startswith("#")]
+    if not numbered:
         return []
-    first = lines[0]
+    first = numbered[0][1]
     delim = "\t" if "\t" in first else ","
     header = [h.strip() for h in first.split(delim)]
     upper = [h.upper() for h in header]
     if "FILE" in upper and "TEMPLATE_ID" in upper:
-        items = _read_ijba(lines, root_p, mpath)
+        items = _read_ijba(numbered, root_p, mpath)
     elif "path" in [h.lower() for h in header]:
-        items = _read_table(lines, delim, root_p, mpath)
+        items = _read_table(numbered, delim, root_p, mpath)
     elif delim == "," and len(header) > 1 and not Path(first).suffix.lower() in IMAGE_EXTENSIONS:
-        raise ConfigError(f"manifest {mpath}: header {header} has no 'path' column "
+        raise ConfigError(f"manifest {mpath}: header {[excerpt(h) for h in header[:10]]} has no 'path' column "
                           "(CSV/TSV manifests need a header with a 'path' column)")
     else:
         items = []
-        for n, ln in enumerate(lines, 1):
+        for n, ln in numbered:
             p = _check_text(ln.strip(), f"manifest {mpath} line {n}")
             full = _resolve(p, root_p)
-            items.append(Item(key=default_key(str(full), root_p), path=full.absolute(),
-                              subject=full.parent.name))
+            items.append(Item(key=default_key(p, root_p), path=full.absolute(), subject=full.parent.name, row=n))
     _check_duplicates(items, mpath)
     return items
 
 
-def _read_table(lines: list[str], delim: str, root: Path, mpath: Path) -> list[Item]:
-    reader = csv.DictReader(io.StringIO("\n".join(lines)), delimiter=delim)
+def _rows(numbered: list[tuple[int, str]], **kw) -> Iterator[tuple[int, dict]]:
+    """csv.DictReader over the kept lines, each row with its line number in the file."""
+    reader = csv.DictReader((ln for _, ln in numbered), **kw)
     reader.fieldnames = [f.strip() for f in reader.fieldnames or []]
-    lower = {f.lower(): f for f in reader.fieldnames}
+    for raw in reader:  # line_num: lines consumed so far (a quoted field may span several)
+        yield numbered[min(reader.line_num, len(numbered)) - 1][0], raw
+
+
+def _read_table(numbered: list[tuple[int, str]], delim: str, root: Path, mpath: Path) -> list[Item]:
+    lower = {f.strip().lower(): f.strip() for f in numbered[0][1].split(delim)}
     known = {"path", "key", "subject", "landmarks", "face_x", "face_y", "face_w", "face_h"}
     items = []
-    for n, raw in enumerate(reader, 2):
+    for n, raw in _rows(numbered, delimiter=delim):
         row = {k.lower(): (v or "").strip() for k, v in raw.items() if k is not None}
-        where = f"manifest {mpath} row {n}"
+        where = f"manifest {mpath} line {n}"
         if not row.get("path"):
             raise ConfigError(f"{where}: empty 'path'")
         p = _check_text(row["path"], where)
         full = _resolve(p, root)
-        key = _check_text(row.get("key") or default_key(str(full), root), where)
+        key = _check_text(row.get("key") or default_key(p, root), where)
         subject = _check_text(row.get("subject") or full.parent.name, where)
         lm = row.get("landmarks")
         items.append(Item(
             key=key, path=full.absolute(), subject=subject,
             landmarks=_resolve(_check_text(lm, where), root).absolute() if lm else None,
             box=_box(row, ("face_x", "face_y", "face_w", "face_h"), where),
-            extra={lower[k]: v for k, v in row.items() if k not in known and k in lower},
+            extra={lower[k]: v for k, v in row.items() if k not in known and k in lower}, row=n,
         ))
     return items
 
 
-def _read_ijba(lines: list[str], root: Path, mpath: Path) -> list[Item]:
-    reader = csv.DictReader(io.StringIO("\n".join(lines)))
-    reader.fieldnames = [f.strip().upper() for f in reader.fieldnames or []]
+def _read_ijba(numbered: list[tuple[int, str]], root: Path, mpath: Path) -> list[Item]:
     items: dict[str, Item] = {}
-    for n, raw in enumerate(reader, 2):
-        row = {k: (v or "").strip() for k, v in raw.items() if k is not None}
-        where = f"manifest {mpath} row {n}"
+    for n, raw in _rows(numbered):
+        row = {k.upper(): (v or "").strip() for k, v in raw.items() if k is not None}
+        where = f"manifest {mpath} line {n}"
         file = _check_text(row.get("FILE", ""), where)
         if not file:
             raise ConfigError(f"{where}: empty FILE")
@@ -183,18 +214,20 @@ def _read_ijba(lines: list[str], root: Path, mpath: Path) -> list[Item]:
         extra = {k: v for k, v in row.items() if k not in ("FILE",)}
         extra["TEMPLATE_IDS"] = row.get("TEMPLATE_ID", "")
         items[key] = Item(key=key, path=full.absolute(), subject=row.get("SUBJECT_ID") or full.parent.name,
-                          box=_box(row, ("FACE_X", "FACE_Y", "FACE_WIDTH", "FACE_HEIGHT"), where), extra=extra)
+                          box=_box(row, ("FACE_X", "FACE_Y", "FACE_WIDTH", "FACE_HEIGHT"), where), extra=extra,
+                          row=n)
     return list(items.values())
 
 
 def _check_duplicates(items: list[Item], mpath: Path) -> None:
-    seen: dict[str, int] = {}
+    rows: dict[str, list] = {}
     for it in items:
-        seen[it.key] = seen.get(it.key, 0) + 1
-    dups = [k for k, c in seen.items() if c > 1]
+        rows.setdefault(it.key, []).append(it.row)
+    dups = [(k, r) for k, r in rows.items() if len(r) > 1]
     if dups:
-        shown = ", ".join(dups[:20]) + (f" … ({len(dups)} in all)" if len(dups) > 20 else "")
-        raise ConfigError(f"manifest {mpath}: duplicate keys: {shown} (give a 'key' column to disambiguate)")
+        shown = "; ".join(f"{excerpt(k, 60)} (lines {', '.join(map(str, r[:5]))})" for k, r in dups[:10])
+        more = f"; ... ({len(dups)} keys in all)" if len(dups) > 10 else ""
+        raise ConfigError(f"manifest {mpath}: duplicate keys: {shown}{more} (give a 'key' column to disambiguate)")
 
 
 def write_manifest(items_or_paths, path: str | os.PathLike) -> Path:

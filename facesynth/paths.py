@@ -6,7 +6,19 @@ import os
 import re
 from pathlib import Path
 
+from .errors import ItemError, excerpt
+
 _BAD_CHARS = re.compile(r'[\x00-\x1f<>:"|?*\\]')
+
+
+class UnsafePathError(ItemError, ValueError):
+    """An output path that would leave the output folder (through a symlink inside it): the
+    item fails as ``unsafe_output_path``, the job goes on."""
+
+    def __init__(self, parts: tuple, root: str | os.PathLike):
+        shown = "/".join(excerpt(str(p), 60) for p in parts)
+        super().__init__("unsafe_output_path", f"the output path {shown} escapes the output folder {root} "
+                         "(a symbolic link inside it?); nothing written")
 
 
 def safe_component(name: str) -> str:
@@ -30,13 +42,14 @@ def safe_relpath(key: str) -> str:
 
 
 def safe_join(root: str | os.PathLike, *parts: str) -> Path:
-    """``root / safe_relpath(part) / ...``, checked to be inside `root` (ValueError otherwise)."""
+    """``root / safe_relpath(part) / ...``, checked to be inside `root` (UnsafePathError, a
+    ValueError, otherwise)."""
     root_p = Path(root)
     out = root_p.joinpath(*(safe_relpath(p) for p in parts))
     real_root = os.path.realpath(root_p)
     real_out = os.path.realpath(out)
     if os.path.commonpath([real_root, real_out]) != real_root:
-        raise ValueError(f"path for {parts!r} escapes the output folder {root_p}")
+        raise UnsafePathError(parts, root_p)
     return out
 
 
@@ -52,12 +65,12 @@ class SafeRoot:
         self._checked: set[str] = set()
 
     def join(self, *parts: str) -> str:
-        """The path of ``root / safe_relpath(part) / ...`` (ValueError if it escapes root)."""
+        """The path of ``root / safe_relpath(part) / ...`` (UnsafePathError if it escapes root)."""
         out = os.path.join(self.root, *(safe_relpath(p) for p in parts))
         parent = os.path.dirname(out)
         if parent not in self._checked:
             real = os.path.realpath(parent)
             if os.path.commonpath([self.real_root, real]) != self.real_root:
-                raise ValueError(f"path for {parts!r} escapes the output folder {self.root}")
+                raise UnsafePathError(parts, self.root)
             self._checked.add(parent)
         return out
