@@ -5,7 +5,8 @@ the stage's ``io`` keys are options of their own (``io.manifest`` -> ``--manifes
 effective config is validated before any work and written to ``<out>/config.resolved.yaml``.
 
 Exit codes: 0 the job finished (item failures are listed, not fatal); 2 bad configuration or
-input; 3 a system error or too many failed items (rerun to resume); 130 interrupted.
+input; 3 a system error or too many failed items (rerun to resume); 130 interrupted (Ctrl-C),
+143 stopped by SIGTERM (a scheduler's preemption or time limit).
 """
 
 from __future__ import annotations
@@ -21,25 +22,31 @@ import click
 from . import __version__
 from .config import Field, dump_config, load_config, schema_help
 from .demo import run_demo
-from .errors import ConfigError, FacesynthError, JobError
+from .errors import ConfigError, FacesynthError, JobError, JobInterrupted
 from .runner import RUN_SCHEMA
 
 MODEL_LICENSE = ("The default 3D model is the Surrey Face Model (downloaded on first use), free for "
                  "non-commercial use only; see README.")
 
-# (command, module, schema attribute, run attribute, uses the runner, one-line help)
+# (command, module, schema attribute, run attribute, where the runner works, one-line help).
+# Where the runner works: "out" -- in io.out, and it writes config.resolved.yaml there once the
+# folder accepted the run (a refused resume must leave the old one); "cache" -- in a folder of
+# its own (the CLI writes the config); None -- no runner (the run options that apply are used,
+# the others are noted).
 COMMANDS = [
-    ("bake", "facesynth.bake", "SCHEMA", "run", False,
+    ("bake", "facesynth.bake", "SCHEMA", "run", None,
      "Ray-cast generic 3D heads from fixed target poses into lookup tables (once, offline)."),
-    ("landmarks", "facesynth.landmarks", "SCHEMA", "run", True,
+    ("landmarks", "facesynth.landmarks", "SCHEMA", "run", "out",
      "Detect faces and their 68 iBUG landmarks over a manifest (or import given ones)."),
-    ("render", "facesynth.render", "SCHEMA", "run", True,
+    ("render", "facesynth.render", "SCHEMA", "run", "out",
      "Render every image of a manifest to new 3D views with the baked tables (a 2D warp)."),
-    ("train-features", "facesynth.train_features", "SCHEMA", "run", True,
+    ("train-features", "facesynth.train_features", "SCHEMA", "run", "cache",
      "Extract face features and fit PCA + power normalization on a training split."),
-    ("evaluate", "facesynth.evaluate", "SCHEMA", "run", True,
+    ("evaluate", "facesynth.evaluate", "SCHEMA", "run", "cache",
      "Verification (TAR@FAR, ROC) and identification (CMC) on LFW, IJB-A/CS2 or generic pairs."),
 ]
+# run options a command without the runner has no use for (bake: one process, no items)
+NO_RUNNER_IGNORES = ("workers", "num_shards", "shard_index", "shard_size", "retry_failed", "max_failure_rate")
 
 RUN_OPTIONS = [  # (option, run key, click type, help)
     ("--workers", "workers", int, "processes working on items, this one included (default: all cores of this job)"),
@@ -56,12 +63,9 @@ RUN_FLAGS = [
 ]
 
 
-def _schema(module_name: str, attr: str, uses_runner: bool) -> dict:
+def _schema(module_name: str, attr: str) -> dict:
     mod = importlib.import_module(module_name)
-    schema = dict(getattr(mod, attr))
-    if uses_runner:
-        schema = {**RUN_SCHEMA, **schema}
-    return schema
+    return {**RUN_SCHEMA, **getattr(mod, attr)}
 
 
 def _click_type(f: Field) -> Any:
@@ -80,10 +84,10 @@ def _print_result(result: Any) -> None:
             click.echo(json.dumps({k: v for k, v in result.items()}, indent=1, default=str))
 
 
-def _make_command(name: str, module_name: str, schema_attr: str, run_attr: str, uses_runner: bool,
+def _make_command(name: str, module_name: str, schema_attr: str, run_attr: str, runner: str | None,
                   short: str) -> click.Command:
     try:
-        schema = _schema(module_name, schema_attr, uses_runner)
+        schema = _schema(module_name, schema_attr)
     except ImportError as e:  # keep the rest of the CLI usable if one stage's deps are broken
         why = str(e)  # `e` itself is unbound once the except block ends
 
@@ -106,22 +110,28 @@ def _make_command(name: str, module_name: str, schema_attr: str, run_attr: str, 
         for _opt, key, _h in RUN_FLAGS:
             if opts.get(key):
                 extra["run"][key] = True
-        if not uses_runner:
-            extra.pop("run")
         try:
             cfg = load_config(schema, config, overrides, extra)
+            if runner is None:
+                unused = [k for k in NO_RUNNER_IGNORES if cfg["run"].get(k) != schema["run"][k].default]
+                if unused:
+                    click.echo(f"facesynth {name}: {', '.join('run.' + k for k in unused)} has no effect here "
+                               "(it works in one process, not over a manifest)", err=True)
             out = cfg.get("io", {}).get("out")
-            if out:
+            if out and runner != "out":
                 dump_config(cfg, Path(out) / "config.resolved.yaml")
             run = getattr(importlib.import_module(module_name), run_attr)
-            quiet = bool(cfg.get("run", {}).get("quiet"))
+            quiet = bool(cfg["run"]["quiet"]) or (runner is None and bool(cfg["run"]["log_json"]))
             result = run(cfg, progress=not quiet)
         except ConfigError as e:
             click.echo(f"facesynth {name}: configuration error: {e}", err=True)
             sys.exit(2)
+        except JobInterrupted as e:
+            click.echo(f"facesynth {name}: {e}", err=True)
+            sys.exit(128 + e.signum)
         except JobError as e:
             click.echo(f"facesynth {name}: {e}", err=True)
-            sys.exit(130 if "interrupted" in str(e) else 3)
+            sys.exit(3)
         except FacesynthError as e:
             click.echo(f"facesynth {name}: {e}", err=True)
             sys.exit(2)
@@ -147,11 +157,12 @@ def _make_command(name: str, module_name: str, schema_attr: str, run_attr: str, 
         else:
             params.append(click.Option([f"--{key.replace('_', '-')}", key], type=t, default=None,
                                        help=f"{f.help}{' (required)' if f.required else ''} [io.{key}]"))
-    if uses_runner:
-        for opt, key, t, h in RUN_OPTIONS:
-            params.append(click.Option([opt, key], type=t, default=None, help=f"{h} [run.{key}]"))
-        for opt, key, h in RUN_FLAGS:
-            params.append(click.Option([opt, key], is_flag=True, default=False, help=f"{h} [run.{key}]"))
+    for opt, key, t, h in RUN_OPTIONS:
+        note = " (no effect here)" if runner is None and key in NO_RUNNER_IGNORES else ""
+        params.append(click.Option([opt, key], type=t, default=None, help=f"{h}{note} [run.{key}]"))
+    for opt, key, h in RUN_FLAGS:
+        note = " (no effect here)" if runner is None and key in NO_RUNNER_IGNORES else ""
+        params.append(click.Option([opt, key], is_flag=True, default=False, help=f"{h}{note} [run.{key}]"))
     return click.Command(name, callback=callback, params=params, help=help_text, short_help=short,
                          context_settings={"max_content_width": 100})
 

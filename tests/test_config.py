@@ -128,7 +128,7 @@ def test_shipped_config_file_is_the_schema_defaults(command):
     from facesynth.config import defaults
 
     spec = next(c for c in cli.COMMANDS if c[0] == command)
-    schema = cli._schema(*spec[1:3], spec[4])
+    schema = cli._schema(*spec[1:3])
     path = Path(__file__).resolve().parents[1] / "configs" / f"{command}.yaml"
     required = {k: "x" for k, f in schema["io"].items() if f.required}
     cfg = load_config(schema, path, extra={"io": required})

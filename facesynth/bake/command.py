@@ -170,7 +170,8 @@ def run(cfg: dict, progress: bool = True) -> dict:
 
     Writes ``<table>.npz`` (see `tables.LookupTable`), ``index.json``, ``previews/<table>.png``
     and ``contact_sheet.png``; the assembled meshes go to ``bake.meshes_dir`` as PLY. A table
-    whose file already holds the same config hash, model sha256 and facesynth version is kept.
+    whose file already holds the same config hash, model sha256 and facesynth version is kept
+    (unless ``run.overwrite``).
 
     Returns a summary: tables, baked, skipped, seconds, out, index, contact_sheet, meshes.
     """
@@ -185,6 +186,7 @@ def run(cfg: dict, progress: bool = True) -> dict:
     poses = parse_poses(bc["poses"])
     view = view_from_config(bc)
     chash = bake_config_hash(bc)
+    overwrite = bool(cfg.get("run", {}).get("overwrite"))  # --overwrite: bake every table again
     shapes = _generic_shapes(bc)
     meshes_dir = Path(bc["meshes_dir"]) if bc.get("meshes_dir") else cache_dir() / "heads" / chash
     out.mkdir(parents=True, exist_ok=True)
@@ -197,7 +199,7 @@ def run(cfg: dict, progress: bool = True) -> dict:
         paths = [out / f"{n}.npz" for n in names]
         metas = [_existing_meta(p) for p in paths]
         same = [m is not None and m.get("config_hash") == chash and m.get("model_sha256") == shape.source
-                and m.get("facesynth_version") == __version__ for m in metas]
+                and m.get("facesynth_version") == __version__ and not overwrite for m in metas]
         scene = None
         ply = meshes_dir / f"shape{shape.index:02d}.ply"
         if not all(same) or not ply.exists():

@@ -1,0 +1,204 @@
+"""The process pool: items in, results out (unordered), with workers that may die.
+
+One worker: everything in this process. N > 1: N - 1 spawned worker processes, set up once per
+job, plus this process, which between writing results works on an item itself whenever every
+worker has work queued and no result is waiting -- N busy processes on N cores rather than
+N + 1 competing for them (unless the stage sets ``main_process_works = False``).
+
+A worker process that dies (a crash in native code, the OOM killer, a stray ``kill``) does not
+hang or stop the job: the pool is restarted, the items that were in flight are retried one at a
+time, and one that kills a worker on its own twice is failed as ``worker_crashed`` (twice, so
+that a single kill from outside never costs an item).
+"""
+
+from __future__ import annotations
+
+import collections
+import multiprocessing as mp
+import os
+import queue
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
+from typing import Iterator
+
+from ..errors import JobError
+from ..manifest import Item
+from . import worker as W
+from .stage import Stage
+
+MAX_RESTARTS_WITHOUT_RESULT = 4
+MAX_START_FAILURES = 2  # pools in a row whose every worker died before it could start
+SOLO_DEATHS_TO_BLAME = 2  # an item alone in a worker when it died, this many times: its fault
+QUEUED_PER_WORKER = 2  # one running, one waiting: a worker never idles for want of work
+
+
+def default_workers() -> int:
+    """CPU cores this process may use (SLURM_CPUS_PER_TASK when set)."""
+    env = os.environ.get("SLURM_CPUS_PER_TASK")
+    if env and env.isdigit():
+        return max(1, int(env))
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:
+        return max(1, os.cpu_count() or 1)
+
+
+class Pool:
+    """See the module docstring. `stage_file`: the stage pickled before any set-up (what each
+    spawned worker loads); needed when workers > 1."""
+
+    def __init__(self, stage: Stage, workers: int, stage_file: Path | None = None):
+        self.stage = stage
+        self.workers = workers
+        self.stage_file = stage_file
+        self.executor = None
+        self.restarts = 0
+        self.start_failures = 0
+        self.started = False  # a worker of the current pool came up
+        self.solo_deaths: collections.Counter = collections.Counter()
+        self.peak_rss_workers = 0
+        self.main_works = workers <= 1 or stage.main_process_works
+        if workers > 1:
+            if stage_file is None:
+                raise ValueError("Pool: workers > 1 needs the pickled stage's file")
+            for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+                os.environ.setdefault(var, "1")
+            self._start()  # the workers set up while this process does
+        if self.main_works:
+            W.bind(stage)
+            try:
+                stage.setup_worker()
+            except BaseException:
+                self.close(terminate=True)
+                raise
+
+    def _start(self) -> None:
+        n = self.workers - 1 if self.main_works else self.workers
+        self.executor = ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"), initializer=W.child_init,
+                                            initargs=(str(self.stage_file), os.getpid()))
+        self.children = n
+        self.started = False
+        for _ in range(n):  # processes start on demand: start (and set up) them all now
+            self.executor.submit(W.child_setup).add_done_callback(self._warmed_up)
+
+    def _warmed_up(self, fut) -> None:
+        # a worker ran its first task: it imported, unpickled the stage and started (its set-up
+        # errors, if any, come back with its first batch)
+        if not fut.cancelled() and fut.exception() is None:
+            self.started = True
+            self.peak_rss_workers = max(self.peak_rss_workers, fut.result())
+        elif not fut.cancelled() and not isinstance(fut.exception(), BrokenProcessPool):
+            self.started = True
+
+    def map(self, items: list[Item]) -> Iterator[tuple]:
+        if self.executor is None:
+            for it in items:
+                yield W.run_item(it)
+            return
+        todo = collections.deque(items)
+        suspects: collections.deque = collections.deque()  # in flight when a worker died
+        inflight: dict = {}  # future -> its items
+        finished: "queue.SimpleQueue" = queue.SimpleQueue()
+        while todo or suspects or inflight:
+            if suspects:  # one at a time, so a crash names its item
+                if not inflight and not self._submit([suspects.popleft()], inflight, finished, suspects):
+                    self._restart(inflight, [])
+            else:
+                while todo and len(inflight) < QUEUED_PER_WORKER * self.children:
+                    # smaller batches near the end keep the processes finishing together
+                    n = max(1, min(8, len(todo) // (2 * self.workers)))
+                    if not self._submit([todo.popleft() for _ in range(n)], inflight, finished, todo):
+                        if not inflight:  # else their futures report the break below
+                            self._restart(inflight, [])
+                        break
+            done = []
+            while not finished.empty():
+                done.append(finished.get())
+            if not done:
+                if todo and self.main_works and not suspects:
+                    yield W.run_item(todo.popleft())
+                    continue
+                if not inflight:  # the pool was just restarted: submit again
+                    continue
+                done.append(finished.get())
+            broken = []
+            for fut in done:
+                batch = inflight.pop(fut, None)
+                if batch is None:  # of a pool restarted since; its items are suspects already
+                    continue
+                try:
+                    results, rss = fut.result()
+                except BrokenProcessPool:
+                    broken.append(batch)
+                    continue
+                except W.WorkerSetupError as e:
+                    raise JobError(f"a worker process could not set up ({e}); nothing of this shard's "
+                                   "remaining work was done: fix it and rerun to resume") from None
+                except Exception as e:  # e.g. a result that cannot be pickled
+                    for it in batch:
+                        yield (it.key, "failed", "error", f"{type(e).__name__} returning the result: {e}")
+                    continue
+                self.restarts = 0
+                self.peak_rss_workers = max(self.peak_rss_workers, rss)
+                yield from results
+            if broken:
+                alone = len(broken) == 1 and len(broken[0]) == 1 and not inflight
+                self._restart(inflight, broken)
+                if alone:
+                    it = broken[0][0]
+                    self.solo_deaths[it.key] += 1
+                    if self.solo_deaths[it.key] >= SOLO_DEATHS_TO_BLAME:
+                        self.restarts = 0  # the restarts named their item: progress
+                        yield (it.key, "failed", W.WORKER_CRASHED,
+                               f"{it.path}: the worker process died while working on it, "
+                               f"{SOLO_DEATHS_TO_BLAME} times (a crash in native code or the out-of-memory "
+                               "killer); the other items went on")
+                        continue
+                suspects.extend(it for batch in broken for it in batch)
+
+    def _submit(self, batch: list[Item], inflight: dict, finished, source: collections.deque) -> bool:
+        """Hand `batch` to a worker; False (batch put back at the front of `source`) if the pool broke."""
+        try:
+            fut = self.executor.submit(W.run_batch, batch)
+        except BrokenProcessPool:
+            source.extendleft(reversed(batch))
+            return False
+        inflight[fut] = batch
+        fut.add_done_callback(finished.put)
+        return True
+
+    def _restart(self, inflight: dict, broken: list) -> None:
+        """A worker died: every future of the old pool fails; start a new pool."""
+        self.restarts += 1
+        self.start_failures = 0 if self.started else self.start_failures + 1
+        if self.start_failures >= MAX_START_FAILURES:
+            raise JobError(f"worker processes die as they start, before any work ({self.start_failures} pools in a "
+                           "row; their own error output is above). Spawned workers import the main module again: "
+                           "code that starts a job from a script must sit under `if __name__ == \"__main__\":`")
+        if self.restarts > MAX_RESTARTS_WITHOUT_RESULT:
+            raise JobError(f"worker processes died {self.restarts - 1} times in a row without finishing any "
+                           "work (see the errors above: do they crash as they start?)")
+        for fut in list(inflight):
+            try:
+                fut.result()
+            except Exception:
+                pass
+            broken.append(inflight.pop(fut))
+        self._shutdown(kill=True)
+        self._start()
+
+    def _shutdown(self, kill: bool) -> None:
+        ex, self.executor = self.executor, None
+        if ex is None:
+            return
+        if kill:  # SIGKILL: a worker in native code may not honour SIGTERM soon
+            for proc in list((getattr(ex, "_processes", None) or {}).values()):
+                try:
+                    proc.kill()
+                except (OSError, ValueError, AttributeError):
+                    pass
+        ex.shutdown(wait=True, cancel_futures=kill)
+
+    def close(self, terminate: bool = False) -> None:
+        self._shutdown(kill=terminate)
