@@ -20,12 +20,15 @@ Coordinates are 0-based pixels of the image as decoded (EXIF orientation applied
 from __future__ import annotations
 
 import base64
+import dataclasses
 import io as _io
 import json
 import math
 import os
 import re
 import time
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -504,11 +507,16 @@ class LandmarkStage(Stage):
         super().__init__(config)
         section = LandmarksSettings.from_config(config.get("landmarks")).to_config()
         self.section = section
-        self.max_pixels = imageio.ImageSettings.from_config(config.get("image")).max_pixels
+        self.limits = imageio.ImageSettings.from_config(config.get("image"))
         self.export = (config.get("io", {}).get("export") or "none")
         FaceLandmarker.from_config(section)  # reject a bad chain before any work starts
         self._landmarker: FaceLandmarker | None = None
         self._versions: dict | None = None
+
+    def __getstate__(self):
+        d = dict(self.__dict__)
+        d["_landmarker"] = None  # each worker loads its models itself (setup_worker)
+        return d
 
     def setup_worker(self) -> None:
         self._landmarker = FaceLandmarker.from_config(self.section)
@@ -519,12 +527,17 @@ class LandmarkStage(Stage):
             self.setup_worker()
         lm = self._landmarker
         if lm.needs_pixels:
-            bgr = imageio.read_image(item.path, self.max_pixels)
-            rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-            size = (rgb.shape[1], rgb.shape[0])
+            photo = imageio.read_image_scaled(item.path, self.limits)
+            rgb = cv2.cvtColor(photo.image, cv2.COLOR_BGR2RGB)
+            size = photo.size
+            if photo.reduced:  # decoded reduced (image.max_decode_pixels): map in and out of it
+                box = None if item.box is None else tuple(photo.box_to_decoded(item.box))
+                faces = [_face_to_full(f, photo) for f in lm.find(rgb, None, box, item.landmarks)]
+            else:
+                faces = lm.find(rgb, size, item.box, item.landmarks)
         else:  # file-only chain: the header gives the size, no decoding needed
-            rgb, size = None, _header_size(item.path, self.max_pixels)
-        faces = lm.find(rgb, size, item.box, item.landmarks)
+            size = _header_size(item.path, self.limits)
+            faces = lm.find(None, size, item.box, item.landmarks)
         sel = self.section["select"]
         record = {
             "path": str(item.path),
@@ -549,21 +562,23 @@ class LandmarkStage(Stage):
         return self._versions
 
 
-def _header_size(path: Path, max_pixels: int) -> tuple[int, int]:
-    try:
-        data = Path(path).read_bytes()
-    except FileNotFoundError:
-        raise ItemError("missing_file", f"{path}: no such file") from None
-    except OSError as e:
-        raise ItemError("unreadable_image", f"{path}: {e.strerror or e}") from None
+def _face_to_full(face: FaceLandmarks, photo: imageio.DecodedImage) -> FaceLandmarks:
+    """A face found on a reduced decode, in full-image pixels (``file`` points already are)."""
+    if face.detector == "file":
+        return face
+    return dataclasses.replace(face, points=photo.to_full(face.points), box=photo.box_to_full(face.box))
+
+
+def _header_size(path: Path, limits: imageio.ImageSettings) -> tuple[int, int]:
+    data = imageio.read_regular_file(path, limits.max_bytes, "image")
     if not data:
         raise ItemError("empty_file", f"{path}: file is empty (0 bytes)")
     size = imageio.image_size(data)
-    if size is None:  # unusual format: decode it fully
-        img = imageio.decode_image(data, str(path), max_pixels)
+    if size is None:  # no size in the header: decode_image says why
+        img = imageio.decode_image(data, str(path), limits.max_pixels)
         return img.shape[1], img.shape[0]
-    if size[0] * size[1] > max_pixels:
-        raise ItemError("too_large", f"{path}: {size[0]}x{size[1]} pixels exceeds the limit of {max_pixels} "
+    if size[0] * size[1] > limits.max_pixels:
+        raise ItemError("too_large", f"{path}: {size[0]}x{size[1]} pixels exceeds the limit of {limits.max_pixels} "
                         "(image.max_pixels)")
     return size
 
@@ -681,6 +696,16 @@ class LandmarkStore:
         return dict(self._failures)
 
 
+_NPZ_ERRORS = (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error)
+
+
+def _journal_keys(folder: Path, shard: int | None) -> list[str]:
+    """Item keys a landmarks run journaled for `shard` (to name the items of a lost shard file)."""
+    if shard is None:
+        return []
+    return list(runner.latest_records(runner.read_journal(folder / "shards" / f"{runner.shard_name(shard)}.journal.jsonl")))
+
+
 def _load_npz(path: Path) -> dict[str, np.ndarray]:
     with np.load(path, allow_pickle=False) as z:
         return {k: z[k] for k in ("key", "item_key", "path", "points", "box", "score", "detector", "image_size",
@@ -732,38 +757,56 @@ def open_landmarks(path: str | os.PathLike, base: int | str = "auto") -> Landmar
     """
     p = Path(path)
     if p.is_file():
-        return LandmarkStore(_load_npz(p), [p])
+        try:
+            return LandmarkStore(_load_npz(p), [p])
+        except _NPZ_ERRORS as e:
+            raise ConfigError(f"landmarks {p}: not a facesynth landmarks file ({type(e).__name__})") from None
     if not p.is_dir():
         raise FileNotFoundError(f"landmarks {p}: no such file or folder")
-    files = sorted(p.glob(SHARD_GLOB))
+    files = sorted(f for f in p.glob(SHARD_GLOB) if f.is_file())
     if files:
         planned = _planned_shards(p)
         if planned is not None:
             files = [f for f in files if _shard_index(f) is not None and _shard_index(f) < planned]
         parts, seen = [], set()
+        failures = _read_failures(p)
         for f in files:
-            cols = _load_npz(f)
+            try:
+                cols = _load_npz(f)
+            except _NPZ_ERRORS as e:  # its items fail as bad_landmarks; the other shards serve
+                why = (f"{f.name} is unreadable ({type(e).__name__}): rerun `facesynth landmarks` for shard "
+                       f"{_shard_index(f)} with --overwrite")
+                for key in _journal_keys(p, _shard_index(f)):
+                    failures[key] = {"code": "bad_landmarks", "message": why}
+                continue
             keep = np.array([k not in seen for k in cols["key"].tolist()], bool)
             seen.update(cols["key"].tolist())
             parts.append({k: v[keep] for k, v in cols.items()} if not keep.all() else cols)
-        return LandmarkStore(_concat(parts), files, _read_failures(p))
+        return LandmarkStore(_concat(parts), files, failures)
     point_files = list(_point_files(p))
     if not point_files:
         raise FileNotFoundError(f"landmarks {p}: no {SHARD_GLOB} shard files and no .pts/.txt/.csv point files")
-    keys, pts_list, boxes = [], [], []
+    keys, pts_list, boxes, bad = [], [], [], {}
     for key, f in point_files:
-        pt = pts.read_points(f, base=base, n_points=N_POINTS)
+        try:
+            pt = pts.read_points(f, base=base, n_points=N_POINTS)
+        except ItemError as e:  # one bad file (a stray README.txt) fails its own key only
+            bad[key] = {"code": "bad_landmarks", "message": e.message}
+            continue
         keys.append(key)
         pts_list.append(pt)
         boxes.append(box_of_points(pt))
+    point_files = [(k, f) for k, f in point_files if k not in bad]
     n = len(keys)
+    if not n:
+        return LandmarkStore(records_to_arrays([]), [], bad)
     cols = {"key": np.array(keys, dtype=str), "item_key": np.array(keys, dtype=str),
             "path": np.array([str(f) for _, f in point_files], dtype=str),
             "points": np.stack(pts_list), "box": np.stack(boxes),
             "score": np.full(n, np.nan, np.float32), "detector": np.array(["file"] * n, dtype=str),
             "image_size": np.zeros((n, 2), np.int32), "face_index": np.zeros(n, np.int16),
             "n_faces": np.ones(n, np.int16)}
-    return LandmarkStore(cols, [f for _, f in point_files])
+    return LandmarkStore(cols, [f for _, f in point_files], bad)
 
 
 def _shard_index(f: Path) -> int | None:

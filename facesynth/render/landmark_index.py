@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import io as _io
+import json
 import os
 from pathlib import Path
 
@@ -21,17 +22,21 @@ from ..pts import read_points
 class LandmarkIndex:
     """Landmarks of a job's items, shared by all workers through two memory-mapped ``.npy``
     files (sorted 64-bit key hashes and the matching (68, 2) points), so a worker holds neither
-    the whole landmark store nor a Python dict of millions of keys.
+    the whole landmark store nor a Python dict of millions of keys; why an item has none is in
+    a third file, read by a worker only when it meets such an item.
 
-    Built once in the main process (`build`) from `facesynth.landmarks.open_landmarks`.
+    Built once in the main process (`build`) from `facesynth.landmarks.open_landmarks`, in the
+    runner's scratch folder of that process: concurrent jobs on one output folder (the tasks of
+    an array) each have their own.
     """
 
-    def __init__(self, hashes_path: Path, points_path: Path, missing: dict[str, str]):
+    def __init__(self, hashes_path: Path, points_path: Path, missing_path: Path):
         self.hashes_path = Path(hashes_path)
         self.points_path = Path(points_path)
-        self.missing = missing  # key -> why there are no landmarks (landmarks run failures)
+        self.missing_path = Path(missing_path)
         self._hashes = None
         self._points = None
+        self._missing: dict | None = None
 
     @staticmethod
     def key_hash(key: str) -> int:
@@ -51,21 +56,27 @@ class LandmarkIndex:
                 p = store.get(faces[0]) if faces else None
             if p is None:
                 fail = store.failure(it.key)
-                missing[it.key] = (f"the landmarks run failed on it ({fail.get('code')}: {fail.get('message')})"
-                                   if fail else f"no landmarks for this key in {landmarks_path}")
+                if fail and fail.get("code") == "bad_landmarks":  # an unreadable point file or shard
+                    missing[it.key] = ("bad_landmarks", str(fail.get("message")))
+                elif fail:
+                    missing[it.key] = ("no_landmarks", f"the landmarks run failed on it ({fail.get('code')}: "
+                                                       f"{fail.get('message')})")
+                else:
+                    missing[it.key] = ("no_landmarks", f"no landmarks for this key in {landmarks_path}")
                 continue
             hashes.append(cls.key_hash(it.key))
             points.append(np.asarray(p, np.float32).reshape(ibug.N_LANDMARKS, 2))
         h = np.asarray(hashes, np.uint64)
         order = np.argsort(h, kind="stable")
         pts = np.stack(points)[order] if points else np.zeros((0, ibug.N_LANDMARKS, 2), np.float32)
-        folder.mkdir(parents=True, exist_ok=True)
-        hp, pp = folder / "render-landmarks.keys.npy", folder / "render-landmarks.points.npy"
+        folder = Path(folder)
+        hp, pp, mp = (folder / f"render-landmarks.{n}" for n in ("keys.npy", "points.npy", "missing.json"))
         for path, arr in ((hp, h[order]), (pp, pts)):
             buf = _io.BytesIO()
             np.save(buf, np.ascontiguousarray(arr))
-            atomic_write_bytes(path, buf.getvalue())
-        return cls(hp, pp, missing)
+            atomic_write_bytes(path, buf.getvalue(), fsync=False)
+        atomic_write_bytes(mp, json.dumps(missing).encode(), fsync=False)
+        return cls(hp, pp, mp)
 
     def get(self, key: str) -> np.ndarray | None:
         """float32 (68, 2) or None."""
@@ -80,20 +91,41 @@ class LandmarkIndex:
             return np.array(self._points[i], np.float32)
         return None
 
+    def missing(self, key: str) -> tuple[str, str] | None:
+        """(code, why) of an item without landmarks, or None."""
+        if self._missing is None:
+            self._missing = json.loads(self.missing_path.read_text())
+        m = self._missing.get(key)
+        return (m[0], m[1]) if m else None
+
     def __getstate__(self):
         d = dict(self.__dict__)
-        d["_hashes"] = d["_points"] = None  # workers map the files themselves
+        d["_hashes"] = d["_points"] = d["_missing"] = None  # workers read the files themselves
         return d
+
+
+MIN_LANDMARK_SPREAD = 2.0  # pixels: 68 points closer together than this in x or y are no face
 
 
 def item_landmarks(item: Item, index: LandmarkIndex | None) -> np.ndarray:
     """The item's (68, 2) landmarks: its manifest ``landmarks`` file, else the landmark index.
-    Raises ItemError ``no_landmarks`` (or the point file's ``missing_file`` / ``bad_landmarks``)."""
+    Raises ItemError ``no_landmarks`` (or the point file's ``missing_file`` / ``bad_landmarks``;
+    ``bad_landmarks`` also for degenerate points: all within a pixel or two in x or in y)."""
     if item.landmarks is not None:
-        return read_points(item.landmarks, n_points=ibug.N_LANDMARKS)
-    p = index.get(item.key) if index is not None else None
+        p = read_points(item.landmarks, n_points=ibug.N_LANDMARKS)
+    else:
+        p = index.get(item.key) if index is not None else None
     if p is None:
-        why = (index.missing.get(item.key) if index is not None else None) or \
-            "no io.landmarks given and no landmarks column in the manifest"
-        raise ItemError("no_landmarks", f"{item.key}: {why}")
+        code, why = (index.missing(item.key) if index is not None else None) or \
+            ("no_landmarks", "no io.landmarks given and no landmarks column in the manifest")
+        raise ItemError(code, f"{item.key}: {why}")
+    p = np.asarray(p, np.float32)
+    seen = p[np.isfinite(p).all(axis=1)] if p.ndim == 2 and p.shape[1:] == (2,) else p[:0]
+    if p.shape != (ibug.N_LANDMARKS, 2) or len(seen) < 3:
+        raise ItemError("bad_landmarks", f"{item.key}: expected 68 (x, y) landmarks, got shape {p.shape} "
+                        f"with {len(seen)} finite")
+    spread = seen.max(0) - seen.min(0)
+    if spread.min() < MIN_LANDMARK_SPREAD:
+        raise ItemError("bad_landmarks", f"{item.key}: degenerate landmarks (the 68 points span "
+                        f"{spread[0]:.1f} x {spread[1]:.1f} px)")
     return p

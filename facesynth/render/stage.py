@@ -5,6 +5,7 @@ first items) and `run` (the whole command)."""
 from __future__ import annotations
 
 import hashlib
+import os
 from pathlib import Path
 
 import cv2
@@ -15,11 +16,11 @@ from ..config import config_hash
 from ..errors import ConfigError, ItemError
 from ..io import atomic_write_bytes
 from ..manifest import Item, read_manifest
-from ..runner import Result, RunSettings, ShardWriter, Stage, run_job
-from ..shards import plan, shard_bounds
+from ..paths import safe_relpath
+from ..runner import Result, ShardWriter, Stage, run_job
 from . import native
 from .landmark_index import LandmarkIndex, item_landmarks
-from .outputs import VIEW_ALIGNED, FilesWriter, OutputReader, TarWriter
+from .outputs import VIEW_ALIGNED, FilesWriter, OutputReader, TarWriter, output_relpath, tar_member_key
 from .renderer import ItemRender, Renderer, check_tables
 from .settings import RenderSettings
 
@@ -29,18 +30,24 @@ class RenderStage(Stage):
     renders and encodes its views."""
 
     name = "render"
+    resume_neutral = ("io.preview", "render.fsync")
 
     def __init__(self, config: dict, landmark_index: LandmarkIndex | None = None):
         super().__init__(config)
         self.landmark_index = landmark_index
         self.settings = RenderSettings.from_config(config.get("render"))
-        self.max_pixels = imageio.ImageSettings.from_config(config.get("image")).max_pixels
+        self.limits = imageio.ImageSettings.from_config(config.get("image"))
         self.renderer: Renderer | None = None
 
     def __getstate__(self):
         d = dict(self.__dict__)
         d["renderer"] = None  # built in each worker (setup_worker)
         return d
+
+    def prepare(self, items: list[Item], scratch: Path) -> None:
+        landmarks = self.config.get("io", {}).get("landmarks")
+        if landmarks and self.landmark_index is None:
+            self.landmark_index = LandmarkIndex.build(items, landmarks, scratch)
 
     def setup_worker(self) -> None:
         self.renderer = Renderer.from_folder(self.config["io"]["tables"], self.settings)
@@ -49,17 +56,23 @@ class RenderStage(Stage):
         if self.renderer is None:
             self.setup_worker()
         s = self.settings
-        image = imageio.read_image(item.path, self.max_pixels)
+        photo = imageio.read_image_scaled(item.path, self.limits)
         lm = item_landmarks(item, self.landmark_index)
-        r = self.renderer.render(image, lm, item.key)
+        # a photo decoded reduced (image.max_decode_pixels): its landmarks too
+        r = self.renderer.render(photo.image, photo.to_decoded(lm) if photo.reduced else lm, item.key)
         ext = s.format
         blobs = {f"{v.view}.{ext}": imageio.encode_image(v.image, ext, s.quality) for v in r.views}
         c = r.camera
         record = {"subject": item.subject, "path": str(item.path), "flipped": bool(r.flipped),
-                  "image_size": list(r.image_size), "input_yaw": round(c.yaw, 3), "input_pitch": round(c.pitch, 3),
+                  "image_size": list(photo.size), "input_yaw": round(c.yaw, 3), "input_pitch": round(c.pitch, 3),
                   "input_roll": round(c.roll, 3), "reprojection_error": round(float(c.error), 5),
                   "views": view_records(item, r, ext)}
         return Result(record=record, blobs=blobs)
+
+    def output_key(self, item: Item) -> str:
+        if self.settings.writer == "tar":
+            return tar_member_key(item.key)
+        return "/".join(safe_relpath(p) for p in output_relpath(item, "", ""))
 
     def make_writer(self, out_dir: Path, shard: int) -> ShardWriter:
         if self.settings.writer == "tar":
@@ -154,14 +167,6 @@ def contact_sheet(rows: list[list[np.ndarray]], labels: list[list[str]] | None =
     return sheet
 
 
-def _job_items(items: list[Item], run_cfg: dict) -> list[Item]:
-    """The items of the shards this process will run (so the landmark index holds only those)."""
-    run = RunSettings.from_config(run_cfg)
-    num_shards, todo = plan(len(items), run.num_shards, run.shard_index, run.shard_size)
-    bounds = shard_bounds(len(items), num_shards)
-    return [it for i in todo for it in items[bounds[i][0]:bounds[i][1]]]
-
-
 def run(cfg: dict, progress: bool = True) -> dict:
     """``facesynth render``: the whole command on a `load_config` result (settings.SCHEMA plus the
     runner's RUN_SCHEMA)."""
@@ -170,15 +175,14 @@ def run(cfg: dict, progress: bool = True) -> dict:
     settings = RenderSettings.from_config(cfg["render"])
     items = read_manifest(io_cfg["manifest"], io_cfg["root"])
     check_tables(io_cfg["tables"], settings)  # before any work; each worker loads them itself
-    run_cfg = cfg["run"]
-    index = None
     if io_cfg["landmarks"]:
-        index = LandmarkIndex.build(_job_items(items, run_cfg), io_cfg["landmarks"], out / "shards")
+        if not os.path.exists(io_cfg["landmarks"]):
+            raise ConfigError(f"io.landmarks: {io_cfg['landmarks']}: no such file or folder")
     elif not any(it.landmarks is not None for it in items):
         raise ConfigError("no landmarks: give io.landmarks (--landmarks: a `facesynth landmarks` output or a "
                           "folder of .pts files) or a landmarks column in the manifest")
-    stage = RenderStage(cfg, index)
-    summary = run_job(stage, items, out, run_cfg, progress=progress)
+    stage = RenderStage(cfg)  # its landmark lookup is built by the runner's call of `prepare`
+    summary = run_job(stage, items, out, cfg["run"], progress=progress)
     result = summary.to_dict()
     n_prev = io_cfg["preview"]
     if n_prev:
