@@ -1,12 +1,14 @@
 """A tiny real job for runner tests: writes one file per item, optionally slowly or failing.
 
 Run as a script (spawn workers re-import it): python job_driver.py OUT N [--sleep S] [--workers K]
-[--shard-size M] [--fail-every F]
+[--shard-size M] [--fail-every F] [--crash I ...] [--setup-mb MB] [--retry-failed] [--num-shards N
+--shard-index I]
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import os
 import sys
 import time
@@ -14,7 +16,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from facesynth.errors import ItemError, JobError  # noqa: E402
+from facesynth.errors import ItemError, JobError, JobInterrupted  # noqa: E402
 from facesynth.io import atomic_write_bytes  # noqa: E402
 from facesynth.manifest import Item  # noqa: E402
 from facesynth.paths import safe_join  # noqa: E402
@@ -38,6 +40,8 @@ class SlowStage(Stage):
         time.sleep(self.config.get("sleep", 0.0))
         n = int(item.key.rsplit("_", 1)[-1])
         every = self.config.get("fail_every", 0)
+        if self.config.get("fail_while") and not os.path.exists(self.config["fail_while"]):
+            every = 0  # failures injected only while that file exists (the config stays the same)
         if every and n % every == 0:
             raise ItemError("injected", f"{item.key}: failure injected for the test")
         if n in self.config.get("crash", ()):
@@ -46,6 +50,21 @@ class SlowStage(Stage):
 
     def make_writer(self, out_dir, shard):
         return FileWriter(out_dir)
+
+
+class HeavyStage(SlowStage):
+    """Loads `setup_mb` MB in `setup_worker` (as a stage loading its models would), in the main
+    process too; crashes its worker on the items in config["crash"] (not in the main process)."""
+
+    def setup_worker(self):
+        self.models = b"m" * (int(self.config.get("setup_mb", 0)) << 20)
+
+    def process(self, item):
+        n = int(item.key.rsplit("_", 1)[-1])
+        if n in self.config.get("crash", ()) and multiprocessing.parent_process() is None:
+            time.sleep(self.config.get("sleep", 0.0))  # the main process does not crash: a worker must
+            return Result({"n": n, "pid": os.getpid()}, {"text": (f"item {n}\n" * 50).encode()})
+        return super().process(item)
 
 
 class CrashingStage(SlowStage):
@@ -85,12 +104,23 @@ if __name__ == "__main__":
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--shard-size", type=int, default=50)
     ap.add_argument("--fail-every", type=int, default=0)
+    ap.add_argument("--crash", type=int, nargs="*", default=[])
+    ap.add_argument("--setup-mb", type=int, default=0)
+    ap.add_argument("--retry-failed", action="store_true")
+    ap.add_argument("--num-shards", type=int, default=None)
+    ap.add_argument("--shard-index", type=int, default=None)
     a = ap.parse_args()
+    config = {"sleep": a.sleep, "fail_every": a.fail_every, "crash": a.crash, "setup_mb": a.setup_mb}
     try:
-        s = run_job(SlowStage({"sleep": a.sleep, "fail_every": a.fail_every}), items(a.n), Path(a.out),
-                    {"workers": a.workers, "shard_size": a.shard_size, "quiet": True, "max_failure_rate": 1.0},
+        s = run_job(HeavyStage(config), items(a.n), Path(a.out),
+                    {"workers": a.workers, "shard_size": a.shard_size, "quiet": True, "max_failure_rate": 1.0,
+                     "retry_failed": a.retry_failed, "num_shards": a.num_shards, "shard_index": a.shard_index},
                     progress=False)
-    except JobError as e:  # as the CLI does
+    except JobInterrupted as e:  # as the CLI does
         print(f"error: {e}", file=sys.stderr)
-        sys.exit(130 if "interrupted" in str(e) else 3)
-    print(f"done={s.done} skipped={s.skipped} failed={s.failed} locked={s.shards_locked}", flush=True)
+        sys.exit(128 + e.signum)
+    except JobError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(3)
+    print(f"done={s.done} skipped={s.skipped} failed={s.failed} failed_before={s.failed_before} "
+          f"locked={s.shards_locked}", flush=True)

@@ -233,3 +233,203 @@ def test_disk_full_is_a_clear_resumable_job_error(tmp_path, monkeypatch):
     s = run_job(stage, job_driver.items(10), tmp_path, {"workers": 1}, progress=False)
     assert s.skipped == 4 and s.done == 6
     assert len(list((tmp_path / "items").rglob("*.txt"))) == 10
+
+
+# --------------------------------------------------------------------------- issue 16: regressions
+
+import proctools  # noqa: E402
+
+
+def _driver(out: Path, n: int, *args: str) -> list[str]:
+    return [sys.executable, str(DRIVER), str(out), str(n), *args]
+
+
+def _wait_for_workers(proc, n: int, timeout: float = 60) -> set[int]:
+    assert proctools.wait_until(lambda: len(proctools.python_children(proc.pid)) >= n, timeout), \
+        "the job's worker processes did not start"
+    return proctools.python_children(proc.pid)
+
+
+def test_workers_die_with_a_killed_main_process(tmp_path):
+    """kill -9 of the main process left its workers blocked forever (254 MB each)."""
+    out = tmp_path / "job"
+    proc = subprocess.Popen(_driver(out, 2000, "--sleep", "0.02", "--workers", "3"),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        workers = _wait_for_workers(proc, 2)
+        assert proctools.wait_until(lambda: len(_journal_keys(out)) > 20, 60)
+    finally:
+        proc.kill()
+        proc.wait()
+    assert not proctools.wait_gone(workers, 5), "workers outlived their killed main process"
+
+
+@pytest.mark.parametrize("group", [False, True], ids=["kill-main", "kill-group"])
+def test_sigterm_stops_cleanly_like_ctrl_c(tmp_path, group):
+    """SIGTERM (a plain `kill`; SLURM's preemption and time limit signal the whole group) stops the
+    job as Ctrl-C does: exit 143, no traceback, no worker left, no item failed for it; a rerun
+    finishes every item exactly once."""
+    out = tmp_path / "job"
+    cmd = _driver(out, 300, "--sleep", "0.02", "--workers", "3", "--shard-size", "300")
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    workers = _wait_for_workers(proc, 2)
+    assert proctools.wait_until(lambda: len(_journal_keys(out)) > 20, 60)
+    if group:
+        os.killpg(proc.pid, signal.SIGTERM)
+    else:
+        os.kill(proc.pid, signal.SIGTERM)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 143, err
+    assert "SIGTERM" in err and "Traceback" not in err
+    assert not proctools.wait_gone(workers, 5)
+    journaled = read_journal(out / "shards" / "shard-00000.journal.jsonl")
+    assert journaled and all(r["status"] == "ok" for r in journaled)  # nothing blamed on the signal
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    keys = _journal_keys(out)
+    assert len(keys) == 300 and len(set(keys)) == 300
+    assert "failed=0" in r.stdout
+
+
+def test_no_hang_when_a_replacement_worker_dies_while_starting(tmp_path):
+    """The main process had set its stage up (models loaded: 64 MB here) and pickled it down the
+    spawn pipe of a replacement worker; the replacement died while starting and the main process
+    blocked in that write forever. Now workers load the stage pickled before any set-up, from a
+    file, and the job goes on."""
+    out = tmp_path / "job"
+    proc = subprocess.Popen(_driver(out, 400, "--sleep", "0.01", "--workers", "2", "--setup-mb", "64",
+                                    "--shard-size", "400"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        first = _wait_for_workers(proc, 1)
+        assert proctools.wait_until(lambda: len(_journal_keys(out)) > 30, 60)
+        for pid in first:  # a worker dies (the OOM killer, say): the pool is restarted ...
+            proctools.kill(pid)
+        assert proctools.wait_until(lambda: bool(proctools.python_children(proc.pid) - first), 30, 0.0005)
+        for pid in proctools.python_children(proc.pid) - first:  # ... and its replacement dies as it starts
+            proctools.kill(pid)
+        stdout, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err
+    assert "done=400" in stdout and "failed=0" in stdout
+    keys = _journal_keys(out)
+    assert len(keys) == 400 and len(set(keys)) == 400
+
+
+def test_retry_failed_redoes_the_failures_of_finished_shards(tmp_path):
+    """--retry-failed did nothing once a shard had its done.json."""
+    marker = tmp_path / "failing"
+    marker.touch()
+    stage = job_driver.SlowStage({"fail_every": 4, "fail_while": str(marker)})
+    run = {"workers": 1, "shard_size": 20, "max_failure_rate": 1.0}
+    s = run_job(stage, job_driver.items(40), tmp_path / "job", run, progress=False)
+    assert s.failed == 10 and len(list((tmp_path / "job" / "shards").glob("*.done.json"))) == 2
+    marker.unlink()  # the cause is fixed
+    s = run_job(stage, job_driver.items(40), tmp_path / "job", run, progress=False)
+    assert s.done == 0 and s.failed == 10  # not without asking
+    s = run_job(stage, job_driver.items(40), tmp_path / "job", {**run, "retry_failed": True}, progress=False)
+    assert (s.done, s.skipped, s.failed) == (10, 30, 0)
+    done = [json.loads(p.read_text()) for p in sorted((tmp_path / "job" / "shards").glob("*.done.json"))]
+    assert [d["failed"] for d in done] == [0, 0] and [d["done"] for d in done] == [20, 20]
+    assert len(list((tmp_path / "job" / "items").rglob("*.txt"))) == 40
+    assert len(s.records) == 40 and len({r["key"] for r in s.records}) == 40
+
+
+def test_resume_summary_counts_failures_from_earlier_runs(tmp_path, monkeypatch):
+    import errno
+
+    stage = job_driver.SlowStage({"fail_every": 4})
+    run = {"workers": 1, "shard_size": 20, "max_failure_rate": 1.0}
+    calls = {"n": 0}
+    real = job_driver.atomic_write_bytes
+
+    def flaky(path, data, fsync=True):  # the first run stops mid-way through shard 1
+        calls["n"] += 1
+        if calls["n"] == 20:
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return real(path, data, fsync)
+
+    monkeypatch.setattr(job_driver, "atomic_write_bytes", flaky)
+    with pytest.raises(JobError, match="disk full"):
+        run_job(stage, job_driver.items(40), tmp_path, run, progress=False)
+    monkeypatch.setattr(job_driver, "atomic_write_bytes", real)
+    s = run_job(stage, job_driver.items(40), tmp_path, run, progress=False)
+    assert s.done + s.skipped == 30 and s.failed == 10 and 0 < s.failed_before < 10
+    assert s.failure_counts == {"injected": 10}
+    s = run_job(stage, job_driver.items(40), tmp_path, run, progress=False)  # all finished
+    assert (s.done, s.skipped, s.failed, s.failed_before) == (0, 30, 10, 10)
+    assert "10 failed" in s.text() and "10 of the failures from an earlier run" in s.text()
+
+
+def test_resume_with_other_output_settings_is_refused(tmp_path):
+    """Resumed with other settings, a job mixed 224 px JPEGs with 128 px PNGs, exit 0."""
+    items = job_driver.items(40)
+    run = {"workers": 1, "num_shards": 2, "shard_index": 0}
+    first = job_driver.SlowStage({"render": {"size": 224, "format": "jpg"}, "run": {"workers": 1}})
+    run_job(first, items, tmp_path, run, progress=False)
+    other = job_driver.SlowStage({"render": {"size": 128, "format": "png"}, "run": {"workers": 2}})
+    with pytest.raises(ConfigError, match=r"render\.format \"jpg\" -> \"png\".*render\.size 224 -> 128"):
+        run_job(other, items, tmp_path, {**run, "shard_index": 1}, progress=False)
+    assert not (tmp_path / "shards" / "shard-00001.journal.jsonl").exists()
+    # other run settings (workers, shards to run) are no reason to refuse
+    same = job_driver.SlowStage({"render": {"size": 224, "format": "jpg"}, "run": {"workers": 2}})
+    assert run_job(same, items, tmp_path, {**run, "shard_index": 1}, progress=False).done == 20
+    s = run_job(other, items, tmp_path, {**run, "overwrite": True}, progress=False)
+    assert s.done == 20
+
+
+def test_items_whose_outputs_would_collide_are_refused(tmp_path):
+    """Keys equal once sanitised for paths (a:b and a_b) overwrote each other's outputs."""
+    from facesynth.manifest import Item
+
+    items = [Item("a:b", Path("/x/1.jpg"), "s", row=2), Item("ok", Path("/x/2.jpg"), "s", row=3),
+             Item("a_b", Path("/x/3.jpg"), "s", row=4)]
+    with pytest.raises(ConfigError, match=r"'a:b' \(line 2\) and 'a_b' \(line 4\)"):
+        run_job(job_driver.SlowStage({}), items, tmp_path / "job", {"workers": 1}, progress=False)
+    assert not (tmp_path / "job" / "items").exists()
+
+
+def test_an_output_path_through_a_symlink_fails_its_item_only(tmp_path):
+    """A symlink inside the output folder pointing out of it: a traceback and exit 1 before."""
+    out = tmp_path / "job"
+    (out / "items").mkdir(parents=True)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (out / "items" / "subj1").symlink_to(elsewhere)
+    s = run_job(job_driver.SlowStage({}), job_driver.items(20), out, {"workers": 1}, progress=False)
+    assert s.done == 16 and s.failure_counts == {"unsafe_output_path": 4}
+    assert "escapes the output folder" in s.failures[0]["message"]
+    assert not list(elsewhere.iterdir())
+
+
+def test_temp_files_and_scratch_of_killed_runs_are_swept(tmp_path):
+    from facesynth.io import HOST
+
+    out = tmp_path / "job"
+    (out / "shards").mkdir(parents=True)
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    stale = [out / f".tmp-{HOST}-{dead.pid}-0", out / "shards" / f".tmp-{HOST}-{dead.pid}-1", out / ".tmp-x1y2z3"]
+    live = out / f".tmp-{HOST}-{os.getpid()}-99"
+    for p in stale + [live]:
+        p.write_bytes(b"partial")
+    old = time.time() - 2 * 3600
+    os.utime(stale[2], (old, old))
+    scratch = out / "shards" / f"proc-{HOST}-{dead.pid}"
+    scratch.mkdir()
+    (scratch / "lock").touch()
+    (scratch / "stage.pickle").write_bytes(b"x")
+    run_job(job_driver.SlowStage({}), job_driver.items(5), out, {"workers": 1}, progress=False)
+    assert not [p for p in stale if p.exists()] and not scratch.exists()
+    assert live.exists()  # a live process's is never touched
+    assert not list((out / "shards").glob("proc-*"))  # nor is this run's own left behind
+
+
+def test_peak_memory_of_main_and_workers_is_measured(tmp_path):
+    s = run_job(job_driver.HeavyStage({"setup_mb": 64, "sleep": 0.01}), job_driver.items(200), tmp_path,
+                {"workers": 2, "shard_size": 200}, progress=False)
+    done = json.loads((tmp_path / "shards" / "shard-00000.done.json").read_text())
+    assert done["peak_rss_mb"]["workers"] >= 64 and done["peak_rss_mb"]["main"] >= 64
+    assert s.peak_rss_workers >= 64 << 20 and "peak memory (RSS)" in s.text()
