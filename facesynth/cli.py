@@ -46,7 +46,8 @@ COMMANDS = [
      "Verification (TAR@FAR, ROC) and identification (CMC) on LFW, IJB-A/CS2 or generic pairs."),
 ]
 # run options a command without the runner has no use for (bake: one process, no items)
-NO_RUNNER_IGNORES = ("workers", "num_shards", "shard_index", "shard_size", "retry_failed", "max_failure_rate")
+NO_RUNNER_IGNORES = ("workers", "num_shards", "shard_index", "shard_size", "retry_failed", "wait_locked",
+                     "max_failure_rate")
 
 RUN_OPTIONS = [  # (option, run key, click type, help)
     ("--workers", "workers", int, "processes working on items, this one included (default: all cores of this job)"),
@@ -58,6 +59,8 @@ RUN_OPTIONS = [  # (option, run key, click type, help)
 RUN_FLAGS = [
     ("--overwrite", "overwrite", "redo finished shards instead of resuming"),
     ("--retry-failed", "retry_failed", "retry items that failed in an earlier run"),
+    ("--wait-locked", "wait_locked", "wait for shards another process is working on (then skip them) instead "
+     "of leaving them to it"),
     ("--quiet", "quiet", "no progress bar"),
     ("--log-json", "log_json", "structured JSON log lines on stderr"),
 ]

@@ -23,14 +23,17 @@ def shard_name(shard: int) -> str:
     return f"shard-{shard:05d}"
 
 
-def _flock(path: Path) -> int | None:
-    """An fd holding an exclusive flock on `path` (created), or None when another process holds it."""
+def _flock(path: Path, wait: bool = False) -> int | None:
+    """An fd holding an exclusive flock on `path` (created), or None when another process holds
+    it (with `wait`: once it has released it)."""
     fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o644)
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
+        fcntl.flock(fd, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+    except BaseException as e:
         os.close(fd)
-        return None
+        if isinstance(e, OSError):
+            return None
+        raise
     return fd
 
 
@@ -45,8 +48,10 @@ class ShardFiles:
         self.tmp = self.dir / f"tmp-{shard:05d}"
         self._lock_fd: int | None = None
 
-    def try_lock(self) -> bool:
-        fd = _flock(self.lock_path)
+    def try_lock(self, wait: bool = False) -> bool:
+        """Take the shard's lock; False if another process holds it (with `wait`: block until
+        it is released -- a signal still interrupts the wait)."""
+        fd = _flock(self.lock_path, wait)
         if fd is None:
             return False
         os.ftruncate(fd, 0)

@@ -70,6 +70,14 @@ def _write_resolved_config(stage: Stage, out: Path) -> None:
         dump_config(stage.config, out / "config.resolved.yaml")
 
 
+def _wait_for(files: ShardFiles, log: Log, bar) -> bool:
+    log.event("warning", f"shard {files.shard} is being processed by {files.holder()}; waiting for it",
+              shard=files.shard)
+    if bar is not None:
+        bar.set_postfix(waiting_for=f"shard {files.shard}", refresh=True)
+    return files.try_lock(wait=True)
+
+
 def _needs_work(files: ShardFiles, cfg: dict) -> bool:
     done = files.read_done()
     return done is None or bool(cfg["overwrite"]) or bool(cfg["retry_failed"] and done.get("failed"))
@@ -116,7 +124,7 @@ def run_job(stage: Stage, items: list[Item], out_dir: str | os.PathLike, run_cfg
             for shard in todo:
                 s, e = bounds[shard]
                 files = ShardFiles(out, shard)
-                if not files.try_lock():
+                if not files.try_lock() and not (cfg["wait_locked"] and _wait_for(files, log, bar)):
                     summary.shards_locked.append(shard)
                     log.event("warning", f"shard {shard} is being processed by {files.holder()}; skipping it",
                               shard=shard)

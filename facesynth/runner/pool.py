@@ -34,8 +34,11 @@ QUEUED_PER_WORKER = 2  # one running, one waiting: a worker never idles for want
 
 
 def default_workers() -> int:
-    """CPU cores this process may use (SLURM_CPUS_PER_TASK when set)."""
-    env = os.environ.get("SLURM_CPUS_PER_TASK")
+    """CPU cores this process may use: its SLURM allocation (SLURM_CPUS_PER_TASK, else
+    SLURM_JOB_CPUS_PER_NODE such as ``4`` or ``4(x2)``) inside a SLURM job -- where the task
+    plugin may not restrict the affinity mask -- else the affinity mask."""
+    env = os.environ.get("SLURM_CPUS_PER_TASK") or (
+        os.environ.get("SLURM_JOB_CPUS_PER_NODE", "").split("(")[0].split(",")[0] if os.environ.get("SLURM_JOB_ID") else "")
     if env and env.isdigit():
         return max(1, int(env))
     try:

@@ -23,6 +23,8 @@ RUN_SCHEMA = {
                              "else every shard)", nullable=True),
         "shard_size": Field(1000, int, "items per shard when num_shards is not set",
                             check=lambda v: None if v >= 1 else "must be >= 1"),
+        "wait_locked": Field(False, bool, "wait for a shard another process is working on, instead of leaving it "
+                             "to that process (then skip it once finished)"),
         "overwrite": Field(False, bool, "redo finished shards and items instead of resuming (also: resume "
                            "with other output settings)"),
         "retry_failed": Field(False, bool, "retry items that failed before, finished shards included"),
