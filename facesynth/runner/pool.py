@@ -14,6 +14,7 @@ that a single kill from outside never costs an item).
 from __future__ import annotations
 
 import collections
+import functools
 import multiprocessing as mp
 import os
 import queue
@@ -59,6 +60,9 @@ class Pool:
         self.restarts = 0
         self.start_failures = 0
         self.started = False  # a worker of the current pool came up
+        self.ready = 0  # workers of the current pool that are set up
+        self.broke = False
+        self.generation = 0
         self.solo_deaths: collections.Counter = collections.Counter()
         self.peak_rss_workers = 0
         self.main_works = workers <= 1 or stage.main_process_works
@@ -82,16 +86,24 @@ class Pool:
                                             initargs=(str(self.stage_file), os.getpid()))
         self.children = n
         self.started = False
+        self.ready = 0
+        self.broke = False  # a worker of this pool died (seen by its warm-up task)
+        self.generation += 1
         for _ in range(n):  # processes start on demand: start (and set up) them all now
-            self.executor.submit(W.child_setup).add_done_callback(self._warmed_up)
+            self.executor.submit(W.child_setup).add_done_callback(functools.partial(self._warmed_up, self.generation))
 
-    def _warmed_up(self, fut) -> None:
+    def _warmed_up(self, generation: int, fut) -> None:
         # a worker ran its first task: it imported, unpickled the stage and started (its set-up
-        # errors, if any, come back with its first batch)
-        if not fut.cancelled() and fut.exception() is None:
+        # errors, if any, come back with its first batch). Runs in the executor's thread.
+        if generation != self.generation or fut.cancelled():
+            return  # of a pool restarted since
+        if fut.exception() is None:
             self.started = True
+            self.ready += 1
             self.peak_rss_workers = max(self.peak_rss_workers, fut.result())
-        elif not fut.cancelled() and not isinstance(fut.exception(), BrokenProcessPool):
+        elif isinstance(fut.exception(), BrokenProcessPool):
+            self.broke = True
+        else:
             self.started = True
 
     def map(self, items: list[Item]) -> Iterator[tuple]:
@@ -104,11 +116,16 @@ class Pool:
         inflight: dict = {}  # future -> its items
         finished: "queue.SimpleQueue" = queue.SimpleQueue()
         while todo or suspects or inflight:
+            if self.broke and not inflight:  # a worker died with no work of ours: start anew
+                self._restart(inflight, [])
             if suspects:  # one at a time, so a crash names its item
                 if not inflight and not self._submit([suspects.popleft()], inflight, finished, suspects):
                     self._restart(inflight, [])
             else:
-                while todo and len(inflight) < QUEUED_PER_WORKER * self.children:
+                # while workers start (seconds: imports, models), this process does the work itself
+                # rather than queue it behind them; it does not when it must not work
+                capacity = QUEUED_PER_WORKER * (self.ready if self.main_works else self.children)
+                while todo and len(inflight) < capacity:
                     # smaller batches near the end keep the processes finishing together
                     n = max(1, min(8, len(todo) // (2 * self.workers)))
                     if not self._submit([todo.popleft() for _ in range(n)], inflight, finished, todo):
@@ -204,4 +221,6 @@ class Pool:
         ex.shutdown(wait=True, cancel_futures=kill)
 
     def close(self, terminate: bool = False) -> None:
-        self._shutdown(kill=terminate)
+        """Stop the workers: with `terminate` at once (the job stops); else let them finish, but
+        do not wait for workers still starting -- there is no work left for them."""
+        self._shutdown(kill=terminate or (self.executor is not None and self.ready < self.children))
