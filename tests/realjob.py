@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -52,8 +53,16 @@ def write_list(paths: list[Path], manifest: Path) -> Path:
     return manifest
 
 
+_BAKED: dict[str, Path] = {}
+
+
 def bake_small(out: Path, cache: Path) -> Path:
-    facesynth(["bake", "--out", str(out), *SMALL_BAKE], cache, timeout=300)
+    """Small real tables in `out` (baked once per test session, then copied)."""
+    if "tables" not in _BAKED:
+        facesynth(["bake", "--out", str(out), *SMALL_BAKE], cache, timeout=300)
+        _BAKED["tables"] = out
+    elif _BAKED["tables"] != out:
+        shutil.copytree(_BAKED["tables"], out)
     return out
 
 
