@@ -103,7 +103,17 @@ def child_setup() -> int:
 
 
 def peak_rss() -> int:
-    """Peak resident set size of this process so far, in bytes (0 where unknown)."""
+    """Peak resident set size of this process so far, in bytes (0 where unknown).
+
+    Linux: VmHWM of /proc/self/status -- getrusage's ru_maxrss survives exec, so a spawned
+    worker would report its parent's size at the fork."""
+    try:
+        with open("/proc/self/status", "rb") as f:
+            for line in f:
+                if line.startswith(b"VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
     try:
         import resource
 
