@@ -41,7 +41,7 @@ from .config import Field, settings_class
 from .digest import file_sha256
 from .errors import ConfigError, ItemError
 from .manifest import MANIFEST_FIELDS, Item, read_manifest
-from .paths import safe_join
+from .paths import safe_join, safe_relpath
 from . import runner
 from .runner import Result, ShardWriter, Stage
 
@@ -548,6 +548,9 @@ class LandmarkStage(Stage):
                       for f in faces],
         }
         return Result(record)
+
+    def output_key(self, item: Item) -> str | None:
+        return safe_relpath(item.key) if self.export == "pts" else None  # only --export pts writes per item
 
     def make_writer(self, out_dir: Path, shard: int) -> "LandmarkWriter":
         return LandmarkWriter(Path(out_dir), shard, export_pts=self.export == "pts")

@@ -19,7 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from facesynth.errors import ItemError, JobError, JobInterrupted  # noqa: E402
 from facesynth.io import atomic_write_bytes  # noqa: E402
 from facesynth.manifest import Item  # noqa: E402
-from facesynth.paths import safe_join  # noqa: E402
+from facesynth.paths import safe_join, safe_relpath  # noqa: E402
 from facesynth.runner import Result, ShardWriter, Stage, run_job  # noqa: E402
 
 
@@ -50,6 +50,9 @@ class SlowStage(Stage):
 
     def make_writer(self, out_dir, shard):
         return FileWriter(out_dir)
+
+    def output_key(self, item):
+        return safe_relpath(item.key)  # FileWriter's items/<key>.txt
 
 
 class HeavyStage(SlowStage):

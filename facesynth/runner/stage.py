@@ -10,7 +10,6 @@ from pathlib import Path
 
 from ..config import Field, settings_class
 from ..manifest import Item
-from ..paths import safe_relpath
 
 RUN_SCHEMA = {
     "run": {
@@ -108,9 +107,10 @@ class Stage:
         return {}
 
     def output_key(self, item: Item) -> str | None:
-        """Where the item's outputs go (two items with the same key would overwrite each other's
-        outputs: the runner refuses such a manifest). Default: the sanitised item key."""
-        return safe_relpath(item.key)
+        """Where the item's own output files go (two items with the same key would overwrite
+        each other's: the runner refuses such a manifest), e.g. ``paths.safe_relpath(item.key)``;
+        None (the default) for a stage that writes per-shard files only."""
+        return None
 
     def output_settings(self) -> dict:
         """``{"section.key": value}`` of every config value that changes what the outputs are: a
