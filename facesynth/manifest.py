@@ -231,15 +231,25 @@ def _check_duplicates(items: list[Item], mpath: Path) -> None:
 
 
 def write_manifest(items_or_paths, path: str | os.PathLike) -> Path:
-    """Write a CSV manifest with a ``path`` column (and key/subject for Items)."""
+    """Write a CSV manifest with a ``path`` column (and key, subject -- and landmarks and the
+    face box where any item has them -- for Items): `read_manifest` gives the items back."""
     from .io import atomic_write_text
 
+    rows = list(items_or_paths)
+    items = [it for it in rows if isinstance(it, Item)]
+    with_lm = any(it.landmarks is not None for it in items)
+    with_box = any(it.box is not None for it in items)
     buf = io.StringIO()
     w = csv.writer(buf)
-    w.writerow(["path", "key", "subject"])
-    for it in items_or_paths:
-        if isinstance(it, Item):
-            w.writerow([str(it.path), it.key, it.subject])
-        else:
-            w.writerow([str(it), "", ""])
+    w.writerow(["path", "key", "subject"] + ["landmarks"] * with_lm + ["face_x", "face_y", "face_w", "face_h"] * with_box)
+    for it in rows:
+        if not isinstance(it, Item):
+            w.writerow([str(it), "", ""] + [""] * (with_lm + 4 * with_box))
+            continue
+        row = [str(it.path), it.key, it.subject]
+        if with_lm:
+            row.append("" if it.landmarks is None else str(it.landmarks))
+        if with_box:
+            row += ["", "", "", ""] if it.box is None else [repr(float(v)) for v in it.box]
+        w.writerow(row)
     return atomic_write_text(path, buf.getvalue())

@@ -3,7 +3,6 @@ command line run as users run it (a subprocess), and checks of a finished output
 
 from __future__ import annotations
 
-import csv
 import json
 import os
 import shutil
@@ -106,12 +105,3 @@ def journal_keys(out: Path) -> list[str]:
     for j in sorted((out / "shards").glob("shard-*.journal.jsonl")):
         keys += [json.loads(line)["key"] for line in j.read_text().splitlines() if line.strip()]
     return keys
-
-
-def write_csv(path: Path, rows: list[dict]) -> Path:
-    cols = sorted({k for r in rows for k in r}, key=lambda c: (c != "path", c))
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, cols)
-        w.writeheader()
-        w.writerows(rows)
-    return path

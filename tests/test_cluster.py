@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+import proctools
 import realjob
 import slurm
 from conftest import ROOT
@@ -125,17 +126,17 @@ def test_slurm_array_cancelled_requeued_and_resubmitted_recovers_everything(clus
     r_j = submit / "renders" / "shards"
 
     # all four tasks run at once
-    assert _poll(lambda: sum(j.get("JobState") == "RUNNING" for k, j in cluster.jobs().items()
+    assert proctools.wait_until(lambda: sum(j.get("JobState") == "RUNNING" for k, j in cluster.jobs().items()
                              if k.startswith(job + "_")) == 4, 120), cluster.cmd(["squeue"]).stdout
     # task 1 cancelled while it renders, task 2 requeued while it detects landmarks
-    assert _poll(lambda: _journal_lines(lm_j / "shard-00002.journal.jsonl") >= 10, 180), cluster.logs()
+    assert proctools.wait_until(lambda: _journal_lines(lm_j / "shard-00002.journal.jsonl") >= 10, 180), cluster.logs()
     assert not (lm_j / "shard-00002.done.json").exists(), "task 2 finished its landmarks before the requeue"
     cluster.cmd(["scontrol", "requeue", f"{job}_2"])
-    assert _poll(lambda: _journal_lines(r_j / "shard-00001.journal.jsonl") >= 5, 180), cluster.logs()
+    assert proctools.wait_until(lambda: _journal_lines(r_j / "shard-00001.journal.jsonl") >= 5, 180), cluster.logs()
     assert not (r_j / "shard-00001.done.json").exists(), "task 1 finished before it could be cancelled"
     cluster.cmd(["scancel", f"{job}_1"])
     # SLURM holds a requeued task ~2 minutes (BeginTime); start it now, beside the resubmission's task 2
-    assert _poll(lambda: cluster.jobs().get(f"{job}_2", {}).get("JobState") == "PENDING", 60)
+    assert proctools.wait_until(lambda: cluster.jobs().get(f"{job}_2", {}).get("JobState") == "PENDING", 60)
     cluster.cmd(["scontrol", "update", f"JobId={job}_2", "StartTime=now"])
     again = _submit(cluster, submit, bin_dir, lfw400, 4, args)
     jobs = cluster.wait_all_done(600)
@@ -159,11 +160,3 @@ def test_slurm_array_cancelled_requeued_and_resubmitted_recovers_everything(clus
     assert "as it is" in next((submit / "logs").glob(f"facesynth-render-{job3}_0.log")).read_text()
     _same_as_reference(submit / "renders2", lfw400)
 
-
-def _poll(cond, timeout: float, interval: float = 0.05) -> bool:
-    end = time.time() + timeout
-    while time.time() < end:
-        if cond():
-            return True
-        time.sleep(interval)
-    return bool(cond())

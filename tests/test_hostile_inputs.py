@@ -21,7 +21,7 @@ import realjob
 from facesynth import imageio, pts
 from facesynth.cli import main
 from facesynth.errors import ItemError
-from facesynth.manifest import read_manifest
+from facesynth.manifest import Item, read_manifest, write_manifest
 
 
 def _code(fn, *a, **k) -> str:
@@ -210,9 +210,9 @@ def test_degenerate_points_and_file_contents_in_messages(small_job, tmp_path):
     pts.write_points(flat, np.full((68, 2), 100.0, np.float32))
     line = tmp_path / "line.pts"
     pts.write_points(line, np.stack([np.linspace(50, 150, 68), np.full(68, 120.0)], 1).astype(np.float32))
-    rows = [{"path": str(small_job["paths"][i]), "key": k, "landmarks": str(f)}
-            for i, (k, f) in enumerate([("secret", secret), ("flat", flat), ("line", line)])]
-    m = realjob.write_csv(tmp_path / "m.csv", rows)
+    items = [Item(k, small_job["paths"][i], "s", landmarks=f)
+             for i, (k, f) in enumerate([("secret", secret), ("flat", flat), ("line", line)])]
+    m = write_manifest(items, tmp_path / "m.csv")
     _render(small_job, tmp_path / "out", "--manifest", str(m))
     assert realjob.done_failures(tmp_path / "out") == {"secret": "bad_landmarks", "flat": "bad_landmarks",
                                                        "line": "bad_landmarks"}
@@ -222,14 +222,11 @@ def test_degenerate_points_and_file_contents_in_messages(small_job, tmp_path):
 
 def test_keys_that_collide_once_made_paths_are_refused_naming_the_rows(small_job, tmp_path):
     """`x` with subject Coll and `Coll/x` (and a:b with a_b) wrote the same files."""
-    p = [str(x) for x in small_job["paths"]]
-    rows = [{"path": p[0], "key": "x", "subject": "Coll"}, {"path": p[1], "key": "ok", "subject": "s"},
-            {"path": p[2], "key": "Coll/x", "subject": "Coll"}]
-    m = realjob.write_csv(tmp_path / "m.csv", rows)
+    p = small_job["paths"]
+    m = write_manifest([Item("x", p[0], "Coll"), Item("ok", p[1], "s"), Item("Coll/x", p[2], "Coll")], tmp_path / "m.csv")
     r = _render(small_job, tmp_path / "out", "--manifest", str(m), "--landmarks", str(small_job["lm"]), check=False)
     assert r.returncode == 2 and "'x' (line 2) and 'Coll/x' (line 4)" in r.stderr, r.stderr
-    rows = [{"path": p[0], "key": "a:b"}, {"path": p[1], "key": "a_b"}]
-    m = realjob.write_csv(tmp_path / "m2.csv", rows)
+    m = write_manifest([Item("a:b", p[0], "s"), Item("a_b", p[1], "s")], tmp_path / "m2.csv")
     r = realjob.facesynth(["landmarks", "--manifest", str(m), "--out", str(tmp_path / "lm"), "--export", "pts",
                            "--quiet", "--workers", "1"], small_job["cache"], check=False)
     assert r.returncode == 2 and "'a:b' (line 2) and 'a_b' (line 3)" in r.stderr, r.stderr

@@ -123,3 +123,13 @@ def test_atomic_writes_are_readable_by_others_and_leave_no_temp_files(tmp_path):
         os.umask(old)
     assert stat.S_IMODE(q.stat().st_mode) == 0o644
     assert not list(tmp_path.rglob(TMP_PREFIX + "*"))
+
+
+def test_written_manifest_reads_back_with_landmarks_and_boxes(tmp_path):
+    from facesynth.manifest import Item, write_manifest
+
+    items = [Item("a/1", tmp_path / "a" / "1.jpg", "A", landmarks=tmp_path / "a" / "1.pts", box=(1.5, 2.0, 30.0, 40.0)),
+             Item("b:2", tmp_path / "b" / "2.jpg", "B")]
+    back = read_manifest(write_manifest(items, tmp_path / "m.csv"))
+    assert [(i.key, i.path, i.subject, i.landmarks, i.box) for i in back] == \
+        [(i.key, i.path, i.subject, i.landmarks, i.box) for i in items]

@@ -213,20 +213,27 @@ def test_permission_denied_is_a_clear_job_error(tmp_path, monkeypatch):
                 progress=False)
 
 
-def test_disk_full_is_a_clear_resumable_job_error(tmp_path, monkeypatch):
+def _disk_full_at(monkeypatch, n: int):
+    """Make the test job's n-th output write fail with ENOSPC; returns the real writer."""
     import errno
 
-    stage = job_driver.SlowStage({})
     calls = {"n": 0}
     real = job_driver.atomic_write_bytes
 
     def flaky(path, data, fsync=True):
         calls["n"] += 1
-        if calls["n"] == 5:
+        if calls["n"] == n:
             raise OSError(errno.ENOSPC, "No space left on device", str(path))
         return real(path, data, fsync)
 
     monkeypatch.setattr(job_driver, "atomic_write_bytes", flaky)
+    return real
+
+
+def test_disk_full_is_a_clear_resumable_job_error(tmp_path, monkeypatch):
+
+    stage = job_driver.SlowStage({})
+    real = _disk_full_at(monkeypatch, 5)
     with pytest.raises(JobError, match="disk full.*rerun"):
         run_job(stage, job_driver.items(10), tmp_path, {"workers": 1}, progress=False)
     monkeypatch.setattr(job_driver, "atomic_write_bytes", real)
@@ -338,20 +345,9 @@ def test_retry_failed_redoes_the_failures_of_finished_shards(tmp_path):
 
 
 def test_resume_summary_counts_failures_from_earlier_runs(tmp_path, monkeypatch):
-    import errno
-
     stage = job_driver.SlowStage({"fail_every": 4})
     run = {"workers": 1, "shard_size": 20, "max_failure_rate": 1.0}
-    calls = {"n": 0}
-    real = job_driver.atomic_write_bytes
-
-    def flaky(path, data, fsync=True):  # the first run stops mid-way through shard 1
-        calls["n"] += 1
-        if calls["n"] == 20:
-            raise OSError(errno.ENOSPC, "No space left on device", str(path))
-        return real(path, data, fsync)
-
-    monkeypatch.setattr(job_driver, "atomic_write_bytes", flaky)
+    real = _disk_full_at(monkeypatch, 20)  # the first run stops mid-way through shard 1
     with pytest.raises(JobError, match="disk full"):
         run_job(stage, job_driver.items(40), tmp_path, run, progress=False)
     monkeypatch.setattr(job_driver, "atomic_write_bytes", real)
