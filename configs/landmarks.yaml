@@ -12,6 +12,8 @@ io:
 
 image:
   max_pixels: 100000000       # larger images (decompression bombs) fail as too_large without decoding
+  max_bytes: 1073741824       # larger files fail as too_large without being read
+  max_decode_pixels: 16000000 # larger photos are decoded at 1/2, 1/4 or 1/8 size (points stay full-size)
 
 landmarks:
   # First detector of the chain: dlib-hog (fast frontal HOG), dlib-cnn (MMOD CNN, pose-robust,

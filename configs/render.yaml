@@ -14,6 +14,8 @@ io:
 
 image:
   max_pixels: 100000000    # refuse larger images (decompression bombs) as too_large
+  max_bytes: 1073741824    # refuse larger files as too_large, before reading them
+  max_decode_pixels: 16000000  # decode larger photos at 1/2, 1/4 or 1/8 size (landmarks stay full-size)
 
 render:
   targets: near_view       # near_view: poses chosen from the input's |yaw| by near_view below;

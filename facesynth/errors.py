@@ -31,9 +31,11 @@ class JobInterrupted(JobError):
 class ItemError(FacesynthError):
     """One item failed; `code` is a short machine-readable reason such as ``no_face``.
 
-    Codes used across stages: ``missing_file``, ``empty_file``, ``unreadable_image``,
-    ``too_large``, ``too_small``, ``no_face``, ``no_landmarks``, ``bad_landmarks``,
-    ``bad_pose_fit``, ``error`` (unexpected exception).
+    Codes used across stages: ``missing_file``, ``not_a_file`` (a folder, FIFO, device, ...),
+    ``symlink_loop``, ``unreadable_file``, ``empty_file``, ``unreadable_image``, ``too_large``
+    (bytes or pixels), ``too_small``, ``no_face``, ``no_landmarks``, ``bad_landmarks``,
+    ``bad_pose_fit``, ``unsafe_output_path``, ``worker_crashed``, ``out_of_memory``, ``error``
+    (unexpected exception).
     """
 
     def __init__(self, code: str, message: str):
