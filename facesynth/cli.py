@@ -21,7 +21,6 @@ import click
 
 from . import __version__
 from .config import Field, dump_config, load_config, schema_help
-from .demo import run_demo
 from .errors import ConfigError, FacesynthError, JobError, JobInterrupted
 from .runner import RUN_SCHEMA
 
@@ -171,10 +170,20 @@ def _make_command(name: str, module_name: str, schema_attr: str, run_attr: str, 
 
 
 class _Group(click.Group):
-    """Lists commands in pipeline order, not alphabetically."""
+    """Lists commands in pipeline order, not alphabetically, and builds a stage's command (which
+    imports the stage: trimesh, dlib, ...) only when it is asked for, so `facesynth landmarks`
+    does not pay for importing the bake or evaluate wings."""
 
     def list_commands(self, ctx: click.Context) -> list[str]:
-        return list(self.commands)
+        return [spec[0] for spec in COMMANDS] + [c for c in self.commands if c not in _SPECS]
+
+    def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
+        if name in _SPECS and name not in self.commands:
+            self.add_command(_make_command(*_SPECS[name]))
+        return super().get_command(ctx, name)
+
+
+_SPECS = {spec[0]: spec for spec in COMMANDS}
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
@@ -188,10 +197,6 @@ def main() -> None:
     """
 
 
-for _spec in COMMANDS:
-    main.add_command(_make_command(*_spec))
-
-
 @main.command("demo")
 @click.option("--out", type=click.Path(file_okay=False), default="sample-out", show_default=True,
               help="folder for the sample inputs, tables, landmarks and renders")
@@ -202,6 +207,8 @@ def demo(out: str, workers: int | None) -> None:
     Bakes the default tables (downloads the Surrey Face Model on first use, or reads
     $FACESYNTH_MIRROR), detects landmarks, renders every view and writes a contact sheet.
     """
+    from .demo import run_demo  # the whole pipeline's imports (trimesh, dlib): only when asked for
+
     try:
         result = run_demo(Path(out), workers=workers)
     except FacesynthError as e:
