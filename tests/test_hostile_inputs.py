@@ -243,6 +243,15 @@ def test_a_refused_resume_leaves_the_recorded_config(small_job, tmp_path):
                 "render.format=png", check=False)
     assert r.returncode == 2 and "render.format \"jpg\" -> \"png\"" in r.stderr and "render.size null -> 128" in r.stderr
     assert (out / "config.resolved.yaml").read_bytes() == before
+    import shutil
+
+    tables = tmp_path / "tables"  # the tables baked again in place, with other settings
+    shutil.copytree(small_job["tables"], tables)
+    index = json.loads((tables / "index.json").read_text())
+    (tables / "index.json").write_text(json.dumps({**index, "config_hash": "another bake"}))
+    r = realjob.facesynth(["render", "--tables", str(tables), "--out", str(out), "--workers", "1", "--quiet", *args,
+                           "--shard-index", "1"], small_job["cache"], check=False)
+    assert r.returncode == 2 and "tables.index_sha256" in r.stderr and "io.tables" in r.stderr
     _render(small_job, out, *args, "--shard-index", "1", "--preview", "2")  # io.preview changes no output
     outputs = realjob.render_outputs(out)
     assert len({k for k, _ in outputs}) == 12 and all(k[1] and v[:3] == b"\xff\xd8\xff" for k, v in outputs.items())

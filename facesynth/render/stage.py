@@ -69,6 +69,10 @@ class RenderStage(Stage):
                   "views": view_records(item, r, ext)}
         return Result(record=record, blobs=blobs)
 
+    def output_settings(self) -> dict:
+        # tables baked again in place (other shapes or poses) change the outputs as much as settings
+        return {**super().output_settings(), "tables.index_sha256": self.versions()["tables_index_sha256"]}
+
     def output_key(self, item: Item) -> str:
         if self.settings.writer == "tar":
             return tar_member_key(item.key)
