@@ -16,14 +16,16 @@ from __future__ import annotations
 import collections
 import functools
 import multiprocessing as mp
+import multiprocessing.connection
 import os
 import queue
+import time
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Iterator
 
-from ..errors import JobError
+from ..errors import JobError, excerpt
 from ..manifest import Item
 from . import worker as W
 from .stage import Stage
@@ -32,6 +34,7 @@ MAX_RESTARTS_WITHOUT_RESULT = 4
 MAX_START_FAILURES = 2  # pools in a row whose every worker died before it could start
 SOLO_DEATHS_TO_BLAME = 2  # an item alone in a worker when it died, this many times: its fault
 QUEUED_PER_WORKER = 2  # one running, one waiting: a worker never idles for want of work
+SHUTDOWN_GRACE_SECONDS = 30.0  # idle workers exit at once; one still busy after this is killed
 
 
 def default_workers() -> int:
@@ -157,7 +160,8 @@ class Pool:
                                    "remaining work was done: fix it and rerun to resume") from None
                 except Exception as e:  # e.g. a result that cannot be pickled
                     for it in batch:
-                        yield (it.key, "failed", "error", f"{type(e).__name__} returning the result: {e}")
+                        yield (it.key, "failed", "error", f"{type(e).__name__} returning the result: "
+                               f"{excerpt(str(e), 80)}")
                     continue
                 self.restarts = 0
                 self.peak_rss_workers = max(self.peak_rss_workers, rss)
@@ -212,13 +216,19 @@ class Pool:
         ex, self.executor = self.executor, None
         if ex is None:
             return
-        if kill:  # SIGKILL: a worker in native code may not honour SIGTERM soon
-            for proc in list((getattr(ex, "_processes", None) or {}).values()):
-                try:
-                    proc.kill()
-                except (OSError, ValueError, AttributeError):
-                    pass
-        ex.shutdown(wait=True, cancel_futures=kill)
+        procs = list((getattr(ex, "_processes", None) or {}).values())
+        if not kill:  # let idle workers exit, but never wait on a wedged one for good
+            ex.shutdown(wait=False)
+            deadline = time.monotonic() + SHUTDOWN_GRACE_SECONDS
+            while procs and deadline > time.monotonic():
+                exited = mp.connection.wait([p.sentinel for p in procs], timeout=deadline - time.monotonic())
+                procs = [p for p in procs if p.sentinel not in exited]
+        for proc in procs:  # SIGKILL: a worker in native code may not honour SIGTERM soon
+            try:
+                proc.kill()
+            except (OSError, ValueError, AttributeError):
+                pass
+        ex.shutdown(wait=True, cancel_futures=True)
 
     def close(self, terminate: bool = False) -> None:
         """Stop the workers: with `terminate` at once (the job stops); else let them finish, but
