@@ -277,3 +277,27 @@ def test_bake_takes_the_run_options_of_every_command(tmp_path, sfm_env):
     assert r.exit_code == 0, r.output
     assert "run.workers, run.shard_size has no effect here" in r.output
     assert all(p.stat().st_mtime_ns != mtimes[p.name] for p in out.glob("*.npz"))  # --overwrite baked again
+
+
+def test_retry_failed_after_done_appends_to_a_finished_tar_shard(small_job, tmp_path):
+    """--retry-failed once a shard has its done.json (it did nothing): the retried item lands in
+    the shard's finished tar, every member once, the archive still valid."""
+    import shutil
+    import tarfile
+
+    lm = tmp_path / "pts"
+    shutil.copytree(small_job["lm"] / "pts", lm)
+    late = small_job["keys"][5]
+    (lm / f"{late}.pts").rename(tmp_path / "late.pts")  # its landmarks come later
+    out = tmp_path / "out"
+    args = ["--manifest", str(small_job["manifest"]), "--landmarks", str(lm), "--set", "render.writer=tar"]
+    _render(small_job, out, *args)
+    assert realjob.done_failures(out) == {late: "no_landmarks"}
+    (tmp_path / "late.pts").rename(lm / f"{late}.pts")
+    r = _render(small_job, out, *args, "--retry-failed")
+    assert "1 done, 11 skipped" in r.stdout and realjob.done_failures(out) == {}
+    outputs = realjob.render_outputs(out)
+    assert len({k for k, _ in outputs}) == 12
+    with tarfile.open(out / "render-00000.tar") as tf:
+        names = tf.getnames()
+    assert len(names) == len(set(names)) == len(outputs) + 12  # every view and one json per item
