@@ -127,6 +127,11 @@ def _journal_keys(out: Path) -> list[str]:
     return keys
 
 
+def _pids_in_journal(out: Path) -> set[int]:
+    """The processes that worked on the journaled items (job_driver records its pid)."""
+    return {r["pid"] for j in (out / "shards").glob("*.journal.jsonl") for r in read_journal(j) if "pid" in r}
+
+
 def test_kill_and_resume(tmp_path):
     out = tmp_path / "job"
     n = 300
@@ -308,7 +313,9 @@ def test_no_hang_when_a_replacement_worker_dies_while_starting(tmp_path):
                                     "--shard-size", "400"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         first = _wait_for_workers(proc, 1)
-        assert proctools.wait_until(lambda: len(_journal_keys(out)) > 30, 60)
+        # until the worker has done items (the main process works while it starts: killed before
+        # that, it would be a worker dying as it starts, twice in a row with its replacement)
+        assert proctools.wait_until(lambda: _pids_in_journal(out) & first, 60)
         for pid in first:  # a worker dies (the OOM killer, say): the pool is restarted ...
             proctools.kill(pid)
         assert proctools.wait_until(lambda: bool(proctools.python_children(proc.pid) - first), 30, 0.0005)
