@@ -301,3 +301,42 @@ def test_retry_failed_after_done_appends_to_a_finished_tar_shard(small_job, tmp_
     with tarfile.open(out / "render-00000.tar") as tf:
         names = tf.getnames()
     assert len(names) == len(set(names)) == len(outputs) + 12  # every view and one json per item
+
+
+def test_both_stages_work_on_a_reduced_decode_in_full_image_coordinates(small_job, tmp_path):
+    """A photo over image.max_decode_pixels is decoded reduced by `landmarks` and `render`: the
+    landmarks found stay in full-image pixels, and render maps given full-image points onto the
+    reduced decode (an LFW photo enlarged 2x and decoded at 1/2 renders like the photo itself)."""
+    key = small_job["keys"][0]
+    photo = cv2.imread(str(small_job["paths"][0]))
+    h, w = photo.shape[:2]
+    big = tmp_path / "big.jpg"
+    cv2.imwrite(str(big), cv2.resize(photo, (2 * w, 2 * h), interpolation=cv2.INTER_CUBIC),
+                [cv2.IMWRITE_JPEG_QUALITY, 98])
+    small_pts = np.asarray(realjob.landmark_points(small_job["lm"])[key], np.float32)
+    big_pts = tmp_path / "big.pts"
+    pts.write_points(big_pts, (small_pts + 0.5) * 2 - 0.5)
+    reduce = ["--set", f"image.max_decode_pixels={max(65536, w * h)}"]  # the 2x photo decodes at 1/2
+    m = write_manifest([Item("big", big, "s", landmarks=big_pts)], tmp_path / "big.csv")
+    realjob.facesynth(["landmarks", "--manifest", str(m), "--out", str(tmp_path / "lm"), "--quiet",
+                       "--workers", "1", *reduce], small_job["cache"])
+    found = realjob.landmark_points(tmp_path / "lm")["big"]
+    assert np.abs(found - ((small_pts + 0.5) * 2 - 0.5)).mean() < 3.0  # full-image pixels, not decoded ones
+
+    small_lm = small_job["lm"] / "pts" / f"{key}.pts"
+    m_small = write_manifest([Item("small", small_job["paths"][0], "s", landmarks=small_lm)], tmp_path / "small.csv")
+    _render(small_job, tmp_path / "r-big", "--manifest", str(m), *reduce, "--set", "render.targets=[0,22]")
+    _render(small_job, tmp_path / "r-small", "--manifest", str(m_small), "--set", "render.targets=[0,22]")
+    record = json.loads((tmp_path / "r-big" / "shards" / "shard-00000.journal.jsonl").read_text().splitlines()[0])
+    assert record["image_size"] == [2 * w, 2 * h]
+    from facesynth.render import read_index
+
+    rows = {r["view"]: r for r in read_index(tmp_path / "r-big")}
+    rows_small = {r["view"]: r for r in read_index(tmp_path / "r-small")}
+    assert rows.keys() == rows_small.keys() and len(rows) == 3
+    for view, r in rows.items():
+        assert abs(float(r["input_yaw"]) - float(rows_small[view]["input_yaw"])) < 1.0
+    outs = {k[1]: imageio.decode_image(v) for k, v in realjob.render_outputs(tmp_path / "r-big").items()}
+    outs_small = {k[1]: imageio.decode_image(v) for k, v in realjob.render_outputs(tmp_path / "r-small").items()}
+    for view, img in outs.items():
+        assert np.abs(img.astype(np.float64) - outs_small[view]).mean() < 6.0, view
