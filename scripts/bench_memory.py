@@ -1,6 +1,6 @@
 #!/usr/bin/env python
 """Benchmark of memory: peak RSS of the main process and of the largest worker, as the runner
-measures them (``peak_rss_mb`` in every done.json; ``getrusage`` high-water marks).
+measures them (``peak_rss_mb`` in every done.json: the ``VmHWM`` high-water mark of each process).
 
 Prints measured figures:
 1. `facesynth landmarks` and `facesynth render` (default tables: 10 shapes x 5 poses) over
