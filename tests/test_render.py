@@ -452,3 +452,66 @@ def test_config_errors_before_any_work(photos, tables_dir, tmp_path):
     with pytest.raises(ConfigError):
         config(man, tables_dir, out, d / "lm", overrides=["render.shapes={random: 0}"])
     assert not (out / "shards").exists()
+
+
+@pytest.mark.parametrize("writer", ["files", "tar"])
+def test_views_record_their_landmarks(photos, tables_dir, tmp_path, writer):
+    """Every view's index row (and, with tar, its JSON) says where it shows the 68 points: a
+    rendered view the table's 3D landmarks projected with the table's camera (resized and
+    cropped as the view is), visible as the table says; the aligned view the photo's landmarks
+    moved by its in-plane transform (un-mirrored with the photo)."""
+    from facesynth import ibug
+    from facesynth.render.aligned import reference_points, similarity_transform
+    from facesynth.render.outputs import parse_points, parse_visible, read_render_index
+    from facesynth.tables import LookupTable
+
+    d, ph = photos
+    man = write_manifest(tmp_path / "m.csv", [{"path": f"synth/{n}.png"} for n in ph])
+    out = tmp_path / "out"
+    size, crop = 160, 0.9
+    cfg = config(man, tables_dir, out, d / "lm", root=d / "images",
+                 overrides=["render.targets=[0, 40]", f"render.size={size}", f"render.crop={crop}",
+                            f"render.writer={writer}", "render.aligned_size=112"])
+    assert render.run(cfg, progress=False)["done"] == 5
+    tables = {(t.shape_index, round(t.yaw)): t for t in map(LookupTable.load, tables_dir.glob("*.npz"))}
+    rows = render.read_index(out)
+    for r in rows:
+        pts_, vis = parse_points(r["landmarks"]), parse_visible(r["visible"])
+        assert pts_.shape == (68, 2) and vis.shape == (68,)
+        if r["view"] == "aligned":
+            # the photo's points moved by the view's similarity (fitted on the flipped photo's points
+            # when the item was flipped, the view then mirrored back)
+            lm = ph[r["key"].split("/")[-1]][1]
+            flipped = r["flipped"] == "1"
+            src = ibug.flip_landmarks(lm, 240) if flipped else lm.astype(np.float64)
+            ok = np.asarray(ibug.INNER_FACE)
+            A = similarity_transform(src[ok].astype(np.float64), reference_points(112)[ok])
+            want = src.astype(np.float64) @ A[:, :2].T + A[:, 2]
+            want = ibug.flip_landmarks(want, 112) if flipped else want
+            np.testing.assert_allclose(pts_, want, atol=0.06)
+            assert vis.all()
+            continue
+        t = tables[(int(r["shape"]), round(float(r["target_yaw"])))]
+        p = camera.Camera(K=t.K, R=t.R, t=t.t).project(t.landmarks3d.astype(np.float64))
+        h, w = t.U.shape[:2]
+        cw, ch = int(round(w * crop)), int(round(h * crop))
+        p = (p - ((w - cw) // 2, (h - ch) // 2) + 0.5) * (size / cw) - 0.5
+        known = np.isfinite(t.landmarks3d).all(1)
+        np.testing.assert_allclose(pts_[known], p[known], atol=0.06)  # index rounds to 0.1 px
+        assert np.isnan(pts_[~known]).all()
+        np.testing.assert_array_equal(vis, t.landmarks_visible & known)
+    if writer == "tar":
+        with tarfile.open(next(out.glob("render-*.tar"))) as tf:
+            metas = [json.loads(tf.extractfile(m).read()) for m in tf.getmembers() if m.name.endswith(".json")]
+        by_row = {(r["key"], r["view"]): r for r in rows}
+        for meta in metas:
+            for v in meta["views"]:
+                row = by_row[(meta["key"], v["view"])]
+                assert len(v["landmarks"]) == 68 and v["visible"] == parse_visible(row["visible"]).tolist()
+                got = np.array([[np.nan, np.nan] if q is None else q for q in v["landmarks"]], np.float64)
+                np.testing.assert_allclose(got, parse_points(row["landmarks"]), atol=1e-4)
+    idx = read_render_index(out)
+    key = rows[0]["key"]
+    pts_, vis = idx.landmarks(key, "yaw40_s00")
+    assert pts_.shape == (68, 2) and vis.dtype == bool
+    assert abs(idx.yaw(key, "yaw40_s00") - 40.0) < 1e-6 and np.isfinite(idx.yaw(key))

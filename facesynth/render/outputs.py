@@ -8,7 +8,9 @@ Writers (``render.writer``), one per runner shard:
   each item journaled, truncated back to the last journaled item on resume, renamed when the
   shard closes (`TarWriter`).
 Both write ``out/index-XXXXX.csv``: one row per output image (INDEX_COLUMNS), whose ``path`` is
-the file below ``out`` or ``render-XXXXX.tar:<member>``.
+the file below ``out`` or ``render-XXXXX.tar:<member>``, and whose ``landmarks`` / ``visible``
+say where the view shows the 68 iBUG points (`format_points`, `format_visible`; in the tar's
+JSON as lists: ``[x, y]`` or null per point, and booleans).
 
 Readers: `read_index` (the rows of one output folder), `read_render_index` (the views of each
 key over one or more output folders, for the feature extraction) and `OutputReader` (the bytes or
@@ -38,7 +40,8 @@ from ..runner import Result, ShardWriter
 
 VIEW_ALIGNED = "aligned"
 INDEX_COLUMNS = ("key", "subject", "view", "shape", "target_yaw", "target_pitch", "target_roll",
-                 "input_yaw", "input_pitch", "input_roll", "flipped", "reprojection_error", "path")
+                 "input_yaw", "input_pitch", "input_roll", "flipped", "reprojection_error", "path",
+                 "landmarks", "visible")
 
 TAR_SEP = ".tar:"  # an index path <tar>:<member> names a member of a tar shard
 
@@ -60,6 +63,34 @@ def tar_member_key(key: str) -> str:
     return f"{head}/{base}" if head else base
 
 
+def format_points(points: np.ndarray) -> str:
+    """(N, 2) pixel (x, y) -> ``"x y;x y;;..."`` (0.1 px; an empty entry for a NaN point)."""
+    return ";".join(f"{x:.1f} {y:.1f}" if np.isfinite(x) and np.isfinite(y) else "" for x, y in
+                    np.asarray(points, np.float64))
+
+
+def parse_points(text: str) -> np.ndarray | None:
+    """`format_points`' text -> float32 (N, 2), NaN rows for empty entries; None for no text."""
+    if not text:
+        return None
+    parts = text.split(";")
+    out = np.full((len(parts), 2), np.nan, np.float32)
+    for i, p in enumerate(parts):
+        if p:
+            x, y = p.split()
+            out[i] = float(x), float(y)
+    return out
+
+
+def format_visible(visible: np.ndarray) -> str:
+    """(N,) bool -> ``"0011..."``."""
+    return "".join("1" if v else "0" for v in np.asarray(visible, bool))
+
+
+def parse_visible(text: str) -> np.ndarray | None:
+    return np.frombuffer(text.encode(), np.uint8) == ord("1") if text else None
+
+
 def write_index(path: Path, records: list[dict], fsync: bool = True) -> Path:
     """Write the per-shard index CSV (INDEX_COLUMNS, one row per output image) atomically."""
     buf = _io.StringIO()
@@ -70,7 +101,8 @@ def write_index(path: Path, records: list[dict], fsync: bool = True) -> Path:
             w.writerow([r["key"], r.get("subject", ""), v["view"], "" if v.get("shape") is None else v["shape"],
                         _fmt(v.get("target_yaw")), _fmt(v.get("target_pitch")), _fmt(v.get("target_roll")),
                         _fmt(v.get("input_yaw")), _fmt(v.get("input_pitch")), _fmt(v.get("input_roll")),
-                        int(bool(r.get("flipped"))), _fmt(v.get("reprojection_error")), v.get("path", "")])
+                        int(bool(r.get("flipped"))), _fmt(v.get("reprojection_error")), v.get("path", ""),
+                        v.get("landmarks", ""), v.get("visible", "")])
     return atomic_write_text(path, buf.getvalue(), fsync=fsync)
 
 
@@ -164,7 +196,7 @@ class TarWriter(ShardWriter):
             self._member(name, result.blobs[v["file"]], now)
             views.append({**v, "path": f"{self.final.name}:{name}"})
         meta = {k: v for k, v in result.record.items() if k != "views"}
-        meta.update(key=item.key, views=views)
+        meta.update(key=item.key, views=[_json_view(v) for v in views])
         self._member(f"{key}.json", json.dumps(meta, sort_keys=True).encode(), now)
         self.f.flush()
         self.n += 1
@@ -183,6 +215,18 @@ class TarWriter(ShardWriter):
         os.replace(self.partial, self.final)
         fsync_dir(self.out)
         write_index(self.out / f"index-{self.shard:05d}.csv", records)
+
+
+def _json_view(v: dict) -> dict:
+    """A view's record as the tar's JSON member holds it: landmarks and visibility as lists."""
+    out = dict(v)
+    pts, vis = parse_points(v.get("landmarks", "")), parse_visible(v.get("visible", ""))
+    if pts is not None:
+        out["landmarks"] = [None if np.isnan(p).any() else [round(float(p[0]), 1), round(float(p[1]), 1)]
+                            for p in pts]
+    if vis is not None:
+        out["visible"] = vis.tolist()
+    return out
 
 
 class OutputReader:
@@ -245,7 +289,8 @@ class OutputReader:
 @dataclass
 class RenderIndex:
     """Rendered views per key over one or more output folders (`read_render_index`):
-    ``by_key[key] = [(view, location), ...]``.
+    ``by_key[key] = [(view, location), ...]``; what the index says about each view in
+    ``rows[key][view]`` (the CSV row's fields, read through `landmarks` and `yaw`).
 
     A location is an absolute file path (``files`` writer) or ``<absolute tar path>:<member>``
     (``tar`` writer, as the render index writes it: ``render-XXXXX.tar:<member>``); an
@@ -254,6 +299,25 @@ class RenderIndex:
 
     by_key: dict = field(default_factory=dict)
     files: list = field(default_factory=list)
+    rows: dict = field(default_factory=dict)
+
+    def landmarks(self, key: str, view: str) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """(float32 (68, 2) px or None, bool (68,) or None): where the view shows the landmarks
+        (None for render outputs written before views recorded them)."""
+        row = self.rows.get(key, {}).get(view) or {}
+        return parse_points(row.get("landmarks", "")), parse_visible(row.get("visible", ""))
+
+    def yaw(self, key: str, view: str | None = None) -> float:
+        """|yaw| in degrees a view shows: its target pose; the input photo's (view None, or a
+        view without a target, such as the aligned view); NaN when the index does not say."""
+        views = self.rows.get(key, {})
+        row = views.get(view) if view is not None else None
+        if row is not None and row.get("target_yaw"):
+            return abs(float(row["target_yaw"]))
+        # the photo's own pose, as one figure for every view showing it: the aligned view's row
+        # carries the item's main fit (each rendered view's row the fit of its shape)
+        own = views.get(VIEW_ALIGNED) or next(iter(views.values()), {})
+        return abs(float(own["input_yaw"])) if own.get("input_yaw") else float("nan")
 
     @property
     def views(self) -> list[str]:
@@ -326,6 +390,8 @@ def read_render_index(folders: str | os.PathLike | Sequence[str | os.PathLike] |
                     except ValueError as e:
                         raise ConfigError(f"{p}: {e}") from None
                     index.by_key.setdefault(row[kcol], []).append((row[vcol], loc))
+                    index.rows.setdefault(row[kcol], {})[row[vcol]] = {
+                        c: row.get(c) or "" for c in ("target_yaw", "input_yaw", "landmarks", "visible")}
             index.files.append(str(p))
     for key, rows in index.by_key.items():  # deterministic order, one location per view
         index.by_key[key] = sorted(dict(rows).items())

@@ -26,7 +26,7 @@ from .prepared import PreparedTable, prepare_table
 from .settings import RenderSettings
 from .source import Source, flip_input, prepare_source, should_flip
 from .targets import choose_shapes, near_view_targets, parse_targets, pose_key, pose_name
-from .warp import finish_view, render_view
+from .warp import finish_points, finish_view, render_view
 
 
 @dataclass
@@ -38,6 +38,8 @@ class RenderedView:
     shape: int | None = None
     pose: tuple | None = None  # target (yaw, pitch, roll)
     camera: Camera | None = None
+    landmarks: np.ndarray | None = None  # float32 (68, 2) px in `image`; NaN rows: not known
+    visible: np.ndarray | None = None    # bool (68,): the point is seen in `image`
 
 
 @dataclass
@@ -168,14 +170,19 @@ class Renderer:
                 use_sym = sym_params if (table.symmetry is not None and abs(pose[0]) <= s.symmetry_max_yaw + 1e-6) else None
                 img = render_view(src, cam.P, table, s.context, s.interpolation, s.background,
                                   symmetry=use_sym, cam_center=cam.center, destreak_params=streak, kernel=s.kernel)
+                # the table's landmarks are where this view shows them, whatever the photo
+                points = finish_points(table.landmarks2d, table.size, out_size, s.crop)
                 img = finish_view(img, out_size, s.crop)
-                views.append(RenderedView(f"{pname}_s{shape:02d}", img, shape, pose, cam))
+                views.append(RenderedView(f"{pname}_s{shape:02d}", img, shape, pose, cam, points,
+                                          table.landmarks_visible & np.isfinite(points).all(1)))
         if s.aligned:
             size = s.aligned_size or out_size or self._table_side()
-            al, _ = align_inplane(src, lm, size, s.aligned_scale, s.interpolation, kernel=s.kernel)
+            al, A = align_inplane(src, lm, size, s.aligned_scale, s.interpolation, kernel=s.kernel)
+            points = (lm.astype(np.float64) @ A[:, :2].T + A[:, 2]).astype(np.float32)
             if flipped:  # the layout is symmetric: un-mirror to align the real, unflipped image
                 al = cv2.flip(al, 1)
-            views.append(RenderedView(VIEW_ALIGNED, al))
+                points = ibug.flip_landmarks(points, size)
+            views.append(RenderedView(VIEW_ALIGNED, al, landmarks=points, visible=np.isfinite(points).all(1)))
         shaped = [v.shape for v in views if v.shape is not None]
         main = camera_for(shaped[0] if shaped else first_shape)  # the fit the index reports
         return ItemRender(views=views, flipped=flipped, camera=main, image_size=(w, h))

@@ -20,7 +20,8 @@ from ..paths import safe_relpath
 from ..runner import Result, ShardWriter, Stage, run_job
 from . import native
 from .landmark_index import LandmarkIndex, item_landmarks
-from .outputs import VIEW_ALIGNED, FilesWriter, OutputReader, TarWriter, output_relpath, tar_member_key
+from .outputs import (VIEW_ALIGNED, FilesWriter, OutputReader, TarWriter, format_points, format_visible,
+                      output_relpath, tar_member_key)
 from .renderer import ItemRender, Renderer, check_tables
 from .settings import RenderSettings
 
@@ -110,6 +111,8 @@ def view_records(item: Item, r: ItemRender, ext: str) -> list[dict]:
             "target_roll": v.pose[2] if v.pose else None,
             "input_yaw": round(c.yaw, 3), "input_pitch": round(c.pitch, 3), "input_roll": round(c.roll, 3),
             "reprojection_error": round(float(c.error), 5),
+            "landmarks": format_points(v.landmarks) if v.landmarks is not None else "",
+            "visible": format_visible(v.visible) if v.visible is not None else "",
         })
     return out
 

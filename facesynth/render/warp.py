@@ -145,3 +145,17 @@ def finish_view(img: np.ndarray, size: int | None = None, crop: float = 1.0) -> 
         img = cv2.resize(img, (size, size), interpolation=inter)
     return np.ascontiguousarray(img)
 
+
+def finish_points(points: np.ndarray, shape: tuple[int, int], size: int | None = None,
+                  crop: float = 1.0) -> np.ndarray:
+    """Where `finish_view` puts points of a view of `shape` (H, W): float (N, 2) pixel (x, y),
+    pixel centres at integers -> float32 (N, 2) in the finished view (NaN stays NaN)."""
+    h, w = shape[:2]
+    p = np.asarray(points, np.float64).copy()
+    if crop < 1.0:
+        ch, cw = max(1, int(round(h * crop))), max(1, int(round(w * crop)))
+        p -= ((w - cw) // 2, (h - ch) // 2)
+        h, w = ch, cw
+    if size is not None and (h, w) != (size, size):
+        p = (p + 0.5) * (size / w, size / h) - 0.5
+    return p.astype(np.float32)
