@@ -122,3 +122,63 @@ def test_flip_averages_the_mirror_image(tmp_path):
     m = plain.embed([np.ascontiguousarray(img[:, ::-1])], [(60 - 10 - 20, 5, 20, 20)])[0][0]
     np.testing.assert_allclose(flip.embed([img], [box])[0][0], (a + m) / 2, atol=1e-4)
     assert not np.allclose(a, m)  # the mirror crop sees other colours
+
+
+def test_embedder_takes_unset_keys_from_the_schema():
+    """One source for each default: an embedder built from a partial section behaves as the schema says."""
+    from facesynth.embed import EmbedSettings
+
+    e = make_embedder({})
+    s = EmbedSettings()
+    assert e.flip is s.flip is True
+    assert (e.finder.upsample, e.finder.select, e.finder.center_box) == (s.upsample, s.select, s.center_box)
+    assert (e.padding, e.jitters) == (s.chip_padding, s.jitters)
+    with pytest.raises(ConfigError, match="unknown key embed.flipp"):
+        make_embedder({"flipp": False})
+
+
+def _chip_rect(rgb, points5):
+    import dlib
+
+    from facesynth.embed.align import dlib_rect
+
+    pts = dlib.points([dlib.point(int(round(x)), int(round(y))) for x, y in points5])
+    d = dlib.get_face_chip_details(dlib.full_object_detection(dlib_rect((0, 0, 1, 1)), pts), 150, 0.25)
+    r = d.rect
+    return np.array([r.left(), r.top(), r.right(), r.bottom()]), d.angle
+
+
+def test_landmark_alignment_equals_the_detector_chip(lfw_dir):
+    """A photo aligned from the landmarks stage's 68 points (dlib's 5 of them) gets the chip dlib's
+    own 5-point predictor makes in the same HOG box: the same chip box within 2 px (median over
+    the photos; the two predictors differ by ~1.5 px a point), and features that agree; `embed`
+    says it aligned from landmarks and searched for nothing."""
+    import cv2
+
+    from facesynth.embed.align import five_points
+    from facesynth.landmarks import FaceLandmarker
+
+    e = make_embedder(_cfg(flip=False))
+    lmk = FaceLandmarker.from_config({})
+    paths = sorted((lfw_dir / "images").glob("*/*.jpg"))[::97][:30]
+    rect_diff, feats_old, feats_new = [], [], []
+    for p in paths:
+        bgr = read_image(p)
+        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        box, how = e.finder.find(rgb, None, "detect")
+        face = lmk.find(rgb)[0]
+        if how != "hog" or face.detector != "dlib-hog":
+            continue
+        old_rect, old_angle = _chip_rect(rgb, e.aligner.points(rgb, box))
+        new_rect, new_angle = _chip_rect(rgb, five_points(face.points))
+        rect_diff.append(np.abs(old_rect - new_rect).max())
+        x_old, h_old = e.embed([bgr], face="detect")
+        x_new, h_new = e.embed([bgr], points=[face.points])
+        assert h_old == ["hog"] and h_new == ["landmarks"]
+        feats_old.append(x_old[0])
+        feats_new.append(x_new[0])
+    assert len(rect_diff) >= 20
+    assert np.median(rect_diff) <= 2.0, rect_diff
+    a, b = np.array(feats_old), np.array(feats_new)
+    cos = (a * b).sum(1) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
+    assert np.median(cos) > 0.99, cos

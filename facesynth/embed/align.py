@@ -18,6 +18,36 @@ CHIP_PADDING = 0.25  # padding dlib's ResNet was trained with
 
 Box = tuple[float, float, float, float]  # x, y, w, h in pixels
 
+# dlib's 5-point model's points among the 68 iBUG ones (0-based): outer and inner corner of the
+# subject's left eye, inner and outer corner of the right eye, base of the nose (their nearest
+# 68-point predictions are 0.9 px away on 200 LFW faces)
+FIVE_OF_68 = (45, 42, 36, 39, 33)
+# the 68 points an aligner needs: dlib's five and ArcFace's (eyes, nose tip, mouth corners)
+ALIGN_POINTS = np.r_[np.arange(36, 48), 30, 33, 48, 54]
+
+
+def five_points(points68: np.ndarray) -> np.ndarray:
+    """dlib's 5 points (float64 (5, 2)) of 68 iBUG points."""
+    return np.asarray(points68, np.float64)[list(FIVE_OF_68)]
+
+
+def usable_points(points: np.ndarray | None) -> np.ndarray | None:
+    """float64 (68, 2) points if every point an aligner needs is finite, else None."""
+    if points is None:
+        return None
+    p = np.asarray(points, np.float64)
+    if p.shape != (68, 2) or not np.isfinite(p[ALIGN_POINTS]).all():
+        return None
+    return p
+
+
+def box_of(points: np.ndarray) -> Box:
+    """The (x, y, w, h) bounds of the finite points."""
+    p = np.asarray(points, np.float64)
+    p = p[np.isfinite(p).all(1)]
+    lo, hi = p.min(axis=0), p.max(axis=0)
+    return (float(lo[0]), float(lo[1]), float(hi[0] - lo[0] + 1), float(hi[1] - lo[1] + 1))
+
 
 def dlib_rect(box: Box):
     """dlib.rectangle of an (x, y, w, h) box (rounded to pixels, right/bottom inclusive)."""

@@ -30,7 +30,8 @@ import numpy as np
 from ..config import Field, settings_class
 from ..digest import file_sha256
 from ..errors import ConfigError
-from .align import CHIP_SIZE, FivePointAligner, dlib_rect
+from .. import ibug
+from .align import CHIP_SIZE, FivePointAligner, box_of, dlib_rect, face_chip, five_points, usable_points
 from .faces import FACE_MODES, Box, FaceFinder
 
 log = logging.getLogger(__name__)
@@ -39,6 +40,12 @@ ENGINES = ("auto", "onnxruntime", "opencv", "dlib")
 # ArcFace / InsightFace reference points at 112x112: eye centres, nose tip, mouth corners.
 ARCFACE_TEMPLATE_112 = np.array([[38.2946, 51.6963], [73.5318, 51.5014], [56.0252, 71.7366],
                                  [41.5493, 92.3655], [70.7299, 92.2041]], dtype=np.float64)
+
+
+def arcface_points(points: np.ndarray) -> np.ndarray:
+    """ArcFace's 5 points from 68 iBUG points: eye centres, nose tip, mouth corners (float64 (5, 2))."""
+    p = np.asarray(points, np.float64)
+    return np.stack([p[36:42].mean(0), p[42:48].mean(0), p[30], p[48], p[54]])
 
 
 def _list_of(n: int, kind=(int, float)):
@@ -58,13 +65,17 @@ EMBED_SCHEMA = {
                         "once to ONNX and run by onnxruntime (else OpenCV DNN), falling back to dlib with a "
                         "logged reason; onnxruntime / opencv = that runtime or an error; dlib = dlib itself "
                         "(the reference)", choices=ENGINES),
-        "face": Field("auto", str, "where the face is in real images: auto = manifest box, else HOG "
-                      "detection, else a centred box; detect = HOG then centred box; box = manifest box "
-                      "(centred box if absent); center = always the centred box", choices=FACE_MODES),
-        "render_face": Field("auto", str, "the same for rendered views (they have no manifest box)",
-                             choices=FACE_MODES),
-        "upsample": Field(1, int, "HOG upsampling tried when the plain detector finds nothing (1 finds "
-                          "faces down to ~40 px; 0 = never)",
+        "face": Field("auto", str, "where the face is in real images: auto = aligned from the image's 68 "
+                      "landmarks (io.landmarks or the manifest's landmarks column), else from those the "
+                      "landmarks stage's detector chain finds (manifest box first), else a centred box; "
+                      "detect = the detector chain, then the centred box; box = manifest box (centred box if "
+                      "absent); center = always the centred box", choices=FACE_MODES),
+        "render_face": Field("auto", str, "where the face is in rendered views: auto = aligned from the "
+                             "landmarks the render index records (renders from before views recorded them: "
+                             "HOG, else the centred box); detect = HOG, then the centred box; center = the "
+                             "centred box", choices=FACE_MODES),
+        "upsample": Field(1, int, "HOG of rendered views without landmarks: upsampling tried when the plain "
+                          "detector finds nothing (1 finds faces down to ~40 px; 0 = never)",
                           check=lambda v: None if 0 <= v <= 3 else "must be 0..3"),
         "select": Field("largest", str, "which detection to use when several faces are found",
                         choices=("largest", "center")),
@@ -117,9 +128,9 @@ class Embedder:
 
     def __init__(self, cfg: dict):
         self.cfg = dict(cfg)
-        self.finder = FaceFinder(int(cfg.get("upsample", 1)), str(cfg.get("select", "largest")),
-                                 float(cfg.get("center_box", 0.45)))
-        self.flip = bool(cfg.get("flip", False))
+        self.settings = s = EmbedSettings.from_config(cfg)  # the schema's defaults for unset keys
+        self.finder = FaceFinder(s.upsample, s.select, s.center_box)
+        self.flip = s.flip
 
     @property
     def dim(self) -> int:
@@ -130,43 +141,54 @@ class Embedder:
         return {}
 
     def embed(self, images: Sequence[np.ndarray], boxes: Sequence[Box | None] | None = None,
-              face: str | Sequence[str] = "auto", center: float | None | Sequence[float | None] = None
-              ) -> tuple[np.ndarray, list[str]]:
+              face: str | Sequence[str] = "auto", center: float | None | Sequence[float | None] = None,
+              points: Sequence[np.ndarray | None] | None = None) -> tuple[np.ndarray, list[str]]:
         """Features of several images, all through the network as one batch.
 
         Args:
             images: uint8 BGR images (H, W, 3), any sizes.
             boxes: per-image face box (x, y, w, h) px or None (e.g. from an IJB-A manifest).
-            face: face mode (FACE_MODES) of every image, or one per image.
+            face: face mode (FACE_MODES) of every image, or one per image (images without
+                `points`).
             center: fraction of the centred fallback box (None: the ``center_box`` setting),
                 for every image or one per image.
+            points: per image its 68 iBUG landmarks, float (68, 2) px, or None: the face is
+                aligned from them (`align.five_points`) and not searched for.
         Returns:
-            ((N, D) float32 features, per image how the face was found: "box" | "hog" | "center").
+            ((N, D) float32 features, per image how the face was found: "landmarks" | "box" |
+            "hog" | "center").
         """
         n = len(images)
         boxes = [None] * n if boxes is None else list(boxes)
         faces = [face] * n if isinstance(face, str) else list(face)
         centers = list(center) if isinstance(center, (list, tuple)) else [center] * n
-        if not len(boxes) == len(faces) == len(centers) == n:
-            raise ValueError(f"{n} images but {len(boxes)} boxes, {len(faces)} face modes, {len(centers)} centres")
+        points = [None] * n if points is None else [usable_points(p) for p in points]
+        if not len(boxes) == len(faces) == len(centers) == len(points) == n:
+            raise ValueError(f"{n} images but {len(boxes)} boxes, {len(faces)} face modes, {len(centers)} "
+                             f"centres, {len(points)} point sets")
         rgbs, found, hows = [], [], []
-        for img, box, mode, c in zip(images, boxes, faces, centers):
+        for img, box, mode, c, pts in zip(images, boxes, faces, centers, points):
             rgb = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-            b, how = self.finder.find(rgb, box, mode, c)
+            if pts is not None:
+                b, how = box_of(pts), "landmarks"
+            else:
+                b, how = self.finder.find(rgb, box, mode, c)
             rgbs.append(rgb)
             found.append(b)
             hows.append(how)
         if not rgbs:
             return np.zeros((0, self.dim), np.float32), []
         if not self.flip:
-            return np.asarray(self._encode(rgbs, found), dtype=np.float32), hows
-        # the mirror image with the mirrored box (no second detection), encoded in the same batch
+            return np.asarray(self._encode(rgbs, found, points), dtype=np.float32), hows
+        # the mirror image with the mirrored box and points (no second detection), in the same batch
         mirrored = [np.ascontiguousarray(r[:, ::-1]) for r in rgbs]
         mboxes = [(r.shape[1] - x - w, y, w, h) for r, (x, y, w, h) in zip(rgbs, found)]
-        X = np.asarray(self._encode(rgbs + mirrored, found + mboxes), dtype=np.float64)
+        mpoints = [None if p is None else ibug.flip_landmarks(p, r.shape[1]) for r, p in zip(rgbs, points)]
+        X = np.asarray(self._encode(rgbs + mirrored, found + mboxes, points + mpoints), dtype=np.float64)
         return ((X[:n] + X[n:]) / 2.0).astype(np.float32), hows
 
-    def _encode(self, rgbs: list[np.ndarray], boxes: list[Box]) -> np.ndarray:
+    def _encode(self, rgbs: list[np.ndarray], boxes: list[Box], points: list[np.ndarray | None]) -> np.ndarray:
+        """(N, D) features of RGB images, each aligned from its 68 points or found in its box."""
         raise NotImplementedError
 
 
@@ -182,11 +204,11 @@ class DlibResNetEmbedder(Embedder):
         import face_recognition_models as frm
 
         self.model_path = Path(frm.face_recognition_model_location())
-        self.jitters = int(cfg.get("jitters", 0))
-        self.padding = float(cfg.get("chip_padding", 0.25))
+        self.jitters = self.settings.jitters
+        self.padding = self.settings.chip_padding
         self.aligner = FivePointAligner(size=self.CHIP_SIZE, padding=self.padding)
         self.sp_path = self.aligner.path
-        self.engine, self.engine_note = load_engine(str(cfg.get("engine", "auto")), self.jitters)
+        self.engine, self.engine_note = load_engine(self.settings.engine, self.jitters)
         self._dlib_net = None
 
     @property
@@ -215,9 +237,14 @@ class DlibResNetEmbedder(Embedder):
             v["engine_note"] = self.engine_note
         return v
 
-    def chips(self, rgbs: list[np.ndarray], boxes: list[Box]) -> list[np.ndarray]:
-        """150x150 RGB chips aligned on dlib's 5 landmarks inside each box."""
-        return list(self.aligner.chips(rgbs, boxes))
+    def chips(self, rgbs: list[np.ndarray], boxes: list[Box],
+              points: list[np.ndarray | None] | None = None) -> list[np.ndarray]:
+        """150x150 RGB chips: from each image's 68 points where given (`align.five_points`), else
+        aligned on dlib's 5 landmarks predicted inside its box."""
+        points = [None] * len(rgbs) if points is None else points
+        return [self.aligner.chips([r], [b])[0] if p is None else
+                face_chip(r, five_points(p), self.CHIP_SIZE, self.padding)
+                for r, b, p in zip(rgbs, boxes, points)]
 
     def descriptors(self, chips: Sequence[np.ndarray]) -> np.ndarray:
         """(N, 128) float32 descriptors of aligned chips, all in one batch."""
@@ -228,8 +255,8 @@ class DlibResNetEmbedder(Embedder):
         descs = self._net.compute_face_descriptor(list(chips), self.jitters)
         return np.array([np.asarray(d) for d in descs], dtype=np.float32)
 
-    def _encode(self, rgbs: list[np.ndarray], boxes: list[Box]) -> np.ndarray:
-        return self.descriptors(self.aligner.chips(rgbs, boxes))
+    def _encode(self, rgbs: list[np.ndarray], boxes: list[Box], points: list[np.ndarray | None]) -> np.ndarray:
+        return self.descriptors(self.chips(rgbs, boxes, points))
 
 
 _ENGINES: dict[tuple, tuple] = {}  # (engine setting, jitters > 0) -> (engine or None, note), per process
@@ -276,9 +303,10 @@ def load_engine(setting: str, jitters: int = 0):
 def engine_versions(cfg: dict) -> dict:
     """``engine`` (what runs the network: onnxruntime | opencv | dlib) and its model checksum /
     fallback note for an ``embed`` section; {} for embedders other than dlib-resnet."""
-    if cfg.get("embedder", "dlib-resnet") != "dlib-resnet":
+    s = EmbedSettings.from_config(cfg)
+    if s.embedder != "dlib-resnet":
         return {}
-    engine, note = load_engine(str(cfg.get("engine", "auto")), int(cfg.get("jitters", 0)))
+    engine, note = load_engine(s.engine, s.jitters)
     v = engine.versions() if engine is not None else {"engine": "dlib"}
     return {**v, "engine_note": note} if note else v
 
@@ -286,7 +314,7 @@ def engine_versions(cfg: dict) -> dict:
 def resolved_embed_config(cfg: dict) -> dict:
     """`cfg` with ``engine: auto`` replaced by the engine that runs here, so that the feature
     cache key names it and every worker runs the same one."""
-    if cfg.get("embedder", "dlib-resnet") != "dlib-resnet":
+    if EmbedSettings.from_config(cfg).embedder != "dlib-resnet":
         return dict(cfg)
     return {**cfg, "engine": engine_versions(cfg)["engine"]}
 
@@ -298,7 +326,8 @@ class OnnxEmbedder(Embedder):
 
     def __init__(self, cfg: dict):
         super().__init__(cfg)
-        path = cfg.get("onnx_model")
+        s = self.settings
+        path = s.onnx_model
         if not path:
             raise ConfigError("embed.onnx_model is required with embed.embedder: onnx")
         self.model_path = Path(path)
@@ -308,16 +337,16 @@ class OnnxEmbedder(Embedder):
             self._net = cv2.dnn.readNetFromONNX(str(self.model_path))
         except cv2.error as e:
             raise ConfigError(f"embed.onnx_model {self.model_path}: OpenCV cannot load it ({e})") from None
-        self.size = tuple(int(v) for v in cfg.get("onnx_input_size", [112, 112]))
-        self.rgb = cfg.get("onnx_channels", "rgb") == "rgb"
-        self.nhwc = cfg.get("onnx_layout", "nchw") == "nhwc"
-        self.mean = np.asarray(cfg.get("onnx_mean", [127.5] * 3), np.float32)
-        self.std = np.asarray(cfg.get("onnx_std", [127.5] * 3), np.float32)
+        self.size = tuple(int(v) for v in s.onnx_input_size)
+        self.rgb = s.onnx_channels == "rgb"
+        self.nhwc = s.onnx_layout == "nhwc"
+        self.mean = np.asarray(s.onnx_mean, np.float32)
+        self.std = np.asarray(s.onnx_std, np.float32)
         if np.any(self.std == 0):
             raise ConfigError("embed.onnx_std: values must be non-zero")
-        self.output = cfg.get("onnx_output") or None
-        self.align = cfg.get("onnx_align", "arcface")
-        self.padding = float(cfg.get("chip_padding", 0.25))
+        self.output = s.onnx_output or None
+        self.align = s.onnx_align
+        self.padding = s.chip_padding
         self._sp = None
         self._dim: int | None = None
         self._batch_fails = False
@@ -341,8 +370,9 @@ class OnnxEmbedder(Embedder):
             self._sp = dlib.shape_predictor(loc)
         return self._sp
 
-    def crop(self, rgb: np.ndarray, box: Box) -> np.ndarray:
-        """The model's input crop (H, W, 3) RGB uint8 for one face, per ``onnx_align``."""
+    def crop(self, rgb: np.ndarray, box: Box, points: np.ndarray | None = None) -> np.ndarray:
+        """The model's input crop (H, W, 3) RGB uint8 for one face, per ``onnx_align``, from
+        its 68 `points` when given, else from dlib's predictor inside `box`."""
         w, h = self.size
         if self.align == "none":
             return cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
@@ -352,14 +382,21 @@ class OnnxEmbedder(Embedder):
             dst = np.float32([[0, 0], [w, 0], [0, h]])
             return cv2.warpAffine(rgb, cv2.getAffineTransform(src, dst), (w, h), flags=cv2.INTER_LINEAR,
                                   borderMode=cv2.BORDER_REPLICATE)
-        shape = self._predictor()(rgb, dlib_rect(box))
         if self.align == "chip":
-            import dlib
+            if points is not None:
+                chip = face_chip(rgb, five_points(points), max(w, h), self.padding)
+            else:
+                import dlib
 
-            chip = dlib.get_face_chip(rgb, shape, size=max(w, h), padding=self.padding)
+                chip = dlib.get_face_chip(rgb, self._predictor()(rgb, dlib_rect(box)), size=max(w, h),
+                                          padding=self.padding)
             return cv2.resize(chip, (w, h)) if w != h else chip
-        p = np.array([[shape.part(i).x, shape.part(i).y] for i in range(68)], np.float64)
-        five = np.stack([p[36:42].mean(0), p[42:48].mean(0), p[30], p[48], p[54]])
+        if points is not None:
+            p = np.asarray(points, np.float64)
+        else:
+            shape = self._predictor()(rgb, dlib_rect(box))
+            p = np.array([[shape.part(i).x, shape.part(i).y] for i in range(68)], np.float64)
+        five = arcface_points(p)
         dst = ARCFACE_TEMPLATE_112 * np.array([w / 112.0, h / 112.0])
         m, _ = cv2.estimateAffinePartial2D(five, dst, method=cv2.LMEDS)
         if m is None:  # degenerate landmarks: fall back to the box crop
@@ -380,8 +417,8 @@ class OnnxEmbedder(Embedder):
         out = self._net.forward(self.output) if self.output else self._net.forward()
         return np.asarray(out, np.float32).reshape(len(crops_rgb), -1)
 
-    def _encode(self, rgbs: list[np.ndarray], boxes: list[Box]) -> np.ndarray:
-        crops = np.stack([self.crop(rgb, box) for rgb, box in zip(rgbs, boxes)])
+    def _encode(self, rgbs: list[np.ndarray], boxes: list[Box], points: list[np.ndarray | None]) -> np.ndarray:
+        crops = np.stack([self.crop(rgb, box, p) for rgb, box, p in zip(rgbs, boxes, points)])
         if len(crops) > 1 and not self._batch_fails:
             try:
                 return self._forward(crops)
@@ -404,13 +441,13 @@ class OnnxEmbedder(Embedder):
 def check_embed_config(cfg: dict) -> None:
     """Fail before any work on an unusable embedder setting (ONNX: loads the model and runs
     one blank input); dlib-resnet needs nothing (its files come with the package)."""
-    if cfg.get("embedder", "dlib-resnet") == "onnx":
+    if EmbedSettings.from_config(cfg).embedder == "onnx":
         OnnxEmbedder(cfg).check()
 
 
 def make_embedder(cfg: dict) -> Embedder:
     """The embedder of an ``embed`` config section (heavy: loads the model)."""
-    kind = cfg.get("embedder", "dlib-resnet")
+    kind = EmbedSettings.from_config(cfg).embedder
     if kind == "dlib-resnet":
         return DlibResNetEmbedder(cfg)
     if kind == "onnx":
