@@ -8,6 +8,9 @@ io:
   manifest: null
   # folder relative manifest paths resolve against (null: the manifest's folder)
   root: null
+  # landmarks of the real images: a `facesynth landmarks` output folder, one of its .npz files, or
+  # a folder of .pts files; faces are aligned from them (images without: the detector chain)
+  landmarks: null
   # render output folder(s) of the same manifest (null: real images only)
   renders: null
   # output folder
@@ -27,11 +30,14 @@ embed:
   # $FACESYNTH_CACHE and run by onnxruntime, else OpenCV DNN; dlib with a logged reason if neither
   # loads), onnxruntime, opencv, or dlib (the reference; needed for jitters)
   engine: auto
-  # face in real images: auto = manifest box (IJB-A FACE_X..), else HOG detection, else centred box
+  # face in real images: auto = aligned from its 68 landmarks (io.landmarks or the manifest's
+  # landmarks column), else from those the landmarks stage's detector chain finds (manifest box
+  # first), else a centred box; detect = the detector chain, then the centred box; box; center
   face: auto
-  # face in rendered views (no manifest box): HOG, else the centred box (profile renders)
+  # face in rendered views: auto = aligned from the landmarks the render index records (older
+  # renders: HOG, else the centred box); detect = HOG, then the centred box; center
   render_face: auto
-  # HOG upsampling tried when the plain (faster) detector finds nothing (1: faces >= ~40 px; 0: never)
+  # HOG of rendered views without landmarks: upsampling tried when the plain detector finds nothing
   upsample: 1
   # which detection when several faces are found: largest or center (closest to the image centre)
   select: largest

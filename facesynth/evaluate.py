@@ -31,7 +31,7 @@ from . import metrics as M
 from .config import Field
 from .embed import EMBED_SCHEMA
 from .errors import ConfigError
-from .features import RENDERS_FIELD, embedder_versions, extract_features, render_dirs
+from .features import LANDMARKS_FIELD, RENDERS_FIELD, embedder_versions, extract_features, render_dirs
 from .io import atomic_write_text
 from .manifest import Item, read_manifest
 from .pooling import parse_views
@@ -92,6 +92,7 @@ SCHEMA = {
         "manifest": Field(None, str, "pairs protocol: manifest of the items (keys or TEMPLATE_ID/MEDIA_ID "
                           "columns)", nullable=True),
         "root": Field(None, str, "pairs protocol: folder manifest paths resolve against", nullable=True),
+        "landmarks": LANDMARKS_FIELD,
         "renders": RENDERS_FIELD,
         "model": Field(None, str, "projection.npz from train-features (used with "
                        "evaluate.projection: model)", nullable=True),
@@ -307,7 +308,8 @@ def run(cfg: dict, progress: bool = True) -> dict:
     renders = render_dirs(cfg["io"]["renders"])
     all_tokens = tuple(dict.fromkeys(t for _, toks in variants for t in toks))
     ext = extract_features(plan.items, cfg["embed"], cfg["io"]["cache"] or out / "features", cfg.get("run"),
-                           views=all_tokens, render_dirs=renders, progress=progress)
+                           views=all_tokens, render_dirs=renders, progress=progress,
+                           landmarks=cfg["io"]["landmarks"])
     if not ext.complete:
         text = (f"features: {ext.summary['shards_done']} of {ext.summary['num_shards']} shards finished in "
                 f"{ext.cache}; run the remaining shards, then rerun this command without --shard-index "

@@ -18,6 +18,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from . import __version__
@@ -28,13 +29,21 @@ from .errors import ConfigError, ItemError, JobError
 from .imageio import read_image
 from .io import atomic_write_bytes
 from .manifest import Item
+from .landmarks import DetectorSpec, FaceLandmarker
 from .pooling import REAL, FeatureSet, needs_renders, view_matches
+from .render.landmark_index import LandmarkIndex, item_landmarks
 from .render.outputs import OutputReader, read_render_index
 from .runner import Result, ShardWriter, Stage, run_job, shard_name
 
 # io.renders of train-features and evaluate
 RENDERS_FIELD = Field(None, (str, list), "render output folder(s) whose index CSVs list the rendered "
                       "views (joined by key); a list via --set io.renders='[a, b]'", nullable=True)
+
+
+# io.landmarks of train-features and evaluate
+LANDMARKS_FIELD = Field(None, str, "landmarks of the real images: a `facesynth landmarks` output folder, one "
+                        "of its .npz files, or a folder of .pts files; faces are aligned from them (images "
+                        "without: the landmarks stage's detector chain)", nullable=True)
 
 
 def render_dirs(value: str | list | None) -> list[str]:
@@ -49,7 +58,14 @@ class FeatureStage(Stage):
 
     config keys: ``embed`` (the embed section), ``real`` (bool: embed the real image),
     ``render_dirs`` (list of render folders or []), ``render_views`` (view spec tokens that
-    select which rendered views to embed).
+    select which rendered views to embed), ``landmarks`` (``io.landmarks``: the real images'
+    landmarks, looked up through a `LandmarkIndex` built in `prepare`, or None).
+
+    Where the face is: a real image is aligned from its 68 landmarks (the manifest's
+    ``landmarks`` file or `landmark_index`; with ``embed.face: auto``), else from the landmarks
+    the ``facesynth landmarks`` detector chain finds (the manifest box first when there is one),
+    else from a centred box; a rendered view from the landmarks its render index records
+    (``embed.render_face: auto``), else as `embed.faces.FaceFinder` finds it (older renders).
     """
 
     name = "features"
@@ -57,24 +73,65 @@ class FeatureStage(Stage):
     def __init__(self, config: dict):
         super().__init__(config)
         self.embed = EmbedSettings.from_config(config["embed"])
+        self.landmark_index: LandmarkIndex | None = None
+
+    def prepare(self, items: list[Item], scratch: Path) -> None:
+        if self.config.get("landmarks") and self.landmark_index is None:
+            self.landmark_index = LandmarkIndex.build(items, self.config["landmarks"], scratch)
 
     def setup_worker(self) -> None:
         self._embedder = make_embedder(self.config["embed"])
         self._renders = read_render_index(self.config.get("render_dirs") or None)
         self._reader = OutputReader()
+        self._landmarker = None
+
+    def _detect(self, item: Item, image: np.ndarray) -> tuple[np.ndarray | None, str]:
+        """68 points found by the landmarks stage's default detector chain (the manifest box
+        first when there is one), and the detector that found them; (None, "") when none did."""
+        if self._landmarker is None:
+            self._landmarker = FaceLandmarker.from_config({})
+        chain = self._landmarker.chain
+        if item.box is not None:
+            chain = [DetectorSpec("boxes")] + chain
+        finder = FaceLandmarker(chain, models=self._landmarker.models)
+        try:
+            found = finder.find(cv2.cvtColor(image, cv2.COLOR_BGR2RGB), box=item.box)
+        except ItemError:
+            return None, ""
+        return found[0].points, found[0].detector
+
+    def real_points(self, item: Item, image: np.ndarray) -> tuple[np.ndarray | None, str]:
+        """The real image's 68 points and where they come from ("landmarks" or a detector's
+        label), or (None, "") to let the embedder's face finder place the face."""
+        mode = self.embed.face
+        if mode == "auto" and (item.landmarks is not None or self.landmark_index is not None):
+            try:
+                return item_landmarks(item, self.landmark_index), "landmarks"
+            except ItemError:
+                if self.landmark_index is not None and self.landmark_index.failed(item.key):
+                    return None, ""  # the detector chain already failed on it in the landmarks run
+        if mode in ("auto", "detect") and not (self.embed.embedder == "onnx" and self.embed.onnx_align == "none"):
+            return self._detect(item, image)
+        return None, ""
 
     def process(self, item: Item) -> Result:
         emb = self.embed
         max_px = emb.max_pixels
         names: list[str] = []
-        imgs, boxes, modes, centers = [], [], [], []  # every view of the item: one network batch
+        imgs, boxes, modes, centers, points, found, yaws = [], [], [], [], [], [], []
         failed: dict[str, str] = {}
         if self.config.get("real", True):
-            imgs.append(read_image(item.path, max_px))  # a bad real image fails the item
+            img = read_image(item.path, max_px)  # a bad real image fails the item
+            pts, how = self.real_points(item, img)
+            imgs.append(img)
             names.append(REAL)
             boxes.append(item.box)
-            modes.append(emb.face)
+            # found no landmarks: the detector chain has failed too, so the centred box
+            modes.append("center" if emb.face in ("auto", "detect") else emb.face)
             centers.append(None)
+            points.append(pts)
+            found.append(how)
+            yaws.append(self._renders.yaw(item.key))
         tokens = self.config.get("render_views") or ()
         for v, p in self._renders.by_key.get(item.key, []):
             if not view_matches(v, tokens):
@@ -88,12 +145,18 @@ class FeatureStage(Stage):
             boxes.append(None)
             modes.append(emb.render_face)
             centers.append(emb.render_center_box)
+            points.append(self._renders.landmarks(item.key, v)[0] if emb.render_face == "auto" else None)
+            found.append("")
+            yaws.append(self._renders.yaw(item.key, v))
         if not names:
             raise ItemError("no_views", f"{item.key}: no real image requested and no rendered view found "
                             "in the render index")
-        x, faces = self._embedder.embed(imgs, boxes, modes, centers)
+        x, hows = self._embedder.embed(imgs, boxes, modes, centers, points)
         X = np.ascontiguousarray(x, dtype=np.float32)
-        rec = {"views": names, "faces": faces, "rows": int(X.shape[0]), "dim": int(X.shape[1])}
+        faces = [f if f and h == "landmarks" else h for f, h in zip(found, hows)]
+        rec = {"views": names, "faces": faces, "yaws": [None if not np.isfinite(y) else round(float(y), 2)
+                                                        for y in yaws],
+               "rows": int(X.shape[0]), "dim": int(X.shape[1])}
         if failed:
             rec["failed_views"] = failed
         return Result(record=rec, blobs={"features": X.tobytes()})
@@ -184,7 +247,7 @@ class FeatureWriter(ShardWriter):
             self._f.close()
             self._f = None
         raw = self.part.read_bytes() if self.part.exists() else b""
-        keys, views, faces, blocks = [], [], [], []
+        keys, views, faces, yaws, blocks = [], [], [], [], []
         dims = set()
         for r in records:
             off, rows, dim = self.where.get(r["key"], (int(r["offset"]), int(r["rows"]), int(r["dim"])))
@@ -194,13 +257,15 @@ class FeatureWriter(ShardWriter):
             keys += [r["key"]] * rows
             views += list(r["views"])
             faces += list(r.get("faces") or [""] * rows)
+            yaws += [np.nan if y is None else y for y in (r.get("yaws") or [None] * rows)]
         if len(dims) > 1:
             raise JobError(f"{self.npz.name}: features of different lengths {sorted(dims)} in one shard")
         dim = dims.pop() if dims else 0
         X = np.concatenate(blocks) if blocks else np.zeros((0, dim), np.float32)
         buf = io.BytesIO()
         np.savez(buf, keys=np.array(keys, dtype=str), views=np.array(views, dtype=str),
-                 faces=np.array(faces, dtype=str), X=X.astype(np.float32),
+                 faces=np.array(faces, dtype=str), yaws=np.array(yaws, np.float32).reshape(-1),
+                 X=X.astype(np.float32),
                  meta=np.array(json.dumps({"facesynth": __version__, **self.meta})))
         atomic_write_bytes(self.npz, buf.getvalue())
         self.part.unlink(missing_ok=True)
@@ -208,7 +273,9 @@ class FeatureWriter(ShardWriter):
 
 def load_feature_npz(path: str | os.PathLike) -> FeatureSet:
     with np.load(path, allow_pickle=False) as z:
-        return FeatureSet(z["keys"], z["views"], z["X"], z["faces"] if "faces" in z.files else None)
+        n = len(z["keys"])
+        return FeatureSet(z["keys"], z["views"], z["X"], z["faces"] if "faces" in z.files else np.full(n, ""),
+                          z["yaws"] if "yaws" in z.files else np.full(n, np.nan, np.float32))
 
 
 def load_features(cache_dir: str | os.PathLike) -> FeatureSet:
@@ -217,23 +284,28 @@ def load_features(cache_dir: str | os.PathLike) -> FeatureSet:
     sets = [load_feature_npz(p) for p in files]
     sets = [s for s in sets if len(s.keys)]
     if not sets:
-        return FeatureSet(np.zeros(0, str), np.zeros(0, str), np.zeros((0, 0), np.float32), np.zeros(0, str))
-    return FeatureSet(np.concatenate([s.keys for s in sets]), np.concatenate([s.views for s in sets]),
-                      np.concatenate([s.X for s in sets]),
-                      np.concatenate([s.faces if s.faces is not None else np.full(len(s.keys), "")
-                                      for s in sets]))
+        return FeatureSet(np.zeros(0, str), np.zeros(0, str), np.zeros((0, 0), np.float32), np.zeros(0, str),
+                          np.zeros(0, np.float32))
+    return FeatureSet(*(np.concatenate([getattr(s, a) for s in sets])
+                        for a in ("keys", "views", "X", "faces", "yaws")))
+
+
+# what the features of an item are made of beyond the embed settings: bump when that changes
+# (2: faces aligned from landmarks, per-row yaw)
+FEATURES_FORMAT = 2
 
 
 def cache_folder(base: str | os.PathLike, embed_cfg: dict, items: Sequence[Item],
-                 render_dirs: Sequence[str]) -> Path:
-    """Feature cache folder for one (embedder config, render folders, item set).
+                 render_dirs: Sequence[str], landmarks: str | None = None) -> Path:
+    """Feature cache folder for one (embedder config, render folders, landmarks, item set).
 
-    A different embedder setting, render folder or item list gets its own folder, so cached
-    features are never mixed across configurations; rerunning a command with other pooling
-    variants reuses it (every view is cached, see `extract_features`).
+    A different embedder setting, render folder, landmarks source or item list gets its own
+    folder, so cached features are never mixed across configurations; rerunning a command with
+    other pooling variants reuses it (every view is cached, see `extract_features`).
     """
     tag = config_hash({"embed": embed_cfg, "render_dirs": [str(Path(d).resolve()) for d in render_dirs],
-                       "items": keys_sha256(it.key for it in items)[:12]})
+                       "landmarks": str(Path(landmarks).resolve()) if landmarks else None,
+                       "items": keys_sha256(it.key for it in items)[:12], "format": FEATURES_FORMAT})
     return Path(base) / f"{EmbedSettings.from_config(embed_cfg).embedder}-{tag}"
 
 
@@ -249,7 +321,8 @@ class Extraction:
 
 def extract_features(items: Sequence[Item], embed_cfg: dict, cache_base: str | os.PathLike,
                      run_cfg: dict | None = None, views: Sequence[str] = (REAL,),
-                     render_dirs: Sequence[str] | None = None, progress: bool = True) -> Extraction:
+                     render_dirs: Sequence[str] | None = None, progress: bool = True,
+                     landmarks: str | None = None) -> Extraction:
     """Embed `items` (real image and/or rendered views selected by `views`) on the runner.
 
     Args:
@@ -260,6 +333,8 @@ def extract_features(items: Sequence[Item], embed_cfg: dict, cache_base: str | o
         views: view spec tokens of every variant; rendered views are embedded (all of them) only
             when some token asks for them.
         render_dirs: render output folders whose index CSVs list the rendered views.
+        landmarks: ``io.landmarks``: a ``facesynth landmarks`` output (or a folder of point
+            files) holding the real images' 68 points, or None.
     Returns:
         Extraction; `complete` is False when other shards (array jobs) are still unfinished.
     """
@@ -272,11 +347,11 @@ def extract_features(items: Sequence[Item], embed_cfg: dict, cache_base: str | o
     check_embed_config(embed_cfg)
     embed_cfg = resolved_embed_config(embed_cfg)  # engine auto -> the one running here (cache key)
     items = sorted(items, key=lambda it: it.key)
-    cache = cache_folder(cache_base, embed_cfg, items, render_dirs)
+    cache = cache_folder(cache_base, embed_cfg, items, render_dirs, landmarks)
     # the real image and every rendered view are embedded, whichever the variants ask for, so one
     # cache serves every pooling variant (the real view costs 1 of ~6 embeddings per image)
     stage = FeatureStage({"embed": dict(embed_cfg), "real": True, "render_dirs": render_dirs,
-                          "render_views": ["all"] if render_dirs else []})
+                          "render_views": ["all"] if render_dirs else [], "landmarks": landmarks})
     summary = run_job(stage, list(items), cache, run_cfg, progress=progress)
     plan = json.loads((cache / "shards" / "plan.json").read_text())
     done = sorted((cache / "shards").glob("shard-*.done.json"))

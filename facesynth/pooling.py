@@ -51,12 +51,14 @@ def needs_renders(tokens: Sequence[str]) -> bool:
 
 @dataclass
 class FeatureSet:
-    """Rows of (key, view) features: keys (R,), views (R,), X (R, D) float32, faces (R,)."""
+    """Rows of (key, view) features: keys (R,), views (R,), X (R, D) float32, faces (R,) (how
+    the face was found), yaws (R,) float32 |yaw| in degrees the view shows (NaN: unknown)."""
 
     keys: np.ndarray
     views: np.ndarray
     X: np.ndarray
     faces: np.ndarray | None = None
+    yaws: np.ndarray | None = None
 
     @property
     def dim(self) -> int:
@@ -154,5 +156,3 @@ def pool_templates(X: np.ndarray, template_ids: Sequence, media_ids: Sequence | 
     tsum = np.zeros((len(tids), X.shape[1]))
     np.add.at(tsum, mt, mmean)
     return tids, tsum / np.bincount(mt, minlength=len(tids))[:, None]
-
-

@@ -15,7 +15,7 @@ from . import __version__
 from .config import Field
 from .embed import EMBED_SCHEMA
 from .errors import ConfigError
-from .features import RENDERS_FIELD, embedder_versions, extract_features, render_dirs
+from .features import LANDMARKS_FIELD, RENDERS_FIELD, embedder_versions, extract_features, render_dirs
 from .io import atomic_write_text
 from .manifest import read_manifest
 from .pooling import parse_views
@@ -29,6 +29,7 @@ SCHEMA = {
         "manifest": Field(None, str, "training manifest (CSV/TSV, plain list or IJB-A CSV)", required=True),
         "root": Field(None, str, "folder relative manifest paths resolve against (default: the manifest's)",
                       nullable=True),
+        "landmarks": LANDMARKS_FIELD,
         "renders": RENDERS_FIELD,
         "out": Field(None, str, "output folder (projection.npz, train_report.json, feature cache)",
                      required=True),
@@ -56,7 +57,8 @@ def run(cfg: dict, progress: bool = True) -> dict:
     if renders:
         read_render_index(renders)  # fail early on a bad render folder
     ext = extract_features(items, cfg["embed"], io_cfg["cache"] or out / "features", cfg.get("run"),
-                           views=tokens, render_dirs=renders, progress=progress)
+                           views=tokens, render_dirs=renders, progress=progress,
+                           landmarks=io_cfg["landmarks"])
     if not ext.complete:
         return {"text": f"features: {ext.summary['shards_done']} of {ext.summary['num_shards']} shards "
                         f"finished in {ext.cache}; rerun without --shard-index once all are done to fit",

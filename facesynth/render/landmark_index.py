@@ -56,13 +56,14 @@ class LandmarkIndex:
                 p = store.get(faces[0]) if faces else None
             if p is None:
                 fail = store.failure(it.key)
+                # (code, why, whether the landmarks run tried the item and failed)
                 if fail and fail.get("code") == "bad_landmarks":  # an unreadable point file or shard
-                    missing[it.key] = ("bad_landmarks", str(fail.get("message")))
+                    missing[it.key] = ("bad_landmarks", str(fail.get("message")), False)
                 elif fail:
                     missing[it.key] = ("no_landmarks", f"the landmarks run failed on it ({fail.get('code')}: "
-                                                       f"{fail.get('message')})")
+                                                       f"{fail.get('message')})", True)
                 else:
-                    missing[it.key] = ("no_landmarks", f"no landmarks for this key in {landmarks_path}")
+                    missing[it.key] = ("no_landmarks", f"no landmarks for this key in {landmarks_path}", False)
                 continue
             hashes.append(cls.key_hash(it.key))
             points.append(np.asarray(p, np.float32).reshape(ibug.N_LANDMARKS, 2))
@@ -97,6 +98,12 @@ class LandmarkIndex:
             self._missing = json.loads(self.missing_path.read_text())
         m = self._missing.get(key)
         return (m[0], m[1]) if m else None
+
+    def failed(self, key: str) -> bool:
+        """True when the landmarks run tried this item and its detector chain found no face."""
+        self.missing(key)
+        m = self._missing.get(key)
+        return bool(m and len(m) > 2 and m[2])
 
     def __getstate__(self):
         d = dict(self.__dict__)

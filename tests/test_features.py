@@ -1,0 +1,116 @@
+"""The feature stage on real LFW photos: one face geometry for every stage.
+
+Real photos are aligned from the `facesynth landmarks` output (``io.landmarks``), photos it has
+no landmarks for are found by the landmarks stage's detector chain, and rendered views are
+aligned from the landmarks their render index records, with no detection.
+"""
+
+from __future__ import annotations
+
+import csv
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from facesynth import landmarks as L
+from facesynth.config import defaults, load_config
+from facesynth.embed import EMBED_SCHEMA, make_embedder
+from facesynth.features import extract_features, load_features
+from facesynth.imageio import read_image
+from facesynth.manifest import read_manifest
+from facesynth.render.outputs import INDEX_COLUMNS, format_points, format_visible
+from facesynth.runner import RUN_SCHEMA
+
+RUN = {"workers": 1, "quiet": True}
+
+
+@pytest.fixture
+def lfw_photos(lfw_dir, tmp_path) -> tuple[Path, list[str]]:
+    """Four LFW photos and a blank image in a manifest; the landmarks stage run on three photos
+    and the blank one (which it fails on)."""
+    names = ["Abdullah_Gul/Abdullah_Gul_0013", "Abdullah_Gul/Abdullah_Gul_0014", "Zach_Safrin/Zach_Safrin_0001",
+             "Aaron_Sorkin/Aaron_Sorkin_0001"]
+    root = tmp_path / "photos"
+    for n in names:
+        (root / n).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(lfw_dir / "images" / f"{n}.jpg", root / f"{n}.jpg")
+    (root / "blank").mkdir()
+    cv2.imwrite(str(root / "blank" / "blank_0001.jpg"), np.full((250, 250, 3), 120, np.uint8))
+    keys = names + ["blank/blank_0001"]
+    (root / "all.csv").write_text("path\n" + "".join(f"{k}.jpg\n" for k in keys))
+    (root / "some.csv").write_text("path\n" + "".join(f"{k}.jpg\n" for k in keys[:3] + keys[4:]))
+    cfg = load_config({**RUN_SCHEMA, **L.SCHEMA}, overrides=[
+        f"io.manifest={root / 'some.csv'}", f"io.out={tmp_path / 'lm'}", "run.workers=1", "run.quiet=true"])
+    res = L.run(cfg, progress=False)
+    assert res["done"] == 3 and res["failure_counts"] == {"no_face": 1}
+    return root, keys
+
+
+def _embed_cfg(**kw) -> dict:
+    cfg = defaults(EMBED_SCHEMA)["embed"]
+    cfg.update(kw)
+    return cfg
+
+
+def test_real_photos_align_from_landmarks_else_the_detector_chain(lfw_photos, tmp_path):
+    root, keys = lfw_photos
+    items = read_manifest(root / "all.csv")
+    ext = extract_features(items, _embed_cfg(), tmp_path / "cache", RUN, landmarks=str(tmp_path / "lm"),
+                           progress=False)
+    fs = load_features(ext.cache)
+    faces = dict(zip(fs.keys.tolist(), fs.faces.tolist()))
+    # the three from the landmarks output; the one it never saw through the same detector chain;
+    # the one it failed on is not detected again (the centred box)
+    assert faces == {keys[0]: "landmarks", keys[1]: "landmarks", keys[2]: "landmarks", keys[3]: "dlib-hog",
+                     keys[4]: "center"}
+    store = L.open_landmarks(tmp_path / "lm")
+    e = make_embedder(_embed_cfg())
+    by_key = dict(zip(fs.keys.tolist(), fs.X))
+    x, how = e.embed([read_image(root / f"{keys[0]}.jpg")], points=[store.get(keys[0])])
+    np.testing.assert_allclose(by_key[keys[0]], x[0], atol=1e-5)
+    # another landmarks source is another cache
+    other = extract_features(items, _embed_cfg(), tmp_path / "cache", RUN, progress=False)
+    assert other.cache != ext.cache
+    assert dict(zip(*(load_features(other.cache).keys.tolist(), load_features(other.cache).faces.tolist())))[
+        keys[0]] == "dlib-hog"
+
+
+def test_rendered_views_align_from_their_recorded_landmarks(lfw_photos, tmp_path):
+    """A "rendered view" that is the photo itself, with the photo's landmarks recorded in the index,
+    embeds exactly as the photo aligned from those landmarks; a view whose row records no
+    landmarks (renders written before views recorded them) is searched for with HOG."""
+    root, keys = lfw_photos
+    store = L.open_landmarks(tmp_path / "lm")
+    rdir = tmp_path / "renders"
+    rows = []
+    for k in keys[:2]:
+        for view in ("yaw40_s00", "yaw75_s00"):
+            rel = f"{k}__{view}.jpg"
+            (rdir / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy(root / f"{k}.jpg", rdir / rel)
+            p = store.get(k)
+            known = view == "yaw40_s00"
+            rows.append({"key": k, "subject": k.split("/")[0], "view": view, "shape": 0,
+                         "target_yaw": view[3:5], "target_pitch": 0, "target_roll": 0, "input_yaw": 3.0,
+                         "input_pitch": 0, "input_roll": 0, "flipped": 0, "reprojection_error": 0.01,
+                         "path": rel, "landmarks": format_points(p) if known else "",
+                         "visible": format_visible(np.ones(68, bool)) if known else ""})
+    with open(rdir / "index-00000.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, INDEX_COLUMNS)
+        w.writeheader()
+        w.writerows(rows)
+    items = [it for it in read_manifest(root / "all.csv") if it.key in keys[:2]]
+    ext = extract_features(items, _embed_cfg(), tmp_path / "cache", RUN, views=("real", "renders"),
+                           render_dirs=[str(rdir)], landmarks=str(tmp_path / "lm"), progress=False)
+    fs = load_features(ext.cache)
+    got = {(k, v): (f, x, y) for k, v, f, x, y in zip(fs.keys.tolist(), fs.views.tolist(), fs.faces.tolist(),
+                                                      fs.X, fs.yaws.tolist())}
+    for k in keys[:2]:
+        assert got[(k, "yaw40_s00")][0] == "landmarks" and got[(k, "yaw75_s00")][0] == "hog"
+        # the index holds the points to 0.1 px: the same chip as the photo's own points
+        np.testing.assert_allclose(got[(k, "yaw40_s00")][1], got[(k, "real")][1], atol=0.02)
+        assert got[(k, "yaw40_s00")][2] == 40.0 and got[(k, "yaw75_s00")][2] == 75.0
+        assert got[(k, "real")][2] == 3.0  # the photo's own pose, from the index
