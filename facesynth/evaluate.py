@@ -19,6 +19,7 @@ variant), ``roc.png`` (log FAR axis, every variant) and ``cmc.png``.
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -105,7 +106,9 @@ SCHEMA = {
                        "a,b,same CSV", nullable=True),
         "train_pairs": Field("auto", str, "lfw single-set files: pairs that choose the threshold and fit "
                              "PCA (auto: pairsDevTrain.txt beside pairsDevTest.txt if present; cv: "
-                             "10-fold cross validation inside the set; or a path)"),
+                             "10-fold cross validation inside the set; or a path); pairs: auto / cv = "
+                             "accuracy by 10-fold cross validation inside the pairs, or an a,b,same CSV "
+                             "over io.manifest / train_manifest keys whose best threshold is applied"),
         "ijba_dir": Field(None, str, "ijba: protocol folder holding the split CSVs", nullable=True),
         "splits": Field(None, list, "ijba: split numbers to run (null: all found)", nullable=True),
         "train_manifest": Field(None, str, "pairs: manifest of training images for projection: fit",
@@ -260,6 +263,16 @@ def _plan_pairs(cfg: dict) -> ProtocolPlan:
         if unknown:
             raise ConfigError(f"pairs file names keys absent from the manifest: {unknown[:10]}")
 
+    threshold_pairs = None
+    if ev["train_pairs"] not in ("auto", "cv"):
+        if ev["pairs_by"] == "template":
+            raise ConfigError("evaluate.train_pairs with pairs_by: template: not supported (use auto: "
+                              "10-fold cross validation)")
+        threshold_pairs = read_pairs_csv(ev["train_pairs"])
+        unknown = sorted({x for x in threshold_pairs.a + threshold_pairs.b if x not in by_key})
+        if unknown:
+            raise ConfigError(f"evaluate.train_pairs names keys absent from the manifests: {unknown[:10]}")
+
     def evaluate(feats: KeyFeatures, rule: ProjectionRule) -> dict:
         proj = rule.make(train_features(feats, train_keys) if rule.source == "fit" else None)
         if ev["pairs_by"] == "template":  # the pairs file's labels are authoritative
@@ -269,7 +282,18 @@ def _plan_pairs(cfg: dict) -> ProtocolPlan:
             s = score_pairs(feats, proj, pairs, kind)
         ver = M.verification(s, pairs.same, fars)
         thr, acc = M.best_threshold(s, pairs.same)
-        return {"verification": ver.to_dict(curve_points=200), "n_pairs": len(pairs),
+        if threshold_pairs is not None:  # the threshold from other pairs, applied to these
+            ts_ = score_pairs(feats, proj, threshold_pairs, kind)
+            t_thr, t_acc = M.best_threshold(ts_, threshold_pairs.same)
+            a = M.accuracy_at(s, pairs.same, t_thr)
+            accuracy = {"mean": a, "std": None, "n": 1, "folds": [a], "thresholds": [t_thr],
+                        "sem": math.sqrt(max(a * (1 - a), 0.0) / max(len(s), 1)), "train_accuracy": t_acc,
+                        "threshold_source": str(ev["train_pairs"])}
+        else:
+            accs, thrs = M.kfold_accuracy(s, pairs.same, 10)
+            accuracy = {**M.mean_std(accs), "folds": accs, "thresholds": thrs,
+                        "threshold_source": "10-fold cross validation inside the pairs"}
+        return {"accuracy": accuracy, "verification": ver.to_dict(curve_points=200), "n_pairs": len(pairs),
                 "n_unscored": int(np.sum(~np.isfinite(s))),
                 "best_accuracy": {"accuracy": acc, "threshold": thr,
                                   "note": "oracle threshold chosen on these same pairs"},

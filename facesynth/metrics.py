@@ -174,6 +174,23 @@ def accuracy_at(scores: np.ndarray, genuine: np.ndarray, threshold: float) -> fl
     return float(np.mean((s > threshold) == g))
 
 
+def kfold_accuracy(scores: np.ndarray, genuine: np.ndarray, k: int = 10) -> tuple[list[float], list[float]]:
+    """Accuracy of each of `k` folds with the threshold chosen on the other folds (each fold an
+    equal share of the genuine and of the impostor pairs, in order): (accuracies, thresholds)."""
+    s, g = np.asarray(scores, np.float64), np.asarray(genuine, bool)
+    parts = [np.array_split(np.nonzero(g)[0], k), np.array_split(np.nonzero(~g)[0], k)]
+    accs, thrs = [], []
+    for f in range(k):
+        test = np.zeros(len(s), bool)
+        test[np.r_[parts[0][f], parts[1][f]].astype(int)] = True
+        if not test.any() or test.all():
+            continue
+        thr, _ = best_threshold(s[~test], g[~test])
+        accs.append(accuracy_at(s[test], g[test], thr))
+        thrs.append(thr)
+    return accs, thrs
+
+
 def best_threshold(scores: np.ndarray, genuine: np.ndarray) -> tuple[float, float]:
     """Threshold maximizing accuracy on these pairs (rule ``score > t``) and that accuracy.
 
