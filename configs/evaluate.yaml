@@ -30,7 +30,9 @@ evaluate:
   # lfw: pairsDevTest.txt (View 1) or pairs.txt (View 2, 10 folds); pairs: the a,b,same CSV
   pairs: null
   # lfw single-set files: auto (pairsDevTrain.txt beside pairsDevTest.txt chooses the threshold and
-  # fits PCA), cv (10-fold cross validation inside the set) or a path to another pairs file
+  # fits PCA), cv (10-fold cross validation inside the set) or a path to another pairs file;
+  # pairs: auto / cv (accuracy by 10-fold cross validation inside the pairs) or an a,b,same CSV
+  # over the manifests' keys whose best threshold is applied
   train_pairs: auto
   # ijba: protocol folder with split*/train_N.csv, verify_*_N.csv, search_*_N.csv (any depth)
   ijba_dir: null
@@ -116,3 +118,11 @@ pca:
   whiten: false
   # signed power normalization sign(x)|x|^alpha after PCA, then L2 (1 = no power step)
   power_alpha: 0.5
+  # identity-supervised map after PCA, learned from every training photo and its rendered views as
+  # samples of its subject (train-features, the manifest's subject column): wccn (within-class
+  # covariance normalization), lda (wccn, then the between-class axes), or none
+  supervised: none
+  # wccn / lda: shrink the within-class covariance this far towards the identity (1: no effect)
+  shrink: 0.5
+  # lda: between-class axes kept (null: all)
+  supervised_dims: null

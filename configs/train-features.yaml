@@ -80,3 +80,11 @@ pca:
   whiten: false
   # signed power normalization sign(x)|x|^alpha after PCA, then L2 (1 = no power step)
   power_alpha: 0.5
+  # identity-supervised map after PCA, learned from every training photo and its rendered views as
+  # samples of its subject (train-features, the manifest's subject column): wccn (within-class
+  # covariance normalization), lda (wccn, then the between-class axes), or none
+  supervised: none
+  # wccn / lda: shrink the within-class covariance this far towards the identity (1: no effect)
+  shrink: 0.5
+  # lda: between-class axes kept (null: all)
+  supervised_dims: null

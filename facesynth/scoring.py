@@ -50,6 +50,9 @@ class ProjectionRule:
             return None
         if self.source == "model":
             return self.model
+        if PcaSettings.from_config(self.pca_cfg).supervised != "none":
+            raise ConfigError("pca.supervised needs the subjects of the training photos: fit it with "
+                              "train-features and use evaluate.projection: model")
         if train_X is None or len(train_X) < 2:
             raise ConfigError("projection: fit needs training features (>= 2 images) but the protocol gave "
                               f"{0 if train_X is None else len(train_X)}")

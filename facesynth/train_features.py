@@ -1,12 +1,14 @@
 """``facesynth train-features``: embed a training manifest (real images and/or its renders),
-pool each image's views, fit PCA (+ optional whitening) + signed power normalization + L2
-(`projection.Projection`) and save ``<out>/projection.npz`` with the config that produced it
+pool each image's views, fit PCA (+ optional whitening), optionally an identity-supervised map
+(``pca.supervised``: every selected view of every photo a sample of the manifest's ``subject``),
+signed power normalization + L2 (`projection.Projection`) and save ``<out>/projection.npz`` with the config that produced it
 (``evaluate.projection: model`` uses it), and ``<out>/train_report.json``."""
 
 from __future__ import annotations
 
 import json
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -17,8 +19,8 @@ from .embed import EMBED_SCHEMA
 from .errors import ConfigError
 from .features import LANDMARKS_FIELD, RENDERS_FIELD, embedder_versions, extract_features, render_dirs
 from .io import atomic_write_text
-from .manifest import read_manifest
-from .pooling import parse_views
+from .manifest import Item, read_manifest
+from .pooling import REAL, FeatureSet, parse_views, view_matches
 from .projection import PCA_SCHEMA, PcaSettings, fit_projection
 from .render.outputs import read_render_index
 from .report import jsonable
@@ -38,7 +40,8 @@ SCHEMA = {
     **EMBED_SCHEMA,
     "train": {
         "views": Field("real", str, "views pooled per training image (element-wise mean), e.g. real, "
-                       "real+aligned, real+renders, renders"),
+                       "real+aligned, real+renders, renders; with pca.supervised each selected view is a "
+                       "sample of its subject instead"),
     },
     **PCA_SCHEMA,
 }
@@ -63,24 +66,48 @@ def run(cfg: dict, progress: bool = True) -> dict:
         return {"text": f"features: {ext.summary['shards_done']} of {ext.summary['num_shards']} shards "
                         f"finished in {ext.cache}; rerun without --shard-index once all are done to fit",
                 "complete": False, "features": ext.summary}
-    pooled = ext.features.pool(tokens, [it.key for it in items], fallback=True)
-    X = pooled.X[pooled.ok]
     pca = cfg["pca"]
+    settings = PcaSettings.from_config(pca)
     meta = {"embed": cfg["embed"], "views": list(tokens), "manifest": str(io_cfg["manifest"]),
             "renders": renders, "versions": embedder_versions(cfg["embed"]), "pca_section": pca,
             "facesynth": __version__}
-    proj = fit_projection(X, PcaSettings.from_config(pca), meta)
+    pooled = ext.features.pool(tokens, [it.key for it in items], fallback=True)
+    if settings.supervised == "none":
+        X, labels, samples = pooled.X[pooled.ok], None, None
+    else:  # every selected view of every photo is a sample of the photo's subject
+        X, labels, samples = training_samples(ext.features, tokens, items)
+        meta["samples"] = samples
+    proj = fit_projection(X, settings, meta, labels)
     path = proj.save(out / "projection.npz")
     ev = proj.explained_variance
     ratio = float(ev.sum() / max(np.var(X, axis=0, ddof=1).sum(), 1e-12)) if pca["enabled"] and len(X) > 1 else 1.0
-    report = {"projection": str(path), "n_items": len(items), "n_train": len(X),
+    report = {"projection": str(path), "n_items": len(items), "n_train": len(X), "samples": samples,
               "missing": int((~pooled.ok).sum()), "fallback": int(pooled.fallback.sum()),
               "in_dim": proj.in_dim, "out_dim": proj.out_dim, "explained_variance_ratio": ratio,
               "features": ext.summary, "config": meta, "seconds": round(time.time() - t0, 2)}
     atomic_write_text(out / "train_report.json", json.dumps(jsonable(report), indent=1) + "\n")
+    learned = (f"{settings.supervised} (shrink {settings.shrink}) from {samples['photos']} photos and "
+               f"{samples['rendered_views']} rendered views of {samples['identities']} identities "
+               f"({samples['identities_used']} with two or more samples)" if samples else f"{len(X)} images")
     text = (f"projection: {proj.in_dim} -> {proj.out_dim} dims (PCA {'on' if pca['enabled'] else 'off'}, "
-            f"whiten {pca['whiten']}, power {pca['power_alpha']}) from {len(X)} images "
+            f"whiten {pca['whiten']}, power {pca['power_alpha']}) from {learned} "
             f"({report['missing']} without features) -> {path}\nfeatures: {ext.summary['text']}")
     return {"text": text, "complete": True, **jsonable(report)}
 
 
+def training_samples(fs: FeatureSet, tokens: Sequence[str], items: Sequence[Item]) -> tuple[np.ndarray, np.ndarray, dict]:
+    """The rows of `fs` whose view `tokens` select, as samples of their item's subject.
+
+    Returns:
+        ((S, D) float64 features, (S,) subject labels, counts: photos, rendered_views, identities,
+        identities_used (with >= 2 samples)).
+    """
+    subject = {it.key: it.subject for it in items}
+    rows = [i for i, (k, v) in enumerate(zip(fs.keys.tolist(), fs.views.tolist()))
+            if k in subject and view_matches(v, tokens)]
+    labels = np.array([subject[fs.keys[i]] for i in rows], dtype=str)
+    views = fs.views[rows].astype(str)
+    _, counts = np.unique(labels, return_counts=True)
+    samples = {"photos": int((views == REAL).sum()), "rendered_views": int((views != REAL).sum()),
+               "identities": len(counts), "identities_used": int((counts >= 2).sum())}
+    return fs.X[rows].astype(np.float64), labels, samples

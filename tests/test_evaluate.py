@@ -324,6 +324,25 @@ def test_pairs_protocol_variants_with_renders_and_model(tmp_path):
     t2 = run_train(tcfg2, progress=False)
     fs2 = load_features(t2["features"]["cache"])
     np.testing.assert_array_equal(fs2.pool(("real", "renders"), keys).X, pooled.X)
+    # identity-supervised: every photo and each of its renders a sample of its subject (the folder)
+    wout = tmp_path / "train-wccn"
+    wres = run_train(_cfg(TRAIN_SCHEMA, _tiny_embed(tmp_path) + [
+        f"io.manifest={manifest}", f"io.out={wout}", f"io.renders={rdir}", "train.views=real+renders",
+        "pca.supervised=wccn", "pca.shrink=0.2"]), progress=False)
+    assert wres["samples"] == {"photos": 24, "rendered_views": 48, "identities": 8, "identities_used": 8}
+    assert "from 24 photos and 48 rendered views of 8 identities" in wres["text"]
+    wproj = Projection.load(wout / "projection.npz")
+    assert wproj.config["supervised"] == "wccn" and wproj.config["samples"]["identities"] == 8
+    wrep = run(_cfg(SCHEMA, _tiny_embed(tmp_path) + [
+        "evaluate.protocol=pairs", f"evaluate.pairs={pairs}", f"io.manifest={manifest}", f"io.out={tmp_path / 'ew'}",
+        f"io.renders={rdir}", "evaluate.projection=model", f"io.model={wout / 'projection.npz'}",
+        "evaluate.fars=[0.1]"]), progress=False)
+    assert wrep["report"]["variants"][0]["accuracy"]["mean"] > 0.5
+    with pytest.raises(ConfigError, match="pca.supervised needs the subjects"):
+        run(_cfg(SCHEMA, _tiny_embed(tmp_path) + [
+            "evaluate.protocol=pairs", f"evaluate.pairs={pairs}", f"io.manifest={manifest}",
+            f"io.out={tmp_path / 'ew2'}", f"evaluate.train_manifest={manifest}", "evaluate.projection=fit",
+            "pca.supervised=wccn", "evaluate.fars=[0.1]"]), progress=False)
     # the model of a different embedder is refused
     bad = dict(ecfg, embed=dict(ecfg["embed"], embedder="dlib-resnet"))
     with pytest.raises(ConfigError, match="trained with embed.embedder"):

@@ -246,3 +246,42 @@ def test_feature_writer_resume_after_kill(tmp_path):
     w3.resume(recs)
     w3.close(recs)
     np.testing.assert_array_equal(load_feature_npz(folder / "shard-00000.npz").X, fs.X)
+
+
+def test_supervised_projection_removes_known_within_class_directions(tmp_path):
+    """Synthetic identities in 12-D: identity lives in axes 0-5, every subject's samples vary a lot
+    along axes 6-7 (the "pose" the renders synthesize) and a little elsewhere. WCCN / LDA learned
+    from labelled samples scale the pose axes down, so new identities with the same nuisance verify
+    better than with raw features or PCA; the map round-trips through the npz without pickle."""
+    rng = np.random.default_rng(3)
+
+    def people(n, per=6):
+        centres = np.zeros((n, 12))
+        centres[:, :6] = rng.normal(size=(n, 6))
+        X = np.repeat(centres, per, axis=0) + 0.05 * rng.normal(size=(n * per, 12))
+        X[:, 6:8] += 3.0 * rng.normal(size=(n * per, 2))
+        return X, np.repeat(np.arange(n), per)
+
+    Xtr, ytr = people(80)
+    Xte, yte = people(40)
+    i, j = np.triu_indices(len(Xte), 1)
+    same = yte[i] == yte[j]
+
+    def eer(P):
+        Z = P.project(Xte) if P is not None else Xte / np.linalg.norm(Xte, axis=1, keepdims=True)
+        return M.verification((Z[i] * Z[j]).sum(1), same, [0.01]).eer
+
+    for method in ("wccn", "lda"):
+        P = Projection.fit(Xtr, labels=ytr.astype(str), supervised=method, shrink=0.05, alpha=1.0)
+        # the pose axes' share of the projected within-class spread is what it removes
+        W = P.components
+        assert np.linalg.norm(W[:, 6:8]) < 0.2 * np.linalg.norm(W[:, :6]), method
+        assert eer(P) < 0.5 * min(eer(None), eer(Projection.fit(Xtr, alpha=1.0))), method
+        P.save(tmp_path / f"{method}.npz")
+        Q = Projection.load(tmp_path / f"{method}.npz")
+        np.testing.assert_allclose(Q.project(Xte), P.project(Xte))
+        assert Q.config["supervised"] == method
+    P = Projection.fit(Xtr, labels=ytr.astype(str), supervised="lda", supervised_dims=6, alpha=1.0)
+    assert P.out_dim == 6
+    with pytest.raises(ConfigError, match="no subject has two"):
+        Projection.fit(Xtr[:5], labels=np.arange(5).astype(str), supervised="wccn")
