@@ -45,11 +45,13 @@ evaluate:
   # pooling variants side by side: view specs (real, aligned, renders, all, view-name patterns
   # joined by +) or {name: ..., views: ...}; rendered views need io.renders
   variants: [real]
-  # similarity of two templates: correlation (as in the paper) or cosine
-  similarity: correlation
-  # fit: PCA + power normalization fitted on the protocol's training split (LFW: DevTrain or the
-  # other folds; IJB-A: train_N); model: io.model; none: raw L2-normalized features
-  projection: fit
+  # similarity of two templates: cosine, or correlation (as in the paper)
+  similarity: cosine
+  # none: raw L2-normalized features (best measured with dlib-resnet: its features are already
+  # metric-learned); fit: PCA + power normalization fitted on the protocol's training split (LFW:
+  # DevTrain or the other folds; IJB-A: train_N); model: io.model from train-features.
+  # The paper's recipe: --set evaluate.projection=fit --set evaluate.similarity=correlation
+  projection: none
   # an image without any view of a variant uses all its views (counted) instead of losing its pairs
   view_fallback: true
   # false accept rates for TAR@FAR ("n/a" when there are fewer than 1/FAR impostor pairs)

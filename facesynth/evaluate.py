@@ -118,11 +118,13 @@ SCHEMA = {
         "variants": Field(["real"], list, "pooling variants compared side by side; each a view spec "
                           "(real, aligned, renders, all, view-name patterns joined by +) or "
                           "{name: ..., views: ...}", check=_check_variants),
-        "similarity": Field("correlation", str, "similarity of two feature vectors",
+        "similarity": Field("cosine", str, "similarity of two feature vectors (the paper: correlation)",
                             choices=("correlation", "cosine")),
-        "projection": Field("fit", str, "fit: PCA + power norm fitted on the protocol's training split "
-                            "(pca section); model: io.model from train-features; none: raw features",
-                            choices=("fit", "model", "none")),
+        "projection": Field("none", str, "none: raw L2-normalized features (best measured with dlib-resnet, "
+                            "whose features are metric-learned); fit: PCA + power norm fitted on the "
+                            "protocol's training split (pca section; the paper's recipe, with similarity: "
+                            "correlation); model: io.model from train-features",
+                            choices=("none", "fit", "model")),
         "view_fallback": Field(True, bool, "an image lacking every view of a variant uses all its views "
                                "(counted in the report) instead of failing its pairs"),
         "fars": Field([1e-2, 1e-3, 1e-4], list, "false accept rates for TAR@FAR", check=_check_fars),

@@ -196,7 +196,9 @@ def test_ijba_protocol_end_to_end_against_manual(tmp_path):
     out = tmp_path / "out"
     cfg = _cfg(SCHEMA, _tiny_embed(tmp_path) + ["evaluate.protocol=ijba", f"evaluate.ijba_dir={root}",
                                                  f"io.out={out}", "evaluate.fars=[0.1, 0.01]",
-                                                 "evaluate.ranks=[1, 2, 5]"])
+                                                 "evaluate.ranks=[1, 2, 5]",
+                                                 # the paper's recipe, one --set away from the defaults
+                                                 "evaluate.projection=fit", "evaluate.similarity=correlation"])
     res = run(cfg, progress=False)
     rep = json.loads((out / "report.json").read_text())
     (v,) = rep["variants"]
