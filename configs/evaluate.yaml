@@ -43,7 +43,9 @@ evaluate:
   # pairs: a and b are item keys (key) or template ids (template)
   pairs_by: key
   # pooling variants side by side: view specs (real, aligned, renders, all, view-name patterns
-  # joined by +) or {name: ..., views: ...}; rendered views need io.renders
+  # joined by +) or {name: ..., views: ..., match: pool | pose, fuse: mean | max} (match: pose
+  # compares each view with the other image's view of the nearest pose and fuses the scores);
+  # rendered views need io.renders
   variants: [real]
   # similarity of two templates: cosine, or correlation (as in the paper)
   similarity: cosine

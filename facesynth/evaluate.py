@@ -48,6 +48,7 @@ from .protocols import (
 from .report import jsonable, markdown_table, plot_cmc, plot_roc, summary_row
 from .scoring import (
     KeyFeatures,
+    PoseMatchedFeatures,
     ProjectionRule,
     aggregate_splits,
     ijba_split,
@@ -59,13 +60,22 @@ from .scoring import (
 )
 
 
+MATCHES = ("pool", "pose")  # a variant's comparison: pooled features, or pose-matched views
+FUSES = ("mean", "max")
+
+
 def _check_variants(v):
     if not isinstance(v, list) or not v:
         return "must be a non-empty list of view specs, e.g. [real, real+aligned, real+renders, renders]"
     for x in v:
         if isinstance(x, dict):
             if "views" not in x:
-                return f"variant {x!r}: a mapping needs 'views' (and optionally 'name')"
+                return f"variant {x!r}: a mapping needs 'views' (and optionally 'name', 'match', 'fuse')"
+            unknown = set(x) - {"name", "views", "match", "fuse"}
+            if unknown:
+                return f"variant {x!r}: unknown keys {sorted(unknown)} (known: name, views, match, fuse)"
+            if x.get("match", "pool") not in MATCHES or x.get("fuse", "mean") not in FUSES:
+                return f"variant {x!r}: match is one of {', '.join(MATCHES)}, fuse one of {', '.join(FUSES)}"
         elif not isinstance(x, str) or not x.strip():
             return f"variant {x!r}: expected a view spec string such as real+aligned"
     return None
@@ -117,7 +127,9 @@ SCHEMA = {
                           choices=("key", "template")),
         "variants": Field(["real"], list, "pooling variants compared side by side; each a view spec "
                           "(real, aligned, renders, all, view-name patterns joined by +) or "
-                          "{name: ..., views: ...}", check=_check_variants),
+                          "{name: ..., views: ..., match: pool | pose, fuse: mean | max} (pose: each view "
+                          "compared with the other image's view of the nearest pose, scores fused)",
+                          check=_check_variants),
         "similarity": Field("cosine", str, "similarity of two feature vectors (the paper: correlation)",
                             choices=("correlation", "cosine")),
         "projection": Field("none", str, "none: raw L2-normalized features (best measured with dlib-resnet, "
@@ -136,17 +148,35 @@ SCHEMA = {
 }
 
 
-def variant_list(specs: list) -> list[tuple[str, tuple[str, ...]]]:
-    """[(name, view tokens)] from the evaluate.variants config."""
+@dataclass(frozen=True)
+class Variant:
+    """One row of the report: the views it uses, and how two images are compared (pooled
+    features, or pose-matched views fused by mean / max)."""
+
+    name: str
+    tokens: tuple
+    match: str = "pool"
+    fuse: str = "mean"
+
+    def features(self, fs, keys: list, fallback: bool) -> KeyFeatures:
+        if self.match == "pose":
+            return PoseMatchedFeatures(fs, self.tokens, keys, fallback, self.fuse)
+        return KeyFeatures(fs, self.tokens, keys, fallback)
+
+
+def variant_list(specs: list) -> list[Variant]:
+    """The evaluate.variants config as `Variant`s."""
     out = []
     for v in specs:
         if isinstance(v, dict):
             tokens = parse_views(v["views"])
-            out.append((str(v.get("name") or "+".join(tokens)), tokens))
+            match, fuse = v.get("match", "pool"), v.get("fuse", "mean")
+            default = "+".join(tokens) + (f" (pose-matched, {fuse})" if match == "pose" else "")
+            out.append(Variant(str(v.get("name") or default), tokens, match, fuse))
         else:
             tokens = parse_views(v)
-            out.append(("+".join(tokens), tokens))
-    names = [n for n, _ in out]
+            out.append(Variant("+".join(tokens), tokens))
+    names = [v.name for v in out]
     if len(set(names)) != len(names):
         raise ConfigError(f"evaluate.variants: duplicate variant names {names}")
     return out
@@ -332,7 +362,10 @@ def run(cfg: dict, progress: bool = True) -> dict:
     model = _load_model(cfg)
     plan = PLANNERS[ev["protocol"]](cfg)
     renders = render_dirs(cfg["io"]["renders"])
-    all_tokens = tuple(dict.fromkeys(t for _, toks in variants for t in toks))
+    all_tokens = tuple(dict.fromkeys(t for v in variants for t in v.tokens))
+    if any(v.match == "pose" for v in variants) and (ev["protocol"] == "ijba" or ev["pairs_by"] == "template"):
+        raise ConfigError("evaluate.variants: match: pose compares two images; templates (ijba, pairs_by: "
+                          "template) are compared pooled")
     ext = extract_features(plan.items, cfg["embed"], cfg["io"]["cache"] or out / "features", cfg.get("run"),
                            views=all_tokens, render_dirs=renders, progress=progress,
                            landmarks=cfg["io"]["landmarks"])
@@ -345,8 +378,9 @@ def run(cfg: dict, progress: bool = True) -> dict:
     rule = ProjectionRule(ev["projection"], cfg["pca"], model)
     all_keys = [it.key for it in plan.items]
     results, roc_curves, cmc_curves = [], [], []
-    for name, tokens in variants:
-        feats = KeyFeatures(fs, tokens, all_keys, ev["view_fallback"])
+    for variant in variants:
+        name, tokens = variant.name, variant.tokens
+        feats = variant.features(fs, all_keys, ev["view_fallback"])
         res = plan.evaluate(feats, rule)
         rocs = res.pop("_rocs", None) or ([res.pop("_roc")] if "_roc" in res else [])
         res.pop("_roc", None)
@@ -354,7 +388,9 @@ def run(cfg: dict, progress: bool = True) -> dict:
         ide = res.get("identification")
         if ide and ide.get("cmc"):
             cmc_curves.append((name, ide["cmc"]))
-        results.append({"name": name, "views": list(tokens), "pooling": feats.pooled.summary(),
+        results.append({"name": name, "views": list(tokens), "match": variant.match,
+                        **({"fuse": variant.fuse} if variant.match == "pose" else {}),
+                        "pooling": feats.pooled.summary(),
                         **res, "summary": summary_row(res, ev["fars"], ev["ranks"])})
     title = ev["title"] or f"{plan.name}: {Path(plan.info.get('pairs') or plan.info.get('protocol_dir')).name}"
     table = markdown_table(title, results, ev["fars"], ev["ranks"])

@@ -156,3 +156,68 @@ def pool_templates(X: np.ndarray, template_ids: Sequence, media_ids: Sequence | 
     tsum = np.zeros((len(tids), X.shape[1]))
     np.add.at(tsum, mt, mmean)
     return tids, tsum / np.bincount(mt, minlength=len(tids))[:, None]
+
+
+@dataclass
+class PoseGroups:
+    """Each key's views grouped by the pose they show, for pose-matched comparison
+    (`pose_groups`): rows ``start[i]:start[i + 1]`` of `yaw` / `X` are key i's groups.
+
+    Attributes:
+        keys: (K,) keys. start: (K + 1,) offsets. yaw: (G,) |yaw| in degrees of each group.
+        X: (G, D) float32 mean raw feature of each group. ok: (K,) the key has a group.
+        fallback: (K,) the key had none of the selected views and used all of its views.
+    """
+
+    keys: list
+    start: np.ndarray
+    yaw: np.ndarray
+    X: np.ndarray
+    ok: np.ndarray
+    fallback: np.ndarray
+
+    def groups(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """((n,) yaws, (n, D) features) of key i."""
+        a, b = self.start[i], self.start[i + 1]
+        return self.yaw[a:b], self.X[a:b]
+
+    def summary(self) -> dict:
+        n = np.diff(self.start)
+        return {"images": len(self.keys), "missing": int((~self.ok).sum()), "fallback": int(self.fallback.sum()),
+                "mean_poses": float(n[self.ok].mean()) if self.ok.any() else 0.0}
+
+
+def pose_groups(fs: FeatureSet, tokens: Sequence[str], keys: Sequence[str], fallback: bool = True) -> PoseGroups:
+    """Group each key's views of the spec `tokens` by pose: the real image and the aligned view
+    show the photo's own pose (one group at its |yaw|, 0 when unknown), each rendered pose is
+    a group (its shapes averaged). `fallback` as in `FeatureSet.pool`."""
+    keys = list(keys)
+    where = {k: i for i, k in enumerate(keys)}
+    yaws = fs.yaws if fs.yaws is not None else np.full(len(fs.keys), np.nan, np.float32)
+    want = np.array([view_matches(str(v), tokens) for v in fs.views], bool) if len(fs.views) else np.zeros(0, bool)
+    rows: dict[int, list[int]] = {}
+    for r, k in enumerate(fs.keys.tolist()):
+        i = where.get(k)
+        if i is not None:
+            rows.setdefault(i, []).append(r)
+    start, gy, gx = [0], [], []
+    ok = np.zeros(len(keys), bool)
+    used_fallback = np.zeros(len(keys), bool)
+    for i in range(len(keys)):
+        rs = rows.get(i, [])
+        sel = [r for r in rs if want[r]]
+        if not sel and fallback and rs:
+            sel, used_fallback[i] = rs, True
+        by_pose: dict[float, list[int]] = {}
+        for r in sel:
+            y = float(yaws[r])
+            # the photo's own views share its pose; rendered poses are their target
+            y = 0.0 if not np.isfinite(y) else round(y, 1)
+            by_pose.setdefault(y, []).append(r)
+        for y in sorted(by_pose):
+            gy.append(y)
+            gx.append(fs.X[by_pose[y]].astype(np.float64).mean(0))
+        ok[i] = bool(by_pose)
+        start.append(len(gy))
+    X = np.array(gx, np.float32).reshape(len(gy), fs.dim)
+    return PoseGroups(keys, np.array(start, np.int64), np.array(gy, np.float64), X, ok, used_fallback)

@@ -13,18 +13,28 @@ import numpy as np
 
 from . import metrics as M
 from .errors import ConfigError
-from .pooling import FeatureSet, pool_templates
+from .pooling import FeatureSet, pool_templates, pose_groups
 from .projection import PcaSettings, Projection, fit_projection
 from .protocols import PairSet, TemplateSet, cv_folds, read_ijba_comparisons, read_ijba_metadata
 
 
 class KeyFeatures:
-    """Raw pooled features of one variant, looked up by key."""
+    """Raw pooled features of one variant, looked up by key; pairs scored by comparing them."""
 
     def __init__(self, fs: FeatureSet, tokens: Sequence[str], keys: Sequence[str], fallback: bool):
         self.pooled = fs.pool(tokens, sorted(set(keys)), fallback=fallback)
         self.index = {k: i for i, k in enumerate(self.pooled.keys)}
         self.dim = self.pooled.X.shape[1]
+
+    def score(self, proj: Projection | None, a: Sequence[str], b: Sequence[str], kind: str) -> np.ndarray:
+        """(N,) similarity of each pair of keys (a[i], b[i]); -inf where either has no features."""
+        Xa, oka = self.get(a)
+        Xb, okb = self.get(b)
+        s = np.full(len(a), -np.inf)
+        ok = oka & okb
+        if ok.any():
+            s[ok] = M.similarity(project(proj, Xa[ok]), project(proj, Xb[ok]), kind)
+        return s
 
     def get(self, keys: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
         """((N, D) features, (N,) ok) for `keys` in order (unknown keys: not ok)."""
@@ -66,15 +76,36 @@ def project(p: Projection | None, X: np.ndarray) -> np.ndarray:
     return p.project(X) if p is not None else M.l2_normalize(X)
 
 
+class PoseMatchedFeatures(KeyFeatures):
+    """Pose-matched comparison: each image's selected views grouped by the |yaw| they show
+    (`pooling.pose_groups`); a pair's score fuses (mean or max) the similarity of each group of
+    one side with the other side's group of the nearest pose, both ways. Projections are fitted
+    on the pooled features as for `KeyFeatures`."""
+
+    def __init__(self, fs: FeatureSet, tokens: Sequence[str], keys: Sequence[str], fallback: bool,
+                 fuse: str = "mean"):
+        super().__init__(fs, tokens, keys, fallback)
+        self.groups = pose_groups(fs, tokens, self.pooled.keys, fallback)
+        self.fuse = {"mean": np.mean, "max": np.max}[fuse]
+
+    def score(self, proj: Projection | None, a: Sequence[str], b: Sequence[str], kind: str) -> np.ndarray:
+        g = self.groups
+        Z = project(proj, g.X) if len(g.X) else g.X
+        s = np.full(len(a), -np.inf)
+        for n, (ka, kb) in enumerate(zip(a, b)):
+            i, j = self.index.get(ka), self.index.get(kb)
+            if i is None or j is None or not (g.ok[i] and g.ok[j]):
+                continue
+            (ya, xa), (yb, xb) = ((g.yaw[g.start[k]:g.start[k + 1]], Z[g.start[k]:g.start[k + 1]]) for k in (i, j))
+            near = np.abs(ya[:, None] - yb[None, :])
+            sims = np.r_[M.similarity(xa, xb[near.argmin(1)], kind), M.similarity(xa[near.argmin(0)], xb, kind)]
+            s[n] = float(self.fuse(sims))
+        return s
+
+
 def score_pairs(feats: KeyFeatures, proj: Projection | None, pairs: PairSet, kind: str) -> np.ndarray:
     """(N,) similarity of each pair; -inf where either image has no features."""
-    Xa, oka = feats.get(pairs.a)
-    Xb, okb = feats.get(pairs.b)
-    s = np.full(len(pairs), -np.inf)
-    ok = oka & okb
-    if ok.any():
-        s[ok] = M.similarity(project(proj, Xa[ok]), project(proj, Xb[ok]), kind)
-    return s
+    return feats.score(proj, pairs.a, pairs.b, kind)
 
 
 def train_features(feats: KeyFeatures, keys) -> np.ndarray:

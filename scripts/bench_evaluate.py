@@ -242,7 +242,8 @@ def _cpu_seconds() -> float:
 
 def bench_lfw(out: Path, engine: str, renders: str | None, workers: int | None, cv: bool,
               landmarks: str | None = None) -> Path:
-    variants = ["real"] + (["real+aligned", "real+renders", "all", "renders"] if renders else [])
+    variants = ["real"] + (["real+aligned", "real+renders", "all", "renders", "{views: all, match: pose}",
+                            "{views: all, match: pose, fuse: max}"] if renders else [])
     sets = [f"evaluate.pairs={LFW / 'pairsDevTest.txt'}", f"io.out={out / ('lfw-' + engine)}", "run.quiet=true",
             f"evaluate.variants=[{', '.join(variants)}]", f"embed.engine={engine}", f"io.cache={out / 'features'}"]
     if cv:
@@ -273,7 +274,7 @@ def bench_lfw(out: Path, engine: str, renders: str | None, workers: int | None, 
     for v in res["report"]["variants"]:
         a = v["accuracy"]
         spread = f"+- {a['std']:.4f} std over folds" if a.get("std") is not None else f"+- {a['sem']:.4f} s.e."
-        print(f"  {v['name']:>14}: accuracy {a['mean']:.4f} ({spread}), "
+        print(f"  {v['name']:>28}: accuracy {a['mean']:.4f} ({spread}), "
               f"EER {v['verification']['eer']:.4f}, AUC {v['verification']['auc']:.4f}, "
               f"pooled views/image {v['pooling']['mean_views']:.2f}, fallbacks {v['pooling']['fallback']}")
     return Path(feats["cache"])
@@ -458,7 +459,7 @@ def bench_umist(out: Path, prepared: Path | None, variants: list[str]) -> None:
           "from the other fold; accuracy / EER, mean of the folds:")
     for (proj, name), r in results.items():
         a, e = np.mean(r, axis=0)
-        print(f"  projection {proj:>5}, {name:>22}: accuracy {100 * a:.2f} %  EER {100 * e:.2f} %  "
+        print(f"  projection {proj:>5}, {name:>28}: accuracy {100 * a:.2f} %  EER {100 * e:.2f} %  "
               f"(folds {', '.join(f'{100 * x[0]:.1f}' for x in r)})")
 
 
@@ -477,8 +478,9 @@ def main() -> None:
     ap.add_argument("--landmarks", default=None, help="facesynth landmarks output of the LFW View 1 images")
     ap.add_argument("--umist", type=Path, default=None, help="folder with umist.csv, landmarks/ and renders/ of "
                     "UMIST (default: made once under --out)")
-    ap.add_argument("--umist-variants", default="real, real+aligned, real+renders, all, real+yaw00*, "
-                    "real+aligned+yaw00*", help="pooling variants of the UMIST cross-pose figure")
+    ap.add_argument("--umist-variants", default="real; real+aligned; real+renders; all; real+yaw00*; "
+                    "real+aligned+yaw00*; {views: all, match: pose}; {views: all, match: pose, fuse: max}",
+                    help="pooling variants of the UMIST cross-pose figure, separated by ';'")
     ap.add_argument("--workers", type=int, default=None)
     for part in ("engines", "end-to-end", "renders", "lfw", "choice", "umist"):
         ap.add_argument(f"--skip-{part}", action="store_true")
@@ -499,7 +501,7 @@ def main() -> None:
         if not args.skip_choice:
             bench_choose_defaults(cache)
     if not args.skip_umist:
-        bench_umist(args.out / "umist", args.umist, [v.strip() for v in args.umist_variants.split(",")])
+        bench_umist(args.out / "umist", args.umist, [v.strip() for v in args.umist_variants.split(";")])
 
 
 if __name__ == "__main__":

@@ -308,11 +308,13 @@ def test_pairs_protocol_variants_with_renders_and_model(tmp_path):
     ecfg = _cfg(SCHEMA, _tiny_embed(tmp_path) + [
         "evaluate.protocol=pairs", f"evaluate.pairs={pairs}", f"io.manifest={manifest}", f"io.out={out}",
         f"io.renders={rdir}", "evaluate.projection=model", f"io.model={tout / 'projection.npz'}",
-        "evaluate.variants=[real, real+aligned, real+renders, renders]", "evaluate.fars=[0.1]"])
+        "evaluate.variants=[real, real+aligned, real+renders, renders, {views: all, match: pose}]",
+        "evaluate.fars=[0.1]"])
     res = run(ecfg, progress=False)
     names = [v["name"] for v in res["report"]["variants"]]
-    assert names == ["real", "real+aligned", "real+renders", "renders"]
-    assert [v["pooling"]["mean_views"] for v in res["report"]["variants"]] == [1.0, 2.0, 3.0, 2.0]
+    assert names == ["real", "real+aligned", "real+renders", "renders", "all (pose-matched, mean)"]
+    assert [v["pooling"]["mean_views"] for v in res["report"]["variants"]] == [1.0, 2.0, 3.0, 2.0, 4.0]
+    assert res["report"]["variants"][-1]["match"] == "pose" and res["report"]["variants"][0]["match"] == "pool"
     assert res["report"]["features"]["views"] == {"real": 24, "aligned": 24, "s00_y40_p00": 24,
                                                   "s00_y75_p00": 24}
     md = (out / "report.md").read_text()

@@ -285,3 +285,31 @@ def test_supervised_projection_removes_known_within_class_directions(tmp_path):
     assert P.out_dim == 6
     with pytest.raises(ConfigError, match="no subject has two"):
         Projection.fit(Xtr[:5], labels=np.arange(5).astype(str), supervised="wccn")
+
+
+def test_pose_matched_comparison_by_hand():
+    """Each image's views grouped by the pose they show (the photo's own pose for real and aligned,
+    the target for renders, shapes averaged); each group meets the other image's group of the
+    nearest pose, both ways; the scores are fused by mean or max."""
+    from facesynth.scoring import PoseMatchedFeatures
+
+    rng = np.random.default_rng(5)
+    a0, a1, a2, b0, b1 = rng.normal(size=(5, 4))
+    fs = FeatureSet(np.array(["A", "A", "A", "B", "B"]), np.array(["real", "yaw40_s00", "yaw40_s01", "real", "yaw00_s00"]),
+                    np.stack([a0, a1, a2, b0, b1]).astype(np.float32), np.full(5, ""),
+                    np.array([5.0, 40.0, 40.0, 38.0, 0.0], np.float32))
+
+    def cos(x, y):
+        return float(x @ y / np.linalg.norm(x) / np.linalg.norm(y))
+    a12 = (a1.astype(np.float32).astype(np.float64) + a2.astype(np.float32)) / 2
+    sims = [cos(a0, b1), cos(a12, b0), cos(a0, b1), cos(a12, b0)]  # 5->0, 40->38; 0->5, 38->40
+    for fuse, want in (("mean", np.mean(sims)), ("max", np.max(sims))):
+        pm = PoseMatchedFeatures(fs, ("all",), ["A", "B"], True, fuse)
+        got = pm.score(None, ["A", "A"], ["B", "C"], "cosine")
+        assert got[0] == pytest.approx(want, abs=1e-6) and got[1] == -np.inf
+    assert pm.groups.summary() == {"images": 2, "missing": 0, "fallback": 0, "mean_poses": 2.0}
+    # pooled comparison of the same rows, for contrast
+    from facesynth.scoring import KeyFeatures
+
+    kf = KeyFeatures(fs, ("all",), ["A", "B"], True)
+    assert kf.score(None, ["A"], ["B"], "cosine")[0] == pytest.approx(cos(a0 + a1 + a2, b0 + b1), abs=1e-6)
