@@ -56,6 +56,10 @@ render:
   focal: 3.0               # input focal length K^I as a multiple of the photo's longer side (measured on LFW)
   focal_px: null           # input focal length in pixels; overrides focal
   max_pose_error: 0.2      # bad_pose_fit when the landmark reprojection error exceeds this x inter-ocular
+  frontalize: false        # inputs with |yaw| >= frontalize_min_yaw (the landmarks' pose) also get the frontal view,
+                           # soft symmetry on (pooling frontalized profiles helps frontal-vs-profile matching)
+  frontalize_min_yaw: 40.0
+  min_pose_confidence: 0.0 # unreliable_landmarks for items whose landmarks' pose confidence is below this (0: off)
   refit_visible: true      # refit the pose on the landmarks the nearest baked view sees
   aligned: true            # also write the in-plane aligned view (similarity to a reference layout)
   aligned_size: null       # its side in pixels; null = the output size

@@ -34,6 +34,7 @@ class ItemError(FacesynthError):
     Codes used across stages: ``missing_file``, ``not_a_file`` (a folder, FIFO, device, ...),
     ``symlink_loop``, ``unreadable_file``, ``empty_file``, ``unreadable_image``, ``too_large``
     (bytes or pixels), ``too_small``, ``no_face``, ``no_landmarks``, ``bad_landmarks``,
+    ``unreliable_landmarks`` (landmarks that cannot be trusted for the face's pose),
     ``bad_pose_fit``, ``unsafe_output_path``, ``worker_crashed``, ``out_of_memory``, ``error``
     (unexpected exception).
     """

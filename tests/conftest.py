@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -10,7 +11,17 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("FACESYNTH_SHARED", ROOT.parent / "shared"))
 FACES = SHARED / "faces"
-SFM_MIRROR = SHARED / "models-src" / "sfm"
+MODELS_MIRROR = SHARED / "models-src"  # mirror root: sfm/ and mediapipe/
+SFM_MIRROR = MODELS_MIRROR / "sfm"
+FACEMESH_FILE = MODELS_MIRROR / "mediapipe" / "face_landmark.tflite"
+
+
+def pytest_configure(config):
+    """Every test (and the CLI processes tests start) reads model files from the ../shared mirror
+    into a private cache, never from the internet, unless the caller chose otherwise."""
+    if MODELS_MIRROR.is_dir():
+        os.environ.setdefault("FACESYNTH_MIRROR", str(MODELS_MIRROR))
+    os.environ.setdefault("FACESYNTH_CACHE", tempfile.mkdtemp(prefix="facesynth-test-cache-"))
 
 
 def need(path: Path, what: str) -> Path:
@@ -33,6 +44,12 @@ def gt_dir() -> Path:
 @pytest.fixture
 def umist_dir() -> Path:
     return need(FACES / "umist", "UMIST pose sweeps")
+
+
+@pytest.fixture
+def facemesh_mirror() -> Path:
+    """Skip unless the FaceMesh model is in the ../shared mirror (the pose model needs it)."""
+    return need(FACEMESH_FILE, "MediaPipe FaceMesh mirror")
 
 
 @pytest.fixture

@@ -286,21 +286,24 @@ class PoseFitter:
         self.fixed_landmarks = {s: v[0].landmarks3d[np.isfinite(v[0].landmarks3d).all(1)] for s, v in views.items()}
 
     def frontal(self, landmarks: np.ndarray, shape: int, K: np.ndarray, refine: bool = True,
-                scale: float | None = None) -> Camera:
-        """PnP from scratch on the landmarks the shape's frontal-most view sees (no checks);
-        `refine=False`: the SQPnP solution without LM refinement."""
+                scale: float | None = None, shown: np.ndarray | None = None) -> Camera:
+        """PnP from scratch on the landmarks the shape's frontal-most view sees (and the photo
+        shows, `shown`; see `fit_visible`; no checks); `refine=False`: the SQPnP solution
+        without LM refinement."""
         t = self.views[shape][0]
-        return estimate_camera(landmarks, t.landmarks3d, K, visible=t.landmarks_visible, refine=refine,
-                               kernel=self.kernel, scale=scale)
+        return estimate_camera(landmarks, t.landmarks3d, K, visible=fit_visible(t.landmarks_visible, shown),
+                               refine=refine, kernel=self.kernel, scale=scale)
 
     def fit(self, landmarks: np.ndarray, shape: int, K: np.ndarray, guess: Camera | None = None,
-            scale: float | None = None) -> Camera:
+            scale: float | None = None, shown: np.ndarray | None = None) -> Camera:
         """Input camera for `shape`.
 
         From scratch: PnP on the landmarks its frontal-most view sees, then (refit_visible) LM
         again on those seen by its view nearest the estimated pose. From a `guess` (the fit of
         another shape to the same landmarks): one LM refinement on the landmarks seen by the
         view nearest the guessed pose. `scale`: `landmark_scale(landmarks)` when at hand.
+        `shown`: bool (68,) the points the photo shows (the landmarks stage's visibility; None:
+        all), intersected with each view's (`fit_visible`).
         Raises ItemError ``bad_pose_fit`` (`max_error`).
         """
         tabs = self.views[shape]
@@ -312,13 +315,27 @@ class PoseFitter:
 
         if guess is not None:
             near = nearest(guess)
-            cam = estimate_camera(landmarks, near.landmarks3d, K, visible=near.landmarks_visible, guess=guess,
-                                  kernel=self.kernel, scale=scale)
+            cam = estimate_camera(landmarks, near.landmarks3d, K, visible=fit_visible(near.landmarks_visible, shown),
+                                  guess=guess, kernel=self.kernel, scale=scale)
         else:
-            cam = self.frontal(landmarks, shape, K, scale=scale)
+            cam = self.frontal(landmarks, shape, K, scale=scale, shown=shown)
             near = nearest(cam)
             if not np.array_equal(near.landmarks_visible, tabs[0].landmarks_visible):
-                cam = estimate_camera(landmarks, near.landmarks3d, K, visible=near.landmarks_visible,
+                cam = estimate_camera(landmarks, near.landmarks3d, K, visible=fit_visible(near.landmarks_visible, shown),
                                       kernel=self.kernel, guess=cam, scale=scale)
         check_camera(cam, self.fixed_landmarks[shape], self.max_error)
         return cam
+
+
+MIN_FIT_POINTS = 6  # fewer shown points than this: the view's visibility alone
+
+
+def fit_visible(view_visible: np.ndarray, shown: np.ndarray | None) -> np.ndarray:
+    """The points a PnP may use: seen in the baked view and, when known, shown by the photo
+    (`shown`, the landmarks stage's per-point visibility: the far side of a turned face is not
+    fitted). With fewer than `MIN_FIT_POINTS` in both, the view's alone."""
+    vis = np.asarray(view_visible, bool)
+    if shown is None:
+        return vis
+    both = vis & np.asarray(shown, bool)
+    return both if both.sum() >= MIN_FIT_POINTS else vis

@@ -14,28 +14,32 @@ import numpy as np
 from .. import ibug
 from ..errors import ConfigError, ItemError
 from ..io import atomic_write_bytes
-from ..landmarks import open_landmarks
+from ..landmarks.store import open_landmarks  # the submodule: landmarks imports render.camera
 from ..manifest import Item
 from ..pts import read_points
+from .input_pose import InputPose
 
 
 class LandmarkIndex:
-    """Landmarks of a job's items, shared by all workers through two memory-mapped ``.npy``
-    files (sorted 64-bit key hashes and the matching (68, 2) points), so a worker holds neither
-    the whole landmark store nor a Python dict of millions of keys; why an item has none is in
-    a third file, read by a worker only when it meets such an item.
+    """Landmarks of a job's items, shared by all workers through three memory-mapped ``.npy``
+    files (sorted 64-bit key hashes, the matching (68, 2) points and pose rows: yaw, pitch,
+    roll, confidence, then the 68 points' visibility), so a worker holds neither the whole
+    landmark store nor a Python dict of millions of keys; why an item has none is in a fourth
+    file, read by a worker only when it meets such an item.
 
     Built once in the main process (`build`) from `facesynth.landmarks.open_landmarks`, in the
     runner's scratch folder of that process: concurrent jobs on one output folder (the tasks of
     an array) each have their own.
     """
 
-    def __init__(self, hashes_path: Path, points_path: Path, missing_path: Path):
+    def __init__(self, hashes_path: Path, points_path: Path, missing_path: Path, pose_path: Path | None = None):
         self.hashes_path = Path(hashes_path)
         self.points_path = Path(points_path)
         self.missing_path = Path(missing_path)
+        self.pose_path = None if pose_path is None else Path(pose_path)
         self._hashes = None
         self._points = None
+        self._pose = None
         self._missing: dict | None = None
 
     @staticmethod
@@ -48,12 +52,14 @@ class LandmarkIndex:
             store = open_landmarks(landmarks_path)
         except FileNotFoundError as e:
             raise ConfigError(f"io.landmarks: {e}") from None
-        hashes, points, missing = [], [], {}
+        hashes, points, poses, missing = [], [], [], {}
         for it in items:
-            p = store.get(it.key)
+            key = it.key
+            p = store.get(key)
             if p is None:
                 faces = store.faces(it.key)
-                p = store.get(faces[0]) if faces else None
+                key = faces[0] if faces else key
+                p = store.get(key) if faces else None
             if p is None:
                 fail = store.failure(it.key)
                 # (code, why, whether the landmarks run tried the item and failed)
@@ -67,30 +73,44 @@ class LandmarkIndex:
                 continue
             hashes.append(cls.key_hash(it.key))
             points.append(np.asarray(p, np.float32).reshape(ibug.N_LANDMARKS, 2))
+            poses.append(_pose_row(store.record(key)))
         h = np.asarray(hashes, np.uint64)
         order = np.argsort(h, kind="stable")
         pts = np.stack(points)[order] if points else np.zeros((0, ibug.N_LANDMARKS, 2), np.float32)
+        pose_rows = np.stack(poses)[order] if poses else np.zeros((0, POSE_ROW), np.float32)
         folder = Path(folder)
-        hp, pp, mp = (folder / f"render-landmarks.{n}" for n in ("keys.npy", "points.npy", "missing.json"))
-        for path, arr in ((hp, h[order]), (pp, pts)):
+        hp, pp, qp, mp = (folder / f"render-landmarks.{n}" for n in ("keys.npy", "points.npy", "pose.npy", "missing.json"))
+        for path, arr in ((hp, h[order]), (pp, pts), (qp, pose_rows)):
             buf = _io.BytesIO()
             np.save(buf, np.ascontiguousarray(arr))
             atomic_write_bytes(path, buf.getvalue(), fsync=False)
         atomic_write_bytes(mp, json.dumps(missing).encode(), fsync=False)
-        return cls(hp, pp, mp)
+        return cls(hp, pp, mp, qp)
 
-    def get(self, key: str) -> np.ndarray | None:
-        """float32 (68, 2) or None."""
+    def _row(self, key: str) -> int | None:
         if self._hashes is None:
             self._hashes = np.load(self.hashes_path, mmap_mode="r")
             self._points = np.load(self.points_path, mmap_mode="r")
+            if self.pose_path is not None and self.pose_path.is_file():
+                self._pose = np.load(self.pose_path, mmap_mode="r")
         if not len(self._hashes):
             return None
         h = np.uint64(self.key_hash(key))
         i = int(np.searchsorted(self._hashes, h))
-        if i < len(self._hashes) and self._hashes[i] == h:
-            return np.array(self._points[i], np.float32)
-        return None
+        return i if i < len(self._hashes) and self._hashes[i] == h else None
+
+    def get(self, key: str) -> np.ndarray | None:
+        """float32 (68, 2) or None."""
+        i = self._row(key)
+        return None if i is None else np.array(self._points[i], np.float32)
+
+    def pose(self, key: str) -> InputPose | None:
+        """The landmarks stage's pose of `key` (None: not recorded)."""
+        i = self._row(key)
+        if i is None or self._pose is None:
+            return None
+        row = np.asarray(self._pose[i], np.float32)
+        return InputPose(*(float(v) for v in row[:4]), visible=row[4:] > 0.5)
 
     def missing(self, key: str) -> tuple[str, str] | None:
         """(code, why) of an item without landmarks, or None."""
@@ -107,11 +127,26 @@ class LandmarkIndex:
 
     def __getstate__(self):
         d = dict(self.__dict__)
-        d["_hashes"] = d["_points"] = d["_missing"] = None  # workers read the files themselves
+        d["_hashes"] = d["_points"] = d["_pose"] = d["_missing"] = None  # workers read the files themselves
         return d
 
 
 MIN_LANDMARK_SPREAD = 2.0  # pixels: 68 points closer together than this in x or y are no face
+POSE_ROW = 4 + ibug.N_LANDMARKS  # yaw, pitch, roll, confidence, 68 visibility flags
+
+
+def _pose_row(record: dict | None) -> np.ndarray:
+    """float32 (POSE_ROW,): yaw, pitch, roll, confidence (NaN: unknown), then visible (0/1)."""
+    row = np.full(POSE_ROW, np.nan, np.float32)
+    row[4:] = 1.0
+    if record:
+        if record.get("pose") is not None:
+            row[:3] = record["pose"]
+        if record.get("pose_confidence") is not None:
+            row[3] = record["pose_confidence"]
+        if record.get("visible") is not None:
+            row[4:] = np.asarray(record["visible"], np.float32)
+    return row
 
 
 def item_landmarks(item: Item, index: LandmarkIndex | None) -> np.ndarray:

@@ -18,6 +18,7 @@ from .. import ibug
 from ..errors import ConfigError, ItemError
 from ..tables import LookupTable, load_index
 from . import camera
+from . import input_pose as ip
 from .aligned import align_inplane
 from .camera import Camera
 from .destreak import DestreakParams
@@ -67,7 +68,8 @@ class Renderer:
         sym_contexts = settings.symmetry
         for t in tables:
             if isinstance(t, LookupTable):
-                sym = sym_contexts and abs(t.yaw) <= settings.symmetry_max_yaw + 1e-6
+                sym = (sym_contexts and abs(t.yaw) <= settings.symmetry_max_yaw + 1e-6) or \
+                    (settings.frontalize and _is_frontal((t.yaw, t.pitch, t.roll)))
                 t = prepare_table(t, contexts=(settings.context,), symmetry=sym, eye_feather=settings.eye_feather,
                                   grazing=settings.destreak and settings.context == "head+background")
             self.tables.setdefault(pose_key(t.yaw, t.pitch, t.roll), {})[t.shape_index] = t
@@ -104,7 +106,10 @@ class Renderer:
         if self.fixed_targets is not None:
             return list(self.fixed_targets)
         yaws = near_view_targets(abs_yaw, [p[0] for p in self.poses], self.settings.near_view)
-        return [p for p in self.poses if any(abs(p[0] - y) < 0.51 for y in yaws)]
+        out = [p for p in self.poses if any(abs(p[0] - y) < 0.51 for y in yaws)]
+        if self.settings.frontalize:
+            out = ip.frontalize_targets(abs_yaw, out, self.poses, self.settings.frontalize_min_yaw)
+        return out
 
     def source(self, image: np.ndarray) -> Source:
         """The input prepared for sampling with the configured fill."""
@@ -115,19 +120,23 @@ class Renderer:
 
     # ----------------------------------------------------------------- one item
 
-    def render(self, image: np.ndarray, landmarks: np.ndarray, key: str = "") -> ItemRender:
+    def render(self, image: np.ndarray, landmarks: np.ndarray, key: str = "",
+               input_pose: ip.InputPose | None = None) -> ItemRender:
         """Render one image.
 
         Args:
             image: uint8 (H, W, 3) BGR. landmarks: float (68, 2) pixels. key: item key (seeds
-                the random shape choice).
+                the random shape choice). input_pose: the landmarks stage's pose of the face (the
+                points it shows alone are fitted, its yaw picks the side; ``frontalize`` and
+                ``min_pose_confidence`` read it).
         Returns:
             ItemRender with the target views (and the aligned view when enabled), finished to
             the output size.
         Raises:
-            ItemError ``bad_landmarks`` / ``bad_pose_fit``.
+            ItemError ``bad_landmarks`` / ``bad_pose_fit`` / ``unreliable_landmarks``.
         """
         s = self.settings
+        ip.check_confidence(input_pose, s.min_pose_confidence)
         lm = np.asarray(landmarks, np.float32)
         if lm.shape != (ibug.N_LANDMARKS, 2) or not np.isfinite(lm[ibug.INNER_FACE]).all():
             raise ItemError("bad_landmarks", f"expected 68 finite (x, y) landmarks, got shape {lm.shape}")
@@ -138,22 +147,28 @@ class Renderer:
         # refines it only when its |yaw| is near a near_view rule's bound, so the targets are
         # chosen on the refined yaw (SQPnP and LM differ by < 2 deg on 99 % of LFW, 5 at most)
         scale = camera.landmark_scale(lm)  # each fit below normalizes its error by it
-        cam0 = self.fitter.frontal(lm, first_shape, K, refine=False, scale=scale)
+        shown = None if input_pose is None else input_pose.visible
+        cam0 = self.fitter.frontal(lm, first_shape, K, refine=False, scale=scale, shown=shown)
         if self.fixed_targets is None and any(abs(abs(cam0.yaw) - float(r["max_yaw"])) < NEAR_VIEW_MARGIN
                                               for r in s.near_view):
-            cam0 = self.fitter.frontal(lm, first_shape, K, scale=scale)
-        flipped = s.flip == "auto" and should_flip(cam0.yaw, self.baked_side)
+            cam0 = self.fitter.frontal(lm, first_shape, K, scale=scale, shown=shown)
+        side = ip.side_yaw(cam0.yaw, input_pose)
+        flipped = s.flip == "auto" and should_flip(side, self.baked_side)
         if flipped:
             image, lm = flip_input(image, lm)
+            input_pose = input_pose.flipped() if input_pose is not None else None
+            shown = None if input_pose is None else input_pose.visible
             scale = camera.landmark_scale(lm)
             guess = camera.mirrored(cam0)  # a close start for each shape's LM fit
         else:
             guess = cam0
+        if side * cam0.yaw < 0:  # the PnP turned the face the other way than the pose model: restart
+            guess = self.fitter.frontal(lm, first_shape, K, refine=False, scale=scale, shown=shown)
         cams = {}
 
         def camera_for(shape: int) -> Camera:
             if shape not in cams:
-                cams[shape] = self.fitter.fit(lm, shape, K, guess=guess, scale=scale)
+                cams[shape] = self.fitter.fit(lm, shape, K, guess=guess, scale=scale, shown=shown)
             return cams[shape]
 
         src = self.source(image)
@@ -167,7 +182,12 @@ class Renderer:
             for shape in choose_shapes(key, pname, sorted(by_shape), s.shapes, s.seed):
                 cam = camera_for(shape)
                 table = by_shape[shape]
-                use_sym = sym_params if (table.symmetry is not None and abs(pose[0]) <= s.symmetry_max_yaw + 1e-6) else None
+                if table.symmetry is not None and s.frontalize and _is_frontal(pose):
+                    use_sym = s.symmetry_params  # frontalized: soft symmetry even when render.symmetry is off
+                elif table.symmetry is not None and abs(pose[0]) <= s.symmetry_max_yaw + 1e-6:
+                    use_sym = sym_params
+                else:
+                    use_sym = None
                 img = render_view(src, cam.P, table, s.context, s.interpolation, s.background,
                                   symmetry=use_sym, cam_center=cam.center, destreak_params=streak, kernel=s.kernel)
                 # the table's landmarks are where this view shows them, whatever the photo
@@ -190,6 +210,10 @@ class Renderer:
     def _table_side(self) -> int:
         t = next(iter(next(iter(self.tables.values())).values()))
         return int(t.size[0])
+
+
+def _is_frontal(pose: tuple) -> bool:
+    return max(abs(a) for a in pose) < 0.51
 
 
 def check_tables(folder: str | os.PathLike, settings: RenderSettings) -> None:

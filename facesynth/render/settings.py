@@ -141,6 +141,13 @@ SCHEMA = {
         "max_pose_error": Field(DEFAULT_MAX_ERROR, float, "fail an item as bad_pose_fit when the mean "
                                 "landmark reprojection error exceeds this fraction of the inter-ocular distance",
                                 check=_pos),
+        "frontalize": Field(False, bool, "inputs with |yaw| >= frontalize_min_yaw (from the landmarks' pose) also "
+                            "get the frontal view (yaw 0, soft symmetry on), e.g. to pool frontalized profiles"),
+        "frontalize_min_yaw": Field(40.0, float, "frontalize: smallest input |yaw| (degrees) frontalized",
+                                    check=lambda v: None if 0 <= v <= 90 else "expected 0..90"),
+        "min_pose_confidence": Field(0.0, float, "fail items as unreliable_landmarks whose landmarks' recorded pose "
+                                     "confidence is below this (0..1; 0: render all)",
+                                     check=lambda v: None if 0 <= v <= 1 else "expected 0..1"),
         "refit_visible": Field(True, bool, "refit the pose with the landmarks visible in the baked view nearest "
                                "the first estimate (drops far-side points of turned faces)"),
         "aligned": Field(True, bool, "also write the in-plane aligned view (similarity transform to a reference "

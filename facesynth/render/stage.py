@@ -59,8 +59,9 @@ class RenderStage(Stage):
         s = self.settings
         photo = imageio.read_image_scaled(item.path, self.limits)
         lm = item_landmarks(item, self.landmark_index)
-        # a photo decoded reduced (image.max_decode_pixels): its landmarks too
-        r = self.renderer.render(photo.image, photo.to_decoded(lm) if photo.reduced else lm, item.key)
+        pose = self.landmark_index.pose(item.key) if item.landmarks is None and self.landmark_index else None
+        # a photo decoded reduced (image.max_decode_pixels): its landmarks too (the pose holds)
+        r = self.renderer.render(photo.image, photo.to_decoded(lm) if photo.reduced else lm, item.key, pose)
         ext = s.format
         blobs = {f"{v.view}.{ext}": imageio.encode_image(v.image, ext, s.quality) for v in r.views}
         c = r.camera

@@ -1,0 +1,137 @@
+"""Which 68 points to write for a face, with what pose and confidence — or an
+``unreliable_landmarks`` failure with the reason (`decide`).
+
+Pose: FaceMesh's (`pose.mesh_pose`) while it is in its range (below `MESH_RANGE` degrees of yaw,
+where it reads renders of known pose to within a few degrees); beyond, FaceMesh under-turns
+(it reads 75-degree views as ~45), so the yaw comes from the image-based prior (`prior`), pitch
+and roll from FaceMesh.
+
+Points (``predictor: auto``): dlib's below ``landmarks.frontal_max_yaw``; beyond, FaceMesh's
+points when the pose is FaceMesh's own, else the reference face seen at the fused pose placed by
+FaceMesh's visible points (`pose.fitted_points`). Far-side jaw contour points lie on the
+silhouette (the 2D iBUG convention).
+
+Fails as ``unreliable_landmarks`` when: the points written would be dlib's frontal-shaped
+layout but the pose model reads the face turned further than that layout by more than
+``landmarks.max_pose_disagreement`` (``predictor: dlib``); FaceMesh finds no face layout (score below
+`MESH_MIN_SCORE`) on a face that needs its points; the large-pose layout does not fit
+FaceMesh's visible points; or the confidence is below ``landmarks.min_confidence``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import ItemError
+from . import pose as P
+from .facemesh import MeshFit
+from .schema import LandmarksSettings
+
+MESH_MIN_SCORE = 0.5    # FaceMesh's face-presence probability below which its layout is not on a face
+MESH_RANGE = 45.0       # |yaw| below which FaceMesh's own pose is used
+PRIOR_MARGIN = 15.0     # ... unless the prior reads the face this much further turned
+MAX_FIT_RESIDUAL = 0.12  # large-pose layout vs FaceMesh's visible points, RMS / face size
+
+
+@dataclass
+class Evidence:
+    """What is known of one face: dlib's points, FaceMesh's fit and the prior's yaw (None
+    without a pose model), the image size (width, height) and the detector's label."""
+
+    dlib_points: np.ndarray
+    image_size: tuple[int, int]
+    detector: str = ""
+    mesh: MeshFit | None = None
+    prior_yaw: float | None = None
+
+
+@dataclass
+class Decision:
+    points: np.ndarray          # float32 (68, 2)
+    pose: P.Pose | None
+    predictor: str              # dlib | facemesh
+    visible: np.ndarray         # bool (68,)
+
+
+class UnreliableLandmarks(ItemError):
+    """``unreliable_landmarks``; `pose` is the pose model's estimate (or None), for benches."""
+
+    def __init__(self, message: str, pose: P.Pose | None = None):
+        super().__init__("unreliable_landmarks", message)
+        self.pose = pose
+
+    def __reduce__(self):
+        return type(self), (self.message, self.pose)
+
+
+def unreliable(message: str, pose: P.Pose | None = None) -> UnreliableLandmarks:
+    return UnreliableLandmarks(message, pose)
+
+
+def fused_pose(mesh: MeshFit, mesh68: np.ndarray, prior_yaw: float | None) -> P.Pose:
+    """The face's pose from FaceMesh and the prior, with its confidence (0..1): FaceMesh's
+    face score, lowered as FaceMesh's and the prior's yaw disagree beyond what FaceMesh's
+    under-turning explains."""
+    mpose, _ = P.mesh_pose(mesh68)
+    if prior_yaw is None:
+        mpose.confidence = mesh.score
+        return mpose
+    in_range = abs(mpose.yaw) < MESH_RANGE and abs(prior_yaw) < MESH_RANGE + PRIOR_MARGIN
+    if in_range:
+        gap = P.yaw_distance(mpose.yaw, prior_yaw)
+        mpose.confidence = mesh.score * _agreement(gap)
+        return mpose
+    # beyond FaceMesh's range: it can only under-read, and must turn the same way
+    same_side = mpose.yaw * prior_yaw > 0 or abs(mpose.yaw) < 10
+    gap = max(0.0, abs(mpose.yaw) - abs(prior_yaw)) if same_side else abs(mpose.yaw) + abs(prior_yaw)
+    return P.Pose(prior_yaw, mpose.pitch, mpose.roll, mesh.score * _agreement(gap), "prior")
+
+
+def _agreement(gap: float, scale: float = 30.0) -> float:
+    return float(max(0.0, 1.0 - gap / scale) ** 0.5)
+
+
+def decide(ev: Evidence, rules: LandmarksSettings) -> Decision:
+    """The points, pose and visibility to write for one face (see the module docstring).
+    Raises ItemError ``unreliable_landmarks``."""
+    dlib_pose = P.points_pose_or_none(ev.dlib_points, ev.image_size)
+    if rules.pose_model == "none" or ev.mesh is None:
+        vis = P.visible_landmarks(*dlib_pose.angles) if dlib_pose else np.ones(68, bool)
+        return Decision(ev.dlib_points, dlib_pose, "dlib", vis)
+    mesh68 = ev.mesh.ibug()
+    pose = fused_pose(ev.mesh, mesh68, ev.prior_yaw)
+    where = f"pose model: yaw {pose.yaw:.0f} deg, confidence {pose.confidence:.2f}; detector {ev.detector}"
+    dlib_yaw = dlib_pose.yaw if dlib_pose else math.nan
+    use_dlib = rules.predictor == "dlib" or (rules.predictor == "auto" and abs(pose.yaw) < rules.frontal_max_yaw)
+    if use_dlib:
+        gap = P.yaw_distance(dlib_yaw, pose.yaw) if dlib_pose else math.inf
+        if gap > rules.max_pose_disagreement:
+            raise unreliable(f"dlib's frontal-shaped 68 points read yaw {dlib_yaw:.0f} deg but the face is turned "
+                             f"further ({where}); landmarks.predictor=auto writes FaceMesh's points for such faces",
+                             pose)
+        _check_confidence(pose, rules, where)
+        return Decision(ev.dlib_points, pose, "dlib", P.visible_landmarks(*pose.angles))
+    if ev.mesh.score < MESH_MIN_SCORE:
+        raise unreliable(f"FaceMesh finds no face layout here (score {ev.mesh.score:.2f}), so no 68 points can be "
+                         f"placed for a face turned this far ({where})", pose)
+    _check_confidence(pose, rules, where)
+    vis = P.visible_landmarks(*pose.angles)
+    if pose.source == "facemesh":
+        points = mesh68[:, :2].astype(np.float32)
+        far = P.far_jaw(pose)
+        points[far] = P.to_silhouette(points, far, side=1.0 if pose.yaw > 0 else -1.0)
+        return Decision(points, pose, "facemesh", vis)
+    points, residual = P.fitted_points(mesh68[:, :2], vis, pose, ev.image_size)
+    if residual > MAX_FIT_RESIDUAL:
+        raise unreliable(f"FaceMesh's visible points do not fit a face at yaw {pose.yaw:.0f} deg (residual "
+                         f"{residual:.2f} x face size; {where})")
+    return Decision(points, pose, "facemesh", vis)
+
+
+def _check_confidence(pose: P.Pose, rules: LandmarksSettings, where: str) -> None:
+    if pose.confidence < rules.min_confidence:
+        raise unreliable(f"pose confidence {pose.confidence:.2f} is below landmarks.min_confidence = "
+                         f"{rules.min_confidence} ({where})", pose)

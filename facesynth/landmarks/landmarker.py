@@ -1,0 +1,188 @@
+"""`FaceLandmarker`: the detector chain, then per face the 68 points, pose and confidence.
+
+Per face found (see `gate.decide` for the rules):
+1. dlib's 68-point predictor (fast, accurate on near-frontal faces);
+2. with ``pose_model: facemesh``: MediaPipe FaceMesh's 468 points with depth (`facemesh`) and
+   their pose (`pose.mesh_pose`), plus an image-based yaw prior (`prior`) that still reads
+   profiles FaceMesh cannot (it under-turns beyond ~60 degrees);
+3. `gate.decide` keeps dlib's points for near-frontal faces and writes FaceMesh's points fitted
+   to the pose beyond, or fails the face as ``unreliable_landmarks`` with the reason.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .. import pts
+from ..errors import ConfigError, ItemError
+from . import gate, pose as pose_mod
+from .detectors import DetectorSpec, box_of_points, detect_faces, parse_chain, select_faces
+from .models import Models, predict_landmarks
+from .schema import N_POINTS, SELECT, LandmarksSettings
+
+
+@dataclass
+class FaceLandmarks:
+    """Landmarks of one face.
+
+    Attributes:
+        points: float32 (68, 2), 0-based (x, y) pixels.
+        box: float32 (4,) x, y, w, h the predictor started from (file: the points' extent).
+        score: detector score or NaN.
+        detector: label of the chain step that found the face.
+        face_index: rank by box area among the faces that step found (0 = largest).
+        n_faces: how many usable faces that step found.
+        pose: `pose.Pose` (yaw, pitch, roll degrees, confidence, source) or None.
+        predictor: which points were written: ``dlib``, ``facemesh`` (FaceMesh's points fitted
+            to the pose), ``file``.
+        visible: bool (68,) the points that side of the face shows (jaw contour: always).
+    """
+
+    points: np.ndarray
+    box: np.ndarray
+    score: float
+    detector: str
+    face_index: int = 0
+    n_faces: int = 1
+    pose: pose_mod.Pose | None = None
+    predictor: str = "dlib"
+    visible: np.ndarray = field(default_factory=lambda: np.ones(N_POINTS, bool))
+
+
+class FaceLandmarker:
+    """The detector chain + face selection + predictors + pose for single images.
+
+    Args:
+        chain: detector steps tried in order until one finds a usable face.
+        select: ``largest`` | ``center`` | ``all``.
+        min_face_size: boxes narrower than this (pixels) are ignored.
+        min_image_size: images with a shorter side below this fail as ``too_small``.
+        box_scale, center_box_size: see `detect_faces`.
+        file_format, file_base: how ``file`` reads per-item landmark files (`facesynth.pts`).
+        models: shared `Models` (default: a new lazy set).
+        rules: the ``landmarks`` settings the gate reads (predictor, pose model, thresholds;
+            default: the schema's).
+    """
+
+    def __init__(self, chain: list[DetectorSpec], select: str = "largest", min_face_size: int = 20,
+                 min_image_size: int = 32, box_scale: float = 1.0, center_box_size: float = 0.4,
+                 file_format: str = "auto", file_base: int | str = "auto", models: Models | None = None,
+                 rules: LandmarksSettings | None = None):
+        if select not in SELECT:
+            raise ConfigError(f"landmarks.select: {select!r} is not one of {', '.join(SELECT)}")
+        self.chain = chain
+        self.select = select
+        self.min_face_size = min_face_size
+        self.min_image_size = min_image_size
+        self.box_scale = box_scale
+        self.center_box_size = center_box_size
+        self.file_format = file_format
+        self.file_base = file_base
+        self.models = models or Models()
+        self.rules = rules or LandmarksSettings()
+
+    @classmethod
+    def from_config(cls, section, models: Models | None = None) -> FaceLandmarker:
+        """From a ``landmarks`` section: `LandmarksSettings` or a mapping (missing keys take the
+        schema's defaults, unknown keys are refused)."""
+        s = section if isinstance(section, LandmarksSettings) else LandmarksSettings.from_config(section)
+        return cls(parse_chain(s), s.select, s.min_face_size, s.min_image_size, s.box_scale,
+                   s.center_box_size, s.file_format, s.file_base, models, s)
+
+    @property
+    def needs_pixels(self) -> bool:
+        """False when the chain is only ``file`` (image size from the header suffices)."""
+        return any(s.name != "file" for s in self.chain)
+
+    def load_models(self) -> None:
+        """Load every model the chain and rules use now (a worker does this before its first item)."""
+        if any(s.name != "file" for s in self.chain):
+            self.models.predictor
+            if self.rules.pose_model == "facemesh":
+                self.models.facemesh
+
+    def find(self, rgb: np.ndarray | None, image_size: tuple[int, int] | None = None,
+             box: tuple[float, float, float, float] | None = None,
+             landmarks_file: str | os.PathLike | None = None) -> list[FaceLandmarks]:
+        """Run the chain on one image.
+
+        Args:
+            rgb: uint8 RGB (H, W, 3) (or gray (H, W)); may be None when only ``file`` runs.
+            image_size: (width, height) when `rgb` is None.
+            box: the manifest face box (x, y, w, h), for ``boxes``.
+            landmarks_file: the manifest landmark file, for ``file``.
+        Returns:
+            One entry (largest/center) or one per face (all).
+        Raises:
+            ItemError ``too_small``, ``no_face`` (detectors found nothing), ``no_landmarks``
+            (``file`` only, and the item has no landmark file), ``missing_file`` /
+            ``bad_landmarks`` (the landmark file is missing or malformed),
+            ``unreliable_landmarks`` (`gate.decide`; with select=all only when every face is).
+        """
+        if rgb is not None:
+            image_size = (rgb.shape[1], rgb.shape[0])
+        if image_size is None:
+            raise ValueError("find: give rgb or image_size")
+        if min(image_size) < self.min_image_size:
+            raise ItemError("too_small", f"image is {image_size[0]}x{image_size[1]} pixels, below "
+                            f"landmarks.min_image_size = {self.min_image_size}")
+        tried, small = [], 0
+        for spec in self.chain:
+            tried.append(spec.label)
+            if spec.name == "file":
+                if landmarks_file is None:
+                    continue
+                p = pts.read_points(landmarks_file, base=self.file_base, fmt=self.file_format, n_points=N_POINTS)
+                return [self._from_file(p, image_size, spec.label)]
+            if rgb is None:
+                raise ValueError(f"find: detector {spec.name} needs the image pixels")
+            faces = detect_faces(rgb, spec, self.models, box, self.box_scale, self.center_box_size)
+            usable = [f for f in faces if f.box[2] >= self.min_face_size]
+            small += len(faces) - len(usable)
+            chosen = select_faces(usable, image_size, self.select)
+            if chosen:
+                ranked = select_faces(usable, image_size, "all")
+                out, errors = [], []
+                for f in chosen:
+                    try:
+                        out.append(self._landmarks(rgb, f, next(i for i, g in enumerate(ranked) if g is f),
+                                                   len(usable)))
+                    except ItemError as e:
+                        errors.append(e)
+                if not out:
+                    raise errors[0]
+                return out
+        if small:
+            raise ItemError("too_small", f"only faces narrower than landmarks.min_face_size = "
+                            f"{self.min_face_size} px found (detectors tried: {', '.join(tried)})")
+        if all(s.name == "file" for s in self.chain):
+            raise ItemError("no_landmarks", "the manifest has no landmarks file for this item")
+        raise ItemError("no_face", f"no face found (detectors tried: {', '.join(tried)})")
+
+    def _landmarks(self, rgb: np.ndarray, face, face_index: int, n_faces: int) -> FaceLandmarks:
+        dlib_points = predict_landmarks(rgb, face.box, self.models.predictor)
+        evidence = gate.Evidence(dlib_points=dlib_points, image_size=(rgb.shape[1], rgb.shape[0]),
+                                 detector=face.detector)
+        if self.rules.pose_model == "facemesh":
+            evidence.mesh = self.models.facemesh.fit(rgb, face.box)
+            evidence.prior_yaw = self.models.pose_prior.yaw(rgb, face.box)
+        d = gate.decide(evidence, self.rules)
+        return FaceLandmarks(d.points, face.box, face.score, face.detector, face_index, n_faces, d.pose,
+                             d.predictor, d.visible)
+
+    def _from_file(self, points: np.ndarray, image_size: tuple[int, int], label: str) -> FaceLandmarks:
+        p = pose_mod.points_pose_or_none(points, image_size)
+        vis = pose_mod.visible_landmarks(*p.angles) if p is not None else np.ones(N_POINTS, bool)
+        return FaceLandmarks(points, box_of_points(points), math.nan, label, pose=p, predictor="file", visible=vis)
+
+
+def nme(points: np.ndarray, truth: np.ndarray) -> float:
+    """Mean point-to-point error of (68, 2) `points` over the outer-eye-corner distance of `truth`."""
+    from .schema import OUTER_EYE_CORNERS
+
+    iod = float(np.linalg.norm(truth[OUTER_EYE_CORNERS[0]] - truth[OUTER_EYE_CORNERS[1]]))
+    return float(np.mean(np.linalg.norm(points.astype(np.float64) - truth, axis=1)) / iod)

@@ -1,0 +1,223 @@
+#!/usr/bin/env python
+"""Large-pose bench of `facesynth landmarks` (+ `render`'s input pose): does the pose hold
+from frontal to full profile, and is every face either rendered with a sensible pose or failed
+with a reason?
+
+1. UMIST (20 people x 19 images, profile -> frontal). Sweep order: the file order (01 = the
+   profile end) — except subjects 6, 18 and 20, whose captures turn back to profile on the same
+   side halfway: for them the order of the spectral seriation of image similarity (pixels only,
+   no pose estimate), listed in SWEEP_ORDER. Subject 7 turns past frontal to ~30 deg on the other
+   side: monotonicity is measured on the signed yaw for every subject (for a one-sided sweep
+   that is |yaw|). Prints per person: Spearman rho of the landmarks' yaw along the sweep, the
+   profile end's and the frontal end's |yaw|, failures (code), and the largest jump between
+   consecutive rendered images of the yaw `render` fits (its PnP camera).
+2. Renders as ground truth: LFW View 1 DevTest photos rendered by facesynth to 40/55/75 deg
+   (and mirrored, -40/-55/-75), fed back to the landmarks chain: median |yaw error| per target,
+   failures.
+3. Contact sheets (--sheets DIR): UMIST sweeps with the written points, and rendered views of
+   UMIST profiles (near_view and frontalize).
+
+    FACESYNTH_MIRROR=../shared/models-src python scripts/bench_pose.py [--tables T] [--n-lfw 100]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import tempfile
+from collections import Counter
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+from facesynth import imageio  # noqa: E402
+from facesynth import landmarks as L  # noqa: E402
+from facesynth import render as R  # noqa: E402
+from facesynth.errors import ItemError  # noqa: E402
+from facesynth.render.input_pose import InputPose  # noqa: E402
+
+# seriation orders (file numbers) of the subjects whose capture turns back halfway (see above)
+SWEEP_ORDER = {
+    6: [1, 16, 17, 15, 18, 19, 2, 14, 3, 4, 5, 13, 6, 8, 12, 7, 10, 11, 9],
+    18: [17, 15, 18, 16, 2, 1, 14, 19, 3, 13, 12, 4, 5, 11, 6, 10, 7, 9, 8],
+    20: [1, 2, 3, 4, 19, 5, 18, 6, 7, 17, 8, 16, 15, 9, 10, 11, 12, 14, 13],
+}
+TARGETS = (40.0, 55.0, 75.0)
+
+
+def spearman(a, b) -> float:
+    ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
+def analyse(lm: L.FaceLandmarker, rgb: np.ndarray):
+    """(face or None, pose or None, failure code or None) of the largest face."""
+    try:
+        (face,) = lm.find(rgb)
+        return face, face.pose, None
+    except ItemError as e:
+        return None, getattr(e, "pose", None), e.code
+
+
+def render_yaw(rend: R.Renderer, bgr: np.ndarray, face) -> tuple[float | None, str | None, object]:
+    p = face.pose
+    ip = InputPose(p.yaw, p.pitch, p.roll, p.confidence, face.visible) if p else None
+    try:
+        r = rend.render(bgr, face.points, "k", ip)
+    except ItemError as e:
+        return None, e.code, None
+    return abs(r.camera.yaw), None, r
+
+
+def umist(shared: Path, lm: L.FaceLandmarker, rend: R.Renderer | None, sheets: Path | None) -> None:
+    root = shared / "faces" / "umist"
+    rhos, prof, front, jumps, fails = [], [], [], [], Counter()
+    rows = []
+    print("UMIST: subject  rho  profile-end  frontal-end  failed  max-jump(render)  (yaw per image along the sweep)")
+    for s in range(1, 21):
+        order = SWEEP_ORDER.get(s, list(range(1, 20)))
+        yaws, ryaws, row = [], [], []
+        for i in order:
+            bgr = imageio.read_image(root / f"subject_{s:02d}" / f"{i:02d}.png")
+            rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            face, pose, code = analyse(lm, rgb)
+            yaws.append(pose.yaw if pose else math.nan)
+            if code:
+                fails[code] += 1
+            ry = None
+            if face is not None and rend is not None:
+                ry, rcode, _ = render_yaw(rend, bgr, face)
+                if rcode:
+                    fails["render:" + rcode] += 1
+            ryaws.append(math.nan if ry is None else ry)
+            if sheets is not None:
+                row.append(_draw(bgr, face, pose, code))
+        y = np.array(yaws)
+        ok = np.isfinite(y)
+        # along the sweep from the profile end: the signed yaw falls towards frontal (or rises, by side)
+        rho = abs(spearman(np.arange(ok.sum()), y[ok])) if ok.sum() > 2 else math.nan
+        ry = np.array(ryaws)
+        rok = ry[np.isfinite(ry)]
+        jump = float(np.abs(np.diff(rok)).max()) if len(rok) > 1 else 0.0
+        rhos.append(rho)
+        prof.append(abs(y[0]) if ok[0] else math.nan)
+        front.append(abs(y[-1]) if ok[-1] else math.nan)
+        jumps.append(jump)
+        print(f"  {s:2d}  {rho:5.2f}  {prof[-1]:5.0f}  {front[-1]:5.0f}  {int((~ok).sum()):2d}/{int(np.isfinite(ry).sum()):2d} "
+              f"rendered  {jump:4.0f}   " + " ".join("  -" if not math.isfinite(v) else f"{v:3.0f}" for v in y))
+        rows.append(row)
+    rhos, prof, front = np.array(rhos), np.array(prof), np.array(front)
+    print(f"UMIST summary: rho >= 0.9 for {int((rhos >= 0.9).sum())}/20 people (median {np.nanmedian(rhos):.2f}, min "
+          f"{np.nanmin(rhos):.2f}); profile end >= 60 deg for {int((prof >= 60).sum())}/20 (median {np.nanmedian(prof):.0f}); "
+          f"frontal end <= 15 deg for {int((front <= 15).sum())}/20 (median {np.nanmedian(front):.0f}); largest "
+          f"render jump between neighbours {max(jumps):.0f} deg ({sum(j > 20 for j in jumps)} people > 20); "
+          f"failures {dict(fails) or 'none'}")
+    if sheets is not None:
+        sheets.mkdir(parents=True, exist_ok=True)
+        for k in range(0, 20, 5):
+            cv2.imwrite(str(sheets / f"umist_{k + 1:02d}-{k + 5:02d}.jpg"), np.vstack([np.hstack(r) for r in rows[k:k + 5]]))
+
+
+def _draw(bgr: np.ndarray, face, pose, code) -> np.ndarray:
+    im = cv2.resize(bgr, None, fx=2, fy=2, interpolation=cv2.INTER_CUBIC)
+    if face is not None:
+        for (x, y), v in zip(face.points * 2, face.visible):
+            cv2.circle(im, (int(x), int(y)), 2, (0, 255, 0) if v else (0, 0, 255), -1)
+    label = (f"{pose.yaw:.0f}" if pose else "?") + (f" {face.predictor[:2]}" if face else f" {code[:10]}")
+    cv2.putText(im, label, (2, 12), 0, 0.4, (0, 255, 255), 1)
+    return im
+
+
+def lfw_renders(shared: Path, lm: L.FaceLandmarker, tables: Path, n: int, sheets: Path | None) -> None:
+    lfw = shared / "faces" / "lfw-view1"
+    names = [line.split("\t")[0] for line in (lfw / "peopleDevTest.txt").read_text().splitlines()[1:]]
+    files = [sorted((lfw / "images" / nm).glob("*.jpg"))[0] for nm in names][:: max(1, len(names) // n)][:n]
+    rend = R.Renderer.from_folder(tables, R.RenderSettings.from_config({"targets": list(TARGETS), "aligned": False}))
+    errs: dict[float, list[float]] = {t: [] for t in TARGETS + tuple(-t for t in TARGETS)}
+    fails: dict[float, Counter] = {t: Counter() for t in errs}
+    shown = []
+    for f in files:
+        bgr = imageio.read_image(f)
+        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        face, _, _ = analyse(lm, rgb)
+        if face is None:
+            continue
+        try:
+            views = rend.render(bgr, face.points, str(f)).views
+        except ItemError:
+            continue
+        for v in views:
+            for sign, img in ((1.0, v.image), (-1.0, cv2.flip(v.image, 1))):
+                t = sign * v.pose[0]
+                vface, pose, code = analyse(lm, cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+                if pose is not None:
+                    errs[t].append(pose.yaw - t)
+                if code:
+                    fails[t][code] += 1
+                if sheets is not None and len(shown) < 24 and abs(t) == 75:
+                    shown.append(_draw(img, vface, pose, code))
+    print(f"renders as ground truth ({len(files)} LFW DevTest photos rendered by facesynth, and mirrored):")
+    for t in sorted(errs):
+        e = np.array(errs[t])
+        print(f"  target yaw {t:+4.0f}: median |yaw error| {np.median(np.abs(e)):4.1f} deg, median error "
+              f"{np.median(e):+5.1f}, 90th pct {np.percentile(np.abs(e), 90):4.1f} (n={len(e)}); failures "
+              f"{dict(fails[t]) or 'none'}")
+    if sheets is not None and shown:
+        cv2.imwrite(str(sheets / "lfw_renders_75.jpg"), np.vstack([np.hstack(shown[k:k + 8]) for k in range(0, len(shown) - 7, 8)]))
+
+
+def umist_render_sheet(shared: Path, lm: L.FaceLandmarker, tables: Path, sheets: Path) -> None:
+    """Views rendered from the profile half of a few UMIST sweeps, near_view and frontalize."""
+    rows = []
+    for frontalize in (False, True):
+        rend = R.Renderer.from_folder(tables, R.RenderSettings.from_config({"frontalize": frontalize, "size": 112}))
+        for s in (1, 5, 9, 14, 17):
+            for i in (1, 4, 8):
+                bgr = imageio.read_image(shared / "faces" / "umist" / f"subject_{s:02d}" / f"{i:02d}.png")
+                face, pose, code = analyse(lm, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+                cells = [cv2.resize(bgr, (112, 112))]
+                if face is not None:
+                    _, rcode, r = render_yaw(rend, bgr, face)
+                    if r is not None:
+                        cells += [v.image for v in r.views[:4]]
+                cells += [np.zeros((112, 112, 3), np.uint8)] * (5 - len(cells))
+                label = f"{s}.{i} " + (f"yaw {pose.yaw:.0f}" if pose else "?") + ("" if face else f" {code}")
+                cv2.putText(cells[0], label, (2, 12), 0, 0.35, (0, 255, 255), 1)
+                rows.append(np.hstack(cells[:5]))
+    cv2.imwrite(str(sheets / "umist_renders.jpg"), np.vstack(rows))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--shared", type=Path, default=Path(os.environ.get("FACESYNTH_SHARED", ROOT.parent / "shared")))
+    ap.add_argument("--tables", type=Path, help="default tables (0/22/40/55/75); default: bake them to a temp folder")
+    ap.add_argument("--n-lfw", type=int, default=100, help="LFW DevTest photos rendered")
+    ap.add_argument("--sheets", type=Path, help="write contact sheets into this folder")
+    args = ap.parse_args()
+    cv2.setNumThreads(1)
+    tmp = None
+    if args.tables is None:
+        import subprocess
+
+        tmp = tempfile.TemporaryDirectory(prefix="facesynth-bench-pose-")
+        args.tables = Path(tmp.name) / "tables"
+        subprocess.run([sys.executable, "-m", "facesynth.cli", "bake", "--config", str(ROOT / "configs" / "bake.yaml"),
+                        "--out", str(args.tables), "--set", "bake.previews=false"], check=True, stdout=subprocess.DEVNULL)
+    lm = L.FaceLandmarker.from_config({})
+    rend = R.Renderer.from_folder(args.tables, R.RenderSettings.from_config({"aligned": False}))
+    umist(args.shared, lm, rend, args.sheets)
+    lfw_renders(args.shared, lm, args.tables, args.n_lfw, args.sheets)
+    if args.sheets is not None:
+        umist_render_sheet(args.shared, lm, args.tables, args.sheets)
+        print(f"contact sheets in {args.sheets}")
+
+
+if __name__ == "__main__":
+    main()
