@@ -3,11 +3,14 @@
 
 Prints measured figures:
 1. images/s of one worker (one process, one thread) on 250x250 LFW View 1 images with
-   ``dlib-hog`` and with ``dlib-cnn``: read + decode + detect + 68-point predictor per image.
-   Both wall-clock and CPU-time rates are printed; on a shared machine the CPU-time rate is
-   the per-core figure.
-2. Detection rate of the default chain (configs/landmarks.yaml) over all LFW View 1 images,
-   with the detector that found each face.
+   ``dlib-hog`` and with ``dlib-cnn``: read + decode + detect + 68-point predictor + (default)
+   the pose model (FaceMesh + yaw prior + gate) per image; and, paired image by image in the
+   same process, the default against ``pose_model: none`` (the cost of the pose model on a noisy
+   machine). Wall-clock and CPU-time rates; on a shared machine the CPU-time rate is the
+   per-core figure.
+2. Detection rate of the default chain (configs/landmarks.yaml) over all LFW View 1 images
+   (faces failed as unreliable_landmarks count as lost), with the detector that found each face,
+   the points written (dlib / facemesh) and the share with |yaw| <= 20 degrees.
 3. Mean NME (point-to-point error / outer-eye-corner distance, 68 points) on the
    landmarks-gt images with the default chain: with the default face selection (largest)
    and with the detected face that overlaps the ground truth most (the usual protocol for
@@ -53,8 +56,8 @@ def one_item(path: Path, lm: L.FaceLandmarker) -> list[L.FaceLandmarks]:
 
 
 def throughput(files: list[Path], spec: L.DetectorSpec, models: L.Models) -> tuple[float, float, int]:
-    """(wall img/s, CPU img/s, faces found) of one process running `spec` + predictor."""
-    lm = L.FaceLandmarker([spec], models=models)
+    """(wall img/s, CPU img/s, faces found) of one process running `spec` + predictor + pose model."""
+    lm = L.FaceLandmarker.from_config({"detector": spec.name, "fallback": []}, models=models)
     one_item(files[0], lm)  # warm up: model loading is once per worker, not per image
     found = 0
     w0, c0 = time.perf_counter(), time.process_time()
@@ -66,6 +69,23 @@ def throughput(files: list[Path], spec: L.DetectorSpec, models: L.Models) -> tup
             pass
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     return len(files) / wall, len(files) / cpu, found
+
+
+def paired_pose_cost(files: list[Path], models: L.Models) -> tuple[float, float]:
+    """(CPU img/s of the default chain, of pose_model none), alternating image by image."""
+    with_pose = L.FaceLandmarker.from_config({}, models=models)
+    without = L.FaceLandmarker.from_config({"pose_model": "none"}, models=models)
+    rgbs = [cv2.cvtColor(imageio.read_image(f), cv2.COLOR_BGR2RGB) for f in files]
+    t = [0.0, 0.0]
+    for rgb in rgbs:
+        for k, lm in enumerate((with_pose, without)):
+            c0 = time.process_time()
+            try:
+                lm.find(rgb)
+            except ItemError:
+                pass
+            t[k] += time.process_time() - c0
+    return len(rgbs) / t[0], len(rgbs) / t[1]
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -100,6 +120,9 @@ def main() -> None:
     wall, cpu, found = throughput(hog_files, L.DetectorSpec("dlib-hog"), models)
     print(f"dlib-hog : {wall:6.1f} img/s wall, {cpu:6.1f} img/s per CPU core "
           f"({len(hog_files)} LFW images 250x250, decode+detect+68 points; {found} with a face)")
+    one_item(hog_files[0], L.FaceLandmarker.from_config({}, models=models))
+    a, b = paired_pose_cost(hog_files, models)
+    print(f"paired, default chain vs pose_model none: {a:6.1f} vs {b:6.1f} img/s per CPU core (pose model x{b / a:.2f})")
     step = max(1, len(lfw) // args.n_cnn)
     cnn_files = lfw[::step][:args.n_cnn]
     wall, cpu, found = throughput(cnn_files, L.DetectorSpec("dlib-cnn"), models)
@@ -110,11 +133,16 @@ def main() -> None:
     lm = L.FaceLandmarker.from_config(section, models=models)
     files = lfw[:args.limit] if args.limit else lfw
     by_detector: Counter = Counter()
+    by_predictor: Counter = Counter()
     failures: Counter = Counter()
+    yaws = []
     t0 = time.perf_counter()
     for f in files:
         try:
-            by_detector[one_item(f, lm)[0].detector] += 1
+            face = one_item(f, lm)[0]
+            by_detector[face.detector] += 1
+            by_predictor[face.predictor] += 1
+            yaws.append(abs(face.pose.yaw) if face.pose else np.nan)
         except ItemError as e:
             failures[e.code] += 1
     dt = time.perf_counter() - t0
@@ -122,7 +150,10 @@ def main() -> None:
     real = sum(v for k, v in by_detector.items() if k != "center-box")
     print(f"detection rate (default chain): {n_found}/{len(files)} = {100.0 * n_found / len(files):.2f} % "
           f"of LFW View 1 ({100.0 * real / len(files):.2f} % by a real detector) in {dt:.0f} s; "
-          f"by detector: {dict(by_detector)}; failures: {dict(failures) or 'none'}")
+          f"by detector: {dict(by_detector)}; points: {dict(by_predictor)}; failures: {dict(failures) or 'none'}")
+    yaws = np.array(yaws)
+    print(f"  |yaw| of LFW's faces: median {np.nanmedian(yaws):.1f} deg, <= 20 deg for {100 * np.mean(yaws <= 20):.1f} %, "
+          f"<= 30 for {100 * np.mean(yaws <= 30):.1f} %")
 
     # 3. accuracy on ground truth
     largest, matched = [], []
@@ -146,7 +177,7 @@ def main() -> None:
         print(f"  {name:20s} {rgb.shape[1]}x{rgb.shape[0]}: NME largest {e_l:.4f}, GT-matched {e_m:.4f} "
               f"({face.detector if face else '-'}, {len(all_faces)} face(s), {ms:.0f} ms)")
     print(f"mean NME on landmarks-gt (default chain, {len(GT_IMAGES)} images): largest face {np.mean(largest):.4f}, "
-          f"GT-matched face {np.mean(matched):.4f} (target <= 0.06)")
+          f"GT-matched face {np.mean(matched):.4f} (target <= 0.045)")
 
 
 if __name__ == "__main__":

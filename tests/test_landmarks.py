@@ -122,11 +122,16 @@ def test_umist_profile_falls_back_to_cnn_or_records_no_face(umist_dir, models):
     with pytest.raises(ItemError) as e:
         hog_only.find(rgb)
     assert e.value.code == "no_face" and "dlib-hog, dlib-hog+up1" in e.value.message
-    (face,) = _default(models).find(rgb)
+    (face,) = _default(models, pose_model="none").find(rgb)
     assert face.detector == "dlib-cnn"
     x, y, w, h = face.box
     assert 0 <= x + w / 2 <= 92 and 0 <= y + h / 2 <= 112
     assert (np.abs(face.points - [x + w / 2, y + h / 2]) < max(w, h)).all()  # points around the box
+    try:  # with the pose model: a turned pose, or refused with the reason (never dlib's frontal layout)
+        (face,) = _default(models).find(rgb)
+        assert abs(face.pose.yaw) >= 45 and face.predictor == "facemesh"
+    except ItemError as e:
+        assert e.code == "unreliable_landmarks" and "yaw" in e.message
 
 
 def test_center_box_is_an_honest_last_resort(umist_dir, models):
@@ -134,7 +139,7 @@ def test_center_box_is_an_honest_last_resort(umist_dir, models):
     with pytest.raises(ItemError) as e:
         _default(models).find(rgb)
     assert e.value.code == "no_face"
-    lm = _default(models, fallback=["dlib-cnn", "center-box"], center_box_size=0.5)
+    lm = _default(models, fallback=["dlib-cnn", "center-box"], center_box_size=0.5, pose_model="none")
     (face,) = lm.find(rgb)
     assert face.detector == "center-box" and np.isnan(face.score)
     np.testing.assert_allclose(face.box, [23, 33, 46, 46])
@@ -369,9 +374,10 @@ def test_weak_false_positive_is_not_selected(models):
 
     bgr = decode_image(encode_image(sample_images()["astronaut_mirrored"], "jpg", 95))  # as the demo writes it
     rgb = np.ascontiguousarray(bgr[:, :, ::-1])
-    everyone = _default(models, select="all").find(rgb)
+    everyone = _default(models, select="all", pose_model="none").find(rgb)
     (face,) = _default(models, select="largest").find(rgb)
     assert len(everyone) >= 2
+    assert len(_default(models, select="all").find(rgb)) < len(everyone)  # the pose model refuses the patch
     best = max(everyone, key=lambda f: f.score)
     assert face.score == best.score
     cx = face.box[0] + face.box[2] / 2

@@ -71,20 +71,23 @@ def unreliable(message: str, pose: P.Pose | None = None) -> UnreliableLandmarks:
     return UnreliableLandmarks(message, pose)
 
 
-def fused_pose(mesh: MeshFit, mesh68: np.ndarray, prior_yaw: float | None) -> P.Pose:
-    """The face's pose from FaceMesh and the prior, with its confidence (0..1): FaceMesh's
-    face score, lowered as FaceMesh's and the prior's yaw disagree beyond what FaceMesh's
-    under-turning explains."""
+def fused_pose(mesh: MeshFit, mesh68: np.ndarray, prior_yaw: float | None, points_yaw: float | None = None) -> P.Pose:
+    """The face's pose from FaceMesh and the prior, with its confidence (0..1).
+
+    In FaceMesh's range the pose is FaceMesh's, its confidence FaceMesh's face score lowered as
+    FaceMesh's yaw is far from both the prior's and (for a near-frontal face) that of dlib's
+    points (`points_yaw`). Beyond, the yaw is the prior's (FaceMesh under-turns there), the
+    confidence lowered only as FaceMesh turns further than the prior or the other way."""
     mpose, _ = P.mesh_pose(mesh68)
     if prior_yaw is None:
         mpose.confidence = mesh.score
         return mpose
-    in_range = abs(mpose.yaw) < MESH_RANGE and abs(prior_yaw) < MESH_RANGE + PRIOR_MARGIN
-    if in_range:
+    if abs(mpose.yaw) < MESH_RANGE and abs(prior_yaw) < MESH_RANGE + PRIOR_MARGIN:
         gap = P.yaw_distance(mpose.yaw, prior_yaw)
+        if points_yaw is not None and abs(points_yaw) < MESH_RANGE:
+            gap = min(gap, P.yaw_distance(mpose.yaw, points_yaw))
         mpose.confidence = mesh.score * _agreement(gap)
         return mpose
-    # beyond FaceMesh's range: it can only under-read, and must turn the same way
     same_side = mpose.yaw * prior_yaw > 0 or abs(mpose.yaw) < 10
     gap = max(0.0, abs(mpose.yaw) - abs(prior_yaw)) if same_side else abs(mpose.yaw) + abs(prior_yaw)
     return P.Pose(prior_yaw, mpose.pitch, mpose.roll, mesh.score * _agreement(gap), "prior")
@@ -102,7 +105,7 @@ def decide(ev: Evidence, rules: LandmarksSettings) -> Decision:
         vis = P.visible_landmarks(*dlib_pose.angles) if dlib_pose else np.ones(68, bool)
         return Decision(ev.dlib_points, dlib_pose, "dlib", vis)
     mesh68 = ev.mesh.ibug()
-    pose = fused_pose(ev.mesh, mesh68, ev.prior_yaw)
+    pose = fused_pose(ev.mesh, mesh68, ev.prior_yaw, dlib_pose.yaw if dlib_pose else None)
     where = f"pose model: yaw {pose.yaw:.0f} deg, confidence {pose.confidence:.2f}; detector {ev.detector}"
     dlib_yaw = dlib_pose.yaw if dlib_pose else math.nan
     use_dlib = rules.predictor == "dlib" or (rules.predictor == "auto" and abs(pose.yaw) < rules.frontal_max_yaw)

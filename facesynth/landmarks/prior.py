@@ -1,11 +1,12 @@
 """An image-based yaw estimate that reads faces up to full profile, where FaceMesh under-turns.
 
-Ridge regression from HOG features of the detector box's grey crop to yaw, trained by
+A softmax classifier over yaw bins (-90..90 in steps of 15 degrees) on HOG features of the
+detector box's grey crop; the estimate is the probability-weighted mean bin. Trained by
 ``scripts/fit_pose_prior.py`` on facesynth's own renders of LFW View 1 (DevTrain people) at
-known yaws from 0 to 90 degrees, mirrored, with box jitter (the weights are
-``data/pose_prior.npz``: one float per feature). It is made antisymmetric at run time: the
-estimate is half the difference of the crop's and its mirror's, so a mirrored face reads the
-opposite yaw exactly.
+known yaws 0..90, mirrored, with jitter of the box, resolution, contrast and image borders
+(``data/pose_prior.npz``: a (features x bins) weight matrix, ~90 KB). It is made antisymmetric at
+run time: half the difference of the crop's and its mirror's estimates, so a mirrored face reads
+the opposite yaw exactly.
 """
 
 from __future__ import annotations
@@ -48,25 +49,37 @@ def features(crop: np.ndarray) -> np.ndarray:
 
 
 class PosePrior:
-    """`yaw(image, box)` -> degrees (tables' convention: > 0 shows the subject's right cheek)."""
+    """`yaw(image, box)` -> degrees (tables' convention: > 0 shows the subject's right cheek).
 
-    def __init__(self, weights: np.ndarray, bias: float = 0.0):
+    Args:
+        weights: float (F, K) per feature and yaw bin; bias: float (K,); yaws: float (K,) the
+            bins' yaws (degrees).
+    """
+
+    def __init__(self, weights: np.ndarray, bias: np.ndarray, yaws: np.ndarray):
         self.weights = np.asarray(weights, np.float32)
-        self.bias = float(bias)
+        self.bias = np.asarray(bias, np.float32)
+        self.yaws = np.asarray(yaws, np.float32)
 
     @classmethod
     def load(cls, path: Path = DATA) -> PosePrior:
         try:
             with np.load(path, allow_pickle=False) as z:
-                return cls(z["weights"], float(z["bias"]))
+                return cls(z["weights"], z["bias"], z["yaws"])
         except (OSError, KeyError) as e:
             raise ConfigError(f"the pose prior {path} is missing or damaged ({e}): reinstall facesynth") from None
 
+    def expected_yaw(self, feats: np.ndarray) -> np.ndarray:
+        """float (N,) the mean yaw under the softmax of (N, F) features."""
+        logits = np.atleast_2d(feats) @ self.weights + self.bias
+        logits -= logits.max(1, keepdims=True)
+        p = np.exp(logits)
+        return (p @ self.yaws) / p.sum(1)
+
     def yaw(self, image: np.ndarray, box) -> float:
         crop = face_crop(image, box)
-        a = float(features(crop) @ self.weights)
-        b = float(features(np.ascontiguousarray(crop[:, ::-1])) @ self.weights)
-        return float(np.clip(0.5 * (a - b), -90.0, 90.0))
+        a, b = self.expected_yaw(np.stack([features(crop), features(np.ascontiguousarray(crop[:, ::-1]))]))
+        return float(0.5 * (a - b))
 
 
 def yaw_error(a: float, b: float) -> float:
