@@ -36,7 +36,7 @@ COMMANDS = [
     ("bake", "facesynth.bake", "SCHEMA", "run", None,
      "Ray-cast generic 3D heads from fixed target poses into lookup tables (once, offline)."),
     ("landmarks", "facesynth.landmarks", "SCHEMA", "run", "out",
-     "Detect faces and their 68 iBUG landmarks over a manifest (or import given ones)."),
+     "Detect faces, their 68 iBUG landmarks and head pose over a manifest (or import given ones)."),
     ("render", "facesynth.render", "SCHEMA", "run", "out",
      "Render every image of a manifest to new 3D views with the baked tables (a 2D warp)."),
     ("train-features", "facesynth.train_features", "SCHEMA", "run", "cache",

@@ -80,10 +80,11 @@ def umist(shared: Path, lm: L.FaceLandmarker, rend: R.Renderer | None, sheets: P
     root = shared / "faces" / "umist"
     rhos, prof, front, jumps, fails = [], [], [], [], Counter()
     rows = []
-    print("UMIST: subject  rho  profile-end  frontal-end  failed  max-jump(render)  (yaw per image along the sweep)")
+    print("UMIST: subject, rho, |yaw| at the profile end, at the frontal end, failed, rendered, largest jump of the "
+          "rendered yaw between neighbours; then the landmarks' yaw per image along the sweep (- = no pose)")
     for s in range(1, 21):
         order = SWEEP_ORDER.get(s, list(range(1, 20)))
-        yaws, ryaws, row = [], [], []
+        yaws, ryaws, row, nfail = [], [], [], 0
         for i in order:
             bgr = imageio.read_image(root / f"subject_{s:02d}" / f"{i:02d}.png")
             rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
@@ -91,6 +92,7 @@ def umist(shared: Path, lm: L.FaceLandmarker, rend: R.Renderer | None, sheets: P
             yaws.append(pose.yaw if pose else math.nan)
             if code:
                 fails[code] += 1
+                nfail += 1
             ry = None
             if face is not None and rend is not None:
                 ry, rcode, _ = render_yaw(rend, bgr, face)
@@ -110,8 +112,8 @@ def umist(shared: Path, lm: L.FaceLandmarker, rend: R.Renderer | None, sheets: P
         prof.append(abs(y[0]) if ok[0] else math.nan)
         front.append(abs(y[-1]) if ok[-1] else math.nan)
         jumps.append(jump)
-        print(f"  {s:2d}  {rho:5.2f}  {prof[-1]:5.0f}  {front[-1]:5.0f}  {int((~ok).sum()):2d}/{int(np.isfinite(ry).sum()):2d} "
-              f"rendered  {jump:4.0f}   " + " ".join("  -" if not math.isfinite(v) else f"{v:3.0f}" for v in y))
+        print(f"  {s:2d}  {rho:5.2f}  {prof[-1]:4.0f}  {front[-1]:4.0f}  failed {nfail:2d}  rendered {int(np.isfinite(ry).sum()):2d}"
+              f"  jump {jump:3.0f}  " + " ".join("  -" if not math.isfinite(v) else f"{v:3.0f}" for v in y))
         rows.append(row)
     rhos, prof, front = np.array(rhos), np.array(prof), np.array(front)
     print(f"UMIST summary: rho >= 0.9 for {int((rhos >= 0.9).sum())}/20 people (median {np.nanmedian(rhos):.2f}, min "
@@ -122,7 +124,7 @@ def umist(shared: Path, lm: L.FaceLandmarker, rend: R.Renderer | None, sheets: P
     if sheets is not None:
         sheets.mkdir(parents=True, exist_ok=True)
         for k in range(0, 20, 5):
-            cv2.imwrite(str(sheets / f"umist_{k + 1:02d}-{k + 5:02d}.jpg"), np.vstack([np.hstack(r) for r in rows[k:k + 5]]))
+            cv2.imwrite(str(sheets / f"umist_{k + 1:02d}-{k + 5:02d}.png"), np.vstack([np.hstack(r) for r in rows[k:k + 5]]))
 
 
 def _draw(bgr: np.ndarray, face, pose, code) -> np.ndarray:
@@ -138,7 +140,8 @@ def _draw(bgr: np.ndarray, face, pose, code) -> np.ndarray:
 def lfw_renders(shared: Path, lm: L.FaceLandmarker, tables: Path, n: int, sheets: Path | None) -> None:
     lfw = shared / "faces" / "lfw-view1"
     names = [line.split("\t")[0] for line in (lfw / "peopleDevTest.txt").read_text().splitlines()[1:]]
-    files = [sorted((lfw / "images" / nm).glob("*.jpg"))[0] for nm in names][:: max(1, len(names) // n)][:n]
+    files = [g[0] for g in (sorted((lfw / "images" / nm).glob("*.jpg")) for nm in names) if g]
+    files = files[:: max(1, len(files) // n)][:n]
     rend = R.Renderer.from_folder(tables, R.RenderSettings.from_config({"targets": list(TARGETS), "aligned": False}))
     errs: dict[float, list[float]] = {t: [] for t in TARGETS + tuple(-t for t in TARGETS)}
     fails: dict[float, Counter] = {t: Counter() for t in errs}
@@ -170,7 +173,7 @@ def lfw_renders(shared: Path, lm: L.FaceLandmarker, tables: Path, n: int, sheets
               f"{np.median(e):+5.1f}, 90th pct {np.percentile(np.abs(e), 90):4.1f} (n={len(e)}); failures "
               f"{dict(fails[t]) or 'none'}")
     if sheets is not None and shown:
-        cv2.imwrite(str(sheets / "lfw_renders_75.jpg"), np.vstack([np.hstack(shown[k:k + 8]) for k in range(0, len(shown) - 7, 8)]))
+        cv2.imwrite(str(sheets / "lfw_renders_75.png"), np.vstack([np.hstack(shown[k:k + 8]) for k in range(0, len(shown) - 7, 8)]))
 
 
 def umist_render_sheet(shared: Path, lm: L.FaceLandmarker, tables: Path, sheets: Path) -> None:
@@ -191,7 +194,7 @@ def umist_render_sheet(shared: Path, lm: L.FaceLandmarker, tables: Path, sheets:
                 label = f"{s}.{i} " + (f"yaw {pose.yaw:.0f}" if pose else "?") + ("" if face else f" {code}")
                 cv2.putText(cells[0], label, (2, 12), 0, 0.35, (0, 255, 255), 1)
                 rows.append(np.hstack(cells[:5]))
-    cv2.imwrite(str(sheets / "umist_renders.jpg"), np.vstack(rows))
+    cv2.imwrite(str(sheets / "umist_renders.png"), np.vstack(rows))
 
 
 def main() -> None:

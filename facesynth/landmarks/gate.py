@@ -50,6 +50,8 @@ class Evidence:
 
 @dataclass
 class Decision:
+    """What `decide` writes for a face."""
+
     points: np.ndarray          # float32 (68, 2)
     pose: P.Pose | None
     predictor: str              # dlib | facemesh
@@ -82,6 +84,8 @@ def fused_pose(mesh: MeshFit, mesh68: np.ndarray, prior_yaw: float | None, point
     if prior_yaw is None:
         mpose.confidence = mesh.score
         return mpose
+    if mesh.score < MESH_MIN_SCORE:  # FaceMesh's layout is not on a face: its pose means nothing
+        return P.Pose(prior_yaw, 0.0, 0.0, mesh.score, "prior")
     if abs(mpose.yaw) < MESH_RANGE and abs(prior_yaw) < MESH_RANGE + PRIOR_MARGIN:
         gap = P.yaw_distance(mpose.yaw, prior_yaw)
         if points_yaw is not None and abs(points_yaw) < MESH_RANGE:

@@ -76,7 +76,7 @@ SCHEMA = {
         "pose_model": Field("facemesh", str, "per-face pose and confidence from MediaPipe FaceMesh (a 2.4 MB model "
                             "fetched once, see README) with an image-based yaw prior; none: pose from the 68 "
                             "points alone (no large-pose path, no unreliable_landmarks gate)", choices=POSE_MODELS),
-        "frontal_max_yaw": Field(30.0, float, "auto predictor: faces whose |yaw| is below this keep dlib's points",
+        "frontal_max_yaw": Field(45.0, float, "auto predictor: faces whose |yaw| is below this keep dlib's points",
                                  check=lambda v: None if 0 <= v <= 90 else "must be in 0..90"),
         "max_pose_disagreement": Field(25.0, float, "unreliable_landmarks when the 68 points' own pose and the pose "
                                        "model's differ by more than this (degrees of yaw)",
