@@ -41,7 +41,7 @@ YAWS = (0, 15, 30, 45, 60, 75, 90)
 BINS = np.arange(-90.0, 91.0, 15.0)
 AUGMENTED = 6    # augmented crops per view (plus the plain one), each also mirrored
 L2 = 1e-3
-ITERATIONS = 400
+ITERATIONS = 300
 
 
 def bake_tables(out: Path) -> None:
@@ -153,9 +153,10 @@ def fit(X: np.ndarray, y: np.ndarray, l2: float = L2, iterations: int = ITERATIO
     Y = np.zeros((n, k))
     Y[np.arange(n), np.searchsorted(BINS, y)] = 1.0
     Y = 0.6 * Y + 0.2 * np.roll(Y, 1, 1) + 0.2 * np.roll(Y, -1, 1)
-    mu, sd = X.mean(0), X.std(0) + 1e-3
-    Z = (X - mu) / sd
-    W, b = np.zeros((X.shape[1], k)), np.zeros(k)
+    mu, sd = X.mean(0, dtype=np.float64), X.std(0, dtype=np.float64) + 1e-3
+    Z = ((X - mu) / sd).astype(np.float32)
+    Y = Y.astype(np.float32)
+    W, b = np.zeros((X.shape[1], k), np.float32), np.zeros(k, np.float32)
     m, v = np.zeros_like(W), np.zeros_like(W)
     for _ in range(iterations):
         logits = Z @ W + b
@@ -170,12 +171,31 @@ def fit(X: np.ndarray, y: np.ndarray, l2: float = L2, iterations: int = ITERATIO
     return PR.PosePrior(Wr, b - mu @ Wr, BINS)
 
 
+def make_samples(files: list[Path], tables: Path, calibrate: int) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Features (N, F) float32, yaws (N,) and the person of each sample."""
+    models = Models()
+    print(f"calibrating the box model on {calibrate} photos (dlib-cnn on every view)")
+    cal = [(yaw, pts, box) for _, yaw, img, pts in rendered_views(files[:calibrate], tables, models)
+           if (box := cnn_box(img, models)) is not None]
+    boxes = BoxModel(cal)
+    rng = random.Random(0)
+    X, y, who = [], [], []
+    for person, yaw, img, pts in rendered_views(files, tables, models):
+        for f, t in samples(img, boxes.box(yaw, pts, rng), yaw, rng):
+            X.append(f)
+            y.append(t)
+            who.append(person)
+    return np.asarray(X, np.float32), np.asarray(y, np.float64), who
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--shared", type=Path, default=Path(os.environ.get("FACESYNTH_SHARED", ROOT.parent / "shared")))
     ap.add_argument("--tables", type=Path, help="tables baked at yaws 0..90 (default: bake them to a temp folder)")
     ap.add_argument("--photos", type=int, default=800, help="DevTrain photos rendered (one per person)")
     ap.add_argument("--calibrate", type=int, default=60, help="of which the box model is calibrated on")
+    ap.add_argument("--features", type=Path, help="cache of the training features (.npz): read if it exists, "
+                    "else written")
     ap.add_argument("--out", type=Path, default=PR.DATA)
     args = ap.parse_args()
     cv2.setNumThreads(1)
@@ -183,34 +203,29 @@ def main() -> None:
     names = people(lfw, "DevTrain")
     random.Random(0).shuffle(names)
     files = [g[0] for g in (sorted((lfw / "images" / n).glob("*.jpg")) for n in names) if g][:args.photos]
-    tmp = None
-    if args.tables is None:
-        tmp = tempfile.TemporaryDirectory(prefix="facesynth-prior-")
-        args.tables = Path(tmp.name) / "tables"
-        bake_tables(args.tables)
-    models = Models()
-    print(f"calibrating the box model on {args.calibrate} photos (dlib-cnn on every view)")
-    cal = [(yaw, pts, box) for _, yaw, img, pts in rendered_views(files[:args.calibrate], args.tables, models)
-           if (box := cnn_box(img, models)) is not None]
-    boxes = BoxModel(cal)
-    rng = random.Random(0)
-    X, y, who = [], [], []
-    for person, yaw, img, pts in rendered_views(files, args.tables, models):
-        for f, t in samples(img, boxes.box(yaw, pts, rng), yaw, rng):
-            X.append(f)
-            y.append(t)
-            who.append(person)
-    X, y = np.asarray(X, np.float32), np.asarray(y, np.float64)
-    held = np.array([zlib.crc32(p.encode()) % 5 == 0 for p in who])
-    pred = fit(X[~held], y[~held]).expected_yaw(X[held])
+    if args.features and args.features.is_file():
+        with np.load(args.features) as z:
+            X, y, who = z["X"], z["y"], z["who"].tolist()
+    else:
+        tmp = None
+        if args.tables is None:
+            tmp = tempfile.TemporaryDirectory(prefix="facesynth-prior-")
+            args.tables = Path(tmp.name) / "tables"
+            bake_tables(args.tables)
+        X, y, who = make_samples(files, args.tables, args.calibrate)
+        if args.features:
+            np.savez(args.features, X=X, y=y, who=np.array(who))
+    held = np.array([zlib.crc32(p.encode()) % 5 == 0 for p in who])  # a fifth of the people held out
+    model = fit(X[~held], y[~held])
+    pred = model.expected_yaw(X[held])
     for t in YAWS:
         m = np.abs(y[held]) == t
         print(f"held out |yaw| {t:2d}: median |error| {np.median(np.abs(pred[m] - y[held][m])):5.1f} deg (n={m.sum()})")
-    model = fit(X, y)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(args.out, weights=model.weights, bias=model.bias, yaws=model.yaws,
-                        meta=np.array(f"{len(X)} crops of {len(set(who))} DevTrain people, yaws {YAWS}"))
-    print(f"wrote {args.out} ({len(X)} samples)")
+    np.savez_compressed(args.out, weights=model.weights.astype(np.float32), bias=model.bias.astype(np.float32),
+                        yaws=model.yaws, meta=np.array(f"{int((~held).sum())} crops of "
+                                                       f"{len(set(np.array(who)[~held]))} DevTrain people, yaws {YAWS}"))
+    print(f"wrote {args.out} ({int((~held).sum())} training samples)")
 
 
 if __name__ == "__main__":

@@ -31,8 +31,8 @@ from .facemesh import MeshFit
 from .schema import LandmarksSettings
 
 MESH_MIN_SCORE = 0.5    # FaceMesh's face-presence probability below which its layout is not on a face
-MESH_RANGE = 45.0       # |yaw| below which FaceMesh's own pose is used
-PRIOR_MARGIN = 15.0     # ... unless the prior reads the face this much further turned
+MESH_RANGE = 45.0       # |yaw| below which FaceMesh's own pose is used (it reads 55-degree views as ~46)
+PRIOR_MARGIN = 15.0     # ... unless the prior reads the face beyond MESH_RANGE + this
 MAX_FIT_RESIDUAL = 0.12  # large-pose layout vs FaceMesh's visible points, RMS / face size
 
 
@@ -46,6 +46,7 @@ class Evidence:
     detector: str = ""
     mesh: MeshFit | None = None
     prior_yaw: float | None = None
+    mirror_mesh: MeshFit | None = None  # FaceMesh on the mirrored photo (turned faces): its pose is averaged in
 
 
 @dataclass
@@ -73,14 +74,26 @@ def unreliable(message: str, pose: P.Pose | None = None) -> UnreliableLandmarks:
     return UnreliableLandmarks(message, pose)
 
 
-def fused_pose(mesh: MeshFit, mesh68: np.ndarray, prior_yaw: float | None, points_yaw: float | None = None) -> P.Pose:
+def mesh_pose(mesh: MeshFit, mesh68: np.ndarray, mirror: MeshFit | None = None) -> P.Pose:
+    """FaceMesh's pose of the face, averaged with the (un-mirrored) pose of its mirror image when
+    given: FaceMesh reads left- and right-turned faces a few degrees differently."""
+    pose, _ = P.mesh_pose(mesh68)
+    if mirror is not None:
+        m, _ = P.mesh_pose(mirror.ibug())
+        pose = P.Pose(0.5 * (pose.yaw - m.yaw), 0.5 * (pose.pitch + m.pitch), 0.5 * (pose.roll - m.roll),
+                      source="facemesh")
+    return pose
+
+
+def fused_pose(mesh: MeshFit, mesh68: np.ndarray, prior_yaw: float | None, points_yaw: float | None = None,
+               mirror: MeshFit | None = None) -> P.Pose:
     """The face's pose from FaceMesh and the prior, with its confidence (0..1).
 
     In FaceMesh's range the pose is FaceMesh's, its confidence FaceMesh's face score lowered as
     FaceMesh's yaw is far from both the prior's and (for a near-frontal face) that of dlib's
     points (`points_yaw`). Beyond, the yaw is the prior's (FaceMesh under-turns there), the
     confidence lowered only as FaceMesh turns further than the prior or the other way."""
-    mpose, _ = P.mesh_pose(mesh68)
+    mpose = mesh_pose(mesh, mesh68, mirror)
     if prior_yaw is None:
         mpose.confidence = mesh.score
         return mpose
@@ -109,7 +122,7 @@ def decide(ev: Evidence, rules: LandmarksSettings) -> Decision:
         vis = P.visible_landmarks(*dlib_pose.angles) if dlib_pose else np.ones(68, bool)
         return Decision(ev.dlib_points, dlib_pose, "dlib", vis)
     mesh68 = ev.mesh.ibug()
-    pose = fused_pose(ev.mesh, mesh68, ev.prior_yaw, dlib_pose.yaw if dlib_pose else None)
+    pose = fused_pose(ev.mesh, mesh68, ev.prior_yaw, dlib_pose.yaw if dlib_pose else None, ev.mirror_mesh)
     where = f"pose model: yaw {pose.yaw:.0f} deg, confidence {pose.confidence:.2f}; detector {ev.detector}"
     dlib_yaw = dlib_pose.yaw if dlib_pose else math.nan
     use_dlib = rules.predictor == "dlib" or (rules.predictor == "auto" and abs(pose.yaw) < rules.frontal_max_yaw)

@@ -24,6 +24,8 @@ from .detectors import DetectorSpec, box_of_points, detect_faces, parse_chain, s
 from .models import Models, predict_landmarks
 from .schema import N_POINTS, SELECT, LandmarksSettings
 
+MIRROR_MIN_YAW = 20.0  # FaceMesh also runs on the mirrored photo of faces it reads turned at least this far
+
 
 @dataclass
 class FaceLandmarks:
@@ -170,6 +172,10 @@ class FaceLandmarker:
         if self.rules.pose_model == "facemesh":
             evidence.mesh = self.models.facemesh.fit(rgb, face.box)
             evidence.prior_yaw = self.models.pose_prior.yaw(rgb, face.box)
+            if abs(pose_mod.mesh_pose(evidence.mesh.ibug())[0].yaw) >= MIRROR_MIN_YAW:
+                x, y, w, h = (float(v) for v in face.box)
+                mirrored = np.array([rgb.shape[1] - x - w, y, w, h], np.float32)
+                evidence.mirror_mesh = self.models.facemesh.fit(np.ascontiguousarray(rgb[:, ::-1]), mirrored)
         d = gate.decide(evidence, self.rules)
         return FaceLandmarks(d.points, face.box, face.score, face.detector, face_index, n_faces, d.pose,
                              d.predictor, d.visible)
