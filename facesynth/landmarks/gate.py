@@ -129,9 +129,10 @@ def decide(ev: Evidence, rules: LandmarksSettings) -> Decision:
     if use_dlib:
         gap = P.yaw_distance(dlib_yaw, pose.yaw) if dlib_pose else math.inf
         if gap > rules.max_pose_disagreement:
-            raise unreliable(f"dlib's frontal-shaped 68 points read yaw {dlib_yaw:.0f} deg but the face is turned "
-                             f"further ({where}); landmarks.predictor=auto writes FaceMesh's points for such faces",
-                             pose)
+            raise unreliable(f"dlib's frontal-shaped 68 points read yaw {dlib_yaw:.0f} deg, {gap:.0f} deg from the pose "
+                             f"model's (more than landmarks.max_pose_disagreement = {rules.max_pose_disagreement:g}; {where}); "
+                             "landmarks.predictor=auto writes FaceMesh's points for faces turned beyond "
+                             "landmarks.frontal_max_yaw", pose)
         _check_confidence(pose, rules, where)
         return Decision(ev.dlib_points, pose, "dlib", P.visible_landmarks(*pose.angles))
     if ev.mesh.score < MESH_MIN_SCORE:
