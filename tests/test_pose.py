@@ -127,6 +127,32 @@ def test_facemesh_under_turning_is_overruled_by_the_prior():
         gate.decide(other_side, LandmarksSettings())
 
 
+def test_two_of_three_yaw_readings_win():
+    """LFW's faces the first gate refused: FaceMesh alone reading a near-frontal face turned ~45
+    (Tom_Daschle_0021), the prior alone under-reading a 45-degree face (George_Pataki_0002,
+    George_Allen_0001). Beyond FaceMesh's range dlib's layout and the prior may both under-read a
+    profile: there they never outvote FaceMesh (Ken_Watanabe_0001 stays refused)."""
+    rules = LandmarksSettings()
+    alone = gate.decide(gate.Evidence(reference_view(3.0), (400, 400), "dlib-cnn", _FakeMesh(-44.0), 2.0), rules)
+    assert alone.predictor == "dlib" and alone.pose.source == "points" and abs(alone.pose.yaw - 3.0) < 1.0
+    assert alone.pose.confidence > 0.8
+    with pytest.raises(ItemError, match="confidence"):  # FaceMesh beyond its range: the prior and dlib's
+        gate.decide(gate.Evidence(reference_view(8.0), (400, 400), "dlib-cnn", _FakeMesh(60.0), 13.0), rules)
+    under = gate.decide(gate.Evidence(reference_view(-47.0), (400, 400), "dlib-hog", _FakeMesh(-43.0), -13.0), rules)
+    assert under.pose.source == "facemesh" and abs(under.pose.yaw + 43.0) < 1.0 and under.pose.confidence > 0.8
+    further = gate.decide(gate.Evidence(reference_view(-48.0), (400, 400), "dlib-hog", _FakeMesh(-50.0), -19.0), rules)
+    assert further.pose.source == "facemesh" and abs(further.pose.yaw + 50.0) < 1.0
+
+
+def test_near_frontal_readings_on_either_side_keep_dlibs_points():
+    """dlib's points reading a near-frontal face a little to the other side than the pose model
+    (Gary_Bald_0001: -18 against 23) are not the frontal-layout-on-a-profile failure."""
+    d = gate.decide(gate.Evidence(reference_view(-18.0), (400, 400), "dlib-hog", _FakeMesh(23.0), 35.0),
+                    LandmarksSettings())
+    assert d.predictor == "dlib" and d.pose.confidence >= 0.3
+    assert gate.under_turn(-18.0, 23.0) == pytest.approx(5.0) and gate.under_turn(-48.0, -19.0) == 0.0
+
+
 # --------------------------------------------------------------------------- model files
 
 def test_facemesh_mirror_root_family_folder_and_sibling(facemesh_mirror, tmp_path, monkeypatch):

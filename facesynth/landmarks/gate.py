@@ -1,10 +1,11 @@
 """Which 68 points to write for a face, with what pose and confidence — or an
 ``unreliable_landmarks`` failure with the reason (`decide`).
 
-Pose: FaceMesh's (`pose.mesh_pose`) while it is in its range (below `MESH_RANGE` degrees of yaw,
-where it reads renders of known pose to within a few degrees); beyond, FaceMesh under-turns
-(it reads 75-degree views as ~45), so the yaw comes from the image-based prior (`prior`), pitch
-and roll from FaceMesh.
+Pose (`fused_pose`): FaceMesh's (`pose.mesh_pose`) while it is in its range (below `MESH_RANGE`
+degrees of yaw, where it reads renders of known pose to within a few degrees); beyond, FaceMesh
+under-turns (it reads 75-degree views as ~45), so the yaw comes from the image-based prior
+(`prior`), pitch and roll from FaceMesh. dlib's points' own pose is the third reading: where two
+of the three agree against the third, the two win.
 
 Points (``predictor: auto``): dlib's below ``landmarks.frontal_max_yaw``; beyond, FaceMesh's
 points when the pose is FaceMesh's own, else the reference face seen at the fused pose placed by
@@ -13,7 +14,7 @@ silhouette (the 2D iBUG convention).
 
 Fails as ``unreliable_landmarks`` when: the points written would be dlib's frontal-shaped
 layout but the pose model reads the face turned further than that layout by more than
-``landmarks.max_pose_disagreement`` (``predictor: dlib``); FaceMesh finds no face layout (score below
+``landmarks.max_pose_disagreement`` (`under_turn`); FaceMesh finds no face layout (score below
 `MESH_MIN_SCORE`) on a face that needs its points; the large-pose layout does not fit
 FaceMesh's visible points; or the confidence is below ``landmarks.min_confidence``.
 """
@@ -33,6 +34,8 @@ from .schema import LandmarksSettings
 MESH_MIN_SCORE = 0.5    # FaceMesh's face-presence probability below which its layout is not on a face
 MESH_RANGE = 45.0       # |yaw| below which FaceMesh's own pose is used (it reads 55-degree views as ~46)
 PRIOR_MARGIN = 15.0     # ... unless the prior reads the face beyond MESH_RANGE + this
+POINTS_RANGE = 60.0     # |yaw| of dlib's points' own pose beyond which it is no reading (the layout under-turns)
+AGREEMENT = 15.0        # degrees: two yaw readings this close agree
 MAX_FIT_RESIDUAL = 0.12  # large-pose layout vs FaceMesh's visible points, RMS / face size
 
 
@@ -85,29 +88,57 @@ def mesh_pose(mesh: MeshFit, mesh68: np.ndarray, mirror: MeshFit | None = None) 
     return pose
 
 
-def fused_pose(mesh: MeshFit, mesh68: np.ndarray, prior_yaw: float | None, points_yaw: float | None = None,
+def fused_pose(mesh: MeshFit, mesh68: np.ndarray, prior_yaw: float | None, points: P.Pose | None = None,
                mirror: MeshFit | None = None) -> P.Pose:
-    """The face's pose from FaceMesh and the prior, with its confidence (0..1).
+    """The face's pose from FaceMesh, the prior and dlib's points (`points`: their PnP pose),
+    with its confidence (0..1, FaceMesh's face score times how well the estimates agree).
 
-    In FaceMesh's range the pose is FaceMesh's, its confidence FaceMesh's face score lowered as
-    FaceMesh's yaw is far from both the prior's and (for a near-frontal face) that of dlib's
-    points (`points_yaw`). Beyond, the yaw is the prior's (FaceMesh under-turns there), the
-    confidence lowered only as FaceMesh turns further than the prior or the other way."""
+    Three yaw readings, each with its failure: FaceMesh under-turns beyond ~45 degrees, the prior
+    under-reads some real faces at 40-50 degrees, dlib's points under-turn beyond its range
+    (`POINTS_RANGE`). In FaceMesh's range the pose is FaceMesh's — unless dlib's points and the
+    prior agree on a near-frontal face that FaceMesh alone reads apart (then dlib's): two of three
+    win. Beyond, the yaw is the prior's when it reads the face turned at least as far as FaceMesh;
+    when FaceMesh reads it further, FaceMesh's where dlib's points agree with it (the prior
+    under-read), else the prior's with the confidence lowered as the two are apart (never dlib's
+    there: the prior and dlib's frontal-shaped layout both under-read real profiles)."""
     mpose = mesh_pose(mesh, mesh68, mirror)
     if prior_yaw is None:
         mpose.confidence = mesh.score
         return mpose
     if mesh.score < MESH_MIN_SCORE:  # FaceMesh's layout is not on a face: its pose means nothing
         return P.Pose(prior_yaw, 0.0, 0.0, mesh.score, "prior")
+    d = points.yaw if points is not None and abs(points.yaw) < POINTS_RANGE else None
+
+    def near(a, b):
+        return b is not None and P.yaw_distance(a, b) <= AGREEMENT
+
+    def points_pose() -> P.Pose:
+        return P.Pose(points.yaw, points.pitch, points.roll, mesh.score * _agreement(P.yaw_distance(d, prior_yaw)),
+                      "points")
+
+    dlib_and_prior = d is not None and abs(d) < MESH_RANGE and near(d, prior_yaw)
     if abs(mpose.yaw) < MESH_RANGE and abs(prior_yaw) < MESH_RANGE + PRIOR_MARGIN:
+        if dlib_and_prior and not near(mpose.yaw, d):
+            return points_pose()
         gap = P.yaw_distance(mpose.yaw, prior_yaw)
-        if points_yaw is not None and abs(points_yaw) < MESH_RANGE:
-            gap = min(gap, P.yaw_distance(mpose.yaw, points_yaw))
+        if d is not None:
+            gap = min(gap, P.yaw_distance(mpose.yaw, d))
         mpose.confidence = mesh.score * _agreement(gap)
         return mpose
     same_side = mpose.yaw * prior_yaw > 0 or abs(mpose.yaw) < 10
+    if same_side and abs(mpose.yaw) > abs(prior_yaw):
+        if near(mpose.yaw, d):
+            mpose.confidence = mesh.score * _agreement(P.yaw_distance(mpose.yaw, d))
+            return mpose
     gap = max(0.0, abs(mpose.yaw) - abs(prior_yaw)) if same_side else abs(mpose.yaw) + abs(prior_yaw)
     return P.Pose(prior_yaw, mpose.pitch, mpose.roll, mesh.score * _agreement(gap), "prior")
+
+
+def under_turn(points_yaw: float, model_yaw: float) -> float:
+    """Degrees the pose model reads a face turned further than its points do (0 if not): dlib's
+    predictor lays a frontal-shaped layout over turned faces, it never over-turns them, so only
+    this direction of disagreement means the points are not on the face."""
+    return float(max(0.0, abs(model_yaw) - abs(points_yaw)))
 
 
 def _agreement(gap: float, scale: float = 30.0) -> float:
@@ -122,15 +153,16 @@ def decide(ev: Evidence, rules: LandmarksSettings) -> Decision:
         vis = P.visible_landmarks(*dlib_pose.angles) if dlib_pose else np.ones(68, bool)
         return Decision(ev.dlib_points, dlib_pose, "dlib", vis)
     mesh68 = ev.mesh.ibug()
-    pose = fused_pose(ev.mesh, mesh68, ev.prior_yaw, dlib_pose.yaw if dlib_pose else None, ev.mirror_mesh)
+    pose = fused_pose(ev.mesh, mesh68, ev.prior_yaw, dlib_pose, ev.mirror_mesh)
     where = f"pose model: yaw {pose.yaw:.0f} deg, confidence {pose.confidence:.2f}; detector {ev.detector}"
     dlib_yaw = dlib_pose.yaw if dlib_pose else math.nan
     use_dlib = rules.predictor == "dlib" or (rules.predictor == "auto" and abs(pose.yaw) < rules.frontal_max_yaw)
     if use_dlib:
-        gap = P.yaw_distance(dlib_yaw, pose.yaw) if dlib_pose else math.inf
+        gap = under_turn(dlib_yaw, pose.yaw) if dlib_pose else math.inf
         if gap > rules.max_pose_disagreement:
-            raise unreliable(f"dlib's frontal-shaped 68 points read yaw {dlib_yaw:.0f} deg, {gap:.0f} deg from the pose "
-                             f"model's (more than landmarks.max_pose_disagreement = {rules.max_pose_disagreement:g}; {where}); "
+            raise unreliable(f"dlib's frontal-shaped 68 points read yaw {dlib_yaw:.0f} deg, the pose model {gap:.0f} deg "
+                             f"further turned (more than landmarks.max_pose_disagreement = {rules.max_pose_disagreement:g}; "
+                             f"{where}); "
                              "landmarks.predictor=auto writes FaceMesh's points for faces turned beyond "
                              "landmarks.frontal_max_yaw", pose)
         _check_confidence(pose, rules, where)
