@@ -43,7 +43,7 @@ landmarks:
   predictor: auto
   pose_model: facemesh        # facemesh: FaceMesh + an image-based yaw prior; none: pose from the 68 points (no gate)
   frontal_max_yaw: 45.0       # auto: dlib's points below this |yaw| (degrees; dlib's predictor holds to ~45)
-  max_pose_disagreement: 25.0 # unreliable_landmarks when the pose model reads the face turned further than the points by more
+  max_pose_disagreement: 15.0 # unreliable_landmarks when the pose model reads the face turned further than the points by more
   min_confidence: 0.3         # unreliable_landmarks below this pose confidence (0..1; 0: never)
 
 run:

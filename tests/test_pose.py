@@ -151,6 +151,11 @@ def test_near_frontal_readings_on_either_side_keep_dlibs_points():
                     LandmarksSettings())
     assert d.predictor == "dlib" and d.pose.confidence >= 0.3
     assert gate.under_turn(-18.0, 23.0) == pytest.approx(5.0) and gate.under_turn(-48.0, -19.0) == 0.0
+    # UMIST subject 10, image 6 (a ~65-degree face): FaceMesh reads 30, dlib's layout -10
+    assert gate.under_turn(-10.0, 30.0) == pytest.approx(40.0)
+    with pytest.raises(ItemError, match="frontal-shaped"):
+        gate.decide(gate.Evidence(reference_view(-10.0), (400, 400), "dlib-cnn", _FakeMesh(30.0), 28.0),
+                    LandmarksSettings())
 
 
 # --------------------------------------------------------------------------- model files

@@ -78,7 +78,7 @@ SCHEMA = {
                             "points alone (no large-pose path, no unreliable_landmarks gate)", choices=POSE_MODELS),
         "frontal_max_yaw": Field(45.0, float, "auto predictor: faces whose |yaw| is below this keep dlib's points",
                                  check=lambda v: None if 0 <= v <= 90 else "must be in 0..90"),
-        "max_pose_disagreement": Field(25.0, float, "unreliable_landmarks when the pose model reads the face turned "
+        "max_pose_disagreement": Field(15.0, float, "unreliable_landmarks when the pose model reads the face turned "
                                        "further than dlib's 68 points' own pose by more than this (degrees of yaw)",
                                        check=lambda v: None if v > 0 else "must be > 0"),
         "min_confidence": Field(0.3, float, "unreliable_landmarks when the pose confidence is below this (0..1; "
