@@ -150,11 +150,12 @@ def test_near_frontal_readings_on_either_side_keep_dlibs_points():
     d = gate.decide(gate.Evidence(reference_view(-18.0), (400, 400), "dlib-hog", _FakeMesh(23.0), 35.0),
                     LandmarksSettings())
     assert d.predictor == "dlib" and d.pose.confidence >= 0.3
-    assert gate.under_turn(-18.0, 23.0) == pytest.approx(5.0) and gate.under_turn(-48.0, -19.0) == 0.0
-    # UMIST subject 10, image 6 (a ~65-degree face): FaceMesh reads 30, dlib's layout -10
-    assert gate.under_turn(-10.0, 30.0) == pytest.approx(40.0)
+    assert gate.under_turn(-18.0, 23.0) == 0.0 and gate.under_turn(-48.0, -19.0) == 0.0
+    assert gate.under_turn(10.0, 27.0) == 0.0 and gate.under_turn(10.0, 40.0) == pytest.approx(30.0)  # Colin_Montgomerie_0004: 10 / 27
+    # UMIST subject 11, image 16 (a ~60-degree face): FaceMesh reads 33, dlib's layout -15; subject 10, image 6
+    assert gate.under_turn(-15.0, 33.0) == pytest.approx(48.0) and gate.under_turn(-10.0, 28.0) == pytest.approx(38.0)
     with pytest.raises(ItemError, match="frontal-shaped"):
-        gate.decide(gate.Evidence(reference_view(-10.0), (400, 400), "dlib-cnn", _FakeMesh(30.0), 28.0),
+        gate.decide(gate.Evidence(reference_view(-15.0), (400, 400), "dlib-cnn", _FakeMesh(33.0), 30.0),
                     LandmarksSettings())
 
 

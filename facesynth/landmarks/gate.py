@@ -36,7 +36,8 @@ MESH_RANGE = 45.0       # |yaw| below which FaceMesh's own pose is used (it read
 PRIOR_MARGIN = 15.0     # ... unless the prior reads the face beyond MESH_RANGE + this
 POINTS_RANGE = 60.0     # |yaw| of dlib's points' own pose beyond which it is no reading (the layout under-turns)
 AGREEMENT = 15.0        # degrees: two yaw readings this close agree
-SIDE_MIN_YAW = 25.0     # |yaw| from which the pose model's side of the face is trusted over dlib's points'
+TURNED_MIN_YAW = 30.0   # |yaw| from which the pose model reading a face turned further than dlib's points wins
+SIDE_MIN_YAW = 25.0     # |yaw| from which the pose model's side of the face wins over dlib's points'
 MAX_FIT_RESIDUAL = 0.12  # large-pose layout vs FaceMesh's visible points, RMS / face size
 
 
@@ -138,11 +139,15 @@ def fused_pose(mesh: MeshFit, mesh68: np.ndarray, prior_yaw: float | None, point
 def under_turn(points_yaw: float, model_yaw: float) -> float:
     """Degrees the pose model reads a face turned further than its points do (0 if not): dlib's
     predictor lays a frontal-shaped layout over turned faces, it never over-turns them, so only
-    this direction of disagreement means the points are not on the face. Points turned the other
-    way than a face the model reads turned at least `SIDE_MIN_YAW` are that layout too (on UMIST's
-    60-70 degree faces they read 10-20 degrees to the wrong side): the whole distance counts."""
+    this direction of disagreement means the points are not on the face — and only for a face
+    the model reads turned at least `TURNED_MIN_YAW` (below, dlib's layout fits the face well
+    enough to render whatever the two read). Points turned the other way than a face the model
+    reads turned at least `SIDE_MIN_YAW` count the whole distance (on UMIST's 60-70 degree faces
+    FaceMesh reads 28-33 and dlib's layout 10-20 degrees to the wrong side)."""
     if abs(model_yaw) >= SIDE_MIN_YAW and points_yaw * model_yaw < 0:
         return float(abs(model_yaw - points_yaw))
+    if abs(model_yaw) < TURNED_MIN_YAW:
+        return 0.0
     return float(max(0.0, abs(model_yaw) - abs(points_yaw)))
 
 
