@@ -48,16 +48,26 @@ from facesynth.render.stage import contact_sheet
 
 
 class Dlib:
-    """dlib's HOG detector, 68-point predictor and ResNet face descriptor (offline models)."""
+    """dlib's HOG detector and 68-point predictor, and its ResNet face descriptor on the fast
+    engine (`embed.engine`: the same network and chips, ~20x faster; dlib's own where the engine
+    cannot load)."""
 
     def __init__(self):
         import dlib
         import face_recognition_models as frm
 
+        from facesynth.embed.engine import EngineUnavailable, ResNetEngine
+
         self.dlib = dlib
         self.det = dlib.get_frontal_face_detector()
         self.pred = dlib.shape_predictor(frm.pose_predictor_model_location())
-        self.rec = dlib.face_recognition_model_v1(frm.face_recognition_model_location())
+        try:
+            self.engine, self.engine_name = ResNetEngine("auto"), ""
+            self.engine_name = self.engine.backend
+        except EngineUnavailable as e:
+            print(f"fast engine unavailable ({e}): dlib's ResNet")
+            self.engine, self.engine_name = None, "dlib"
+            self.rec = dlib.face_recognition_model_v1(frm.face_recognition_model_location())
 
     def shape(self, bgr: np.ndarray, box_hint: np.ndarray | None = None):
         """Predictor shape on the face HOG finds (upsample 1): the largest one, or with `box_hint`
@@ -82,26 +92,35 @@ class Dlib:
     def points(self, shape) -> np.ndarray:
         return np.array([(p.x, p.y) for p in shape.parts()], np.float64)
 
+    def embeddings(self, images: list[np.ndarray], shapes: list) -> np.ndarray:
+        """(N, 128) descriptors of BGR images on their 68-point shapes (dlib's 150 px chips with
+        padding 0.25, as ``compute_face_descriptor`` makes them), in one batch."""
+        rgbs = [np.ascontiguousarray(b[:, :, ::-1]) for b in images]
+        if self.engine is None:
+            return np.array([np.asarray(self.rec.compute_face_descriptor(r, s)) for r, s in zip(rgbs, shapes)])
+        chips = [self.dlib.get_face_chip(r, s, size=150, padding=0.25) for r, s in zip(rgbs, shapes)]
+        return self.engine.embed_chips(np.stack(chips)).astype(np.float64)
+
     def embedding(self, bgr: np.ndarray, shape) -> np.ndarray:
-        rgb = np.ascontiguousarray(bgr[:, :, ::-1])
-        return np.asarray(self.rec.compute_face_descriptor(rgb, shape), np.float64)
+        return self.embeddings([bgr], [shape])[0]
 
 
-def spread_photos(lfw: Path, n: int) -> list[Path]:
-    """`n` photos spread evenly over LFW's sorted file list (every k-th file): many people,
-    hair styles, backgrounds; the first files alone are few people."""
+def spread_photos(lfw: Path, n: int, offset: int = 0) -> list[Path]:
+    """`n` photos spread evenly over LFW's sorted file list (every k-th file, from the
+    `offset`-th): many people, hair styles, backgrounds; the first files alone are few people.
+    Another `offset` gives other photos of the same spread (to look beyond the bench's own)."""
     images = sorted((lfw / "images").glob("*/*.jpg"))
     if not images:
         raise SystemExit(f"no LFW images under {lfw / 'images'}")
     step = max(1, len(images) // n)
-    return images[::step][:n]
+    return images[offset % step::step][:n]
 
 
-def load_photos(lfw: Path, n: int, dl: Dlib) -> list[dict]:
+def load_photos(lfw: Path, n: int, dl: Dlib, offset: int = 0) -> list[dict]:
     """Per photo: key, path, (68, 2) landmarks and the photo's embedding (dlib on the photo;
     photos where HOG finds no face are left out). Cached in the temp folder."""
-    photos = spread_photos(lfw, n)
-    tag = hashlib.sha1("\n".join(str(p) for p in photos).encode()).hexdigest()[:12]
+    photos = spread_photos(lfw, n, offset)
+    tag = hashlib.sha1("\n".join([dl.engine_name, *map(str, photos)]).encode()).hexdigest()[:12]
     cache = Path(tempfile.gettempdir()) / f"facesynth-quality-lfw-{n}-{tag}.npz"
     if cache.exists():
         z = np.load(cache)
@@ -130,39 +149,66 @@ def nme_view(pred: np.ndarray, table) -> float:
     return float(np.mean(np.hypot(*(pred[ok] - ref[ok]).T)) / iod)
 
 
-def evaluate(tables: Path, data: list[dict], dl: Dlib, settings: render.RenderSettings,
-             sheet_every: int = 0) -> dict:
-    """Per target yaw: detections, identity distances, NME (0 and 22 deg); contact-sheet rows
-    of every `sheet_every`-th photo."""
-    r = render.Renderer.from_folder(tables, settings)
-    poses = {p[0]: p for p in r.poses}
-    res = {"n": 0, "err": [], "yaw": {y: {"det": 0, "n": 0, "dist": [], "nme": []} for y in poses},
-           "rows": [], "labels": []}
-    for i, d in enumerate(data):
-        img = imageio.read_image(d["path"])
+class Run:
+    """One measured configuration: tables + render settings, and what it measured per photo.
+
+    ``yaw[y]`` holds per-photo lists aligned on ``keys`` (NaN / -1 where the photo has no view
+    of that yaw), so that two runs on the same photos compare photo by photo."""
+
+    def __init__(self, label: str, tables: Path, settings: render.RenderSettings):
+        self.label, self.tables, self.settings = label, tables, settings
+        self.renderer = render.Renderer.from_folder(tables, settings)
+        self.poses = {p[0]: p for p in self.renderer.poses}
+        self.keys: list[str] = []
+        self.err: list[float] = []
+        self.yaw = {y: {"det": [], "dist": [], "nme": []} for y in self.poses}
+        self.rows: list[list[np.ndarray]] = []
+        self.labels: list[list[str]] = []
+        self.seconds = 0.0
+
+    def measure(self, d: dict, img: np.ndarray, dl: Dlib, on_sheet: bool) -> None:
+        """Render photo `d` and measure each view (HOG, identity, NME at 0 and 22 deg)."""
+        r = self.renderer
+        t0 = time.process_time()
         try:
             out = r.render(img, d["lm"], d["key"])
         except Exception:
-            continue
-        res["n"] += 1
-        res["err"].append(out.camera.error)
+            return
+        self.seconds += time.process_time() - t0
+        self.keys.append(d["key"])
+        self.err.append(out.camera.error)
         row, lab = [img], [f"yaw {out.camera.yaw:+.0f}{' flip' if out.flipped else ''}"]
+        got = {}
+        ims, shapes = [], []
         for v in sorted((v for v in out.views if v.pose is not None), key=lambda v: v.pose[0]):
-            t = r.tables[poses[v.pose[0]]][v.shape]
+            t = r.tables[self.poses[v.pose[0]]][v.shape]
             box = t.landmarks2d[np.isfinite(t.landmarks2d).all(1)]
             s_v, det = dl.shape(v.image, box)
-            m = res["yaw"][v.pose[0]]
-            m["n"] += 1
-            m["det"] += int(det)
-            m["dist"].append(float(np.linalg.norm(dl.embedding(v.image, s_v) - d["emb"])))
-            if v.pose[0] in (0.0, 22.0):
-                m["nme"].append(nme_view(dl.points(s_v), t))
+            ims.append(v.image)
+            shapes.append(s_v)
+            nme = nme_view(dl.points(s_v), t) if v.pose[0] in (0.0, 22.0) else np.nan
+            got[v.pose[0]] = (det, nme)
             row.append(v.image)
             lab.append(f"{v.view} {'' if det else 'no face'}")
-        if sheet_every and i % sheet_every == 0:
-            res["rows"].append(row)
-            res["labels"].append(lab)
-    return res
+        dist = np.linalg.norm(dl.embeddings(ims, shapes) - d["emb"], axis=1) if ims else []
+        for (y, (det, nme)), dd in zip(got.items(), dist):
+            m = self.yaw[y]
+            m["det"].append(int(det))
+            m["dist"].append(float(dd))
+            m["nme"].append(nme)
+        for y in self.yaw:
+            if y not in got:
+                m = self.yaw[y]
+                m["det"].append(-1)
+                m["dist"].append(np.nan)
+                m["nme"].append(np.nan)
+        if on_sheet:
+            self.rows.append(row)
+            self.labels.append(lab)
+
+    def arrays(self, yaw: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        m = self.yaw[yaw]
+        return np.asarray(m["det"]), np.asarray(m["dist"]), np.asarray(m["nme"])
 
 
 def impostor_distances(data: list[dict], n: int = 2000, seed: int = 0) -> np.ndarray:
@@ -177,19 +223,50 @@ def impostor_distances(data: list[dict], n: int = 2000, seed: int = 0) -> np.nda
     return np.asarray(out)
 
 
-def report(label: str, res: dict) -> None:
-    print(f"{label}: {res['n']} photos rendered")
+def report(run: Run) -> None:
+    print(f"{run.label}: {len(run.keys)} photos rendered ({run.tables}; render+finish CPU "
+          f"{1000 * run.seconds / max(1, len(run.keys)):.1f} ms a photo)")
     print("  yaw  | HOG finds a face | identity distance median (mean, < 0.6) | landmark NME mean (median)")
-    for yaw in sorted(res["yaw"]):
-        m = res["yaw"][yaw]
-        if not m["n"]:
+    for yaw in sorted(run.yaw):
+        det, d, nme = run.arrays(yaw)
+        ok = det >= 0
+        if not ok.any():
             continue
-        d = np.asarray(m["dist"])
-        nme = np.asarray(m["nme"])
+        d, nme = d[ok], nme[ok & np.isfinite(nme)]
         nme_s = f"{nme.mean():.4f} ({np.median(nme):.4f})" if len(nme) else "-"
-        print(f"  {yaw:4.0f} | {100 * m['det'] / m['n']:5.1f} % of {m['n']:<4d}  | {np.median(d):.3f} "
+        print(f"  {yaw:4.0f} | {100 * det[ok].mean():5.1f} % of {ok.sum():<4d}  | {np.median(d):.3f} "
               f"({d.mean():.3f}, {100 * (d < 0.6).mean():5.1f} %)          | {nme_s}")
-    print(f"  input PnP reprojection error / inter-ocular: median {np.median(res['err']):.4f}")
+    print(f"  input PnP reprojection error / inter-ocular: median {np.median(run.err):.4f}")
+
+
+def paired(run: Run, ref: Run, boot: int = 2000, seed: int = 0) -> None:
+    """`run` against `ref` photo by photo: views found by one and not the other, and the
+    median change of the identity distance with a bootstrap 95 % interval (the noise of a
+    difference between two settings on the same photos is far below that of either figure)."""
+    common = sorted(set(run.keys) & set(ref.keys))
+    ia = {k: i for i, k in enumerate(run.keys)}
+    ib = {k: i for i, k in enumerate(ref.keys)}
+    a_idx = np.array([ia[k] for k in common], int)
+    b_idx = np.array([ib[k] for k in common], int)
+    rng = np.random.default_rng(seed)
+    print(f"  {run.label} vs {ref.label}, paired on {len(common)} photos:")
+    print("  yaw  | found by both / only this / only that | identity change median [95 %]  | NME change mean")
+    for yaw in sorted(set(run.yaw) & set(ref.yaw)):
+        da, xa, na = (v[a_idx] for v in run.arrays(yaw))
+        db, xb, nb = (v[b_idx] for v in ref.arrays(yaw))
+        ok = (da >= 0) & (db >= 0)
+        if not ok.any():
+            continue
+        both, only_a, only_b = int(((da == 1) & (db == 1))[ok].sum()), int(((da == 1) & (db == 0))[ok].sum()), \
+            int(((da == 0) & (db == 1))[ok].sum())
+        diff = (xa - xb)[ok]
+        meds = np.median(diff[rng.integers(0, len(diff), (boot, len(diff)))], axis=1)
+        lo, hi = np.percentile(meds, [2.5, 97.5])
+        nd = (na - nb)[ok]
+        nd = nd[np.isfinite(nd)]
+        nd_s = f"{nd.mean():+.4f}" if len(nd) else "-"
+        print(f"  {yaw:4.0f} | {both:4d} / {only_a:3d} / {only_b:3d}                      | {np.median(diff):+.4f} "
+              f"[{lo:+.4f}, {hi:+.4f}] | {nd_s}")
 
 
 def pose_stability(data: list[dict], L3: np.ndarray, focal: float, n: int = 200, seed: int = 1) -> tuple[float, float]:
@@ -236,19 +313,36 @@ def parse_sets(sets: list[str]) -> dict:
     return out
 
 
+def parse_run(spec: str, tables: Path) -> tuple[str, Path, dict]:
+    """``LABEL[=TABLES] [render.KEY=VALUE ...]`` -> (label, tables, render settings)."""
+    import shlex
+
+    head, *sets = shlex.split(spec)
+    label, _, folder = head.partition("=")
+    return label, Path(folder) if folder else tables, parse_sets(sets)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--tables", type=Path, default=None, help="baked tables (default: bake the defaults)")
     shared = Path(os.environ.get("FACESYNTH_SHARED", REPO.parent / "shared"))
     ap.add_argument("--lfw", type=Path, default=shared / "faces" / "lfw-view1")
     ap.add_argument("--images", type=int, default=300)
+    ap.add_argument("--offset", type=int, default=0, help="start of the spread in LFW's file list (other photos "
+                    "of the same spread: look beyond the bench's own)")
     ap.add_argument("--subset", type=int, default=0, help="measure only this many of the photos, spread evenly "
                     "(quick looks; report figures on all)")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="render.KEY=VALUE",
-                    help="render setting to change (repeatable)")
+                    help="render setting to change in every run (repeatable)")
+    ap.add_argument("--run", dest="runs", action="append", default=[], metavar="'LABEL[=TABLES] [render.KEY=VALUE ...]'",
+                    help="a configuration to measure on the same photos in the same run (repeatable; e.g. "
+                    "main's tables against yours); the first is the reference of the paired comparison. "
+                    "Default: one run of --tables")
     ap.add_argument("--sheet", type=Path, default=Path(tempfile.gettempdir()) / "facesynth-quality-sheet.png",
-                    help="contact sheet path (photo | every view)")
+                    help="contact sheet path (photo | every view); with several runs one per run, named "
+                    "<stem>-<label>")
     ap.add_argument("--sheet-images", type=int, default=30, help="photos on the contact sheet (0: none)")
+    ap.add_argument("--sheet-cell", type=int, default=128, help="height of a contact-sheet image in pixels")
     ap.add_argument("--without-symmetry", action="store_true", help="also measure with soft symmetry off")
     ap.add_argument("--focal-sweep", action="store_true", help="also compare input focal lengths K^I")
     ap.add_argument("--sweep-images", type=int, default=60)
@@ -258,27 +352,41 @@ def main() -> None:
     print(f"uptime: {os.popen('uptime').read().strip()}")
     tables = args.tables or default_tables()
     dl = Dlib()
-    data = load_photos(args.lfw, args.images, dl)
+    print(f"identity: dlib ResNet on {dl.engine_name}")
+    data = load_photos(args.lfw, args.images, dl, args.offset)
     if args.subset:
         data = data[::max(1, len(data) // args.subset)][:args.subset]
     sets = parse_sets(args.sets)
     base = dict(targets="near_view", near_view=[{"max_yaw": 181.0, "yaws": "all"}], shapes={"random": 1},
                 aligned=False)
     base.update(sets)
+    specs = [parse_run(r, tables) for r in args.runs] or [("defaults", tables, {})]
+    if args.without_symmetry:
+        specs.append(("without-symmetry", tables, {"symmetry": False}))
+    runs = [Run(label, folder, render.RenderSettings(**{**base, **extra})) for label, folder, extra in specs]
     every = max(1, len(data) // args.sheet_images) if args.sheet_images else 0
-    res = evaluate(tables, data, dl, render.RenderSettings(**base), sheet_every=every)
+    for i, d in enumerate(data):
+        img = imageio.read_image(d["path"])
+        for run in runs:  # interleaved: every run sees the same photo under the same load
+            run.measure(d, img, dl, bool(every) and i % every == 0)
     extra = ", ".join(f"{k}={v}" for k, v in sets.items())
-    report(f"render defaults (every baked yaw, one random shape a view{'; ' + extra if extra else ''})", res)
+    print(f"every baked yaw, one random shape a view{'; ' + extra if extra else ''}")
+    for run, (_, _, over) in zip(runs, specs):
+        report(run)
+        if over:
+            print(f"  settings: {', '.join(f'{k}={v}' for k, v in over.items())}")
+    for run in runs[1:]:
+        paired(run, runs[0])
     imp = impostor_distances(data)
     print(f"  for scale: photos of different people: median distance {np.median(imp):.3f} "
           f"({(imp < 0.6).mean() * 100:.1f} % below 0.6), n = {len(imp)}")
-    if res["rows"]:
-        sheet = contact_sheet(res["rows"], res["labels"], cell=128)
-        args.sheet.parent.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(args.sheet), sheet)
-        print(f"  contact sheet of {len(res['rows'])} photos: {args.sheet}")
-    if args.without_symmetry:
-        report("without soft symmetry", evaluate(tables, data, dl, render.RenderSettings(**{**base, "symmetry": False})))
+    for run in runs:
+        if run.rows:
+            sheet = contact_sheet(run.rows, run.labels, cell=args.sheet_cell)
+            path = args.sheet if len(runs) == 1 else args.sheet.with_name(f"{args.sheet.stem}-{run.label}{args.sheet.suffix}")
+            path.parent.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(path), sheet)
+            print(f"  contact sheet of {len(run.rows)} photos ({run.label}): {path}")
     if args.focal_sweep:
         sub = data[:args.sweep_images]
         tabs = render.load_tables(tables)
@@ -287,11 +395,14 @@ def main() -> None:
         print("focal  pnp_err  yaw_std  |yaw|med  nme0    nme22   id_dist0")
         for f in (1.0, 1.5, 2.0, 3.0, 5.0, 10.0):
             e, sd = pose_stability(sub, L3, f)
-            r = evaluate(tables, sub, dl, render.RenderSettings(**{**base, "targets": [0, 22], "focal": f}))
+            r = Run(f"focal {f}", tables, render.RenderSettings(**{**base, "targets": [0, 22], "focal": f}))
+            for d in sub:
+                r.measure(d, imageio.read_image(d["path"]), dl, False)
             K = camera.intrinsics(250, 250, focal=f)
             yaws = [abs(camera.estimate_camera(d["lm"], L3, K).yaw) for d in sub]
-            print(f"{f:5.1f}  {e:.4f}   {sd:.2f}     {np.median(yaws):5.1f}    {np.mean(r['yaw'][0.0]['nme']):.4f}  "
-                  f"{np.mean(r['yaw'][22.0]['nme']):.4f}  {np.median(r['yaw'][0.0]['dist']):.4f}")
+            n0, n22, d0 = (r.arrays(0.0)[2], r.arrays(22.0)[2], r.arrays(0.0)[1])
+            print(f"{f:5.1f}  {e:.4f}   {sd:.2f}     {np.median(yaws):5.1f}    {np.nanmean(n0):.4f}  "
+                  f"{np.nanmean(n22):.4f}  {np.nanmedian(d0):.4f}")
     print(f"\n{time.time() - t0:.0f} s; uptime: {os.popen('uptime').read().strip()}")
 
 
