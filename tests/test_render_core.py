@@ -289,6 +289,21 @@ def test_black_border_wedges_are_filled():
     assert source.black_border_mask(np.full((50, 50, 3), 100, np.uint8)) is None
 
 
+def test_dark_content_at_the_border_is_not_a_wedge():
+    """Dark hair or clothes touching the border beside a wedge stay the photo's own: only what
+    lies outside the convex region of the photo's pixels is filled (a brown smudge otherwise)."""
+    h = w = 160
+    img = np.full((h, w, 3), 170, np.uint8)
+    yy, xx = np.mgrid[:h, :w]
+    img[yy > 148 - 0.06 * xx] = 0  # the aligning warp's wedge along the bottom border (a straight edge)
+    img[(yy - 159) ** 2 + (xx - 80) ** 2 < 35 ** 2] = 5  # dark hair/suit reaching into it from the photo
+    for kernel in ("opencv", "auto"):
+        mask = source.black_border_mask(img, kernel=kernel)
+        assert mask is not None and mask[159, 5] and mask[159, 155], kernel  # the wedge
+        assert not mask[130, 80] and not mask[140, 60], kernel  # the hair
+    assert source.outside_photo_frame(None) is None
+
+
 needs_prep = pytest.mark.skipif(not native.available("prep"), reason="facesynth.render._kernels is not built")
 
 

@@ -139,13 +139,42 @@ def black_border_mask(image: np.ndarray, threshold: int = 10, grow: int = 2, wea
 
     Regions of pixels <= `threshold` (all channels) touching the border, extended by up to
     `reach` px into pixels <= `weak` (the JPEG noise at a wedge's edge), plus the pixels <=
-    `weak` of the outermost 2 px (thin seams along the border), dilated by `grow` px.
+    `weak` of the outermost 2 px (thin seams along the border), dilated by `grow` px; of those,
+    only what lies outside the convex region of the remaining pixels (`outside_photo_frame`).
 
     `kernel`: ``auto`` = facesynth's C pass where built (bit-identical), ``opencv``.
     """
     frame = 2  # the outermost px whose weakly dark pixels count (thin seams)
     if native.use(kernel, "prep") and image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3:
-        return native.black_border_mask(image, threshold, weak, reach, frame, grow)
+        return outside_photo_frame(native.black_border_mask(image, threshold, weak, reach, frame, grow))
+    return outside_photo_frame(_dark_border_regions(image, threshold, grow, weak, reach, frame))
+
+
+def outside_photo_frame(mask: np.ndarray | None) -> np.ndarray | None:
+    """The part of a dark-border `mask` outside the convex hull of the pixels it leaves (or None
+    when nothing is left).
+
+    An aligning warp maps the original photo's rectangle to a convex quadrilateral, so what it
+    leaves empty lies outside the convex region of the real pixels; dark hair, clothes or
+    shadows that touch the border bite into that region from inside and are real content (an
+    inpainted blur there is a brown smudge under the chin, over the shoulders)."""
+    if mask is None:
+        return None
+    contours, _ = cv2.findContours((mask == 0).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    # the real pixels' regions; not the specks of JPEG noise in a wedge (they would widen the hull)
+    big = [c for c in contours if cv2.contourArea(c) >= 0.01 * mask.size]
+    if not big:
+        return mask
+    hull = cv2.convexHull(np.concatenate(big))
+    inside = np.zeros_like(mask)
+    cv2.fillConvexPoly(inside, hull, 1)
+    mask = mask & (1 - inside)
+    return mask if mask.any() else None
+
+
+def _dark_border_regions(image: np.ndarray, threshold: int, grow: int, weak: int, reach: int,
+                         frame: int) -> np.ndarray | None:
+    """`black_border_mask` before `outside_photo_frame`, in numpy/OpenCV (the C pass's twin)."""
     # no dark pixel on the border: no wedge (checked on the border alone: most photos stop here)
     edge = np.concatenate([image[0], image[-1], image[:, 0], image[:, -1]])
     if not (edge.max(1) <= threshold).any():
