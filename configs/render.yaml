@@ -25,7 +25,9 @@ render:
     - {max_yaw: 40.0, yaws: [40.0, 55.0, 75.0]}
     - {max_yaw: 181.0, yaws: [55.0, 75.0]}
   shapes: {random: 1}      # generic shapes per pose: all, or {random: k} drawn per item and view,
-                           # deterministic in (seed, key, view); the paper trains with one of ten
+                           # deterministic in (seed, key, view); the paper trains with one of ten;
+                           # or {best: k}: the k shapes whose camera fits the item's landmarks best
+                           # (every view; fits every shape, closer identity, less shape variety)
   seed: 0                  # seed of that draw
   context: head+background # head+background: head, neck and background planes; face: face on `background`
   background: [0, 0, 0]    # BGR of pixels with nothing to show (face context; pixels no ray hit)

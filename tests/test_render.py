@@ -190,6 +190,41 @@ def test_shape_choice_is_deterministic(tables_dir):
     assert r.shapes == [0, 1]
 
 
+@pytest.mark.parametrize("widened", [0, 1])
+def test_best_fitting_shape_renders_every_view(scene, tables_dir, widened):
+    """shapes: {best: 1} renders every view of an item with the one shape whose camera fits its
+    landmarks best: here the shape whose landmarks are not widened by 25 %."""
+    tables = render.load_tables(tables_dir)
+    for t in tables:
+        if t.shape_index == widened:
+            t.landmarks3d = t.landmarks3d * np.array([1.25, 1.0, 1.0], np.float32)
+    r = render.Renderer(tables, render.RenderSettings(targets=[0, 22, 40], shapes={"best": 1}, aligned=False))
+    img, lm = photo(scene, 10.0)
+    out = r.render(img, lm, "k")
+    assert [v.shape for v in out.views] == [1 - widened] * 3
+    picked = render.renderer.best_fitting_shapes([0, 1], lambda s: r.fitter.fit(lm, s, r.intrinsics(240, 240)), 1)
+    assert picked == [1 - widened]
+
+
+def test_best_fitting_shapes_skips_refused_fits():
+    from facesynth.errors import ConfigError, ItemError
+
+    errors = {0: 0.05, 1: None, 2: 0.02, 3: 0.08}
+
+    def fit(s):
+        if errors[s] is None:
+            raise ItemError("bad_pose_fit", "too far off")
+        return camera.Camera(K=np.eye(3), R=np.eye(3), t=np.zeros(3), error=errors[s])
+
+    assert render.renderer.best_fitting_shapes([0, 1, 2, 3], fit, 2) == [0, 2]
+    with pytest.raises(ItemError):
+        render.renderer.best_fitting_shapes([1], fit, 1)
+    assert render.RenderSettings(shapes={"best": 2}).shapes == {"best": 2}
+    for bad in ({"best": 0}, {"best": 1, "random": 1}, {"worst": 1}):
+        with pytest.raises(ConfigError):
+            render.RenderSettings(shapes=bad)
+
+
 def test_output_size_crop_and_aligned(scene, tables_dir):
     s = render.RenderSettings(targets=[0], size=160, crop=0.8, aligned_size=112, symmetry=False)
     r = render.Renderer.from_folder(tables_dir, s)

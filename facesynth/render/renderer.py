@@ -176,10 +176,15 @@ class Renderer:
         views = []
         sym_params = s.symmetry_params if s.symmetry else None
         streak = DestreakParams(sigma=s.destreak_sigma) if s.destreak else None
+        best = None
+        if isinstance(s.shapes, dict) and "best" in s.shapes:
+            best = best_fitting_shapes(self.shapes, camera_for, s.shapes["best"])
         for pose in self.targets(abs(guess.yaw)):
             pname = pose_name(*pose)
             by_shape = self.tables[pose]
-            for shape in choose_shapes(key, pname, sorted(by_shape), s.shapes, s.seed):
+            chosen = [b for b in best if b in by_shape] if best is not None else \
+                choose_shapes(key, pname, sorted(by_shape), s.shapes, s.seed)
+            for shape in chosen:
                 cam = camera_for(shape)
                 table = by_shape[shape]
                 if table.symmetry is not None and s.frontalize and _is_frontal(pose):
@@ -214,6 +219,21 @@ class Renderer:
 
 def _is_frontal(pose: tuple) -> bool:
     return max(abs(a) for a in pose) < 0.51
+
+
+def best_fitting_shapes(shapes: list[int], camera_for, k: int) -> list[int]:
+    """The `k` shapes whose input camera (`camera_for(shape)`) has the smallest landmark
+    reprojection error (ascending index order); shapes the fit refuses are left out, and when
+    every fit is refused the last refusal is raised."""
+    errors, refused = {}, None
+    for sh in shapes:
+        try:
+            errors[sh] = camera_for(sh).error
+        except ItemError as e:
+            refused = e
+    if not errors and refused is not None:
+        raise refused
+    return sorted(sorted(errors, key=errors.get)[:k])
 
 
 def check_tables(folder: str | os.PathLike, settings: RenderSettings) -> None:

@@ -50,10 +50,11 @@ def _check_near_view(v) -> str | None:
 def _check_shapes(v) -> str | None:
     if v == "all":
         return None
-    if isinstance(v, dict) and set(v) == {"random"} and isinstance(v["random"], int) \
-            and not isinstance(v["random"], bool) and v["random"] >= 1:
-        return None
-    return "expected 'all' or {random: k} with k >= 1"
+    if isinstance(v, dict) and len(v) == 1 and set(v) <= {"random", "best"}:
+        k = next(iter(v.values()))
+        if isinstance(k, int) and not isinstance(k, bool) and k >= 1:
+            return None
+    return "expected 'all', {random: k} or {best: k} with k >= 1"
 
 
 def _check_color(v) -> str | None:
@@ -90,8 +91,9 @@ SCHEMA = {
                            "near_view rules, first match wins: |input yaw| < max_yaw -> yaws ('all' = every "
                            "baked yaw); default as the paper's code: <15 all, 15-40 -> 40,55,75, >40 -> 55,75",
                            check=_check_near_view),
-        "shapes": Field({"random": 1}, (str, dict), "generic shapes per target pose: 'all', or {random: k} "
-                        "(k shapes drawn per item and view, deterministic in key and seed; the paper uses 1)",
+        "shapes": Field({"random": 1}, (str, dict), "generic shapes per target pose: 'all', {random: k} "
+                        "(k shapes drawn per item and view, deterministic in key and seed; the paper uses 1), or "
+                        "{best: k} (the k shapes whose input camera fits the item's landmarks best, every view)",
                         check=_check_shapes),
         "seed": Field(0, int, "seed of the random shape choice"),
         "context": Field("head+background", str, "'head+background': head, neck and background planes; "
