@@ -206,6 +206,24 @@ class Run:
             self.rows.append(row)
             self.labels.append(lab)
 
+    def save(self, path: Path) -> None:
+        """The per-photo figures (to compare another version of the code with, `load`)."""
+        arrays = {f"{k}_{y:g}": np.asarray(v) for y, m in self.yaw.items() for k, v in m.items()}
+        np.savez(path, keys=np.array(self.keys), label=self.label, **arrays)
+
+    @classmethod
+    def load(cls, path: Path) -> "Run":
+        """A saved run's figures (no renderer: only for `paired`)."""
+        z = np.load(path)
+        run = cls.__new__(cls)
+        run.label, run.keys = f"{z['label']} ({Path(path).name})", [str(k) for k in z["keys"]]
+        run.yaw = {}
+        for name in z.files:
+            if name.count("_") == 1 and name.split("_")[0] in ("det", "dist", "nme"):
+                k, y = name.split("_")
+                run.yaw.setdefault(float(y), {})[k] = list(z[name])
+        return run
+
     def arrays(self, yaw: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         m = self.yaw[yaw]
         return np.asarray(m["det"]), np.asarray(m["dist"]), np.asarray(m["nme"])
@@ -343,6 +361,9 @@ def main() -> None:
                     "<stem>-<label>")
     ap.add_argument("--sheet-images", type=int, default=30, help="photos on the contact sheet (0: none)")
     ap.add_argument("--sheet-cell", type=int, default=128, help="height of a contact-sheet image in pixels")
+    ap.add_argument("--save", type=Path, default=None, help="write the first run's per-photo figures here (.npz)")
+    ap.add_argument("--against", type=Path, default=None, help="a --save file of another version of the code: "
+                    "compare every run with it photo by photo")
     ap.add_argument("--without-symmetry", action="store_true", help="also measure with soft symmetry off")
     ap.add_argument("--focal-sweep", action="store_true", help="also compare input focal lengths K^I")
     ap.add_argument("--sweep-images", type=int, default=60)
@@ -377,6 +398,12 @@ def main() -> None:
             print(f"  settings: {', '.join(f'{k}={v}' for k, v in over.items())}")
     for run in runs[1:]:
         paired(run, runs[0])
+    if args.against:
+        ref = Run.load(args.against)
+        for run in runs:
+            paired(run, ref)
+    if args.save:
+        runs[0].save(args.save)
     imp = impostor_distances(data)
     print(f"  for scale: photos of different people: median distance {np.median(imp):.3f} "
           f"({(imp < 0.6).mean() * 100:.1f} % below 0.6), n = {len(imp)}")
