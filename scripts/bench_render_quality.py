@@ -20,8 +20,13 @@ one random shape of ten per view):
 (e) --focal-sweep: (c) and (b) at 0 deg and the PnP reprojection error / yaw stability under
     1.5 px landmark noise for several input focal lengths K^I — how the default was chosen.
 
-    python scripts/bench_render_quality.py [--tables DIR] [--images 300] [--sheet PATH]
-                                           [--set render.KEY=VALUE ...] [--focal-sweep]
+(f) --run (repeatable): several configurations on the same photos, each compared with the
+    first photo by photo; --save / --against: the same across versions of the code; --offset:
+    other photos of the same spread.
+
+    python scripts/bench_render_quality.py [--tables DIR] [--images 300] [--offset K] [--sheet PATH]
+                                           [--set render.KEY=VALUE ...] [--run SPEC ...]
+                                           [--save F.npz] [--against F.npz] [--focal-sweep]
 
 Without --tables the default tables are baked into a cache folder first.
 """
