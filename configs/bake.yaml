@@ -6,7 +6,8 @@
 
 bake:
   shapes: 10               # generic SFM shapes: the mean + 9 deterministic samples (the paper uses ten)
-  spread: 1.0              # sample spread in standard deviations of each PCA component (0 = all the mean)
+  spread: 0.5              # sample spread in standard deviations of each PCA component (0 = all the mean;
+                           # 0.5 keeps identity closer than 1.0 at every yaw, as many faces found)
   components: 10           # PCA components varied by the samples (the SFM has 63; the first 10 hold most variance)
   seed: 0                  # seed of the samples: the same seed gives the same shapes on every machine
   context: head+background # head+background: face stitched into a generic head, a back plane through the

@@ -86,7 +86,8 @@ SCHEMA = {
     "bake": {
         "shapes": Field(10, int, "number of generic SFM shapes: the mean + shapes-1 deterministic samples",
                         check=lambda v: None if 1 <= v <= 200 else "expected 1..200"),
-        "spread": Field(1.0, float, "spread of the sampled shapes, in standard deviations of each PCA component",
+        "spread": Field(0.5, float, "spread of the sampled shapes, in standard deviations of each PCA component "
+                        "(measured default: closer identity than 1.0 at every yaw, see docs/benchmarks.md)",
                         check=lambda v: None if 0 <= v <= 3 else "expected 0..3"),
         "components": Field(10, int, "PCA components varied when sampling shapes (the SFM has 63)",
                             check=lambda v: None if 1 <= v <= 63 else "expected 1..63"),
