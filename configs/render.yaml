@@ -59,7 +59,7 @@ render:
   focal_px: null           # input focal length in pixels; overrides focal
   max_pose_error: 0.2      # bad_pose_fit when the landmark reprojection error exceeds this x inter-ocular
   frontalize: false        # inputs with |yaw| >= frontalize_min_yaw (the landmarks' pose) also get the frontal view,
-                           # soft symmetry on (pooling frontalized profiles helps frontal-vs-profile matching)
+                           # soft symmetry on (to pool frontalized profiles with the photo; no gain measured on UMIST)
   frontalize_min_yaw: 40.0
   min_pose_confidence: 0.0 # unreliable_landmarks for items whose landmarks' pose confidence is below this (0: off)
   refit_visible: true      # refit the pose on the landmarks the nearest baked view sees
