@@ -62,9 +62,10 @@ class FeatureStage(Stage):
     landmarks, looked up through a `LandmarkIndex` built in `prepare`, or None).
 
     Where the face is: a real image is aligned from its 68 landmarks (the manifest's
-    ``landmarks`` file or `landmark_index`; with ``embed.face: auto``), else from the landmarks
-    the ``facesynth landmarks`` detector chain finds (the manifest box first when there is one),
-    else from a centred box; a rendered view from the landmarks its render index records
+    ``landmarks`` file or `landmark_index`; with ``embed.face: auto``), else (no landmarks, or
+    the landmarks run refused them as ``unreliable_landmarks``) from the points the
+    ``facesynth landmarks`` detector chain finds without its pose gate (the manifest box first
+    when there is one), else (no face) from a centred box; a rendered view from the landmarks its render index records
     (``embed.render_face: auto``), else as `embed.faces.FaceFinder` finds it (older renders).
     """
 
@@ -87,13 +88,18 @@ class FeatureStage(Stage):
 
     def _detect(self, item: Item, image: np.ndarray) -> tuple[np.ndarray | None, str]:
         """68 points found by the landmarks stage's default detector chain (the manifest box
-        first when there is one), and the detector that found them; (None, "") when none did."""
+        first when there is one), and the detector that found them; (None, "") when none did.
+
+        Without the pose model and its gate: a chip needs only the eyes and nose that dlib's
+        points place on any face the chain finds; whether the points are good enough to render
+        from does not matter here (refused profiles aligned so: UMIST cross-pose 64.3 % against
+        60.0 % from the centred box)."""
         if self._landmarker is None:
-            self._landmarker = FaceLandmarker.from_config({})
+            self._landmarker = FaceLandmarker.from_config({"pose_model": "none"})
         chain = self._landmarker.chain
         if item.box is not None:
             chain = [DetectorSpec("boxes")] + chain
-        finder = FaceLandmarker(chain, models=self._landmarker.models)
+        finder = FaceLandmarker(chain, models=self._landmarker.models, rules=self._landmarker.rules)
         try:
             found = finder.find(cv2.cvtColor(image, cv2.COLOR_BGR2RGB), box=item.box)
         except ItemError:
@@ -108,8 +114,9 @@ class FeatureStage(Stage):
             try:
                 return item_landmarks(item, self.landmark_index), "landmarks"
             except ItemError:
-                if self.landmark_index is not None and self.landmark_index.failed(item.key):
-                    return None, ""  # the detector chain already failed on it in the landmarks run
+                failure = self.landmark_index.failure(item.key) if self.landmark_index is not None else None
+                if failure is not None and failure != "unreliable_landmarks":
+                    return None, ""  # the detector chain already found no usable face in the landmarks run
         if mode in ("auto", "detect") and not (self.embed.embedder == "onnx" and self.embed.onnx_align == "none"):
             return self._detect(item, image)
         return None, ""
@@ -292,7 +299,7 @@ def load_features(cache_dir: str | os.PathLike) -> FeatureSet:
 
 # what the features of an item are made of beyond the embed settings: bump when that changes
 # (2: faces aligned from landmarks, per-row yaw)
-FEATURES_FORMAT = 2
+FEATURES_FORMAT = 3  # 3: photos the landmarks gate refused are aligned by the detector chain, not a centred box
 
 
 def cache_folder(base: str | os.PathLike, embed_cfg: dict, items: Sequence[Item],

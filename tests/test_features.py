@@ -114,3 +114,23 @@ def test_rendered_views_align_from_their_recorded_landmarks(lfw_photos, tmp_path
         np.testing.assert_allclose(got[(k, "yaw40_s00")][1], got[(k, "real")][1], atol=0.02)
         assert got[(k, "yaw40_s00")][2] == 40.0 and got[(k, "yaw75_s00")][2] == 75.0
         assert got[(k, "real")][2] == 3.0  # the photo's own pose, from the index
+
+
+def test_a_face_the_gate_refused_is_aligned_by_the_detector_chain(umist_dir, tmp_path):
+    """A profile the landmarks run refuses as unreliable_landmarks (its points cannot be rendered
+    from) is still a face its detector chain found: the features align it from dlib's points on
+    that face, not from the centred box; a photo the chain found no face in keeps the centred box."""
+    root = tmp_path / "u"
+    (root / "subject_01").mkdir(parents=True)
+    shutil.copy(umist_dir / "subject_01" / "05.png", root / "subject_01" / "05.png")
+    (root / "blank").mkdir()
+    cv2.imwrite(str(root / "blank" / "blank_0001.png"), np.full((112, 92, 3), 120, np.uint8))
+    (root / "m.csv").write_text("path\nsubject_01/05.png\nblank/blank_0001.png\n")
+    cfg = load_config({**RUN_SCHEMA, **L.SCHEMA}, overrides=[
+        f"io.manifest={root / 'm.csv'}", f"io.out={tmp_path / 'lm'}", "run.workers=1", "run.quiet=true"])
+    res = L.run(cfg, progress=False)
+    assert res["done"] == 0 and res["failure_counts"] == {"unreliable_landmarks": 1, "no_face": 1}
+    ext = extract_features(read_manifest(root / "m.csv"), _embed_cfg(), tmp_path / "cache", RUN,
+                           landmarks=str(tmp_path / "lm"), progress=False)
+    faces = dict(zip(*(load_features(ext.cache).keys.tolist(), load_features(ext.cache).faces.tolist())))
+    assert faces["subject_01/05"].startswith("dlib-") and faces["blank/blank_0001"] == "center"

@@ -62,14 +62,14 @@ class LandmarkIndex:
                 p = store.get(key) if faces else None
             if p is None:
                 fail = store.failure(it.key)
-                # (code, why, whether the landmarks run tried the item and failed)
+                # (code, why, whether the landmarks run tried the item and failed, its failure code)
                 if fail and fail.get("code") == "bad_landmarks":  # an unreadable point file or shard
-                    missing[it.key] = ("bad_landmarks", str(fail.get("message")), False)
+                    missing[it.key] = ("bad_landmarks", str(fail.get("message")), False, "")
                 elif fail:
                     missing[it.key] = ("no_landmarks", f"the landmarks run failed on it ({fail.get('code')}: "
-                                                       f"{fail.get('message')})", True)
+                                                       f"{fail.get('message')})", True, str(fail.get("code")))
                 else:
-                    missing[it.key] = ("no_landmarks", f"no landmarks for this key in {landmarks_path}", False)
+                    missing[it.key] = ("no_landmarks", f"no landmarks for this key in {landmarks_path}", False, "")
                 continue
             hashes.append(cls.key_hash(it.key))
             points.append(np.asarray(p, np.float32).reshape(ibug.N_LANDMARKS, 2))
@@ -119,11 +119,12 @@ class LandmarkIndex:
         m = self._missing.get(key)
         return (m[0], m[1]) if m else None
 
-    def failed(self, key: str) -> bool:
-        """True when the landmarks run tried this item and its detector chain found no face."""
+    def failure(self, key: str) -> str | None:
+        """The failure code of the landmarks run on this item (``no_face``,
+        ``unreliable_landmarks``, ...), or None when it did not try the item or did not fail."""
         self.missing(key)
         m = self._missing.get(key)
-        return bool(m and len(m) > 2 and m[2])
+        return m[3] if m and m[2] else None
 
     def __getstate__(self):
         d = dict(self.__dict__)
