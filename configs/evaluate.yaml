@@ -21,6 +21,9 @@ io:
   renders: null
   # projection.npz from train-features (with evaluate.projection: model)
   model: null
+  # yaw_model.npz from train-features (train.yaw_model: true): reads the |yaw| of photos without a
+  # recorded pose from their embedding, for match: cross variants
+  yaw_model: null
   # feature cache folder (null: <out>/features); reruns reuse or resume it
   cache: null
 
@@ -43,9 +46,10 @@ evaluate:
   # pairs: a and b are item keys (key) or template ids (template)
   pairs_by: key
   # pooling variants side by side: view specs (real, aligned, renders, all, view-name patterns
-  # joined by +) or {name: ..., views: ..., match: pool | pose, fuse: mean | max} (match: pose
-  # compares each view with the other image's view of the nearest pose and fuses the scores);
-  # rendered views need io.renders
+  # joined by +) or {name: ..., views: ..., match: pool | pose | cross, fuse: mean | max,
+  # weight: w} (match: pose compares each view with the other image's view of the nearest pose
+  # and fuses the scores; match: cross scores photo vs photo plus 2w times the mean of each photo
+  # vs the other image's render nearest its yaw, w default 0.25); rendered views need io.renders
   variants: [real]
   # similarity of two templates: cosine, or correlation (as in the paper)
   similarity: cosine

@@ -22,6 +22,11 @@ train:
   # views pooled per training image by element-wise mean: real, aligned, renders, all, or
   # view-name patterns (e.g. '*y40*') joined by +
   views: real
+  # also fit a yaw model on every rendered view of the training images (their |yaw| is the
+  # render's target) and write <out>/yaw_model.npz: evaluate's io.yaw_model reads the pose of
+  # photos without a recorded pose (profiles the landmarks gate refused) for match: cross variants
+  # (needs io.renders)
+  yaw_model: false
 
 embed:
   # feature extractor: dlib-resnet (128-D, offline, from face-recognition-models) or onnx

@@ -37,6 +37,7 @@ from .io import atomic_write_text
 from .manifest import Item, read_manifest
 from .pooling import parse_views
 from .projection import PCA_SCHEMA, Projection
+from .yaw_model import YawModel, check_trained_embedder
 from .protocols import (
     TemplateSet,
     find_ijba_splits,
@@ -47,6 +48,7 @@ from .protocols import (
 )
 from .report import jsonable, markdown_table, plot_cmc, plot_roc, summary_row
 from .scoring import (
+    CrossPoseFeatures,
     KeyFeatures,
     PoseMatchedFeatures,
     ProjectionRule,
@@ -60,8 +62,11 @@ from .scoring import (
 )
 
 
-MATCHES = ("pool", "pose")  # a variant's comparison: pooled features, or pose-matched views
+MATCHES = ("pool", "pose", "cross")  # a variant's comparison: pooled features, pose-matched views, cross-pose
 FUSES = ("mean", "max")
+# match: cross, weight of the photo-vs-render terms: chosen on a hold-out inside LFW View 1 DevTrain
+# (0 / 0.25 / 0.5 / 1 measured; 0.25 the one better than real-only in accuracy, EER and TAR@FAR=0.1 %)
+CROSS_WEIGHT = 0.25
 
 
 def _check_variants(v):
@@ -71,11 +76,19 @@ def _check_variants(v):
         if isinstance(x, dict):
             if "views" not in x:
                 return f"variant {x!r}: a mapping needs 'views' (and optionally 'name', 'match', 'fuse')"
-            unknown = set(x) - {"name", "views", "match", "fuse"}
+            unknown = set(x) - {"name", "views", "match", "fuse", "weight"}
             if unknown:
-                return f"variant {x!r}: unknown keys {sorted(unknown)} (known: name, views, match, fuse)"
+                return f"variant {x!r}: unknown keys {sorted(unknown)} (known: name, views, match, fuse, weight)"
             if x.get("match", "pool") not in MATCHES or x.get("fuse", "mean") not in FUSES:
                 return f"variant {x!r}: match is one of {', '.join(MATCHES)}, fuse one of {', '.join(FUSES)}"
+            if "fuse" in x and x.get("match", "pool") != "pose":
+                return f"variant {x!r}: fuse applies to match: pose only"
+            if "weight" in x:
+                w = x["weight"]
+                if x.get("match", "pool") != "cross":
+                    return f"variant {x!r}: weight applies to match: cross only"
+                if isinstance(w, bool) or not isinstance(w, (int, float)) or not 0 <= w < float("inf"):
+                    return f"variant {x!r}: weight must be a number >= 0"
         elif not isinstance(x, str) or not x.strip():
             return f"variant {x!r}: expected a view spec string such as real+aligned"
     return None
@@ -107,6 +120,9 @@ SCHEMA = {
         "renders": RENDERS_FIELD,
         "model": Field(None, str, "projection.npz from train-features (used with "
                        "evaluate.projection: model)", nullable=True),
+        "yaw_model": Field(None, str, "yaw_model.npz from train-features (train.yaw_model): the |yaw| of "
+                           "photos without landmarks' pose, read from their embedding, for match: cross "
+                           "variants", nullable=True),
         "cache": Field(None, str, "feature cache folder (default: <out>/features)", nullable=True),
     },
     **EMBED_SCHEMA,
@@ -127,8 +143,10 @@ SCHEMA = {
                           choices=("key", "template")),
         "variants": Field(["real"], list, "pooling variants compared side by side; each a view spec "
                           "(real, aligned, renders, all, view-name patterns joined by +) or "
-                          "{name: ..., views: ..., match: pool | pose, fuse: mean | max} (pose: each view "
-                          "compared with the other image's view of the nearest pose, scores fused)",
+                          "{name: ..., views: ..., match: pool | pose | cross, fuse: mean | max, weight: w} "
+                          "(pose: each view compared with the other image's view of the nearest pose, "
+                          "scores fused; cross: photo vs photo plus 2w times the mean of each photo vs the "
+                          f"other image's render nearest its yaw, w default {CROSS_WEIGHT})",
                           check=_check_variants),
         "similarity": Field("cosine", str, "similarity of two feature vectors (the paper: correlation)",
                             choices=("correlation", "cosine")),
@@ -157,11 +175,19 @@ class Variant:
     tokens: tuple
     match: str = "pool"
     fuse: str = "mean"
+    weight: float = CROSS_WEIGHT
 
-    def features(self, fs, keys: list, fallback: bool) -> KeyFeatures:
+    def features(self, fs, keys: list, fallback: bool, yaw_model: YawModel | None = None) -> KeyFeatures:
         if self.match == "pose":
             return PoseMatchedFeatures(fs, self.tokens, keys, fallback, self.fuse)
+        if self.match == "cross":
+            return CrossPoseFeatures(fs, self.tokens, keys, fallback, self.weight, yaw_model)
         return KeyFeatures(fs, self.tokens, keys, fallback)
+
+    def record(self) -> dict:
+        """How the variant compares images, for the report."""
+        return {"match": self.match, **({"fuse": self.fuse} if self.match == "pose" else {}),
+                **({"weight": self.weight} if self.match == "cross" else {})}
 
 
 def variant_list(specs: list) -> list[Variant]:
@@ -170,9 +196,10 @@ def variant_list(specs: list) -> list[Variant]:
     for v in specs:
         if isinstance(v, dict):
             tokens = parse_views(v["views"])
-            match, fuse = v.get("match", "pool"), v.get("fuse", "mean")
-            default = "+".join(tokens) + (f" (pose-matched, {fuse})" if match == "pose" else "")
-            out.append(Variant(str(v.get("name") or default), tokens, match, fuse))
+            match, fuse, weight = v.get("match", "pool"), v.get("fuse", "mean"), float(v.get("weight", CROSS_WEIGHT))
+            default = "+".join(tokens) + {"pose": f" (pose-matched, {fuse})", "cross": f" (cross-pose, {weight:g})",
+                                          "pool": ""}[match]
+            out.append(Variant(str(v.get("name") or default), tokens, match, fuse, weight))
         else:
             tokens = parse_views(v)
             out.append(Variant("+".join(tokens), tokens))
@@ -345,11 +372,7 @@ def _load_model(cfg: dict) -> Projection | None:
     if not cfg["io"]["model"]:
         raise ConfigError("evaluate.projection: model needs io.model (projection.npz from train-features)")
     model = Projection.load(cfg["io"]["model"])
-    trained = (model.config.get("embed") or {})
-    for k in ("embedder", "onnx_model"):
-        if trained.get(k) != cfg["embed"].get(k):
-            raise ConfigError(f"io.model was trained with embed.{k} = {trained.get(k)!r} but this run uses "
-                              f"{cfg['embed'].get(k)!r}")
+    check_trained_embedder(model.config.get("embed"), cfg["embed"], cfg["io"]["model"], "io.model")
     return model
 
 
@@ -360,12 +383,13 @@ def run(cfg: dict, progress: bool = True) -> dict:
     out = Path(cfg["io"]["out"])
     variants = variant_list(ev["variants"])
     model = _load_model(cfg)
+    yaw_model = YawModel.load(cfg["io"]["yaw_model"], cfg["embed"]) if cfg["io"]["yaw_model"] else None
+    if any(v.match != "pool" for v in variants) and (ev["protocol"] == "ijba" or ev["pairs_by"] == "template"):
+        raise ConfigError("evaluate.variants: match: pose / cross compare two images; templates (ijba, "
+                          "pairs_by: template) are compared pooled")
     plan = PLANNERS[ev["protocol"]](cfg)
     renders = render_dirs(cfg["io"]["renders"])
     all_tokens = tuple(dict.fromkeys(t for v in variants for t in v.tokens))
-    if any(v.match == "pose" for v in variants) and (ev["protocol"] == "ijba" or ev["pairs_by"] == "template"):
-        raise ConfigError("evaluate.variants: match: pose compares two images; templates (ijba, pairs_by: "
-                          "template) are compared pooled")
     ext = extract_features(plan.items, cfg["embed"], cfg["io"]["cache"] or out / "features", cfg.get("run"),
                            views=all_tokens, render_dirs=renders, progress=progress,
                            landmarks=cfg["io"]["landmarks"])
@@ -380,7 +404,7 @@ def run(cfg: dict, progress: bool = True) -> dict:
     results, roc_curves, cmc_curves = [], [], []
     for variant in variants:
         name, tokens = variant.name, variant.tokens
-        feats = variant.features(fs, all_keys, ev["view_fallback"])
+        feats = variant.features(fs, all_keys, ev["view_fallback"], yaw_model)
         res = plan.evaluate(feats, rule)
         rocs = res.pop("_rocs", None) or ([res.pop("_roc")] if "_roc" in res else [])
         res.pop("_roc", None)
@@ -388,8 +412,8 @@ def run(cfg: dict, progress: bool = True) -> dict:
         ide = res.get("identification")
         if ide and ide.get("cmc"):
             cmc_curves.append((name, ide["cmc"]))
-        results.append({"name": name, "views": list(tokens), "match": variant.match,
-                        **({"fuse": variant.fuse} if variant.match == "pose" else {}),
+        results.append({"name": name, "views": list(tokens), **variant.record(),
+                        **(feats.yaw_summary() if isinstance(feats, CrossPoseFeatures) else {}),
                         "pooling": feats.pooled.summary(),
                         **res, "summary": summary_row(res, ev["fars"], ev["ranks"])})
     title = ev["title"] or f"{plan.name}: {Path(plan.info.get('pairs') or plan.info.get('protocol_dir')).name}"
@@ -406,6 +430,8 @@ def run(cfg: dict, progress: bool = True) -> dict:
         "facesynth": __version__, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "protocol": plan.name, "protocol_info": plan.info, "similarity": ev["similarity"],
         "projection": {"source": ev["projection"], **({"model": cfg["io"]["model"]} if model else cfg["pca"])},
+        "yaw_model": ({"path": cfg["io"]["yaw_model"], **{k: yaw_model.config.get(k) for k in
+                       ("n_views", "train_mean_abs_error", "manifest")}} if yaw_model else None),
         "embedder": {**embedder_versions(cfg["embed"]), "config": cfg["embed"]},
         "features": {**ext.summary, "rows": len(fs.keys), "views": fs.view_counts(),
                      "render_dirs": renders},

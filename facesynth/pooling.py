@@ -187,14 +187,18 @@ class PoseGroups:
                 "mean_poses": float(n[self.ok].mean()) if self.ok.any() else 0.0}
 
 
-def pose_groups(fs: FeatureSet, tokens: Sequence[str], keys: Sequence[str], fallback: bool = True) -> PoseGroups:
+def pose_groups(fs: FeatureSet, tokens: Sequence[str], keys: Sequence[str], fallback: bool = True,
+                rendered_only: bool = False) -> PoseGroups:
     """Group each key's views of the spec `tokens` by pose: the real image and the aligned view
     show the photo's own pose (one group at its |yaw|, 0 when unknown), each rendered pose is
-    a group (its shapes averaged). `fallback` as in `FeatureSet.pool`."""
+    a group (its shapes averaged). `fallback` as in `FeatureSet.pool`; `rendered_only`: the
+    rendered poses alone (no real or aligned view, no fallback)."""
     keys = list(keys)
     where = {k: i for i, k in enumerate(keys)}
     yaws = fs.yaws if fs.yaws is not None else np.full(len(fs.keys), np.nan, np.float32)
-    want = np.array([view_matches(str(v), tokens) for v in fs.views], bool) if len(fs.views) else np.zeros(0, bool)
+    want = np.array([view_matches(str(v), tokens) and not (rendered_only and v in (REAL, ALIGNED))
+                     for v in fs.views], bool) if len(fs.views) else np.zeros(0, bool)
+    fallback = fallback and not rendered_only
     rows: dict[int, list[int]] = {}
     for r, k in enumerate(fs.keys.tolist()):
         i = where.get(k)
@@ -221,3 +225,34 @@ def pose_groups(fs: FeatureSet, tokens: Sequence[str], keys: Sequence[str], fall
         start.append(len(gy))
     X = np.array(gx, np.float32).reshape(len(gy), fs.dim)
     return PoseGroups(keys, np.array(start, np.int64), np.array(gy, np.float64), X, ok, used_fallback)
+
+
+def own_pose_tokens(tokens: Sequence[str]) -> tuple[str, ...]:
+    """The views of the spec `tokens` that show the photo's own pose: real and/or aligned."""
+    return tuple(v for v in (REAL, ALIGNED) if view_matches(v, tokens))
+
+
+def photo_yaws(fs: FeatureSet, keys: Sequence[str], predict=None) -> tuple[np.ndarray, np.ndarray]:
+    """Each key's |yaw| in degrees: the one its real row records (the landmarks' pose, else the
+    render's fit), else `predict` (a function (N, D) raw features -> (N,) degrees, e.g.
+    `yaw_model.YawModel.predict`) of its real row, else NaN.
+
+    Returns:
+        ((K,) float64 yaws, (K,) str source of each: recorded, model or unknown).
+    """
+    keys = list(keys)
+    where = {k: i for i, k in enumerate(keys)}
+    yaw = np.full(len(keys), np.nan)
+    row = np.full(len(keys), -1)
+    for r in np.flatnonzero(fs.views == REAL):
+        i = where.get(str(fs.keys[r]))
+        if i is not None:
+            row[i] = r
+            if fs.yaws is not None:
+                yaw[i] = float(fs.yaws[r])
+    source = np.where(np.isfinite(yaw), "recorded", "unknown").astype(object)
+    todo = ~np.isfinite(yaw) & (row >= 0)
+    if predict is not None and todo.any():
+        yaw[todo] = predict(fs.X[row[todo]])
+        source[todo] = "model"
+    return yaw, source.astype(str)

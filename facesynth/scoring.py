@@ -13,7 +13,7 @@ import numpy as np
 
 from . import metrics as M
 from .errors import ConfigError
-from .pooling import FeatureSet, pool_templates, pose_groups
+from .pooling import FeatureSet, own_pose_tokens, photo_yaws, pool_templates, pose_groups
 from .projection import PcaSettings, Projection, fit_projection
 from .protocols import PairSet, TemplateSet, cv_folds, read_ijba_comparisons, read_ijba_metadata
 
@@ -100,6 +100,72 @@ class PoseMatchedFeatures(KeyFeatures):
             near = np.abs(ya[:, None] - yb[None, :])
             sims = np.r_[M.similarity(xa, xb[near.argmin(1)], kind), M.similarity(xa[near.argmin(0)], xb, kind)]
             s[n] = float(self.fuse(sims))
+        return s
+
+
+class CrossPoseFeatures(KeyFeatures):
+    """Cross-pose comparison: each image's photo (its real view, pooled with its aligned view
+    when the spec selects it) is compared with the other image's photo and with the other
+    image's rendered pose nearest its own |yaw|, both ways:
+
+        s = sim(p_a, p_b) + 2 * weight * mean(sim(p_a, r_b(yaw_a)), sim(r_a(yaw_b), p_b))
+
+    so a profile photo meets a frontal photo's render turned like it, and every image keeps its
+    own photo as the anchor (six renders never outvote the one real view). yaw_x is the photo's
+    |yaw| from its landmarks, else read from its embedding by `yaw_model` (learned from renders),
+    else unknown. The mean is over the terms that exist (a term needs the other image's render
+    and this photo's yaw); with neither, s is the photos' similarity times (1 + 2 * weight).
+    Projections are fitted on the photos' pooled features as for `KeyFeatures`."""
+
+    def __init__(self, fs: FeatureSet, tokens: Sequence[str], keys: Sequence[str], fallback: bool,
+                 weight: float, yaw_model=None):
+        anchor = own_pose_tokens(tokens)
+        if not anchor:
+            raise ConfigError(f"match: cross compares each photo with the other image's renders: its views "
+                              f"({'+'.join(tokens)}) need real or aligned")
+        super().__init__(fs, anchor, keys, fallback)
+        self.groups = pose_groups(fs, tokens, self.pooled.keys, rendered_only=True)
+        self.weight = float(weight)
+        self.yaw, self.yaw_source = photo_yaws(fs, self.pooled.keys,
+                                               yaw_model.predict if yaw_model is not None else None)
+
+    def yaw_summary(self) -> dict:
+        """How many images' yaw came from landmarks, from the yaw model, or is unknown."""
+        u, c = np.unique(self.yaw_source, return_counts=True)
+        return {"yaw_from": {str(a): int(b) for a, b in zip(u, c)},
+                "images_with_renders": int((np.diff(self.groups.start) > 0).sum())}
+
+    def _nearest(self, keys: Sequence[str], yaws: np.ndarray) -> np.ndarray:
+        """(N,) group row of each key's rendered pose nearest yaws[n]; -1 where none or yaw unknown."""
+        g = self.groups
+        out = np.full(len(keys), -1)
+        for n, (k, y) in enumerate(zip(keys, yaws)):
+            i = self.index.get(k)
+            if i is not None and np.isfinite(y) and g.start[i + 1] > g.start[i]:
+                out[n] = g.start[i] + int(np.abs(g.yaw[g.start[i]:g.start[i + 1]] - y).argmin())
+        return out
+
+    def score(self, proj: Projection | None, a: Sequence[str], b: Sequence[str], kind: str) -> np.ndarray:
+        Xa, oka = self.get(a)
+        Xb, okb = self.get(b)
+        s = np.full(len(a), -np.inf)
+        ok = oka & okb
+        if not ok.any():
+            return s
+        a_ok, b_ok = [k for k, o in zip(a, ok) if o], [k for k, o in zip(b, ok) if o]
+        Pa, Pb = project(proj, Xa[ok]), project(proj, Xb[ok])
+        G = project(proj, self.groups.X) if len(self.groups.X) else self.groups.X
+        yaw = {k: self.yaw[i] for k, i in self.index.items()}
+        ga = self._nearest(a_ok, np.array([yaw[k] for k in b_ok]))  # a's render nearest b's yaw
+        gb = self._nearest(b_ok, np.array([yaw[k] for k in a_ok]))
+        photos = M.similarity(Pa, Pb, kind)
+        terms = np.full((2, len(Pa)), np.nan)
+        if len(G):
+            terms[0, gb >= 0] = M.similarity(Pa[gb >= 0], G[gb[gb >= 0]], kind)
+            terms[1, ga >= 0] = M.similarity(G[ga[ga >= 0]], Pb[ga >= 0], kind)
+        n = np.isfinite(terms).sum(0)
+        cross = np.where(n > 0, np.nansum(terms, 0) / np.maximum(n, 1), photos)
+        s[ok] = photos + 2.0 * self.weight * cross
         return s
 
 

@@ -20,10 +20,11 @@ from .errors import ConfigError
 from .features import LANDMARKS_FIELD, RENDERS_FIELD, embedder_versions, extract_features, render_dirs
 from .io import atomic_write_text
 from .manifest import Item, read_manifest
-from .pooling import REAL, FeatureSet, parse_views, view_matches
+from .pooling import ALIGNED, REAL, FeatureSet, parse_views, view_matches
 from .projection import PCA_SCHEMA, PcaSettings, fit_projection
 from .render.outputs import read_render_index
 from .report import jsonable
+from .yaw_model import YawModel
 
 
 SCHEMA = {
@@ -42,6 +43,10 @@ SCHEMA = {
         "views": Field("real", str, "views pooled per training image (element-wise mean), e.g. real, "
                        "real+aligned, real+renders, renders; with pca.supervised each selected view is a "
                        "sample of its subject instead"),
+        "yaw_model": Field(False, bool, "also fit a yaw model on every rendered view of the training images "
+                           "(their |yaw| is the render's target): <out>/yaw_model.npz, evaluate's io.yaw_model, "
+                           "reads the pose of photos without landmarks' pose for match: cross variants "
+                           "(needs io.renders)"),
     },
     **PCA_SCHEMA,
 }
@@ -59,9 +64,12 @@ def run(cfg: dict, progress: bool = True) -> dict:
     renders = render_dirs(io_cfg["renders"])
     if renders:
         read_render_index(renders)  # fail early on a bad render folder
+    want_yaw = bool(cfg["train"]["yaw_model"])
+    if want_yaw and not renders:
+        raise ConfigError("train.yaw_model learns from rendered views: set io.renders")
     ext = extract_features(items, cfg["embed"], io_cfg["cache"] or out / "features", cfg.get("run"),
-                           views=tokens, render_dirs=renders, progress=progress,
-                           landmarks=io_cfg["landmarks"])
+                           views=tokens + (("renders",) if want_yaw else ()), render_dirs=renders,
+                           progress=progress, landmarks=io_cfg["landmarks"])
     if not ext.complete:
         return {"text": f"features: {ext.summary['shards_done']} of {ext.summary['num_shards']} shards "
                         f"finished in {ext.cache}; rerun without --shard-index once all are done to fit",
@@ -85,14 +93,34 @@ def run(cfg: dict, progress: bool = True) -> dict:
               "missing": int((~pooled.ok).sum()), "fallback": int(pooled.fallback.sum()),
               "in_dim": proj.in_dim, "out_dim": proj.out_dim, "explained_variance_ratio": ratio,
               "features": ext.summary, "config": meta, "seconds": round(time.time() - t0, 2)}
+    if want_yaw:
+        yaw = fit_yaw_model(ext.features, items, {k: meta[k] for k in ("embed", "manifest", "renders", "versions")})
+        report["yaw_model"] = {"path": str(yaw.save(out / "yaw_model.npz")), **yaw.config}
     atomic_write_text(out / "train_report.json", json.dumps(jsonable(report), indent=1) + "\n")
     learned = (f"{settings.supervised} (shrink {settings.shrink}) from {samples['photos']} photos and "
                f"{samples['rendered_views']} rendered views of {samples['identities']} identities "
                f"({samples['identities_used']} with two or more samples)" if samples else f"{len(X)} images")
     text = (f"projection: {proj.in_dim} -> {proj.out_dim} dims (PCA {'on' if pca['enabled'] else 'off'}, "
             f"whiten {pca['whiten']}, power {pca['power_alpha']}) from {learned} "
-            f"({report['missing']} without features) -> {path}\nfeatures: {ext.summary['text']}")
+            f"({report['missing']} without features) -> {path}\n")
+    if want_yaw:
+        y = report["yaw_model"]
+        text += (f"yaw model: from {y['n_views']} rendered views (|yaw| {', '.join(y['views_by_yaw'])}), mean "
+                 f"error on them {y['train_mean_abs_error']:.1f} degrees -> {y['path']}\n")
+    text += f"features: {ext.summary['text']}"
     return {"text": text, "complete": True, **jsonable(report)}
+
+
+def fit_yaw_model(fs: FeatureSet, items: Sequence[Item], config: dict) -> YawModel:
+    """`YawModel` fitted on the rendered views of `items` (rows other than real and aligned with
+    a known yaw: the render's target)."""
+    keys = {it.key for it in items}
+    rows = [i for i, (k, v) in enumerate(zip(fs.keys.tolist(), fs.views.tolist()))
+            if k in keys and v not in (REAL, ALIGNED) and fs.yaws is not None and np.isfinite(fs.yaws[i])]
+    if not rows:
+        raise ConfigError("train.yaw_model: the training images have no rendered views with a known yaw "
+                          "(check io.renders)")
+    return YawModel.fit(fs.X[rows], fs.yaws[rows], config=config)
 
 
 def training_samples(fs: FeatureSet, tokens: Sequence[str], items: Sequence[Item]) -> tuple[np.ndarray, np.ndarray, dict]:

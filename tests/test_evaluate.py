@@ -231,9 +231,11 @@ INDEX_COLUMNS = ["key", "subject", "view", "shape", "target_yaw", "target_pitch"
                  "input_pitch", "input_roll", "flipped", "reprojection_error", "path"]
 
 
-def _render_folder(tmp_path: Path, keys_colours: dict, views: dict, tar: bool = False) -> Path:
+def _render_folder(tmp_path: Path, keys_colours: dict, views: dict, tar: bool = False,
+                   yaws: dict | None = None, input_yaw: float | str = 1.5) -> Path:
     """A render output folder laid out as `facesynth render` writes it: the files writer's
-    ``<subject>/<key>__<view>.png`` tree (or one tar shard) plus ``index-00000.csv``."""
+    ``<subject>/<key>__<view>.png`` tree (or one tar shard) plus ``index-00000.csv``; each view's
+    target yaw from `yaws` (default 40), the photo's own `input_yaw` ("": unknown)."""
     import io
     import tarfile
 
@@ -256,7 +258,7 @@ def _render_folder(tmp_path: Path, keys_colours: dict, views: dict, tar: bool = 
             else:
                 rel = f"{subject}/{key.split('/')[-1]}__{view}.png"
                 _png(rdir / rel, colour)
-            rows.append([key, subject, view, 0, 40, 0, 0, 1.5, 0, 0, 0, 0.02, rel])
+            rows.append([key, subject, view, 0, (yaws or {}).get(view, 40), 0, 0, input_yaw, 0, 0, 0, 0.02, rel])
     if tf is not None:
         tf.close()
     with open(rdir / "index-00000.csv", "w", newline="") as f:
@@ -434,3 +436,80 @@ def test_array_job_shards_then_report(tmp_path):
     last = run(_cfg(SCHEMA, base), progress=False)
     assert last["complete"] and last["report"]["features"]["shards_skipped"] == 1
     assert last["report"]["variants"][0]["verification"]["n_genuine"] == 4
+
+
+def test_yaw_model_from_train_features_and_cross_pose_variant(tmp_path):
+    """train-features --set train.yaw_model=true learns |yaw| from the training renders' embeddings
+    (here the tiny embedder's mean colour, which the renders shift with their pose) and writes
+    yaw_model.npz; evaluate's match: cross variant reads it for photos without a pose and reports
+    where each photo's yaw came from; a model of another embedder is refused."""
+    rng = np.random.default_rng(2)
+    imgs = tmp_path / "imgs"
+    colours = {}
+    for s in range(6):
+        base = rng.integers(60, 160, 3)
+        for i in range(2):
+            key = f"p{s}/p{s}_{i}"
+            colours[key] = np.clip(base + rng.integers(-20, 21, 3), 0, 255)
+            _png(imgs / f"{key}.png", colours[key])
+    manifest = imgs / "manifest.csv"
+    manifest.write_text("path\n" + "".join(f"{k}.png\n" for k in colours))
+    keys = sorted(colours)
+    pairs = tmp_path / "pairs.csv"
+    pairs.write_text("a,b,same\n" + "".join(f"{a},{b},{int(a[:2] == b[:2])}\n"
+                                              for i, a in enumerate(keys) for b in keys[i + 1:]))
+    views = {"yaw00_s00": 0, "yaw40_s00": 30, "yaw75_s00": 60}  # colour shift grows with the pose
+    rdir = _render_folder(tmp_path, colours, views, yaws={v: int(v[3:5]) for v in views}, input_yaw="")
+    tout = tmp_path / "train"
+    with pytest.raises(ConfigError, match="train.yaw_model learns from rendered views: set io.renders"):
+        run_train(_cfg(TRAIN_SCHEMA, _tiny_embed(tmp_path) + [f"io.manifest={manifest}", f"io.out={tout}",
+                                                              "train.yaw_model=true"]), progress=False)
+    tres = run_train(_cfg(TRAIN_SCHEMA, _tiny_embed(tmp_path) + [
+        f"io.manifest={manifest}", f"io.out={tout}", f"io.renders={rdir}", "train.yaw_model=true"]), progress=False)
+    assert tres["n_train"] == 12  # the projection still pools train.views (real) only
+    y = tres["yaw_model"]
+    assert y["n_views"] == 36 and y["views_by_yaw"] == {"0": 12, "40": 12, "75": 12}
+    assert "yaw model: from 36 rendered views" in tres["text"]
+    from facesynth.yaw_model import YawModel
+
+    model = YawModel.load(tout / "yaw_model.npz")
+    assert model.config["embed"]["embedder"] == "onnx" and model.config["manifest"] == str(manifest)
+    fs = load_features(tres["features"]["cache"])
+    rendered = fs.views != "real"
+    assert np.abs(model.predict(fs.X[rendered]) - fs.yaws[rendered]).mean() == pytest.approx(
+        y["train_mean_abs_error"])
+
+    common = _tiny_embed(tmp_path) + ["evaluate.protocol=pairs", f"evaluate.pairs={pairs}", f"io.manifest={manifest}",
+                                      f"io.renders={rdir}", "evaluate.fars=[0.1]", "evaluate.plots=false"]
+    res = run(_cfg(SCHEMA, common + [
+        f"io.out={tmp_path / 'e'}", f"io.yaw_model={tout / 'yaw_model.npz'}",
+        "evaluate.variants=[real, {views: real+renders, match: cross}, {name: c5, views: all, match: cross, weight: 0.5}]"]),
+        progress=False)
+    v = res["report"]["variants"]
+    assert [x["name"] for x in v] == ["real", "real+renders (cross-pose, 0.25)", "c5"]
+    assert v[1]["match"] == "cross" and v[1]["weight"] == 0.25 and v[2]["weight"] == 0.5
+    # the photos' own pose is unknown here (no landmarks, none in the render index): read by the model
+    assert v[1]["yaw_from"] == {"model": 12} and v[1]["images_with_renders"] == 12
+    assert res["report"]["yaw_model"]["n_views"] == 36
+    # a yaw model trained with another embedder is refused
+    other = tmp_path / "other.onnx"
+    write_tiny_model(other, np.eye(3, dtype=np.float32))
+    bad = [x.replace(str(tmp_path / "tiny.onnx"), str(other)) for x in common]
+    with pytest.raises(ConfigError, match="io.yaw_model .* embed.onnx_model"):
+        run(_cfg(SCHEMA, bad + [f"io.out={tmp_path / 'e2'}", f"io.yaw_model={tout / 'yaw_model.npz'}",
+                                "evaluate.variants=[{views: real+renders, match: cross}]"]), progress=False)
+    with pytest.raises(ConfigError, match="match: pose / cross compare two images"):
+        run(_cfg(SCHEMA, common + [f"io.out={tmp_path / 'e3'}", "evaluate.pairs_by=template",
+                                   "evaluate.variants=[{views: all, match: cross}]"]), progress=False)
+
+
+@pytest.mark.parametrize("variant, message", [
+    ("{views: all, match: pool, weight: 0.5}", "weight applies to match: cross only"),
+    ("{views: all, match: cross, weight: -1}", "weight must be a number >= 0"),
+    ("{views: all, match: cross, weight: yes}", "weight must be a number >= 0"),
+    ("{views: all, match: cross, fuse: max}", "fuse applies to match: pose only"),
+    ("{views: all, match: sideways}", "match is one of pool, pose, cross"),
+])
+def test_variant_schema_refuses_bad_cross_settings(tmp_path, variant, message):
+    with pytest.raises(ConfigError, match=message):
+        _cfg(SCHEMA, [f"io.out={tmp_path}", f"evaluate.variants=[{variant}]"])
