@@ -17,10 +17,13 @@ interleaved in the same rounds, so the ratios hold on a shared machine:
    fitted projection) from ``pairsDevTrain.txt``, and the feature extraction rate of the run per
    core (``--landmarks`` / ``--renders``: the LFW View 1 landmarks and renders, for the variants);
 5. the defaults' choice: projection / similarity candidates (none, PCA + power, WCCN / LDA from
-   photos or photos + renders) scored by a hold-out inside DevTrain only (its people in 5 folds);
+   photos or photos + renders) scored by a hold-out inside DevTrain only (its people in 5 folds),
+   and the weight of the cross-pose comparison (``match: cross``) on the same hold-out;
 6. UMIST cross-pose verification (profile half vs frontal half of each sweep, 2 folds of 10 people,
    threshold from the other fold), projection none vs WCCN learned from the other fold's photos
-   and renders (``--umist``: its manifest, landmarks and renders, else made once under ``--out``).
+   and renders, ``match: cross`` variants reading the yaw of photos without landmarks' pose with
+   a yaw model learned from the other fold's renders (``--umist``: its manifest, landmarks and
+   renders, else made once under ``--out``).
 
     python scripts/bench_evaluate.py                       # everything (dlib's LFW run is slow)
     python scripts/bench_evaluate.py --skip-lfw            # engines, end to end, renders
@@ -243,7 +246,9 @@ def _cpu_seconds() -> float:
 def bench_lfw(out: Path, engine: str, renders: str | None, workers: int | None, cv: bool,
               landmarks: str | None = None) -> Path:
     variants = ["real"] + (["real+aligned", "real+renders", "all", "renders", "{views: all, match: pose}",
-                            "{views: all, match: pose, fuse: max}"] if renders else [])
+                            "{views: all, match: pose, fuse: max}", "{views: real+renders, match: cross}",
+                            "{views: all, match: cross}", "{views: real+renders, match: cross, weight: 0.5}"]
+                           if renders else [])
     sets = [f"evaluate.pairs={LFW / 'pairsDevTest.txt'}", f"io.out={out / ('lfw-' + engine)}", "run.quiet=true",
             f"evaluate.variants=[{', '.join(variants)}]", f"embed.engine={engine}", f"io.cache={out / 'features'}"]
     if cv:
@@ -363,6 +368,34 @@ def bench_choose_defaults(cache: Path) -> None:
         print(f"  {name:>44}: " + "  ".join(cells))
 
 
+def bench_choose_cross_weight(cache: Path, weights: Sequence[float] = (0.0, 0.25, 0.5, 1.0)) -> None:
+    """The weight of ``match: cross`` scored on the DevTrain hold-out (`_devtrain_folds`; nothing is
+    fitted, so the folds only pool the pairs): accuracy (best threshold per fold) / EER /
+    TAR@FAR=0.1 %, mean over folds, per view spec."""
+    from facesynth.features import load_features
+    from facesynth.scoring import CrossPoseFeatures
+
+    fs = load_features(cache)
+    keys = sorted(set(fs.keys.tolist()))
+    folds = _devtrain_folds(keys)
+    print("\n5b. match: cross weight on the same DevTrain hold-out (weight 0 = the photos alone, i.e. real or "
+          "real+aligned); accuracy / EER / TAR@FAR=0.1 %, mean over folds")
+    for spec in (("real", "renders"), ("all",)):
+        cells = []
+        for w in weights:
+            feats = CrossPoseFeatures(fs, spec, keys, True, w)
+            res = []
+            for _, gen, imp in folds:
+                pairs = gen + imp
+                lab = np.r_[np.ones(len(gen), bool), np.zeros(len(imp), bool)]
+                sc = feats.score(None, [a for a, _ in pairs], [b for _, b in pairs], "cosine")
+                ver = M.verification(sc, lab, [1e-3])
+                res.append((M.best_threshold(sc, lab)[1], ver.eer, ver.tar_at_far[0].tar))
+            a, e, t = np.mean(res, axis=0)
+            cells.append(f"w={w:g} {100 * a:.2f}/{100 * e:.2f}/{100 * t:.1f}")
+        print(f"  {'+'.join(spec):>14}: " + "  ".join(cells))
+
+
 # ------------------------------------------------------------------ 6. UMIST cross-pose
 
 # per person, the image the sweep is most frontal at (read off the contact sheets: most sweeps end
@@ -440,10 +473,17 @@ def bench_umist(out: Path, prepared: Path | None, variants: list[str]) -> None:
               f"io.cache={out / 'features'}", "evaluate.protocol=pairs", f"evaluate.variants=[{', '.join(variants)}]",
               "evaluate.fars=[0.01]", "evaluate.plots=false"]
     results: dict = {}
+    for f in (0, 1):  # a yaw model per fold, from the other fold's rendered views (for match: cross)
+        tres = T.run(load_config({**RUN_SCHEMA, **T.SCHEMA}, None, [
+            f"io.manifest={out / f'train-{1 - f}.csv'}", f"io.landmarks={lm}", f"io.renders={renders}",
+            f"io.out={out / f'model-yaw-{1 - f}'}", f"io.cache={out / 'features-train'}", "run.quiet=true",
+            "pca.enabled=false", "pca.power_alpha=1.0", "train.yaw_model=true"]), progress=False)
+        print(f"  fold {f}: {tres['text'].splitlines()[1]}")
     for proj in ("none", "wccn"):
         for f in (0, 1):
             sets = common + [f"evaluate.pairs={out / f'pairs-{f}.csv'}", f"evaluate.train_pairs={out / f'pairs-{1 - f}.csv'}",
-                             f"io.out={out / f'eval-{proj}-{f}'}"]
+                             f"io.out={out / f'eval-{proj}-{f}'}",
+                             f"io.yaw_model={out / f'model-yaw-{1 - f}' / 'yaw_model.npz'}"]
             if proj != "none":
                 model = out / f"model-{proj}-{1 - f}"
                 tres = T.run(load_config({**RUN_SCHEMA, **T.SCHEMA}, None, [
@@ -479,7 +519,9 @@ def main() -> None:
     ap.add_argument("--umist", type=Path, default=None, help="folder with umist.csv, landmarks/ and renders/ of "
                     "UMIST (default: made once under --out)")
     ap.add_argument("--umist-variants", default="real; real+aligned; real+renders; all; real+yaw00*; "
-                    "real+aligned+yaw00*; {views: all, match: pose}; {views: all, match: pose, fuse: max}",
+                    "real+aligned+yaw00*; {views: all, match: pose}; {views: all, match: pose, fuse: max}; "
+                    "{views: real+renders, match: cross}; {views: all, match: cross}; "
+                    "{views: real+renders, match: cross, weight: 0.5}",
                     help="pooling variants of the UMIST cross-pose figure, separated by ';'")
     ap.add_argument("--workers", type=int, default=None)
     for part in ("engines", "end-to-end", "renders", "lfw", "choice", "umist"):
@@ -500,6 +542,8 @@ def main() -> None:
             cache = bench_lfw(args.out, engine.strip(), args.renders, args.workers, args.cv, args.landmarks)
         if not args.skip_choice:
             bench_choose_defaults(cache)
+            if args.renders:
+                bench_choose_cross_weight(cache)
     if not args.skip_umist:
         bench_umist(args.out / "umist", args.umist, [v.strip() for v in args.umist_variants.split(";")])
 
