@@ -121,7 +121,7 @@ SCHEMA = {
         "model": Field(None, str, "projection.npz from train-features (used with "
                        "evaluate.projection: model)", nullable=True),
         "yaw_model": Field(None, str, "yaw_model.npz from train-features (train.yaw_model): the |yaw| of "
-                           "photos without landmarks' pose, read from their embedding, for match: cross "
+                           "photos without a recorded pose, read from their embedding, for match: cross "
                            "variants", nullable=True),
         "cache": Field(None, str, "feature cache folder (default: <out>/features)", nullable=True),
     },

@@ -111,9 +111,9 @@ class CrossPoseFeatures(KeyFeatures):
         s = sim(p_a, p_b) + 2 * weight * mean(sim(p_a, r_b(yaw_a)), sim(r_a(yaw_b), p_b))
 
     so a profile photo meets a frontal photo's render turned like it, and every image keeps its
-    own photo as the anchor (six renders never outvote the one real view). yaw_x is the photo's
-    |yaw| from its landmarks, else read from its embedding by `yaw_model` (learned from renders),
-    else unknown. The mean is over the terms that exist (a term needs the other image's render
+    own photo as the anchor (six renders never outvote the one real view). yaw_x is the |yaw| the
+    photo's features record (its landmarks' pose, else the render's fit), else read from its
+    embedding by `yaw_model` (learned from renders), else unknown. The mean is over the terms that exist (a term needs the other image's render
     and this photo's yaw); with neither, s is the photos' similarity times (1 + 2 * weight).
     Projections are fitted on the photos' pooled features as for `KeyFeatures`."""
 
@@ -130,7 +130,7 @@ class CrossPoseFeatures(KeyFeatures):
                                                yaw_model.predict if yaw_model is not None else None)
 
     def yaw_summary(self) -> dict:
-        """How many images' yaw came from landmarks, from the yaw model, or is unknown."""
+        """How many images' yaw was recorded, read by the yaw model, or is unknown; how many have renders."""
         u, c = np.unique(self.yaw_source, return_counts=True)
         return {"yaw_from": {str(a): int(b) for a, b in zip(u, c)},
                 "images_with_renders": int((np.diff(self.groups.start) > 0).sum())}

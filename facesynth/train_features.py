@@ -2,7 +2,9 @@
 pool each image's views, fit PCA (+ optional whitening), optionally an identity-supervised map
 (``pca.supervised``: every selected view of every photo a sample of the manifest's ``subject``),
 signed power normalization + L2 (`projection.Projection`) and save ``<out>/projection.npz`` with the config that produced it
-(``evaluate.projection: model`` uses it), and ``<out>/train_report.json``."""
+(``evaluate.projection: model`` uses it), optionally a yaw model learned from the training renders
+(``train.yaw_model``: ``<out>/yaw_model.npz``, `yaw_model.YawModel`, evaluate's ``io.yaw_model``),
+and ``<out>/train_report.json``."""
 
 from __future__ import annotations
 
@@ -45,7 +47,7 @@ SCHEMA = {
                        "sample of its subject instead"),
         "yaw_model": Field(False, bool, "also fit a yaw model on every rendered view of the training images "
                            "(their |yaw| is the render's target): <out>/yaw_model.npz, evaluate's io.yaw_model, "
-                           "reads the pose of photos without landmarks' pose for match: cross variants "
+                           "reads the pose of photos without a recorded pose for match: cross variants "
                            "(needs io.renders)"),
     },
     **PCA_SCHEMA,

@@ -268,15 +268,18 @@ def _render_folder(tmp_path: Path, keys_colours: dict, views: dict, tar: bool = 
     return rdir
 
 
-def test_pairs_protocol_variants_with_renders_and_model(tmp_path):
-    rng = np.random.default_rng(1)
+def _colour_people(tmp_path: Path, seed: int, people: int, photos: int, base: tuple, jitter: int):
+    """Flat-colour photos of `people` subjects (`photos` each, colour = the subject's base colour
+    drawn from `base` + a jitter), their manifest and every pair of them (a,b,same CSV).
+    Returns (colours by key, manifest path, sorted keys, pairs path)."""
+    rng = np.random.default_rng(seed)
     imgs = tmp_path / "imgs"
     colours = {}
-    for s in range(8):
-        base = rng.integers(30, 225, 3)
-        for i in range(3):
+    for s in range(people):
+        b = rng.integers(base[0], base[1], 3)
+        for i in range(photos):
             key = f"p{s}/p{s}_{i}"
-            colours[key] = np.clip(base + rng.integers(-30, 31, 3), 0, 255)
+            colours[key] = np.clip(b + rng.integers(-jitter, jitter + 1, 3), 0, 255)
             _png(imgs / f"{key}.png", colours[key])
     manifest = imgs / "manifest.csv"
     manifest.write_text("path\n" + "".join(f"{k}.png\n" for k in colours))
@@ -287,6 +290,11 @@ def test_pairs_protocol_variants_with_renders_and_model(tmp_path):
         for b in keys[i + 1:]:
             lines.append(f"{a},{b},{int(a.split('/')[0] == b.split('/')[0])}")
     pairs.write_text("\n".join(lines) + "\n")
+    return colours, manifest, keys, pairs
+
+
+def test_pairs_protocol_variants_with_renders_and_model(tmp_path):
+    colours, manifest, keys, pairs = _colour_people(tmp_path, 1, 8, 3, (30, 225), 30)
     rdir = _render_folder(tmp_path, colours, {"aligned": 4, "s00_y40_p00": -6, "s00_y75_p00": 10})
 
     # train-features on the same manifest (with its renders), then evaluate with that model
@@ -443,21 +451,7 @@ def test_yaw_model_from_train_features_and_cross_pose_variant(tmp_path):
     (here the tiny embedder's mean colour, which the renders shift with their pose) and writes
     yaw_model.npz; evaluate's match: cross variant reads it for photos without a pose and reports
     where each photo's yaw came from; a model of another embedder is refused."""
-    rng = np.random.default_rng(2)
-    imgs = tmp_path / "imgs"
-    colours = {}
-    for s in range(6):
-        base = rng.integers(60, 160, 3)
-        for i in range(2):
-            key = f"p{s}/p{s}_{i}"
-            colours[key] = np.clip(base + rng.integers(-20, 21, 3), 0, 255)
-            _png(imgs / f"{key}.png", colours[key])
-    manifest = imgs / "manifest.csv"
-    manifest.write_text("path\n" + "".join(f"{k}.png\n" for k in colours))
-    keys = sorted(colours)
-    pairs = tmp_path / "pairs.csv"
-    pairs.write_text("a,b,same\n" + "".join(f"{a},{b},{int(a[:2] == b[:2])}\n"
-                                              for i, a in enumerate(keys) for b in keys[i + 1:]))
+    colours, manifest, keys, pairs = _colour_people(tmp_path, 2, 6, 2, (60, 160), 20)
     views = {"yaw00_s00": 0, "yaw40_s00": 30, "yaw75_s00": 60}  # colour shift grows with the pose
     rdir = _render_folder(tmp_path, colours, views, yaws={v: int(v[3:5]) for v in views}, input_yaw="")
     tout = tmp_path / "train"
