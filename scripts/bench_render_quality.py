@@ -66,6 +66,7 @@ class Dlib:
         self.dlib = dlib
         self.det = dlib.get_frontal_face_detector()
         self.pred = dlib.shape_predictor(frm.pose_predictor_model_location())
+        self.cnn = None  # loaded on first use (`cnn_found`)
         try:
             self.engine, self.engine_name = ResNetEngine("auto"), ""
             self.engine_name = self.engine.backend
@@ -93,6 +94,20 @@ class Dlib:
         lo, hi = np.nanmin(box_hint, 0), np.nanmax(box_hint, 0)
         r = self.dlib.rectangle(int(lo[0]), int(lo[1]), int(hi[0]), int(hi[1]))
         return self.pred(rgb, r), False
+
+    def cnn_found(self, bgr: np.ndarray, box_hint: np.ndarray | None = None, upsample: int = 0) -> bool:
+        """Whether dlib's MMOD CNN face detector (``mmod_human_face_detector``, the landmarks
+        stage's ``dlib-cnn``; finds profiles HOG does not) finds a face, with `box_hint` one
+        whose box holds the hint points' centre (as `shape`)."""
+        if self.cnn is None:
+            import face_recognition_models as frm
+
+            self.cnn = self.dlib.cnn_face_detection_model_v1(frm.cnn_face_detector_model_location())
+        rects = [d.rect for d in self.cnn(np.ascontiguousarray(bgr[:, :, ::-1]), upsample)]
+        if box_hint is not None:
+            cx, cy = np.nanmean(box_hint, 0)
+            rects = [f for f in rects if f.left() <= cx <= f.right() and f.top() <= cy <= f.bottom()]
+        return bool(rects)
 
     def points(self, shape) -> np.ndarray:
         return np.array([(p.x, p.y) for p in shape.parts()], np.float64)
@@ -146,6 +161,18 @@ def load_photos(lfw: Path, n: int, dl: Dlib, offset: int = 0) -> list[dict]:
     return out
 
 
+def outside_share(table, cam, shape) -> float:
+    """Share of a view's pixels whose 3D point the photo's camera projects outside the photo's
+    frame: what the out-of-image fill (a blurred mirror) paints."""
+    w = next(iter(table.warps.values()))  # the one context the bench renders
+    U = (w.U[w.hole == 0] if w.hole is not None else w.U.reshape(-1, 3)).astype(np.float64)
+    q = U @ cam.P[:, :3].T + cam.P[:, 3]
+    xy = q[:, :2] / q[:, 2:3]
+    h, wd = shape[:2]
+    out = (xy[:, 0] < 0) | (xy[:, 0] > wd - 1) | (xy[:, 1] < 0) | (xy[:, 1] > h - 1)
+    return float(out.sum() / (table.size[0] * table.size[1]))
+
+
 def nme_view(pred: np.ndarray, table) -> float:
     """NME of predicted (68, 2) points vs the table's landmarks (fixed and visible only)."""
     ref = table.landmarks2d.astype(np.float64)
@@ -166,13 +193,14 @@ class Run:
         self.poses = {p[0]: p for p in self.renderer.poses}
         self.keys: list[str] = []
         self.err: list[float] = []
-        self.yaw = {y: {"det": [], "dist": [], "nme": []} for y in self.poses}
+        self.yaw = {y: {"det": [], "dist": [], "nme": [], "cnn": [], "fill": []} for y in self.poses}
         self.rows: list[list[np.ndarray]] = []
         self.labels: list[list[str]] = []
         self.seconds = 0.0
 
-    def measure(self, d: dict, img: np.ndarray, dl: Dlib, on_sheet: bool) -> None:
-        """Render photo `d` and measure each view (HOG, identity, NME at 0 and 22 deg)."""
+    def measure(self, d: dict, img: np.ndarray, dl: Dlib, on_sheet: bool, cnn: bool = False) -> None:
+        """Render photo `d` and measure each view (HOG, identity, NME at 0 and 22 deg; with
+        `cnn` also whether the CNN detector finds the face)."""
         r = self.renderer
         t0 = time.process_time()
         try:
@@ -192,21 +220,26 @@ class Run:
             ims.append(v.image)
             shapes.append(s_v)
             nme = nme_view(dl.points(s_v), t) if v.pose[0] in (0.0, 22.0) else np.nan
-            got[v.pose[0]] = (det, nme)
+            found_cnn = int(dl.cnn_found(v.image, box)) if cnn else -1
+            got[v.pose[0]] = (det, nme, found_cnn, outside_share(t, v.camera, img.shape))
             row.append(v.image)
             lab.append(f"{v.view} {'' if det else 'no face'}")
         dist = np.linalg.norm(dl.embeddings(ims, shapes) - d["emb"], axis=1) if ims else []
-        for (y, (det, nme)), dd in zip(got.items(), dist):
+        for (y, (det, nme, found_cnn, fill)), dd in zip(got.items(), dist):
             m = self.yaw[y]
             m["det"].append(int(det))
             m["dist"].append(float(dd))
             m["nme"].append(nme)
+            m["cnn"].append(found_cnn)
+            m["fill"].append(fill)
         for y in self.yaw:
             if y not in got:
                 m = self.yaw[y]
                 m["det"].append(-1)
                 m["dist"].append(np.nan)
                 m["nme"].append(np.nan)
+                m["cnn"].append(-1)
+                m["fill"].append(np.nan)
         if on_sheet:
             self.rows.append(row)
             self.labels.append(lab)
@@ -224,7 +257,7 @@ class Run:
         run.label, run.keys = f"{z['label']} ({Path(path).name})", [str(k) for k in z["keys"]]
         run.yaw = {}
         for name in z.files:
-            if name.count("_") == 1 and name.split("_")[0] in ("det", "dist", "nme"):
+            if name.count("_") == 1 and name.split("_")[0] in ("det", "dist", "nme", "cnn", "fill"):
                 k, y = name.split("_")
                 run.yaw.setdefault(float(y), {})[k] = list(z[name])
         return run
@@ -249,17 +282,70 @@ def impostor_distances(data: list[dict], n: int = 2000, seed: int = 0) -> np.nda
 def report(run: Run) -> None:
     print(f"{run.label}: {len(run.keys)} photos rendered ({run.tables}; render+finish CPU "
           f"{1000 * run.seconds / max(1, len(run.keys)):.1f} ms a photo)")
-    print("  yaw  | HOG finds a face | identity distance median (mean, < 0.6) | landmark NME mean (median)")
+    print("  yaw  | HOG finds a face | identity distance median (mean, < 0.6) | landmark NME mean (median) "
+          "| view outside the photo")
     for yaw in sorted(run.yaw):
         det, d, nme = run.arrays(yaw)
         ok = det >= 0
         if not ok.any():
             continue
         d, nme = d[ok], nme[ok & np.isfinite(nme)]
-        nme_s = f"{nme.mean():.4f} ({np.median(nme):.4f})" if len(nme) else "-"
+        nme_s = f"{nme.mean():.4f} ({np.median(nme):.4f})" if len(nme) else "-     "
+        fill = np.asarray(run.yaw[yaw].get("fill", []), np.float64)
+        fill_s = f"{100 * np.nanmean(fill):4.1f} %" if np.isfinite(fill).any() else "-"
         print(f"  {yaw:4.0f} | {100 * det[ok].mean():5.1f} % of {ok.sum():<4d}  | {np.median(d):.3f} "
-              f"({d.mean():.3f}, {100 * (d < 0.6).mean():5.1f} %)          | {nme_s}")
+              f"({d.mean():.3f}, {100 * (d < 0.6).mean():5.1f} %)          | {nme_s:15s} | {fill_s}")
+    cnn = {y: np.asarray(m.get("cnn", [])) for y, m in run.yaw.items()}
+    if any((c >= 0).any() for c in cnn.values()):
+        print("  detector calibration on the views both detectors saw: HOG (upsample 1) | dlib CNN MMOD (upsample 0)")
+        for yaw in sorted(cnn):
+            c, det = cnn[yaw], run.arrays(yaw)[0]
+            ok = (c >= 0) & (det >= 0)
+            if ok.any():
+                print(f"  {yaw:4.0f} | HOG {100 * det[ok].mean():5.1f} % | CNN {100 * c[ok].mean():5.1f} % of {ok.sum()}")
     print(f"  input PnP reprojection error / inter-ocular: median {np.median(run.err):.4f}")
+
+
+def umist_baseline(folder: Path, dl: Dlib) -> None:
+    """The same two detectors on REAL faces of known pose order: the UMIST sweeps (92 x 112
+    grey, profile towards frontal; HOG and CNN both at upsample 1, which brings the faces to
+    about the size of a view's), by position in the sweep and by the pose prior's yaw estimate
+    of each image (`landmarks.prior`, an image-based yaw reader; box: the CNN's when it finds
+    one, else a centred box) — what share of real faces at a yaw each detector finds, so that
+    a view's detection rate reads against the detector's own range."""
+    from facesynth.landmarks.prior import PosePrior
+
+    prior = PosePrior.load()
+    rows = []
+    for sub in sorted(p for p in folder.glob("subject_*") if p.is_dir()):
+        files = sorted(sub.glob("*.png"))
+        for i, f in enumerate(files):
+            bgr = cv2.imread(str(f))
+            rgb = np.ascontiguousarray(bgr[:, :, ::-1])
+            hog = bool(len(dl.det(rgb, 1)))
+            dets = list(dl.cnn(rgb, 1)) if dl.cnn is not None else []
+            h, w = bgr.shape[:2]
+            if dets:
+                r = max(dets, key=lambda d: d.confidence).rect
+                box = (r.left(), r.top(), r.width(), r.height())
+            else:
+                box = (0.15 * w, 0.5 * h - 0.35 * w, 0.7 * w, 0.7 * w)
+            rows.append((i / max(1, len(files) - 1), abs(prior.yaw(rgb, box)), hog, bool(dets)))
+    if not rows:
+        print(f"  no UMIST images under {folder}")
+        return
+    a = np.array(rows, np.float64)
+    print(f"\n== detector calibration on real faces: UMIST, {len(a)} images of {len(set(map(str, folder.glob('subject_*'))))}"
+          " sweeps ==")
+    print("  sweep position (0 = profile end) | images | HOG (up 1) | CNN (up 1)")
+    for lo in np.arange(0, 1, 0.2):
+        m = (a[:, 0] >= lo) & ((a[:, 0] < lo + 0.2) | (lo >= 0.8))
+        print(f"  {lo:.1f}-{lo + 0.2:.1f} | {m.sum():4d} | {100 * a[m, 2].mean():5.1f} % | {100 * a[m, 3].mean():5.1f} %")
+    print("  |yaw| by the pose prior (deg) | images | HOG (up 1) | CNN (up 1)")
+    for lo, hi in ((0, 15), (15, 30), (30, 45), (45, 60), (60, 75), (75, 91)):
+        m = (a[:, 1] >= lo) & (a[:, 1] < hi)
+        if m.any():
+            print(f"  {lo:2d}-{hi:2d} | {m.sum():4d} | {100 * a[m, 2].mean():5.1f} % | {100 * a[m, 3].mean():5.1f} %")
 
 
 def paired(run: Run, ref: Run, boot: int = 2000, seed: int = 0) -> None:
@@ -369,6 +455,11 @@ def main() -> None:
     ap.add_argument("--save", type=Path, default=None, help="write the first run's per-photo figures here (.npz)")
     ap.add_argument("--against", type=Path, default=None, help="a --save file of another version of the code: "
                     "compare every run with it photo by photo")
+    ap.add_argument("--cnn", type=int, default=0, metavar="N", help="also run dlib's CNN face detector (finds "
+                    "profiles HOG does not; ~0.5 s a view) on every view of N of the photos, spread evenly")
+    ap.add_argument("--umist", type=Path, nargs="?", const=shared / "faces" / "umist", default=None,
+                    help="also measure both detectors on the real UMIST pose sweeps (default folder: "
+                    "$FACESYNTH_SHARED/faces/umist)")
     ap.add_argument("--without-symmetry", action="store_true", help="also measure with soft symmetry off")
     ap.add_argument("--focal-sweep", action="store_true", help="also compare input focal lengths K^I")
     ap.add_argument("--sweep-images", type=int, default=60)
@@ -391,10 +482,12 @@ def main() -> None:
         specs.append(("without-symmetry", tables, {"symmetry": False}))
     runs = [Run(label, folder, render.RenderSettings(**{**base, **extra})) for label, folder, extra in specs]
     every = max(1, len(data) // args.sheet_images) if args.sheet_images else 0
+    every_cnn = max(1, len(data) // args.cnn) if args.cnn else 0
     for i, d in enumerate(data):
         img = imageio.read_image(d["path"])
         for run in runs:  # interleaved: every run sees the same photo under the same load
-            run.measure(d, img, dl, bool(every) and i % every == 0)
+            run.measure(d, img, dl, bool(every) and i % every == 0,
+                        cnn=bool(every_cnn) and i % every_cnn == 0 and i // every_cnn < args.cnn)
     extra = ", ".join(f"{k}={v}" for k, v in sets.items())
     print(f"every baked yaw, one random shape a view{'; ' + extra if extra else ''}")
     for run, (_, _, over) in zip(runs, specs):
@@ -419,6 +512,9 @@ def main() -> None:
             path.parent.mkdir(parents=True, exist_ok=True)
             cv2.imwrite(str(path), sheet)
             print(f"  contact sheet of {len(run.rows)} photos ({run.label}): {path}")
+    if args.umist:
+        dl.cnn_found(np.zeros((64, 64, 3), np.uint8))  # loads the CNN
+        umist_baseline(args.umist, dl)
     if args.focal_sweep:
         sub = data[:args.sweep_images]
         tabs = render.load_tables(tables)
