@@ -36,17 +36,28 @@ def project(table: LookupTable, P: np.ndarray) -> np.ndarray:
     return q[:, :2] / q[:, 2:3]
 
 
-def assert_reprojection(table: LookupTable, min_coverage: float = 0.3) -> None:
+def assert_reprojection(table: LookupTable, min_coverage: float = 0.3, borrowed: np.ndarray | None = None) -> None:
+    """Every pixel's 3D point lies on its own ray (but the `borrowed` ones, bool (H, W))."""
     valid = np.isfinite(table.U).all(-1)
     assert valid.sum() > min_coverage * valid.size
-    ii, jj = np.nonzero(valid)
-    xy = project(table, table.U[valid])
+    on_ray = valid & (~borrowed if borrowed is not None else True)
+    ii, jj = np.nonzero(on_ray)
+    xy = project(table, table.U[on_ray])
     err = np.hypot(xy[:, 0] - jj, xy[:, 1] - ii)
     assert err.max() < 0.5, f"{table.name}: max reprojection error {err.max():.3f} px"
     assert (table.region[valid] != REGION_NONE).all() and (table.region[~valid] == REGION_NONE).all()
     n = table.normal[valid]
     assert np.allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-3)
     assert np.isnan(table.normal[~valid]).all()
+
+
+def side_of_head(t: LookupTable) -> np.ndarray:
+    """bool (H, W): head pixels left of the face in rows with face (what `bake.head_side` may
+    borrow on a view with yaw > 0)."""
+    face = t.region == REGION_FACE
+    first = np.where(face.any(1), face.argmax(1), -1)
+    cols = np.arange(t.region.shape[1])[None, :]
+    return (t.region == REGION_HEAD) & (cols < first[:, None])
 
 
 def assert_nose_tip_seen(table: LookupTable) -> None:
@@ -244,7 +255,7 @@ def test_bake_command_with_user_mesh(tmp_path, monkeypatch):
         t = LookupTable.load(out / e["file"])
         assert (t.yaw, t.pitch, t.roll, t.shape_index) == (e["yaw"], e["pitch"], e["roll"], e["shape_index"])
         assert t.meta["config_hash"] == idx["config_hash"] and len(t.meta["model_sha256"]) == 64
-        assert_reprojection(t)
+        assert_reprojection(t, borrowed=side_of_head(t) if t.yaw >= cfg["bake"]["head_side_from"] else None)
         assert (out / e["preview"]).stat().st_size > 1000
     assert (out / "contact_sheet.png").stat().st_size > 5000
     assert Path(r["meshes"], "shape00.ply").exists()
@@ -305,10 +316,20 @@ def test_default_bake_of_the_sfm(default_bake):
 
 
 def test_default_tables_reproject_and_see_the_right_landmarks(default_bake):
-    out, _, _ = default_bake
+    out, _, cfg = default_bake
+    frontal = {e["shape_index"]: LookupTable.load(out / e["file"]) for e in load_index(out) if e["yaw"] == 0}
     for e in load_index(out):
         t = LookupTable.load(out / e["file"])
-        assert_reprojection(t)
+        borrowed = None
+        if e["yaw"] >= cfg["bake"]["head_side_from"] and cfg["bake"]["head_side"] > 0:
+            # bake.head_side: the side of the head behind the face shows points the frontal view sees
+            borrowed = side_of_head(t)
+            off_ray = np.hypot(*(project(t, t.U[borrowed]) - np.argwhere(borrowed)[:, ::-1]).T) > 0.5
+            assert off_ray.mean() > 0.5  # most of that band is borrowed
+            f = frontal[e["shape_index"]]
+            xy = np.round(project(f, t.U[borrowed][off_ray])).astype(int)
+            assert np.isin(f.region[xy[:, 1], xy[:, 0]], (REGION_FACE, REGION_HEAD)).mean() > 0.98
+        assert_reprojection(t, borrowed=borrowed)
         assert_visibility(t)
         assert_nose_tip_seen(t)
         assert t.eye_mask.any() and (t.region[t.eye_mask] == REGION_FACE).all()

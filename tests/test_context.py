@@ -13,7 +13,7 @@ import pytest
 from facesynth import bake, render
 from facesynth.bake.views import pixel_rays
 from synthetic import synthetic_scene
-from facesynth.tables import REGION_BACK_PLANE, REGION_SIDE_PLANE
+from facesynth.tables import REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_SIDE_PLANE
 
 HEAD_BGR = (40.0, 40.0, 220.0)  # the head and face: red; the plane's texture has red 25
 PHOTO = bake.ViewSpec(size=(250, 250), focal=750.0, distance=1100.0)  # K^I of a 250 px photo (focal 3 x 250)
@@ -88,3 +88,64 @@ def test_the_head_keeps_its_colour_in_the_view(scene_tables):
     body = ~np.isin(tables[1].region, (REGION_BACK_PLANE, REGION_SIDE_PLANE))
     inner = cv2.erode(body.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
     assert np.median(view[inner][:, 2]) > 200
+
+
+# ---- the side of the head behind a turned face, borrowed from the frontal view (bake/borrow.py)
+
+@pytest.fixture(scope="module")
+def borrowed_tables():
+    """Tables of the synthetic head at 55 and 75 deg: with the true points, and with the side
+    of the head borrowed from the frontal view (bake.head_side 1)."""
+    from synthetic import synthetic_face
+
+    plain = synthetic_scene(ears=False)
+    borrowed = bake.scene_from_shape(synthetic_face(), ears=False, head_side=1.0)[0]
+    return plain, {yaw: (bake.bake_view(plain, yaw), bake.bake_view(borrowed, yaw)) for yaw in (55, 75)}
+
+
+def test_borrowing_changes_only_the_side_of_the_head(borrowed_tables):
+    _, tables = borrowed_tables
+    for true, borrowed in tables.values():
+        changed = np.isfinite(true.U).all(2) & (np.abs(true.U - borrowed.U).max(2) > 1e-4)
+        assert changed.sum() > 300
+        assert (true.region[changed] == REGION_HEAD).all()
+        xs = np.nonzero(changed)[1]
+        face_x = np.nonzero(true.region == REGION_FACE)[1]
+        assert np.median(xs) < np.median(face_x)  # behind the face (yaw > 0: on its left)
+        for a in ("region", "normal", "eye_mask", "landmarks_visible"):
+            assert np.array_equal(getattr(true, a), getattr(borrowed, a), equal_nan=a == "normal")
+
+
+@pytest.mark.parametrize("yaw", [55, 75])
+def test_side_of_the_head_takes_evenly_spread_texture(borrowed_tables, yaw):
+    """The side of the head behind a turned face, which a frontal photo sees edge-on or not at
+    all: with the true points a row of it starts at the outline with points the photo cannot
+    see (hidden by the front of the head, they take its colour: a fold, a second contour) and
+    crowds the rest into the photo's thin strip at the outline (the smear); borrowed, it takes
+    the frontal band between the head's outline and the face evenly, outline to face. The
+    photo's head is coloured by its own column (blue = x), so the view shows which column
+    each pixel took."""
+    scene, tables = borrowed_tables
+    photo, landmarks = synthetic_photo(scene, (5, 0, 0))  # turned a little to the baked side: not mirrored
+    head = photo[:, :, 2] > 200
+    photo[head, 0] = np.broadcast_to(np.arange(250, dtype=np.uint8), (250, 250))[head]
+    stats = {}
+    for name, table in zip(("true", "borrowed"), tables[yaw]):
+        r = render.Renderer([table], render.RenderSettings(targets=[yaw], aligned=False, symmetry=False))
+        out = r.render(photo, landmarks, "synthetic")
+        assert not out.flipped
+        view = out.views[0].image[:, :, 0].astype(np.float64)
+        even, folds = [], []
+        for row in range(60, 160, 4):  # rows with face; the band is left of the face (yaw > 0)
+            reg = table.region[row]
+            face = np.flatnonzero(reg == REGION_FACE)
+            body = np.flatnonzero(np.isin(reg, (REGION_FACE, REGION_HEAD)))
+            if not len(face) or not len(body) or face[0] - body[0] < 12:
+                continue
+            band = view[row, body[0]:face[0]]
+            even.append((np.diff(band[2:]) >= -1).mean())  # 2 px of anti-aliased outline left out
+            folds.append(band[:3].max() > band[-1] + 2)  # the outline took a column beyond the band's end
+        assert len(even) >= 10
+        stats[name] = (float(np.mean(even)), float(np.mean(folds)))
+    assert stats["borrowed"][0] > 0.95 and stats["borrowed"][1] < 0.1, stats  # outline to face, no fold
+    assert stats["true"][1] > 0.3, stats  # the hidden back of the head folds onto the front

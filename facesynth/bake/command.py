@@ -98,6 +98,13 @@ SCHEMA = {
                          choices=("head+background", "face")),
         "ears": Field(False, bool, "give the generic head ears (off: the hair volume covers where they are; "
                       "ears sampled from hair or cheek show as dark ovals on turned views)"),
+        "head_side": Field(1.0, float, "weight (0..1) of the frontal view's band between the head's outline and "
+                           "the face, spread evenly over the side of the head behind a turned face (0: the true "
+                           "points, which a frontal photo sees edge-on: a horizontal smear of hair and skull)",
+                           check=lambda v: None if 0 <= v <= 1 else "expected 0..1"),
+        "head_side_from": Field(60.0, float, "views turned at least this far (degrees) get bake.head_side (measured: "
+                                "more faces found at 75 deg, about 1 % fewer at 40-55; see docs/benchmarks.md)",
+                                check=lambda v: None if 0 <= v <= 90 else "expected 0..90"),
         "hair": Field(HAIR, float, "mm of hair volume the generic head adds around the skull, so that the "
                       "photo's hair lands on the head (0: a bald skull)",
                       check=lambda v: None if 0 <= v <= 40 else "expected 0..40 mm"),
@@ -131,11 +138,16 @@ _NOT_HASHED = ("previews", "meshes_dir")
 
 # bumped when the same config bakes different geometry, so that existing tables are rebaked
 GEOMETRY_VERSION = 2  # 2: the back plane through the head, hair volume, side plane from 60 deg
+# (bake.head_side is hashed as an option: its default's tables differ from version 2's)
 
 
 def bake_config_hash(bake_cfg: dict) -> str:
     """Hash of everything that determines the tables' content."""
-    return config_hash({**{k: v for k, v in bake_cfg.items() if k not in _NOT_HASHED}, "geometry": GEOMETRY_VERSION})
+    cfg = {k: v for k, v in bake_cfg.items() if k not in _NOT_HASHED}
+    if cfg.get("head_side") == 0.0:  # the geometry before the option existed: the same hash
+        del cfg["head_side"]
+        cfg.pop("head_side_from", None)
+    return config_hash({**cfg, "geometry": GEOMETRY_VERSION})
 
 
 def _existing_meta(path: Path) -> dict | None:
@@ -205,7 +217,8 @@ def run(cfg: dict, progress: bool = True) -> dict:
         ply = meshes_dir / f"shape{shape.index:02d}.ply"
         if not all(same) or not ply.exists():
             scene, asm = scene_from_shape(shape, context=bc["context"], ears=bc["ears"], belt_radius=bc["belt"],
-                                          hair=bc["hair"])
+                                          hair=bc["hair"], head_side=bc["head_side"],
+                                          head_side_from=bc["head_side_from"])
             scene.meta.update(config_hash=chash, shape_coefficients=shape.extra.get("coefficients"))
             write_ply(ply, asm.mesh, asm.tri_region)
         for col, (pose, name, path, ok) in enumerate(zip(poses, names, paths, same)):

@@ -13,6 +13,7 @@ import trimesh
 
 from .. import __version__
 from ..tables import REGION_BACK_PLANE, REGION_FACE, REGION_SIDE_PLANE, LookupTable
+from .borrow import borrow_from_frontal
 from .head import HAIR, Assembly, assemble
 from .views import ViewSpec, pixel_rays, target_camera
 
@@ -36,6 +37,9 @@ class Scene:
         meta: provenance copied into each table's meta (e.g. ``model_sha256``, ``context``).
         background: the `background.Background` that makes each view's planes (`for_yaw`;
             `mesh` holds the frontal view's), or None when `mesh`'s planes serve every view.
+        head_side: 0..1, weight of the frontal view's evenly spread side band on the side of
+            the head behind a turned face (`borrow.even_head_side`; 0: the true points), on
+            views turned at least `head_side_from` degrees.
     """
 
     mesh: trimesh.Trimesh
@@ -46,6 +50,8 @@ class Scene:
     shape_index: int = 0
     meta: dict = field(default_factory=dict)
     background: object = None
+    head_side: float = 0.0
+    head_side_from: float = 0.0
     _views: dict = field(default_factory=dict, init=False, repr=False)
     _base: "Scene | None" = field(default=None, init=False, repr=False)  # the scene a view's copy came from
 
@@ -98,7 +104,8 @@ def eye_regions(landmarks3d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def scene_from_shape(shape, context: str = "head+background", ears: bool = False,
-                     belt_radius: float = 20.0, hair: float = HAIR) -> tuple[Scene, Assembly]:
+                     belt_radius: float = 20.0, hair: float = HAIR,
+                     head_side: float = 0.0, head_side_from: float = 0.0) -> tuple[Scene, Assembly]:
     """Assemble a `model.FaceShape` into a Scene (face stitched into a head with a background,
     or the face alone). Returns (scene, head.Assembly)."""
     asm = assemble(shape.vertices, shape.faces, context=context, ears=ears,
@@ -109,7 +116,8 @@ def scene_from_shape(shape, context: str = "head+background", ears: bool = False
     centers, radii = eye_regions(lm)
     meta = {"model_sha256": shape.source, "shape_name": shape.name, "context": context, "ears": bool(ears)}
     return Scene(mesh=asm.mesh, tri_region=asm.tri_region, landmarks3d=lm, eye_centers=centers,
-                 eye_radii=radii, shape_index=shape.index, meta=meta, background=asm.background), asm
+                 eye_radii=radii, shape_index=shape.index, meta=meta, background=asm.background,
+                 head_side=float(head_side), head_side_from=float(head_side_from)), asm
 
 
 def first_hits(scene: Scene, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -184,6 +192,7 @@ def bake_view(scene: Scene, yaw: float, pitch: float = 0.0, roll: float = 0.0,
         flat = scene_v.mesh.face_normals[tri[hit]]
         n = np.where(norm > 1e-6, n / np.maximum(norm, 1e-12), flat)
         normal[hit] = n
+    borrow_from_frontal(scene, yaw, pitch, roll, view, U.reshape(h, w, 3), region.reshape(h, w))  # views: in place
     eye = np.zeros(h * w, bool)
     face = np.flatnonzero(region == REGION_FACE)
     for c, r in zip(scene.eye_centers, scene.eye_radii):
