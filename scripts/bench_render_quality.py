@@ -23,10 +23,15 @@ one random shape of ten per view):
 (f) --run (repeatable): several configurations on the same photos, each compared with the
     first photo by photo; --save / --against: the same across versions of the code; --offset:
     other photos of the same spread.
+(g) per yaw, the share of the view whose 3D point lies outside the photo's frame (the blurred
+    out-of-image fill); --cnn N: dlib's CNN face detector (finds profiles HOG does not) on the
+    views of N photos beside HOG; --umist: both detectors on the real UMIST pose sweeps (what a
+    detection rate at a yaw means for real faces).
 
     python scripts/bench_render_quality.py [--tables DIR] [--images 300] [--offset K] [--sheet PATH]
                                            [--set render.KEY=VALUE ...] [--run SPEC ...]
                                            [--save F.npz] [--against F.npz] [--focal-sweep]
+                                           [--cnn N] [--umist [DIR]]
 
 Without --tables the default tables are baked into a cache folder first.
 """
