@@ -10,7 +10,10 @@ with a reason?
    side: monotonicity is measured on the signed yaw for every subject (for a one-sided sweep
    that is |yaw|). Prints per person: Spearman rho of the landmarks' yaw along the sweep, the
    profile end's and the frontal end's |yaw|, failures (code), and the largest jump between
-   consecutive rendered images of the yaw `render` fits (its PnP camera).
+   consecutive rendered images of the yaw `render` fits (its PnP camera). Then the same targets
+   against a reference yaw read by eye (tests/data/umist_yaw_by_eye.csv, 15-degree steps, +-10
+   deg): many sweeps never reach frontal and three turn back, so the file order cannot be
+   monotone in |yaw| for them whatever the estimator does (`against_reference`).
 2. Renders as ground truth: LFW View 1 DevTest photos rendered by facesynth to 40/55/75 deg
    (and mirrored, -40/-55/-75), fed back to the landmarks chain: median |yaw error| per target,
    failures.
@@ -52,8 +55,18 @@ SWEEP_ORDER = {
 TARGETS = (40.0, 55.0, 75.0)
 
 
+def _ranks(a) -> np.ndarray:
+    """Ranks of `a`, ties sharing their mean rank."""
+    a = np.asarray(a, np.float64)
+    _, inv, counts = np.unique(a, return_inverse=True, return_counts=True)
+    mean_rank = np.cumsum(counts) - (counts - 1) / 2.0
+    return mean_rank[inv]
+
+
 def spearman(a, b) -> float:
-    ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
+    ra, rb = _ranks(a), _ranks(b)
+    if ra.std() == 0 or rb.std() == 0:
+        return math.nan
     return float(np.corrcoef(ra, rb)[0, 1])
 
 
@@ -76,20 +89,35 @@ def render_yaw(rend: R.Renderer, bgr: np.ndarray, face) -> tuple[float | None, s
     return abs(r.camera.yaw), None, r
 
 
+REFERENCE = ROOT / "tests" / "data" / "umist_yaw_by_eye.csv"
+
+
+def read_reference(path: Path = REFERENCE) -> dict[tuple[int, int], float]:
+    """{(subject, image): yaw} of the by-eye UMIST reference (15-degree steps, +-10 deg; signed,
+    + = turned like image 01 of the subject). For the bench only: nothing is fitted on it."""
+    out = {}
+    for line in path.read_text().splitlines():
+        if line and line[0].isdigit():
+            s, i, y = line.split(",")
+            out[int(s), int(i)] = float(y)
+    return out
+
+
 def umist(shared: Path, lm: L.FaceLandmarker, rend: R.Renderer | None, sheets: Path | None) -> None:
     root = shared / "faces" / "umist"
+    ref = read_reference()
     rhos, prof, front, jumps, fails = [], [], [], [], Counter()
-    rows = []
+    rows, per = [], {}
     print("UMIST: subject, rho, |yaw| at the profile end, at the frontal end, failed, rendered, largest jump of the "
           "rendered yaw between neighbours; then the landmarks' yaw per image along the sweep (- = no pose)")
     for s in range(1, 21):
         order = SWEEP_ORDER.get(s, list(range(1, 20)))
-        yaws, ryaws, row, nfail = [], [], [], 0
-        for i in order:
+        yaws, ryaws, row, nfail = {}, {}, [], 0
+        for i in range(1, 20):
             bgr = imageio.read_image(root / f"subject_{s:02d}" / f"{i:02d}.png")
             rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
             face, pose, code = analyse(lm, rgb)
-            yaws.append(pose.yaw if pose else math.nan)
+            yaws[i] = pose.yaw if pose else math.nan
             if code:
                 fails[code] += 1
                 nfail += 1
@@ -98,14 +126,15 @@ def umist(shared: Path, lm: L.FaceLandmarker, rend: R.Renderer | None, sheets: P
                 ry, rcode, _ = render_yaw(rend, bgr, face)
                 if rcode:
                     fails["render:" + rcode] += 1
-            ryaws.append(math.nan if ry is None else ry)
+            ryaws[i] = math.nan if ry is None else ry
             if sheets is not None:
                 row.append(_draw(bgr, face, pose, code))
-        y = np.array(yaws)
+        per[s] = (yaws, ryaws)
+        y = np.array([yaws[i] for i in order])
         ok = np.isfinite(y)
         # along the sweep from the profile end: the signed yaw falls towards frontal (or rises, by side)
         rho = abs(spearman(np.arange(ok.sum()), y[ok])) if ok.sum() > 2 else math.nan
-        ry = np.array(ryaws)
+        ry = np.array([ryaws[i] for i in order])
         rok = ry[np.isfinite(ry)]
         jump = float(np.abs(np.diff(rok)).max()) if len(rok) > 1 else 0.0
         rhos.append(rho)
@@ -114,17 +143,52 @@ def umist(shared: Path, lm: L.FaceLandmarker, rend: R.Renderer | None, sheets: P
         jumps.append(jump)
         print(f"  {s:2d}  {rho:5.2f}  {prof[-1]:4.0f}  {front[-1]:4.0f}  failed {nfail:2d}  rendered {int(np.isfinite(ry).sum()):2d}"
               f"  jump {jump:3.0f}  " + " ".join("  -" if not math.isfinite(v) else f"{v:3.0f}" for v in y))
-        rows.append(row)
+        if sheets is not None:
+            rows.append([row[i - 1] for i in order])
     rhos, prof, front = np.array(rhos), np.array(prof), np.array(front)
-    print(f"UMIST summary: rho >= 0.9 for {int((rhos >= 0.9).sum())}/20 people (median {np.nanmedian(rhos):.2f}, min "
+    print(f"UMIST as the issue writes it (sweep order: file order, seriation for {sorted(SWEEP_ORDER)}): rho >= 0.9 for "
+          f"{int((rhos >= 0.9).sum())}/20 people (median {np.nanmedian(rhos):.2f}, min "
           f"{np.nanmin(rhos):.2f}); profile end >= 60 deg for {int((prof >= 60).sum())}/20 (median {np.nanmedian(prof):.0f}); "
           f"frontal end <= 15 deg for {int((front <= 15).sum())}/20 (median {np.nanmedian(front):.0f}); largest "
           f"render jump between neighbours {max(jumps):.0f} deg ({sum(j > 20 for j in jumps)} people > 20); "
           f"failures {dict(fails) or 'none'}")
+    against_reference(per, ref)
     if sheets is not None:
         sheets.mkdir(parents=True, exist_ok=True)
         for k in range(0, 20, 5):
             cv2.imwrite(str(sheets / f"umist_{k + 1:02d}-{k + 5:02d}.png"), np.vstack([np.hstack(r) for r in rows[k:k + 5]]))
+
+
+def against_reference(per: dict[int, tuple[dict, dict]], ref: dict[tuple[int, int], float]) -> None:
+    """The UMIST targets against the by-eye reference yaw instead of the file order: per person
+    the Spearman rho of the yaw read against the reference (sign: the side the person's profile
+    images read most), images the reference calls profile (|ref| >= 75) read >= 60 (and >= 45,
+    the held-back set's bar), images it calls frontal (|ref| <= 15) read <= 15 (and <= 20), and
+    neighbours in file order whose rendered yaws differ by more than 20 deg beyond the
+    reference's own step. Unposed images (refused without a pose) count as misses."""
+    rhos, jumps = [], []
+    prof, front = [], []
+    for s, (yaws, ryaws) in per.items():
+        r = np.array([ref[s, i] for i in range(1, 20)])
+        y = np.array([yaws[i] for i in range(1, 20)])
+        ok = np.isfinite(y)
+        side = np.sign(np.nanmedian(y[(np.abs(r) >= 60) & ok])) if ((np.abs(r) >= 60) & ok).any() else 1.0
+        rhos.append(spearman(r[ok], side * y[ok]) if ok.sum() > 2 else math.nan)
+        prof += [abs(v) if math.isfinite(v) else -1.0 for v, t in zip(y, r) if abs(t) >= 75]
+        front += [abs(v) if math.isfinite(v) else 999.0 for v, t in zip(y, r) if abs(t) <= 15]
+        ry = np.array([ryaws[i] for i in range(1, 20)])
+        excess = [abs(ry[k + 1] - ry[k]) - abs(abs(r[k + 1]) - abs(r[k])) for k in range(18)
+                  if math.isfinite(ry[k]) and math.isfinite(ry[k + 1])]
+        jumps.append(max(excess, default=0.0))
+    rhos, prof, front, jumps = map(np.array, (rhos, prof, front, jumps))
+    print(f"UMIST against the by-eye reference ({REFERENCE.name}; 15-deg steps, +-10 deg): rho >= 0.9 for "
+          f"{int((rhos >= 0.9).sum())}/20 people (median {np.nanmedian(rhos):.2f}, min {np.nanmin(rhos):.2f}); "
+          f"profile images (|ref| >= 75) read >= 60: {int((prof >= 60).sum())}/{len(prof)}, >= 45: "
+          f"{int((prof >= 45).sum())}/{len(prof)} (median {np.median(prof):.0f}, unposed {int((prof < 0).sum())}); "
+          f"frontal images (|ref| <= 15) read <= 15: {int((front <= 15).sum())}/{len(front)}, <= 20: "
+          f"{int((front <= 20).sum())}/{len(front)}; neighbours' rendered yaw off by > 20 deg beyond the reference's "
+          f"step: {int((jumps > 20).sum())} people (largest {jumps.max():.0f})")
+    print("  rho vs reference per person: " + " ".join(f"{s}:{v:.2f}" for s, v in zip(per, rhos)))
 
 
 def _draw(bgr: np.ndarray, face, pose, code) -> np.ndarray:
@@ -203,6 +267,9 @@ def main() -> None:
     ap.add_argument("--tables", type=Path, help="default tables (0/22/40/55/75); default: bake them to a temp folder")
     ap.add_argument("--n-lfw", type=int, default=100, help="LFW DevTest photos rendered")
     ap.add_argument("--sheets", type=Path, help="write contact sheets into this folder")
+    ap.add_argument("--only", choices=("umist", "renders"), help="run one part only")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="landmarks setting for the chain under test (repeatable), e.g. pose_model=facemesh")
     args = ap.parse_args()
     cv2.setNumThreads(1)
     tmp = None
@@ -213,10 +280,14 @@ def main() -> None:
         args.tables = Path(tmp.name) / "tables"
         subprocess.run([sys.executable, "-m", "facesynth.cli", "bake", "--config", str(ROOT / "configs" / "bake.yaml"),
                         "--out", str(args.tables), "--set", "bake.previews=false"], check=True, stdout=subprocess.DEVNULL)
-    lm = L.FaceLandmarker.from_config({})
+    import yaml
+
+    lm = L.FaceLandmarker.from_config({k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in args.set)})
     rend = R.Renderer.from_folder(args.tables, R.RenderSettings.from_config({"aligned": False}))
-    umist(args.shared, lm, rend, args.sheets)
-    lfw_renders(args.shared, lm, args.tables, args.n_lfw, args.sheets)
+    if args.only != "renders":
+        umist(args.shared, lm, rend, args.sheets)
+    if args.only != "umist":
+        lfw_renders(args.shared, lm, args.tables, args.n_lfw, args.sheets)
     if args.sheets is not None:
         umist_render_sheet(args.shared, lm, args.tables, args.sheets)
         print(f"contact sheets in {args.sheets}")
