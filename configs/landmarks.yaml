@@ -18,7 +18,7 @@ image:
 
 landmarks:
   # First detector of the chain: dlib-hog (fast frontal HOG), dlib-cnn (MMOD CNN, pose-robust,
-  # much slower: docs/benchmarks.md), boxes (manifest face_x/face_y/face_w/face_h or IJB-A FACE_X..., predictor only),
+  # much slower: docs/benchmarks.md), blazeface (MediaPipe BlazeFace, finds profiles), boxes (manifest face_x/face_y/face_w/face_h or IJB-A FACE_X..., predictor only),
   # file (manifest `landmarks` column: .pts / x y rows / CSV), center-box (assume a centred face).
   detector: dlib-hog
   upsample: 0                 # upsampling steps of the first detector (0 finds faces >= ~80 px; +1: >= ~40 px, slower)
@@ -30,6 +30,7 @@ landmarks:
   fallback:
     - {detector: dlib-hog, upsample: 1}
     - {detector: dlib-cnn, max_side: 640}
+    - {detector: blazeface, threshold: 0.6}   # MediaPipe BlazeFace on the padded photo: finds profiles that fill it
   select: largest             # largest | center (nearest the image centre) | all (key "<key>#face<i>", largest first)
   min_face_size: 20           # ignore boxes narrower than this (px); only such faces -> too_small
   min_image_size: 32          # images with a shorter side below this (px) fail as too_small
@@ -41,7 +42,8 @@ landmarks:
   # shows. auto: dlib's points for near-frontal faces, FaceMesh's points fitted to the pose beyond;
   # dlib: always dlib's (faces turned too far for them fail as unreliable_landmarks); facemesh.
   predictor: auto
-  pose_model: facemesh        # facemesh: FaceMesh + an image-based yaw prior; none: pose from the 68 points (no gate)
+  pose_model: facemesh        # facemesh: FaceMesh + an image cue (yaw_cue); none: pose from the 68 points (no gate)
+  yaw_cue: blazeface          # blazeface: pose of BlazeFace's 6 keypoints (reads profiles); hog: the HOG yaw prior
   frontal_max_yaw: 45.0       # auto: dlib's points below this |yaw| (degrees; dlib's predictor holds to ~45)
   max_pose_disagreement: 15.0 # unreliable_landmarks when the pose model reads the face turned further than the points by more
   min_confidence: 0.3         # unreliable_landmarks below this pose confidence (0..1; 0: never)

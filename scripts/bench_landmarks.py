@@ -4,9 +4,9 @@
 Prints measured figures:
 1. images/s of one worker (one process, one thread) on 250x250 LFW View 1 images with
    ``dlib-hog`` and with ``dlib-cnn``: read + decode + detect + 68-point predictor + (default)
-   the pose model (FaceMesh + yaw prior + gate) per image; and, paired image by image in the
-   same process, the default against ``pose_model: none`` (the cost of the pose model on a noisy
-   machine). Wall-clock and CPU-time rates; on a shared machine the CPU-time rate is the
+   the pose model (FaceMesh + BlazeFace + gate) per image; and, paired image by image in the
+   same process, the default against ``yaw_cue: hog`` and ``pose_model: none`` (the cost of the
+   pose model and of its image cue on a noisy machine). Wall-clock and CPU-time rates; on a shared machine the CPU-time rate is the
    per-core figure.
 2. Detection rate of the default chain (configs/landmarks.yaml) over all LFW View 1 images
    (faces failed as unreliable_landmarks count as lost), with the detector that found each face,
@@ -71,21 +71,25 @@ def throughput(files: list[Path], spec: L.DetectorSpec, models: L.Models) -> tup
     return len(files) / wall, len(files) / cpu, found
 
 
-def paired_pose_cost(files: list[Path], models: L.Models) -> tuple[float, float]:
-    """(CPU img/s of the default chain, of pose_model none), alternating image by image."""
-    with_pose = L.FaceLandmarker.from_config({}, models=models)
-    without = L.FaceLandmarker.from_config({"pose_model": "none"}, models=models)
+PAIRED = ({}, {"yaw_cue": "hog"}, {"pose_model": "none"})  # the default chain, then the cheaper ones
+
+
+def paired_pose_cost(files: list[Path], models: L.Models) -> list[float]:
+    """CPU img/s of each chain of `PAIRED`, alternating image by image in this process."""
+    chains = [L.FaceLandmarker.from_config(c, models=models) for c in PAIRED]
+    for lm in chains:
+        lm.load_models()
     rgbs = [cv2.cvtColor(imageio.read_image(f), cv2.COLOR_BGR2RGB) for f in files]
-    t = [0.0, 0.0]
+    t = [0.0] * len(chains)
     for rgb in rgbs:
-        for k, lm in enumerate((with_pose, without)):
+        for k, lm in enumerate(chains):
             c0 = time.process_time()
             try:
                 lm.find(rgb)
             except ItemError:
                 pass
             t[k] += time.process_time() - c0
-    return len(rgbs) / t[0], len(rgbs) / t[1]
+    return [len(rgbs) / v for v in t]
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -121,8 +125,9 @@ def main() -> None:
     print(f"dlib-hog : {wall:6.1f} img/s wall, {cpu:6.1f} img/s per CPU core "
           f"({len(hog_files)} LFW images 250x250, decode+detect+68 points; {found} with a face)")
     one_item(hog_files[0], L.FaceLandmarker.from_config({}, models=models))
-    a, b = paired_pose_cost(hog_files, models)
-    print(f"paired, default chain vs pose_model none: {a:6.1f} vs {b:6.1f} img/s per CPU core (pose model x{b / a:.2f})")
+    a, b, c = paired_pose_cost(hog_files, models)
+    print(f"paired, default chain vs yaw_cue hog vs pose_model none: {a:6.1f} vs {b:6.1f} vs {c:6.1f} img/s per CPU "
+          f"core (default / hog x{a / b:.2f}, pose model x{c / a:.2f})")
     step = max(1, len(lfw) // args.n_cnn)
     cnn_files = lfw[::step][:args.n_cnn]
     wall, cpu, found = throughput(cnn_files, L.DetectorSpec("dlib-cnn"), models)

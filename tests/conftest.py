@@ -14,6 +14,7 @@ FACES = SHARED / "faces"
 MODELS_MIRROR = SHARED / "models-src"  # mirror root: sfm/ and mediapipe/
 SFM_MIRROR = MODELS_MIRROR / "sfm"
 FACEMESH_FILE = MODELS_MIRROR / "mediapipe" / "face_landmark.tflite"
+BLAZEFACE_FILE = MODELS_MIRROR / "mediapipe" / "face_detection_full_range.tflite"
 
 
 def pytest_configure(config):
@@ -48,7 +49,9 @@ def umist_dir() -> Path:
 
 @pytest.fixture
 def facemesh_mirror() -> Path:
-    """Skip unless the FaceMesh model is in the ../shared mirror (the pose model needs it)."""
+    """Skip unless the FaceMesh and BlazeFace models are in the ../shared mirror (the pose model
+    needs them)."""
+    need(BLAZEFACE_FILE, "MediaPipe BlazeFace mirror")
     return need(FACEMESH_FILE, "MediaPipe FaceMesh mirror")
 
 

@@ -129,9 +129,24 @@ def test_umist_profile_falls_back_to_cnn_or_records_no_face(umist_dir, models):
     assert (np.abs(face.points - [x + w / 2, y + h / 2]) < max(w, h)).all()  # points around the box
     try:  # with the pose model: a turned pose, or refused with the reason (never dlib's frontal layout)
         (face,) = _default(models).find(rgb)
-        assert abs(face.pose.yaw) >= 45 and face.predictor == "facemesh"
+        assert abs(face.pose.yaw) >= 45 and face.predictor in ("facemesh", "blazeface")
     except ItemError as e:
         assert e.code == "unreliable_landmarks" and "yaw" in e.message
+
+
+def test_blazeface_step_finds_a_profile_every_dlib_detector_misses(umist_dir, models, facemesh_mirror):
+    """UMIST subject 19, image 1 (a full profile filling the 92 x 112 photo): dlib's HOG and CNN
+    find nothing; the chain's last step, BlazeFace on the padded photo, finds it, and its
+    keypoints read the face turned."""
+    rgb = _rgb(umist_dir / "subject_19" / "01.png")
+    dlib_only = L.FaceLandmarker(L.parse_chain({"fallback": [{"detector": "dlib-hog", "upsample": 1},
+                                                             {"detector": "dlib-cnn", "max_side": 640}]}),
+                                 models=models, rules=L.LandmarksSettings(pose_model="none"))
+    with pytest.raises(ItemError, match="no_face"):
+        dlib_only.find(rgb)
+    (face,) = _default(models).find(rgb)
+    assert face.detector == "blazeface" and face.pose.source == "keypoints" and abs(face.pose.yaw) >= 60
+    assert face.predictor == "blazeface" and 20 <= face.box[2] <= 92
 
 
 def test_center_box_is_an_honest_last_resort(umist_dir, models):

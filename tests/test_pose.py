@@ -154,9 +154,63 @@ def test_near_frontal_readings_on_either_side_keep_dlibs_points():
     assert gate.under_turn(10.0, 27.0) == 0.0 and gate.under_turn(10.0, 40.0) == pytest.approx(30.0)  # Colin_Montgomerie_0004: 10 / 27
     # UMIST subject 11, image 16 (a ~60-degree face): FaceMesh reads 33, dlib's layout -15; subject 10, image 6
     assert gate.under_turn(-15.0, 33.0) == pytest.approx(48.0) and gate.under_turn(-10.0, 28.0) == pytest.approx(38.0)
+    wrong_side = gate.Evidence(reference_view(-15.0), (400, 400), "dlib-cnn", _FakeMesh(33.0), 30.0)
     with pytest.raises(ItemError, match="frontal-shaped"):
-        gate.decide(gate.Evidence(reference_view(-15.0), (400, 400), "dlib-cnn", _FakeMesh(33.0), 30.0),
+        gate.decide(wrong_side, LandmarksSettings(predictor="dlib"))
+    d = gate.decide(wrong_side, LandmarksSettings())  # auto: FaceMesh's points instead of dlib's layout
+    assert d.predictor == "facemesh" and abs(d.pose.yaw - 33.0) < 1.0
+
+
+def _keypoints_at(yaw: float, pitch: float = 0.0, roll: float = 0.0) -> np.ndarray:
+    """float (6, 2): BlazeFace's keypoints on the reference seen at this pose (orthographic, pixels)."""
+    R = camera.rotation_from_angles(yaw, pitch, roll)
+    return (P.keypoints_reference() @ R.T)[:, :2] * 1.8 + [150.0, 140.0]
+
+
+@pytest.mark.parametrize("yaw,pitch,roll", [(0.0, 0.0, 0.0), (30.0, -10.0, 5.0), (-55.0, 5.0, -8.0),
+                                            (75.0, 0.0, 0.0), (-88.0, 10.0, 3.0)])
+def test_keypoint_pose_reads_the_keypoints_pose(yaw, pitch, roll):
+    """The pose of BlazeFace's 6 keypoints against their reference, even with the far ear where
+    BlazeFace puts a hidden one (under-turned, on the cheek): it is left out of the fit."""
+    kp = _keypoints_at(yaw, pitch, roll)
+    far = P.FAR_EAR[yaw > 0]
+    kp[far] = _keypoints_at(0.6 * yaw, pitch, roll)[far]
+    p, residual = P.keypoint_pose(kp)
+    assert p.source == "keypoints" and abs(p.yaw - yaw) <= 1.0 and abs(p.pitch - pitch) <= 2.5
+    if abs(yaw) < 89:
+        assert abs(p.roll - roll) <= 2.0
+    mirrored = kp * [-1.0, 1.0] + [300.0, 0.0]
+    mirrored = mirrored[[1, 0, 2, 3, 5, 4]]  # the subject's right and left swap
+    assert abs(P.keypoint_pose(mirrored)[0].yaw + yaw) <= 1.0
+
+
+def test_faces_facemesh_cannot_read_get_the_keypoints_pose_and_points():
+    """A real profile: FaceMesh finds no face (score 0.02), BlazeFace's keypoints read 80 degrees:
+    the pose is the keypoints', and the 68 points the reference seen at it placed on them (the
+    render's PnP of those points reads 80 again). Without keypoints the face is refused."""
+    pose, _ = P.keypoint_pose(_keypoints_at(80.0))
+    pose.confidence = 0.7
+    ev = gate.Evidence(reference_view(10.0), (400, 400), "dlib-cnn", _FakeMesh(35.0, score=0.02),
+                       keypoints=_keypoints_at(80.0), keypoint_pose=pose)
+    d = gate.decide(ev, LandmarksSettings())
+    assert d.predictor == "blazeface" and d.pose.source == "keypoints" and abs(d.pose.yaw - 80.0) < 1.0
+    assert d.pose.confidence == pytest.approx(0.7) and not d.visible[ibug.LEFT_EYE].any()
+    assert abs(P.points_pose(d.points, (400, 400)).yaw - 80.0) < 8.0
+    with pytest.raises(ItemError, match="frontal-shaped"):
+        gate.decide(ev, LandmarksSettings(predictor="dlib"))
+    with pytest.raises(ItemError, match="no face layout.*no BlazeFace keypoints"):
+        gate.decide(gate.Evidence(reference_view(10.0), (400, 400), "dlib-cnn", _FakeMesh(35.0, score=0.02), 80.0),
                     LandmarksSettings())
+
+
+def test_keypoint_cue_beyond_facemesh_range_wins_over_an_under_turned_facemesh():
+    """FaceMesh reads a real 70-degree face as ~40 (in its range); the keypoints read 62: beyond
+    `gate.MESH_RANGE` + the keypoints' margin the keypoints win, pitch and roll included."""
+    cue = P.Pose(62.0, 5.0, -3.0, 0.8, "keypoints")
+    p = gate.fused_pose(_FakeMesh(40.0), _FakeMesh(40.0).ibug(), None, None, None, cue)
+    assert p.source == "keypoints" and p.yaw == 62.0 and (p.pitch, p.roll) == (5.0, -3.0)
+    near = gate.fused_pose(_FakeMesh(38.0), _FakeMesh(38.0).ibug(), None, None, None, P.Pose(44.0, 0, 0, 0.8, "keypoints"))
+    assert near.source == "facemesh" and abs(near.yaw - 38.0) < 1.0
 
 
 # --------------------------------------------------------------------------- model files
@@ -239,7 +293,7 @@ def test_umist_profile_is_rendered_turned_or_refused(umist_dir, facemesh_mirror,
         except ItemError as e:
             assert e.code in ("unreliable_landmarks", "no_face") and e.message
             continue
-        assert abs(face.pose.yaw) >= 45 and face.predictor == "facemesh"
+        assert abs(face.pose.yaw) >= 45 and face.predictor in ("facemesh", "blazeface")
         assert not face.visible[ibug.LEFT_EYE if face.pose.yaw > 0 else ibug.RIGHT_EYE].all()
 
 
@@ -249,3 +303,40 @@ def test_dlib_predictor_on_a_umist_profile_is_refused(umist_dir, facemesh_mirror
     with pytest.raises(ItemError) as e:
         lm.find(_umist(umist_dir, 17, 3))
     assert e.value.code == "unreliable_landmarks" and "frontal-shaped" in e.value.message
+
+
+def test_umist_by_eye_reference_is_complete():
+    """The bench's hand-read UMIST yaw (tests/data/umist_yaw_by_eye.csv): every image, 15-degree steps."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_pose", Path(__file__).parents[1] / "scripts" / "bench_pose.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    ref = bench.read_reference()
+    assert sorted(ref) == [(s, i) for s in range(1, 21) for i in range(1, 20)]
+    assert all(v % 15 == 0 and -90 <= v <= 90 for v in ref.values())
+    assert all(ref[s, 1] >= 75 for s in range(1, 21))  # every sweep starts at a near-full profile
+
+
+@pytest.mark.parametrize("subject", [1, 11, 13, 16])
+def test_umist_full_profiles_read_turned(umist_dir, facemesh_mirror, landmarker, subject):
+    """Images 3-5 of sweeps that start at 75-90 degrees by eye (FaceMesh finds no face on most
+    and reads the rest ~45): the default chain reads them >= 60 and writes points for them."""
+    for i in (3, 4, 5):
+        (face,) = landmarker.find(_umist(umist_dir, subject, i))
+        assert abs(face.pose.yaw) >= 60 and face.pose.source == "keypoints", (i, face.pose)
+        assert face.predictor in ("facemesh", "blazeface") and face.pose.confidence >= 0.3
+
+
+def test_blazeface_finds_a_umist_profile_on_a_crop_about_the_box(umist_dir, facemesh_mirror):
+    """On the whole 92 x 112 photo the full-range model misses the profile; on the crop about the
+    detector's box it finds it, with the near ear behind the near eye (image x)."""
+    from facesynth.landmarks.blazeface import BlazeFace
+
+    rgb = _umist(umist_dir, 14, 3)
+    bf = BlazeFace.load()
+    assert not bf.detect_crop(rgb, (46.0, 56.0), 112.0)
+    det = bf.around(rgb, (30.0, 30.0, 55.0, 55.0))
+    assert det is not None and det.score >= 0.5
+    right_eye, right_ear = det.keypoints[0], det.keypoints[4]
+    assert right_ear[0] < right_eye[0] - 10  # this sweep's profiles face image right

@@ -2,11 +2,12 @@
 
 Modules (numpy in, numpy out; the stage is a thin layer over them):
 - `schema` the config schema and constants; `detectors` the detector chain (``dlib-hog``,
-  ``dlib-cnn``, ``boxes``, ``file``, ``center-box``) and face selection;
-- `models` dlib's models and MediaPipe FaceMesh, loaded lazily in each worker;
-- `facemesh` FaceMesh's 468 points and their mapping to the 68 iBUG points; `prior` an
-  image-based yaw estimate that still reads full profiles; `pose` pose fits, visibility and the
-  large-pose layout; `gate` which points to write per face, or ``unreliable_landmarks``;
+  ``dlib-cnn``, ``blazeface``, ``boxes``, ``file``, ``center-box``) and face selection;
+- `models` dlib's models, MediaPipe FaceMesh and BlazeFace, loaded lazily in each worker;
+- `facemesh` FaceMesh's 468 points and their mapping to the 68 iBUG points; `blazeface` a face
+  box and 6 keypoints (eyes, nose, mouth, ear tragions) that hold on profiles; `prior` a HOG
+  yaw estimate (the fallback cue); `pose` pose fits (FaceMesh's 3D points, BlazeFace's
+  keypoints, 68 2D points), visibility and the large-pose layout; `gate` which points to write per face, or ``unreliable_landmarks``;
 - `landmarker` `FaceLandmarker.find`: the whole chain for one image;
 - `stage` the runner stage and writer; `store` the output format and `open_landmarks`.
 

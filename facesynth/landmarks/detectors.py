@@ -22,7 +22,7 @@ class DetectorSpec:
     Attributes:
         name: one of DETECTORS.
         upsample: dlib upsampling steps (dlib-hog, dlib-cnn).
-        threshold: dlib-hog ``adjust_threshold`` / dlib-cnn minimum confidence.
+        threshold: dlib-hog ``adjust_threshold`` / dlib-cnn and blazeface minimum confidence.
         max_side: detect on a copy whose longer side is at most this many pixels (0: full size).
     Steps from the config come from `parse_chain`; the defaults here are the neutral values
     (no upsampling, threshold 0, full size) for code that builds a step itself.
@@ -93,11 +93,13 @@ class Face:
         score: detector score (dlib-hog SVM margin, dlib-cnn confidence), NaN when there is none
             (boxes, file, center-box).
         detector: label of the step that found it (`DetectorSpec.label`).
+        keypoints: float (6, 2) BlazeFace's keypoints (``blazeface`` only, else None).
     """
 
     box: np.ndarray
     score: float
     detector: str
+    keypoints: np.ndarray | None = None
 
 
 # dlib's predictor was trained on dlib-hog boxes; MMOD boxes sit higher and are smaller. Median
@@ -107,8 +109,14 @@ class Face:
 CNN_TO_HOG_BOX = (0.0, 0.07, 1.09)  # (dx, dy) of the centre in box sizes, scale
 
 
-def _cnn_to_hog_box(box: np.ndarray) -> np.ndarray:
-    dx, dy, s = CNN_TO_HOG_BOX
+# BlazeFace's boxes likewise: median HOG box relative to the BlazeFace box on 498 LFW View 1 faces
+# both found (every 10th file): centre +0.035 w right, +0.03 w lower, 0.95x the size.
+BLAZE_TO_HOG_BOX = (0.035, 0.03, 0.95)
+BLAZE_IMAGE_CROPS = (1.0, 2.0, 3.0)  # blazeface detector: square crops of this x the longer side, until one finds a face
+
+
+def _cnn_to_hog_box(box: np.ndarray, mapping=CNN_TO_HOG_BOX) -> np.ndarray:
+    dx, dy, s = mapping
     x, y, w, h = (float(v) for v in box)
     cx, cy = x + w / 2 + dx * w, y + h / 2 + dy * h
     return np.array([cx - w * s / 2, cy - h * s / 2, w * s, h * s], np.float32)
@@ -156,6 +164,14 @@ def detect_faces(rgb: np.ndarray, spec: DetectorSpec, models,
                 box = _rect_to_box(r.left(), r.top(), r.right(), r.bottom(), s)
                 out.append(Face(_cnn_to_hog_box(box), float(d.confidence), spec.label))
         return out
+    if spec.name == "blazeface":
+        # the full-range model wants faces small in its input: a photo the face fills is padded
+        for k in BLAZE_IMAGE_CROPS:
+            dets = models.blazeface.detect_crop(rgb, (w / 2.0, h / 2.0), k * max(w, h))
+            dets = [d for d in dets if d.score >= spec.threshold]
+            if dets:
+                return [Face(_cnn_to_hog_box(d.box, BLAZE_TO_HOG_BOX), d.score, spec.label, d.keypoints) for d in dets]
+        return []
     if spec.name == "boxes":
         if item_box is None:
             return []

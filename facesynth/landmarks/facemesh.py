@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 from ..errors import ConfigError
+from .litert import open_model
 
 INPUT_SIZE = 192
 BOX_CROP = 1.6     # first pass: crop side = this x the (dlib-hog-like) box width
@@ -90,16 +91,8 @@ class FaceMesh:
     """The FaceMesh interpreter (one per process; not thread-safe)."""
 
     def __init__(self, model_path: str | Path):
-        try:
-            from ai_edge_litert.interpreter import Interpreter
-        except ImportError as e:  # pragma: no cover - a hard dependency
-            raise ConfigError(f"landmarks.pose_model=facemesh needs ai-edge-litert (pip install ai-edge-litert): {e}")
-        self.interpreter = Interpreter(str(model_path), num_threads=1)
-        self.interpreter.allocate_tensors()
-        self._input = self.interpreter.get_input_details()[0]["index"]
-        outs = self.interpreter.get_output_details()
-        self._points = next(o["index"] for o in outs if int(o["shape"][-1]) == 468 * 3)
-        self._score = next(o["index"] for o in outs if int(o["shape"][-1]) == 1)
+        self.interpreter, self._input, outputs = open_model(model_path, "landmarks.pose_model=facemesh")
+        self._points, self._score = outputs[468 * 3], outputs[1]
 
     @classmethod
     def load(cls) -> FaceMesh:

@@ -3,20 +3,24 @@
 
 Pose (`fused_pose`): FaceMesh's (`pose.mesh_pose`) while it is in its range (below `MESH_RANGE`
 degrees of yaw, where it reads renders of known pose to within a few degrees); beyond, FaceMesh
-under-turns (it reads 75-degree views as ~45), so the yaw comes from the image-based prior
-(`prior`), pitch and roll from FaceMesh. dlib's points' own pose is the third reading: where two
-of the three agree against the third, the two win.
+under-turns (it reads 75-degree views as ~45) and on real profiles finds no face at all, so the
+yaw comes from the image cue (``landmarks.yaw_cue``): the pose of BlazeFace's keypoints
+(`pose.keypoint_pose`, source ``keypoints``) or the HOG yaw prior (`prior`, source ``prior``;
+also the fallback where BlazeFace finds no face). dlib's points' own pose is the third reading:
+where two of the three agree against the third, the two win.
 
-Points (``predictor: auto``): dlib's below ``landmarks.frontal_max_yaw``; beyond, FaceMesh's
-points when the pose is FaceMesh's own, else the reference face seen at the fused pose placed by
-FaceMesh's visible points (`pose.fitted_points`). Far-side jaw contour points lie on the
+Points (``predictor: auto``): dlib's below ``landmarks.frontal_max_yaw``; beyond (or where dlib's
+layout reads the face far less turned than the pose model), FaceMesh's points when the pose is
+FaceMesh's own, else the reference face seen at the fused pose placed by FaceMesh's visible
+points (`pose.fitted_points`), or where FaceMesh finds no face by BlazeFace's keypoints
+(`pose.keypoint_points`, predictor ``blazeface``). Far-side jaw contour points lie on the
 silhouette (the 2D iBUG convention).
 
-Fails as ``unreliable_landmarks`` when: the points written would be dlib's frontal-shaped
-layout but the pose model reads the face turned further than that layout by more than
-``landmarks.max_pose_disagreement`` (`under_turn`); FaceMesh finds no face layout (score below
-`MESH_MIN_SCORE`) on a face that needs its points; the large-pose layout does not fit
-FaceMesh's visible points; or the confidence is below ``landmarks.min_confidence``.
+Fails as ``unreliable_landmarks`` when: ``predictor: dlib`` and the pose model reads the face
+turned further than dlib's frontal-shaped layout by more than ``landmarks.max_pose_disagreement``
+(`under_turn`); neither FaceMesh (score below `MESH_MIN_SCORE`) nor BlazeFace finds a face
+layout on a face that needs one; the large-pose layout fits neither; or the confidence is below
+``landmarks.min_confidence``.
 """
 
 from __future__ import annotations
@@ -33,18 +37,20 @@ from .schema import LandmarksSettings
 
 MESH_MIN_SCORE = 0.5    # FaceMesh's face-presence probability below which its layout is not on a face
 MESH_RANGE = 45.0       # |yaw| below which FaceMesh's own pose is used (it reads 55-degree views as ~46)
-PRIOR_MARGIN = 15.0     # ... unless the prior reads the face beyond MESH_RANGE + this
+CUE_MARGIN = {"prior": 15.0, "keypoints": 10.0}  # ... unless the image cue reads the face beyond MESH_RANGE + this
 POINTS_RANGE = 60.0     # |yaw| of dlib's points' own pose beyond which it is no reading (the layout under-turns)
 AGREEMENT = 15.0        # degrees: two yaw readings this close agree
 TURNED_MIN_YAW = 30.0   # |yaw| from which the pose model reading a face turned further than dlib's points wins
 SIDE_MIN_YAW = 25.0     # |yaw| from which the pose model's side of the face wins over dlib's points'
 MAX_FIT_RESIDUAL = 0.12  # large-pose layout vs FaceMesh's visible points, RMS / face size
+MAX_KEYPOINT_RESIDUAL = 0.12  # the same vs BlazeFace's keypoints
 
 
 @dataclass
 class Evidence:
-    """What is known of one face: dlib's points, FaceMesh's fit and the prior's yaw (None
-    without a pose model), the image size (width, height) and the detector's label."""
+    """What is known of one face: dlib's points, FaceMesh's fit, the HOG prior's yaw and
+    BlazeFace's keypoints with their pose (None where not run or not found), the image size
+    (width, height) and the detector's label."""
 
     dlib_points: np.ndarray
     image_size: tuple[int, int]
@@ -52,6 +58,8 @@ class Evidence:
     mesh: MeshFit | None = None
     prior_yaw: float | None = None
     mirror_mesh: MeshFit | None = None  # FaceMesh on the mirrored photo (turned faces): its pose is averaged in
+    keypoints: np.ndarray | None = None  # float (6, 2) BlazeFace's keypoints (`blazeface.KEYPOINTS`)
+    keypoint_pose: P.Pose | None = None  # their pose (`pose.keypoint_pose`), confidence set
 
 
 @dataclass
@@ -60,7 +68,7 @@ class Decision:
 
     points: np.ndarray          # float32 (68, 2)
     pose: P.Pose | None
-    predictor: str              # dlib | facemesh
+    predictor: str              # dlib | facemesh | blazeface
     visible: np.ndarray         # bool (68,)
 
 
@@ -91,23 +99,28 @@ def mesh_pose(mesh: MeshFit, mesh68: np.ndarray, mirror: MeshFit | None = None) 
 
 
 def fused_pose(mesh: MeshFit, mesh68: np.ndarray, prior_yaw: float | None, points: P.Pose | None = None,
-               mirror: MeshFit | None = None) -> P.Pose:
-    """The face's pose from FaceMesh, the prior and dlib's points (`points`: their PnP pose),
-    with its confidence (0..1, FaceMesh's face score times how well the estimates agree).
+               mirror: MeshFit | None = None, cue: P.Pose | None = None) -> P.Pose:
+    """The face's pose from FaceMesh, the image cue and dlib's points (`points`: their PnP pose),
+    with its confidence (0..1, FaceMesh's face score — or the cue's own where FaceMesh finds no
+    face — times how well the estimates agree). The image cue is `cue` (BlazeFace's keypoints'
+    pose, its confidence set) when given, else the HOG prior's `prior_yaw`.
 
-    Three yaw readings, each with its failure: FaceMesh under-turns beyond ~45 degrees, the prior
-    under-reads some real faces at 40-50 degrees, dlib's points under-turn beyond its range
-    (`POINTS_RANGE`). In FaceMesh's range the pose is FaceMesh's — unless dlib's points and the
-    prior agree on a near-frontal face that FaceMesh alone reads apart (then dlib's): two of three
-    win. Beyond, the yaw is the prior's when it reads the face turned at least as far as FaceMesh;
-    when FaceMesh reads it further, FaceMesh's where dlib's points agree with it (the prior
-    under-read), else the prior's with the confidence lowered as the two are apart (never dlib's
-    there: the prior and dlib's frontal-shaped layout both under-read real profiles)."""
+    Three yaw readings, each with its failure: FaceMesh under-turns beyond ~45 degrees, the image
+    cue is the noisier one near frontal (the prior also under-reads some real faces at 40-50
+    degrees), dlib's points under-turn beyond its range (`POINTS_RANGE`). In FaceMesh's range the
+    pose is FaceMesh's — unless dlib's points and the cue agree on a near-frontal face that
+    FaceMesh alone reads apart (then dlib's): two of three win. Beyond, the yaw is the cue's when
+    it reads the face turned at least as far as FaceMesh; when FaceMesh reads it further,
+    FaceMesh's where dlib's points agree with it, else the cue's with the confidence lowered as
+    the two are apart (never dlib's there: dlib's frontal-shaped layout under-reads profiles)."""
     mpose = mesh_pose(mesh, mesh68, mirror)
-    if prior_yaw is None:
+    image_yaw, label = (cue.yaw, cue.source) if cue is not None else (prior_yaw, "prior")
+    if image_yaw is None:
         mpose.confidence = mesh.score
         return mpose
     if mesh.score < MESH_MIN_SCORE:  # FaceMesh's layout is not on a face: its pose means nothing
+        if cue is not None:
+            return P.Pose(cue.yaw, cue.pitch, cue.roll, cue.confidence, label)
         return P.Pose(prior_yaw, 0.0, 0.0, mesh.score, "prior")
     d = points.yaw if points is not None and abs(points.yaw) < POINTS_RANGE else None
 
@@ -115,25 +128,27 @@ def fused_pose(mesh: MeshFit, mesh68: np.ndarray, prior_yaw: float | None, point
         return b is not None and P.yaw_distance(a, b) <= AGREEMENT
 
     def points_pose() -> P.Pose:
-        return P.Pose(points.yaw, points.pitch, points.roll, mesh.score * _agreement(P.yaw_distance(d, prior_yaw)),
+        return P.Pose(points.yaw, points.pitch, points.roll, mesh.score * _agreement(P.yaw_distance(d, image_yaw)),
                       "points")
 
-    dlib_and_prior = d is not None and abs(d) < MESH_RANGE and near(d, prior_yaw)
-    if abs(mpose.yaw) < MESH_RANGE and abs(prior_yaw) < MESH_RANGE + PRIOR_MARGIN:
-        if dlib_and_prior and not near(mpose.yaw, d):
+    dlib_and_cue = d is not None and abs(d) < MESH_RANGE and near(d, image_yaw)
+    if abs(mpose.yaw) < MESH_RANGE and abs(image_yaw) < MESH_RANGE + CUE_MARGIN[label]:
+        if dlib_and_cue and not near(mpose.yaw, d):
             return points_pose()
-        gap = P.yaw_distance(mpose.yaw, prior_yaw)
+        gap = P.yaw_distance(mpose.yaw, image_yaw)
         if d is not None:
             gap = min(gap, P.yaw_distance(mpose.yaw, d))
         mpose.confidence = mesh.score * _agreement(gap)
         return mpose
-    same_side = mpose.yaw * prior_yaw > 0 or abs(mpose.yaw) < 10
-    if same_side and abs(mpose.yaw) > abs(prior_yaw):
+    same_side = mpose.yaw * image_yaw > 0 or abs(mpose.yaw) < 10
+    if same_side and abs(mpose.yaw) > abs(image_yaw):
         if near(mpose.yaw, d):
             mpose.confidence = mesh.score * _agreement(P.yaw_distance(mpose.yaw, d))
             return mpose
-    gap = max(0.0, abs(mpose.yaw) - abs(prior_yaw)) if same_side else abs(mpose.yaw) + abs(prior_yaw)
-    return P.Pose(prior_yaw, mpose.pitch, mpose.roll, mesh.score * _agreement(gap), "prior")
+    gap = max(0.0, abs(mpose.yaw) - abs(image_yaw)) if same_side else abs(mpose.yaw) + abs(image_yaw)
+    # the keypoints' pitch and roll too: FaceMesh's come from the same under-turned layout
+    pitch, roll = (cue.pitch, cue.roll) if cue is not None else (mpose.pitch, mpose.roll)
+    return P.Pose(image_yaw, pitch, roll, mesh.score * _agreement(gap), label)
 
 
 def under_turn(points_yaw: float, model_yaw: float) -> float:
@@ -163,35 +178,52 @@ def decide(ev: Evidence, rules: LandmarksSettings) -> Decision:
         vis = P.visible_landmarks(*dlib_pose.angles) if dlib_pose else np.ones(68, bool)
         return Decision(ev.dlib_points, dlib_pose, "dlib", vis)
     mesh68 = ev.mesh.ibug()
-    pose = fused_pose(ev.mesh, mesh68, ev.prior_yaw, dlib_pose, ev.mirror_mesh)
-    where = f"pose model: yaw {pose.yaw:.0f} deg, confidence {pose.confidence:.2f}; detector {ev.detector}"
+    pose = fused_pose(ev.mesh, mesh68, ev.prior_yaw, dlib_pose, ev.mirror_mesh, ev.keypoint_pose)
+    where = f"pose model: yaw {pose.yaw:.0f} deg ({pose.source}), confidence {pose.confidence:.2f}; detector {ev.detector}"
     dlib_yaw = dlib_pose.yaw if dlib_pose else math.nan
     use_dlib = rules.predictor == "dlib" or (rules.predictor == "auto" and abs(pose.yaw) < rules.frontal_max_yaw)
     if use_dlib:
         gap = under_turn(dlib_yaw, pose.yaw) if dlib_pose else math.inf
-        if gap > rules.max_pose_disagreement:
-            raise unreliable(f"dlib's frontal-shaped 68 points read yaw {dlib_yaw:.0f} deg, the pose model {gap:.0f} deg "
-                             f"further turned (more than landmarks.max_pose_disagreement = {rules.max_pose_disagreement:g}; "
-                             f"{where}); "
-                             "landmarks.predictor=auto writes FaceMesh's points for faces turned beyond "
+        if gap <= rules.max_pose_disagreement:
+            _check_confidence(pose, rules, where)
+            return Decision(ev.dlib_points, pose, "dlib", P.visible_landmarks(*pose.angles))
+        message = (f"dlib's frontal-shaped 68 points read yaw {dlib_yaw:.0f} deg, the pose model {gap:.0f} deg "
+                   f"further turned (more than landmarks.max_pose_disagreement = {rules.max_pose_disagreement:g}; "
+                   f"{where})")
+        if rules.predictor == "dlib":
+            raise unreliable(message + "; landmarks.predictor=auto writes FaceMesh's points for faces turned beyond "
                              "landmarks.frontal_max_yaw", pose)
-        _check_confidence(pose, rules, where)
-        return Decision(ev.dlib_points, pose, "dlib", P.visible_landmarks(*pose.angles))
-    if ev.mesh.score < MESH_MIN_SCORE:
-        raise unreliable(f"FaceMesh finds no face layout here (score {ev.mesh.score:.2f}), so no 68 points can be "
-                         f"placed for a face turned this far ({where})", pose)
+    decision = _large_pose_points(ev, mesh68, pose, where)
     _check_confidence(pose, rules, where)
+    return decision
+
+
+def _large_pose_points(ev: Evidence, mesh68: np.ndarray, pose: P.Pose, where: str) -> Decision:
+    """The 68 points of a face turned beyond dlib's range: FaceMesh's own when the pose is
+    FaceMesh's, else the reference at the pose placed by FaceMesh's visible points, else by
+    BlazeFace's keypoints. Raises `UnreliableLandmarks` when none of them holds."""
     vis = P.visible_landmarks(*pose.angles)
-    if pose.source == "facemesh":
+    mesh_ok = ev.mesh.score >= MESH_MIN_SCORE
+    if mesh_ok and pose.source == "facemesh":
         points = mesh68[:, :2].astype(np.float32)
         far = P.far_jaw(pose)
         points[far] = P.to_silhouette(points, far, side=1.0 if pose.yaw > 0 else -1.0)
         return Decision(points, pose, "facemesh", vis)
-    points, residual = P.fitted_points(mesh68[:, :2], vis, pose, ev.image_size)
-    if residual > MAX_FIT_RESIDUAL:
-        raise unreliable(f"FaceMesh's visible points do not fit a face at yaw {pose.yaw:.0f} deg (residual "
-                         f"{residual:.2f} x face size; {where})")
-    return Decision(points, pose, "facemesh", vis)
+    why = [f"FaceMesh finds no face layout here (score {ev.mesh.score:.2f})"] if not mesh_ok else []
+    if mesh_ok:
+        points, residual = P.fitted_points(mesh68[:, :2], vis, pose, ev.image_size)
+        if residual <= MAX_FIT_RESIDUAL:
+            return Decision(points, pose, "facemesh", vis)
+        why.append(f"FaceMesh's visible points do not fit a face at yaw {pose.yaw:.0f} deg (residual {residual:.2f} "
+                   "x face size)")
+    if ev.keypoints is not None:
+        points, residual = P.keypoint_points(ev.keypoints, pose)
+        if residual <= MAX_KEYPOINT_RESIDUAL:
+            return Decision(points, pose, "blazeface", vis)
+        why.append(f"BlazeFace's keypoints do not fit it either (residual {residual:.2f})")
+    else:
+        why.append("no BlazeFace keypoints (yaw_cue: hog, or BlazeFace finds no face here)")
+    raise unreliable("; ".join(why) + f", so no 68 points can be placed for a face turned this far ({where})", pose)
 
 
 def _check_confidence(pose: P.Pose, rules: LandmarksSettings, where: str) -> None:

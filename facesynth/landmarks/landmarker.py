@@ -3,8 +3,11 @@
 Per face found (see `gate.decide` for the rules):
 1. dlib's 68-point predictor (fast, accurate on near-frontal faces);
 2. with ``pose_model: facemesh``: MediaPipe FaceMesh's 468 points with depth (`facemesh`) and
-   their pose (`pose.mesh_pose`), plus an image-based yaw prior (`prior`) that still reads
-   profiles FaceMesh cannot (it under-turns beyond ~60 degrees);
+   their pose (`pose.mesh_pose`), plus an image cue that still reads profiles FaceMesh cannot
+   (it under-turns beyond ~45 degrees and finds no face on most real profiles): with
+   ``yaw_cue: blazeface`` the pose of BlazeFace's 6 keypoints (`blazeface`,
+   `pose.keypoint_pose`), the HOG yaw prior (`prior`) where BlazeFace finds no face; with
+   ``yaw_cue: hog`` the prior alone;
 3. `gate.decide` keeps dlib's points for near-frontal faces and writes FaceMesh's points fitted
    to the pose beyond, or fails the face as ``unreliable_landmarks`` with the reason.
 """
@@ -25,6 +28,7 @@ from .models import Models, predict_landmarks
 from .schema import N_POINTS, SELECT, LandmarksSettings
 
 MIRROR_MIN_YAW = 20.0  # FaceMesh also runs on the mirrored photo of faces it reads turned at least this far
+KEYPOINT_FIT_SCALE = 0.25  # keypoint pose confidence: BlazeFace's score x sqrt(1 - fit residual / this)
 
 
 @dataclass
@@ -39,8 +43,9 @@ class FaceLandmarks:
         face_index: rank by box area among the faces that step found (0 = largest).
         n_faces: how many usable faces that step found.
         pose: `pose.Pose` (yaw, pitch, roll degrees, confidence, source) or None.
-        predictor: which points were written: ``dlib``, ``facemesh`` (FaceMesh's points fitted
-            to the pose), ``file``.
+        predictor: which points were written: ``dlib``, ``facemesh`` (FaceMesh's points, or the
+            reference at the pose placed by them), ``blazeface`` (the reference at the pose placed
+            by BlazeFace's keypoints), ``file``.
         visible: bool (68,) the points that side of the face shows (jaw contour: always).
     """
 
@@ -106,6 +111,8 @@ class FaceLandmarker:
             self.models.predictor
             if self.rules.pose_model == "facemesh":
                 self.models.facemesh
+            if uses_blazeface(self.chain, self.rules):
+                self.models.blazeface
 
     def find(self, rgb: np.ndarray | None, image_size: tuple[int, int] | None = None,
              box: tuple[float, float, float, float] | None = None,
@@ -171,7 +178,18 @@ class FaceLandmarker:
                                  detector=face.detector)
         if self.rules.pose_model == "facemesh":
             evidence.mesh = self.models.facemesh.fit(rgb, face.box)
-            evidence.prior_yaw = self.models.pose_prior.yaw(rgb, face.box)
+            if self.rules.yaw_cue == "blazeface":
+                if face.keypoints is not None:  # the blazeface detector found it: its keypoints
+                    keypoints, score = face.keypoints, face.score
+                else:
+                    det = self.models.blazeface.around(rgb, face.box)
+                    keypoints, score = (det.keypoints, det.score) if det is not None else (None, 0.0)
+                if keypoints is not None:
+                    kp_pose, residual = pose_mod.keypoint_pose(keypoints)
+                    kp_pose.confidence = score * max(0.0, 1.0 - residual / KEYPOINT_FIT_SCALE) ** 0.5
+                    evidence.keypoints, evidence.keypoint_pose = keypoints, kp_pose
+            if evidence.keypoint_pose is None:
+                evidence.prior_yaw = self.models.pose_prior.yaw(rgb, face.box)
             if abs(pose_mod.mesh_pose(evidence.mesh.ibug())[0].yaw) >= MIRROR_MIN_YAW:
                 x, y, w, h = (float(v) for v in face.box)
                 mirrored = np.array([rgb.shape[1] - x - w, y, w, h], np.float32)
@@ -184,6 +202,11 @@ class FaceLandmarker:
         p = pose_mod.points_pose_or_none(points, image_size)
         vis = pose_mod.visible_landmarks(*p.angles) if p is not None else np.ones(N_POINTS, bool)
         return FaceLandmarks(points, box_of_points(points), math.nan, label, pose=p, predictor="file", visible=vis)
+
+
+def uses_blazeface(chain: list[DetectorSpec], rules: LandmarksSettings) -> bool:
+    """Whether the chain or the pose model's image cue runs BlazeFace."""
+    return any(s.name == "blazeface" for s in chain) or (rules.pose_model == "facemesh" and rules.yaw_cue == "blazeface")
 
 
 def nme(points: np.ndarray, truth: np.ndarray) -> float:

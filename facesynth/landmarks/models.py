@@ -24,11 +24,12 @@ def model_paths() -> dict[str, Path]:
 class Models:
     """The models of the landmarks stage, each loaded on first use (so a worker process loads
     its own; nothing is pickled): dlib's HOG detector, MMOD CNN detector and 68-point shape
-    predictor (from face-recognition-models), MediaPipe FaceMesh (`facemesh`, fetched once into
-    the cache, see `facesynth.model`) and the yaw prior (`pose_prior`, shipped)."""
+    predictor (from face-recognition-models), MediaPipe FaceMesh and BlazeFace (`facemesh`,
+    `blazeface`, fetched once into the cache, see `facesynth.model`) and the HOG yaw prior
+    (`pose_prior`, shipped)."""
 
     def __init__(self):
-        self._hog = self._cnn = self._predictor = self._facemesh = self._prior = None
+        self._hog = self._cnn = self._predictor = self._facemesh = self._prior = self._blazeface = None
 
     def __getstate__(self):
         return {k: None for k in self.__dict__}  # never ship loaded models down a pipe
@@ -64,6 +65,14 @@ class Models:
 
             self._facemesh = FaceMesh.load()
         return self._facemesh
+
+    @property
+    def blazeface(self):
+        if self._blazeface is None:
+            from .blazeface import BlazeFace
+
+            self._blazeface = BlazeFace.load()
+        return self._blazeface
 
     @property
     def pose_prior(self):

@@ -7,14 +7,19 @@
   fixed intrinsics `render` uses (jaw contour left out: it slides with the pose);
 - `visible_landmarks`: which of the 68 points a face at that pose shows (normal test on the
   reference; jaw contour points are silhouette points, always "visible" but never fitted);
-- `fitted_points`: the reference's 68 points projected with a pose fitted to the visible points
-  only — the layout written for faces turned beyond dlib's range.
+- `keypoint_pose`: the pose of BlazeFace's 6 keypoints (eyes, nose tip, mouth, ear tragions;
+  `facesynth.landmarks.blazeface`) against their 3D reference, far ear left out — the image
+  cue that still reads real profiles, where FaceMesh under-turns and finds no face;
+- `fitted_points`, `keypoint_points`: the reference's 68 points projected with a given pose,
+  placed by FaceMesh's visible points or BlazeFace's keypoints — the layout written for faces
+  turned beyond dlib's range.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -126,19 +131,24 @@ def fitted_points(points2d: np.ndarray, visible: np.ndarray, pose: Pose,
     fitted to the `visible` inner points of `points2d` (N, 2); jaw contour points move to the
     projected head's silhouette on the far side. Returns float32 (68, 2) and the fit's RMS
     residual / the face's size."""
-    ref = reference()
     R = cam_mod.rotation_from_angles(*pose.angles)
-    proj = ref @ R.T  # orthographic: camera x, y (pixels after scale), z depth
+    proj = reference() @ R.T  # orthographic: camera x, y (pixels after scale), z depth
     use = np.zeros(68, bool)
     use[INNER] = True
     use &= np.asarray(visible, bool)
-    a, b = proj[use, :2], np.asarray(points2d, np.float64)[use]
+    return _placed(proj, proj[use, :2], np.asarray(points2d, np.float64)[use], pose)
+
+
+def _placed(proj: np.ndarray, a: np.ndarray, b: np.ndarray, pose: Pose) -> tuple[np.ndarray, float]:
+    """The (68, 3) projected reference `proj` moved by the scale and shift that best map its
+    anchor points `a` (N, 2) onto the image points `b` (N, 2); far jaw on the silhouette."""
     am, bm = a.mean(0), b.mean(0)
     s = float(((a - am) * (b - bm)).sum() / max(((a - am) ** 2).sum(), 1e-12))
     out = (proj[:, :2] - am) * s + bm
     far = far_jaw(pose)
     out[far] = to_silhouette(out, far, side=1.0 if pose.yaw > 0 else -1.0)
     res = b - ((a - am) * s + bm)
+    ref = reference()
     size = abs(s) * float(np.sqrt(((ref - ref.mean(0)) ** 2).sum(1).mean()))
     return out.astype(np.float32), float(np.sqrt((res ** 2).sum(1).mean()) / max(size, 1e-9))
 
@@ -147,6 +157,89 @@ def far_jaw(pose: Pose) -> np.ndarray:
     """Indices of the jaw contour points on the far side of a face at `pose` (hidden behind it)."""
     to_camera = -cam_mod.rotation_from_angles(*pose.angles)[2]
     return ibug.JAW[normals()[ibug.JAW] @ to_camera <= VISIBLE_COS]
+
+
+# Ear tragion of the reference head (mm, model frame; x > 0: the subject's left): it is not one of
+# the 68 points. Anthropometric values for adults (Farkas): tragion-tragion width ~148 mm, the
+# tragion ~20 mm below the eye centres (on the Frankfort plane) and ~100 mm behind the nose tip.
+TRAGION = (74.0, 12.0, -95.0)
+KEYPOINT_YAWS = np.arange(-90.0, 90.5, 1.0)   # grid of `keypoint_pose` (degrees)
+KEYPOINT_PITCHES = np.arange(-30.0, 30.5, 5.0)
+FAR_EAR = {True: 5, False: 4}  # keypoint index of the far ear for yaw > 0 (True) and < 0
+
+
+def keypoints_reference() -> np.ndarray:
+    """float64 (6, 3) BlazeFace's keypoints on the reference (mm, model frame): right eye, left
+    eye (centres of the 68 points' eyes), nose tip, mouth centre, right and left ear tragion."""
+    ref = reference()
+    t = np.array(TRAGION)
+    return np.stack([ref[36:42].mean(0), ref[42:48].mean(0), ref[30], 0.5 * (ref[62] + ref[66]),
+                     t * [-1.0, 1.0, 1.0], t])
+
+
+@lru_cache(maxsize=4)
+def _keypoint_grid(far_ear: int | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The keypoints' reference seen at every grid pose (orthographic, roll 0), without the far
+    ear `far_ear` (None: all six), as (weights (6,), conj(a) w (Y*P, 6) complex, sum w |a|^2
+    (Y*P,)) with a the weighted-centred views as complex x + iy."""
+    R = np.array([[cam_mod.rotation_from_angles(y, p, 0.0) for p in KEYPOINT_PITCHES] for y in KEYPOINT_YAWS])
+    views = np.einsum("ypij,kj->ypki", R, keypoints_reference())[..., :2].reshape(-1, 6, 2)
+    w = np.ones(6)
+    if far_ear is not None:
+        w[far_ear] = 0.0
+    w /= w.sum()
+    a = views - np.einsum("k,nkc->nc", w, views)[:, None]
+    ac = a[..., 0] + 1j * a[..., 1]
+    return w, np.conj(ac) * w, (np.abs(ac) ** 2 * w).sum(-1)
+
+
+def _keypoint_fit(keypoints: np.ndarray, far_ear: int | None) -> tuple[float, float, complex, float]:
+    """(yaw, pitch, z, rms) of the grid pose whose view, moved by the best 2D similarity z
+    (complex: scale and turn; no mirroring), fits the (6, 2) keypoints best (weighted, the far
+    ear `far_ear` left out); rms in reference millimetres."""
+    w, acw, den = _keypoint_grid(far_ear)
+    b = keypoints - w @ keypoints
+    bc = b[:, 0] + 1j * b[:, 1]
+    num = acw @ bc                       # sum w conj(a) b per grid pose
+    z = num / np.maximum(den, 1e-12)
+    res = np.maximum(float(w @ np.abs(bc) ** 2) - np.abs(num) ** 2 / np.maximum(den, 1e-12), 0.0)
+    res = res / np.maximum(np.abs(z) ** 2, 1e-12)  # in the reference's millimetres
+    i = int(np.argmin(res))
+    yi, pi = divmod(i, len(KEYPOINT_PITCHES))
+    return float(KEYPOINT_YAWS[yi]), float(KEYPOINT_PITCHES[pi]), complex(z[i]), float(math.sqrt(res[i]))
+
+
+def keypoint_weights(yaw: float) -> np.ndarray:
+    """float64 (6,): the keypoints a face at this yaw shows — all but the far ear (BlazeFace
+    puts a hidden ear where the head would hide it at ~60 degrees, under-turned)."""
+    w = np.ones(6)
+    w[FAR_EAR[yaw > 0]] = 0.0
+    return w
+
+
+def keypoint_pose(keypoints: np.ndarray) -> tuple[Pose, float]:
+    """Pose of BlazeFace's (6, 2) keypoints (pixels) and the fit's RMS residual / face size.
+
+    Orthographic fit over a grid (yaw 1 degree, pitch 5), scale, turn and shift in closed form:
+    first with all six keypoints for the side, then without the far ear. Measured (by-eye
+    reference, ../shared UMIST): images at 75-90 degrees read >= 60 for 124 of 146 (FaceMesh's
+    own pose: 5); renders of known yaw fed back: median error 5 / 4 / 8 deg at 40 / 55 / 75."""
+    kp = np.asarray(keypoints, np.float64)
+    first = _keypoint_fit(kp, None)[0]
+    yaw, pitch, z, rms = _keypoint_fit(kp, FAR_EAR[first > 0])
+    roll = -math.degrees(math.atan2(z.imag, z.real))
+    size = float(np.sqrt(((reference()[INNER] - reference()[INNER].mean(0)) ** 2).sum(1).mean()))
+    return Pose(yaw, pitch, roll, source="keypoints"), rms / size
+
+
+def keypoint_points(keypoints: np.ndarray, pose: Pose) -> tuple[np.ndarray, float]:
+    """The reference's 68 points seen at `pose`, placed by a scale and shift fitted to the
+    BlazeFace keypoints that pose shows (`keypoint_weights`); far-side jaw contour points on the
+    silhouette. Returns float32 (68, 2) and the fit's RMS residual / the face's size."""
+    R = cam_mod.rotation_from_angles(*pose.angles)
+    use = keypoint_weights(pose.yaw) > 0
+    return _placed(reference() @ R.T, (keypoints_reference() @ R.T)[use, :2],
+                   np.asarray(keypoints, np.float64)[use], pose)
 
 
 def points_pose_or_none(points: np.ndarray, image_size: tuple[int, int]) -> Pose | None:

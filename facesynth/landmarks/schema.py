@@ -9,10 +9,11 @@ from ..errors import ConfigError
 from ..manifest import MANIFEST_FIELDS
 
 N_POINTS = 68
-DETECTORS = ("dlib-hog", "dlib-cnn", "boxes", "file", "center-box")
+DETECTORS = ("dlib-hog", "dlib-cnn", "blazeface", "boxes", "file", "center-box")
 SELECT = ("largest", "center", "all")
 PREDICTORS = ("auto", "dlib", "facemesh")
 POSE_MODELS = ("facemesh", "none")
+YAW_CUES = ("blazeface", "hog")
 FACE_SEP = "#face"  # key of face i with select=all: "<item key>#face<i>"
 SHARD_GLOB = "landmarks-*.npz"
 OUTER_EYE_CORNERS = (36, 45)  # iBUG 68 indices (0-based) used to normalise errors
@@ -46,11 +47,12 @@ SCHEMA = {
                           "~80 px with dlib-hog; each step makes detection slower)",
                           check=lambda v: None if 0 <= v <= 4 else "must be in 0..4"),
         "threshold": Field(0.0, float, "score threshold of the first detector (dlib-hog adjust_threshold, "
-                           "dlib-cnn minimum confidence); lower finds more faces and more false ones"),
+                           "dlib-cnn and blazeface minimum confidence); lower finds more faces and more false ones"),
         "detect_max_side": Field(800, int, "detect on a copy downscaled so its longer side is at most this "
                                  "(box mapped back; landmarks use full resolution); 0: never downscale",
                                  check=_nonneg),
-        "fallback": Field([{"detector": "dlib-hog", "upsample": 1}, {"detector": "dlib-cnn", "max_side": 640}],
+        "fallback": Field([{"detector": "dlib-hog", "upsample": 1}, {"detector": "dlib-cnn", "max_side": 640},
+                           {"detector": "blazeface", "threshold": 0.6}],
                           list, "detectors tried in order when the previous ones find no usable face: names or "
                           "mappings {detector, upsample, threshold, max_side}", check=_check_chain),
         "select": Field("largest", str, "which detected face: largest box, the one nearest the image centre, "
@@ -74,8 +76,13 @@ SCHEMA = {
                            "faces the pose model calls turned too far fail as unreliable_landmarks), facemesh",
                            choices=PREDICTORS),
         "pose_model": Field("facemesh", str, "per-face pose and confidence from MediaPipe FaceMesh (a 2.4 MB model "
-                            "fetched once, see README) with an image-based yaw prior; none: pose from the 68 "
+                            "fetched once, see README) with an image cue (yaw_cue); none: pose from the 68 "
                             "points alone (no large-pose path, no unreliable_landmarks gate)", choices=POSE_MODELS),
+        "yaw_cue": Field("blazeface", str, "pose model: the image cue read beside FaceMesh for faces it under-turns "
+                         "(beyond ~45 deg) or finds no face on: blazeface (the pose of MediaPipe BlazeFace's 6 "
+                         "keypoints, eyes, nose, mouth, ear tragions; a 1.1 MB model fetched once, see README; the "
+                         "HOG prior where it finds no face), hog (a HOG yaw prior shipped with facesynth)",
+                         choices=YAW_CUES),
         "frontal_max_yaw": Field(45.0, float, "auto predictor: faces whose |yaw| is below this keep dlib's points",
                                  check=lambda v: None if 0 <= v <= 90 else "must be in 0..90"),
         "max_pose_disagreement": Field(15.0, float, "unreliable_landmarks when the pose model reads the face turned "

@@ -20,7 +20,8 @@ from ..manifest import Item, read_manifest
 from ..digest import file_sha256
 from ..paths import safe_join, safe_relpath
 from ..runner import Result, ShardWriter, Stage
-from .landmarker import FaceLandmarker, FaceLandmarks
+from .detectors import parse_chain
+from .landmarker import FaceLandmarker, FaceLandmarks, uses_blazeface
 from .models import model_paths
 from .schema import FACE_SEP, N_POINTS, LandmarksSettings
 from .store import _b64, _num, _unb64, records_to_arrays, visible_text
@@ -96,13 +97,15 @@ class LandmarkStage(Stage):
         if self._versions is None:
             import dlib
 
-            from ..model import FACEMESH
+            from ..model import BLAZEFACE, FACEMESH
 
             paths = model_paths()
             self._versions = {"dlib": dlib.__version__,
                               **{f"{k}_sha256": file_sha256(p) for k, p in paths.items() if p.is_file()}}
             if self.settings.pose_model == "facemesh":
                 self._versions["facemesh_sha256"] = FACEMESH.sha256
+            if uses_blazeface(parse_chain(self.settings), self.settings):
+                self._versions["blazeface_sha256"] = BLAZEFACE.sha256
         return self._versions
 
 
