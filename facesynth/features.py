@@ -40,6 +40,7 @@ RENDERS_FIELD = Field(None, (str, list), "render output folder(s) whose index CS
                       "views (joined by key); a list via --set io.renders='[a, b]'", nullable=True)
 
 
+LARGE_POSE_ALIGN_YAW = 45.0  # |yaw| from which the landmarks stage writes its large-pose layout (landmarks.frontal_max_yaw)
 # io.landmarks of train-features and evaluate
 LANDMARKS_FIELD = Field(None, str, "landmarks of the real images: a `facesynth landmarks` output folder, one "
                         "of its .npz files, or a folder of .pts files; faces are aligned from them (images "
@@ -106,13 +107,22 @@ class FeatureStage(Stage):
             return None, ""
         return found[0].points, found[0].detector
 
+    def _large_pose(self, item: Item) -> bool:
+        """Whether the landmarks run put this face at |yaw| >= `LARGE_POSE_ALIGN_YAW`: its points
+        are then the large-pose layout (the reference at the pose, far eye behind the nose), and a
+        chip aligned on them zooms onto the near eye — such a face is aligned like a refused one."""
+        pose = self.landmark_index.pose(item.key) if self.landmark_index is not None else None
+        return pose is not None and abs(pose.yaw) >= LARGE_POSE_ALIGN_YAW
+
     def real_points(self, item: Item, image: np.ndarray) -> tuple[np.ndarray | None, str]:
         """The real image's 68 points and where they come from ("landmarks" or a detector's
         label), or (None, "") to let the embedder's face finder place the face."""
         mode = self.embed.face
         if mode == "auto" and (item.landmarks is not None or self.landmark_index is not None):
             try:
-                return item_landmarks(item, self.landmark_index), "landmarks"
+                points = item_landmarks(item, self.landmark_index)
+                if item.landmarks is not None or not self._large_pose(item):
+                    return points, "landmarks"
             except ItemError:
                 failure = self.landmark_index.failure(item.key) if self.landmark_index is not None else None
                 if failure is not None and failure != "unreliable_landmarks":
@@ -299,7 +309,8 @@ def load_features(cache_dir: str | os.PathLike) -> FeatureSet:
 
 # what the features of an item are made of beyond the embed settings: bump when that changes
 # (2: faces aligned from landmarks, per-row yaw)
-FEATURES_FORMAT = 3  # 3: photos the landmarks gate refused are aligned by the detector chain, not a centred box
+FEATURES_FORMAT = 4  # 3: photos the landmarks gate refused are aligned by the detector chain, not a centred box;
+# 4: so are faces the landmarks put at |yaw| >= LARGE_POSE_ALIGN_YAW (their points are the large-pose layout)
 
 
 def cache_folder(base: str | os.PathLike, embed_cfg: dict, items: Sequence[Item],

@@ -118,8 +118,9 @@ def test_rendered_views_align_from_their_recorded_landmarks(lfw_photos, tmp_path
 
 def test_a_face_the_gate_refused_is_aligned_by_the_detector_chain(umist_dir, tmp_path):
     """A profile the landmarks run refuses as unreliable_landmarks (its points cannot be rendered
-    from) is still a face its detector chain found: the features align it from dlib's points on
-    that face, not from the centred box; a photo the chain found no face in keeps the centred box."""
+    from: here dlib's frontal layout with ``predictor: dlib``) is still a face its detector chain
+    found: the features align it from dlib's points on that face, not from the centred box; a
+    photo the chain found no face in keeps the centred box."""
     root = tmp_path / "u"
     (root / "subject_01").mkdir(parents=True)
     shutil.copy(umist_dir / "subject_01" / "05.png", root / "subject_01" / "05.png")
@@ -127,10 +128,31 @@ def test_a_face_the_gate_refused_is_aligned_by_the_detector_chain(umist_dir, tmp
     cv2.imwrite(str(root / "blank" / "blank_0001.png"), np.full((112, 92, 3), 120, np.uint8))
     (root / "m.csv").write_text("path\nsubject_01/05.png\nblank/blank_0001.png\n")
     cfg = load_config({**RUN_SCHEMA, **L.SCHEMA}, overrides=[
-        f"io.manifest={root / 'm.csv'}", f"io.out={tmp_path / 'lm'}", "run.workers=1", "run.quiet=true"])
+        f"io.manifest={root / 'm.csv'}", f"io.out={tmp_path / 'lm'}", "run.workers=1", "run.quiet=true",
+        "landmarks.predictor=dlib"])
     res = L.run(cfg, progress=False)
     assert res["done"] == 0 and res["failure_counts"] == {"unreliable_landmarks": 1, "no_face": 1}
     ext = extract_features(read_manifest(root / "m.csv"), _embed_cfg(), tmp_path / "cache", RUN,
                            landmarks=str(tmp_path / "lm"), progress=False)
     faces = dict(zip(*(load_features(ext.cache).keys.tolist(), load_features(ext.cache).faces.tolist())))
     assert faces["subject_01/05"].startswith("dlib-") and faces["blank/blank_0001"] == "center"
+
+
+def test_a_profile_with_large_pose_landmarks_is_aligned_by_the_detector_chain(umist_dir, tmp_path):
+    """The default landmarks run keeps a UMIST profile (its pose from BlazeFace's keypoints, its
+    points the reference placed at that pose): a chip aligned on those points would zoom onto the
+    near eye, so the features align it from dlib's points on the face the chain finds, like a
+    refused face; a near-frontal face keeps its landmarks."""
+    root = tmp_path / "u"
+    (root / "subject_01").mkdir(parents=True)
+    (root / "subject_08").mkdir(parents=True)
+    shutil.copy(umist_dir / "subject_01" / "05.png", root / "subject_01" / "05.png")
+    shutil.copy(umist_dir / "subject_08" / "19.png", root / "subject_08" / "19.png")
+    (root / "m.csv").write_text("path\nsubject_01/05.png\nsubject_08/19.png\n")
+    cfg = load_config({**RUN_SCHEMA, **L.SCHEMA}, overrides=[
+        f"io.manifest={root / 'm.csv'}", f"io.out={tmp_path / 'lm'}", "run.workers=1", "run.quiet=true"])
+    assert L.run(cfg, progress=False)["done"] == 2
+    ext = extract_features(read_manifest(root / "m.csv"), _embed_cfg(), tmp_path / "cache", RUN,
+                           landmarks=str(tmp_path / "lm"), progress=False)
+    faces = dict(zip(*(load_features(ext.cache).keys.tolist(), load_features(ext.cache).faces.tolist())))
+    assert faces["subject_01/05"].startswith("dlib-") and faces["subject_08/19"] == "landmarks"
