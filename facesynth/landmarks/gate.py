@@ -187,12 +187,12 @@ def decide(ev: Evidence, rules: LandmarksSettings) -> Decision:
         if gap <= rules.max_pose_disagreement:
             _check_confidence(pose, rules, where)
             return Decision(ev.dlib_points, pose, "dlib", P.visible_landmarks(*pose.angles))
-        message = (f"dlib's frontal-shaped 68 points read yaw {dlib_yaw:.0f} deg, the pose model {gap:.0f} deg "
-                   f"further turned (more than landmarks.max_pose_disagreement = {rules.max_pose_disagreement:g}; "
-                   f"{where})")
         if rules.predictor == "dlib":
-            raise unreliable(message + "; landmarks.predictor=auto writes FaceMesh's points for faces turned beyond "
-                             "landmarks.frontal_max_yaw", pose)
+            raise unreliable(f"dlib's frontal-shaped 68 points read yaw {dlib_yaw:.0f} deg, the pose model {gap:.0f} "
+                             f"deg further turned (more than landmarks.max_pose_disagreement = "
+                             f"{rules.max_pose_disagreement:g}; {where}); landmarks.predictor=auto writes the "
+                             "large-pose points (FaceMesh's or BlazeFace's) instead", pose)
+        # auto: dlib's layout is not on this face; the large-pose points instead
     decision = _large_pose_points(ev, mesh68, pose, where)
     _check_confidence(pose, rules, where)
     return decision
