@@ -62,6 +62,10 @@ render:
                            # soft symmetry on (to pool frontalized profiles with the photo; no gain measured on UMIST)
   frontalize_min_yaw: 40.0
   min_pose_confidence: 0.0 # unreliable_landmarks for items whose landmarks' pose confidence is below this (0: off)
+  max_unseen: 0.1          # skip a target view (unless soft symmetry fills it) when more than this share of the
+                           # landmarks it shows are hidden in the photo (the landmarks' per-point visibility): it
+                           # would need texture the photo does not hold, e.g. a 55-degree view of a full profile
+                           # (a doubled face); items whose every target is skipped fail as unseen_face; 1: off
   refit_visible: true      # refit the pose on the landmarks the nearest baked view sees
   aligned: true            # also write the in-plane aligned view (similarity to a reference layout)
   aligned_size: null       # its side in pixels; null = the output size

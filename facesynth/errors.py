@@ -35,7 +35,8 @@ class ItemError(FacesynthError):
     ``symlink_loop``, ``unreadable_file``, ``empty_file``, ``unreadable_image``, ``too_large``
     (bytes or pixels), ``too_small``, ``no_face``, ``no_landmarks``, ``bad_landmarks``,
     ``unreliable_landmarks`` (landmarks that cannot be trusted for the face's pose),
-    ``bad_pose_fit``, ``unsafe_output_path``, ``worker_crashed``, ``out_of_memory``, ``error``
+    ``bad_pose_fit``, ``unseen_face`` (every target view needs a part of the face the photo does not
+    show), ``unsafe_output_path``, ``worker_crashed``, ``out_of_memory``, ``error``
     (unexpected exception).
     """
 

@@ -7,8 +7,9 @@ output size."""
 
 from __future__ import annotations
 
+import functools
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -51,6 +52,7 @@ class ItemRender:
     flipped: bool
     camera: Camera              # input camera fitted on the first shape used
     image_size: tuple
+    skipped: dict = field(default_factory=dict)  # target view (e.g. yaw55) -> share of its landmarks the photo hides
 
 
 NEAR_VIEW_MARGIN = 6.0  # degrees: see Renderer.render
@@ -177,6 +179,7 @@ class Renderer:
         sym_params = s.symmetry_params if s.symmetry else None
         streak = DestreakParams(sigma=s.destreak_sigma) if s.destreak else None
         best = None
+        skipped = {}
         if isinstance(s.shapes, dict) and "best" in s.shapes:
             best = best_fitting_shapes(self.shapes, camera_for, s.shapes["best"])
         for pose in self.targets(abs(guess.yaw)):
@@ -185,7 +188,6 @@ class Renderer:
             chosen = [b for b in best if b in by_shape] if best is not None else \
                 choose_shapes(key, pname, sorted(by_shape), s.shapes, s.seed)
             for shape in chosen:
-                cam = camera_for(shape)
                 table = by_shape[shape]
                 if table.symmetry is not None and s.frontalize and _is_frontal(pose):
                     use_sym = s.symmetry_params  # frontalized: soft symmetry even when render.symmetry is off
@@ -193,6 +195,11 @@ class Renderer:
                     use_sym = sym_params
                 else:
                     use_sym = None
+                hidden = unseen_share(view_landmarks(pose), shown)
+                if use_sym is None and hidden > s.max_unseen:
+                    skipped[pname] = round(hidden, 3)
+                    break  # every shape of this pose shows about the same points
+                cam = camera_for(shape)
                 img = render_view(src, cam.P, table, s.context, s.interpolation, s.background,
                                   symmetry=use_sym, cam_center=cam.center, destreak_params=streak, kernel=s.kernel)
                 # the table's landmarks are where this view shows them, whatever the photo
@@ -208,13 +215,41 @@ class Renderer:
                 al = cv2.flip(al, 1)
                 points = ibug.flip_landmarks(points, size)
             views.append(RenderedView(VIEW_ALIGNED, al, landmarks=points, visible=np.isfinite(points).all(1)))
+        if skipped and not views:
+            raise ItemError("unseen_face", "every target view needs a part of the face the photo does not show "
+                            f"(share of each view's landmarks hidden in the photo: "
+                            f"{', '.join(f'{k} {v:.2f}' for k, v in skipped.items())}; render.max_unseen "
+                            f"{s.max_unseen})")
         shaped = [v.shape for v in views if v.shape is not None]
         main = camera_for(shaped[0] if shaped else first_shape)  # the fit the index reports
-        return ItemRender(views=views, flipped=flipped, camera=main, image_size=(w, h))
+        return ItemRender(views=views, flipped=flipped, camera=main, image_size=(w, h), skipped=skipped)
 
     def _table_side(self) -> int:
         t = next(iter(next(iter(self.tables.values())).values()))
         return int(t.size[0])
+
+
+@functools.lru_cache(maxsize=64)
+def view_landmarks(pose: tuple) -> np.ndarray:
+    """bool (68,): the landmarks a view at `pose` (yaw, pitch, roll) shows, by the same rule
+    the landmarks stage records a photo's visibility with (so the two compare like with like)."""
+    from ..landmarks.pose import visible_landmarks
+
+    v = visible_landmarks(*pose)
+    v.setflags(write=False)
+    return v
+
+
+def unseen_share(view_visible: np.ndarray, shown: np.ndarray | None) -> float:
+    """Share of the landmarks a view shows (`view_visible`, bool (68,)) that the photo does not
+    show (`shown`, the landmarks' per-point visibility in the photo's frame; None: all shown):
+    about 0 while the view turns further than the photo, 0.1 some 10 degrees back towards the
+    camera, 0.18 for a 55-degree view of an 80-degree profile."""
+    if shown is None:
+        return 0.0
+    need = np.asarray(view_visible, bool)
+    n = int(need.sum())
+    return float((need & ~np.asarray(shown, bool)).sum() / n) if n else 0.0
 
 
 def _is_frontal(pose: tuple) -> bool:

@@ -150,6 +150,11 @@ SCHEMA = {
         "min_pose_confidence": Field(0.0, float, "fail items as unreliable_landmarks whose landmarks' recorded pose "
                                      "confidence is below this (0..1; 0: render all)",
                                      check=lambda v: None if 0 <= v <= 1 else "expected 0..1"),
+        "max_unseen": Field(0.1, float, "skip a target view (unless soft symmetry fills it) when more than this "
+                            "share of the landmarks it shows are ones the photo does not show (the landmarks' "
+                            "per-point visibility): it would need texture the photo does not hold, e.g. a 55-degree "
+                            "view of a full profile (a doubled face); 1: never skip",
+                            check=lambda v: None if 0 <= v <= 1 else "expected 0..1"),
         "refit_visible": Field(True, bool, "refit the pose with the landmarks visible in the baked view nearest "
                                "the first estimate (drops far-side points of turned faces)"),
         "aligned": Field(True, bool, "also write the in-plane aligned view (similarity transform to a reference "

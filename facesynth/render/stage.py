@@ -69,6 +69,8 @@ class RenderStage(Stage):
                   "image_size": list(photo.size), "input_yaw": round(c.yaw, 3), "input_pitch": round(c.pitch, 3),
                   "input_roll": round(c.roll, 3), "reprojection_error": round(float(c.error), 5),
                   "views": view_records(item, r, ext)}
+        if r.skipped:  # target views not written: the photo does not show what they need
+            record["skipped_views"] = r.skipped
         return Result(record=record, blobs=blobs)
 
     def output_settings(self) -> dict:
@@ -192,6 +194,13 @@ def run(cfg: dict, progress: bool = True) -> dict:
     stage = RenderStage(cfg)  # its landmark lookup is built by the runner's call of `prepare`
     summary = run_job(stage, items, out, cfg["run"], progress=progress)
     result = summary.to_dict()
+    skipped = sum(len(r.get("skipped_views", {})) for r in summary.records)
+    if skipped:
+        n_items = sum(1 for r in summary.records if r.get("skipped_views"))
+        result["skipped_views"] = skipped
+        result["text"] += (f"\n{skipped} target views of {n_items} items not written: the photo does not show "
+                           f"the part of the face they need (render.max_unseen {settings.max_unseen}; "
+                           f"each item's skipped_views in shards/*.journal.jsonl)")
     n_prev = io_cfg["preview"]
     if n_prev:
         p = write_preview(out, summary.records, n_prev)
