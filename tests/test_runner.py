@@ -171,7 +171,7 @@ def test_kill_and_resume(tmp_path):
 
 def test_ctrl_c_stops_cleanly_and_resumes(tmp_path):
     out = tmp_path / "job"
-    cmd = [sys.executable, str(DRIVER), str(out), "200", "--sleep", "0.02", "--workers", "2",
+    cmd = [sys.executable, str(DRIVER), str(out), "200", "--sleep", "0.05", "--workers", "2",
            "--shard-size", "200"]
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 60
