@@ -173,7 +173,10 @@ def test_ctrl_c_stops_cleanly_and_resumes(tmp_path):
     out = tmp_path / "job"
     cmd = [sys.executable, str(DRIVER), str(out), "200", "--sleep", "0.05", "--workers", "2",
            "--shard-size", "200"]
-    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # as from a terminal: a job started in the background of a non-interactive shell (a CI
+    # runner's `cmd &`) inherits SIGINT ignored, and Python then keeps ignoring it
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 60
     while time.time() < deadline and len(_journal_keys(out) if (out / "shards").exists() else []) < 20:
         time.sleep(0.02)
