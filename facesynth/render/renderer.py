@@ -195,10 +195,10 @@ class Renderer:
                     use_sym = sym_params
                 else:
                     use_sym = None
-                hidden = unseen_share(view_landmarks(pose), shown)
+                hidden = unseen_share(view_landmarks(pose), shown)  # the pose's, whatever the shape
                 if use_sym is None and hidden > s.max_unseen:
                     skipped[pname] = round(hidden, 3)
-                    break  # every shape of this pose shows about the same points
+                    break  # so no other shape of this pose is written either
                 cam = camera_for(shape)
                 img = render_view(src, cam.P, table, s.context, s.interpolation, s.background,
                                   symmetry=use_sym, cam_center=cam.center, destreak_params=streak, kernel=s.kernel)
