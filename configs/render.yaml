@@ -58,14 +58,18 @@ render:
   focal: 3.0               # input focal length K^I as a multiple of the photo's longer side (measured on LFW)
   focal_px: null           # input focal length in pixels; overrides focal
   max_pose_error: 0.2      # bad_pose_fit when the landmark reprojection error exceeds this x inter-ocular
-  frontalize: false        # inputs with |yaw| >= frontalize_min_yaw (the landmarks' pose) also get the frontal view,
-                           # soft symmetry on (to pool frontalized profiles with the photo; no gain measured on UMIST)
+  frontalize: false        # inputs with frontalize_min_yaw <= |yaw| < frontalize_max_yaw also get the frontal view: the
+                           # half of the face the photo shows, mirrored onto the other half (far eye included)
   frontalize_min_yaw: 40.0
+  frontalize_max_yaw: 60.0 # turned further, the photo sees the middle of the face edge-on: pale stripes of background
+                           # down the nose and forehead of the frontal view, so none is written
   min_pose_confidence: 0.0 # unreliable_landmarks for items whose landmarks' pose confidence is below this (0: off)
   max_unseen: 0.1          # skip a target view (unless soft symmetry fills it) when more than this share of the
                            # landmarks it shows are hidden in the photo (the landmarks' per-point visibility): it
                            # would need texture the photo does not hold, e.g. a 55-degree view of a full profile
                            # (a doubled face); items whose every target is skipped fail as unseen_face; 1: off
+  unseen_views: skip       # such a view: skip, or face: render the face alone on `background` (the head and background
+                           # planes beside a face turned back towards the camera show the photo's face a second time)
   refit_visible: true      # refit the pose on the landmarks the nearest baked view sees
   aligned: true            # also write the in-plane aligned view (similarity to a reference layout)
   aligned_size: null       # its side in pixels; null = the output size

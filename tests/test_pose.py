@@ -78,7 +78,8 @@ def test_frontalize_adds_the_frontal_view_with_soft_symmetry(scene, tables_dir):
     pose = InputPose(60.0, 0.0, 0.0, 0.9, P.visible_landmarks(60.0))
     plain = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False))
     assert sorted({v.pose[0] for v in plain.render(img, lm, "k", pose).views}) == [55.0, 75.0]  # near_view > 40
-    front = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, frontalize=True, symmetry=False))
+    front = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, frontalize=True,
+                                                                           symmetry=False, frontalize_max_yaw=91.0))
     views = front.render(img, lm, "k", pose).views
     assert sorted({v.pose[0] for v in views}) == [0.0, 55.0, 75.0]
     assert all(t.symmetry is not None for t in front.tables[(0.0, 0.0, 0.0)].values())
@@ -110,8 +111,9 @@ def test_views_needing_what_the_photo_hides_are_skipped(scene, tables_dir):  # n
     only55 = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, targets=[55.0]))
     with pytest.raises(ItemError, match="unseen_face"):
         only55.render(img, lm, "k", profile)
-    front = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, frontalize=True))
-    assert 0.0 in {v.pose[0] for v in front.render(img, lm, "k", profile).views}  # soft symmetry fills it
+    front = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, frontalize=True,
+                                                                           frontalize_max_yaw=91.0))
+    assert 0.0 in {v.pose[0] for v in front.render(img, lm, "k", profile).views}  # the mirror fills it
 
 
 class _FakeMesh(MeshFit):

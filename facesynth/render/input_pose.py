@@ -62,9 +62,11 @@ def side_yaw(pnp_yaw: float, pose: InputPose | None) -> float:
     return pnp_yaw
 
 
-def frontalize_targets(abs_yaw: float, targets: list[tuple], poses: list[tuple], min_yaw: float) -> list[tuple]:
-    """`targets` plus the frontal pose (0, 0, 0) for inputs with |yaw| >= `min_yaw` (when baked)."""
+def frontalize_targets(abs_yaw: float, targets: list[tuple], poses: list[tuple], min_yaw: float,
+                       max_yaw: float = 91.0) -> list[tuple]:
+    """`targets` plus the frontal pose (0, 0, 0) for inputs with `min_yaw` <= |yaw| < `max_yaw`
+    (when baked)."""
     frontal = [p for p in poses if all(abs(a) < 0.51 for a in p)]
-    if abs_yaw < min_yaw or not frontal or frontal[0] in targets:
+    if not min_yaw <= abs_yaw < max_yaw or not frontal or frontal[0] in targets:
         return targets
     return [frontal[0]] + list(targets)

@@ -23,6 +23,7 @@ from . import input_pose as ip
 from .aligned import align_inplane
 from .camera import Camera
 from .destreak import DestreakParams
+from .frontalize import frontalize_inplace, prepare_frontalizer
 from .outputs import VIEW_ALIGNED
 from .prepared import PreparedTable, prepare_table
 from .settings import RenderSettings
@@ -53,6 +54,7 @@ class ItemRender:
     camera: Camera              # input camera fitted on the first shape used
     image_size: tuple
     skipped: dict = field(default_factory=dict)  # target view (e.g. yaw55) -> share of its landmarks the photo hides
+    face_only: dict = field(default_factory=dict)  # the same, of views rendered face alone (unseen_views: face)
 
 
 NEAR_VIEW_MARGIN = 6.0  # degrees: see Renderer.render
@@ -67,12 +69,19 @@ class Renderer:
     def __init__(self, tables: list[LookupTable] | list[PreparedTable], settings: RenderSettings = RenderSettings()):
         self.settings = settings
         self.tables: dict[tuple, dict[int, PreparedTable]] = {}
+        # (pose, shape) -> mirror data of the frontalized views of turned inputs (`frontalize`)
+        self.frontalizers: dict[tuple, object] = {}
         sym_contexts = settings.symmetry
         for t in tables:
             if isinstance(t, LookupTable):
+                frontal = _is_frontal((t.yaw, t.pitch, t.roll))
                 sym = (sym_contexts and abs(t.yaw) <= settings.symmetry_max_yaw + 1e-6) or \
-                    (settings.frontalize and _is_frontal((t.yaw, t.pitch, t.roll)))
-                t = prepare_table(t, contexts=(settings.context,), symmetry=sym, eye_feather=settings.eye_feather,
+                    (settings.frontalize and frontal)
+                if settings.frontalize and frontal:
+                    self.frontalizers[(pose_key(t.yaw, t.pitch, t.roll), int(t.shape_index))] = prepare_frontalizer(t)
+                contexts = tuple(dict.fromkeys((settings.context, "face" if settings.unseen_views == "face"
+                                                else settings.context)))
+                t = prepare_table(t, contexts=contexts, symmetry=sym, eye_feather=settings.eye_feather,
                                   grazing=settings.destreak and settings.context == "head+background")
             self.tables.setdefault(pose_key(t.yaw, t.pitch, t.roll), {})[t.shape_index] = t
         if not self.tables:
@@ -110,7 +119,8 @@ class Renderer:
         yaws = near_view_targets(abs_yaw, [p[0] for p in self.poses], self.settings.near_view)
         out = [p for p in self.poses if any(abs(p[0] - y) < 0.51 for y in yaws)]
         if self.settings.frontalize:
-            out = ip.frontalize_targets(abs_yaw, out, self.poses, self.settings.frontalize_min_yaw)
+            out = ip.frontalize_targets(abs_yaw, out, self.poses, self.settings.frontalize_min_yaw,
+                                        self.settings.frontalize_max_yaw)
         return out
 
     def source(self, image: np.ndarray) -> Source:
@@ -179,9 +189,10 @@ class Renderer:
         sym_params = s.symmetry_params if s.symmetry else None
         streak = DestreakParams(sigma=s.destreak_sigma) if s.destreak else None
         best = None
-        skipped = {}
+        skipped, face_only = {}, {}
         if isinstance(s.shapes, dict) and "best" in s.shapes:
             best = best_fitting_shapes(self.shapes, camera_for, s.shapes["best"])
+        turned = s.frontalize and s.frontalize_min_yaw <= abs(guess.yaw) < s.frontalize_max_yaw
         for pose in self.targets(abs(guess.yaw)):
             pname = pose_name(*pose)
             by_shape = self.tables[pose]
@@ -189,19 +200,28 @@ class Renderer:
                 choose_shapes(key, pname, sorted(by_shape), s.shapes, s.seed)
             for shape in chosen:
                 table = by_shape[shape]
-                if table.symmetry is not None and s.frontalize and _is_frontal(pose):
+                front = self.frontalizers.get((pose, shape)) if turned else None
+                if front is not None:  # a turned input's frontal view: its near half, mirrored
+                    use_sym = None
+                elif table.symmetry is not None and s.frontalize and _is_frontal(pose):
                     use_sym = s.symmetry_params  # frontalized: soft symmetry even when render.symmetry is off
                 elif table.symmetry is not None and abs(pose[0]) <= s.symmetry_max_yaw + 1e-6:
                     use_sym = sym_params
                 else:
                     use_sym = None
                 hidden = unseen_share(view_landmarks(pose), shown)  # the pose's, whatever the shape
-                if use_sym is None and hidden > s.max_unseen:
-                    skipped[pname] = round(hidden, 3)
-                    break  # so no other shape of this pose is written either
+                context = s.context
+                if use_sym is None and front is None and hidden > s.max_unseen:
+                    if s.unseen_views == "skip" or "face" not in table.warps:
+                        skipped[pname] = round(hidden, 3)
+                        break  # so no other shape of this pose is written either
+                    context = "face"  # the face alone: no second face on the planes beside it
+                    face_only[pname] = round(hidden, 3)
                 cam = camera_for(shape)
-                img = render_view(src, cam.P, table, s.context, s.interpolation, s.background,
+                img = render_view(src, cam.P, table, context, s.interpolation, s.background,
                                   symmetry=use_sym, cam_center=cam.center, destreak_params=streak, kernel=s.kernel)
+                if front is not None:
+                    frontalize_inplace(img, cam.center, front, face_only=context == "face", kernel=s.kernel)
                 # the table's landmarks are where this view shows them, whatever the photo
                 points = finish_points(table.landmarks2d, table.size, out_size, s.crop)
                 img = finish_view(img, out_size, s.crop)
@@ -222,7 +242,8 @@ class Renderer:
                             f"{s.max_unseen})")
         shaped = [v.shape for v in views if v.shape is not None]
         main = camera_for(shaped[0] if shaped else first_shape)  # the fit the index reports
-        return ItemRender(views=views, flipped=flipped, camera=main, image_size=(w, h), skipped=skipped)
+        return ItemRender(views=views, flipped=flipped, camera=main, image_size=(w, h), skipped=skipped,
+                          face_only=face_only)
 
     def _table_side(self) -> int:
         t = next(iter(next(iter(self.tables.values())).values()))

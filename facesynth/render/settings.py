@@ -143,10 +143,15 @@ SCHEMA = {
         "max_pose_error": Field(DEFAULT_MAX_ERROR, float, "fail an item as bad_pose_fit when the mean "
                                 "landmark reprojection error exceeds this fraction of the inter-ocular distance",
                                 check=_pos),
-        "frontalize": Field(False, bool, "inputs with |yaw| >= frontalize_min_yaw (from the landmarks' pose) also "
-                            "get the frontal view (yaw 0, soft symmetry on), e.g. to pool frontalized profiles"),
+        "frontalize": Field(False, bool, "inputs with frontalize_min_yaw <= |yaw| < frontalize_max_yaw (the input "
+                            "camera's) also get the frontal view: the half of the face the photo shows, mirrored "
+                            "onto the other half (far eye included), e.g. to pool frontalized profiles"),
         "frontalize_min_yaw": Field(40.0, float, "frontalize: smallest input |yaw| (degrees) frontalized",
                                     check=lambda v: None if 0 <= v <= 90 else "expected 0..90"),
+        "frontalize_max_yaw": Field(60.0, float, "frontalize: inputs turned this far (degrees) or more get no "
+                                    "frontal view: the photo sees the middle of the face edge-on, and the frontal "
+                                    "view shows pale stripes of background down the nose and forehead",
+                                    check=lambda v: None if 0 <= v <= 91 else "expected 0..91"),
         "min_pose_confidence": Field(0.0, float, "fail items as unreliable_landmarks whose landmarks' recorded pose "
                                      "confidence is below this (0..1; 0: render all)",
                                      check=lambda v: None if 0 <= v <= 1 else "expected 0..1"),
@@ -155,6 +160,10 @@ SCHEMA = {
                             "per-point visibility): it would need texture the photo does not hold, e.g. a 55-degree "
                             "view of a full profile (a doubled face); 1: never skip",
                             check=lambda v: None if 0 <= v <= 1 else "expected 0..1"),
+        "unseen_views": Field("skip", str, "a target view over max_unseen: skip it, or render the face alone on "
+                              "`background` (face; the head and background planes beside a face turned back "
+                              "towards the camera would show the photo's face a second time)",
+                              choices=("skip", "face")),
         "refit_visible": Field(True, bool, "refit the pose with the landmarks visible in the baked view nearest "
                                "the first estimate (drops far-side points of turned faces)"),
         "aligned": Field(True, bool, "also write the in-plane aligned view (similarity transform to a reference "

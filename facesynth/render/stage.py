@@ -71,6 +71,8 @@ class RenderStage(Stage):
                   "views": view_records(item, r, ext)}
         if r.skipped:  # target views not written: the photo does not show what they need
             record["skipped_views"] = r.skipped
+        if r.face_only:  # ... written as the face alone (render.unseen_views face)
+            record["face_only_views"] = r.face_only
         return Result(record=record, blobs=blobs)
 
     def output_settings(self) -> dict:
@@ -201,6 +203,13 @@ def run(cfg: dict, progress: bool = True) -> dict:
         result["text"] += (f"\n{skipped} target views of {n_items} items not written: the photo does not show "
                            f"the part of the face they need (render.max_unseen {settings.max_unseen}; "
                            f"each item's skipped_views in shards/*.journal.jsonl)")
+    face_only = sum(len(r.get("face_only_views", {})) for r in summary.records)
+    if face_only:
+        n_items = sum(1 for r in summary.records if r.get("face_only_views"))
+        result["face_only_views"] = face_only
+        result["text"] += (f"\n{face_only} target views of {n_items} items rendered as the face alone: the photo "
+                           f"does not show the part of the face they need (render.max_unseen {settings.max_unseen}, "
+                           f"unseen_views face; each item's face_only_views in shards/*.journal.jsonl)")
     n_prev = io_cfg["preview"]
     if n_prev:
         p = write_preview(out, summary.records, n_prev)

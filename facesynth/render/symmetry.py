@@ -227,8 +227,16 @@ def soft_symmetry_inplace(view: np.ndarray, cam_center: np.ndarray, sym: Symmetr
         kernel: ``auto`` = facesynth's C passes when built (the same views to within one grey
             level), ``opencv`` = numpy and OpenCV.
     """
+    return blend_mirror_inplace(view, sym, symmetry_weights(sym, cam_center, params, M, kernel=kernel), face_only,
+                                kernel)
+
+
+def blend_mirror_inplace(view: np.ndarray, sym: Symmetry, w: np.ndarray, face_only: bool = False,
+                         kernel: str = "auto") -> np.ndarray:
+    """Blend each pixel of `view` (uint8 (H, W, 3), written into and returned) with its mirror
+    pixel's colour by the weights `w` (float32 (N,), one per `sym.idx` sample), upsampled,
+    smoothed and multiplied by `sym.keep_map` (`keep_map_face` when `face_only`)."""
     H, W = view.shape[:2]
-    w = symmetry_weights(sym, cam_center, params, M, kernel=kernel)
     on = w > 1.0 / 512
     if not on.any():
         return view

@@ -1,0 +1,55 @@
+"""Frontalized views of turned photos (``render.frontalize``): the frontal view of a photo turned
+|yaw| >= ``frontalize_min_yaw`` away from the camera. That photo shows one half of the face, and
+the frontal view needs both.
+
+Soft symmetry (`symmetry`) is not enough here. A pixel takes its mirror's colour only as far as
+the mirror is seen better than the pixel itself. So a far-half pixel that the photo sees at a
+grazing angle, or just beyond the silhouette, keeps part of its own colour. On a profile that
+colour is the wall behind it (pale patches on the far cheek and forehead). Soft symmetry also
+never touches the eyes, so the far eye shows the background (a white blot).
+
+A frontalized view is what the near half shows, mirrored: the far half (beyond `MIDLINE_BAND`
+of the midline) takes its mirror's colour entirely, far eye included. It looks the wrong way no
+more than a mirror does, and the photo does not show it anyway. The near half keeps what the
+photo shows. `prepare_frontalizer` holds a frontal table's mirror data once (eyes included);
+`frontalize_inplace` applies it to one view."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from ..tables import LookupTable
+from .surface import smoothstep
+from .symmetry import Symmetry, blend_mirror_inplace, prepare_symmetry
+
+MIDLINE_BAND = 8.0  # mm: far-half points this far from the midline (x = 0) take their mirror's colour fully
+
+
+def prepare_frontalizer(table: LookupTable, mirror_tol: float = 6.0) -> Symmetry | None:
+    """The mirror data of a frontal `table` for frontalized views. It is soft symmetry's
+    (`prepare_symmetry`), but the eye regions may take their mirror's colour too. None when no
+    pixel has a mirror in the view."""
+    no_eyes = dataclasses.replace(table, eye_mask=np.zeros_like(np.asarray(table.eye_mask, bool)))
+    return prepare_symmetry(no_eyes, eye_feather=0.0, mirror_tol=mirror_tol)
+
+
+def far_half_weights(sym: Symmetry, cam_center: np.ndarray, band: float = MIDLINE_BAND) -> np.ndarray:
+    """float32 (N,) mirror weight of each of `sym`'s samples: 0 on the half of the model
+    (x, mm) that faces the input camera (centre `cam_center`, (3,) model frame), rising smoothly
+    to 1 over `band` mm beyond the midline on the far half. Two cases give all zeros: a camera
+    on the midline (no far half) and samples without a mirror (`sym.keep` 0)."""
+    side = float(np.sign(np.asarray(cam_center, np.float64).reshape(3)[0]))
+    if side == 0.0:
+        return np.zeros(len(sym.P), np.float32)
+    far = -side * sym.P[:, 0]
+    return (smoothstep(0.0, band, far) * sym.keep).astype(np.float32)
+
+
+def frontalize_inplace(view: np.ndarray, cam_center: np.ndarray, sym: Symmetry, face_only: bool = False,
+                       kernel: str = "auto", band: float = MIDLINE_BAND) -> np.ndarray:
+    """Give the far half of a frontal `view` (uint8 (H, W, 3), just rendered; written into and
+    returned) its mirror's colour (`far_half_weights`). `sym` comes from `prepare_frontalizer`;
+    `face_only`: only face pixels whose mirror is a face pixel (``face`` context)."""
+    return blend_mirror_inplace(view, sym, far_half_weights(sym, cam_center, band), face_only, kernel)
