@@ -64,12 +64,12 @@ render:
   frontalize_max_yaw: 60.0 # turned further, the photo sees the middle of the face edge-on: pale stripes of background
                            # down the nose and forehead of the frontal view, so none is written
   min_pose_confidence: 0.0 # unreliable_landmarks for items whose landmarks' pose confidence is below this (0: off)
-  max_unseen: 0.1          # skip a target view (unless soft symmetry fills it) when more than this share of the
-                           # landmarks it shows are hidden in the photo (the landmarks' per-point visibility): it
-                           # would need texture the photo does not hold, e.g. a 55-degree view of a full profile
-                           # (a doubled face); items whose every target is skipped fail as unseen_face; 1: off
-  unseen_views: skip       # such a view: skip, or face: render the face alone on `background` (the head and background
-                           # planes beside a face turned back towards the camera show the photo's face a second time)
+  max_unseen: 0.1          # a target view (unless soft symmetry fills it) in which more than this share of the
+                           # landmarks it shows are hidden in the photo (the landmarks' per-point visibility) needs
+                           # texture the photo does not hold, e.g. a 55-degree view of a full profile; 1: off
+  unseen_views: face       # such a view: face = rendered as the face alone on `background` (the head and background
+                           # planes beside a face turned back towards the camera show the photo's face a second time);
+                           # skip = not written (items whose every target is skipped fail as unseen_face)
   refit_visible: true      # refit the pose on the landmarks the nearest baked view sees
   aligned: true            # also write the in-plane aligned view (similarity to a reference layout)
   aligned_size: null       # its side in pixels; null = the output size

@@ -124,15 +124,15 @@ def test_frontalize_max_yaw(scene, tables_dir):  # noqa: F811
 
 
 def test_unseen_views_face_renders_the_face_alone(scene, tables_dir):  # noqa: F811
-    """A full profile's 55-degree view, which max_unseen skips, is written with unseen_views face:
+    """A full profile's 55-degree view, over max_unseen, is written with unseen_views face (default):
     the face region only, every other pixel the background colour, reported in face_only (and
     not in skipped); the 75-degree view keeps the head and background."""
     from test_render import photo
 
     img, lm = photo(scene, 85.0)
     profile = InputPose(85.0, 0.0, 0.0, 0.9, P.visible_landmarks(85.0))
-    r = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, unseen_views="face",
-                                                                      background=[7, 8, 9]))
+    r = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, background=[7, 8, 9]))
+    assert r.settings.unseen_views == "face"  # the default
     out = r.render(img, lm, "k", profile)
     assert sorted({v.pose[0] for v in out.views}) == [55.0, 75.0]
     assert not out.skipped and list(out.face_only) == ["yaw55"] and out.face_only["yaw55"] > 0.1
@@ -141,5 +141,5 @@ def test_unseen_views_face_renders_the_face_alone(scene, tables_dir):  # noqa: F
         not_face = np.asarray(tables[(v.shape, round(v.pose[0]))].region) != REGION_FACE
         at_background = (v.image[not_face] == [7, 8, 9]).all(1).mean()
         assert (at_background == 1.0) if v.pose[0] == 55.0 else (at_background < 0.5)
-    skip = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False))
+    skip = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, unseen_views="skip"))
     assert list(skip.render(img, lm, "k", profile).skipped) == ["yaw55"]

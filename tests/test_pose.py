@@ -94,10 +94,11 @@ def test_views_needing_what_the_photo_hides_are_skipped(scene, tables_dir):  # n
     """A full profile (the landmarks say its far side is hidden) rendered back to 55 degrees would
     show that far side from the near side's texture (a doubled face): the 55-degree view is
     skipped and reported, the 75-degree one kept; a 60-degree photo keeps both; a photo whose
-    every target is skipped fails as unseen_face; max_unseen 1 renders everything."""
+    every target is skipped fails as unseen_face; max_unseen 1 renders everything (unseen_views skip;
+    its default, face, is in test_frontalize)."""
     img, lm = photo(scene, 85.0)
     profile = InputPose(85.0, 0.0, 0.0, 0.9, P.visible_landmarks(85.0))
-    r = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False))
+    r = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, unseen_views="skip"))
     out = r.render(img, lm, "k", profile)
     assert sorted({v.pose[0] for v in out.views}) == [75.0]
     assert list(out.skipped) == ["yaw55"] and out.skipped["yaw55"] > 0.1
@@ -108,7 +109,8 @@ def test_views_needing_what_the_photo_hides_are_skipped(scene, tables_dir):  # n
     assert not r.render(img, lm, "k").skipped  # no recorded visibility (e.g. .pts imports): nothing to judge
     everything = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, max_unseen=1.0))
     assert sorted({v.pose[0] for v in everything.render(img, lm, "k", profile).views}) == [55.0, 75.0]
-    only55 = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, targets=[55.0]))
+    only55 = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, targets=[55.0],
+                                                                            unseen_views="skip"))
     with pytest.raises(ItemError, match="unseen_face"):
         only55.render(img, lm, "k", profile)
     front = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, frontalize=True,

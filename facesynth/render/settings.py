@@ -155,14 +155,14 @@ SCHEMA = {
         "min_pose_confidence": Field(0.0, float, "fail items as unreliable_landmarks whose landmarks' recorded pose "
                                      "confidence is below this (0..1; 0: render all)",
                                      check=lambda v: None if 0 <= v <= 1 else "expected 0..1"),
-        "max_unseen": Field(0.1, float, "skip a target view (unless soft symmetry fills it) when more than this "
+        "max_unseen": Field(0.1, float, "a target view (unless soft symmetry fills it) in which more than this "
                             "share of the landmarks it shows are ones the photo does not show (the landmarks' "
-                            "per-point visibility): it would need texture the photo does not hold, e.g. a 55-degree "
-                            "view of a full profile (a doubled face); 1: never skip",
+                            "per-point visibility) is rendered as unseen_views says: it would need texture the photo "
+                            "does not hold, e.g. a 55-degree view of a full profile (a doubled face); 1: never",
                             check=lambda v: None if 0 <= v <= 1 else "expected 0..1"),
-        "unseen_views": Field("skip", str, "a target view over max_unseen: skip it, or render the face alone on "
-                              "`background` (face; the head and background planes beside a face turned back "
-                              "towards the camera would show the photo's face a second time)",
+        "unseen_views": Field("face", str, "a target view over max_unseen: render the face alone on `background` "
+                              "(face; the head and background planes beside a face turned back towards the camera "
+                              "would show the photo's face a second time), or skip it (skip)",
                               choices=("skip", "face")),
         "refit_visible": Field(True, bool, "refit the pose with the landmarks visible in the baked view nearest "
                                "the first estimate (drops far-side points of turned faces)"),
