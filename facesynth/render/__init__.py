@@ -9,7 +9,7 @@ warp (paper Sec. III-B, IV-B, V-A). One module per concern:
 - `source`: the photo prepared once for every view (black-border fill, out-of-image fill);
 - `prepared`: the tables prepared once per worker (the 3D points each context samples);
 - `warp`: one view, the table's points projected with the input camera and sampled;
-- `symmetry`, `destreak`, `surface`: the touch-ups of a view and the per-table data they use;
+- `symmetry`, `frontalize`, `destreak`, `surface`: the touch-ups of a view and the per-table data they use;
 - `aligned`: the in-plane aligned view;
 - `landmark_index`: a job's landmarks, looked up by key in every worker;
 - `outputs`: the output format (files or tar shards, index CSVs), its writers and readers;
