@@ -143,3 +143,20 @@ def test_unseen_views_face_renders_the_face_alone(scene, tables_dir):  # noqa: F
         assert (at_background == 1.0) if v.pose[0] == 55.0 else (at_background < 0.5)
     skip = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, unseen_views="skip"))
     assert list(skip.render(img, lm, "k", profile).skipped) == ["yaw55"]
+
+
+def test_unseen_views_summary():
+    """The job's summary counts the views over max_unseen from the journal records, each kind
+    on its own line; nothing when there are none."""
+    from facesynth.render.stage import unseen_views_summary
+
+    records = [{"face_only_views": {"yaw55": 0.14}}, {"face_only_views": {"yaw55": 0.2, "yaw75": 0.12}},
+               {"skipped_views": {"yaw55": 0.3}}, {}]
+    result = {"text": "3 done"}
+    unseen_views_summary(records, result, 0.1)
+    assert result["face_only_views"] == 3 and result["skipped_views"] == 1
+    assert "3 target views of 2 items rendered as the face alone" in result["text"]
+    assert "1 target views of 1 items not written" in result["text"] and "max_unseen 0.1" in result["text"]
+    quiet = {"text": "1 done"}
+    unseen_views_summary([{}], quiet, 0.1)
+    assert quiet == {"text": "1 done"}

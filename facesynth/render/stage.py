@@ -179,6 +179,19 @@ def contact_sheet(rows: list[list[np.ndarray]], labels: list[list[str]] | None =
     return sheet
 
 
+def unseen_views_summary(records: list[dict], result: dict, max_unseen: float) -> None:
+    """Count the target views over ``render.max_unseen`` in the job's journal `records` into
+    `result` (``skipped_views`` / ``face_only_views``: views, and a line of its ``text`` each)."""
+    for field, done in (("skipped_views", "not written"), ("face_only_views", "rendered as the face alone")):
+        n = sum(len(r.get(field, {})) for r in records)
+        if n:
+            n_items = sum(1 for r in records if r.get(field))
+            result[field] = n
+            result["text"] += (f"\n{n} target views of {n_items} items {done}: the photo does not show the part "
+                               f"of the face they need (render.max_unseen {max_unseen}; each item's {field} in "
+                               "shards/*.journal.jsonl)")
+
+
 def run(cfg: dict, progress: bool = True) -> dict:
     """``facesynth render``: the whole command on a `load_config` result (settings.SCHEMA plus the
     runner's RUN_SCHEMA)."""
@@ -196,20 +209,7 @@ def run(cfg: dict, progress: bool = True) -> dict:
     stage = RenderStage(cfg)  # its landmark lookup is built by the runner's call of `prepare`
     summary = run_job(stage, items, out, cfg["run"], progress=progress)
     result = summary.to_dict()
-    skipped = sum(len(r.get("skipped_views", {})) for r in summary.records)
-    if skipped:
-        n_items = sum(1 for r in summary.records if r.get("skipped_views"))
-        result["skipped_views"] = skipped
-        result["text"] += (f"\n{skipped} target views of {n_items} items not written: the photo does not show "
-                           f"the part of the face they need (render.max_unseen {settings.max_unseen}; "
-                           f"each item's skipped_views in shards/*.journal.jsonl)")
-    face_only = sum(len(r.get("face_only_views", {})) for r in summary.records)
-    if face_only:
-        n_items = sum(1 for r in summary.records if r.get("face_only_views"))
-        result["face_only_views"] = face_only
-        result["text"] += (f"\n{face_only} target views of {n_items} items rendered as the face alone: the photo "
-                           f"does not show the part of the face they need (render.max_unseen {settings.max_unseen}, "
-                           f"unseen_views face; each item's face_only_views in shards/*.journal.jsonl)")
+    unseen_views_summary(summary.records, result, settings.max_unseen)
     n_prev = io_cfg["preview"]
     if n_prev:
         p = write_preview(out, summary.records, n_prev)
