@@ -141,6 +141,7 @@ def test_unseen_views_face_renders_the_face_alone(scene, tables_dir):  # noqa: F
         not_face = np.asarray(tables[(v.shape, round(v.pose[0]))].region) != REGION_FACE
         at_background = (v.image[not_face] == [7, 8, 9]).all(1).mean()
         assert (at_background == 1.0) if v.pose[0] == 55.0 else (at_background < 0.5)
+        assert v.context == ("face" if v.pose[0] == 55.0 else "head+background")  # the index's context column
     skip = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, unseen_views="skip"))
     assert list(skip.render(img, lm, "k", profile).skipped) == ["yaw55"]
 

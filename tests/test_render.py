@@ -252,6 +252,8 @@ def test_files_writer_index_and_preview(photos, tables_dir, tmp_path):
     assert abs(float(by_key["synth/left30"]["input_yaw"]) - 30) < 3  # after the flip
     assert {r["view"] for r in rows} == {"yaw00_s00", "yaw00_s01", "yaw40_s00", "yaw40_s01", "aligned"}
     assert set(rows[0]) == set(render.INDEX_COLUMNS)
+    assert {r["context"] for r in rows if r["view"] != "aligned"} == {"head+background"}
+    assert {r["context"] for r in rows if r["view"] == "aligned"} == {""}
     sheet = cv2.imread(str(out / "preview.png"))
     assert sheet is not None and sheet.shape[0] > 3 * 128
     assert (out / "index-00000.csv").exists() and not list(out.rglob(".tmp-*"))

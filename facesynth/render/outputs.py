@@ -41,7 +41,7 @@ from ..runner import Result, ShardWriter
 VIEW_ALIGNED = "aligned"
 INDEX_COLUMNS = ("key", "subject", "view", "shape", "target_yaw", "target_pitch", "target_roll",
                  "input_yaw", "input_pitch", "input_roll", "flipped", "reprojection_error", "path",
-                 "landmarks", "visible")
+                 "landmarks", "visible", "context")
 
 TAR_SEP = ".tar:"  # an index path <tar>:<member> names a member of a tar shard
 
@@ -102,7 +102,7 @@ def write_index(path: Path, records: list[dict], fsync: bool = True) -> Path:
                         _fmt(v.get("target_yaw")), _fmt(v.get("target_pitch")), _fmt(v.get("target_roll")),
                         _fmt(v.get("input_yaw")), _fmt(v.get("input_pitch")), _fmt(v.get("input_roll")),
                         int(bool(r.get("flipped"))), _fmt(v.get("reprojection_error")), v.get("path", ""),
-                        v.get("landmarks", ""), v.get("visible", "")])
+                        v.get("landmarks", ""), v.get("visible", ""), v.get("context") or ""])
     return atomic_write_text(path, buf.getvalue(), fsync=fsync)
 
 

@@ -43,6 +43,7 @@ class RenderedView:
     camera: Camera | None = None
     landmarks: np.ndarray | None = None  # float32 (68, 2) px in `image`; NaN rows: not known
     visible: np.ndarray | None = None    # bool (68,): the point is seen in `image`
+    context: str | None = None  # what the view shows: head+background or face; None for the aligned view
 
 
 @dataclass
@@ -226,7 +227,7 @@ class Renderer:
                 points = finish_points(table.landmarks2d, table.size, out_size, s.crop)
                 img = finish_view(img, out_size, s.crop)
                 views.append(RenderedView(f"{pname}_s{shape:02d}", img, shape, pose, cam, points,
-                                          table.landmarks_visible & np.isfinite(points).all(1)))
+                                          table.landmarks_visible & np.isfinite(points).all(1), context))
         if s.aligned:
             size = s.aligned_size or out_size or self._table_side()
             al, A = align_inplane(src, lm, size, s.aligned_scale, s.interpolation, kernel=s.kernel)

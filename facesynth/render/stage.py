@@ -118,6 +118,7 @@ def view_records(item: Item, r: ItemRender, ext: str) -> list[dict]:
             "reprojection_error": round(float(c.error), 5),
             "landmarks": format_points(v.landmarks) if v.landmarks is not None else "",
             "visible": format_visible(v.visible) if v.visible is not None else "",
+            "context": v.context,
         })
     return out
 
