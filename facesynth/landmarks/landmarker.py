@@ -173,30 +173,37 @@ class FaceLandmarker:
         raise ItemError("no_face", f"no face found (detectors tried: {', '.join(tried)})")
 
     def _landmarks(self, rgb: np.ndarray, face, face_index: int, n_faces: int) -> FaceLandmarks:
+        d = gate.decide(self.evidence(rgb, face), self.rules)
+        return FaceLandmarks(d.points, face.box, face.score, face.detector, face_index, n_faces, d.pose,
+                             d.predictor, d.visible)
+
+    def evidence(self, rgb: np.ndarray, face) -> gate.Evidence:
+        """What the gate reads of one face a detector step found (`detectors.detect_faces`):
+        dlib's points, and with the pose model FaceMesh's fit (and its mirror's), the keypoints'
+        pose or the HOG prior."""
         dlib_points = predict_landmarks(rgb, face.box, self.models.predictor)
         evidence = gate.Evidence(dlib_points=dlib_points, image_size=(rgb.shape[1], rgb.shape[0]),
                                  detector=face.detector)
-        if self.rules.pose_model == "facemesh":
-            evidence.mesh = self.models.facemesh.fit(rgb, face.box)
-            if self.rules.yaw_cue == "blazeface":
-                if face.keypoints is not None:  # the blazeface detector found it: its keypoints
-                    keypoints, score = face.keypoints, face.score
-                else:
-                    det = self.models.blazeface.around(rgb, face.box)
-                    keypoints, score = (det.keypoints, det.score) if det is not None else (None, 0.0)
-                if keypoints is not None:
-                    kp_pose, residual = pose_mod.keypoint_pose(keypoints)
-                    kp_pose.confidence = score * max(0.0, 1.0 - residual / KEYPOINT_FIT_SCALE) ** 0.5
-                    evidence.keypoints, evidence.keypoint_pose = keypoints, kp_pose
-            if evidence.keypoint_pose is None:
-                evidence.prior_yaw = self.models.pose_prior.yaw(rgb, face.box)
-            if abs(pose_mod.mesh_pose(evidence.mesh.ibug())[0].yaw) >= MIRROR_MIN_YAW:
-                x, y, w, h = (float(v) for v in face.box)
-                mirrored = np.array([rgb.shape[1] - x - w, y, w, h], np.float32)
-                evidence.mirror_mesh = self.models.facemesh.fit(np.ascontiguousarray(rgb[:, ::-1]), mirrored)
-        d = gate.decide(evidence, self.rules)
-        return FaceLandmarks(d.points, face.box, face.score, face.detector, face_index, n_faces, d.pose,
-                             d.predictor, d.visible)
+        if self.rules.pose_model != "facemesh":
+            return evidence
+        evidence.mesh = self.models.facemesh.fit(rgb, face.box)
+        if self.rules.yaw_cue == "blazeface":
+            if face.keypoints is not None:  # the blazeface detector found it: its keypoints
+                keypoints, score = face.keypoints, face.score
+            else:
+                det = self.models.blazeface.around(rgb, face.box)
+                keypoints, score = (det.keypoints, det.score) if det is not None else (None, 0.0)
+            if keypoints is not None:
+                kp_pose, residual = pose_mod.keypoint_pose(keypoints)
+                kp_pose.confidence = score * max(0.0, 1.0 - residual / KEYPOINT_FIT_SCALE) ** 0.5
+                evidence.keypoints, evidence.keypoint_pose = keypoints, kp_pose
+        if evidence.keypoint_pose is None:
+            evidence.prior_yaw = self.models.pose_prior.yaw(rgb, face.box)
+        if abs(pose_mod.mesh_pose(evidence.mesh.ibug())[0].yaw) >= MIRROR_MIN_YAW:
+            x, y, w, h = (float(v) for v in face.box)
+            mirrored = np.array([rgb.shape[1] - x - w, y, w, h], np.float32)
+            evidence.mirror_mesh = self.models.facemesh.fit(np.ascontiguousarray(rgb[:, ::-1]), mirrored)
+        return evidence
 
     def _from_file(self, points: np.ndarray, image_size: tuple[int, int], label: str) -> FaceLandmarks:
         p = pose_mod.points_pose_or_none(points, image_size)
