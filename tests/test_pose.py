@@ -54,6 +54,18 @@ def test_visibility_hides_the_far_side():
     np.testing.assert_array_equal(P.visible_landmarks(-75.0)[ibug.FLIP_PERMUTATION], vis)
 
 
+@pytest.mark.parametrize("yaw", [88.0, -90.0])
+def test_a_full_profile_shows_its_midline(yaw):
+    """At 88-90 degrees the nose, lips and chin are the face's outline: shown, so a 75-degree view
+    of a full profile needs little the photo hides (`render.max_unseen`)."""
+    from facesynth.render.renderer import unseen_share, view_landmarks
+
+    vis = P.visible_landmarks(yaw)
+    assert vis[[8, 27, 30, 33, 51, 57, 62, 66]].all() and not vis[ibug.LEFT_EYE if yaw > 0 else ibug.RIGHT_EYE].any()
+    assert unseen_share(view_landmarks((math.copysign(75.0, yaw), 0.0, 0.0)), vis) < 0.1
+    assert not P.visible_landmarks(120.0)[[30, 51]].any()  # seen from behind: hidden
+
+
 def test_rendered_75_degree_view_of_a_synthetic_head_gives_back_its_yaw(scene, tables_dir):  # noqa: F811
     """A 75-degree photo of the synthetic head whose hidden points lie where a 2D detector puts
     them (on the silhouette, not where the hidden 3D points project): with the visible points
@@ -214,17 +226,18 @@ def test_keypoint_pose_reads_the_keypoints_pose(yaw, pitch, roll):
 
 
 def test_faces_facemesh_cannot_read_get_the_keypoints_pose_and_points():
-    """A real profile: FaceMesh finds no face (score 0.02), BlazeFace's keypoints read 80 degrees:
-    the pose is the keypoints', and the 68 points the reference seen at it placed on them (the
-    render's PnP of those points reads 80 again). Without keypoints the face is refused."""
-    pose, _ = P.keypoint_pose(_keypoints_at(80.0))
+    """A real profile: FaceMesh finds no face (score 0.02), BlazeFace's keypoints read 72 degrees:
+    the pose is the keypoints' (calibrated: 78), and the 68 points the reference seen at it placed
+    on them (the render's PnP of those points reads 78 again). Without keypoints the face is refused."""
+    pose, _ = P.keypoint_pose(_keypoints_at(72.0))
     pose.confidence = 0.7
     ev = gate.Evidence(reference_view(10.0), (400, 400), "dlib-cnn", _FakeMesh(35.0, score=0.02),
-                       keypoints=_keypoints_at(80.0), keypoint_pose=pose)
+                       keypoints=_keypoints_at(72.0), keypoint_pose=pose)
     d = gate.decide(ev, LandmarksSettings())
-    assert d.predictor == "blazeface" and d.pose.source == "keypoints" and abs(d.pose.yaw - 80.0) < 1.0
+    assert d.predictor == "blazeface" and d.pose.source == "keypoints"
+    assert d.pose.yaw == pytest.approx(P.calibrated_yaw(72.0)) and 77.0 < d.pose.yaw < 80.0
     assert d.pose.confidence == pytest.approx(0.7) and not d.visible[ibug.LEFT_EYE].any()
-    assert abs(P.points_pose(d.points, (400, 400)).yaw - 80.0) < 8.0
+    assert abs(P.points_pose(d.points, (400, 400)).yaw - d.pose.yaw) < 8.0
     with pytest.raises(ItemError, match="frontal-shaped"):
         gate.decide(ev, LandmarksSettings(predictor="dlib"))
     with pytest.raises(ItemError, match="no face layout.*no BlazeFace keypoints"):
@@ -233,13 +246,49 @@ def test_faces_facemesh_cannot_read_get_the_keypoints_pose_and_points():
 
 
 def test_keypoint_cue_beyond_facemesh_range_wins_over_an_under_turned_facemesh():
-    """FaceMesh reads a real 70-degree face as ~40 (in its range); the keypoints read 62: beyond
-    `gate.MESH_RANGE` + the keypoints' margin the keypoints win, pitch and roll included."""
+    """FaceMesh reads a real 70-degree face as ~40 (in its range); the keypoints read 62
+    (calibrated: 67): too far apart to average, beyond `gate.MESH_RANGE` + the keypoints' margin
+    the keypoints win, pitch and roll included."""
     cue = P.Pose(62.0, 5.0, -3.0, 0.8, "keypoints")
     p = gate.fused_pose(_FakeMesh(40.0), _FakeMesh(40.0).ibug(), None, None, None, cue)
-    assert p.source == "keypoints" and p.yaw == 62.0 and (p.pitch, p.roll) == (5.0, -3.0)
-    near = gate.fused_pose(_FakeMesh(38.0), _FakeMesh(38.0).ibug(), None, None, None, P.Pose(44.0, 0, 0, 0.8, "keypoints"))
-    assert near.source == "facemesh" and abs(near.yaw - 38.0) < 1.0
+    assert p.source == "keypoints" and p.yaw == pytest.approx(P.calibrated_yaw(62.0)) and (p.pitch, p.roll) == (5.0, -3.0)
+    assert 66.0 < p.yaw < 69.0
+
+
+@pytest.mark.parametrize("side", [1.0, -1.0])
+def test_facemesh_and_keypoints_are_averaged_by_their_spread(side):
+    """Where both read a face turned 30 degrees or more, on one side and close, the yaw is their
+    average weighted by each one's error on renders of known yaw (`pose.YAW_ERROR`): near 35
+    degrees FaceMesh weighs more, at 60 (where FaceMesh saturates) the keypoints; below 30
+    FaceMesh's own yaw stays (the keypoints are the noisier reading of near-frontal faces)."""
+    def fused(mesh_yaw, kp_yaw):
+        m = _FakeMesh(side * mesh_yaw)
+        return gate.fused_pose(m, m.ibug(), None, None, None, P.Pose(side * kp_yaw, 2.0, 1.0, 0.8, "keypoints"))
+
+    mid = fused(33.0, 37.0)
+    assert mid.source == "facemesh" and 33.0 < side * mid.yaw < 35.0
+    turned = fused(50.0, 62.0)
+    assert turned.source == "keypoints" and side * turned.yaw > 63.0 and turned.confidence > 0.9
+    assert side * turned.yaw < side * P.calibrated_yaw(side * 62.0)
+    near = fused(20.0, 24.0)
+    assert near.source == "facemesh" and side * near.yaw == pytest.approx(20.0, abs=0.5)
+    yaw, share = P.blend_yaw(side * 50.0, side * 60.0)
+    assert share < 0.2 and side * yaw == pytest.approx(60.0 - 10.0 * share)
+
+
+def test_keypoint_yaw_calibration_is_odd_monotone_and_capped():
+    ys = [P.calibrated_yaw(y) for y in np.arange(0.0, 90.5, 0.5)]
+    assert ys[0] == 0.0 and np.all(np.diff(ys) >= 0) and ys[-1] == 90.0
+    assert P.calibrated_yaw(-67.0) == pytest.approx(-75.0) and P.calibrated_yaw(54.0) == pytest.approx(55.0)
+
+
+def test_facemesh_takes_the_more_turned_of_its_two_readings():
+    """FaceMesh on the photo and on its mirror (un-mirrored): it only under-turns, so the more
+    turned reading is kept; pitch and roll are averaged."""
+    p = gate.mesh_pose(_FakeMesh(30.0), _FakeMesh(30.0).ibug(), _FakeMesh(-38.0))
+    assert p.yaw == pytest.approx(38.0, abs=0.5) and p.source == "facemesh"
+    q = gate.mesh_pose(_FakeMesh(-41.0), _FakeMesh(-41.0).ibug(), _FakeMesh(35.0))
+    assert q.yaw == pytest.approx(-41.0, abs=0.5)
 
 
 # --------------------------------------------------------------------------- model files
@@ -355,6 +404,15 @@ def test_umist_full_profiles_read_turned(umist_dir, facemesh_mirror, landmarker,
         (face,) = landmarker.find(_umist(umist_dir, subject, i))
         assert abs(face.pose.yaw) >= 60 and face.pose.source == "keypoints", (i, face.pose)
         assert face.predictor in ("facemesh", "blazeface") and face.pose.confidence >= 0.3
+
+
+def test_umist_faces_facemesh_under_reads_get_the_averaged_yaw(umist_dir, facemesh_mirror, landmarker):
+    """UMIST 9.11 and 16.13 (~60 and ~45 degrees by eye, 9.10 and 9.12 beside 9.11 read ~70):
+    FaceMesh reads them 40 and 35 (their mirrors less), the keypoints 49 and 50; the yaw is the
+    two averaged by their spread, >= 45 (it was FaceMesh's 32 and 35, a 30-degree jump in 9's sweep)."""
+    for subject, image in ((9, 11), (16, 13)):
+        (face,) = landmarker.find(_umist(umist_dir, subject, image))
+        assert abs(face.pose.yaw) >= 45 and face.pose.source == "keypoints", (subject, image, face.pose)
 
 
 def test_blazeface_finds_a_umist_profile_on_a_crop_about_the_box(umist_dir, facemesh_mirror):

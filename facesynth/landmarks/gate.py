@@ -7,7 +7,10 @@ under-turns (it reads 75-degree views as ~45) and on real profiles finds no face
 yaw comes from the image cue (``landmarks.yaw_cue``): the pose of BlazeFace's keypoints
 (`pose.keypoint_pose`, source ``keypoints``) or the HOG yaw prior (`prior`, source ``prior``;
 also the fallback where BlazeFace finds no face). dlib's points' own pose is the third reading:
-where two of the three agree against the third, the two win.
+where two of the three agree against the third, the two win. FaceMesh's yaw is the more turned
+of the photo's and its mirror image's readings; the keypoints' is calibrated
+(`pose.calibrated_yaw`); from `BLEND_MIN_YAW` on, where the two read the face on one side and
+close, the yaw is their average weighted by their spread on renders of known yaw (`pose.blend_yaw`).
 
 Points (``predictor: auto``): dlib's below ``landmarks.frontal_max_yaw``; beyond (or where dlib's
 layout reads the face far less turned than the pose model), FaceMesh's points when the pose is
@@ -40,6 +43,8 @@ MESH_RANGE = 45.0       # |yaw| below which FaceMesh's own pose is used (it read
 CUE_MARGIN = {"prior": 15.0, "keypoints": 10.0}  # ... unless the image cue reads the face beyond MESH_RANGE + this
 POINTS_RANGE = 60.0     # |yaw| of dlib's points' own pose beyond which it is no reading (the layout under-turns)
 AGREEMENT = 15.0        # degrees: two yaw readings this close agree
+BLEND_MIN_YAW = 30.0    # FaceMesh's and the (calibrated) keypoint yaw are averaged (`pose.blend_yaw`) from this
+BLEND_MAX_GAP = 25.0    # |keypoint yaw| on, when they are on one side and this close
 TURNED_MIN_YAW = 30.0   # |yaw| from which the pose model reading a face turned further than dlib's points wins
 SIDE_MIN_YAW = 25.0     # |yaw| from which the pose model's side of the face wins over dlib's points'
 MAX_FIT_RESIDUAL = 0.12  # large-pose layout vs FaceMesh's visible points, RMS / face size
@@ -88,13 +93,15 @@ def unreliable(message: str, pose: P.Pose | None = None) -> UnreliableLandmarks:
 
 
 def mesh_pose(mesh: MeshFit, mesh68: np.ndarray, mirror: MeshFit | None = None) -> P.Pose:
-    """FaceMesh's pose of the face, averaged with the (un-mirrored) pose of its mirror image when
-    given: FaceMesh reads left- and right-turned faces a few degrees differently."""
+    """FaceMesh's pose of the face. With the mirror image's fit: the more turned of the two yaw
+    readings (FaceMesh reads left- and right-turned faces differently and only under-turns them:
+    on renders of known yaw at 40 / 55 degrees the more turned reading is off by 3-4 / 6 degrees,
+    their mean by 5 / 9), pitch and roll averaged."""
     pose, _ = P.mesh_pose(mesh68)
     if mirror is not None:
         m, _ = P.mesh_pose(mirror.ibug())
-        pose = P.Pose(0.5 * (pose.yaw - m.yaw), 0.5 * (pose.pitch + m.pitch), 0.5 * (pose.roll - m.roll),
-                      source="facemesh")
+        yaw = pose.yaw if abs(pose.yaw) >= abs(m.yaw) else -m.yaw
+        pose = P.Pose(yaw, 0.5 * (pose.pitch + m.pitch), 0.5 * (pose.roll - m.roll), source="facemesh")
     return pose
 
 
@@ -112,8 +119,13 @@ def fused_pose(mesh: MeshFit, mesh68: np.ndarray, prior_yaw: float | None, point
     FaceMesh alone reads apart (then dlib's): two of three win. Beyond, the yaw is the cue's when
     it reads the face turned at least as far as FaceMesh; when FaceMesh reads it further,
     FaceMesh's where dlib's points agree with it, else the cue's with the confidence lowered as
-    the two are apart (never dlib's there: dlib's frontal-shaped layout under-reads profiles)."""
+    the two are apart (never dlib's there: dlib's frontal-shaped layout under-reads profiles).
+    With the keypoint cue, from `BLEND_MIN_YAW` degrees of the (calibrated) keypoint yaw on, a
+    FaceMesh reading on the same side within `BLEND_MAX_GAP` is averaged with it instead
+    (`pose.blend_yaw`; named ``facemesh`` where FaceMesh weighs more, else ``keypoints``)."""
     mpose = mesh_pose(mesh, mesh68, mirror)
+    if cue is not None and cue.source == "keypoints":
+        cue = P.Pose(P.calibrated_yaw(cue.yaw), cue.pitch, cue.roll, cue.confidence, cue.source)
     image_yaw, label = (cue.yaw, cue.source) if cue is not None else (prior_yaw, "prior")
     if image_yaw is None:
         mpose.confidence = mesh.score
@@ -132,20 +144,29 @@ def fused_pose(mesh: MeshFit, mesh68: np.ndarray, prior_yaw: float | None, point
                       "points")
 
     dlib_and_cue = d is not None and abs(d) < MESH_RANGE and near(d, image_yaw)
-    if abs(mpose.yaw) < MESH_RANGE and abs(image_yaw) < MESH_RANGE + CUE_MARGIN[label]:
-        if dlib_and_cue and not near(mpose.yaw, d):
-            return points_pose()
+    in_range = abs(mpose.yaw) < MESH_RANGE and abs(image_yaw) < MESH_RANGE + CUE_MARGIN[label]
+    if in_range and dlib_and_cue and not near(mpose.yaw, d):
+        return points_pose()
+    same_side = mpose.yaw * image_yaw > 0 or abs(mpose.yaw) < 10
+    if in_range:
         gap = P.yaw_distance(mpose.yaw, image_yaw)
         if d is not None:
             gap = min(gap, P.yaw_distance(mpose.yaw, d))
+    else:
+        gap = max(0.0, abs(mpose.yaw) - abs(image_yaw)) if same_side else abs(mpose.yaw) + abs(image_yaw)
+    if label == "keypoints" and same_side and abs(image_yaw) >= BLEND_MIN_YAW and \
+            P.yaw_distance(mpose.yaw, image_yaw) <= BLEND_MAX_GAP:
+        yaw, share = P.blend_yaw(mpose.yaw, image_yaw)
+        # named by the reading that weighs more (FaceMesh's: its points are written beyond dlib's range)
+        pitch, roll, source = (mpose.pitch, mpose.roll, "facemesh") if share >= 0.5 else (cue.pitch, cue.roll, label)
+        return P.Pose(yaw, pitch, roll, mesh.score * _agreement(gap), source)
+    if in_range:
         mpose.confidence = mesh.score * _agreement(gap)
         return mpose
-    same_side = mpose.yaw * image_yaw > 0 or abs(mpose.yaw) < 10
     if same_side and abs(mpose.yaw) > abs(image_yaw):
         if near(mpose.yaw, d):
             mpose.confidence = mesh.score * _agreement(P.yaw_distance(mpose.yaw, d))
             return mpose
-    gap = max(0.0, abs(mpose.yaw) - abs(image_yaw)) if same_side else abs(mpose.yaw) + abs(image_yaw)
     # the keypoints' pitch and roll too: FaceMesh's come from the same under-turned layout
     pitch, roll = (cue.pitch, cue.roll) if cue is not None else (mpose.pitch, mpose.roll)
     return P.Pose(image_yaw, pitch, roll, mesh.score * _agreement(gap), label)
@@ -218,6 +239,8 @@ def _large_pose_points(ev: Evidence, mesh68: np.ndarray, pose: P.Pose, where: st
                    "x face size)")
     if ev.keypoints is not None:
         points, residual = P.keypoint_points(ev.keypoints, pose)
+        if ev.keypoint_pose is not None:  # whether they are a face: their fit at their own pose (uncalibrated)
+            residual = min(residual, P.keypoint_points(ev.keypoints, ev.keypoint_pose)[1])
         if residual <= MAX_KEYPOINT_RESIDUAL:
             return Decision(points, pose, "blazeface", vis)
         why.append(f"BlazeFace's keypoints do not fit it either (residual {residual:.2f})")

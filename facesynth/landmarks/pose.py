@@ -27,6 +27,7 @@ from ..render import camera as cam_mod
 from .. import ibug
 from .facemesh import ibug_mapping
 
+MIDLINE_MM = 2.0  # reference points this close to the symmetry plane are on the midline
 VISIBLE_COS = 0.05  # a point is visible when its normal makes cos > this with the direction to the camera
 INNER = np.arange(17, 68)
 
@@ -110,8 +111,11 @@ def visible_landmarks(yaw: float, pitch: float = 0.0, roll: float = 0.0) -> np.n
     to_camera = -R[2]  # the camera looks along +z of its frame: direction to it in the model frame
     vis = normals() @ to_camera > VISIBLE_COS
     ref = reference()
+    # the midline is the outline of a face seen from the side: shown up to full profile (the
+    # normal test would hide the nose and lips of a face turned 88-90 degrees)
+    vis[(np.abs(ref[:, 0]) <= MIDLINE_MM) & (to_camera[2] >= 0.0)] = True
     side = math.copysign(1.0, yaw)
-    near = side * ref[:, 0] <= 2.0  # the side the camera turns to, and the midline (mm)
+    near = side * ref[:, 0] <= MIDLINE_MM  # the side the camera turns to, and the midline
     near[ibug.JAW] = False
     far = ~near
     far[ibug.JAW] = False
@@ -240,6 +244,39 @@ def keypoint_points(keypoints: np.ndarray, pose: Pose) -> tuple[np.ndarray, floa
     use = keypoint_weights(pose.yaw) > 0
     return _placed(reference() @ R.T, (keypoints_reference() @ R.T)[use, :2],
                    np.asarray(keypoints, np.float64)[use], pose)
+
+
+# The keypoints' yaw reading against the face's: (median reading, true |yaw|) knots of facesynth's
+# own renders of 300 LFW View 1 DevTrain photos at 22 / 40 / 55 / 75 degrees and their mirrors
+# (exact yaw; `scripts/fit_yaw_calibration.py`): they under-turn faces beyond ~55 degrees (75 reads
+# 67), as on UMIST's profiles (by eye). `calibrated_yaw` maps a reading through them, odd in yaw;
+# beyond 75 (no renders there) straight on to 90 -> 90, the end of the keypoint fit's grid.
+# FaceMesh is not calibrated: it under-reads those renders at 22-40 degrees too (by 4), but not
+# UMIST's real faces there (a render keeps the photo's frontal shading). Fitted on neither the
+# DevTest renders nor UMIST, where it is measured.
+KEYPOINT_YAW_KNOTS = ((0.0, 0.0), (18.0, 22.0), (41.0, 40.0), (54.0, 55.0), (67.0, 75.0), (90.0, 90.0))
+# How far each yaw reading is from the face's, at the knots' |yaw| (same renders): the root of
+# bias^2 + spread^2 (spread: 1.4826 x the median absolute deviation; the keypoints' calibrated
+# bias is 0 there, FaceMesh's under-turn grows to 20 degrees at 75): the weights of `blend_yaw`.
+YAW_ERROR_AT = (22.0, 40.0, 55.0, 75.0)
+YAW_ERROR = {"keypoints": (5.9, 5.9, 5.9, 5.9), "facemesh": (5.8, 6.6, 8.6, 21.0)}
+
+
+def calibrated_yaw(yaw: float, knots=KEYPOINT_YAW_KNOTS) -> float:
+    """The face's yaw (degrees) for a keypoint yaw reading of `yaw` degrees (`KEYPOINT_YAW_KNOTS`)."""
+    k = np.asarray(knots, np.float64)
+    return math.copysign(float(np.interp(abs(float(yaw)), k[:, 0], k[:, 1])), yaw)
+
+
+def blend_yaw(mesh_yaw: float, keypoint_yaw: float) -> tuple[float, float]:
+    """(yaw, FaceMesh's weight 0..1): FaceMesh's and the (calibrated) keypoint yaw averaged by the
+    inverse square of their error (`YAW_ERROR`) at the keypoints' |yaw| (FaceMesh's own |yaw|
+    says little where it saturates)."""
+    a = abs(keypoint_yaw)
+    wm = 1.0 / float(np.interp(a, YAW_ERROR_AT, YAW_ERROR["facemesh"])) ** 2
+    wk = 1.0 / float(np.interp(a, YAW_ERROR_AT, YAW_ERROR["keypoints"])) ** 2
+    share = wm / (wm + wk)
+    return share * mesh_yaw + (1.0 - share) * keypoint_yaw, share
 
 
 def points_pose_or_none(points: np.ndarray, image_size: tuple[int, int]) -> Pose | None:
