@@ -5,7 +5,7 @@ LFW View 1 DevTrain photos (never the DevTest ones `bench_pose` feeds back) are 
 facesynth to 22 / 40 / 55 / 75 degrees of yaw (exact: the tables' poses), each view also
 mirrored, and fed to the landmarks chain. Per target |yaw| it prints the median reading of
 BlazeFace's keypoint pose (`pose.keypoint_pose`, uncalibrated) and of FaceMesh's pose
-(`gate.mesh_pose`), signed towards the target, each reading's spread (1.4826 x the median
+(`gate.mesh_pose`, the more turned of photo and mirror), signed towards the target, each reading's spread (1.4826 x the median
 absolute deviation), and its error: the root of bias^2 + spread^2, the keypoints' after their
 calibration. These are `pose.KEYPOINT_YAW_KNOTS` (median keypoint reading -> true yaw) and
 `pose.YAW_ERROR` (the weights of `pose.blend_yaw`); the DevTest renders and UMIST stay for
@@ -49,7 +49,7 @@ def readings(lm: L.FaceLandmarker, rgb: np.ndarray) -> tuple[float, float]:
         if chosen:
             ev = lm.evidence(rgb, chosen[0])
             kp = ev.keypoint_pose.yaw if ev.keypoint_pose is not None else np.nan
-            mesh = gate.mesh_pose(ev.mesh, ev.mesh.ibug(), ev.mirror_mesh).yaw
+            mesh = gate.mesh_pose(ev.mesh, ev.mesh.ibug(), ev.mirror_mesh, more_turned=True).yaw
             return kp, (mesh if ev.mesh.score >= gate.MESH_MIN_SCORE else np.nan)
     return np.nan, np.nan
 

@@ -256,7 +256,7 @@ def test_keypoint_cue_beyond_facemesh_range_wins_over_an_under_turned_facemesh()
 
 
 @pytest.mark.parametrize("side", [1.0, -1.0])
-def test_facemesh_and_keypoints_are_averaged_by_their_spread(side):
+def test_facemesh_and_keypoints_are_averaged_by_their_error(side):
     """Where both read a face turned 30 degrees or more, on one side and close, the yaw is their
     average weighted by each one's error on renders of known yaw (`pose.YAW_ERROR`): near 35
     degrees FaceMesh weighs more, at 60 (where FaceMesh saturates) the keypoints; below 30
@@ -265,15 +265,16 @@ def test_facemesh_and_keypoints_are_averaged_by_their_spread(side):
         m = _FakeMesh(side * mesh_yaw)
         return gate.fused_pose(m, m.ibug(), None, None, None, P.Pose(side * kp_yaw, 2.0, 1.0, 0.8, "keypoints"))
 
-    mid = fused(33.0, 37.0)
-    assert mid.source == "facemesh" and 33.0 < side * mid.yaw < 35.0
+    mid = fused(33.0, 37.0)  # about equal weights there
+    yaw, share = P.blend_yaw(side * 33.0, P.calibrated_yaw(side * 37.0))
+    assert 0.4 < share < 0.6 and mid.yaw == pytest.approx(yaw) and 34.0 < side * mid.yaw < 36.0
     turned = fused(50.0, 62.0)
     assert turned.source == "keypoints" and side * turned.yaw > 63.0 and turned.confidence > 0.9
     assert side * turned.yaw < side * P.calibrated_yaw(side * 62.0)
     near = fused(20.0, 24.0)
     assert near.source == "facemesh" and side * near.yaw == pytest.approx(20.0, abs=0.5)
-    yaw, share = P.blend_yaw(side * 50.0, side * 60.0)
-    assert share < 0.2 and side * yaw == pytest.approx(60.0 - 10.0 * share)
+    yaw, share = P.blend_yaw(side * 50.0, side * 70.0)
+    assert share < 0.2 and side * yaw == pytest.approx(70.0 - 20.0 * share)
 
 
 def test_keypoint_yaw_calibration_is_odd_monotone_and_capped():
@@ -282,13 +283,17 @@ def test_keypoint_yaw_calibration_is_odd_monotone_and_capped():
     assert P.calibrated_yaw(-67.0) == pytest.approx(-75.0) and P.calibrated_yaw(54.0) == pytest.approx(55.0)
 
 
-def test_facemesh_takes_the_more_turned_of_its_two_readings():
-    """FaceMesh on the photo and on its mirror (un-mirrored): it only under-turns, so the more
-    turned reading is kept; pitch and roll are averaged."""
-    p = gate.mesh_pose(_FakeMesh(30.0), _FakeMesh(30.0).ibug(), _FakeMesh(-38.0))
+def test_facemesh_takes_the_more_turned_of_its_two_readings_to_average_with_the_keypoints():
+    """FaceMesh on the photo and on its mirror (un-mirrored): their mean is FaceMesh's pose; it
+    only under-turns, so the more turned reading is what is averaged with the keypoints."""
+    p = gate.mesh_pose(_FakeMesh(30.0), _FakeMesh(30.0).ibug(), _FakeMesh(-38.0), more_turned=True)
     assert p.yaw == pytest.approx(38.0, abs=0.5) and p.source == "facemesh"
-    q = gate.mesh_pose(_FakeMesh(-41.0), _FakeMesh(-41.0).ibug(), _FakeMesh(35.0))
+    q = gate.mesh_pose(_FakeMesh(-41.0), _FakeMesh(-41.0).ibug(), _FakeMesh(35.0), more_turned=True)
     assert q.yaw == pytest.approx(-41.0, abs=0.5)
+    assert gate.mesh_pose(_FakeMesh(30.0), _FakeMesh(30.0).ibug(), _FakeMesh(-38.0)).yaw == pytest.approx(34.0, abs=0.5)
+    fused = gate.fused_pose(_FakeMesh(30.0), _FakeMesh(30.0).ibug(), None, None, _FakeMesh(-38.0),
+                            P.Pose(55.0, 0.0, 0.0, 0.8, "keypoints"))
+    assert fused.source == "keypoints" and fused.yaw == pytest.approx(P.blend_yaw(38.0, P.calibrated_yaw(55.0))[0])
 
 
 # --------------------------------------------------------------------------- model files

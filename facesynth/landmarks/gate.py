@@ -7,10 +7,10 @@ under-turns (it reads 75-degree views as ~45) and on real profiles finds no face
 yaw comes from the image cue (``landmarks.yaw_cue``): the pose of BlazeFace's keypoints
 (`pose.keypoint_pose`, source ``keypoints``) or the HOG yaw prior (`prior`, source ``prior``;
 also the fallback where BlazeFace finds no face). dlib's points' own pose is the third reading:
-where two of the three agree against the third, the two win. FaceMesh's yaw is the more turned
-of the photo's and its mirror image's readings; the keypoints' is calibrated
-(`pose.calibrated_yaw`); from `BLEND_MIN_YAW` on, where the two read the face on one side and
-close, the yaw is their average weighted by their spread on renders of known yaw (`pose.blend_yaw`).
+where two of the three agree against the third, the two win. The keypoints' yaw is calibrated
+(`pose.calibrated_yaw`); from `BLEND_MIN_YAW` on, where FaceMesh (its more turned reading of the
+photo and its mirror image) and the keypoints read the face on one side and close, the yaw is
+their average weighted by their error on renders of known yaw (`pose.blend_yaw`).
 
 Points (``predictor: auto``): dlib's below ``landmarks.frontal_max_yaw``; beyond (or where dlib's
 layout reads the face far less turned than the pose model), FaceMesh's points when the pose is
@@ -92,15 +92,18 @@ def unreliable(message: str, pose: P.Pose | None = None) -> UnreliableLandmarks:
     return UnreliableLandmarks(message, pose)
 
 
-def mesh_pose(mesh: MeshFit, mesh68: np.ndarray, mirror: MeshFit | None = None) -> P.Pose:
-    """FaceMesh's pose of the face. With the mirror image's fit: the more turned of the two yaw
-    readings (FaceMesh reads left- and right-turned faces differently and only under-turns them:
-    on renders of known yaw at 40 / 55 degrees the more turned reading is off by 3-4 / 6 degrees,
-    their mean by 5 / 9), pitch and roll averaged."""
+def mesh_pose(mesh: MeshFit, mesh68: np.ndarray, mirror: MeshFit | None = None, more_turned: bool = False) -> P.Pose:
+    """FaceMesh's pose of the face, averaged with the (un-mirrored) pose of its mirror image when
+    given: FaceMesh reads left- and right-turned faces a few degrees differently. `more_turned`:
+    the more turned of the two yaw readings instead of their mean (FaceMesh only under-turns
+    faces it reads turned: on renders of known yaw at 40 / 55 degrees the more turned reading is
+    off by 3-4 / 6 degrees, the mean by 5 / 9); pitch and roll averaged either way."""
     pose, _ = P.mesh_pose(mesh68)
     if mirror is not None:
         m, _ = P.mesh_pose(mirror.ibug())
-        yaw = pose.yaw if abs(pose.yaw) >= abs(m.yaw) else -m.yaw
+        yaw = 0.5 * (pose.yaw - m.yaw)
+        if more_turned:
+            yaw = pose.yaw if abs(pose.yaw) >= abs(m.yaw) else -m.yaw
         pose = P.Pose(yaw, 0.5 * (pose.pitch + m.pitch), 0.5 * (pose.roll - m.roll), source="facemesh")
     return pose
 
@@ -121,7 +124,8 @@ def fused_pose(mesh: MeshFit, mesh68: np.ndarray, prior_yaw: float | None, point
     FaceMesh's where dlib's points agree with it, else the cue's with the confidence lowered as
     the two are apart (never dlib's there: dlib's frontal-shaped layout under-reads profiles).
     With the keypoint cue, from `BLEND_MIN_YAW` degrees of the (calibrated) keypoint yaw on, a
-    FaceMesh reading on the same side within `BLEND_MAX_GAP` is averaged with it instead
+    FaceMesh reading (the more turned of photo and mirror) on the same side within
+    `BLEND_MAX_GAP` is averaged with it instead
     (`pose.blend_yaw`; named ``facemesh`` where FaceMesh weighs more, else ``keypoints``)."""
     mpose = mesh_pose(mesh, mesh68, mirror)
     if cue is not None and cue.source == "keypoints":
@@ -154,9 +158,10 @@ def fused_pose(mesh: MeshFit, mesh68: np.ndarray, prior_yaw: float | None, point
             gap = min(gap, P.yaw_distance(mpose.yaw, d))
     else:
         gap = max(0.0, abs(mpose.yaw) - abs(image_yaw)) if same_side else abs(mpose.yaw) + abs(image_yaw)
+    turned = mesh_pose(mesh, mesh68, mirror, more_turned=True).yaw
     if label == "keypoints" and same_side and abs(image_yaw) >= BLEND_MIN_YAW and \
-            P.yaw_distance(mpose.yaw, image_yaw) <= BLEND_MAX_GAP:
-        yaw, share = P.blend_yaw(mpose.yaw, image_yaw)
+            P.yaw_distance(turned, image_yaw) <= BLEND_MAX_GAP:
+        yaw, share = P.blend_yaw(turned, image_yaw)
         # named by the reading that weighs more (FaceMesh's: its points are written beyond dlib's range)
         pitch, roll, source = (mpose.pitch, mpose.roll, "facemesh") if share >= 0.5 else (cue.pitch, cue.roll, label)
         return P.Pose(yaw, pitch, roll, mesh.score * _agreement(gap), source)
