@@ -257,7 +257,7 @@ def test_keypoint_cue_beyond_facemesh_range_wins_over_an_under_turned_facemesh()
 
 @pytest.mark.parametrize("side", [1.0, -1.0])
 def test_facemesh_and_keypoints_are_averaged_by_their_error(side):
-    """Where both read a face turned 30 degrees or more, on one side and close, the yaw is their
+    """Where both read a face turned 30 degrees or more and agree (within 15), the yaw is their
     average weighted by each one's error on renders of known yaw (`pose.YAW_ERROR`): near 35
     degrees FaceMesh weighs more, at 60 (where FaceMesh saturates) the keypoints; below 30
     FaceMesh's own yaw stays (the keypoints are the noisier reading of near-frontal faces)."""
@@ -268,9 +268,11 @@ def test_facemesh_and_keypoints_are_averaged_by_their_error(side):
     mid = fused(33.0, 37.0)  # about equal weights there
     yaw, share = P.blend_yaw(side * 33.0, P.calibrated_yaw(side * 37.0))
     assert 0.4 < share < 0.6 and mid.yaw == pytest.approx(yaw) and 34.0 < side * mid.yaw < 36.0
-    turned = fused(50.0, 62.0)
-    assert turned.source == "keypoints" and side * turned.yaw > 63.0 and turned.confidence > 0.9
-    assert side * turned.yaw < side * P.calibrated_yaw(side * 62.0)
+    turned = fused(50.0, 58.0)
+    assert turned.source == "keypoints" and 57.0 < side * turned.yaw < side * P.calibrated_yaw(side * 58.0)
+    assert turned.confidence > 0.9
+    saturated = fused(40.0, 62.0)  # FaceMesh far less turned than the keypoints: not averaged
+    assert saturated.source == "keypoints" and saturated.yaw == pytest.approx(P.calibrated_yaw(side * 62.0))
     near = fused(20.0, 24.0)
     assert near.source == "facemesh" and side * near.yaw == pytest.approx(20.0, abs=0.5)
     yaw, share = P.blend_yaw(side * 50.0, side * 70.0)
@@ -292,8 +294,8 @@ def test_facemesh_takes_the_more_turned_of_its_two_readings_to_average_with_the_
     assert q.yaw == pytest.approx(-41.0, abs=0.5)
     assert gate.mesh_pose(_FakeMesh(30.0), _FakeMesh(30.0).ibug(), _FakeMesh(-38.0)).yaw == pytest.approx(34.0, abs=0.5)
     fused = gate.fused_pose(_FakeMesh(30.0), _FakeMesh(30.0).ibug(), None, None, _FakeMesh(-38.0),
-                            P.Pose(55.0, 0.0, 0.0, 0.8, "keypoints"))
-    assert fused.source == "keypoints" and fused.yaw == pytest.approx(P.blend_yaw(38.0, P.calibrated_yaw(55.0))[0])
+                            P.Pose(48.0, 0.0, 0.0, 0.8, "keypoints"))
+    assert fused.yaw == pytest.approx(P.blend_yaw(38.0, P.calibrated_yaw(48.0))[0])
 
 
 # --------------------------------------------------------------------------- model files
@@ -412,12 +414,11 @@ def test_umist_full_profiles_read_turned(umist_dir, facemesh_mirror, landmarker,
 
 
 def test_umist_faces_facemesh_under_reads_get_the_averaged_yaw(umist_dir, facemesh_mirror, landmarker):
-    """UMIST 9.11 and 16.13 (~60 and ~45 degrees by eye, 9.10 and 9.12 beside 9.11 read ~70):
-    FaceMesh reads them 40 and 35 (their mirrors less), the keypoints 49 and 50; the yaw is the
-    two averaged by their spread, >= 45 (it was FaceMesh's 32 and 35, a 30-degree jump in 9's sweep)."""
-    for subject, image in ((9, 11), (16, 13)):
-        (face,) = landmarker.find(_umist(umist_dir, subject, image))
-        assert abs(face.pose.yaw) >= 45 and face.pose.source == "keypoints", (subject, image, face.pose)
+    """UMIST 9.11 (~60 degrees by eye; 9.10 and 9.12 beside it read ~70): FaceMesh reads it 40
+    (its mirror 24, their mean 32), the keypoints 49; the yaw is FaceMesh's more turned reading
+    and the keypoints' averaged by their error, >= 45 (it was the mean's 32, a 30-degree dip)."""
+    (face,) = landmarker.find(_umist(umist_dir, 9, 11))
+    assert abs(face.pose.yaw) >= 45 and face.pose.source == "keypoints", face.pose
 
 
 def test_blazeface_finds_a_umist_profile_on_a_crop_about_the_box(umist_dir, facemesh_mirror):

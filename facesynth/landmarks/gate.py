@@ -9,8 +9,9 @@ yaw comes from the image cue (``landmarks.yaw_cue``): the pose of BlazeFace's ke
 also the fallback where BlazeFace finds no face). dlib's points' own pose is the third reading:
 where two of the three agree against the third, the two win. The keypoints' yaw is calibrated
 (`pose.calibrated_yaw`); from `BLEND_MIN_YAW` on, where FaceMesh (its more turned reading of the
-photo and its mirror image) and the keypoints read the face on one side and close, the yaw is
-their average weighted by their error on renders of known yaw (`pose.blend_yaw`).
+photo and its mirror image) and the keypoints agree, the yaw is their average weighted by their
+error on renders of known yaw (`pose.blend_yaw`); where FaceMesh reads the face far less turned,
+it saturates (as beyond its range) and the keypoints' yaw stands.
 
 Points (``predictor: auto``): dlib's below ``landmarks.frontal_max_yaw``; beyond (or where dlib's
 layout reads the face far less turned than the pose model), FaceMesh's points when the pose is
@@ -43,8 +44,7 @@ MESH_RANGE = 45.0       # |yaw| below which FaceMesh's own pose is used (it read
 CUE_MARGIN = {"prior": 15.0, "keypoints": 10.0}  # ... unless the image cue reads the face beyond MESH_RANGE + this
 POINTS_RANGE = 60.0     # |yaw| of dlib's points' own pose beyond which it is no reading (the layout under-turns)
 AGREEMENT = 15.0        # degrees: two yaw readings this close agree
-BLEND_MIN_YAW = 30.0    # FaceMesh's and the (calibrated) keypoint yaw are averaged (`pose.blend_yaw`) from this
-BLEND_MAX_GAP = 25.0    # |keypoint yaw| on, when they are on one side and this close
+BLEND_MIN_YAW = 30.0    # |keypoint yaw| from which FaceMesh's and the keypoints' yaw are averaged where they agree
 TURNED_MIN_YAW = 30.0   # |yaw| from which the pose model reading a face turned further than dlib's points wins
 SIDE_MIN_YAW = 25.0     # |yaw| from which the pose model's side of the face wins over dlib's points'
 MAX_FIT_RESIDUAL = 0.12  # large-pose layout vs FaceMesh's visible points, RMS / face size
@@ -124,8 +124,8 @@ def fused_pose(mesh: MeshFit, mesh68: np.ndarray, prior_yaw: float | None, point
     FaceMesh's where dlib's points agree with it, else the cue's with the confidence lowered as
     the two are apart (never dlib's there: dlib's frontal-shaped layout under-reads profiles).
     With the keypoint cue, from `BLEND_MIN_YAW` degrees of the (calibrated) keypoint yaw on, a
-    FaceMesh reading (the more turned of photo and mirror) on the same side within
-    `BLEND_MAX_GAP` is averaged with it instead
+    FaceMesh reading (the more turned of photo and mirror) that agrees with it (`AGREEMENT`) is
+    averaged with it instead
     (`pose.blend_yaw`; named ``facemesh`` where FaceMesh weighs more, else ``keypoints``)."""
     mpose = mesh_pose(mesh, mesh68, mirror)
     if cue is not None and cue.source == "keypoints":
@@ -160,7 +160,7 @@ def fused_pose(mesh: MeshFit, mesh68: np.ndarray, prior_yaw: float | None, point
         gap = max(0.0, abs(mpose.yaw) - abs(image_yaw)) if same_side else abs(mpose.yaw) + abs(image_yaw)
     turned = mesh_pose(mesh, mesh68, mirror, more_turned=True).yaw
     if label == "keypoints" and same_side and abs(image_yaw) >= BLEND_MIN_YAW and \
-            P.yaw_distance(turned, image_yaw) <= BLEND_MAX_GAP:
+            P.yaw_distance(turned, image_yaw) <= AGREEMENT:
         yaw, share = P.blend_yaw(turned, image_yaw)
         # named by the reading that weighs more (FaceMesh's: its points are written beyond dlib's range)
         pitch, roll, source = (mpose.pitch, mpose.roll, "facemesh") if share >= 0.5 else (cue.pitch, cue.roll, label)
