@@ -421,6 +421,23 @@ def test_umist_faces_facemesh_under_reads_get_the_averaged_yaw(umist_dir, faceme
     assert abs(face.pose.yaw) >= 45 and face.pose.source == "keypoints", face.pose
 
 
+def test_turned_faces_keypoint_yaw_is_the_mean_of_photo_and_mirror(umist_dir, facemesh_mirror, landmarker):
+    """For a turned face BlazeFace also runs on the mirror image (box mirrored); the keypoints'
+    yaw is the mean of the two readings, the keypoints written are the photo's own."""
+    from facesynth.landmarks.detectors import detect_faces
+
+    rgb = _umist(umist_dir, 9, 13)
+    face = next(f for spec in landmarker.chain for f in detect_faces(rgb, spec, landmarker.models))
+    ev = landmarker.evidence(rgb, face)
+    own = landmarker.models.blazeface.around(rgb, face.box)
+    x, y, w, h = (float(v) for v in face.box)
+    other = landmarker.models.blazeface.around(np.ascontiguousarray(rgb[:, ::-1]),
+                                               np.array([rgb.shape[1] - x - w, y, w, h], np.float32))
+    a, b = P.keypoint_pose(own.keypoints)[0].yaw, -P.keypoint_pose(other.keypoints)[0].yaw
+    assert abs(a) >= 20 and ev.keypoint_pose.yaw == pytest.approx(0.5 * (a + b))
+    np.testing.assert_allclose(ev.keypoints, own.keypoints)
+
+
 def test_blazeface_finds_a_umist_profile_on_a_crop_about_the_box(umist_dir, facemesh_mirror):
     """On the whole 92 x 112 photo the full-range model misses the profile; on the crop about the
     detector's box it finds it, with the near ear behind the near eye (image x)."""

@@ -27,7 +27,7 @@ from .detectors import DetectorSpec, box_of_points, detect_faces, parse_chain, s
 from .models import Models, predict_landmarks
 from .schema import N_POINTS, SELECT, LandmarksSettings
 
-MIRROR_MIN_YAW = 20.0  # FaceMesh also runs on the mirrored photo of faces it reads turned at least this far
+MIRROR_MIN_YAW = 20.0  # FaceMesh (BlazeFace) also runs on the mirrored photo of faces it reads turned this far
 KEYPOINT_FIT_SCALE = 0.25  # keypoint pose confidence: BlazeFace's score x sqrt(1 - fit residual / this)
 
 
@@ -179,14 +179,19 @@ class FaceLandmarker:
 
     def evidence(self, rgb: np.ndarray, face) -> gate.Evidence:
         """What the gate reads of one face a detector step found (`detectors.detect_faces`):
-        dlib's points, and with the pose model FaceMesh's fit (and its mirror's), the keypoints'
-        pose or the HOG prior."""
+        dlib's points, and with the pose model FaceMesh's fit (and its mirror image's), the
+        keypoints' pose or the HOG prior. For a turned face the keypoints' yaw is the mean of the
+        photo's and its mirror image's readings (BlazeFace reads the two a little differently;
+        on DevTrain renders at 75 degrees the mean's spread is 4.2 against 4.9 degrees)."""
         dlib_points = predict_landmarks(rgb, face.box, self.models.predictor)
         evidence = gate.Evidence(dlib_points=dlib_points, image_size=(rgb.shape[1], rgb.shape[0]),
                                  detector=face.detector)
         if self.rules.pose_model != "facemesh":
             return evidence
         evidence.mesh = self.models.facemesh.fit(rgb, face.box)
+        x, y, w, h = (float(v) for v in face.box)
+        mirrored_box = np.array([rgb.shape[1] - x - w, y, w, h], np.float32)
+        mirrored = None
         if self.rules.yaw_cue == "blazeface":
             if face.keypoints is not None:  # the blazeface detector found it: its keypoints
                 keypoints, score = face.keypoints, face.score
@@ -196,13 +201,17 @@ class FaceLandmarker:
             if keypoints is not None:
                 kp_pose, residual = pose_mod.keypoint_pose(keypoints)
                 kp_pose.confidence = score * max(0.0, 1.0 - residual / KEYPOINT_FIT_SCALE) ** 0.5
+                if abs(kp_pose.yaw) >= MIRROR_MIN_YAW:  # averaged with the mirror image's (un-mirrored)
+                    mirrored = np.ascontiguousarray(rgb[:, ::-1])
+                    other = self.models.blazeface.around(mirrored, mirrored_box)
+                    if other is not None:
+                        kp_pose.yaw = 0.5 * (kp_pose.yaw - pose_mod.keypoint_pose(other.keypoints)[0].yaw)
                 evidence.keypoints, evidence.keypoint_pose = keypoints, kp_pose
         if evidence.keypoint_pose is None:
             evidence.prior_yaw = self.models.pose_prior.yaw(rgb, face.box)
         if abs(pose_mod.mesh_pose(evidence.mesh.ibug())[0].yaw) >= MIRROR_MIN_YAW:
-            x, y, w, h = (float(v) for v in face.box)
-            mirrored = np.array([rgb.shape[1] - x - w, y, w, h], np.float32)
-            evidence.mirror_mesh = self.models.facemesh.fit(np.ascontiguousarray(rgb[:, ::-1]), mirrored)
+            mirrored = np.ascontiguousarray(rgb[:, ::-1]) if mirrored is None else mirrored
+            evidence.mirror_mesh = self.models.facemesh.fit(mirrored, mirrored_box)
         return evidence
 
     def _from_file(self, points: np.ndarray, image_size: tuple[int, int], label: str) -> FaceLandmarks:
