@@ -100,7 +100,7 @@ def each_isa(request, monkeypatch):
 
 
 @needs_kernel
-@pytest.mark.parametrize("fill", ["smooth", "replicate", "constant"])
+@pytest.mark.parametrize("fill", ["extend", "smooth", "replicate", "constant"])
 def test_fused_kernel_matches_opencv(scene, frontal, fill, each_isa):
     """The fused kernel and cv2.remap give the same views to within one grey level, on a
     tight crop whose views mostly sample outside the photo (the padded copy) and on the full
@@ -132,7 +132,7 @@ def test_fused_kernel_matches_opencv(scene, frontal, fill, each_isa):
 
 
 @needs_kernel
-@pytest.mark.parametrize("fill", ["smooth", "replicate"])
+@pytest.mark.parametrize("fill", ["extend", "smooth", "replicate"])
 def test_fused_kernel_inside_the_photo_the_padded_copy_and_beyond(fill, each_isa):
     """Sample positions over the photo, its padded copy and far beyond both (clamped) give
     what cv2.remap gives on the padded copy with border replicate, to within one grey level."""
@@ -242,10 +242,10 @@ def test_face_context_is_the_face_on_a_constant_background(scene, frontal):
     assert not (out[face] == (7, 200, 33)).all(1).any()
 
 
-@pytest.mark.parametrize("fill", ["smooth", "reflect", "replicate"])
+@pytest.mark.parametrize("fill", ["extend", "smooth", "reflect", "replicate"])
 def test_points_outside_the_photo_get_no_holes(scene, frontal, fill):
     """A tight crop of the photo: most background points project outside it; no pixel of the
-    render is left at a constant hole colour, and `smooth` keeps low-frequency colour only."""
+    render is left at a constant hole colour."""
     t_in, img, lm = input_view(scene, 0.0)
     crop = img[90:230, 90:230].copy()  # the face only
     lm_c = lm - 90
@@ -264,18 +264,54 @@ def test_points_outside_the_photo_get_no_holes(scene, frontal, fill):
     assert (out[outside].max(1) > 20).mean() > 0.99  # no black holes either
 
 
-def test_smooth_fill_has_no_streaks():
-    """Far outside the photo `smooth` is a blurred colour field: its gradient is small, unlike
-    the replicate border's stripes."""
+@pytest.mark.parametrize("fill", ["extend", "smooth"])
+def test_padded_fills_have_no_streaks(fill):
+    """Far outside the photo `extend` and `smooth` are a blurred colour field: its gradient is
+    small, unlike the replicate border's stripes."""
     rng = np.random.default_rng(0)
     img = rng.integers(0, 256, (100, 100, 3), dtype=np.uint8)
-    s = source.prepare_source(img, "linear", "smooth", pad=0.5)
+    s = source.prepare_source(img, "linear", fill, pad=0.5)
     band = s.image[:, :20].astype(np.float32)  # left edge of the pad, 30+ px outside the photo
     assert np.abs(np.diff(band, axis=0)).mean() < 3.0
     r = source.prepare_source(img, "linear", "replicate")
     assert np.abs(np.diff(r.image[:, :2].astype(np.float32), axis=0)).mean() > 30.0
     inside = s.image[s.pad:s.pad + 100, s.pad:s.pad + 100]
     assert np.array_equal(inside, img)  # the photo itself is untouched
+
+
+@pytest.mark.parametrize("kernel", ["auto", "opencv"])
+def test_extend_fill_never_mirrors_what_the_frame_cuts(scene, frontal, kernel):
+    """A tight crop whose right border has, on flat grey, a white blob touching the border and
+    a white bar 4-6 px inside it. A view sampling beyond that border shows neither a second blob
+    nor a second bar where the mirror would put them (the old `smooth` fill does: checked, so
+    the test can fail), and 20-30 px out the blob has faded to under a third of its contrast
+    (the far field is the border's colour over a stretch that grows with the distance)."""
+    t_in, img, lm = input_view(scene, 0.0)
+    crop = img[90:230, 90:230].copy()
+    n = crop.shape[1]
+    crop[:, n - 30:] = 128
+    yy, xx = np.mgrid[:140, :140]
+    crop[(yy - 40) ** 2 + (xx - (n - 1 - 6)) ** 2 <= 36] = 255  # blob: centre 6 px in, radius 6
+    crop[70:100, n - 7:n - 4] = 255                            # bar: 4-6 px inside the border
+    K = t_in.K.copy()
+    K[:2, 2] -= 90
+    pt = prepared.prepare_table(frontal)
+    cam = camera.estimate_camera(lm - 90, frontal, K)
+    q = cam.project(np.nan_to_num(frontal.U.reshape(-1, 3))).reshape(224, 224, 2)
+    d, y = q[..., 0] - (n - 1), q[..., 1]  # px beyond the right border; row
+    grey = lambda v: v.astype(np.float32).mean(-1)  # noqa: E731
+    views = {f: grey(warp.render_view(source.prepare_source(crop, fill=f), cam.P, pt, kernel=kernel))
+             for f in ("extend", "smooth")}
+    mirror_blob = (np.hypot(d - 6, y - 40) <= 3) & np.isfinite(frontal.U).all(-1)
+    mirror_bar = (d >= 4.5) & (d <= 5.5) & (y > 75) & (y < 95)
+    far_blob = (d >= 20) & (d <= 30) & (np.abs(y - 40) <= 3)
+    for m in (mirror_blob, mirror_bar, far_blob):
+        assert m.sum() >= 3
+    assert views["smooth"][mirror_bar].mean() > 128 + 0.5 * 127   # the mirror draws the bar again
+    assert views["smooth"][mirror_blob].mean() > 128 + 0.4 * 127  # and the blob
+    assert views["extend"][mirror_bar].mean() < 128 + 0.1 * 127
+    assert views["extend"][mirror_blob].mean() < 128 + 0.2 * 127
+    assert views["extend"][far_blob].mean() < 128 + 0.3 * 127
 
 
 def test_black_border_wedges_are_filled():
@@ -368,33 +404,35 @@ def test_native_block_mean_is_opencvs_area_shrink():
     assert source._shrink(img[:5, :5], 8, kernel="auto").shape == (1, 1, 3)
 
 
-def _native_and_opencv_pads(img: np.ndarray, pad: float, fade: float):
+def _native_and_opencv_pads(img: np.ndarray, pad: float, fade: float, fill: str):
     """(native padded BGR, OpenCV padded BGR, pad px, the photo with its wedges filled)."""
-    a = source.prepare_source(img, "cubic", "smooth", pad, fade, kernel="auto")
-    b = source.prepare_source(img, "cubic", "smooth", pad, fade, kernel="opencv")
+    a = source.prepare_source(img, "cubic", fill, pad, fade, kernel="auto")
+    b = source.prepare_source(img, "cubic", fill, pad, fade, kernel="opencv")
     assert np.array_equal(a.photo, b.photo)
     assert a.image4.shape == b.image4.shape and a.pad == b.pad
     return a.image4[..., :3], b.image4[..., :3], a.pad, a.photo
 
 
 @needs_prep
+@pytest.mark.parametrize("fill", source.PADDED_FILLS)
 @pytest.mark.parametrize("pad,fade", [(0.25, 0.1), (0.5, 0.3), (0.05, 0.05)])
-def test_native_smooth_pad_matches_opencv(pad, fade):
-    """The C smooth pad is the OpenCV one to within one grey level (OpenCV's bilinear upscale
-    of the far field is fixed-point), and the photo itself is copied exactly; tiny photos
-    whose fade band is wider than they are included."""
+def test_native_smooth_pad_matches_opencv(pad, fade, fill):
+    """The C pad (extend and smooth) is the OpenCV one to within one grey level (OpenCV's
+    bilinear upscale of the far field is fixed-point), and the photo itself is copied exactly;
+    tiny photos whose fade band is wider than they are included."""
     for img in wedged_photos(40, seed=1):
         h, w = img.shape[:2]
-        a, b, p, photo = _native_and_opencv_pads(img, pad, fade)
+        a, b, p, photo = _native_and_opencv_pads(img, pad, fade, fill)
         d = np.abs(a.astype(int) - b)
         assert d.max() <= 1 and (d > 0).mean() < 0.03, (img.shape, d.max(), (d > 0).mean())
         assert np.array_equal(a[p:p + h, p:p + w], photo)
 
 
 @needs_prep
-def test_native_smooth_pad_on_lfw(lfw_dir):
+@pytest.mark.parametrize("fill", source.PADDED_FILLS)
+def test_native_smooth_pad_on_lfw(lfw_dir, fill):
     for path in sorted(lfw_dir.rglob("*.jpg"))[:60]:
-        a, b, _, _ = _native_and_opencv_pads(cv2.imread(str(path)), 0.25, 0.1)
+        a, b, _, _ = _native_and_opencv_pads(cv2.imread(str(path)), 0.25, 0.1, fill)
         d = np.abs(a.astype(int) - b)
         assert d.max() <= 1 and (d > 0).mean() < 0.02, path.name
 

@@ -10,7 +10,7 @@ shapes) in one place.
 Parts: ``sampling`` (the fused project-and-sample cubic kernel, x86-64 with AVX2 + FMA, with an
 AVX-512 variant where the CPU has it), ``pose`` (Levenberg-Marquardt pose refinement),
 ``symmetry`` (soft-symmetry weights and mirror blend), ``prep`` (black-border mask, block
-means, smooth pad). Sources: ``facesynth/render/kernels/`` (one per part), built by setup.py.
+means, out-of-image pad). Sources: ``facesynth/render/kernels/`` (one per part), built by setup.py.
 """
 
 from __future__ import annotations
@@ -110,10 +110,14 @@ def shrink_area(img: np.ndarray, k: int) -> np.ndarray:
     return out
 
 
-def smooth_pad(photo4: np.ndarray, far: np.ndarray, p: int, f: int) -> np.ndarray:
-    """uint8 BGRA (h + 2p, w + 2p, 4): the BGRA photo (h, w, 4) at (p, p), its mirror fading over
-    f px into `far` (uint8 BGR, the blurred small copy) scaled up, and that beyond."""
+def smooth_pad(photo4: np.ndarray, loop: np.ndarray | None, far: np.ndarray, p: int, f: int,
+               mirror: bool = False, raw: int = 1) -> np.ndarray:
+    """uint8 BGRA (h + 2p, w + 2p, 4): the BGRA photo (h, w, 4) at (p, p), its mirror (`mirror`)
+    or its border pixels carried out, giving way over `raw` px to `loop`'s (uint8 (2 (h + w) - 4,
+    4): the border smoothed along it, clockwise from the top-left corner; None: the raw border alone),
+    fading over f px into `far` (uint8 BGR, the blurred small copy) scaled up, and that beyond."""
     h, w = photo4.shape[:2]
     out = np.empty((h + 2 * p, w + 2 * p, 4), np.uint8)
-    _lib.smooth_pad(photo4, h, w, far, far.shape[0], far.shape[1], p, f, out)
+    loop = np.zeros((0, 4), np.uint8) if loop is None or mirror else np.ascontiguousarray(loop, np.uint8)
+    _lib.smooth_pad(photo4, loop, h, w, far, far.shape[0], far.shape[1], p, f, int(mirror), int(raw), out)
     return out

@@ -104,13 +104,16 @@ SCHEMA = {
         "kernel": Field("auto", str, "auto = facesynth's C kernels where built: fused cubic sampling (AVX2/FMA or "
                         "AVX-512), pose refinement, soft symmetry, input preparation; opencv = numpy and OpenCV "
                         "for all four (the same views to within one grey level)", choices=KERNELS),
-        "fill": Field("smooth", str, "colour of points that project outside the input image: smooth (mirror "
-                      "fading into a blurred copy; no holes, no streaks), reflect, replicate (streaks, as the "
-                      "paper's code), constant (fill_value)", choices=FILLS),
-        "fill_pad": Field(0.25, float, "smooth/reflect: pad width around the input, fraction of its longer side",
-                          check=lambda v: None if 0 <= v <= 2 else "expected 0..2"),
-        "fill_fade": Field(0.1, float, "smooth: distance (fraction of the longer side) over which the mirror "
-                           "fades into the blurred colour", check=lambda v: None if 0 < v <= 2 else "expected (0, 2]"),
+        "fill": Field("smooth", str, "colour of points that project outside the input image: extend (the "
+                      "photo's border carried outward, smoothed along the border more the farther out: nothing "
+                      "mirrored, no holes), smooth (mirror fading into a blurred copy; shows a face cut by the "
+                      "frame twice), reflect, replicate (streaks, as the paper's code), constant (fill_value)",
+                      choices=FILLS),
+        "fill_pad": Field(0.25, float, "extend/smooth/reflect: pad width around the input, fraction of its longer "
+                          "side", check=lambda v: None if 0 <= v <= 2 else "expected 0..2"),
+        "fill_fade": Field(0.1, float, "extend/smooth: distance (fraction of the longer side) over which the "
+                           "border (extend) or the mirror (smooth) fades into the far field",
+                           check=lambda v: None if 0 < v <= 2 else "expected (0, 2]"),
         "fill_value": Field([127, 127, 127], list, "constant fill colour (BGR)", check=_check_color),
         "black_borders": Field(True, bool, "treat near-black regions touching the image border (the empty "
                                "wedges of aligned datasets such as LFW deep-funneled) as outside the photo and "

@@ -5,10 +5,15 @@
 copies the samplers read and, only when a view samples outside the photo, the padded copy for
 the out-of-image fill (``fill``):
 
-- ``smooth`` (default): the image mirrored across its border (OpenCV reflect-101) fading,
-  over ``fade`` of the image size, into a heavily blurred copy of that mirror, and the blurred
-  colour replicated beyond the pad. No holes, no replicate streaks, and no sharp mirrored
-  second face far from the border.
+- ``extend``: nothing is mirrored. The photo's border is carried outward, smoothed
+  along the border more the farther out (on the photo's 1/8 copy, then blurred: the far
+  field), with the photo's own border pixels fading into it over ``fade`` of the image size
+  (continuous colour at the border). A face, nose or collar that the frame cuts is never shown
+  a second time; the background beside it is carried out, and the cut feature fades into it.
+- ``smooth`` (default): the image mirrored across its border (OpenCV reflect-101) fading, over ``fade``,
+  into a heavily blurred copy of that mirror. No holes and no streaks, but where the frame cuts
+  the face or head (tight crops, profiles) the mirror shows it twice (a second nose beside a
+  profile's, a mirrored chin or collar below the chin).
 - ``reflect``: the plain mirror (sharp, may duplicate features near tight crops).
 - ``replicate``: OpenCV border replicate (the paper's behaviour: streaks).
 - ``constant``: a constant ``fill_value`` (visible holes; for debugging / masks).
@@ -27,8 +32,10 @@ import numpy as np
 from .. import ibug
 from . import native
 
-FILLS = ("smooth", "reflect", "replicate", "constant")
+FILLS = ("extend", "smooth", "reflect", "replicate", "constant")
+PADDED_FILLS = ("extend", "smooth")  # a far field fading in over `fade` (`_pad_image`)
 SHRINK = 8  # the factor of the small copies the fills are computed on
+FAR_SIGMA = 1.5  # px of the small copy: the blur of the far field
 
 
 class Source:
@@ -118,11 +125,12 @@ def _channels(img: np.ndarray, n: int) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=16)
-def _fade_weights(h: int, w: int, f: int) -> tuple[np.ndarray, np.ndarray]:
-    """float32 (h + 2f, w + 2f) weights of the sharp mirror and of the blurred copy: 1 / 0
-    inside the image, smoothly to 0 / 1 at `f` px outside it."""
-    ys = np.arange(h + 2 * f, dtype=np.float32) - f
-    xs = np.arange(w + 2 * f, dtype=np.float32) - f
+def _fade_weights(h: int, w: int, f: int, frame: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """float32 (h + 2 frame, w + 2 frame) weights (frame: `f` unless given) of the sharp border
+    band and of what it fades into: 1 / 0 inside the image, smoothly to 0 / 1 at `f` px outside it."""
+    m = f if frame is None else frame
+    ys = np.arange(h + 2 * m, dtype=np.float32) - m
+    xs = np.arange(w + 2 * m, dtype=np.float32) - m
     dy = np.maximum(np.maximum(-ys, ys - (h - 1)), 0)
     dx = np.maximum(np.maximum(-xs, xs - (w - 1)), 0)
     d = np.hypot(dy[:, None], dx[None, :])
@@ -248,15 +256,15 @@ def prepare_source(image: np.ndarray, interpolation: str = "cubic", fill: str = 
     Args:
         image: uint8 (H, W, 3) BGR.
         interpolation: ``cubic`` or ``linear`` (decides the sampling dtype).
-        fill: ``smooth`` | ``reflect`` | ``replicate`` | ``constant``.
-        pad: pad width as a fraction of max(H, W) (``smooth`` and ``reflect``).
-        fade: ``smooth`` fade-out width as a fraction of max(H, W) (at most `pad`).
+        fill: ``extend`` | ``smooth`` | ``reflect`` | ``replicate`` | ``constant``.
+        pad: pad width as a fraction of max(H, W) (``extend``, ``smooth`` and ``reflect``).
+        fade: ``extend`` / ``smooth`` fade-out width as a fraction of max(H, W) (at most `pad`).
         fill_value: BGR colour for ``constant``.
         black_borders: treat near-black regions touching the border (`black_border_mask`) as
             outside the photo and fill them smoothly first (`fill_masked`).
         black_threshold: the near-black level for that.
         kernel: ``auto`` = facesynth's C passes where built for the black-border mask and the
-            1/8 copies (bit-identical) and the ``smooth`` pad (BGRA for the fused kernel; within
+            1/8 copies (bit-identical) and the ``extend`` / ``smooth`` pad (BGRA for the fused kernel; within
             one grey level of OpenCV's); ``opencv`` = numpy/OpenCV (``render.kernel: opencv``).
     """
     if fill not in FILLS:
@@ -267,7 +275,7 @@ def prepare_source(image: np.ndarray, interpolation: str = "cubic", fill: str = 
         if mask is not None:
             image, small = fill_masked(image, mask, return_small=True, kernel=kernel)
     # the C pad writes BGRA from the BGRA photo: what the fused cubic kernel samples
-    native_pad = native.use(kernel, "prep") and fill == "smooth" and interpolation == "cubic"
+    native_pad = native.use(kernel, "prep") and fill in PADDED_FILLS and interpolation == "cubic"
     build = functools.partial(_pad_source, fill, pad, fade, fill_value, small, native_pad)
     return Source(image, build, interpolation, fill)
 
@@ -280,10 +288,10 @@ def _pad_image(image: np.ndarray, fill: str, pad: float, fade: float, fill_value
                small: np.ndarray | None = None, photo4: np.ndarray | None = None) -> tuple[np.ndarray, int, int, tuple]:
     """(uint8 padded image, pad px, cv2 border mode, border colour).
     `small`: the image shrunk by SHRINK when already at hand (`fill_masked`).
-    `photo4`: the photo as uint8 BGRA (H, W, 4): build the ``smooth`` padded copy with the C
+    `photo4`: the photo as uint8 BGRA (H, W, 4): build the ``extend`` / ``smooth`` padded copy with the C
     pass, as BGRA (the fused kernel's input)."""
     h, w = image.shape[:2]
-    p = max(2, int(math.ceil(pad * max(h, w)))) if fill in ("smooth", "reflect") else 2
+    p = max(2, int(math.ceil(pad * max(h, w)))) if fill in PADDED_FILLS + ("reflect",) else 2
     if fill == "constant":
         value = tuple(float(v) for v in fill_value)
         img = cv2.copyMakeBorder(image, p, p, p, p, cv2.BORDER_CONSTANT, value=value)
@@ -293,18 +301,21 @@ def _pad_image(image: np.ndarray, fill: str, pad: float, fade: float, fill_value
         return img, p, cv2.BORDER_REPLICATE, (0.0, 0.0, 0.0)
     if fill == "reflect":
         return cv2.copyMakeBorder(image, p, p, p, p, cv2.BORDER_REFLECT_101), p, cv2.BORDER_REFLECT_101, (0.0, 0.0, 0.0)
-    # smooth: a blurred 1/8 copy of the mirrored photo (cheap; a blurred colour field is smooth
-    # anyway) scaled up around the photo, and the sharp mirror fading into it over a band of f px
+    # extend / smooth: the far field from a 1/8 copy (cheap; a blurred colour field is smooth
+    # anyway) scaled up around the photo, and the photo's border (carried out or mirrored) fading
+    # into it over a band of f px
     H, W = h + 2 * p, w + 2 * p
     k = SHRINK
     if small is None:
         small = _shrink(image, k, "auto" if photo4 is not None else "opencv")
     sp = max(1, int(round(p / k)))
-    small = cv2.copyMakeBorder(small, sp, sp, sp, sp, cv2.BORDER_REFLECT_101)
-    small = cv2.GaussianBlur(small, (0, 0), sigmaX=1.5)
+    small = _extend_far(small, sp) if fill == "extend" else cv2.copyMakeBorder(small, sp, sp, sp, sp, cv2.BORDER_REFLECT_101)
+    small = cv2.GaussianBlur(small, (0, 0), sigmaX=FAR_SIGMA)
     f = min(p, max(1, int(round(fade * max(h, w)))))
+    mirror = fill == "smooth"
     if photo4 is not None:
-        return native.smooth_pad(photo4, small, p, f), p, cv2.BORDER_REPLICATE, (0.0, 0.0, 0.0)
+        loop = None if mirror else _smoothed_loop(photo4, f)
+        return native.smooth_pad(photo4, loop, small, p, f, mirror, _raw_band(f)), p, cv2.BORDER_REPLICATE, (0.0, 0.0, 0.0)
     out = np.empty((H, W, 3), np.uint8)
     out[p:p + h, p:p + w] = image
     # the far field only where it shows (the four sides of the photo): the same samples as one
@@ -316,23 +327,118 @@ def _pad_image(image: np.ndarray, fill: str, pad: float, fade: float, fill_value
                                            borderMode=cv2.BORDER_REPLICATE)
     wa, wb = _fade_weights(h, w, f)
     o = p - f  # the band's origin in the padded frame
-    for ys, xs, mirror in _mirror_band(image, f):
+    if mirror:
+        bands = _border_band(image, f, cv2.BORDER_REFLECT_101)
+    else:  # the raw border giving way to the smoothed one over the first third of the band
+        wr, ws = _fade_weights(h, w, _raw_band(f), f)
+        ring = image.copy()
+        loop = _smoothed_loop(image, f)
+        if loop is not None:
+            _set_loop(ring, loop)
+        bands = [(ys, xs, cv2.blendLinear(np.float32(e), np.float32(r), wr[ys, xs], ws[ys, xs]))
+                 for (ys, xs, e), (_, _, r) in zip(_border_band(image, f, cv2.BORDER_REPLICATE),
+                                                   _border_band(ring, f, cv2.BORDER_REPLICATE))]
+    for ys, xs, edge in bands:
         # blend in float: OpenCV's float blend is 3x faster than its uint8 one
         dst = (slice(ys.start + o, ys.stop + o), slice(xs.start + o, xs.stop + o))
-        out[dst] = cv2.convertScaleAbs(cv2.blendLinear(np.float32(mirror), np.float32(out[dst]), wa[ys, xs], wb[ys, xs]))
+        out[dst] = cv2.convertScaleAbs(cv2.blendLinear(np.float32(edge), np.float32(out[dst]), wa[ys, xs], wb[ys, xs]))
     return out, p, cv2.BORDER_REPLICATE, (0.0, 0.0, 0.0)
 
 
-def _mirror_band(image: np.ndarray, f: int):
-    """The band of `f` px around the photo of its mirror image across the border (OpenCV
-    reflect-101) as four strips: (rows, cols) in the (h + 2f, w + 2f) frame of the photo with
-    the band, and the strip; top and bottom include the corners."""
+RAW_BAND = 1 / 3  # extend: share of the fade band over which the raw border gives way to the smoothed one
+RING_SIGMA = 0.5  # extend: sigma of that smoothing along the border, per px of the fade band
+
+
+def _raw_band(f: int) -> int:
+    return max(1, int(RAW_BAND * f))
+
+
+def _smoothed_loop(image: np.ndarray, f: int) -> np.ndarray | None:
+    """(2 (h + w) - 4, c) uint8: the photo's outermost pixels as one closed loop (top row left to
+    right, right column down, bottom row right to left, left column up), smoothed along it
+    (Gaussian, sigma f / 2 px, around the corners): what the ``extend`` band carries out beyond
+    its first px, so a thin feature cut by the frame (a nose tip, a strand of hair) is not drawn
+    out as a stripe. None for photos thinner than 2 px (the raw border alone)."""
+    if min(image.shape[:2]) < 2:
+        return None
+    loop = np.concatenate([image[0], image[1:, -1], image[-1, -2::-1], image[-2:0:-1, 0]])
+    return _blur_loop(loop, max(1.0, RING_SIGMA * f))
+
+
+def _set_loop(image: np.ndarray, loop: np.ndarray) -> None:
+    """Write a `_smoothed_loop` back onto `image`'s outermost pixels."""
     h, w = image.shape[:2]
-    r = cv2.BORDER_REFLECT_101
-    if min(h, w) <= f + 1:  # a band wider than the photo: mirror it whole
+    image[0] = loop[:w]
+    image[1:, -1] = loop[w:w + h - 1]
+    image[-1, -2::-1] = loop[w + h - 1:2 * w + h - 2]
+    image[-2:0:-1, 0] = loop[2 * w + h - 2:]
+
+
+def _blur_loop(loop: np.ndarray, sigma: float) -> np.ndarray:
+    """(n, c) values on a closed loop, smoothed along it: two box filters of the width whose
+    triangle kernel has standard deviation `sigma` samples (O(n) whatever `sigma`)."""
+    n = len(loop)
+    k = min(2 * int(round(math.sqrt(6.0 * sigma * sigma + 1.0) / 2.0)) + 1, 2 * n - 1)  # odd
+    r = k  # two passes of half-width k // 2 each reach k - 1 samples round the loop
+    wrapped = (np.concatenate([loop[n - r:], loop, loop[:r]]) if r <= n else loop[np.arange(-r, n + r) % n])[None]
+    once = cv2.blur(wrapped, (k, 1), borderType=cv2.BORDER_REPLICATE)
+    return cv2.blur(once, (k, 1), borderType=cv2.BORDER_REPLICATE)[0, r:r + n]
+
+
+def _extend_far(small: np.ndarray, sp: int) -> np.ndarray:
+    """uint8 `small` (h, w, 3) padded by `sp` px on each side, nothing mirrored: each side's
+    border line carried outward, smoothed along the border with a Gaussian whose sigma grows
+    with the distance (`_spread`), first left and right, then top and bottom over the full
+    width (so the corners extend the side strips). A point outside thus takes the colour of
+    the border nearest it, averaged over a stretch of the border that grows with its distance:
+    the background beside a cut face stays background, and a cut feature fades into it."""
+    lr = _spread(np.stack([small[:, 0], small[:, -1]]), sp)  # (sp, 2, h, 3): distance j + 1 at j
+    mid = np.concatenate([lr[::-1, 0].transpose(1, 0, 2), np.float32(small), lr[:, 1].transpose(1, 0, 2)], axis=1)
+    tb = _spread(np.stack([mid[0], mid[-1]]), sp)
+    out = np.concatenate([tb[::-1, 0], mid, tb[:, 1]], axis=0)
+    return cv2.convertScaleAbs(out)  # rounded, saturated
+
+
+# extend: sigma of the far field's along-border smoothing per px of distance outside the photo
+# (small-copy px). Chosen on the quality bench: streaks perpendicular to the border (less
+# smoothing) cost HOG detections in front of a turned face; 4 finds more than the mirror did.
+SPREAD = 4.0
+
+
+def _spread(lines: np.ndarray, sp: int) -> np.ndarray:
+    """float32 (sp, k, n, 3): the k (n, 3) border `lines` smoothed along themselves, at distance
+    j + 1 from the border (index j) with sigma about SPREAD (j + 1) px: interpolated between
+    copies smoothed with sigmas SPREAD 2^i (log-linearly in the distance; a few blurs whatever
+    `sp`)."""
+    n = lines.shape[1]
+    rows = np.float32(lines)
+    lo, hi, t = _spread_taps(sp)
+    lev = np.stack([cv2.GaussianBlur(rows, (2 * min(int(3 * SPREAD * 2 ** i), n - 1) + 1, 1), sigmaX=SPREAD * 2 ** i,
+                                     sigmaY=0, borderType=cv2.BORDER_REPLICATE) for i in range(int(hi[-1]) + 1)])
+    return lev[lo] * (1 - t) + lev[hi] * t
+
+
+@functools.lru_cache(maxsize=16)
+def _spread_taps(sp: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per distance j + 1 (j < sp): the two smoothing levels of `_spread` around it and the
+    weight of the upper one, float32 (sp, 1, 1, 1)."""
+    u = np.log2(np.arange(1, sp + 1, dtype=np.float32))
+    lo = np.floor(u).astype(int)
+    hi = np.minimum(lo + 1, max(0, math.ceil(u[-1])))
+    t = np.where(hi > lo, u - lo, 0).astype(np.float32).reshape(-1, 1, 1, 1)
+    return lo, hi, t
+
+
+def _border_band(image: np.ndarray, f: int, r: int):
+    """The band of `f` px around the photo of its extension across the border by the cv2 border
+    mode `r` (reflect-101: the mirror; replicate: the border pixels carried out) as four strips:
+    (rows, cols) in the (h + 2f, w + 2f) frame of the photo with the band, and the strip; top
+    and bottom include the corners."""
+    h, w = image.shape[:2]
+    if min(h, w) <= f + 1:  # a band wider than the photo: extend it whole
         m = cv2.copyMakeBorder(image, f, f, f, f, r)
         strips = [m[:f], m[h + f:], m[f:h + f, :f], m[f:h + f, w + f:]]
-    else:  # mirror only the photo's edges
+    else:  # extend only the photo's edges
         strips = [cv2.copyMakeBorder(image[:f + 1], f, 0, f, f, r)[:f],
                   cv2.copyMakeBorder(image[h - f - 1:], 0, f, f, f, r)[f + 1:],
                   cv2.copyMakeBorder(image[:, :f + 1], 0, 0, f, 0, r)[:, :f],

@@ -19,7 +19,7 @@ from .symmetry import soft_symmetry_inplace
 
 INTERPOLATIONS = {"cubic": cv2.INTER_CUBIC, "linear": cv2.INTER_LINEAR}
 # fills whose beyond-the-pad border is a clamp (what the fused kernel does)
-_KERNEL_FILLS = ("smooth", "replicate", "constant")
+_KERNEL_FILLS = ("extend", "smooth", "replicate", "constant")
 
 
 def project_table(warp: Warp, M: np.ndarray) -> np.ndarray:

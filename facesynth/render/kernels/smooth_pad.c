@@ -1,5 +1,5 @@
-/* Input preparation, part 2 (facesynth.render.source), plain C (any CPU): the ``smooth``
- * out-of-image fill written straight as the BGRA padded copy the fused sampler reads, and the
+/* Input preparation, part 2 (facesynth.render.source), plain C (any CPU): the ``extend`` and
+ * ``smooth`` out-of-image fills written straight as the BGRA padded copy the fused sampler reads, and the
  * 1/8 block means (cv2.INTER_AREA for an integer factor) that fill and the black-border fill
  * start from.
  */
@@ -44,16 +44,51 @@ static inline void linear_taps(int i, int n, int m, int *lo, int *hi, float *t)
     *hi = a + 1 < 0 ? 0 : (a + 1 >= m ? m - 1 : a + 1);
 }
 
-static int smooth_pad_c(const uint8_t *photo, int h, int w, const uint8_t *far, int fh, int fw, int p, int f,
-                        uint8_t *out)
+/* OpenCV's borderInterpolate for BORDER_REPLICATE */
+static inline int clamp_index(int i, int n)
+{
+    return i < 0 ? 0 : (i >= n ? n - 1 : i);
+}
+
+/* the band's source index: the mirror (smooth) or the border pixel carried out (extend) */
+static inline int band_index(int i, int n, int mirror)
+{
+    return mirror ? reflect101(i, n) : clamp_index(i, n);
+}
+
+/* the index in the border loop (clockwise from the top-left corner, 2 (h + w) - 4 pixels) of the
+ * border pixel (yc, xc) */
+static inline Py_ssize_t loop_index(int yc, int xc, int h, int w)
+{
+    if (yc == 0)
+        return xc;
+    if (xc == w - 1)
+        return (Py_ssize_t)(w - 1) + yc;
+    if (yc == h - 1)
+        return (Py_ssize_t)(w - 1) + (h - 1) + (w - 1 - xc);
+    return 2 * (Py_ssize_t)(w - 1) + (h - 1) + (h - 1 - yc);
+}
+
+/* smoothstep from 1 at 0 to 0 at `end` (> 0) */
+static inline float fall(float d, float end)
+{
+    float a = 1.0f - d / end;
+    a = a < 0.0f ? 0.0f : (a > 1.0f ? 1.0f : a);
+    return a * a * (3.0f - 2.0f * a);
+}
+
+static int smooth_pad_c(const uint8_t *photo, const uint8_t *loop, int h, int w, const uint8_t *far, int fh, int fw,
+                        int p, int f, int mirror, int raw, uint8_t *out)
 {
     const int H = h + 2 * p, W = w + 2 * p, nf = (f + 1) * (f + 1);
+    /* extend: the raw border gives way to the smoothed one (`loop`) over the first `raw` px */
+    const float raw_end = (float)(raw > 1 ? raw : 1);
     /* scratch: `far` as float pixels and scaled to out's width (fh rows of W pixels); the
      * column taps; the fade's weights by (dy, dx) px outside the photo; the band's mirror
      * columns */
     px4 *rows = PyMem_RawMalloc(sizeof(px4) * ((size_t)fh * W + (size_t)fh * fw));
     int *cols = PyMem_RawMalloc(sizeof(int) * (3 * (size_t)W));
-    float *ct = PyMem_RawMalloc(sizeof(float) * ((size_t)W + 3 * (size_t)nf));
+    float *ct = PyMem_RawMalloc(sizeof(float) * ((size_t)W + 4 * (size_t)nf));
     if (rows == NULL || cols == NULL || ct == NULL) {
         PyMem_RawFree(rows);
         PyMem_RawFree(cols);
@@ -62,13 +97,13 @@ static int smooth_pad_c(const uint8_t *photo, int h, int w, const uint8_t *far, 
     }
     px4 *farf = rows + (Py_ssize_t)fh * W;
     int *mcol = cols + 2 * W;
-    float *fade = ct + W, *wm = fade + nf, *wf = wm + nf;
+    float *fade = ct + W, *wm = fade + nf, *wf = wm + nf, *wr = wf + nf;
     for (int dy = 0; dy <= f; dy++)
         for (int dx = 0; dx <= f; dx++) {
             const int i = dy * (f + 1) + dx;
-            float a = 1.0f - hypotf((float)dx, (float)dy) / (float)(f > 1 ? f : 1);
-            a = a < 0.0f ? 0.0f : (a > 1.0f ? 1.0f : a);
-            a = a * a * (3.0f - 2.0f * a);
+            const float d = hypotf((float)dx, (float)dy);
+            const float a = fall(d, (float)(f > 1 ? f : 1));
+            wr[i] = mirror || loop == NULL ? 1.0f : fall(d, raw_end);
             /* the blend (m a + q b) / (a + b + 1e-5) of cv2.blendLinear, as two products */
             const float b = 1.0f - a, den = a + b + 1e-5f;
             fade[i] = a;
@@ -77,7 +112,7 @@ static int smooth_pad_c(const uint8_t *photo, int h, int w, const uint8_t *far, 
         }
     for (int X = 0; X < W; X++) {
         linear_taps(X, W, fw, cols + 2 * X, cols + 2 * X + 1, ct + X);
-        mcol[X] = reflect101(X - p, w);
+        mcol[X] = band_index(X - p, w, mirror);
     }
     for (Py_ssize_t i = 0; i < (Py_ssize_t)fh * fw; i++)
         farf[i] = px_load3(far + 3 * i);
@@ -105,8 +140,10 @@ static int smooth_pad_c(const uint8_t *photo, int h, int w, const uint8_t *far, 
         const int dy = y < 0 ? -y : (y > h - 1 ? y - (h - 1) : 0);
         if (dy > f)
             continue;
-        const uint8_t *mrow = photo + (Py_ssize_t)reflect101(y, h) * w * 4;
-        const float *am = wm + dy * (f + 1), *af = wf + dy * (f + 1), *aa = fade + dy * (f + 1);
+        const int yc = band_index(y, h, mirror);
+        const uint8_t *mrow = photo + (Py_ssize_t)yc * w * 4;
+        const float *am = wm + dy * (f + 1), *af = wf + dy * (f + 1), *aa = fade + dy * (f + 1),
+                    *ar = wr + dy * (f + 1);
         for (int X = p - f; X < p + w + f; X++) {
             const int x = X - p;
             if (dy == 0 && x == 0) { /* inside the photo */
@@ -117,7 +154,15 @@ static int smooth_pad_c(const uint8_t *photo, int h, int w, const uint8_t *far, 
             if (!(aa[dx] > 0.0f))
                 continue; /* the far field alone */
             uint8_t *q = o + 4 * X;
-            px_store(q, px_mix(px_load4(mrow + 4 * (Py_ssize_t)mcol[X]), am[dx], px_load4(q), af[dx]));
+            px4 e;
+            if (ar[dx] >= 1.0f) /* smooth: the mirror */
+                e = px_load4(mrow + 4 * (Py_ssize_t)mcol[X]);
+            else { /* extend: the border pixel giving way to the smoothed border */
+                e = px_load4(loop + 4 * loop_index(yc, mcol[X], h, w));
+                if (ar[dx] > 0.0f)
+                    e = px_lerp(e, px_load4(mrow + 4 * (Py_ssize_t)mcol[X]), ar[dx]);
+            }
+            px_store(q, px_mix(e, am[dx], px_load4(q), af[dx]));
         }
     }
     PyMem_RawFree(rows);
@@ -127,28 +172,32 @@ static int smooth_pad_c(const uint8_t *photo, int h, int w, const uint8_t *far, 
 }
 
 const char smooth_pad_doc[] = PyDoc_STR(
-"smooth_pad(photo, h, w, far, fh, fw, p, f, out) -> None\n\n"
-"The ``smooth`` out-of-image fill of facesynth.render.source in one pass: out (uint8 (h + 2p, w + 2p, 4),\n"
-"BGRA) is the BGRA photo (h, w, 4) at (p, p), its reflect-101 mirror fading over the f px around it\n"
-"into `far` (uint8 (fh, fw, 3) BGR, the blurred small copy) scaled bilinearly to out's size, and\n"
-"that scaled copy beyond.");
+"smooth_pad(photo, loop, h, w, far, fh, fw, p, f, mirror, raw, out) -> None\n\n"
+"The ``extend`` / ``smooth`` out-of-image fill of facesynth.render.source in one pass: out (uint8\n"
+"(h + 2p, w + 2p, 4), BGRA) is the BGRA photo (h, w, 4) at (p, p), its reflect-101 mirror (mirror 1)\n"
+"or its border pixels carried out (mirror 0; giving way over the first `raw` px to those of `loop`,\n"
+"uint8 (2 (h + w) - 4, 4): the border smoothed along it, clockwise from the top-left corner, or empty:\n"
+"the raw border alone) fading over the f px around it into `far` (uint8 (fh, fw, 3) BGR, the blurred small copy) scaled bilinearly to\n"
+"out's size, and that scaled copy beyond.");
 
 PyObject *smooth_pad(PyObject *self, PyObject *args)
 {
-    Py_buffer photo, far, out;
-    int h, w, fh, fw, p, f;
-    if (!PyArg_ParseTuple(args, "y*iiy*iiiiw*", &photo, &h, &w, &far, &fh, &fw, &p, &f, &out))
+    Py_buffer photo, loop, far, out;
+    int h, w, fh, fw, p, f, mirror, raw;
+    if (!PyArg_ParseTuple(args, "y*y*iiy*iiiiiiw*", &photo, &loop, &h, &w, &far, &fh, &fw, &p, &f, &mirror, &raw, &out))
         return NULL;
     PyObject *result = NULL;
     if (h < 1 || w < 1 || fh < 1 || fw < 1 || p < 0 || f < 1 || f > p ||
-        photo.len != (Py_ssize_t)h * w * 4 || far.len != (Py_ssize_t)fh * fw * 3 ||
+        photo.len != (Py_ssize_t)h * w * 4 || (!mirror && loop.len != 0 && (h < 2 || w < 2 ||
+        loop.len != (2 * ((Py_ssize_t)h + w) - 4) * 4)) || far.len != (Py_ssize_t)fh * fw * 3 ||
         out.len != (Py_ssize_t)(h + 2 * p) * (w + 2 * p) * 4) {
         PyErr_SetString(PyExc_ValueError, "facesynth.render._kernels.smooth_pad: buffer sizes do not match");
         goto done;
     }
     int r;
     Py_BEGIN_ALLOW_THREADS
-    r = smooth_pad_c(photo.buf, h, w, far.buf, fh, fw, p, f, out.buf);
+    r = smooth_pad_c(photo.buf, mirror || loop.len == 0 ? NULL : loop.buf, h, w, far.buf, fh, fw, p, f, mirror, raw,
+                     out.buf);
     Py_END_ALLOW_THREADS
     if (r < 0)
         PyErr_NoMemory();
@@ -158,6 +207,7 @@ PyObject *smooth_pad(PyObject *self, PyObject *args)
     }
 done:
     PyBuffer_Release(&photo);
+    PyBuffer_Release(&loop);
     PyBuffer_Release(&far);
     PyBuffer_Release(&out);
     return result;
