@@ -35,10 +35,13 @@ render:
   kernel: auto             # auto = facesynth's C kernels where built (fused cubic sampling, pose refinement,
                            # soft symmetry, input preparation; see docs/benchmarks.md); opencv = numpy and
                            # OpenCV for all four (the same views to within one grey level)
-  fill: smooth             # points projecting outside the photo: smooth (mirror fading into a blurred copy:
-                           # no holes, no streaks), reflect, replicate (streaks, the paper's code), constant
-  fill_pad: 0.25           # smooth/reflect: pad around the photo, fraction of its longer side
-  fill_fade: 0.1           # smooth: distance (same units) over which the mirror fades into the blur
+  fill: extend             # points projecting outside the photo: extend (the photo's border carried outward,
+                           # smoothed along the border more the farther out: nothing mirrored, no holes), smooth
+                           # (mirror fading into a blurred copy: shows a face cut by the frame twice), reflect,
+                           # replicate (streaks, the paper's code), constant
+  fill_pad: 0.25           # extend/smooth/reflect: pad around the photo, fraction of its longer side
+  fill_fade: 0.1           # extend/smooth: distance (same units) over which the border / the mirror fades
+                           # into the far field
   fill_value: [127, 127, 127]  # BGR of the constant fill
   black_borders: true      # near-black regions touching the photo's border (the empty wedges of aligned
                            # datasets such as LFW deep-funneled) count as outside the photo and are filled

@@ -104,7 +104,7 @@ SCHEMA = {
         "kernel": Field("auto", str, "auto = facesynth's C kernels where built: fused cubic sampling (AVX2/FMA or "
                         "AVX-512), pose refinement, soft symmetry, input preparation; opencv = numpy and OpenCV "
                         "for all four (the same views to within one grey level)", choices=KERNELS),
-        "fill": Field("smooth", str, "colour of points that project outside the input image: extend (the "
+        "fill": Field("extend", str, "colour of points that project outside the input image: extend (the "
                       "photo's border carried outward, smoothed along the border more the farther out: nothing "
                       "mirrored, no holes), smooth (mirror fading into a blurred copy; shows a face cut by the "
                       "frame twice), reflect, replicate (streaks, as the paper's code), constant (fill_value)",

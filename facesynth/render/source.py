@@ -5,12 +5,12 @@
 copies the samplers read and, only when a view samples outside the photo, the padded copy for
 the out-of-image fill (``fill``):
 
-- ``extend``: nothing is mirrored. The photo's border is carried outward, smoothed
+- ``extend`` (default): nothing is mirrored. The photo's border is carried outward, smoothed
   along the border more the farther out (on the photo's 1/8 copy, then blurred: the far
   field), with the photo's own border pixels fading into it over ``fade`` of the image size
   (continuous colour at the border). A face, nose or collar that the frame cuts is never shown
   a second time; the background beside it is carried out, and the cut feature fades into it.
-- ``smooth`` (default): the image mirrored across its border (OpenCV reflect-101) fading, over ``fade``,
+- ``smooth``: the image mirrored across its border (OpenCV reflect-101) fading, over ``fade``,
   into a heavily blurred copy of that mirror. No holes and no streaks, but where the frame cuts
   the face or head (tight crops, profiles) the mirror shows it twice (a second nose beside a
   profile's, a mirrored chin or collar below the chin).
@@ -59,7 +59,7 @@ class Source:
     `build_padded(source)` returns (uint8 padded copy, BGR or BGRA; pad; border; colour).
     """
 
-    def __init__(self, photo: np.ndarray, build_padded, interpolation: str = "cubic", fill: str = "smooth"):
+    def __init__(self, photo: np.ndarray, build_padded, interpolation: str = "cubic", fill: str = "extend"):
         self.photo = photo
         self.height, self.width = photo.shape[:2]
         self.interpolation = interpolation
@@ -248,7 +248,7 @@ def _sampling(img: np.ndarray, interpolation: str) -> np.ndarray:
     return img.astype(np.float32) if interpolation == "cubic" else img
 
 
-def prepare_source(image: np.ndarray, interpolation: str = "cubic", fill: str = "smooth",
+def prepare_source(image: np.ndarray, interpolation: str = "cubic", fill: str = "extend",
                    pad: float = 0.25, fade: float = 0.1, fill_value=(0, 0, 0),
                    black_borders: bool = True, black_threshold: int = 10, kernel: str = "auto") -> Source:
     """Prepare an input image for sampling with the out-of-image `fill` strategy (module docs).
