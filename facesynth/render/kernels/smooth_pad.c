@@ -86,8 +86,9 @@ static int smooth_pad_c(const uint8_t *photo, const uint8_t *loop, int h, int w,
     /* scratch: `far` as float pixels and scaled to out's width (fh rows of W pixels); the
      * column taps; the fade's weights by (dy, dx) px outside the photo; the band's mirror
      * columns */
-    px4 *rows = PyMem_RawMalloc(sizeof(px4) * ((size_t)fh * W + (size_t)fh * fw));
-    int *cols = PyMem_RawMalloc(sizeof(int) * (3 * (size_t)W));
+    const Py_ssize_t nloop = loop != NULL ? 2 * ((Py_ssize_t)h + w) - 4 : 0;
+    px4 *rows = PyMem_RawMalloc(sizeof(px4) * ((size_t)fh * W + (size_t)fh * fw + (size_t)nloop));
+    int *cols = PyMem_RawMalloc(sizeof(int) * (5 * (size_t)W));
     float *ct = PyMem_RawMalloc(sizeof(float) * ((size_t)W + 4 * (size_t)nf));
     if (rows == NULL || cols == NULL || ct == NULL) {
         PyMem_RawFree(rows);
@@ -95,8 +96,8 @@ static int smooth_pad_c(const uint8_t *photo, const uint8_t *loop, int h, int w,
         PyMem_RawFree(ct);
         return -1;
     }
-    px4 *farf = rows + (Py_ssize_t)fh * W;
-    int *mcol = cols + 2 * W;
+    px4 *farf = rows + (Py_ssize_t)fh * W, *loopf = farf + (Py_ssize_t)fh * fw;
+    int *mcol = cols + 2 * W, *ltop = cols + 3 * W, *lbot = cols + 4 * W;
     float *fade = ct + W, *wm = fade + nf, *wf = wm + nf, *wr = wf + nf;
     for (int dy = 0; dy <= f; dy++)
         for (int dx = 0; dx <= f; dx++) {
@@ -113,7 +114,11 @@ static int smooth_pad_c(const uint8_t *photo, const uint8_t *loop, int h, int w,
     for (int X = 0; X < W; X++) {
         linear_taps(X, W, fw, cols + 2 * X, cols + 2 * X + 1, ct + X);
         mcol[X] = band_index(X - p, w, mirror);
+        ltop[X] = (int)loop_index(0, mcol[X], h, w);     /* extend: the loop index of the top and */
+        lbot[X] = (int)loop_index(h - 1, mcol[X], h, w); /* bottom border pixels above / below X */
     }
+    for (Py_ssize_t i = 0; i < nloop; i++)
+        loopf[i] = px_load4(loop + 4 * i);
     for (Py_ssize_t i = 0; i < (Py_ssize_t)fh * fw; i++)
         farf[i] = px_load3(far + 3 * i);
     for (int r = 0; r < fh; r++) {
@@ -144,6 +149,9 @@ static int smooth_pad_c(const uint8_t *photo, const uint8_t *loop, int h, int w,
         const uint8_t *mrow = photo + (Py_ssize_t)yc * w * 4;
         const float *am = wm + dy * (f + 1), *af = wf + dy * (f + 1), *aa = fade + dy * (f + 1),
                     *ar = wr + dy * (f + 1);
+        /* extend: the loop indexes of this row's border pixels (top / bottom rows: per column) */
+        const int *lrow = yc == 0 ? ltop : (yc == h - 1 ? lbot : NULL);
+        const int il = (int)loop_index(yc, 0, h, w), ir = (int)loop_index(yc, w - 1, h, w);
         for (int X = p - f; X < p + w + f; X++) {
             const int x = X - p;
             if (dy == 0 && x == 0) { /* inside the photo */
@@ -158,7 +166,7 @@ static int smooth_pad_c(const uint8_t *photo, const uint8_t *loop, int h, int w,
             if (ar[dx] >= 1.0f) /* smooth: the mirror */
                 e = px_load4(mrow + 4 * (Py_ssize_t)mcol[X]);
             else { /* extend: the border pixel giving way to the smoothed border */
-                e = px_load4(loop + 4 * loop_index(yc, mcol[X], h, w));
+                e = loopf[lrow != NULL ? lrow[X] : (x < 0 ? il : ir)];
                 if (ar[dx] > 0.0f)
                     e = px_lerp(e, px_load4(mrow + 4 * (Py_ssize_t)mcol[X]), ar[dx]);
             }
