@@ -23,7 +23,7 @@ one random shape of ten per view):
 (f) --run (repeatable): several configurations on the same photos, each compared with the
     first photo by photo; --save / --against: the same across versions of the code; --offset:
     other photos of the same spread.
-(g) per yaw, the share of the view whose 3D point lies outside the photo's frame (the blurred
+(g) per yaw, the share of the view whose 3D point lies outside the photo's frame (the
     out-of-image fill); --cnn N: dlib's CNN face detector (finds profiles HOG does not) on the
     views of N photos beside HOG; --umist: both detectors on the real UMIST pose sweeps (what a
     detection rate at a yaw means for real faces).
@@ -168,7 +168,7 @@ def load_photos(lfw: Path, n: int, dl: Dlib, offset: int = 0) -> list[dict]:
 
 def outside_share(table, cam, shape) -> float:
     """Share of a view's pixels whose 3D point the photo's camera projects outside the photo's
-    frame: what the out-of-image fill (a blurred mirror) paints."""
+    frame: what the out-of-image fill (`render.fill`) paints."""
     w = next(iter(table.warps.values()))  # the one context the bench renders
     U = (w.U[w.hole == 0] if w.hole is not None else w.U.reshape(-1, 3)).astype(np.float64)
     q = U @ cam.P[:, :3].T + cam.P[:, 3]
