@@ -104,11 +104,9 @@ SCHEMA = {
         "kernel": Field("auto", str, "auto = facesynth's C kernels where built: fused cubic sampling (AVX2/FMA or "
                         "AVX-512), pose refinement, soft symmetry, input preparation; opencv = numpy and OpenCV "
                         "for all four (the same views to within one grey level)", choices=KERNELS),
-        "fill": Field("extend", str, "colour of points that project outside the input image: extend (the "
-                      "photo's border carried outward, smoothed along the border more the farther out: nothing "
-                      "mirrored, no holes), smooth (mirror fading into a blurred copy; shows a face cut by the "
-                      "frame twice), reflect, replicate (streaks, as the paper's code), constant (fill_value)",
-                      choices=FILLS),
+        "fill": Field("extend", str, "points outside the input image: extend (its border carried out, smoothed "
+                      "along the border more the farther out; nothing mirrored), smooth (mirror fading into a blur: "
+                      "shows what the frame cuts twice), reflect, replicate (streaks), constant", choices=FILLS),
         "fill_pad": Field(0.25, float, "extend/smooth/reflect: pad width around the input, fraction of its longer "
                           "side", check=lambda v: None if 0 <= v <= 2 else "expected 0..2"),
         "fill_fade": Field(0.1, float, "extend/smooth: distance (fraction of the longer side) over which the "
