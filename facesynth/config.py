@@ -52,6 +52,12 @@ class Field:
     check: Callable[[Any], str | None] | None = None
 
 
+def within(lo: float, hi: float, unit: str = "") -> Callable[[Any], str | None]:
+    """A Field check for lo <= value <= hi, saying ``expected lo..hi [unit]`` otherwise."""
+    text = f"expected {lo:g}..{hi:g}" + (f" {unit}" if unit else "")
+    return lambda v: None if lo <= v <= hi else text
+
+
 def _type_name(t: type | tuple[type, ...]) -> str:
     ts = t if isinstance(t, tuple) else (t,)
     names = {int: "integer", float: "number", str: "string", bool: "true/false", list: "list", dict: "mapping"}

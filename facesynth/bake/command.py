@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 
 from .. import __version__
-from ..config import Field, config_hash
+from ..config import Field, config_hash, within
 from ..errors import ConfigError
 from ..tables import LookupTable, table_name
 from .head import HAIR
@@ -85,12 +85,12 @@ SCHEMA = {
     },
     "bake": {
         "shapes": Field(10, int, "number of generic SFM shapes: the mean + shapes-1 deterministic samples",
-                        check=lambda v: None if 1 <= v <= 200 else "expected 1..200"),
+                        check=within(1, 200)),
         "spread": Field(0.5, float, "spread of the sampled shapes, in standard deviations of each PCA component "
                         "(measured default: closer identity than 1.0 at every yaw, see docs/benchmarks.md)",
-                        check=lambda v: None if 0 <= v <= 3 else "expected 0..3"),
+                        check=within(0, 3)),
         "components": Field(10, int, "PCA components varied when sampling shapes (the SFM has 63)",
-                            check=lambda v: None if 1 <= v <= 63 else "expected 1..63"),
+                            check=within(1, 63)),
         "seed": Field(0, int, "random seed of the shape samples (same seed = same shapes everywhere)"),
         "context": Field("head+background", str, "'head+background': face stitched into a generic head, a back "
                          "plane through the head (and a side plane on views turned 60 deg or more); 'face': the "
@@ -101,15 +101,15 @@ SCHEMA = {
         "head_side": Field(1.0, float, "weight (0..1) of the frontal view's band between the head's outline and "
                            "the face, spread evenly over the side of the head behind a turned face (0: the true "
                            "points, which a frontal photo sees edge-on: a horizontal smear of hair and skull)",
-                           check=lambda v: None if 0 <= v <= 1 else "expected 0..1"),
+                           check=within(0, 1)),
         "head_side_from": Field(60.0, float, "views turned at least this far (degrees) get bake.head_side (measured: "
                                 "more faces found at 75 deg, about 1 % fewer at 40-55; see docs/benchmarks.md)",
-                                check=lambda v: None if 0 <= v <= 90 else "expected 0..90"),
+                                check=within(0, 90)),
         "hair": Field(HAIR, float, "mm of hair volume the generic head adds around the skull, so that the "
                       "photo's hair lands on the head (0: a bald skull)",
-                      check=lambda v: None if 0 <= v <= 40 else "expected 0..40 mm"),
+                      check=within(0, 40, "mm")),
         "belt": Field(20.0, float, "radius r (mm) of the soft blending belt between face and head (paper: 2 cm)",
-                      check=lambda v: None if 1 <= v <= 60 else "expected 1..60 mm"),
+                      check=within(1, 60, "mm")),
         "size": Field([224, 224], list, "output image size [height, width] in pixels", check=_check_size),
         "focal": Field(750.0, float, "target focal length in pixels",
                        check=lambda v: None if v > 0 else "must be positive"),

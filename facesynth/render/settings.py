@@ -4,7 +4,7 @@ type, check and help are written; configs/render.yaml, ``--help`` and the README
 
 from __future__ import annotations
 
-from ..config import Field, settings_class
+from ..config import Field, settings_class, within
 from ..imageio import IMAGE_SCHEMA
 from ..manifest import MANIFEST_FIELDS
 from .camera import DEFAULT_FOCAL, DEFAULT_MAX_ERROR
@@ -81,7 +81,7 @@ SCHEMA = {
         "out": Field(None, str, "output folder (images or tar shards, index-XXXXX.csv, preview.png, shards/)",
                      required=True),
         "preview": Field(0, int, "write preview.png: a contact sheet (input | aligned | each view) of the first "
-                         "N rendered items", check=lambda v: None if 0 <= v <= 200 else "expected 0..200"),
+                         "N rendered items", check=within(0, 200)),
     },
     **IMAGE_SCHEMA,
     "render": {
@@ -108,7 +108,7 @@ SCHEMA = {
                       "along the border more the farther out; nothing mirrored), smooth (mirror fading into a blur: "
                       "shows what the frame cuts twice), reflect, replicate (streaks), constant", choices=FILLS),
         "fill_pad": Field(0.25, float, "extend/smooth/reflect: pad width around the input, fraction of its longer "
-                          "side", check=lambda v: None if 0 <= v <= 2 else "expected 0..2"),
+                          "side", check=within(0, 2)),
         "fill_fade": Field(0.1, float, "extend/smooth: distance (fraction of the longer side) over which the "
                            "border (extend) or the mirror (smooth) fades into the far field",
                            check=lambda v: None if 0 < v <= 2 else "expected (0, 2]"),
@@ -117,7 +117,7 @@ SCHEMA = {
                                "wedges of aligned datasets such as LFW deep-funneled) as outside the photo and "
                                "fill them smoothly from their surroundings"),
         "black_threshold": Field(10, int, "near-black level (all channels <= this) for black_borders",
-                                 check=lambda v: None if 0 <= v <= 64 else "expected 0..64"),
+                                 check=within(0, 64)),
         "symmetry": Field(True, bool, "soft symmetry on frontal targets: self-occluded / foreshortened pixels "
                           "take their mirror's colour (eye regions never)"),
         "symmetry_max_yaw": Field(0.0, float, "soft symmetry for targets with |yaw| <= this (0: frontal only; "
@@ -148,19 +148,19 @@ SCHEMA = {
                             "camera's) also get the frontal view: the half of the face the photo shows, mirrored "
                             "onto the other half (far eye included), e.g. to pool frontalized profiles"),
         "frontalize_min_yaw": Field(40.0, float, "frontalize: smallest input |yaw| (degrees) frontalized",
-                                    check=lambda v: None if 0 <= v <= 90 else "expected 0..90"),
+                                    check=within(0, 90)),
         "frontalize_max_yaw": Field(60.0, float, "frontalize: inputs turned this far (degrees) or more get no "
                                     "frontal view: the photo sees the middle of the face edge-on, and the frontal "
                                     "view shows pale stripes of background down the nose and forehead",
-                                    check=lambda v: None if 0 <= v <= 91 else "expected 0..91"),
+                                    check=within(0, 91)),
         "min_pose_confidence": Field(0.0, float, "fail items as unreliable_landmarks whose landmarks' recorded pose "
                                      "confidence is below this (0..1; 0: render all)",
-                                     check=lambda v: None if 0 <= v <= 1 else "expected 0..1"),
+                                     check=within(0, 1)),
         "max_unseen": Field(0.1, float, "a target view (unless soft symmetry fills it) in which more than this "
                             "share of the landmarks it shows are ones the photo does not show (the landmarks' "
                             "per-point visibility) is rendered as unseen_views says: it would need texture the photo "
                             "does not hold, e.g. a 55-degree view of a full profile (a doubled face); 1: never",
-                            check=lambda v: None if 0 <= v <= 1 else "expected 0..1"),
+                            check=within(0, 1)),
         "unseen_views": Field("face", str, "a target view over max_unseen: render the face alone on `background` "
                               "(face; the head and background planes beside a face turned back towards the camera "
                               "would show the photo's face a second time), or skip it (skip)",
@@ -176,9 +176,9 @@ SCHEMA = {
         "size": Field(None, int, "output side in pixels after crop (null: the tables' size, e.g. 224)",
                       nullable=True, check=_opt_size),
         "crop": Field(1.0, float, "keep this central fraction of each rendered view before resizing",
-                      check=lambda v: None if 0.1 <= v <= 1.0 else "expected 0.1..1"),
+                      check=within(0.1, 1.0)),
         "format": Field("jpg", str, "output image format", choices=("jpg", "png")),
-        "quality": Field(95, int, "JPEG quality", check=lambda v: None if 1 <= v <= 100 else "expected 1..100"),
+        "quality": Field(95, int, "JPEG quality", check=within(1, 100)),
         "writer": Field("files", str, "files: out/<subject>/<key>__<view>.jpg; tar: WebDataset-style tar "
                         "shards out/render-XXXXX.tar", choices=("files", "tar")),
         "fsync": Field(False, bool, "fsync every output file (files writer) / every item (tar); off: atomic "
