@@ -199,6 +199,7 @@ class Renderer:
             by_shape = self.tables[pose]
             chosen = [b for b in best if b in by_shape] if best is not None else \
                 choose_shapes(key, pname, sorted(by_shape), s.shapes, s.seed)
+            hidden = unseen_share(view_landmarks(pose), shown)  # the pose's, whatever the shape
             for shape in chosen:
                 table = by_shape[shape]
                 front = self.frontalizers.get((pose, shape)) if turned else None
@@ -210,7 +211,6 @@ class Renderer:
                     use_sym = sym_params
                 else:
                     use_sym = None
-                hidden = unseen_share(view_landmarks(pose), shown)  # the pose's, whatever the shape
                 context = s.context
                 if use_sym is None and front is None and hidden > s.max_unseen:
                     if s.unseen_views == "skip" or "face" not in table.warps:
