@@ -18,7 +18,7 @@ image:
   max_decode_pixels: 16000000  # decode larger photos at 1/2, 1/4 or 1/8 size (landmarks stay full-size)
 
 render:
-  targets: near_view       # near_view: poses chosen from the input's |yaw| by near_view below;
+  targets: near_view       # near_view: poses chosen from the input's |viewing yaw| by near_view below;
                            # or a list of baked poses: yaws [0, 40, 75] or [[yaw, pitch, roll], ...]
   near_view:               # first rule with |input yaw| < max_yaw wins (the paper's code's choice)
     - {max_yaw: 15.0, yaws: all}              # near-frontal input: every baked pose

@@ -47,6 +47,21 @@ def test_points_pose_reads_the_reference_at_its_pose(yaw):
     assert abs(cam.yaw - yaw) < 1.0 and abs(cam.pitch) < 1.0
 
 
+@pytest.mark.parametrize("yaw, pan", [(40.0, 6.0), (-60.0, -7.0), (20.0, 5.0)])
+def test_points_pose_is_the_pose_an_off_centre_face_is_seen_at(yaw, pan):
+    """dlib's points' pose (`points_pose_or_none`) is the viewing pose, like FaceMesh's and the
+    keypoints' orthographic readings: for a face off the image centre, not R's yaw."""
+    width = 400
+    K = camera.intrinsics(width, width)
+    R0 = camera.rotation_from_angles(yaw, 0.0, 0.0)
+    t0 = np.array([0.0, 0.0, 3.0 * width * 0.55]) - R0 @ np.array(camera.HEAD_CENTER)
+    a = math.radians(pan)
+    Q = np.array([[math.cos(a), 0.0, math.sin(a)], [0.0, 1.0, 0.0], [-math.sin(a), 0.0, math.cos(a)]])
+    pts2d = camera.Camera(K=K, R=Q @ R0, t=Q @ t0).project(P.reference()).astype(np.float32)
+    assert abs(P.points_pose(pts2d, (width, width)).yaw - yaw) > 3.0  # R's yaw: off by about the pan
+    assert abs(P.points_pose_or_none(pts2d, (width, width)).yaw - yaw) < 1.0
+
+
 def test_visibility_hides_the_far_side():
     vis = P.visible_landmarks(75.0)  # shows the subject's right cheek: the left eye (42-47) is hidden
     assert vis[ibug.RIGHT_EYE].all() and not vis[ibug.LEFT_EYE].any() and vis[ibug.JAW].all()

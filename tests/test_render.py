@@ -26,6 +26,8 @@ from facesynth.config import load_config
 from facesynth.imageio import decode_image
 from facesynth.render import camera, native, targets
 from facesynth.runner import RUN_SCHEMA
+from facesynth.manifest import Item
+from facesynth.render.stage import view_records
 
 ROOT = Path(__file__).resolve().parents[1]
 POSES = (0.0, 22.0, 40.0, 55.0, 75.0)
@@ -149,6 +151,33 @@ def test_near_view_choice_next_to_a_rule_bound(scene, tables_dir, yaw, n_views):
     out = r.render(img, lm, "k")
     want = targets.near_view_targets(abs(out.camera.yaw), [p[0] for p in r.poses])
     assert [v.pose[0] for v in out.views if v.pose] == want and len(out.views) == n_views
+
+
+def off_centre_photo(scene, yaw: float, pan: float, size: int = 240):
+    """`photo` taken by the camera turned `pan` degrees in place about its vertical axis (the
+    homography K Ry(pan) K^-1): the face off the image centre, still seen at `yaw`."""
+    img, lm = photo(scene, yaw, size=size)
+    K = camera.intrinsics(size, size)
+    a = np.radians(pan)
+    Q = np.array([[np.cos(a), 0.0, np.sin(a)], [0.0, 1.0, 0.0], [-np.sin(a), 0.0, np.cos(a)]])
+    H = K @ Q @ np.linalg.inv(K)
+    moved = cv2.perspectiveTransform(lm.reshape(-1, 1, 2).astype(np.float64), H).reshape(-1, 2)
+    return cv2.warpPerspective(img, H, (size, size), borderMode=cv2.BORDER_REPLICATE), moved.astype(np.float32)
+
+
+@pytest.mark.parametrize("pan", [-6.0, 6.0])
+def test_near_view_choice_reads_the_viewing_yaw_of_an_off_centre_face(scene, tables_dir, pan):
+    """A face seen at 36 degrees near the image border: R's yaw says ~30 or ~42 (by the side of
+    the pan), the viewing yaw 36, and the views are those of 36 (near_view 15-40: 40/55/75);
+    the index records both yaws."""
+    r = render.Renderer.from_folder(tables_dir)
+    img, lm = off_centre_photo(scene, 36.0, pan)
+    out = r.render(img, lm, "k")
+    seen = r.view_yaw(out.camera)
+    assert abs(seen - 36.0) < 2.0 and abs(abs(out.camera.yaw - seen) - 6.0) < 2.0
+    assert [v.pose[0] for v in out.views if v.pose] == [40.0, 55.0, 75.0]
+    rec = view_records(Item(key="k", path=Path("k.png"), subject="s"), out, "png")[0]
+    assert abs(rec["input_view_yaw"] - seen) < 1e-3 and abs(rec["input_yaw"] - out.camera.yaw) < 1e-3
 
 
 def test_opencv_kernels_render_the_same_views(scene, tables_dir):

@@ -280,7 +280,8 @@ def blend_yaw(mesh_yaw: float, keypoint_yaw: float) -> tuple[float, float]:
 
 
 def points_pose_or_none(points: np.ndarray, image_size: tuple[int, int]) -> Pose | None:
-    """The pose of given 68 points by PnP (`points_pose`), or None when they admit none."""
+    """The pose at which the camera of a PnP of given 68 points (`points_pose`) sees the head
+    (`Camera.viewing_angles`), or None when they admit none."""
     from ..errors import ItemError
 
     if not np.isfinite(points[17:]).all() or min(image_size) <= 0:
@@ -289,7 +290,9 @@ def points_pose_or_none(points: np.ndarray, image_size: tuple[int, int]) -> Pose
         cam = points_pose(points, image_size)
     except ItemError:
         return None
-    return Pose(cam.yaw, cam.pitch, cam.roll, source="points")
+    # as the camera sees the head (off-centre faces: R's yaw plus the off-axis angle), like the
+    # orthographic readings of FaceMesh and the keypoints it is compared with
+    return Pose(*cam.viewing_angles(), source="points")
 
 
 def to_silhouette(points: np.ndarray, which: np.ndarray, side: float) -> np.ndarray:

@@ -24,6 +24,9 @@ from . import native
 _R_FRONT = np.diag([1.0, -1.0, -1.0])
 
 DEFAULT_FOCAL = 3.0  # x max(image width, height): measured on LFW (bench_render_quality.py --focal-sweep)
+# The model point the baked views orbit and centre (`facesynth.bake.views.DEFAULT_CENTER`, mm; a
+# test checks they agree): the head whose viewing direction `viewing_angles` measures.
+HEAD_CENTER = (0.0, 6.0, -22.0)
 # bad_pose_fit bound on the mean reprojection error / inter-ocular distance. LFW View 1 with dlib
 # landmarks: median 0.045, p99 0.10, wide-open mouths (the generic shapes are neutral) up to
 # 0.16; scrambled or inconsistent landmarks ~0.5-1.
@@ -60,6 +63,10 @@ class Camera:
     def center(self) -> np.ndarray:
         """float64 (3,) the camera centre in the model frame (mm)."""
         return -self.R.T @ self.t.reshape(3)
+
+    def viewing_angles(self, center=HEAD_CENTER) -> tuple[float, float, float]:
+        """(yaw, pitch, roll) degrees of the face as this camera sees it (`viewing_angles`)."""
+        return viewing_angles(self.R, self.t, center)
 
     def project(self, points: np.ndarray) -> np.ndarray:
         """float (N, 3) model points (mm) -> float64 (N, 2) pixel coordinates."""
@@ -176,6 +183,25 @@ def _mean_error(X: np.ndarray, x: np.ndarray, K: np.ndarray, rvec: np.ndarray, t
     """Mean reprojection error (pixels) of points X (N, 3) against x (N, 2)."""
     proj = cv2.projectPoints(X.reshape(-1, 1, 3), rvec, tvec.reshape(3, 1), K, None)[0].reshape(-1, 2)
     return float(np.linalg.norm(proj - x.reshape(-1, 2), axis=1).mean())
+
+
+def viewing_angles(R: np.ndarray, t: np.ndarray, center=HEAD_CENTER) -> tuple[float, float, float]:
+    """(yaw, pitch, roll) degrees of the head as a camera (X_cam = R X + t) sees it: the pose
+    angles of R turned so that the optical axis points from the camera centre at the model point
+    `center` (mm). A baked view looks straight at `center`, so its viewing angles are its pose;
+    a photo's face off the image centre is seen atan(x/z) further round than R's yaw says (5-8
+    degrees on UMIST's crops, which put the nose near the border; < 0.3 on 90 % of LFW)."""
+    R = np.asarray(R, np.float64)
+    d = R @ np.asarray(center, np.float64) + np.asarray(t, np.float64).reshape(3)
+    d = d / np.linalg.norm(d)
+    # the smallest rotation taking the direction d to the optical axis z (Rodrigues)
+    axis = np.cross(d, (0.0, 0.0, 1.0))
+    s, c = float(np.linalg.norm(axis)), float(d[2])
+    if s < 1e-12:
+        return pose_angles(R)
+    k = axis / s
+    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return pose_angles((np.eye(3) + s * kx + (1.0 - c) * (kx @ kx)) @ R)
 
 
 def estimate_camera(landmarks2d: np.ndarray, table_or_landmarks3d, K: np.ndarray,

@@ -41,7 +41,7 @@ from ..runner import Result, ShardWriter
 VIEW_ALIGNED = "aligned"
 INDEX_COLUMNS = ("key", "subject", "view", "shape", "target_yaw", "target_pitch", "target_roll",
                  "input_yaw", "input_pitch", "input_roll", "flipped", "reprojection_error", "path",
-                 "landmarks", "visible", "context")
+                 "landmarks", "visible", "context", "input_view_yaw")
 
 TAR_SEP = ".tar:"  # an index path <tar>:<member> names a member of a tar shard
 
@@ -102,7 +102,8 @@ def write_index(path: Path, records: list[dict], fsync: bool = True) -> Path:
                         _fmt(v.get("target_yaw")), _fmt(v.get("target_pitch")), _fmt(v.get("target_roll")),
                         _fmt(v.get("input_yaw")), _fmt(v.get("input_pitch")), _fmt(v.get("input_roll")),
                         int(bool(r.get("flipped"))), _fmt(v.get("reprojection_error")), v.get("path", ""),
-                        v.get("landmarks", ""), v.get("visible", ""), v.get("context") or ""])
+                        v.get("landmarks", ""), v.get("visible", ""), v.get("context") or "",
+                        _fmt(v.get("input_view_yaw"))])
     return atomic_write_text(path, buf.getvalue(), fsync=fsync)
 
 
@@ -317,7 +318,9 @@ class RenderIndex:
         # the photo's own pose, as one figure for every view showing it: the aligned view's row
         # carries the item's main fit (each rendered view's row the fit of its shape)
         own = views.get(VIEW_ALIGNED) or next(iter(views.values()), {})
-        return abs(float(own["input_yaw"])) if own.get("input_yaw") else float("nan")
+        # (its viewing yaw where recorded: how far round the camera sees the face; older indexes: R's)
+        seen = own.get("input_view_yaw") or own.get("input_yaw")
+        return abs(float(seen)) if seen else float("nan")
 
     @property
     def views(self) -> list[str]:
@@ -391,7 +394,7 @@ def read_render_index(folders: str | os.PathLike | Sequence[str | os.PathLike] |
                         raise ConfigError(f"{p}: {e}") from None
                     index.by_key.setdefault(row[kcol], []).append((row[vcol], loc))
                     index.rows.setdefault(row[kcol], {})[row[vcol]] = {
-                        c: row.get(c) or "" for c in ("target_yaw", "input_yaw", "landmarks", "visible")}
+                        c: row.get(c) or "" for c in ("target_yaw", "input_yaw", "input_view_yaw", "landmarks", "visible")}
             index.files.append(str(p))
     for key, rows in index.by_key.items():  # deterministic order, one location per view
         index.by_key[key] = sorted(dict(rows).items())

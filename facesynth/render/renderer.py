@@ -56,6 +56,7 @@ class ItemRender:
     image_size: tuple
     skipped: dict = field(default_factory=dict)  # target view (e.g. yaw55) -> share of its landmarks the photo hides
     face_only: dict = field(default_factory=dict)  # the same, of views rendered face alone (unseen_views: face)
+    view_center: tuple = camera.HEAD_CENTER  # the model point the tables' views look at (`Camera.viewing_angles`)
 
 
 NEAR_VIEW_MARGIN = 6.0  # degrees: see Renderer.render
@@ -70,6 +71,8 @@ class Renderer:
     def __init__(self, tables: list[LookupTable] | list[PreparedTable], settings: RenderSettings = RenderSettings()):
         self.settings = settings
         self.tables: dict[tuple, dict[int, PreparedTable]] = {}
+        # the point the baked views look at: a photo's pose is read as its camera sees that point
+        self.view_center = next((_view_center(t) for t in tables if isinstance(t, LookupTable)), camera.HEAD_CENTER)
         # (pose, shape) -> mirror data of the frontalized views of turned inputs (`frontalize`)
         self.frontalizers: dict[tuple, object] = {}
         sym_contexts = settings.symmetry
@@ -162,7 +165,7 @@ class Renderer:
         scale = camera.landmark_scale(lm)  # each fit below normalizes its error by it
         shown = None if input_pose is None else input_pose.visible
         cam0 = self.fitter.frontal(lm, first_shape, K, refine=False, scale=scale, shown=shown)
-        if self.fixed_targets is None and any(abs(abs(cam0.yaw) - float(r["max_yaw"])) < NEAR_VIEW_MARGIN
+        if self.fixed_targets is None and any(abs(abs(self.view_yaw(cam0)) - float(r["max_yaw"])) < NEAR_VIEW_MARGIN
                                               for r in s.near_view):
             cam0 = self.fitter.frontal(lm, first_shape, K, scale=scale, shown=shown)
         side = ip.side_yaw(cam0.yaw, input_pose)
@@ -193,8 +196,11 @@ class Renderer:
         skipped, face_only = {}, {}
         if isinstance(s.shapes, dict) and "best" in s.shapes:
             best = best_fitting_shapes(self.shapes, camera_for, s.shapes["best"])
-        turned = s.frontalize and s.frontalize_min_yaw <= abs(guess.yaw) < s.frontalize_max_yaw
-        for pose in self.targets(abs(guess.yaw)):
+        # the views are chosen by how far round the photo's camera sees the face (its viewing yaw:
+        # a baked view looks straight at the head, a photo's camera at an off-centre face does not)
+        seen_yaw = abs(self.view_yaw(guess))
+        turned = s.frontalize and s.frontalize_min_yaw <= seen_yaw < s.frontalize_max_yaw
+        for pose in self.targets(seen_yaw):
             pname = pose_name(*pose)
             by_shape = self.tables[pose]
             chosen = [b for b in best if b in by_shape] if best is not None else \
@@ -244,7 +250,12 @@ class Renderer:
         shaped = [v.shape for v in views if v.shape is not None]
         main = camera_for(shaped[0] if shaped else first_shape)  # the fit the index reports
         return ItemRender(views=views, flipped=flipped, camera=main, image_size=(w, h), skipped=skipped,
-                          face_only=face_only)
+                          face_only=face_only, view_center=self.view_center)
+
+    def view_yaw(self, cam: Camera) -> float:
+        """The yaw (degrees) at which `cam` sees the head (`Camera.viewing_angles`; R's yaw plus
+        the off-axis angle of an off-centre face)."""
+        return cam.viewing_angles(self.view_center)[0]
 
     def _table_side(self) -> int:
         t = next(iter(next(iter(self.tables.values())).values()))
@@ -272,6 +283,12 @@ def unseen_share(view_visible: np.ndarray, shown: np.ndarray | None) -> float:
     need = np.asarray(view_visible, bool)
     n = int(need.sum())
     return float((need & ~np.asarray(shown, bool)).sum() / n) if n else 0.0
+
+
+def _view_center(table: LookupTable) -> tuple:
+    """The model point (mm) `table`'s view orbits and looks at (bake.view.center in its meta)."""
+    c = (table.meta.get("view") or {}).get("center") if isinstance(table.meta, dict) else None
+    return tuple(float(x) for x in c) if c is not None and len(c) == 3 else camera.HEAD_CENTER
 
 
 def _is_frontal(pose: tuple) -> bool:

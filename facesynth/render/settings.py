@@ -85,10 +85,10 @@ SCHEMA = {
     },
     **IMAGE_SCHEMA,
     "render": {
-        "targets": Field("near_view", (str, list), "target poses: 'near_view' (chosen from the input's |yaw| by "
+        "targets": Field("near_view", (str, list), "target poses: 'near_view' (chosen from the input's |viewing yaw| by "
                          "render.near_view) or a list of baked yaws / [yaw, pitch, roll]", check=_check_targets),
         "near_view": Field([dict(r) for r in DEFAULT_NEAR_VIEW], list,
-                           "near_view rules, first match wins: |input yaw| < max_yaw -> yaws ('all' = every "
+                           "near_view rules, first match wins: |input viewing yaw| < max_yaw -> yaws ('all' = every "
                            "baked yaw); default as the paper's code: <15 all, 15-40 -> 40,55,75, >40 -> 55,75",
                            check=_check_near_view),
         "shapes": Field({"random": 1}, (str, dict), "generic shapes per target pose: 'all', {random: k} "
@@ -145,7 +145,7 @@ SCHEMA = {
                                 "landmark reprojection error exceeds this fraction of the inter-ocular distance",
                                 check=_pos),
         "frontalize": Field(False, bool, "inputs with frontalize_min_yaw <= |yaw| < frontalize_max_yaw (the input "
-                            "camera's) also get the frontal view: the half of the face the photo shows, mirrored "
+                            "camera's viewing yaw) also get the frontal view: the half of the face the photo shows, mirrored "
                             "onto the other half (far eye included), e.g. to pool frontalized profiles"),
         "frontalize_min_yaw": Field(40.0, float, "frontalize: smallest input |yaw| (degrees) frontalized",
                                     check=within(0, 90)),

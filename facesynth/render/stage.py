@@ -67,7 +67,8 @@ class RenderStage(Stage):
         c = r.camera
         record = {"subject": item.subject, "path": str(item.path), "flipped": bool(r.flipped),
                   "image_size": list(photo.size), "input_yaw": round(c.yaw, 3), "input_pitch": round(c.pitch, 3),
-                  "input_roll": round(c.roll, 3), "reprojection_error": round(float(c.error), 5),
+                  "input_roll": round(c.roll, 3), "input_view_yaw": round(c.viewing_angles(r.view_center)[0], 3),
+                  "reprojection_error": round(float(c.error), 5),
                   "views": view_records(item, r, ext)}
         if r.skipped:  # target views not written: the photo does not show what they need
             record["skipped_views"] = r.skipped
@@ -115,6 +116,7 @@ def view_records(item: Item, r: ItemRender, ext: str) -> list[dict]:
             "target_yaw": v.pose[0] if v.pose else None, "target_pitch": v.pose[1] if v.pose else None,
             "target_roll": v.pose[2] if v.pose else None,
             "input_yaw": round(c.yaw, 3), "input_pitch": round(c.pitch, 3), "input_roll": round(c.roll, 3),
+            "input_view_yaw": round(c.viewing_angles(r.view_center)[0], 3),
             "reprojection_error": round(float(c.error), 5),
             "landmarks": format_points(v.landmarks) if v.landmarks is not None else "",
             "visible": format_visible(v.visible) if v.visible is not None else "",
@@ -136,7 +138,7 @@ def write_preview(out_dir: Path, records: list[dict], n: int, cell: int = 128) -
         if r.get("flipped"):
             img = cv2.flip(img, 1)
         row = [img]
-        lab = [f"{'flipped ' if r.get('flipped') else ''}yaw {r.get('input_yaw', 0):.0f}"]
+        lab = [f"{'flipped ' if r.get('flipped') else ''}yaw {r.get('input_view_yaw', r.get('input_yaw', 0)):.0f}"]
         views = sorted(r.get("views", []), key=lambda v: (v["view"] != VIEW_ALIGNED, v.get("target_yaw") or 0))
         for v in views:
             try:
