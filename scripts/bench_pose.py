@@ -6,16 +6,18 @@ with a reason?
 1. UMIST (20 people x 19 images, profile -> frontal). Sweep order: the file order (01 = the
    profile end) — except subjects 6, 18 and 20, whose captures turn back to profile on the same
    side halfway: for them the order of the spectral seriation of image similarity (pixels only,
-   no pose estimate), listed in SWEEP_ORDER. Subject 7 turns past frontal to ~30 deg on the other
-   side: monotonicity is measured on the signed yaw for every subject (for a one-sided sweep
-   that is |yaw|). Prints per person: Spearman rho of the landmarks' yaw along the sweep, the
+   no pose estimate), listed in SWEEP_ORDER. Subject 7 reaches frontal at image 14 and turns back
+   to ~30 deg on the same side, with a strong roll (15-19; the ear seen and the nose are on image
+   01's side), so its file order is not monotone either; pixel seriation (tried) puts those
+   rolled images at the profile end, so it keeps the file order. Monotonicity is measured on
+   the signed yaw for every subject (for a one-sided sweep that is |yaw|). Prints per person: Spearman rho of the landmarks' yaw along the sweep, the
    profile end's and the frontal end's |yaw|, failures (code), and the largest jump between
    consecutive rendered images of the yaw `render` fits (its PnP camera). Then the same targets
    against a reference yaw read by eye (tests/data/umist_yaw_by_eye.csv, 15-degree steps, +-10
    deg): many sweeps never reach frontal and three turn back, so the file order cannot be
    monotone in |yaw| for them whatever the estimator does (`against_reference`).
-2. Renders as ground truth: LFW View 1 DevTest photos rendered by facesynth to 40/55/75 deg
-   (and mirrored, -40/-55/-75), fed back to the landmarks chain: median |yaw error| per target,
+2. Renders as ground truth: LFW View 1 DevTest photos rendered by facesynth to 0/22/40/55/75 deg
+   (and mirrored; 0 and 22 also give the share read |yaw| <= 20), fed back to the landmarks chain: median |yaw error| per target,
    failures.
 3. Contact sheets (--sheets DIR): UMIST sweeps with the written points, and rendered views of
    UMIST profiles (near_view and frontalize).
@@ -52,7 +54,8 @@ SWEEP_ORDER = {
     18: [17, 15, 18, 16, 2, 1, 14, 19, 3, 13, 12, 4, 5, 11, 6, 10, 7, 9, 8],
     20: [1, 2, 3, 4, 19, 5, 18, 6, 7, 17, 8, 16, 15, 9, 10, 11, 12, 14, 13],
 }
-TARGETS = (40.0, 55.0, 75.0)
+TARGETS = (0.0, 22.0, 40.0, 55.0, 75.0)
+FRONTAL_MAX = 20.0  # the held-back set's bar for frontal photos (|yaw| <= this)
 
 
 def _ranks(a) -> np.ndarray:
@@ -79,14 +82,15 @@ def analyse(lm: L.FaceLandmarker, rgb: np.ndarray):
         return None, getattr(e, "pose", None), e.code
 
 
-def render_yaw(rend: R.Renderer, bgr: np.ndarray, face) -> tuple[float | None, str | None, object]:
+def render_yaw(rend: R.Renderer, bgr: np.ndarray, face) -> tuple[tuple[float, float] | None, str | None, object]:
+    """((|R's yaw|, |viewing yaw|) of the render's input camera, or None; failure code; ItemRender)."""
     p = face.pose
     ip = InputPose(p.yaw, p.pitch, p.roll, p.confidence, face.visible) if p else None
     try:
         r = rend.render(bgr, face.points, "k", ip)
     except ItemError as e:
         return None, e.code, None
-    return abs(r.camera.yaw), None, r
+    return (abs(r.camera.yaw), abs(rend.view_yaw(r.camera))), None, r
 
 
 REFERENCE = ROOT / "tests" / "data" / "umist_yaw_by_eye.csv"
@@ -106,13 +110,14 @@ def read_reference(path: Path = REFERENCE) -> dict[tuple[int, int], float]:
 def umist(shared: Path, lm: L.FaceLandmarker, rend: R.Renderer | None, sheets: Path | None) -> None:
     root = shared / "faces" / "umist"
     ref = read_reference()
-    rhos, prof, front, jumps, fails = [], [], [], [], Counter()
+    rhos, prof, front, jumps, vjumps, fails = [], [], [], [], [], Counter()
     rows, per = [], {}
     print("UMIST: subject, rho, |yaw| at the profile end, at the frontal end, failed, rendered, largest jump of the "
-          "rendered yaw between neighbours; then the landmarks' yaw per image along the sweep (- = no pose)")
+          "rendered yaw between neighbours (R's yaw, the viewing yaw); then the landmarks' yaw per image along the "
+          "sweep (- = no pose)")
     for s in range(1, 21):
         order = SWEEP_ORDER.get(s, list(range(1, 20)))
-        yaws, ryaws, row, nfail = {}, {}, [], 0
+        yaws, ryaws, vyaws, row, nfail = {}, {}, {}, [], 0
         for i in range(1, 20):
             bgr = imageio.read_image(root / f"subject_{s:02d}" / f"{i:02d}.png")
             rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
@@ -126,10 +131,10 @@ def umist(shared: Path, lm: L.FaceLandmarker, rend: R.Renderer | None, sheets: P
                 ry, rcode, _ = render_yaw(rend, bgr, face)
                 if rcode:
                     fails["render:" + rcode] += 1
-            ryaws[i] = math.nan if ry is None else ry
+            ryaws[i], vyaws[i] = (math.nan, math.nan) if ry is None else ry
             if sheets is not None:
                 row.append(_draw(bgr, face, pose, code))
-        per[s] = (yaws, ryaws)
+        per[s] = (yaws, vyaws)
         y = np.array([yaws[i] for i in order])
         ok = np.isfinite(y)
         # along the sweep from the profile end: the signed yaw falls towards frontal (or rises, by side)
@@ -137,12 +142,16 @@ def umist(shared: Path, lm: L.FaceLandmarker, rend: R.Renderer | None, sheets: P
         ry = np.array([ryaws[i] for i in order])
         rok = ry[np.isfinite(ry)]
         jump = float(np.abs(np.diff(rok)).max()) if len(rok) > 1 else 0.0
+        vy = np.array([vyaws[i] for i in order])
+        vok = vy[np.isfinite(vy)]
+        vjump = float(np.abs(np.diff(vok)).max()) if len(vok) > 1 else 0.0
+        vjumps.append(vjump)
         rhos.append(rho)
         prof.append(abs(y[0]) if ok[0] else math.nan)
         front.append(abs(y[-1]) if ok[-1] else math.nan)
         jumps.append(jump)
         print(f"  {s:2d}  {rho:5.2f}  {prof[-1]:4.0f}  {front[-1]:4.0f}  failed {nfail:2d}  rendered {int(np.isfinite(ry).sum()):2d}"
-              f"  jump {jump:3.0f}  " + " ".join("  -" if not math.isfinite(v) else f"{v:3.0f}" for v in y))
+              f"  jump {jump:3.0f} {vjump:3.0f}  " + " ".join("  -" if not math.isfinite(v) else f"{v:3.0f}" for v in y))
         if sheets is not None:
             rows.append([row[i - 1] for i in order])
     rhos, prof, front = np.array(rhos), np.array(prof), np.array(front)
@@ -150,7 +159,8 @@ def umist(shared: Path, lm: L.FaceLandmarker, rend: R.Renderer | None, sheets: P
           f"{int((rhos >= 0.9).sum())}/20 people (median {np.nanmedian(rhos):.2f}, min "
           f"{np.nanmin(rhos):.2f}); profile end >= 60 deg for {int((prof >= 60).sum())}/20 (median {np.nanmedian(prof):.0f}); "
           f"frontal end <= 15 deg for {int((front <= 15).sum())}/20 (median {np.nanmedian(front):.0f}); largest "
-          f"render jump between neighbours {max(jumps):.0f} deg ({sum(j > 20 for j in jumps)} people > 20); "
+          f"render jump between neighbours {max(jumps):.0f} deg ({sum(j > 20 for j in jumps)} people > 20; viewing yaw: "
+          f"{max(vjumps):.0f} deg, {sum(j > 20 for j in vjumps)} people > 20); "
           f"failures {dict(fails) or 'none'}")
     against_reference(per, ref)
     if sheets is not None:
@@ -164,7 +174,7 @@ def against_reference(per: dict[int, tuple[dict, dict]], ref: dict[tuple[int, in
     the Spearman rho of the yaw read against the reference (sign: the side the person's profile
     images read most), images the reference calls profile (|ref| >= 75) read >= 60 (and >= 45,
     the held-back set's bar), images it calls frontal (|ref| <= 15) read <= 15 (and <= 20), and
-    neighbours in file order whose rendered yaws differ by more than 20 deg beyond the
+    neighbours in file order whose rendered (viewing) yaws differ by more than 20 deg beyond the
     reference's own step. Unposed images (refused without a pose) count as misses."""
     rhos, jumps = [], []
     prof, front = [], []
@@ -207,7 +217,7 @@ def lfw_renders(shared: Path, lm: L.FaceLandmarker, tables: Path, n: int, sheets
     files = [g[0] for g in (sorted((lfw / "images" / nm).glob("*.jpg")) for nm in names) if g]
     files = files[:: max(1, len(files) // n)][:n]
     rend = R.Renderer.from_folder(tables, R.RenderSettings.from_config({"targets": list(TARGETS), "aligned": False}))
-    errs: dict[float, list[float]] = {t: [] for t in TARGETS + tuple(-t for t in TARGETS)}
+    errs: dict[float, list[float]] = {t: [] for t in TARGETS + tuple(-t for t in TARGETS if t)}
     fails: dict[float, Counter] = {t: Counter() for t in errs}
     shown = []
     for f in files:
@@ -233,8 +243,12 @@ def lfw_renders(shared: Path, lm: L.FaceLandmarker, tables: Path, n: int, sheets
     print(f"renders as ground truth ({len(files)} LFW DevTest photos rendered by facesynth, and mirrored):")
     for t in sorted(errs):
         e = np.array(errs[t])
+        low = ""
+        if abs(t) < 30:  # near-frontal targets: the share read frontal (failures count as misses)
+            n_all = len(e) + sum(fails[t].values())
+            low = f"; |yaw| <= {FRONTAL_MAX:.0f}: {np.mean(np.abs(e + t) <= FRONTAL_MAX) * len(e) / max(n_all, 1):.1%}"
         print(f"  target yaw {t:+4.0f}: median |yaw error| {np.median(np.abs(e)):4.1f} deg, median error "
-              f"{np.median(e):+5.1f}, 90th pct {np.percentile(np.abs(e), 90):4.1f} (n={len(e)}); failures "
+              f"{np.median(e):+5.1f}, 90th pct {np.percentile(np.abs(e), 90):4.1f} (n={len(e)}){low}; failures "
               f"{dict(fails[t]) or 'none'}")
     if sheets is not None and shown:
         cv2.imwrite(str(sheets / "lfw_renders_75.png"), np.vstack([np.hstack(shown[k:k + 8]) for k in range(0, len(shown) - 7, 8)]))
