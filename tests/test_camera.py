@@ -193,6 +193,7 @@ def test_viewing_angles_of_an_off_centre_face_are_the_pose_it_is_seen_at(yaw, pi
     cam = camera.Camera(K=np.eye(3), R=R, t=t)
     vy, vp, vr = cam.viewing_angles()
     assert abs(vy - yaw) < 1e-6 and abs(vp - pitch) < 1e-6 and abs(vr) < 1e-6
+    assert abs(cam.viewing_yaw() - vy) < 1e-9  # the yaw alone, as the render reads it
     assert abs(abs(camera.pose_angles(R)[0] - yaw) - abs(pan)) < 1.5
 
 

@@ -68,6 +68,10 @@ class Camera:
         """(yaw, pitch, roll) degrees of the face as this camera sees it (`viewing_angles`)."""
         return viewing_angles(self.R, self.t, center)
 
+    def viewing_yaw(self, center=HEAD_CENTER) -> float:
+        """The yaw of `viewing_angles` alone (degrees)."""
+        return viewing_yaw(self.R, self.t, center)
+
     def project(self, points: np.ndarray) -> np.ndarray:
         """float (N, 3) model points (mm) -> float64 (N, 2) pixel coordinates."""
         X = np.asarray(points, np.float64).reshape(-1, 3)
@@ -185,23 +189,49 @@ def _mean_error(X: np.ndarray, x: np.ndarray, K: np.ndarray, rvec: np.ndarray, t
     return float(np.linalg.norm(proj - x.reshape(-1, 2), axis=1).mean())
 
 
+def _viewing_turn(R: np.ndarray, t: np.ndarray, center) -> tuple[tuple, tuple] | None:
+    """(A, R) as nested float tuples, A the smallest rotation taking the direction from the
+    camera centre to `center` onto the optical axis (Rodrigues); None when they coincide."""
+    # plain floats: this runs for every rendered item and view
+    Rm = tuple(tuple(row) for row in np.asarray(R, np.float64).tolist())
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = Rm
+    cx, cy, cz = (float(v) for v in center)
+    tx, ty, tz = np.asarray(t, np.float64).reshape(3).tolist()
+    dx, dy, dz = r00 * cx + r01 * cy + r02 * cz + tx, r10 * cx + r11 * cy + r12 * cz + ty, r20 * cx + r21 * cy + r22 * cz + tz
+    n = math.sqrt(dx * dx + dy * dy + dz * dz)
+    dx, dy, dz = dx / n, dy / n, dz / n
+    s = math.hypot(dx, dy)  # sin of the angle between that direction and the optical axis
+    if s < 1e-12:
+        return None
+    kx, ky, c = dy / s, -dx / s, dz  # unit axis k = d x z / s = (dy, -dx, 0) / s
+    v = 1.0 - c
+    A = ((1.0 + v * (kx * kx - 1.0), v * kx * ky, s * ky),
+         (v * kx * ky, 1.0 + v * (ky * ky - 1.0), -s * kx),
+         (-s * ky, s * kx, c))
+    return A, Rm
+
+
 def viewing_angles(R: np.ndarray, t: np.ndarray, center=HEAD_CENTER) -> tuple[float, float, float]:
     """(yaw, pitch, roll) degrees of the head as a camera (X_cam = R X + t) sees it: the pose
     angles of R turned so that the optical axis points from the camera centre at the model point
     `center` (mm). A baked view looks straight at `center`, so its viewing angles are its pose;
     a photo's face off the image centre is seen atan(x/z) further round than R's yaw says (5-8
     degrees on UMIST's crops, which put the nose near the border; < 0.3 on 90 % of LFW)."""
-    R = np.asarray(R, np.float64)
-    d = R @ np.asarray(center, np.float64) + np.asarray(t, np.float64).reshape(3)
-    d = d / np.linalg.norm(d)
-    # the smallest rotation taking the direction d to the optical axis z (Rodrigues)
-    axis = np.cross(d, (0.0, 0.0, 1.0))
-    s, c = float(np.linalg.norm(axis)), float(d[2])
-    if s < 1e-12:
+    turn = _viewing_turn(R, t, center)
+    if turn is None:
         return pose_angles(R)
-    k = axis / s
-    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return pose_angles((np.eye(3) + s * kx + (1.0 - c) * (kx @ kx)) @ R)
+    A, Rm = turn
+    return pose_angles([[sum(A[i][k] * Rm[k][j] for k in range(3)) for j in range(3)] for i in range(3)])
+
+
+def viewing_yaw(R: np.ndarray, t: np.ndarray, center=HEAD_CENTER) -> float:
+    """The yaw of `viewing_angles` alone (degrees; its third row of the turned rotation only)."""
+    turn = _viewing_turn(R, t, center)
+    if turn is None:
+        return pose_angles(R)[0]
+    (_, _, a2), Rm = turn
+    m20, m22 = (sum(a2[k] * Rm[k][j] for k in range(3)) for j in (0, 2))
+    return math.degrees(math.atan2(m20, -m22))
 
 
 def estimate_camera(landmarks2d: np.ndarray, table_or_landmarks3d, K: np.ndarray,

@@ -165,8 +165,8 @@ class Renderer:
         scale = camera.landmark_scale(lm)  # each fit below normalizes its error by it
         shown = None if input_pose is None else input_pose.visible
         cam0 = self.fitter.frontal(lm, first_shape, K, refine=False, scale=scale, shown=shown)
-        if self.fixed_targets is None and any(abs(abs(self.view_yaw(cam0)) - float(r["max_yaw"])) < NEAR_VIEW_MARGIN
-                                              for r in s.near_view):
+        seen0 = abs(self.view_yaw(cam0)) if self.fixed_targets is None else None
+        if seen0 is not None and any(abs(seen0 - float(r["max_yaw"])) < NEAR_VIEW_MARGIN for r in s.near_view):
             cam0 = self.fitter.frontal(lm, first_shape, K, scale=scale, shown=shown)
         side = ip.side_yaw(cam0.yaw, input_pose)
         flipped = s.flip == "auto" and should_flip(side, self.baked_side)
@@ -255,7 +255,7 @@ class Renderer:
     def view_yaw(self, cam: Camera) -> float:
         """The yaw (degrees) at which `cam` sees the head (`Camera.viewing_angles`; R's yaw plus
         the off-axis angle of an off-centre face)."""
-        return cam.viewing_angles(self.view_center)[0]
+        return cam.viewing_yaw(self.view_center)
 
     def _table_side(self) -> int:
         t = next(iter(next(iter(self.tables.values())).values()))

@@ -67,7 +67,7 @@ class RenderStage(Stage):
         c = r.camera
         record = {"subject": item.subject, "path": str(item.path), "flipped": bool(r.flipped),
                   "image_size": list(photo.size), "input_yaw": round(c.yaw, 3), "input_pitch": round(c.pitch, 3),
-                  "input_roll": round(c.roll, 3), "input_view_yaw": round(c.viewing_angles(r.view_center)[0], 3),
+                  "input_roll": round(c.roll, 3), "input_view_yaw": round(c.viewing_yaw(r.view_center), 3),
                   "reprojection_error": round(float(c.error), 5),
                   "views": view_records(item, r, ext)}
         if r.skipped:  # target views not written: the photo does not show what they need
@@ -116,7 +116,7 @@ def view_records(item: Item, r: ItemRender, ext: str) -> list[dict]:
             "target_yaw": v.pose[0] if v.pose else None, "target_pitch": v.pose[1] if v.pose else None,
             "target_roll": v.pose[2] if v.pose else None,
             "input_yaw": round(c.yaw, 3), "input_pitch": round(c.pitch, 3), "input_roll": round(c.roll, 3),
-            "input_view_yaw": round(c.viewing_angles(r.view_center)[0], 3),
+            "input_view_yaw": round(c.viewing_yaw(r.view_center), 3),
             "reprojection_error": round(float(c.error), 5),
             "landmarks": format_points(v.landmarks) if v.landmarks is not None else "",
             "visible": format_visible(v.visible) if v.visible is not None else "",
