@@ -10,15 +10,16 @@ with a reason?
    to ~30 deg on the same side, with a strong roll (15-19; the ear seen and the nose are on image
    01's side), so its file order is not monotone either; pixel seriation (tried) puts those
    rolled images at the profile end, so it keeps the file order. Monotonicity is measured on
-   the signed yaw for every subject (for a one-sided sweep that is |yaw|). Prints per person: Spearman rho of the landmarks' yaw along the sweep, the
-   profile end's and the frontal end's |yaw|, failures (code), and the largest jump between
-   consecutive rendered images of the yaw `render` fits (its PnP camera). Then the same targets
+   the signed yaw for every subject (for a one-sided sweep that is |yaw|). Prints per person:
+   Spearman rho of the landmarks' yaw along the sweep, the profile end's and the frontal end's
+   |yaw|, failures (code), and the largest jump between consecutive rendered images of the yaw
+   `render` fits (its PnP camera: R's yaw, and the viewing yaw that chooses the views). Then the same targets
    against a reference yaw read by eye (tests/data/umist_yaw_by_eye.csv, 15-degree steps, +-10
    deg): many sweeps never reach frontal and three turn back, so the file order cannot be
    monotone in |yaw| for them whatever the estimator does (`against_reference`).
 2. Renders as ground truth: LFW View 1 DevTest photos rendered by facesynth to 0/22/40/55/75 deg
-   (and mirrored; 0 and 22 also give the share read |yaw| <= 20), fed back to the landmarks chain: median |yaw error| per target,
-   failures.
+   (and mirrored), fed back to the landmarks chain: median |yaw error| per target, failures,
+   and at 0 and 22 deg the share read |yaw| <= 20 (the held-back set's bar for frontal photos).
 3. Contact sheets (--sheets DIR): UMIST sweeps with the written points, and rendered views of
    UMIST profiles (near_view and frontalize).
 

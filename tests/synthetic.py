@@ -68,3 +68,11 @@ def synthetic_scene(context: str = "head+background", ears: bool = True):
     """`bake.Scene` of the synthetic face (stitched into the generic head with background
     planes, or alone with ``context="face"``); builds in well under a second."""
     return scene_from_shape(synthetic_face(), context=context, ears=ears)[0]
+
+
+def pan_rotation(degrees: float) -> np.ndarray:
+    """float64 (3, 3): a camera's turn in place about its own vertical axis (camera frame). A
+    camera R, t turned so (Q R, Q t) sees the same face off the image centre; in the image that
+    is the homography K Q K^-1."""
+    a = np.radians(degrees)
+    return np.array([[np.cos(a), 0.0, np.sin(a)], [0.0, 1.0, 0.0], [-np.sin(a), 0.0, np.cos(a)]])

@@ -174,13 +174,6 @@ def test_reference_layout_is_symmetric_and_inside():
     assert ref[ibug.RIGHT_EYE_OUTER, 0] < 0.5 < ref[ibug.LEFT_EYE_OUTER, 0]
 
 
-def _pan(R: np.ndarray, t: np.ndarray, degrees: float) -> tuple[np.ndarray, np.ndarray]:
-    """The camera turned in place about its own vertical axis: the face moves off the image centre."""
-    a = np.radians(degrees)
-    Q = np.array([[np.cos(a), 0.0, np.sin(a)], [0.0, 1.0, 0.0], [-np.sin(a), 0.0, np.cos(a)]])
-    return Q @ R, Q @ t
-
-
 @pytest.mark.parametrize("yaw, pitch, pan", [(75.0, 0.0, 7.0), (37.0, 10.0, -6.0), (-55.0, -5.0, 6.0), (0.0, 0.0, 8.0)])
 def test_viewing_angles_of_an_off_centre_face_are_the_pose_it_is_seen_at(yaw, pitch, pan):
     """A camera looking at the head from (yaw, pitch), then turned in place so the face sits off
@@ -189,7 +182,10 @@ def test_viewing_angles_of_an_off_centre_face_are_the_pose_it_is_seen_at(yaw, pi
     R0 = camera.rotation_from_angles(yaw, pitch, 0.0)
     t0 = np.array([0.0, 0.0, 900.0]) - R0 @ np.array(camera.HEAD_CENTER)
     assert np.allclose(camera.viewing_angles(R0, t0), camera.pose_angles(R0), atol=1e-9)  # centred: the same
-    R, t = _pan(R0, t0, pan)
+    from synthetic import pan_rotation
+
+    Q = pan_rotation(pan)
+    R, t = Q @ R0, Q @ t0
     cam = camera.Camera(K=np.eye(3), R=R, t=t)
     vy, vp, vr = cam.viewing_angles()
     assert abs(vy - yaw) < 1e-6 and abs(vp - pitch) < 1e-6 and abs(vr) < 1e-6

@@ -55,8 +55,9 @@ def test_points_pose_is_the_pose_an_off_centre_face_is_seen_at(yaw, pan):
     K = camera.intrinsics(width, width)
     R0 = camera.rotation_from_angles(yaw, 0.0, 0.0)
     t0 = np.array([0.0, 0.0, 3.0 * width * 0.55]) - R0 @ np.array(camera.HEAD_CENTER)
-    a = math.radians(pan)
-    Q = np.array([[math.cos(a), 0.0, math.sin(a)], [0.0, 1.0, 0.0], [-math.sin(a), 0.0, math.cos(a)]])
+    from synthetic import pan_rotation
+
+    Q = pan_rotation(pan)
     pts2d = camera.Camera(K=K, R=Q @ R0, t=Q @ t0).project(P.reference()).astype(np.float32)
     assert abs(P.points_pose(pts2d, (width, width)).yaw - yaw) > 3.0  # R's yaw: off by about the pan
     assert abs(P.points_pose_or_none(pts2d, (width, width)).yaw - yaw) < 1.0

@@ -158,9 +158,9 @@ def off_centre_photo(scene, yaw: float, pan: float, size: int = 240):
     homography K Ry(pan) K^-1): the face off the image centre, still seen at `yaw`."""
     img, lm = photo(scene, yaw, size=size)
     K = camera.intrinsics(size, size)
-    a = np.radians(pan)
-    Q = np.array([[np.cos(a), 0.0, np.sin(a)], [0.0, 1.0, 0.0], [-np.sin(a), 0.0, np.cos(a)]])
-    H = K @ Q @ np.linalg.inv(K)
+    from synthetic import pan_rotation
+
+    H = K @ pan_rotation(pan) @ np.linalg.inv(K)
     moved = cv2.perspectiveTransform(lm.reshape(-1, 1, 2).astype(np.float64), H).reshape(-1, 2)
     return cv2.warpPerspective(img, H, (size, size), borderMode=cv2.BORDER_REPLICATE), moved.astype(np.float32)
 
