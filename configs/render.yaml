@@ -20,7 +20,7 @@ image:
 render:
   targets: near_view       # near_view: poses chosen from the input's |viewing yaw| by near_view below;
                            # or a list of baked poses: yaws [0, 40, 75] or [[yaw, pitch, roll], ...]
-  near_view:               # first rule with |input yaw| < max_yaw wins (the paper's code's choice)
+  near_view:               # first rule with |input viewing yaw| < max_yaw wins (the paper's code's choice)
     - {max_yaw: 15.0, yaws: all}              # near-frontal input: every baked pose
     - {max_yaw: 40.0, yaws: [40.0, 55.0, 75.0]}
     - {max_yaw: 181.0, yaws: [55.0, 75.0]}
@@ -61,8 +61,8 @@ render:
   focal: 3.0               # input focal length K^I as a multiple of the photo's longer side (measured on LFW)
   focal_px: null           # input focal length in pixels; overrides focal
   max_pose_error: 0.2      # bad_pose_fit when the landmark reprojection error exceeds this x inter-ocular
-  frontalize: false        # inputs with frontalize_min_yaw <= |yaw| < frontalize_max_yaw also get the frontal view: the
-                           # half of the face the photo shows, mirrored onto the other half (far eye included)
+  frontalize: false        # inputs with frontalize_min_yaw <= |viewing yaw| < frontalize_max_yaw also get the frontal
+                           # view: the half of the face the photo shows, mirrored onto the other half (far eye included)
   frontalize_min_yaw: 40.0
   frontalize_max_yaw: 60.0 # turned further, the photo sees the middle of the face edge-on: pale stripes of background
                            # down the nose and forehead of the frontal view, so none is written
