@@ -8,6 +8,7 @@ import json
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import trimesh
@@ -347,6 +348,28 @@ def test_default_tables_depth_order(default_bake):
         assert_depth_order(scene, t)
 
 
+def test_face_labels_by_majority_clean_the_belt_edge_and_keep_the_profile():
+    """Where the face lies on the head (the blending belt's outer edge, seen at a grazing
+    angle) rays hit either surface: speckled face/head labels, a jagged boundary on the turned
+    views. `tidy_face_region` labels each face/head pixel by the majority of the face and head
+    pixels around it; the background does not vote, so the face's profile against the
+    background (a nose tip, a chin) stays face."""
+    from facesynth.bake.scene import tidy_face_region
+
+    region = np.full((40, 60), REGION_BACK_PLANE, np.uint8)
+    region[5:35, 5:30] = REGION_HEAD
+    region[5:35, 30:50] = REGION_FACE
+    region[20, 50] = REGION_FACE  # a one-pixel nose tip on the profile
+    rng = np.random.default_rng(0)
+    speckle = rng.random((40, 60)) < 0.15
+    region[speckle & (region == REGION_HEAD) & (np.arange(60)[None, :] >= 24)] = REGION_FACE  # fighting at the edge
+    region[speckle & (region == REGION_FACE) & (np.arange(60)[None, :] < 36)] = REGION_HEAD
+    out = tidy_face_region(region)
+    assert (out[5:35, 5:29] == REGION_HEAD).all() and (out[5:35, 31:50] == REGION_FACE).all()
+    assert out[20, 50] == REGION_FACE and out[5, 49] == REGION_FACE  # the profile and its corner stay face
+    assert np.array_equal(out == REGION_BACK_PLANE, region == REGION_BACK_PLANE)  # only face/head relabelled
+
+
 def test_default_tables_region_shares_and_depth_layout(default_bake):
     """The context of the default bake (issue 13): one back plane parallel to the frontal image
     plane, through the head ~12 cm behind the nose tip; a side plane only on the 75 deg view; a
@@ -356,6 +379,8 @@ def test_default_tables_region_shares_and_depth_layout(default_bake):
         t = LookupTable.load(out / e["file"])
         share = np.bincount(t.region.ravel(), minlength=5) / t.region.size
         assert share[REGION_NONE] == 0  # every pixel sees something
+        face = (t.region == REGION_FACE).astype(np.uint8)
+        assert cv2.connectedComponents(face, connectivity=4)[0] == 2, t.name  # one face, no speckles beside it
         if t.yaw < 55:
             assert share[REGION_SIDE_PLANE] <= 0.15, f"{t.name}: {share[REGION_SIDE_PLANE]:.0%} side plane"
         if t.yaw < 60:

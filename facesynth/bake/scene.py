@@ -12,7 +12,7 @@ import numpy as np
 import trimesh
 
 from .. import __version__
-from ..tables import REGION_BACK_PLANE, REGION_FACE, REGION_SIDE_PLANE, LookupTable
+from ..tables import REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_SIDE_PLANE, LookupTable
 from .borrow import borrow_from_frontal
 from .head import HAIR, Assembly, assemble
 from .views import ViewSpec, pixel_rays, target_camera
@@ -37,9 +37,10 @@ class Scene:
         meta: provenance copied into each table's meta (e.g. ``model_sha256``, ``context``).
         background: the `background.Background` that makes each view's planes (`for_yaw`;
             `mesh` holds the frontal view's), or None when `mesh`'s planes serve every view.
-        head_side: 0..1, weight of the frontal view's evenly spread side band on the side of
+        head_side: 0..1, weight of the frontal view's side band (borrowed) on the side of
             the head behind a turned face (`borrow.even_head_side`; 0: the true points), on
-            views turned at least `head_side_from` degrees.
+            views turned at least `head_side_from` degrees, laid on as `head_side_texture`
+            (``mirror`` or ``stretch``).
     """
 
     mesh: trimesh.Trimesh
@@ -52,6 +53,7 @@ class Scene:
     background: object = None
     head_side: float = 0.0
     head_side_from: float = 0.0
+    head_side_texture: str = "mirror"
     _views: dict = field(default_factory=dict, init=False, repr=False)
     _base: "Scene | None" = field(default=None, init=False, repr=False)  # the scene a view's copy came from
 
@@ -105,7 +107,8 @@ def eye_regions(landmarks3d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def scene_from_shape(shape, context: str = "head+background", ears: bool = False,
                      belt_radius: float = 20.0, hair: float = HAIR,
-                     head_side: float = 0.0, head_side_from: float = 0.0) -> tuple[Scene, Assembly]:
+                     head_side: float = 0.0, head_side_from: float = 0.0,
+                     head_side_texture: str = "mirror") -> tuple[Scene, Assembly]:
     """Assemble a `model.FaceShape` into a Scene (face stitched into a head with a background,
     or the face alone). Returns (scene, head.Assembly)."""
     asm = assemble(shape.vertices, shape.faces, context=context, ears=ears,
@@ -117,7 +120,8 @@ def scene_from_shape(shape, context: str = "head+background", ears: bool = False
     meta = {"model_sha256": shape.source, "shape_name": shape.name, "context": context, "ears": bool(ears)}
     return Scene(mesh=asm.mesh, tri_region=asm.tri_region, landmarks3d=lm, eye_centers=centers,
                  eye_radii=radii, shape_index=shape.index, meta=meta, background=asm.background,
-                 head_side=float(head_side), head_side_from=float(head_side_from)), asm
+                 head_side=float(head_side), head_side_from=float(head_side_from),
+                 head_side_texture=head_side_texture), asm
 
 
 def first_hits(scene: Scene, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -140,6 +144,29 @@ def first_hits(scene: Scene, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.n
         dist[hit[good]] = s[good]
         tri[hit[~good]] = -1
     return tri, dist
+
+
+FACE_TIDY = 5  # px: the face/head label of a head pixel is the majority of this square around it
+
+
+def tidy_face_region(region: np.ndarray, size: int = FACE_TIDY) -> np.ndarray:
+    """uint8 (H, W): `region` with each face or head pixel labelled face or head by the
+    majority of the face and head pixels in the `size` x `size` square around it. Where the face lies on the head (the
+    blending belt's outer edge, seen at a grazing angle) the rays hit either surface, so the
+    labels fight: a jagged, speckled face/head boundary. The points are the same either way."""
+    if size <= 1:
+        return region
+    import cv2
+
+    body = (region == REGION_FACE) | (region == REGION_HEAD)
+    near = cv2.boxFilter(body.astype(np.float32), -1, (size, size), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    near_face = cv2.boxFilter((region == REGION_FACE).astype(np.float32), -1, (size, size), normalize=False,
+                              borderType=cv2.BORDER_CONSTANT)
+    face = 2.0 * near_face > near  # the majority of the face and head pixels around it (background does not vote)
+    out = region.copy()
+    out[body & face] = REGION_FACE
+    out[body & ~face] = REGION_HEAD
+    return out
 
 
 def landmark_visibility(scene: Scene, K: np.ndarray, R: np.ndarray, t: np.ndarray,
@@ -192,6 +219,7 @@ def bake_view(scene: Scene, yaw: float, pitch: float = 0.0, roll: float = 0.0,
         flat = scene_v.mesh.face_normals[tri[hit]]
         n = np.where(norm > 1e-6, n / np.maximum(norm, 1e-12), flat)
         normal[hit] = n
+    region = tidy_face_region(region.reshape(h, w)).ravel()
     borrow_from_frontal(scene, yaw, pitch, roll, view, U.reshape(h, w, 3), region.reshape(h, w))  # views: in place
     eye = np.zeros(h * w, bool)
     face = np.flatnonzero(region == REGION_FACE)
