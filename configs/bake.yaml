@@ -14,8 +14,10 @@ bake:
                            # head (and a side plane on views turned 60 deg or more); face: the face alone
   ears: false              # give the generic head ears (off: the hair volume covers where they are)
   head_side: 1.0           # the side of the head behind a turned face takes the frontal view's band between the
-                           # head's outline and the face, evenly spread (0: the true points, a horizontal smear)
-  head_side_from: 60.0     # ... on views turned at least this far (degrees; 40-55 lost ~1 % of faces found)
+                           # head's outline and the face (0: the true points, a horizontal smear)
+  head_side_from: 50.0     # ... on views turned at least this far (degrees; at 40 the identity distance rose)
+  head_side_texture: mirror  # mirror: the band repeated from the face outward at the photo's own scale, mirrored
+                           # at each end (hair texture); stretch: spread once, 2-8x wider (horizontal streaks)
   hair: 16.0               # mm of hair volume around the generic skull, so that the photo's hair lands on the head
   belt: 20.0               # radius r (mm) of the soft blending belt between face and head (paper: 2 cm)
   size: [224, 224]         # output size [height, width] in pixels

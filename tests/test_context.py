@@ -99,21 +99,54 @@ def borrowed_tables():
     from synthetic import synthetic_face
 
     plain = synthetic_scene(ears=False)
-    borrowed = bake.scene_from_shape(synthetic_face(), ears=False, head_side=1.0)[0]
-    return plain, {yaw: (bake.bake_view(plain, yaw), bake.bake_view(borrowed, yaw)) for yaw in (55, 75)}
+    stretched = bake.scene_from_shape(synthetic_face(), ears=False, head_side=1.0, head_side_texture="stretch")[0]
+    mirrored = bake.scene_from_shape(synthetic_face(), ears=False, head_side=1.0, head_side_texture="mirror")[0]
+    return plain, {yaw: (bake.bake_view(plain, yaw), bake.bake_view(stretched, yaw), bake.bake_view(mirrored, yaw))
+                   for yaw in (55, 75)}
+
+
+def _column_coded_photo(scene):
+    """A synthetic photo turned a little to the baked side (not mirrored), its head coloured by
+    its own column (blue = x), so a view shows which photo column each pixel took."""
+    photo, landmarks = synthetic_photo(scene, (5, 0, 0))
+    head = photo[:, :, 2] > 200
+    photo[head, 0] = np.broadcast_to(np.arange(250, dtype=np.uint8), (250, 250))[head]
+    return photo, landmarks
+
+
+def _render_one(table, yaw, photo, landmarks) -> np.ndarray:
+    """float (H, W): the blue channel of the one view of `table` (soft symmetry off)."""
+    r = render.Renderer([table], render.RenderSettings(targets=[yaw], aligned=False, symmetry=False))
+    out = r.render(photo, landmarks, "synthetic")
+    assert not out.flipped
+    return out.views[0].image[:, :, 0].astype(np.float64)
+
+
+def _band_rows(table, view, min_width=12):
+    """Per row with face (60..160, every 4th): the view's values between the head's outline and
+    the face (yaw > 0: left of the face)."""
+    out = {}
+    for row in range(60, 160, 4):
+        reg = table.region[row]
+        face = np.flatnonzero(reg == REGION_FACE)
+        body = np.flatnonzero(np.isin(reg, (REGION_FACE, REGION_HEAD)))
+        if len(face) and len(body) and face[0] - body[0] >= min_width:
+            out[row] = view[row, body[0]:face[0]]
+    return out
 
 
 def test_borrowing_changes_only_the_side_of_the_head(borrowed_tables):
     _, tables = borrowed_tables
-    for true, borrowed in tables.values():
-        changed = np.isfinite(true.U).all(2) & (np.abs(true.U - borrowed.U).max(2) > 1e-4)
-        assert changed.sum() > 300
-        assert (true.region[changed] == REGION_HEAD).all()
-        xs = np.nonzero(changed)[1]
-        face_x = np.nonzero(true.region == REGION_FACE)[1]
-        assert np.median(xs) < np.median(face_x)  # behind the face (yaw > 0: on its left)
-        for a in ("region", "normal", "eye_mask", "landmarks_visible"):
-            assert np.array_equal(getattr(true, a), getattr(borrowed, a), equal_nan=a == "normal")
+    for true, *borrowings in tables.values():
+        for borrowed in borrowings:  # stretched, mirrored
+            changed = np.isfinite(true.U).all(2) & (np.abs(true.U - borrowed.U).max(2) > 1e-4)
+            assert changed.sum() > 300
+            assert (true.region[changed] == REGION_HEAD).all()
+            xs = np.nonzero(changed)[1]
+            face_x = np.nonzero(true.region == REGION_FACE)[1]
+            assert np.median(xs) < np.median(face_x)  # behind the face (yaw > 0: on its left)
+            for a in ("region", "normal", "eye_mask", "landmarks_visible"):
+                assert np.array_equal(getattr(true, a), getattr(borrowed, a), equal_nan=a == "normal")
 
 
 @pytest.mark.parametrize("yaw", [55, 75])
@@ -124,28 +157,47 @@ def test_side_of_the_head_takes_evenly_spread_texture(borrowed_tables, yaw):
     crowds the rest into the photo's thin strip at the outline (the smear); borrowed, it takes
     the frontal band between the head's outline and the face evenly, outline to face. The
     photo's head is coloured by its own column (blue = x), so the view shows which column
-    each pixel took."""
+    each pixel took (`_column_coded_photo`)."""
     scene, tables = borrowed_tables
-    photo, landmarks = synthetic_photo(scene, (5, 0, 0))  # turned a little to the baked side: not mirrored
-    head = photo[:, :, 2] > 200
-    photo[head, 0] = np.broadcast_to(np.arange(250, dtype=np.uint8), (250, 250))[head]
+    photo, landmarks = _column_coded_photo(scene)
     stats = {}
-    for name, table in zip(("true", "borrowed"), tables[yaw]):
-        r = render.Renderer([table], render.RenderSettings(targets=[yaw], aligned=False, symmetry=False))
-        out = r.render(photo, landmarks, "synthetic")
-        assert not out.flipped
-        view = out.views[0].image[:, :, 0].astype(np.float64)
+    for name, table in zip(("true", "borrowed"), tables[yaw][:2]):  # bake.head_side_texture: stretch
+        view = _render_one(table, yaw, photo, landmarks)
         even, folds = [], []
-        for row in range(60, 160, 4):  # rows with face; the band is left of the face (yaw > 0)
-            reg = table.region[row]
-            face = np.flatnonzero(reg == REGION_FACE)
-            body = np.flatnonzero(np.isin(reg, (REGION_FACE, REGION_HEAD)))
-            if not len(face) or not len(body) or face[0] - body[0] < 12:
-                continue
-            band = view[row, body[0]:face[0]]
+        for band in _band_rows(table, view).values():
             even.append((np.diff(band[2:]) >= -1).mean())  # 2 px of anti-aliased outline left out
             folds.append(band[:3].max() > band[-1] + 2)  # the outline took a column beyond the band's end
         assert len(even) >= 10
         stats[name] = (float(np.mean(even)), float(np.mean(folds)))
     assert stats["borrowed"][0] > 0.95 and stats["borrowed"][1] < 0.1, stats  # outline to face, no fold
     assert stats["true"][1] > 0.3, stats  # the hidden back of the head folds onto the front
+
+
+@pytest.mark.parametrize("yaw", [55, 75])
+def test_mirrored_side_of_the_head_keeps_the_photo_texture_scale(borrowed_tables, yaw):
+    """bake.head_side_texture mirror (the default): the band is repeated from the face outward
+    at the frontal view's scale, mirrored at each end, instead of being spread once 2-8x wider
+    (horizontal streaks). On the column-coded photo: every row still takes only columns of the
+    stretched band's range (the frontal band between the head's outline and the face: never the
+    background beyond the outline), runs through them several times as fast, turning back at
+    the band's ends, and starts at the face with the column the face's edge has."""
+    scene, tables = borrowed_tables
+    photo, landmarks = _column_coded_photo(scene)
+    _, stretched, mirrored = tables[yaw]
+    bands_s = _band_rows(stretched, _render_one(stretched, yaw, photo, landmarks))
+    bands_m = _band_rows(mirrored, _render_one(mirrored, yaw, photo, landmarks))
+    assert len(bands_m) >= 10 and bands_m.keys() == bands_s.keys()
+    inside, speed, turns, at_face = [], [], [], []
+    for row, m in bands_m.items():
+        s_ = bands_s[row]
+        lo, hi = s_[2:].min(), s_[2:].max()  # 2 px of anti-aliased outline left out
+        inside.append(((m[2:] >= lo - 2) & (m[2:] <= hi + 2)).mean())
+        speed.append(np.abs(np.diff(m[2:])).mean() / max(np.abs(np.diff(s_[2:])).mean(), 1e-6))
+        d = np.diff(m[2:])
+        d = d[np.abs(d) > 0.5]
+        turns.append(int((np.diff(np.sign(d)) != 0).sum()))
+        at_face.append(abs(m[-1] - s_[-1]))
+    assert np.mean(inside) > 0.97, inside
+    assert np.median(speed) > 2.2, speed  # the photo's own texture scale, not a 2-8x stretch
+    assert np.mean(np.array(turns) >= 1) > 0.9, turns  # mirrored at the band's ends
+    assert np.median(at_face) <= 3, at_face  # continuous with the face's edge

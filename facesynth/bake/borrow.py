@@ -9,9 +9,11 @@ the side the view shows — sees that side as a thin strip along the head's outl
 points stretch a few photo pixels over tens of view pixels (the horizontal smear of hair and
 skull) and, near the outline, reach points hidden behind the head (a fold: a second contour).
 
-`even_head_side` keeps each pixel's row and spreads the frontal view's band between the head's
-outline and the face evenly over the view's band between the head's outline and the face, so
-the strip is stretched 2-3x everywhere instead of ~8x at the outline, and never folds; the
+`even_head_side` keeps each pixel's row and lays the frontal view's band between the head's
+outline and the face over the view's band between the head's outline and the face, never
+folding: by default (``bake.head_side_texture: mirror``) repeated from the face outward at the
+frontal view's own scale, mirrored at each end, so the hair keeps the photo's texture scale
+instead of being stretched 2-8x into horizontal streaks (``stretch``: spread once, evenly). The
 borrowed points are the head points the frontal view (same shape, same framing: `frontal_view`)
 sees there, blended with the true points by the option's weight and faded in from the rows
 where the face begins and ends (no seam in the hair above and below).
@@ -49,7 +51,7 @@ class FrontalView:
 
 def frontal_view(scene, view: ViewSpec) -> FrontalView:
     """The scene's `FrontalView` (cast once per scene and framing)."""
-    from .scene import first_hits
+    from .scene import first_hits, tidy_face_region
 
     base = scene._base or scene
     key = ("frontal", view)
@@ -61,20 +63,44 @@ def frontal_view(scene, view: ViewSpec) -> FrontalView:
         h, w = view.size
         region = np.where(tri >= 0, front.tri_region[np.maximum(tri, 0)], 0).astype(np.uint8)
         U = np.where((tri >= 0)[:, None], C + d * np.where(np.isfinite(dist), dist, 0.0)[:, None], np.nan)
-        base._views[key] = FrontalView(region.reshape(h, w), U.reshape(h, w, 3), K, R, t)
+        base._views[key] = FrontalView(tidy_face_region(region.reshape(h, w)), U.reshape(h, w, 3), K, R, t)
     return base._views[key]
 
 
+TEXTURES = ("mirror", "stretch")  # bake.head_side_texture
+MIRROR_SMOOTH_ROWS = 6.0  # rows (sigma) over which the mirrored band's length is smoothed: no zigzag between rows
+MIRROR_MIN_PERIOD = 8.0  # view px: the least run of one mirrored copy (rows whose band is a few px wide)
+
+
+def _mirror_band(d: np.ndarray, length: np.ndarray, period: np.ndarray) -> np.ndarray:
+    """Position (0..length) in a band of `length` px at a distance `d` from its start, the
+    band repeated, mirrored at each end, once every `period` px of d."""
+    ph = np.mod(d / period, 2.0)
+    return np.where(ph <= 1.0, ph, 2.0 - ph) * length
+
+
+def _smoothed_length(length: np.ndarray, rows: np.ndarray, sigma: float) -> np.ndarray:
+    """float (H,): per row `length` or, where smaller, its mean over the `rows` near it
+    (Gaussian of `sigma` rows)."""
+    num = cv2.GaussianBlur(np.where(rows, length, 0.0).reshape(-1, 1), (1, 0), sigmaX=0.1, sigmaY=sigma).ravel()
+    den = cv2.GaussianBlur(rows.astype(np.float64).reshape(-1, 1), (1, 0), sigmaX=0.1, sigmaY=sigma).ravel()
+    return np.minimum(length, np.where(den > 1e-6, num / np.maximum(den, 1e-6), length))
+
+
 def even_head_side(region: np.ndarray, U: np.ndarray, front: FrontalView, weight: float,
-                   left: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                   left: bool = True, texture: str = "mirror") -> tuple[np.ndarray, np.ndarray]:
     """(bool (H, W) changed pixels, float64 (N, 3) their new points): in each row with face in
     both views, the view's head pixels between the head's outline and the face (on the `left`
-    of the face: a view with yaw > 0; else the right) take the point the frontal view sees at
-    the same fraction of its own band, blended with the true point by `weight` (0..1)."""
+    of the face: a view with yaw > 0; else the right) take a point the frontal view sees in
+    its own band between the head's outline and the face, blended with the true point by
+    `weight` (0..1). `texture` ``stretch``: the band spread once over the view's, at the same
+    fraction of it (2-8x wider: horizontal streaks); ``mirror``: the band repeated from the
+    face outward at the frontal view's scale, mirrored at each end (each copy at least
+    `MIRROR_MIN_PERIOD` px), so the hair keeps the photo's own texture scale."""
     H, W = region.shape
     if not left:
         ch, pts = even_head_side(region[:, ::-1], U[:, ::-1], FrontalView(
-            front.region[:, ::-1], front.U[:, ::-1], front.K, front.R, front.t), weight, True)
+            front.region[:, ::-1], front.U[:, ::-1], front.K, front.R, front.t), weight, True, texture)
         full = np.zeros((H, W, 3))
         full[ch] = pts
         ch, full = ch[:, ::-1], full[:, ::-1]
@@ -87,8 +113,14 @@ def even_head_side(region: np.ndarray, U: np.ndarray, front: FrontalView, weight
     cols = np.arange(W)[None, :]
     changed = rows[:, None] & (region == REGION_HEAD) & (cols < f_v[:, None]) & (cols >= a_v[:, None])
     ys, xs = np.nonzero(changed)
-    tt = (xs - a_v[ys]) / np.maximum(f_v[ys] - a_v[ys], 1.0)
-    xf = a_f[ys] + tt * (f_f[ys] - a_f[ys])
+    if texture == "stretch":
+        tt = (xs - a_v[ys]) / np.maximum(f_v[ys] - a_v[ys], 1.0)
+        xf = a_f[ys] + tt * (f_f[ys] - a_f[ys])
+    elif texture == "mirror":
+        L = _smoothed_length(np.maximum(f_f - 0.5 - a_f, 1.0), rows, MIRROR_SMOOTH_ROWS)[ys]
+        xf = f_f[ys] - 0.5 - _mirror_band(f_v[ys] - 0.5 - xs, L, np.maximum(L, MIRROR_MIN_PERIOD))
+    else:
+        raise ValueError(f"head_side texture {texture!r}: expected one of {TEXTURES}")
     Uf = np.nan_to_num(front.U.astype(np.float32))
     borrowed = cv2.remap(Uf, xf.astype(np.float32).reshape(-1, 1), ys.astype(np.float32).reshape(-1, 1),
                          cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(-1, 3).astype(np.float64)
@@ -106,5 +138,6 @@ def borrow_from_frontal(scene, yaw: float, pitch: float, roll: float, view: View
     if scene.head_side <= 0 or abs(yaw) < max(scene.head_side_from, 1e-6) or pitch != 0 or roll != 0 \
             or scene.background is None:
         return
-    changed, pts = even_head_side(region, U, frontal_view(scene, view), scene.head_side, left=yaw > 0)
+    changed, pts = even_head_side(region, U, frontal_view(scene, view), scene.head_side, left=yaw > 0,
+                                  texture=scene.head_side_texture)
     U[changed] = pts

@@ -14,6 +14,7 @@ from .. import __version__
 from ..config import Field, config_hash, within
 from ..errors import ConfigError
 from ..tables import LookupTable, table_name
+from .borrow import TEXTURES
 from .head import HAIR
 from .mesh import write_ply
 from .previews import contact_sheet, preview_image
@@ -99,12 +100,17 @@ SCHEMA = {
         "ears": Field(False, bool, "give the generic head ears (off: the hair volume covers where they are; "
                       "ears sampled from hair or cheek show as dark ovals on turned views)"),
         "head_side": Field(1.0, float, "weight (0..1) of the frontal view's band between the head's outline and "
-                           "the face, spread evenly over the side of the head behind a turned face (0: the true "
-                           "points, which a frontal photo sees edge-on: a horizontal smear of hair and skull)",
+                           "the face, laid over the side of the head behind a turned face (bake.head_side_texture; "
+                           "0: the true points, which a frontal photo sees edge-on: a horizontal smear of hair "
+                           "and skull)",
                            check=within(0, 1)),
-        "head_side_from": Field(60.0, float, "views turned at least this far (degrees) get bake.head_side (measured: "
-                                "more faces found at 75 deg, about 1 % fewer at 40-55; see docs/benchmarks.md)",
-                                check=within(0, 90)),
+        "head_side_from": Field(50.0, float, "views turned at least this far (degrees) get bake.head_side (measured: "
+                                "more faces found at 55 and 75 deg; at 40 the identity distance rose; see "
+                                "docs/benchmarks.md)", check=within(0, 90)),
+        "head_side_texture": Field("mirror", str, "how bake.head_side lays the frontal band on: 'mirror' repeats it "
+                                   "from the face outward at the photo's own scale, mirrored at each end (hair "
+                                   "texture); 'stretch' spreads it once, 2-8x wider (horizontal streaks)",
+                                   choices=TEXTURES),
         "hair": Field(HAIR, float, "mm of hair volume the generic head adds around the skull, so that the "
                       "photo's hair lands on the head (0: a bald skull)",
                       check=within(0, 40, "mm")),
@@ -137,7 +143,8 @@ _NOT_HASHED = ("previews", "meshes_dir")
 
 
 # bumped when the same config bakes different geometry, so that existing tables are rebaked
-GEOMETRY_VERSION = 2  # 2: the back plane through the head, hair volume, side plane from 60 deg
+GEOMETRY_VERSION = 3  # 2: the back plane through the head, hair volume, side plane from 60 deg; 3: face/head
+# labels by majority (`scene.tidy_face_region`: no speckled boundary where the face lies on the head)
 # (bake.head_side is hashed as an option: its default's tables differ from version 2's)
 
 
@@ -147,6 +154,7 @@ def bake_config_hash(bake_cfg: dict) -> str:
     if cfg.get("head_side") == 0.0:  # the geometry before the option existed: the same hash
         del cfg["head_side"]
         cfg.pop("head_side_from", None)
+        cfg.pop("head_side_texture", None)
     return config_hash({**cfg, "geometry": GEOMETRY_VERSION})
 
 
@@ -218,7 +226,8 @@ def run(cfg: dict, progress: bool = True) -> dict:
         if not all(same) or not ply.exists():
             scene, asm = scene_from_shape(shape, context=bc["context"], ears=bc["ears"], belt_radius=bc["belt"],
                                           hair=bc["hair"], head_side=bc["head_side"],
-                                          head_side_from=bc["head_side_from"])
+                                          head_side_from=bc["head_side_from"],
+                                          head_side_texture=bc["head_side_texture"])
             scene.meta.update(config_hash=chash, shape_coefficients=shape.extra.get("coefficients"))
             write_ply(ply, asm.mesh, asm.tri_region)
         for col, (pose, name, path, ok) in enumerate(zip(poses, names, paths, same)):
