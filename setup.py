@@ -5,7 +5,7 @@ compiler the install goes on and facesynth uses numpy and OpenCV instead."""
 
 from setuptools import Extension, setup
 
-KERNELS = ["module", "sampling", "pose", "symmetry", "border_mask", "smooth_pad"]
+KERNELS = ["module", "sampling", "pose", "symmetry", "border_mask", "smooth_pad", "occlusion"]
 
 setup(ext_modules=[Extension("facesynth.render._kernels", [f"facesynth/render/kernels/{k}.c" for k in KERNELS],
                              depends=["facesynth/render/kernels/kernels.h"],

@@ -201,3 +201,88 @@ def test_mirrored_side_of_the_head_keeps_the_photo_texture_scale(borrowed_tables
     assert np.median(speed) > 2.2, speed  # the photo's own texture scale, not a 2-8x stretch
     assert np.mean(np.array(turns) >= 1) > 0.9, turns  # mirrored at the band's ends
     assert np.median(at_face) <= 3, at_face  # continuous with the face's edge
+
+
+# ---- the background a view turned back towards the camera uncovers (render.occlusion_fill)
+
+@pytest.fixture(scope="module")
+def disocclusion():
+    """The synthetic scene's 55-degree table and a photo of the scene turned further round (68
+    degrees): the view shows background in front of the face that the face hides in the photo."""
+    scene = synthetic_scene(ears=False)
+    table = bake.bake_view(scene, 55)
+    photo, landmarks = synthetic_photo(scene, (68, 0, 0))
+    return table, photo, landmarks
+
+
+def _view(table, photo, landmarks, fill: bool, kernel: str = "auto"):
+    r = render.Renderer([table], render.RenderSettings(targets=[55], aligned=False, symmetry=False,
+                                                       occlusion_fill=fill, kernel=kernel))
+    out = r.render(photo, landmarks, "synthetic")
+    assert not out.flipped
+    return out.views[0], r.tables[next(iter(r.tables))][table.shape_index]
+
+
+@pytest.mark.parametrize("kernel", ["auto", "opencv"])
+def test_background_the_face_hid_never_takes_the_face_colour(disocclusion, kernel):
+    """The photo's camera is turned further than the target: without the fill, background pixels
+    in front of the face copy the face (a second profile line); with it, none beyond the outline
+    takes the head's red, and they show the plane's texture instead (its red is 25). (The last
+    rows are left out: the photo's frame cuts the neck there, and beyond it the out-of-image fill
+    carries the neck's colour whatever the view does.)"""
+    table, photo, landmarks = disocclusion
+    background = np.isin(table.region, (REGION_BACK_PLANE, REGION_SIDE_PLANE))
+    outline = cv2.dilate((~background).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    far = background & ~outline
+    far[-12:] = False
+    before = _view(table, photo, landmarks, False, kernel)[0].image
+    assert (before[far][:, 2] > 120).sum() > 300  # the ghost the fill removes
+    after = _view(table, photo, landmarks, True, kernel)[0].image
+    red = after[far][:, 2] > 120
+    assert not red.any(), f"{red.sum()} background pixels took the head's red"
+    changed = far & (np.abs(after.astype(int) - before.astype(int)).max(2) > 0)
+    assert np.median(after[changed][:, 2]) < 60  # the plane's texture, not a flat grey
+
+
+def test_hidden_samples_are_the_pixels_the_face_hides(disocclusion):
+    """The mask: the background pixels whose photo sample lies on the head (the synthetic photo
+    is red there) are the ones the fill moves (the depth grid is coarse and its silhouette grown,
+    so a band beside the outline moves too), and where they move to the photo shows the plane."""
+    from facesynth.render.occlusion import hidden_samples
+
+    table, photo, landmarks = disocclusion
+    view, prepared = _view(table, photo, landmarks, True)
+    co = prepared.occlusion
+    M = view.camera.P
+    P = co.points.reshape(-1, 3).astype(np.float64)
+    q = P @ M[:, :3].T + M[:, 3]
+    xy = q[:, :2] / q[:, 2:3]
+    inside = (xy > 0).all(1) & (xy < 249).all(1)
+    ix = np.clip(np.rint(xy).astype(int), 0, 249)
+    on_head = inside & (photo[ix[:, 1], ix[:, 0], 2] > 120)
+    assert on_head.sum() > 300
+    sel, new_xy, hidden = hidden_samples(co, M, 0.03, (250, 250), 25.0, None, kernel="auto")
+    moved = np.zeros(len(P), bool)
+    moved[sel] = True
+    assert moved[on_head].mean() > 0.97  # every pixel that copies the head is moved
+    assert hidden >= 0.9 * on_head.sum()
+    assert moved.sum() < 4 * on_head.sum()  # and not much besides
+    jx = np.clip(np.rint(new_xy).astype(int), 0, 249)
+    assert (photo[jx[:, 1], jx[:, 0], 2] > 120).mean() < 0.02  # they sample the plane now
+    # the numpy/OpenCV path finds the same pixels and the same samples (nearest cells by an exact
+    # distance transform there, a two-pass propagation in C)
+    sel2, xy2, hidden2 = hidden_samples(co, M, 0.03, (250, 250), 25.0, None, kernel="opencv")
+    assert hidden2 == hidden
+    both, i1, i2 = np.intersect1d(sel, sel2, return_indices=True)
+    assert len(both) >= 0.98 * max(len(sel), len(sel2))
+    assert np.median(np.abs(new_xy[i1] - xy2[i2]).max(1)) < 0.5
+
+
+def test_occlusion_fill_leaves_views_turned_further_than_the_photo(scene_tables):
+    """A 40-degree view of a frontal photo uncovers nothing the face hid: unchanged."""
+    scene, tables = scene_tables
+    photo, landmarks = synthetic_photo(scene, (0, 0, 0))
+    views = [render.Renderer(tables, render.RenderSettings(targets=[40], aligned=False, symmetry=False,
+                                                           occlusion_fill=f)).render(photo, landmarks, "s").views[0]
+             for f in (False, True)]
+    assert np.array_equal(views[0].image, views[1].image)

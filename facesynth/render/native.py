@@ -10,7 +10,8 @@ shapes) in one place.
 Parts: ``sampling`` (the fused project-and-sample cubic kernel, x86-64 with AVX2 + FMA, with an
 AVX-512 variant where the CPU has it), ``pose`` (Levenberg-Marquardt pose refinement),
 ``symmetry`` (soft-symmetry weights and mirror blend), ``prep`` (black-border mask, block
-means, out-of-image pad). Sources: ``facesynth/render/kernels/`` (one per part), built by setup.py.
+means, out-of-image pad), ``occlusion`` (depth splat, reflection offsets and background lookup
+of the occlusion fill). Sources: ``facesynth/render/kernels/`` (one per part), built by setup.py.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ except ImportError:  # pragma: no cover - depends on the build
     _lib = None
 
 KERNELS = ("auto", "opencv")
-PARTS = ("sampling", "pose", "symmetry", "prep")
+PARTS = ("sampling", "pose", "symmetry", "prep", "occlusion")
 SAMPLER_ISAS = {1: "avx2", 2: "avx512"}  # the sampler's variants (bit-identical results)
 # The variant `cubic` runs: 0 = the best this CPU has. The render's one process-wide switch, for
 # tests and benchmarks that pin each variant in turn; the render itself never changes it.
@@ -121,3 +122,34 @@ def smooth_pad(photo4: np.ndarray, loop: np.ndarray | None, far: np.ndarray, p: 
     loop = np.zeros((0, 4), np.uint8) if loop is None or mirror else np.ascontiguousarray(loop, np.uint8)
     _lib.smooth_pad(photo4, loop, h, w, far, far.shape[0], far.shape[1], p, f, int(mirror), int(raw), out)
     return out
+
+
+def depth_splat(points: np.ndarray, M: np.ndarray, g: int) -> np.ndarray:
+    """float32 (g, g) the nearest depth per cell of float32 (m, 1, 3) points projected with the
+    (3, 4) M into cell coordinates (inf where none lands)."""
+    zb = np.full((g, g), np.inf, np.float32)
+    _lib.depth_splat(np.ascontiguousarray(points, np.float32), np.ascontiguousarray(M, np.float64), g, zb)
+    return zb
+
+
+def reflect_offsets(bad: np.ndarray, inside: np.ndarray) -> np.ndarray:
+    """float32 (g, g, 2) per `inside` cell the offset to its reflection across the nearest cell
+    that is not `bad` (both bool (g, g)); 0 elsewhere (see occlusion.fill_offsets)."""
+    g = bad.shape[0]
+    off = np.zeros((g, g, 2), np.float32)
+    _lib.reflect_offsets(np.ascontiguousarray(bad, np.uint8), np.ascontiguousarray(inside, np.uint8), g, off)
+    return off
+
+
+def occlusion_lookup(points: np.ndarray, Mg: np.ndarray, M: np.ndarray, zg: np.ndarray, off: np.ndarray,
+                     px_per_cell: float, tol: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """(sel int32 (k,), xy float32 (k, 2), hidden count) of float32 (n, 1, 3) background points
+    (see occlusion.hidden_samples)."""
+    n = len(points)
+    sel = np.empty(n, np.int32)
+    xy = np.empty((n, 2), np.float32)
+    k, hidden = _lib.occlusion_lookup(np.ascontiguousarray(points, np.float32), np.ascontiguousarray(Mg, np.float64),
+                                      np.ascontiguousarray(M, np.float64), np.ascontiguousarray(zg, np.float32),
+                                      np.ascontiguousarray(off, np.float32), zg.shape[0], float(px_per_cell),
+                                      float(tol), sel, xy)
+    return sel[:k], xy[:k], int(hidden)

@@ -10,7 +10,8 @@ import numpy as np
 
 from ..tables import REGION_FACE, REGION_NONE, LookupTable
 from .destreak import Grazing, prepare_grazing
-from .surface import project_points
+from .occlusion import ContextOcclusion, prepare_context_occlusion
+from .surface import project_points, table_camera_center
 from .symmetry import Symmetry, prepare_symmetry
 
 CONTEXTS = ("head+background", "face")
@@ -54,6 +55,7 @@ class PreparedTable:
             for jaw points with no fixed vertex).
         warps: context name -> Warp. symmetry: Symmetry or None (not prepared / no face).
         grazing: Grazing (for `destreak`) or None (not prepared / nothing but face).
+        occlusion: ContextOcclusion (for `occlusion_fill`, head+background) or None.
     """
 
     name: str
@@ -70,6 +72,7 @@ class PreparedTable:
     warps: dict = field(default_factory=dict)
     symmetry: Symmetry | None = None
     grazing: Grazing | None = None
+    occlusion: ContextOcclusion | None = None
 
     @property
     def nbytes(self) -> int:
@@ -81,6 +84,8 @@ class PreparedTable:
             n += self.symmetry.nbytes
         if self.grazing is not None:
             n += self.grazing.nbytes
+        if self.occlusion is not None:
+            n += self.occlusion.nbytes
         return n
 
 
@@ -100,7 +105,8 @@ def _warp(U: np.ndarray, mask: np.ndarray) -> Warp | None:
 
 
 def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
-                  eye_feather: float = 3.0, mirror_tol: float = 6.0, grazing: bool = False) -> PreparedTable:
+                  eye_feather: float = 3.0, mirror_tol: float = 6.0, grazing: bool = False,
+                  occlusion: bool = False) -> PreparedTable:
     """Precompute what rendering with `table` needs and does not depend on the input.
 
     Args:
@@ -111,6 +117,8 @@ def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
         eye_feather: px over which the mirrored colour fades out towards the eye regions.
         mirror_tol: mm; a pixel's mirror pixel must see a point this close to its mirrored point.
         grazing: also prepare `destreak` (`Grazing`).
+        occlusion: also prepare the occlusion fill of the head+background context
+            (`ContextOcclusion`).
     """
     U = np.asarray(table.U, np.float32)
     finite = np.isfinite(U).all(2)
@@ -131,5 +139,8 @@ def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
         eye_mask=np.asarray(table.eye_mask, bool).copy(), landmarks3d=L3.copy(),
         landmarks_visible=np.asarray(table.landmarks_visible, bool).copy(), landmarks2d=L2,
         warps=warps, symmetry=prepare_symmetry(table, eye_feather, mirror_tol) if symmetry else None,
-        grazing=prepare_grazing(table) if grazing and "head+background" in warps else None)
+        grazing=prepare_grazing(table) if grazing and "head+background" in warps else None,
+        occlusion=prepare_context_occlusion(U, region, warps["head+background"].box, warps["head+background"].U,
+                                            table_camera_center(table))
+        if occlusion and "head+background" in warps else None)
 

@@ -86,7 +86,8 @@ class Renderer:
                 contexts = tuple(dict.fromkeys((settings.context, "face" if settings.unseen_views == "face"
                                                 else settings.context)))
                 t = prepare_table(t, contexts=contexts, symmetry=sym, eye_feather=settings.eye_feather,
-                                  grazing=settings.destreak and settings.context == "head+background")
+                                  grazing=settings.destreak and settings.context == "head+background",
+                                  occlusion=settings.occlusion_fill and settings.context == "head+background")
             self.tables.setdefault(pose_key(t.yaw, t.pitch, t.roll), {})[t.shape_index] = t
         if not self.tables:
             raise ConfigError("no tables to render with")
@@ -226,7 +227,8 @@ class Renderer:
                     face_only[pname] = round(hidden, 3)
                 cam = camera_for(shape)
                 img = render_view(src, cam.P, table, context, s.interpolation, s.background,
-                                  symmetry=use_sym, cam_center=cam.center, destreak_params=streak, kernel=s.kernel)
+                                  symmetry=use_sym, cam_center=cam.center, destreak_params=streak, kernel=s.kernel,
+                                  occlusion_grow=s.occlusion_grow if s.occlusion_fill else None, landmarks=lm)
                 if front is not None:
                     frontalize_inplace(img, cam.center, front, face_only=context == "face", kernel=s.kernel)
                 # the table's landmarks are where this view shows them, whatever the photo

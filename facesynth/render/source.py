@@ -56,11 +56,15 @@ class Source:
         base4, image4: uint8 BGRA copies of the photo and the padded copy (the fused kernel's
             input: one 16-byte load per footprint row).
 
+    far: px beyond the frame within which the out-of-image fill still carries the frame's own
+        pixels (extend / smooth: their fade band; 0 for the other fills).
+
     `build_padded(source)` returns (uint8 padded copy, BGR or BGRA; pad; border; colour).
     """
 
     def __init__(self, photo: np.ndarray, build_padded, interpolation: str = "cubic", fill: str = "extend"):
         self.photo = photo
+        self.far = 0.0  # px beyond the frame within which the fill still carries the frame's pixels
         self.height, self.width = photo.shape[:2]
         self.interpolation = interpolation
         self.fill = fill
@@ -277,7 +281,9 @@ def prepare_source(image: np.ndarray, interpolation: str = "cubic", fill: str = 
     # the C pad writes BGRA from the BGRA photo: what the fused cubic kernel samples
     native_pad = native.use(kernel, "prep") and fill in PADDED_FILLS and interpolation == "cubic"
     build = functools.partial(_pad_source, fill, pad, fade, fill_value, small, native_pad)
-    return Source(image, build, interpolation, fill)
+    src = Source(image, build, interpolation, fill)
+    src.far = fade * max(image.shape[:2]) if fill in PADDED_FILLS else 0.0
+    return src
 
 
 def _pad_source(fill: str, pad: float, fade: float, fill_value, small, native_pad: bool, source: Source) -> tuple:

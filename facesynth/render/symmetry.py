@@ -13,6 +13,7 @@ import numpy as np
 
 from ..tables import REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, LookupTable
 from . import native
+from .occlusion import Occluders, depth_grid, prepare_occluders
 from .surface import SurfaceSamples, facing, project_points, smoothstep, surface_samples
 
 SYMMETRY_REGIONS = (REGION_FACE, REGION_HEAD, REGION_BACK_PLANE)
@@ -56,11 +57,9 @@ class Symmetry(SurfaceSamples):
             face pixels whose mirror is a face pixel (``face`` context).
         mirror_xy: float32 (H, W, 2) the pixel seeing each pixel's mirrored point (itself where
             there is none), a nearest-neighbour remap map.
-        occluders: float32 (M, 1, 3) face/head points (every 2nd pixel) splatted into a depth
-            buffer in the input view to find pixels hidden behind the face (e.g. the far side
-            of the head behind the nose and cheek), which normals alone cannot see.
-        occluder_box: float32 (8, 1, 3) corners of the occluders' bounding box.
-        grid: cells across the occluders' extent in that depth buffer (~3 table px a cell).
+        occluders: the face/head points (`occlusion.Occluders`, every 2nd pixel) splatted into
+            a depth buffer in the input view to find pixels hidden behind the face (e.g. the far
+            side of the head behind the nose and cheek), which normals alone cannot see.
     """
 
     keep: np.ndarray
@@ -68,15 +67,11 @@ class Symmetry(SurfaceSamples):
     keep_map: np.ndarray
     keep_map_face: np.ndarray
     mirror_xy: np.ndarray
-    occluders: np.ndarray
-    occluder_box: np.ndarray
-    grid: int
+    occluders: Occluders
 
-
-def _box_corners(P: np.ndarray) -> np.ndarray:
-    lo, hi = P.min(0), P.max(0)
-    c = np.array([[(hi if (k >> i) & 1 else lo)[i] for i in range(3)] for k in range(8)], np.float32)
-    return c.reshape(8, 1, 3)
+    @property
+    def nbytes(self) -> int:
+        return super().nbytes + self.occluders.nbytes
 
 
 def _both(P: np.ndarray) -> np.ndarray:
@@ -125,41 +120,16 @@ def prepare_symmetry(table: LookupTable, eye_feather: float, mirror_tol: float,
     mxy = np.where(ok[..., None], np.stack([mi.reshape(H, W) % W, mi.reshape(H, W) // W], -1),
                    np.stack([xx, yy], -1)).astype(np.float32)
     fields, flat = surface_samples(table, ok, SYMMETRY_STRIDE)
-    # occluders: every second pixel of every second row, ~3 table pixels a depth-buffer cell
-    sub = np.zeros_like(solid)
-    sub[::2, ::2] = solid[::2, ::2]
-    occ = U[sub].reshape(-1, 1, 3)
-    sy, sx = np.nonzero(solid)
-    grid = int(np.clip(max(np.ptp(sx), np.ptp(sy)) / 3.0, 8, 256))
     return Symmetry(**fields, keep=keep.reshape(-1)[flat].astype(np.float32), both=_both(fields["P"]),
                     keep_map=keep, keep_map_face=keep_face, mirror_xy=np.ascontiguousarray(mxy),
-                    occluders=np.ascontiguousarray(occ, np.float32), occluder_box=_box_corners(occ.reshape(-1, 3)),
-                    grid=grid)
+                    occluders=prepare_occluders(U, solid))
 
 
 def _hidden_depth(sym: Symmetry, M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """mm by which each point of `sym.P` and of its mirror lies behind the depth buffer of the
     occluders in the input view of camera M (3, 4); <= 0 means seen."""
-    # grid frame: the projected 3D box of the occluders, folded into the camera matrix so one
-    # cv2.transform gives cell coordinates directly (no per-point numpy arithmetic)
-    qb = cv2.convertPointsFromHomogeneous(cv2.transform(sym.occluder_box, M)).reshape(-1, 2)
-    lo, hi = qb.min(0), qb.max(0)
-    inv = sym.grid / max(float((hi - lo).max()), 1e-6)
-    A = np.array([[inv, 0, -lo[0] * inv], [0, inv, -lo[1] * inv], [0, 0, 1.0]], np.float32)
-    Mg = A @ M
-    g = sym.grid + 1
-    q = cv2.transform(sym.occluders, Mg)
-    c = cv2.convertPointsFromHomogeneous(q).reshape(-1, 2).astype(np.int32)
-    zbuf = np.full(g * g, np.inf, np.float32)
-    np.minimum.at(zbuf, c[:, 1] * g + c[:, 0], q[:, 0, 2])
-    zb = zbuf.reshape(g, g)
-    occupied = np.isfinite(zb).astype(np.uint8)
-    zb[occupied == 0] = 1e9
-    # cells the splats missed inside the surface take their neighbours' nearest depth; a
-    # closing (not a dilation) of the occupied cells, so the silhouette does not grow
-    holes = cv2.morphologyEx(occupied, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)) > occupied
-    if holes.any():
-        zb = np.where(holes, cv2.erode(zb, np.ones((3, 3), np.uint8)), zb)
+    # the occluders' depth buffer (`occlusion.depth_grid`, numpy: the same cells as always)
+    zb, Mg, _ = depth_grid(sym.occluders, M)
     # hidden only if the whole 3x3 neighbourhood is nearer: a cell on the silhouette holds
     # both the occluder's edge and what is seen just beside it
     zb = cv2.dilate(zb, np.ones((3, 3), np.uint8))

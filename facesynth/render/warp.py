@@ -13,6 +13,7 @@ import numpy as np
 
 from . import native
 from .destreak import destreak_inplace
+from .occlusion import occlusion_fill_inplace
 from .prepared import PreparedTable, Warp
 from .source import Source
 from .symmetry import soft_symmetry_inplace
@@ -83,7 +84,8 @@ def to_uint8(img: np.ndarray) -> np.ndarray:
 
 def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context: str = "head+background",
                 interpolation: str = "cubic", background=(0, 0, 0), symmetry=None,
-                cam_center: np.ndarray | None = None, destreak_params=None, kernel: str = "auto") -> np.ndarray:
+                cam_center: np.ndarray | None = None, destreak_params=None, kernel: str = "auto",
+                occlusion_grow: float | None = None, landmarks: np.ndarray | None = None) -> np.ndarray:
     """Render the input to the table's view (paper Eq. 1-2).
 
     Args:
@@ -101,6 +103,12 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
             built and the CPU has AVX2/FMA (AVX-512 used where present), and the C soft-symmetry
             passes; ``opencv`` always uses cv2.transform + cv2.remap (and numpy/OpenCV for the
             symmetry). Both give the same view to within one grey level.
+        occlusion_grow: None, or resample the background pixels the head hides in the photo from
+            beside the head (`occlusion`; head+background context, needs a prepared
+            `occlusion`; needs `cam_center`), the silhouettes grown by this fraction of the head's
+            size.
+        landmarks: float (68, 2) the photo's landmarks (px), for the occlusion fill (their hull
+            joins the head's silhouette).
     Returns:
         uint8 (H, W, 3) BGR view.
     """
@@ -114,6 +122,9 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
         img, maps, border, value = sampling_maps(source, warp, np.asarray(cam_P, np.float32))
         res = cv2.remap(img, maps, None, INTERPOLATIONS[interpolation], borderMode=border, borderValue=value)
         res = to_uint8(res)
+    if occlusion_grow is not None and table.occlusion is not None and context == "head+background":
+        occlusion_fill_inplace(res, source, table.occlusion, cam_P, cam_center, occlusion_grow, landmarks,
+                               interpolation, kernel)
     if warp.hole is not None:
         cv2.copyTo(np.full_like(res, background), warp.hole, res)  # in place, C++ masked copy
     y0, y1, x0, x1 = warp.box

@@ -1,0 +1,381 @@
+"""What the photo's camera cannot see behind the head, per view (``render.occlusion_fill``).
+
+A view less turned than the photo (a 75-degree view of a profile whose camera sees it from 82
+degrees) shows background in front of the face that the face hides in the photo: those
+background-plane pixels sample the person's own nose, lips and chin there (a second profile
+line). Per view and input camera M (`occlusion_fill_inplace`; only views turned FILL_MIN_YAW or
+more and not further round than the photo, `uncovers_face_side`):
+
+1. the view's face and head points are splatted with M into a coarse depth buffer over the head's
+   projected extent (`depth_grid`, shared with soft symmetry's occlusion test), joined by the hull
+   of the photo's landmarks (the person's nose and chin where they stand past the generic face)
+   and grown by `grow` x the head's projected size to absorb the generic shape's misfit;
+2. every cell inside that silhouette gets the offset to its reflection across the nearest cell
+   outside it that the fill may sample (`fill_offsets`: not the band just beyond the photo's frame,
+   where the out-of-image fill still carries the frame's own pixels): what the photo shows just
+   beyond the head's outline, mirrored outwards, so the fill carries the background's texture (no
+   streaks); smoothed, the offset falls to 0 where the silhouette ends (no seam);
+3. each background-plane pixel of the view whose sample lies behind the head in the photo samples
+   the photo at its point plus that offset (`hidden_samples`: one C pass over the pixels, then
+   the view's own sampler on the moved ones), so it shows the photo's background beside the head.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..tables import REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_SIDE_PLANE
+from . import native
+
+EMPTY_DEPTH = 1e9  # depth-buffer value of a cell no occluder covers
+OFFSET_SIGMA = 1.5  # cells: smoothing of the fill's offset field
+
+
+@dataclass
+class Occluders:
+    """Face and head points of one view (every 2nd pixel of every 2nd row) to splat into a depth
+    buffer in the input view.
+
+    Attributes:
+        points: float32 (M, 1, 3) the points (mm). box: float32 (8, 1, 3) their bounding box's
+            corners. grid: cells across their projected extent (~3 table px a cell).
+    """
+
+    points: np.ndarray
+    box: np.ndarray
+    grid: int
+
+    @property
+    def nbytes(self) -> int:
+        return self.points.nbytes + self.box.nbytes
+
+
+def prepare_occluders(U: np.ndarray, solid: np.ndarray) -> Occluders | None:
+    """The `Occluders` of a table: U float32 (H, W, 3) points, solid bool (H, W) its face and head
+    pixels (None when there are none)."""
+    if not solid.any():
+        return None
+    sub = np.zeros_like(solid)
+    sub[::2, ::2] = solid[::2, ::2]
+    occ = np.ascontiguousarray(U[sub].reshape(-1, 1, 3), np.float32)
+    sy, sx = np.nonzero(solid)
+    grid = int(np.clip(max(np.ptp(sx), np.ptp(sy)) / 3.0, 8, 256))
+    P = occ.reshape(-1, 3)
+    lo, hi = P.min(0), P.max(0)
+    box = np.array([[(hi if (k >> i) & 1 else lo)[i] for i in range(3)] for k in range(8)], np.float32)
+    return Occluders(occ, box.reshape(8, 1, 3), grid)
+
+
+def depth_grid(occ: Occluders, M: np.ndarray, margin: int = 0, kernel: str = "opencv"
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The occluders' depth buffer in the input view of camera M (3, 4).
+
+    The grid spans the occluders' projected 3D box in `occ.grid` cells (plus `margin` cells each
+    side), folded into the camera matrix so one cv2.transform gives cell coordinates directly.
+    Cells the splats missed inside the surface take their neighbours' nearest depth (a closing of
+    the covered cells, so the silhouette does not grow). ``kernel: auto`` splats in C.
+
+    Returns:
+        (zb float32 (G, G) nearest depth per cell (mm; EMPTY_DEPTH where nothing covers it), Mg
+        float32 (3, 4) = A M the camera matrix into cell coordinates (x, y, depth), A float32
+        (3, 3) photo px -> cells).
+    """
+    qb = cv2.convertPointsFromHomogeneous(cv2.transform(occ.box, M)).reshape(-1, 2)
+    lo, hi = qb.min(0), qb.max(0)
+    inv = occ.grid / max(float((hi - lo).max()), 1e-6)
+    A = np.array([[inv, 0, margin - lo[0] * inv], [0, inv, margin - lo[1] * inv], [0, 0, 1.0]], np.float32)
+    Mg = A @ M
+    g = occ.grid + 1 + 2 * margin
+    P = occ.points
+    if native.use(kernel, "occlusion"):
+        zb = native.depth_splat(P, Mg, g)
+    else:
+        q = cv2.transform(P, Mg)
+        c = cv2.convertPointsFromHomogeneous(q).reshape(-1, 2).astype(np.int32)
+        ok = (c >= 0).all(1) & (c < g).all(1)
+        zbuf = np.full(g * g, np.inf, np.float32)
+        np.minimum.at(zbuf, c[ok, 1] * g + c[ok, 0], q[ok, 0, 2])
+        zb = zbuf.reshape(g, g)
+    occupied = np.isfinite(zb).astype(np.uint8)
+    zb[occupied == 0] = EMPTY_DEPTH
+    holes = cv2.morphologyEx(occupied, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)) > occupied
+    if holes.any():
+        zb = np.where(holes, cv2.erode(zb, np.ones((3, 3), np.uint8)), zb)
+    return zb, Mg.astype(np.float32), A
+
+
+@dataclass
+class ContextOcclusion:
+    """Per-table data of the occlusion fill: the occluders and the pixels it may change.
+
+    Attributes:
+        occluders: the view's face and head points (`Occluders`): what may hide a background
+            pixel in the photo (the person's nose, lips, chin, forehead copied beside the profile).
+        idx: int32 (N,) flat indices into the context warp's box of its background-plane pixels
+            within REACH of the face and head in the view (farther ones are never hidden).
+        warp_points: float32 (h, w, 3) the context warp's points (`Warp.U`, shared, not a copy).
+        yaw: degrees, the direction of the table's camera centre (atan2(x, z), model frame).
+    """
+
+    occluders: Occluders
+    idx: np.ndarray
+    warp_points: np.ndarray
+    yaw: float
+
+    @property
+    def points(self) -> np.ndarray:
+        """float32 (N, 1, 3) the 3D points (mm) of the `idx` pixels (gathered when a view needs
+        them: the fill runs on few views, and a worker holds every table)."""
+        return self.warp_points.reshape(-1, 3)[self.idx].reshape(-1, 1, 3)
+
+    @property
+    def nbytes(self) -> int:
+        return self.occluders.nbytes + self.idx.nbytes
+
+
+FILL_REGIONS = (REGION_BACK_PLANE, REGION_SIDE_PLANE)
+REACH = 0.3  # fraction of the view's width: background pixels farther from the head are never hidden
+TURNED_FURTHER = 3.0  # degrees: a view turned this much further round than the photo uncovers nothing the face hid
+# degrees: views less turned than this are left alone. Their face meets the head (hair, ears) on
+# both sides, the person's hair stands past the generic head there, and a fill from beyond the
+# head's outline would copy that hair outwards (soft symmetry mirrors the frontal view's instead)
+FILL_MIN_YAW = 39.0
+
+
+def prepare_context_occlusion(U: np.ndarray, region: np.ndarray, box: tuple, warp_points: np.ndarray,
+                              camera_center: np.ndarray, regions=FILL_REGIONS) -> ContextOcclusion | None:
+    """The table's `ContextOcclusion` for the context warp with bounding box `box` (y0, y1, x0,
+    x1) and points `warp_points` (float32 (y1 - y0, x1 - x0, 3)): U float32 (H, W, 3), region
+    uint8 (H, W), camera_center (3,) the table camera's centre (mm). None when the view is turned
+    less than FILL_MIN_YAW (never filled), has no face or no background pixel near it."""
+    C = np.asarray(camera_center, np.float64).reshape(3)
+    yaw = float(np.degrees(np.arctan2(C[0], C[2])))
+    if abs(yaw) < FILL_MIN_YAW:
+        return None
+    finite = np.isfinite(U).all(2)
+    solid = finite & np.isin(region, (REGION_FACE, REGION_HEAD))
+    face = finite & (region == REGION_FACE)
+    occ = prepare_occluders(U, solid)
+    if occ is None or not face.any():
+        return None
+    near = cv2.distanceTransform((~solid).astype(np.uint8), cv2.DIST_L2, 3) <= REACH * U.shape[1]
+    y0, y1, x0, x1 = box
+    sub = (finite & np.isin(region, regions) & near)[y0:y1, x0:x1]
+    if not sub.any():
+        return None
+    return ContextOcclusion(occ, np.flatnonzero(sub).astype(np.int32), warp_points, yaw)
+
+
+def uncovers_face_side(co: ContextOcclusion, cam_center: np.ndarray) -> bool:
+    """Whether the occlusion fill applies to this view and photo: a view turned at least
+    FILL_MIN_YAW degrees (its profile edge meets the background), and not more than
+    TURNED_FURTHER degrees further round than the photo's camera (then the face moves over
+    background the photo shows, it uncovers none)."""
+    C = np.asarray(cam_center, np.float64).reshape(3)
+    yaw = float(np.degrees(np.arctan2(C[0], C[2])))
+    further = (co.yaw - yaw) * np.sign(co.yaw)  # how much further round the view is turned
+    return abs(co.yaw) >= FILL_MIN_YAW and further <= TURNED_FURTHER
+
+
+def grown(zb: np.ndarray, cells: int) -> np.ndarray:
+    """The depth buffer `zb` with its silhouette grown by `cells` (a min filter: the grown cells
+    keep the nearest depth)."""
+    if cells <= 0:
+        return zb
+    return cv2.erode(zb, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cells + 1,) * 2))
+
+
+def fill_offsets(inside: np.ndarray, bad: np.ndarray, kernel: str = "opencv") -> np.ndarray:
+    """float32 (G, G, 2): per cell of `inside` (bool (G, G): the grown face silhouette) the offset
+    (cells) to its reflection across the nearest *trusted* cell, one not in `bad` (bool (G, G):
+    the grown face and head, and the band just beyond the photo's frame where the out-of-image
+    fill still carries the frame's own pixels, e.g. a nose cut by it); 0 elsewhere; smoothed
+    (OFFSET_SIGMA). Where the reflection falls on a bad cell again (a concave outline), the
+    offset ends one cell beyond that nearest trusted cell. ``kernel: auto``: the nearest cells by
+    C's two-pass propagation (OpenCV: a distance transform with labels; the two differ by a
+    fraction of a cell where two cells are nearly as near)."""
+    g = inside.shape[0]
+    if not inside.any() or bad.all():
+        return np.zeros((g, g, 2), np.float32)
+    if native.use(kernel, "occlusion"):
+        off = native.reflect_offsets(bad, inside)
+    else:
+        off = np.zeros((g, g, 2), np.float32)
+        _, labels = cv2.distanceTransformWithLabels(bad.astype(np.uint8), cv2.DIST_L2, 5,
+                                                    labelType=cv2.DIST_LABEL_PIXEL)
+        oy, ox = np.nonzero(~bad)  # label k (1-based) is the k-th trusted cell in scan order
+        iy, ix = np.nonzero(inside)
+        lab = labels[iy, ix] - 1
+        qx, qy = ox[lab].astype(np.float32), oy[lab].astype(np.float32)
+        dx, dy = qx - ix, qy - iy
+        rx, ry = np.rint(qx + dx).astype(np.int64), np.rint(qy + dy).astype(np.int64)
+        inb = (rx >= 0) & (rx < g) & (ry >= 0) & (ry < g)
+        back = ~inb
+        back[inb] = bad[ry[inb], rx[inb]]
+        n = np.maximum(np.hypot(dx, dy), 1e-6)
+        off[iy, ix, 0] = np.where(back, dx + dx / n, 2 * dx)
+        off[iy, ix, 1] = np.where(back, dy + dy / n, 2 * dy)
+    # the nearest trusted cell jumps between neighbouring cells; smoothed, the fill's texture
+    # follows the outline without cell-shaped patches
+    cv2.GaussianBlur(off, (0, 0), OFFSET_SIGMA, dst=off)
+    return off
+
+
+def frame_band(g: int, A: np.ndarray, size: tuple, far: float) -> np.ndarray | None:
+    """bool (g, g): the cells of a depth grid (photo px -> cells: the 3x3 similarity `A` of
+    `depth_grid`) whose centre lies beyond the photo's frame (`size` (w, h)) by less than `far`
+    px; None when `far` <= 0."""
+    if far <= 0:
+        return None
+    c = (np.arange(g, dtype=np.float32) + 0.5 - np.float32(A[0, 2])) / np.float32(A[0, 0])  # photo x of the columns
+    r = (np.arange(g, dtype=np.float32) + 0.5 - np.float32(A[1, 2])) / np.float32(A[1, 1])
+    w, h = size
+    ox = np.maximum(-c, c - (w - 1))  # > 0 beyond the frame
+    oy = np.maximum(-r, r - (h - 1))
+    out = np.maximum(ox[None, :], oy[:, None])
+    return (out > 0) & (out < far)
+
+
+def add_hull(zb: np.ndarray, A: np.ndarray, points: np.ndarray) -> None:
+    """Cover the convex hull of photo points (float (N, 2) px; NaN rows ignored) in the depth
+    grid `zb` (photo px -> cells: `A`), in place: its empty cells take the nearest depth of the
+    grid (what lies behind the face lies behind them too)."""
+    p = np.asarray(points, np.float64)
+    p = p[np.isfinite(p).all(1)]
+    covered = zb < EMPTY_DEPTH
+    if len(p) < 3 or not covered.any():
+        return
+    c = p @ np.asarray(A, np.float64)[:2, :2].T + np.asarray(A, np.float64)[:2, 2]
+    hull = cv2.convexHull(np.round(c * 16).astype(np.int32))
+    m = np.zeros(zb.shape, np.uint8)
+    cv2.fillConvexPoly(m, hull, 1, cv2.LINE_8, 4)
+    zb[(m > 0) & ~covered] = zb[covered].min()
+
+
+def hidden_samples(co: ContextOcclusion, M: np.ndarray, grow: float, size: tuple, far: float = 0.0,
+                   landmarks: np.ndarray | None = None, tol: float = 15.0, kernel: str = "opencv"
+                   ) -> tuple[np.ndarray, np.ndarray, int]:
+    """The background pixels of a view that lie behind the face in the photo, and where they
+    sample instead.
+
+    Args:
+        co: the table's `ContextOcclusion`. M: float (3, 4) input camera matrix.
+        grow: the silhouettes grow by this fraction of the head's projected size.
+        size: (w, h) of the photo. far: px beyond its frame within which the out-of-image fill
+            still carries the frame's own pixels (`Source.far`): never sampled for the fill.
+        landmarks: float (68, 2) the photo's landmarks (px; NaN rows ignored) or None: their
+            convex hull joins the face's silhouette (the person's nose, lips and chin where they
+            stand past the generic face's outline).
+        tol: mm; a pixel this far or less behind the nearest occluder counts as seen.
+        kernel: ``auto`` = the C passes (`native`), ``opencv`` = numpy and OpenCV.
+    Returns:
+        (sel int (k,) into `co.idx`: the pixels that sample elsewhere, xy float32 (k, 2) the
+        photo pixels they sample, count of the `co` pixels behind the grown face silhouette).
+    """
+    Mf = np.asarray(M, np.float32)
+    # the grid reaches far enough round the head for its grown outline and the frame's band
+    qb = cv2.convertPointsFromHomogeneous(cv2.transform(co.occluders.box, Mf)).reshape(-1, 2)
+    cells = co.occluders.grid / max(float(np.ptp(qb, 0).max()), 1e-6)
+    g_cells = int(round(grow * co.occluders.grid))
+    margin = int(np.ceil(g_cells + far * cells)) + 2
+    zf, Mg, A = depth_grid(co.occluders, Mf, margin, kernel)
+    if landmarks is not None:
+        add_hull(zf, A, landmarks)
+    zf = grown(zf, g_cells)
+    inside = zf < EMPTY_DEPTH
+    bad = inside.copy()
+    band = frame_band(zf.shape[0], A, size, far)
+    if band is not None:
+        bad |= band
+    off = fill_offsets(inside, bad, kernel)
+    points = co.points
+    if native.use(kernel, "occlusion"):
+        return native.occlusion_lookup(points, Mg, Mf, zf, off, 1.0 / float(A[0, 0]), tol)
+    q = cv2.transform(points, Mg)
+    c = cv2.convertPointsFromHomogeneous(q)  # (N, 1, 2) cell coordinates
+    c -= np.float32(0.5)  # remap samples at cell centres; the splat truncated
+    n = len(co.idx)
+    row = 1024
+    pad = (-n) % row
+    cm = np.concatenate([c, np.full((pad, 1, 2), -1e4, np.float32)]) if pad else c
+    cm = cm.reshape(-1, row, 2)
+    z = cv2.remap(zf, cm, None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=EMPTY_DEPTH)
+    o = cv2.remap(off, cm, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    z = z.reshape(-1)[:n]
+    o = o.reshape(-1, 2)[:n]
+    depth = q[:, 0, 2]
+    hidden = depth > z + tol
+    # offsets interpolate to 0 at the grown outline; a pixel in front of the occluder is seen
+    moved = (np.maximum(np.abs(o[:, 0]), np.abs(o[:, 1])) > 0.02) & ~((z < EMPTY_DEPTH) & (depth <= z + tol))
+    sel = np.flatnonzero(moved)
+    xy = cv2.convertPointsFromHomogeneous(cv2.transform(points[sel], Mf)).reshape(-1, 2)
+    xy += o[sel] / np.float32(A[0, 0])
+    return sel, xy, int(hidden.sum())
+
+
+def sample_photo(source, xy: np.ndarray, interpolation: str, kernel: str) -> np.ndarray:
+    """uint8 (k, 3) the photo (with its out-of-image fill) sampled at float32 (k, 2) pixels, by the
+    same sampler the views use."""
+    from .warp import INTERPOLATIONS, sample_cubic, uses_fused_sampler
+
+    k = len(xy)
+    if uses_fused_sampler(kernel, interpolation, source):
+        U = np.empty((3, 1, k), np.float32)
+        U[0, 0], U[1, 0], U[2, 0] = xy[:, 0], xy[:, 1], 1.0
+        return sample_cubic(source, U, np.eye(3, 4)).reshape(k, 3)
+    maps = (xy + np.float32(source.pad)).reshape(k, 1, 2)
+    res = cv2.remap(source.image, maps, None, INTERPOLATIONS[interpolation], borderMode=source.border,
+                    borderValue=source.border_value)
+    if res.dtype != np.uint8:
+        cv2.threshold(res, 0.0, 0.0, cv2.THRESH_TOZERO, dst=res)
+        res = cv2.convertScaleAbs(res)
+    return res.reshape(k, 3)
+
+
+def occlusion_fill_inplace(res: np.ndarray, source, co: ContextOcclusion, M: np.ndarray, cam_center: np.ndarray,
+                           grow: float, landmarks: np.ndarray | None = None, interpolation: str = "cubic",
+                           kernel: str = "auto") -> int:
+    """Resample, in `res` (uint8 (h, w, 3), the warp's box of a view just sampled), the
+    background pixels the face hides in the photo from beside the head (`hidden_samples`);
+    nothing when the view is turned further round than the photo (`uncovers_face_side`).
+    Returns the number of hidden pixels."""
+    if not uncovers_face_side(co, cam_center):
+        return 0
+    sel, xy, hidden = hidden_samples(co, M, grow, (source.width, source.height), source.far, landmarks,
+                                     kernel=kernel)
+    if len(sel):
+        flat = res.reshape(-1, 3)
+        flat[co.idx[sel]] = sample_photo(source, xy, interpolation, kernel)
+    return hidden
+
+
+def ghost_share(co: ContextOcclusion, M: np.ndarray, cam_center: np.ndarray, size: tuple, view_pixels: int,
+                grow: float | None = None, far: float = 0.0, landmarks: np.ndarray | None = None,
+                tol: float = 15.0, kernel: str = "auto") -> tuple[float, float]:
+    """(hidden, ghost): the shares of a view's `view_pixels` that are background-plane pixels
+    whose own photo sample lies behind the face from the input camera M (the generic face's
+    silhouette, not grown, joined by the hull of the photo's `landmarks`): what copies the face
+    beside itself, a second profile line; and of those that still sample there after the
+    occlusion fill with `grow` (None: no fill, ghost = hidden). A measure for benches."""
+    Mf = np.asarray(M, np.float32)
+    zf, Mg, A = depth_grid(co.occluders, Mf, 2)
+    if landmarks is not None:
+        add_hull(zf, A, landmarks)
+    points = co.points
+    q = cv2.transform(points, Mg)
+    xy = cv2.convertPointsFromHomogeneous(cv2.transform(points, Mf)).reshape(-1, 2)
+
+    def behind(p: np.ndarray) -> int:
+        c = p @ A[:2, :2].T + A[:2, 2] - 0.5
+        z = cv2.remap(zf, c.reshape(-1, 1, 2).astype(np.float32), None, cv2.INTER_NEAREST,
+                      borderMode=cv2.BORDER_CONSTANT, borderValue=EMPTY_DEPTH).reshape(-1)
+        return int((q[:, 0, 2] > z + tol).sum())
+
+    before = behind(xy)
+    if grow is not None and uncovers_face_side(co, cam_center):
+        sel, moved, _ = hidden_samples(co, Mf, grow, size, far, landmarks, tol, kernel)
+        xy[sel] = moved
+    return before / view_pixels, behind(xy) / view_pixels
