@@ -178,6 +178,40 @@ def outside_share(table, cam, shape) -> float:
     return float(out.sum() / (table.size[0] * table.size[1]))
 
 
+def ghost_shares(co, cam, out, img, lm, settings, view_pixels: int) -> tuple[float, float]:
+    """(hidden, ghost) shares of a view (`occlusion.ghost_share`, `co` its table's
+    `ContextOcclusion`): its background-plane pixels whose photo sample the face hides from the
+    input camera, and those of them that still sample behind the face as rendered (all of them
+    without `render.occlusion_fill`)."""
+    from facesynth.render.occlusion import ghost_share
+
+    if co is None:
+        return np.nan, np.nan
+    if out.flipped:
+        img, lm = cv2.flip(img, 1), ibug.flip_landmarks(lm, img.shape[1])
+    size = (img.shape[1], img.shape[0])
+    far = settings.fill_fade * max(img.shape[:2]) if settings.fill in ("extend", "smooth") else 0.0
+    grow = settings.occlusion_grow if settings.occlusion_fill else None
+    return ghost_share(co, cam.P, cam.center, size, view_pixels, grow, far, lm, kernel=settings.kernel)
+
+
+def context_occlusions(tables: Path) -> dict:
+    """(yaw, shape) -> the `ContextOcclusion` of each table (for `ghost_shares`)."""
+    from facesynth.render.occlusion import prepare_context_occlusion
+    from facesynth.render.prepared import _warp
+    from facesynth.render.surface import table_camera_center
+    from facesynth.tables import REGION_NONE
+
+    out = {}
+    for t in render.load_tables(tables):
+        U = np.asarray(t.U, np.float32)
+        w = _warp(U, np.isfinite(U).all(2) & (np.asarray(t.region) != REGION_NONE))
+        co = None if w is None else prepare_context_occlusion(U, np.asarray(t.region), w.box, w.U,
+                                                              table_camera_center(t))
+        out[(float(t.yaw), int(t.shape_index))] = co
+    return out
+
+
 def nme_view(pred: np.ndarray, table) -> float:
     """NME of predicted (68, 2) points vs the table's landmarks (fixed and visible only)."""
     ref = table.landmarks2d.astype(np.float64)
@@ -196,9 +230,11 @@ class Run:
         self.label, self.tables, self.settings = label, tables, settings
         self.renderer = render.Renderer.from_folder(tables, settings)
         self.poses = {p[0]: p for p in self.renderer.poses}
+        self.occlusion = context_occlusions(tables)
         self.keys: list[str] = []
         self.err: list[float] = []
-        self.yaw = {y: {"det": [], "dist": [], "nme": [], "cnn": [], "fill": []} for y in self.poses}
+        self.yaw = {y: {"det": [], "dist": [], "nme": [], "cnn": [], "fill": [], "hidden": [], "ghost": []}
+                    for y in self.poses}
         self.rows: list[list[np.ndarray]] = []
         self.labels: list[list[str]] = []
         self.seconds = 0.0
@@ -226,12 +262,16 @@ class Run:
             shapes.append(s_v)
             nme = nme_view(dl.points(s_v), t) if v.pose[0] in (0.0, 22.0) else np.nan
             found_cnn = int(dl.cnn_found(v.image, box)) if cnn else -1
-            got[v.pose[0]] = (det, nme, found_cnn, outside_share(t, v.camera, img.shape))
+            got[v.pose[0]] = (det, nme, found_cnn, outside_share(t, v.camera, img.shape),
+                              ghost_shares(self.occlusion.get((float(v.pose[0]), v.shape)), v.camera, out, img,
+                                           d["lm"], r.settings, t.size[0] * t.size[1]))
             row.append(v.image)
             lab.append(f"{v.view} {'' if det else 'no face'}")
         dist = np.linalg.norm(dl.embeddings(ims, shapes) - d["emb"], axis=1) if ims else []
-        for (y, (det, nme, found_cnn, fill)), dd in zip(got.items(), dist):
+        for (y, (det, nme, found_cnn, fill, (hidden, ghost))), dd in zip(got.items(), dist):
             m = self.yaw[y]
+            m["hidden"].append(hidden)
+            m["ghost"].append(ghost)
             m["det"].append(int(det))
             m["dist"].append(float(dd))
             m["nme"].append(nme)
@@ -245,6 +285,8 @@ class Run:
                 m["nme"].append(np.nan)
                 m["cnn"].append(-1)
                 m["fill"].append(np.nan)
+                m["hidden"].append(np.nan)
+                m["ghost"].append(np.nan)
         if on_sheet:
             self.rows.append(row)
             self.labels.append(lab)
@@ -262,7 +304,7 @@ class Run:
         run.label, run.keys = f"{z['label']} ({Path(path).name})", [str(k) for k in z["keys"]]
         run.yaw = {}
         for name in z.files:
-            if name.count("_") == 1 and name.split("_")[0] in ("det", "dist", "nme", "cnn", "fill"):
+            if name.count("_") == 1 and name.split("_")[0] in ("det", "dist", "nme", "cnn", "fill", "hidden", "ghost"):
                 k, y = name.split("_")
                 run.yaw.setdefault(float(y), {})[k] = list(z[name])
         return run
@@ -288,7 +330,7 @@ def report(run: Run) -> None:
     print(f"{run.label}: {len(run.keys)} photos rendered ({run.tables}; render+finish CPU "
           f"{1000 * run.seconds / max(1, len(run.keys)):.1f} ms a photo)")
     print("  yaw  | HOG finds a face | identity distance median (mean, < 0.6) | landmark NME mean (median) "
-          "| view outside the photo")
+          "| view outside the photo | hidden / ghost (mean % of the view)")
     for yaw in sorted(run.yaw):
         det, d, nme = run.arrays(yaw)
         ok = det >= 0
@@ -298,8 +340,12 @@ def report(run: Run) -> None:
         nme_s = f"{nme.mean():.4f} ({np.median(nme):.4f})" if len(nme) else "-     "
         fill = np.asarray(run.yaw[yaw].get("fill", []), np.float64)
         fill_s = f"{100 * np.nanmean(fill):4.1f} %" if np.isfinite(fill).any() else "-"
+        hid = np.asarray(run.yaw[yaw].get("hidden", []), np.float64)
+        gh = np.asarray(run.yaw[yaw].get("ghost", []), np.float64)
+        ghost_s = f"{100 * np.nanmean(hid):4.2f} / {100 * np.nanmean(gh):4.2f}" if np.isfinite(hid).any() else "-"
         print(f"  {yaw:4.0f} | {100 * det[ok].mean():5.1f} % of {ok.sum():<4d}  | {np.median(d):.3f} "
-              f"({d.mean():.3f}, {100 * (d < 0.6).mean():5.1f} %)          | {nme_s:15s} | {fill_s}")
+              f"({d.mean():.3f}, {100 * (d < 0.6).mean():5.1f} %)          | {nme_s:15s} | {fill_s:>6s}"
+              f"                 | {ghost_s}")
     cnn = {y: np.asarray(m.get("cnn", [])) for y, m in run.yaw.items()}
     if any((c >= 0).any() for c in cnn.values()):
         print("  detector calibration on the views both detectors saw: HOG (upsample 1) | dlib CNN MMOD (upsample 0)")
