@@ -199,15 +199,13 @@ def context_occlusions(tables: Path) -> dict:
     """(yaw, shape) -> the `ContextOcclusion` of each table (for `ghost_shares`)."""
     from facesynth.render.occlusion import prepare_context_occlusion
     from facesynth.render.prepared import _warp
-    from facesynth.render.surface import table_camera_center
     from facesynth.tables import REGION_NONE
 
     out = {}
     for t in render.load_tables(tables):
         U = np.asarray(t.U, np.float32)
         w = _warp(U, np.isfinite(U).all(2) & (np.asarray(t.region) != REGION_NONE))
-        co = None if w is None else prepare_context_occlusion(U, np.asarray(t.region), w.box, w.U,
-                                                              table_camera_center(t))
+        co = None if w is None else prepare_context_occlusion(U, np.asarray(t.region), w.box, w.U, t.K, t.R, t.t)
         out[(float(t.yaw), int(t.shape_index))] = co
     return out
 

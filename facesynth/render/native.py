@@ -142,7 +142,8 @@ def reflect_offsets(bad: np.ndarray, inside: np.ndarray) -> np.ndarray:
 
 
 def occlusion_lookup(points: np.ndarray, Mg: np.ndarray, M: np.ndarray, zg: np.ndarray, off: np.ndarray,
-                     px_per_cell: float, tol: float) -> tuple[np.ndarray, np.ndarray, int]:
+                     px_per_cell: float, tol: float, sd: np.ndarray, gap: np.ndarray, gap_cells: float,
+                     slack: float) -> tuple[np.ndarray, np.ndarray, int]:
     """(sel int32 (k,), xy float32 (k, 2), hidden count) of float32 (n, 1, 3) background points
     (see occlusion.hidden_samples)."""
     n = len(points)
@@ -151,5 +152,6 @@ def occlusion_lookup(points: np.ndarray, Mg: np.ndarray, M: np.ndarray, zg: np.n
     k, hidden = _lib.occlusion_lookup(np.ascontiguousarray(points, np.float32), np.ascontiguousarray(Mg, np.float64),
                                       np.ascontiguousarray(M, np.float64), np.ascontiguousarray(zg, np.float32),
                                       np.ascontiguousarray(off, np.float32), zg.shape[0], float(px_per_cell),
-                                      float(tol), sel, xy)
+                                      float(tol), np.ascontiguousarray(sd, np.float32),
+                                      np.ascontiguousarray(gap, np.uint8), float(gap_cells), float(slack), sel, xy)
     return sel[:k], xy[:k], int(hidden)

@@ -117,13 +117,17 @@ class ContextOcclusion:
         idx: int32 (N,) flat indices into the context warp's box of its background-plane pixels
             within REACH of the face and head in the view (farther ones are never hidden).
         warp_points: float32 (h, w, 3) the context warp's points (`Warp.U`, shared, not a copy).
+        gap: uint8 (N,) each pixel's distance to the face and head in the view, half table px.
         yaw: degrees, the direction of the table's camera centre (atan2(x, z), model frame).
+        px_per_mm: table px per mm, vertically, at the occluders' centre.
     """
 
     occluders: Occluders
     idx: np.ndarray
     warp_points: np.ndarray
+    gap: np.ndarray
     yaw: float
+    px_per_mm: float
 
     @property
     def points(self) -> np.ndarray:
@@ -133,10 +137,11 @@ class ContextOcclusion:
 
     @property
     def nbytes(self) -> int:
-        return self.occluders.nbytes + self.idx.nbytes
+        return self.occluders.nbytes + self.idx.nbytes + self.gap.nbytes
 
 
 FILL_REGIONS = (REGION_BACK_PLANE, REGION_SIDE_PLANE)
+GAP_SLACK = 0.03  # of the head's size: how much nearer the head a sample may lie than its pixel does
 REACH = 0.3  # fraction of the view's width: background pixels farther from the head are never hidden
 TURNED_FURTHER = 3.0  # degrees: a view turned this much further round than the photo uncovers nothing the face hid
 # degrees: views less turned than this are left alone. Their face meets the head (hair, ears) on
@@ -146,12 +151,15 @@ FILL_MIN_YAW = 39.0
 
 
 def prepare_context_occlusion(U: np.ndarray, region: np.ndarray, box: tuple, warp_points: np.ndarray,
-                              camera_center: np.ndarray, regions=FILL_REGIONS) -> ContextOcclusion | None:
+                              K: np.ndarray, R: np.ndarray, t: np.ndarray,
+                              regions=FILL_REGIONS) -> ContextOcclusion | None:
     """The table's `ContextOcclusion` for the context warp with bounding box `box` (y0, y1, x0,
     x1) and points `warp_points` (float32 (y1 - y0, x1 - x0, 3)): U float32 (H, W, 3), region
-    uint8 (H, W), camera_center (3,) the table camera's centre (mm). None when the view is turned
-    less than FILL_MIN_YAW (never filled), has no face or no background pixel near it."""
-    C = np.asarray(camera_center, np.float64).reshape(3)
+    uint8 (H, W), K, R, t the table's camera. None when the view is turned less than
+    FILL_MIN_YAW (never filled), has no face or no background pixel near it."""
+    R = np.asarray(R, np.float64)
+    t = np.asarray(t, np.float64).reshape(3)
+    C = -R.T @ t
     yaw = float(np.degrees(np.arctan2(C[0], C[2])))
     if abs(yaw) < FILL_MIN_YAW:
         return None
@@ -161,12 +169,23 @@ def prepare_context_occlusion(U: np.ndarray, region: np.ndarray, box: tuple, war
     occ = prepare_occluders(U, solid)
     if occ is None or not face.any():
         return None
-    near = cv2.distanceTransform((~solid).astype(np.uint8), cv2.DIST_L2, 3) <= REACH * U.shape[1]
+    gap = cv2.distanceTransform((~solid).astype(np.uint8), cv2.DIST_L2, 3)
     y0, y1, x0, x1 = box
-    sub = (finite & np.isin(region, regions) & near)[y0:y1, x0:x1]
+    sub = (finite & np.isin(region, regions) & (gap <= REACH * U.shape[1]))[y0:y1, x0:x1]
     if not sub.any():
         return None
-    return ContextOcclusion(occ, np.flatnonzero(sub).astype(np.int32), warp_points, yaw)
+    idx = np.flatnonzero(sub)
+    half_px = np.minimum(np.rint(2 * gap[y0:y1, x0:x1].reshape(-1)[idx]), 255).astype(np.uint8)
+    return ContextOcclusion(occ, idx.astype(np.int32), warp_points, half_px, yaw,
+                            _px_per_mm(np.asarray(K, np.float64) @ np.column_stack([R, t]), occ))
+
+
+def _px_per_mm(M: np.ndarray, occ: Occluders) -> float:
+    """px per mm, vertically, at the occluders' centre in the view of camera M (3, 4)."""
+    c = occ.box.reshape(-1, 3).astype(np.float64).mean(0)
+    q = np.column_stack([np.stack([c, c + (0.0, 1.0, 0.0)]), np.ones(2)]) @ np.asarray(M, np.float64).T
+    p = q[:, :2] / q[:, 2:3]
+    return float(np.hypot(*(p[1] - p[0])))
 
 
 def uncovers_face_side(co: ContextOcclusion, cam_center: np.ndarray) -> bool:
@@ -284,6 +303,9 @@ def hidden_samples(co: ContextOcclusion, M: np.ndarray, grow: float, size: tuple
     zf, Mg, A = depth_grid(co.occluders, Mf, margin, kernel)
     if landmarks is not None:
         add_hull(zf, A, landmarks)
+    # signed distance (cells) of each cell to the head's outline in the photo, < 0 inside
+    head = (zf < EMPTY_DEPTH).astype(np.uint8)
+    sd = cv2.distanceTransform(1 - head, cv2.DIST_L2, 3) - cv2.distanceTransform(head, cv2.DIST_L2, 3)
     zf = grown(zf, g_cells)
     inside = zf < EMPTY_DEPTH
     bad = inside.copy()
@@ -292,8 +314,16 @@ def hidden_samples(co: ContextOcclusion, M: np.ndarray, grow: float, size: tuple
         bad |= band
     off = fill_offsets(inside, bad, kernel)
     points = co.points
+    # a pixel that lies as far from the head in the view as its sample does in the photo shows
+    # what the photo shows beside the head (the person's hair past the generic outline, on a
+    # view turned like the photo): left alone; one whose sample lies nearer the head (or inside
+    # it) than the pixel lies from the head in the view is uncovered background, and so is one
+    # whose sample lies inside the head's outline (fully a cell inside)
+    gap_cells = 0.5 * float(A[0, 0]) * _px_per_mm(Mf, co.occluders) / co.px_per_mm  # per gap unit
+    slack = max(GAP_SLACK * co.occluders.grid, 1.0)
     if native.use(kernel, "occlusion"):
-        return native.occlusion_lookup(points, Mg, Mf, zf, off, 1.0 / float(A[0, 0]), tol)
+        return native.occlusion_lookup(points, Mg, Mf, zf, off, 1.0 / float(A[0, 0]), tol, sd, co.gap, gap_cells,
+                                       slack)
     q = cv2.transform(points, Mg)
     c = cv2.convertPointsFromHomogeneous(q)  # (N, 1, 2) cell coordinates
     c -= np.float32(0.5)  # remap samples at cell centres; the splat truncated
@@ -304,8 +334,12 @@ def hidden_samples(co: ContextOcclusion, M: np.ndarray, grow: float, size: tuple
     cm = cm.reshape(-1, row, 2)
     z = cv2.remap(zf, cm, None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=EMPTY_DEPTH)
     o = cv2.remap(off, cm, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    d = cv2.remap(sd, cm, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=1e4)
     z = z.reshape(-1)[:n]
     o = o.reshape(-1, 2)[:n]
+    d = d.reshape(-1)[:n]
+    gate = np.clip(np.maximum((co.gap * np.float32(gap_cells) - d - slack) / slack, -d), 0, 1)
+    o = o * (gate * gate * (3 - 2 * gate))[:, None]
     depth = q[:, 0, 2]
     hidden = depth > z + tol
     # offsets interpolate to 0 at the grown outline; a pixel in front of the occluder is seen

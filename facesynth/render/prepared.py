@@ -11,7 +11,7 @@ import numpy as np
 from ..tables import REGION_FACE, REGION_NONE, LookupTable
 from .destreak import Grazing, prepare_grazing
 from .occlusion import ContextOcclusion, prepare_context_occlusion
-from .surface import project_points, table_camera_center
+from .surface import project_points
 from .symmetry import Symmetry, prepare_symmetry
 
 CONTEXTS = ("head+background", "face")
@@ -141,6 +141,6 @@ def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
         warps=warps, symmetry=prepare_symmetry(table, eye_feather, mirror_tol) if symmetry else None,
         grazing=prepare_grazing(table) if grazing and "head+background" in warps else None,
         occlusion=prepare_context_occlusion(U, region, warps["head+background"].box, warps["head+background"].U,
-                                            table_camera_center(table))
+                                            table.K, table.R, table.t)
         if occlusion and "head+background" in warps else None)
 

@@ -176,30 +176,35 @@ done:
 }
 
 const char occlusion_lookup_doc[] = PyDoc_STR(
-"occlusion_lookup(points, Mg, M, zg, off, g, px_per_cell, tol, sel, xy) -> (k, hidden)\n\n"
+"occlusion_lookup(points, Mg, M, zg, off, g, px_per_cell, tol, sd, gap, gap_cells, slack, sel, xy) -> (k, hidden)\n\n"
 "For each of n float32 (n, 3) points: its cell (float64 (3, 4) Mg, as depth_splat) and depth; hidden\n"
 "when it lies more than tol behind zg (float32 (g, g)) at its nearest cell; moved when the offset\n"
 "field off (float32 (g, g, 2), cells; bilinear at the point, 0 beyond the grid) is non-zero there\n"
-"and the point is not in front of the occluder. Writes the moved points' indices to int32 sel and\n"
+"and the point is not in front of the occluder; the offset is weighted by smoothstep((gap * gap_cells\n"
+"- sd - slack) / slack), at least by -sd (a sample inside the outline): uint8 gap (n,) the point's distance to the head in the view, float32 sd (g, g)\n"
+"the cells' signed distance to the head's outline in the photo (bilinear). Writes the moved points'\n"
+"indices to int32 sel and\n"
 "their photo pixels (float64 (3, 4) M, plus the offset x px_per_cell) to float32 (n, 2) xy; returns\n"
 "(moved count, hidden count).");
 
 PyObject *occlusion_lookup(PyObject *self, PyObject *args)
 {
-    Py_buffer P, Mgb, Mb, zgb, offb, selb, xyb;
+    Py_buffer P, Mgb, Mb, zgb, offb, sdb, gapb, selb, xyb;
     int g;
-    float ppc, tol;
-    if (!PyArg_ParseTuple(args, "y*y*y*y*y*iffw*w*", &P, &Mgb, &Mb, &zgb, &offb, &g, &ppc, &tol, &selb, &xyb))
+    float ppc, tol, gap_cells, slack;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*iffy*y*ffw*w*", &P, &Mgb, &Mb, &zgb, &offb, &g, &ppc, &tol, &sdb, &gapb,
+                          &gap_cells, &slack, &selb, &xyb))
         return NULL;
     PyObject *result = NULL;
     Py_ssize_t n = P.len / 12, nn = (Py_ssize_t)g * g;
     if (P.len % 12 || Mgb.len != 96 || Mb.len != 96 || g < 2 || zgb.len != nn * 4 || offb.len != nn * 8 ||
-        selb.len != n * 4 || xyb.len != n * 8) {
+        selb.len != n * 4 || xyb.len != n * 8 || sdb.len != nn * 4 || gapb.len != n || !(slack > 0.0f)) {
         PyErr_SetString(PyExc_ValueError, "facesynth.render._kernels.occlusion_lookup: buffer sizes do not match");
         goto done;
     }
     {
-        const float *p = P.buf, *zg = zgb.buf, *of = offb.buf;
+        const float *p = P.buf, *zg = zgb.buf, *of = offb.buf, *sd = sdb.buf;
+        const uint8_t *gap = gapb.buf;
         const double *Gd = Mgb.buf, *Md = Mb.buf;
         float G[12], M[12];
         for (int i = 0; i < 12; i++) {
@@ -230,7 +235,7 @@ PyObject *occlusion_lookup(PyObject *self, PyObject *args)
                 continue; /* in front of the occluder: seen */
             int x0 = (int)(cx + 1.0f) - 1, y0 = (int)(cy + 1.0f) - 1; /* floor: cx, cy > -1 */
             float fx = cx - (float)x0, fy = cy - (float)y0;
-            float ox = 0.0f, oy = 0.0f;
+            float ox = 0.0f, oy = 0.0f, dist;
             if (x0 >= 0 && y0 >= 0 && x0 + 1 < g && y0 + 1 < g) {
                 const float *q = of + 2 * ((Py_ssize_t)y0 * g + x0);
                 const Py_ssize_t r = 2 * (Py_ssize_t)g;
@@ -240,7 +245,10 @@ PyObject *occlusion_lookup(PyObject *self, PyObject *args)
                 float a = (1.0f - fx) * (1.0f - fy), bb = fx * (1.0f - fy), c = (1.0f - fx) * fy, d = fx * fy;
                 ox = a * q[0] + bb * q[2] + c * q[r] + d * q[r + 2];
                 oy = a * q[1] + bb * q[3] + c * q[r + 1] + d * q[r + 3];
+                const float *e = sd + (Py_ssize_t)y0 * g + x0;
+                dist = a * e[0] + bb * e[1] + c * e[g] + d * e[g + 1];
             } else {
+                dist = (nx >= 0 && nx < g && ny >= 0 && ny < g) ? sd[(Py_ssize_t)ny * g + nx] : 1e4f;
                 for (int j = 0; j < 4; j++) {
                     int xx = x0 + (j & 1), yy = y0 + (j >> 1);
                     if (xx < 0 || xx >= g || yy < 0 || yy >= g)
@@ -251,6 +259,13 @@ PyObject *occlusion_lookup(PyObject *self, PyObject *args)
                     oy += wt * q[1];
                 }
             }
+            /* a pixel as far from the head in the view as its sample is in the photo: left alone */
+            float gt = ((float)gap[i] * gap_cells - dist - slack) / slack;
+            gt = gt > -dist ? gt : -dist; /* a sample inside the head's outline moves whatever the gap */
+            gt = gt < 0.0f ? 0.0f : (gt > 1.0f ? 1.0f : gt);
+            gt = gt * gt * (3.0f - 2.0f * gt);
+            ox *= gt;
+            oy *= gt;
             if (!(fabsf(ox) > 0.02f || fabsf(oy) > 0.02f))
                 continue;
             float u = M[0] * X + M[1] * Y + M[2] * Z + M[3];
@@ -270,6 +285,8 @@ done:
     PyBuffer_Release(&Mb);
     PyBuffer_Release(&zgb);
     PyBuffer_Release(&offb);
+    PyBuffer_Release(&sdb);
+    PyBuffer_Release(&gapb);
     PyBuffer_Release(&selb);
     PyBuffer_Release(&xyb);
     return result;
