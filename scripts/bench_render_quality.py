@@ -205,7 +205,8 @@ def context_occlusions(tables: Path) -> dict:
     for t in render.load_tables(tables):
         U = np.asarray(t.U, np.float32)
         w = _warp(U, np.isfinite(U).all(2) & (np.asarray(t.region) != REGION_NONE))
-        co = None if w is None else prepare_context_occlusion(U, np.asarray(t.region), w.box, w.U, t.K, t.R, t.t)
+        co = None if w is None else prepare_context_occlusion(U, np.asarray(t.region), w.box, w.U, t.K, t.R, t.t,
+                                                              min_yaw=0.0)
         out[(float(t.yaw), int(t.shape_index))] = co
     return out
 
@@ -261,8 +262,9 @@ class Run:
             nme = nme_view(dl.points(s_v), t) if v.pose[0] in (0.0, 22.0) else np.nan
             found_cnn = int(dl.cnn_found(v.image, box)) if cnn else -1
             got[v.pose[0]] = (det, nme, found_cnn, outside_share(t, v.camera, img.shape),
-                              ghost_shares(self.occlusion.get((float(v.pose[0]), v.shape)), v.camera, out, img,
-                                           d["lm"], r.settings, t.size[0] * t.size[1]))
+                              ghost_shares(self.occlusion.get((float(v.pose[0]), v.shape)) if v.context ==
+                                           "head+background" else None, v.camera, out, img, d["lm"], r.settings,
+                                           t.size[0] * t.size[1]))
             row.append(v.image)
             lab.append(f"{v.view} {'' if det else 'no face'}")
         dist = np.linalg.norm(dl.embeddings(ims, shapes) - d["emb"], axis=1) if ims else []

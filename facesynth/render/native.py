@@ -141,15 +141,16 @@ def reflect_offsets(bad: np.ndarray, inside: np.ndarray) -> np.ndarray:
     return off
 
 
-def occlusion_lookup(points: np.ndarray, Mg: np.ndarray, M: np.ndarray, zg: np.ndarray, off: np.ndarray,
-                     px_per_cell: float, tol: float, sd: np.ndarray, gap: np.ndarray, gap_cells: float,
-                     slack: float) -> tuple[np.ndarray, np.ndarray, int]:
-    """(sel int32 (k,), xy float32 (k, 2), hidden count) of float32 (n, 1, 3) background points
-    (see occlusion.hidden_samples)."""
-    n = len(points)
+def occlusion_lookup(points: np.ndarray, idx: np.ndarray, Mg: np.ndarray, M: np.ndarray, zg: np.ndarray,
+                     off: np.ndarray, px_per_cell: float, tol: float, sd: np.ndarray, gap: np.ndarray,
+                     gap_cells: float, slack: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """(sel int32 (k,) into idx, xy float32 (k, 2), hidden count) of the background points
+    float32 points.reshape(-1, 3)[idx] (see occlusion.hidden_samples)."""
+    n = len(idx)
     sel = np.empty(n, np.int32)
     xy = np.empty((n, 2), np.float32)
-    k, hidden = _lib.occlusion_lookup(np.ascontiguousarray(points, np.float32), np.ascontiguousarray(Mg, np.float64),
+    k, hidden = _lib.occlusion_lookup(np.ascontiguousarray(points, np.float32), np.ascontiguousarray(idx, np.int32),
+                                      np.ascontiguousarray(Mg, np.float64),
                                       np.ascontiguousarray(M, np.float64), np.ascontiguousarray(zg, np.float32),
                                       np.ascontiguousarray(off, np.float32), zg.shape[0], float(px_per_cell),
                                       float(tol), np.ascontiguousarray(sd, np.float32),

@@ -15,9 +15,12 @@ more and not further round than the photo, `uncovers_face_side`):
    where the out-of-image fill still carries the frame's own pixels): what the photo shows just
    beyond the head's outline, mirrored outwards, so the fill carries the background's texture (no
    streaks); smoothed, the offset falls to 0 where the silhouette ends (no seam);
-3. each background-plane pixel of the view whose sample lies behind the head in the photo samples
-   the photo at its point plus that offset (`hidden_samples`: one C pass over the pixels, then
-   the view's own sampler on the moved ones), so it shows the photo's background beside the head.
+3. each background-plane pixel of the view whose sample lies nearer the head in the photo than the
+   pixel lies from the head in the view (uncovered background; one as far from both shows what
+   the photo shows beside the head, e.g. hair past the generic outline, and is left alone), or
+   inside its outline, samples the photo at its point plus that offset, weighted smoothly by how
+   much nearer (`hidden_samples`: one C pass over the pixels, then the view's own sampler on the
+   moved ones), so it shows the photo's background beside the head.
 """
 
 from __future__ import annotations
@@ -151,17 +154,18 @@ FILL_MIN_YAW = 39.0
 
 
 def prepare_context_occlusion(U: np.ndarray, region: np.ndarray, box: tuple, warp_points: np.ndarray,
-                              K: np.ndarray, R: np.ndarray, t: np.ndarray,
-                              regions=FILL_REGIONS) -> ContextOcclusion | None:
+                              K: np.ndarray, R: np.ndarray, t: np.ndarray, regions=FILL_REGIONS,
+                              min_yaw: float = FILL_MIN_YAW) -> ContextOcclusion | None:
     """The table's `ContextOcclusion` for the context warp with bounding box `box` (y0, y1, x0,
     x1) and points `warp_points` (float32 (y1 - y0, x1 - x0, 3)): U float32 (H, W, 3), region
-    uint8 (H, W), K, R, t the table's camera. None when the view is turned less than
-    FILL_MIN_YAW (never filled), has no face or no background pixel near it."""
+    uint8 (H, W), K, R, t the table's camera. None when the view is turned less than `min_yaw`
+    (FILL_MIN_YAW: never filled; 0 for benches that measure every view), has no face or no
+    background pixel near it."""
     R = np.asarray(R, np.float64)
     t = np.asarray(t, np.float64).reshape(3)
     C = -R.T @ t
     yaw = float(np.degrees(np.arctan2(C[0], C[2])))
-    if abs(yaw) < FILL_MIN_YAW:
+    if abs(yaw) < min_yaw:
         return None
     finite = np.isfinite(U).all(2)
     solid = finite & np.isin(region, (REGION_FACE, REGION_HEAD))
@@ -313,7 +317,6 @@ def hidden_samples(co: ContextOcclusion, M: np.ndarray, grow: float, size: tuple
     if band is not None:
         bad |= band
     off = fill_offsets(inside, bad, kernel)
-    points = co.points
     # a pixel that lies as far from the head in the view as its sample does in the photo shows
     # what the photo shows beside the head (the person's hair past the generic outline, on a
     # view turned like the photo): left alone; one whose sample lies nearer the head (or inside
@@ -322,8 +325,9 @@ def hidden_samples(co: ContextOcclusion, M: np.ndarray, grow: float, size: tuple
     gap_cells = 0.5 * float(A[0, 0]) * _px_per_mm(Mf, co.occluders) / co.px_per_mm  # per gap unit
     slack = max(GAP_SLACK * co.occluders.grid, 1.0)
     if native.use(kernel, "occlusion"):
-        return native.occlusion_lookup(points, Mg, Mf, zf, off, 1.0 / float(A[0, 0]), tol, sd, co.gap, gap_cells,
-                                       slack)
+        return native.occlusion_lookup(co.warp_points, co.idx, Mg, Mf, zf, off, 1.0 / float(A[0, 0]), tol, sd,
+                                       co.gap, gap_cells, slack)
+    points = co.points
     q = cv2.transform(points, Mg)
     c = cv2.convertPointsFromHomogeneous(q)  # (N, 1, 2) cell coordinates
     c -= np.float32(0.5)  # remap samples at cell centres; the splat truncated

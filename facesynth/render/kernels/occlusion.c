@@ -176,8 +176,8 @@ done:
 }
 
 const char occlusion_lookup_doc[] = PyDoc_STR(
-"occlusion_lookup(points, Mg, M, zg, off, g, px_per_cell, tol, sd, gap, gap_cells, slack, sel, xy) -> (k, hidden)\n\n"
-"For each of n float32 (n, 3) points: its cell (float64 (3, 4) Mg, as depth_splat) and depth; hidden\n"
+"occlusion_lookup(points, idx, Mg, M, zg, off, g, px_per_cell, tol, sd, gap, gap_cells, slack, sel, xy) -> (k, hidden)\n\n"
+"For each of the n points points[idx] (float32 (m, 3), int32 idx (n,)): its cell (float64 (3, 4) Mg, as depth_splat) and depth; hidden\n"
 "when it lies more than tol behind zg (float32 (g, g)) at its nearest cell; moved when the offset\n"
 "field off (float32 (g, g, 2), cells; bilinear at the point, 0 beyond the grid) is non-zero there\n"
 "and the point is not in front of the occluder; the offset is weighted by smoothstep((gap * gap_cells\n"
@@ -189,21 +189,25 @@ const char occlusion_lookup_doc[] = PyDoc_STR(
 
 PyObject *occlusion_lookup(PyObject *self, PyObject *args)
 {
-    Py_buffer P, Mgb, Mb, zgb, offb, sdb, gapb, selb, xyb;
+    Py_buffer P, ib, Mgb, Mb, zgb, offb, sdb, gapb, selb, xyb;
     int g;
     float ppc, tol, gap_cells, slack;
-    if (!PyArg_ParseTuple(args, "y*y*y*y*y*iffy*y*ffw*w*", &P, &Mgb, &Mb, &zgb, &offb, &g, &ppc, &tol, &sdb, &gapb,
-                          &gap_cells, &slack, &selb, &xyb))
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*iffy*y*ffw*w*", &P, &ib, &Mgb, &Mb, &zgb, &offb, &g, &ppc, &tol, &sdb,
+                          &gapb, &gap_cells, &slack, &selb, &xyb))
         return NULL;
     PyObject *result = NULL;
-    Py_ssize_t n = P.len / 12, nn = (Py_ssize_t)g * g;
-    if (P.len % 12 || Mgb.len != 96 || Mb.len != 96 || g < 2 || zgb.len != nn * 4 || offb.len != nn * 8 ||
+    Py_ssize_t n = ib.len / 4, m = P.len / 12, nn = (Py_ssize_t)g * g;
+    int bad_index = 0;
+    for (Py_ssize_t i = 0; i < n && !bad_index; i++)
+        bad_index = ((const int32_t *)ib.buf)[i] < 0 || ((const int32_t *)ib.buf)[i] >= m;
+    if (bad_index || ib.len % 4 || P.len % 12 || Mgb.len != 96 || Mb.len != 96 || g < 2 || zgb.len != nn * 4 || offb.len != nn * 8 ||
         selb.len != n * 4 || xyb.len != n * 8 || sdb.len != nn * 4 || gapb.len != n || !(slack > 0.0f)) {
         PyErr_SetString(PyExc_ValueError, "facesynth.render._kernels.occlusion_lookup: buffer sizes do not match");
         goto done;
     }
     {
         const float *p = P.buf, *zg = zgb.buf, *of = offb.buf, *sd = sdb.buf;
+        const int32_t *idx = ib.buf;
         const uint8_t *gap = gapb.buf;
         const double *Gd = Mgb.buf, *Md = Mb.buf;
         float G[12], M[12];
@@ -217,7 +221,8 @@ PyObject *occlusion_lookup(PyObject *self, PyObject *args)
         const float EMPTY = 1e9f;
         Py_BEGIN_ALLOW_THREADS
         for (Py_ssize_t i = 0; i < n; i++) {
-            float X = p[3 * i], Y = p[3 * i + 1], Z = p[3 * i + 2];
+            const float *pt = p + 3 * (Py_ssize_t)idx[i];
+            float X = pt[0], Y = pt[1], Z = pt[2];
             float w = G[8] * X + G[9] * Y + G[10] * Z + G[11];
             if (!(w > 0.0f))
                 continue;
@@ -281,6 +286,7 @@ PyObject *occlusion_lookup(PyObject *self, PyObject *args)
     }
 done:
     PyBuffer_Release(&P);
+    PyBuffer_Release(&ib);
     PyBuffer_Release(&Mgb);
     PyBuffer_Release(&Mb);
     PyBuffer_Release(&zgb);
