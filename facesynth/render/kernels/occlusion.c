@@ -177,7 +177,8 @@ done:
 
 const char occlusion_lookup_doc[] = PyDoc_STR(
 "occlusion_lookup(points, idx, Mg, M, zg, off, g, px_per_cell, tol, sd, gap, gap_cells, slack, sel, xy) -> (k, hidden)\n\n"
-"For each of the n points points[idx] (float32 (m, 3), int32 idx (n,)): its cell (float64 (3, 4) Mg, as depth_splat) and depth; hidden\n"
+"For each of the n points points[idx] (float32 (m, 3), int32 idx (n,)): its cell (float64 (3, 4) Mg,\n"
+"as depth_splat) and depth; hidden\n"
 "when it lies more than tol behind zg (float32 (g, g)) at its nearest cell; moved when the offset\n"
 "field off (float32 (g, g, 2), cells; bilinear at the point, 0 beyond the grid) is non-zero there\n"
 "and the point is not in front of the occluder; the offset is weighted by smoothstep((gap * gap_cells\n"
