@@ -47,9 +47,11 @@ evaluate:
   pairs_by: key
   # pooling variants side by side: view specs (real, aligned, renders, all, view-name patterns
   # joined by +) or {name: ..., views: ..., match: pool | pose | cross, fuse: mean | max,
-  # weight: w} (match: pose compares each view with the other image's view of the nearest pose
-  # and fuses the scores; match: cross scores photo vs photo plus 2w times the mean of each photo
-  # vs the other image's render nearest its yaw, w default 0.25); rendered views need io.renders
+  # weight: w, max_yaw: d} (match: pose compares each view with the other image's view of the
+  # nearest pose and fuses the scores; match: cross scores photo vs photo plus 2w times the mean
+  # of each photo vs the other image's render nearest its yaw, w default 0.25; max_yaw keeps only
+  # the rendered views at most d degrees from frontal: {views: all, max_yaw: 30} pools the photo,
+  # its aligned view and its 0/22-degree renders); rendered views need io.renders
   variants: [real]
   # similarity of two templates: cosine, or correlation (as in the paper)
   similarity: cosine

@@ -76,9 +76,10 @@ def _check_variants(v):
         if isinstance(x, dict):
             if "views" not in x:
                 return f"variant {x!r}: a mapping needs 'views' (and optionally 'name', 'match', 'fuse')"
-            unknown = set(x) - {"name", "views", "match", "fuse", "weight"}
+            unknown = set(x) - {"name", "views", "match", "fuse", "weight", "max_yaw"}
             if unknown:
-                return f"variant {x!r}: unknown keys {sorted(unknown)} (known: name, views, match, fuse, weight)"
+                return (f"variant {x!r}: unknown keys {sorted(unknown)} "
+                        "(known: name, views, match, fuse, weight, max_yaw)")
             if x.get("match", "pool") not in MATCHES or x.get("fuse", "mean") not in FUSES:
                 return f"variant {x!r}: match is one of {', '.join(MATCHES)}, fuse one of {', '.join(FUSES)}"
             if "fuse" in x and x.get("match", "pool") != "pose":
@@ -89,6 +90,10 @@ def _check_variants(v):
                     return f"variant {x!r}: weight applies to match: cross only"
                 if isinstance(w, bool) or not isinstance(w, (int, float)) or not 0 <= w < float("inf"):
                     return f"variant {x!r}: weight must be a number >= 0"
+            if "max_yaw" in x:
+                m = x["max_yaw"]
+                if isinstance(m, bool) or not isinstance(m, (int, float)) or not 0 <= m <= 90:
+                    return f"variant {x!r}: max_yaw must be a number of degrees in [0, 90]"
         elif not isinstance(x, str) or not x.strip():
             return f"variant {x!r}: expected a view spec string such as real+aligned"
     return None
@@ -143,10 +148,12 @@ SCHEMA = {
                           choices=("key", "template")),
         "variants": Field(["real"], list, "pooling variants compared side by side; each a view spec "
                           "(real, aligned, renders, all, view-name patterns joined by +) or "
-                          "{name: ..., views: ..., match: pool | pose | cross, fuse: mean | max, weight: w} "
-                          "(pose: each view compared with the other image's view of the nearest pose, "
-                          "scores fused; cross: photo vs photo plus 2w times the mean of each photo vs the "
-                          f"other image's render nearest its yaw, w default {CROSS_WEIGHT})",
+                          "{name: ..., views: ..., match: pool | pose | cross, fuse: mean | max, weight: w, "
+                          "max_yaw: d} (pose: each view compared with the other image's view of the nearest "
+                          "pose, scores fused; cross: photo vs photo plus 2w times the mean of each photo vs "
+                          f"the other image's render nearest its yaw, w default {CROSS_WEIGHT}; max_yaw: only "
+                          "the rendered views at most d degrees from frontal, e.g. {views: all, max_yaw: 30} "
+                          "pools the photo, its aligned view and its 0/22-degree renders)",
                           check=_check_variants),
         "similarity": Field("cosine", str, "similarity of two feature vectors (the paper: correlation)",
                             choices=("correlation", "cosine")),
@@ -176,8 +183,10 @@ class Variant:
     match: str = "pool"
     fuse: str = "mean"
     weight: float = CROSS_WEIGHT
+    max_yaw: float | None = None  # rendered views turned at most this far from frontal (None: all)
 
     def features(self, fs, keys: list, fallback: bool, yaw_model: YawModel | None = None) -> KeyFeatures:
+        fs = fs.renders_within(self.max_yaw)
         if self.match == "pose":
             return PoseMatchedFeatures(fs, self.tokens, keys, fallback, self.fuse)
         if self.match == "cross":
@@ -187,7 +196,8 @@ class Variant:
     def record(self) -> dict:
         """How the variant compares images, for the report."""
         return {"match": self.match, **({"fuse": self.fuse} if self.match == "pose" else {}),
-                **({"weight": self.weight} if self.match == "cross" else {})}
+                **({"weight": self.weight} if self.match == "cross" else {}),
+                **({"max_yaw": self.max_yaw} if self.max_yaw is not None else {})}
 
 
 def variant_list(specs: list) -> list[Variant]:
@@ -197,9 +207,12 @@ def variant_list(specs: list) -> list[Variant]:
         if isinstance(v, dict):
             tokens = parse_views(v["views"])
             match, fuse, weight = v.get("match", "pool"), v.get("fuse", "mean"), float(v.get("weight", CROSS_WEIGHT))
+            max_yaw = None if v.get("max_yaw") is None else float(v["max_yaw"])
             default = "+".join(tokens) + {"pose": f" (pose-matched, {fuse})", "cross": f" (cross-pose, {weight:g})",
                                           "pool": ""}[match]
-            out.append(Variant(str(v.get("name") or default), tokens, match, fuse, weight))
+            if max_yaw is not None:
+                default += f" (renders <= {max_yaw:g} deg)"  # no | : report.md is a table
+            out.append(Variant(str(v.get("name") or default), tokens, match, fuse, weight, max_yaw))
         else:
             tokens = parse_views(v)
             out.append(Variant("+".join(tokens), tokens))

@@ -64,6 +64,19 @@ class FeatureSet:
     def dim(self) -> int:
         return int(self.X.shape[1]) if self.X.ndim == 2 else 0
 
+    def renders_within(self, max_yaw: float | None) -> "FeatureSet":
+        """These rows without the rendered views turned more than `max_yaw` degrees from frontal
+        (their target |yaw|); the photo's own views (real, aligned) are kept whatever its pose.
+        None: every row."""
+        if max_yaw is None:
+            return self
+        if self.yaws is None:
+            raise ConfigError("max_yaw needs the pose of each rendered view: this feature cache records none "
+                              "(re-extract it)")
+        keep = np.isin(self.views, (REAL, ALIGNED)) | (self.yaws <= float(max_yaw))
+        return FeatureSet(self.keys[keep], self.views[keep], self.X[keep],
+                          None if self.faces is None else self.faces[keep], self.yaws[keep])
+
     def view_counts(self) -> dict[str, int]:
         u, c = np.unique(self.views, return_counts=True)
         return {str(a): int(b) for a, b in zip(u, c)}

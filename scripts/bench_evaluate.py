@@ -18,7 +18,8 @@ interleaved in the same rounds, so the ratios hold on a shared machine:
    core (``--landmarks`` / ``--renders``: the LFW View 1 landmarks and renders, for the variants);
 5. the defaults' choice: projection / similarity candidates (none, PCA + power, WCCN / LDA from
    photos or photos + renders) scored by a hold-out inside DevTrain only (its people in 5 folds),
-   and the weight of the cross-pose comparison (``match: cross``) on the same hold-out;
+   and the weight of the cross-pose comparison (``match: cross``) and the frontal pool
+   (``{views: all, max_yaw: 30}``) on the same hold-out;
 6. UMIST cross-pose verification (profile half vs frontal half of each sweep, 2 folds of 10 people,
    threshold from the other fold), projection none vs WCCN learned from the other fold's photos
    and renders, ``match: cross`` variants reading the yaw of photos without landmarks' pose with
@@ -247,7 +248,8 @@ def bench_lfw(out: Path, engine: str, renders: str | None, workers: int | None, 
               landmarks: str | None = None) -> Path:
     variants = ["real"] + (["real+aligned", "real+renders", "all", "renders", "{views: all, match: pose}",
                             "{views: all, match: pose, fuse: max}", "{views: real+renders, match: cross}",
-                            "{views: all, match: cross}", "{views: real+renders, match: cross, weight: 0.5}"]
+                            "{views: all, match: cross}", "{views: real+renders, match: cross, weight: 0.5}",
+                            "{views: all, max_yaw: 30}"]
                            if renders else [])
     sets = [f"evaluate.pairs={LFW / 'pairsDevTest.txt'}", f"io.out={out / ('lfw-' + engine)}", "run.quiet=true",
             f"evaluate.variants=[{', '.join(variants)}]", f"embed.engine={engine}", f"io.cache={out / 'features'}"]
@@ -368,10 +370,26 @@ def bench_choose_defaults(cache: Path) -> None:
         print(f"  {name:>44}: " + "  ".join(cells))
 
 
+def _holdout(feats, folds) -> str:
+    """accuracy (best threshold per fold) / EER / TAR@FAR=0.1 % of `feats` (a `scoring.KeyFeatures`) on
+    the DevTrain hold-out folds, mean over folds (nothing is fitted: the folds only pool the pairs)."""
+    res = []
+    for _, gen, imp in folds:
+        pairs = gen + imp
+        lab = np.r_[np.ones(len(gen), bool), np.zeros(len(imp), bool)]
+        sc = feats.score(None, [a for a, _ in pairs], [b for _, b in pairs], "cosine")
+        ver = M.verification(sc, lab, [1e-3])
+        res.append((M.best_threshold(sc, lab)[1], ver.eer, ver.tar_at_far[0].tar))
+    a, e, t = np.mean(res, axis=0)
+    return f"{100 * a:.2f}/{100 * e:.2f}/{100 * t:.1f}"
+
+
 def bench_choose_cross_weight(cache: Path, weights: Sequence[float] = (0.0, 0.25, 0.5, 1.0)) -> None:
-    """The weight of ``match: cross`` scored on the DevTrain hold-out (`_devtrain_folds`; nothing is
-    fitted, so the folds only pool the pairs): accuracy (best threshold per fold) / EER /
-    TAR@FAR=0.1 %, mean over folds, per view spec."""
+    """The weight of ``match: cross``, and the frontal pool (``{views: all, max_yaw: 30}``: the photo,
+    its aligned view and its renders at most 30 degrees from frontal), scored on the DevTrain
+    hold-out (`_devtrain_folds`) against the photos alone: accuracy / EER / TAR@FAR=0.1 %, mean
+    over folds, per view spec."""
+    from facesynth.evaluate import variant_list
     from facesynth.features import load_features
     from facesynth.scoring import CrossPoseFeatures
 
@@ -381,19 +399,10 @@ def bench_choose_cross_weight(cache: Path, weights: Sequence[float] = (0.0, 0.25
     print("\n5b. match: cross weight on the same DevTrain hold-out (weight 0 = the photos alone, i.e. real or "
           "real+aligned); accuracy / EER / TAR@FAR=0.1 %, mean over folds")
     for spec in (("real", "renders"), ("all",)):
-        cells = []
-        for w in weights:
-            feats = CrossPoseFeatures(fs, spec, keys, True, w)
-            res = []
-            for _, gen, imp in folds:
-                pairs = gen + imp
-                lab = np.r_[np.ones(len(gen), bool), np.zeros(len(imp), bool)]
-                sc = feats.score(None, [a for a, _ in pairs], [b for _, b in pairs], "cosine")
-                ver = M.verification(sc, lab, [1e-3])
-                res.append((M.best_threshold(sc, lab)[1], ver.eer, ver.tar_at_far[0].tar))
-            a, e, t = np.mean(res, axis=0)
-            cells.append(f"w={w:g} {100 * a:.2f}/{100 * e:.2f}/{100 * t:.1f}")
+        cells = [f"w={w:g} {_holdout(CrossPoseFeatures(fs, spec, keys, True, w), folds)}" for w in weights]
         print(f"  {'+'.join(spec):>14}: " + "  ".join(cells))
+    pooled = variant_list(["real", "real+aligned", {"views": "all", "max_yaw": 30}])
+    print("  pooled: " + "  ".join(f"{v.name} {_holdout(v.features(fs, keys, True), folds)}" for v in pooled))
 
 
 # ------------------------------------------------------------------ 6. UMIST cross-pose
@@ -521,7 +530,7 @@ def main() -> None:
     ap.add_argument("--umist-variants", default="real; real+aligned; real+renders; all; real+yaw00*; "
                     "real+aligned+yaw00*; {views: all, match: pose}; {views: all, match: pose, fuse: max}; "
                     "{views: real+renders, match: cross}; {views: all, match: cross}; "
-                    "{views: real+renders, match: cross, weight: 0.5}",
+                    "{views: real+renders, match: cross, weight: 0.5}; {views: all, max_yaw: 30}",
                     help="pooling variants of the UMIST cross-pose figure, separated by ';'")
     ap.add_argument("--workers", type=int, default=None)
     for part in ("engines", "end-to-end", "renders", "lfw", "choice", "umist"):

@@ -503,6 +503,8 @@ def test_yaw_model_from_train_features_and_cross_pose_variant(tmp_path):
     ("{views: all, match: cross, weight: yes}", "weight must be a number >= 0"),
     ("{views: all, match: cross, fuse: max}", "fuse applies to match: pose only"),
     ("{views: all, match: sideways}", "match is one of pool, pose, cross"),
+    ("{views: all, max_yaw: 120}", "max_yaw must be a number of degrees"),
+    ("{views: all, max_yaw: near}", "max_yaw must be a number of degrees"),
 ])
 def test_variant_schema_refuses_bad_cross_settings(tmp_path, variant, message):
     with pytest.raises(ConfigError, match=message):

@@ -313,3 +313,49 @@ def test_pose_matched_comparison_by_hand():
 
     kf = KeyFeatures(fs, ("all",), ["A", "B"], True)
     assert kf.score(None, ["A"], ["B"], "cosine")[0] == pytest.approx(cos(a0 + a1 + a2, b0 + b1), abs=1e-6)
+
+
+def test_max_yaw_pools_the_photo_with_its_near_frontal_renders():
+    """Synthetic identities: each photo = identity + noise; its 0/22-degree renders = identity + their own
+    noise (they add what the embedder reads well), its 40-75-degree renders = a weak identity part plus
+    one pose direction shared by everybody (what a frontal-trained embedder does with turned views).
+    Pooling every view drags all people together; `max_yaw: 30` keeps the photo, its aligned view
+    (even for a turned photo) and the near-frontal renders, and separates people better than the
+    photo alone and than pooling everything."""
+    from facesynth.evaluate import variant_list
+
+    rng = np.random.default_rng(3)
+    d, people, per = 32, 40, 3
+    ident = M.l2_normalize(rng.normal(size=(people, d)))
+    pose_axis = M.l2_normalize(rng.normal(size=(1, d)))[0]
+    keys, views, X, yaws = [], [], [], []
+    for p in range(people):
+        for i in range(per):
+            k = f"p{p}/{i}"
+            photo_yaw = 50.0 if i == 0 else 10.0
+            for v, y in (("real", photo_yaw), ("aligned", photo_yaw), ("yaw00_s01", 0.0), ("yaw22_s02", 22.0),
+                         ("yaw40_s03", 40.0), ("yaw55_s04", 55.0), ("yaw75_s05", 75.0)):
+                x = ident[p] + 1.2 * rng.normal(size=d) / np.sqrt(d)
+                if y >= 40 and v not in ("real", "aligned"):
+                    x = 0.3 * ident[p] + pose_axis + 2.0 * rng.normal(size=d) / np.sqrt(d)
+                keys.append(k), views.append(v), X.append(x), yaws.append(y)
+    fs = FeatureSet(np.array(keys), np.array(views), np.array(X, np.float32), None, np.array(yaws, np.float32))
+    ks = sorted(set(keys))
+    pairs = [(a, b) for i, a in enumerate(ks) for b in ks[i + 1:]]
+    same = np.array([a.split("/")[0] == b.split("/")[0] for a, b in pairs])
+    frontal, everything, real = variant_list([{"views": "all", "max_yaw": 30}, "all", "real"])
+    assert frontal.name == "all (renders <= 30 deg)" and frontal.record() == {"match": "pool", "max_yaw": 30.0}
+    eer = {}
+    for v in (frontal, everything, real):
+        f = v.features(fs, ks, True)
+        eer[v.name] = M.verification(f.score(None, [a for a, _ in pairs], [b for _, b in pairs], "cosine"),
+                                     same, [0.01]).eer
+    # the frontal pool holds 4 views per image: the turned photo keeps its aligned view, no far render
+    pooled = frontal.features(fs, ks, True).pooled
+    assert pooled.n_views.tolist() == [4] * len(ks)
+    assert eer["all (renders <= 30 deg)"] < 0.5 * eer["real"] and eer["all (renders <= 30 deg)"] < 0.5 * eer["all"]
+    # the same rows as the pose names' pattern, and nothing dropped without max_yaw
+    assert np.array_equal(pooled.X, fs.pool(("real", "aligned", "yaw00*", "yaw22*"), ks).X)
+    assert fs.renders_within(None) is fs
+    with pytest.raises(ConfigError, match="max_yaw needs the pose"):
+        FeatureSet(fs.keys, fs.views, fs.X).renders_within(30)
