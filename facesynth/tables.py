@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +35,10 @@ class LookupTable:
             back each pixel's own (x, y) (pixel centres at integer coordinates).
         yaw, pitch, roll: target pose in degrees; shape_index: which generic shape.
         meta: dict with at least ``model_sha256``, ``config_hash``, ``facesynth_version``.
+        side_index: int64 (N,) flat pixel indices whose U the bake took from the frontal view
+            (`bake.head_side`: the side of the head behind a turned face, textured for photos
+            that do not see it), or None; side_points: float32 (N, 3) their true points (mm),
+            for photos turned far enough to see that side themselves.
     """
 
     U: np.ndarray
@@ -51,6 +55,17 @@ class LookupTable:
     roll: float
     shape_index: int
     meta: dict = field(default_factory=dict)
+    side_index: np.ndarray | None = None
+    side_points: np.ndarray | None = None
+
+    def with_true_side(self) -> "LookupTable":
+        """This table with its borrowed side pixels back on their true points (itself when none
+        were borrowed)."""
+        if self.side_index is None or not len(self.side_index):
+            return self
+        U = self.U.copy()
+        U.reshape(-1, 3)[self.side_index] = self.side_points
+        return replace(self, U=U, side_index=None, side_points=None)
 
     @property
     def size(self) -> tuple[int, int]:
@@ -76,6 +91,9 @@ class LookupTable:
             yaw=np.float64(self.yaw), pitch=np.float64(self.pitch), roll=np.float64(self.roll),
             shape_index=np.int64(self.shape_index), meta=np.array(json.dumps(self.meta, sort_keys=True)),
         )
+        if self.side_index is not None:
+            arrays.update(side_index=np.asarray(self.side_index, np.int64),
+                          side_points=np.asarray(self.side_points, np.float32).reshape(-1, 3))
         fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=path.parent)
         try:
             with os.fdopen(fd, "wb") as f:
@@ -98,6 +116,8 @@ class LookupTable:
                 K=z["K"], R=z["R"], t=z["t"], yaw=float(z["yaw"]), pitch=float(z["pitch"]),
                 roll=float(z["roll"]), shape_index=int(z["shape_index"]),
                 meta=json.loads(str(z["meta"])),
+                side_index=z["side_index"] if "side_index" in z.files else None,
+                side_points=z["side_points"] if "side_points" in z.files else None,
             )
 
 

@@ -286,3 +286,44 @@ def test_occlusion_fill_leaves_views_turned_further_than_the_photo(scene_tables)
                                                            occlusion_fill=f)).render(photo, landmarks, "s").views[0]
              for f in (False, True)]
     assert np.array_equal(views[0].image, views[1].image)
+
+
+def test_a_photo_turned_like_the_view_samples_the_true_side_of_the_head(borrowed_tables):
+    """bake.head_side textures the side of the head behind a turned face with the frontal band
+    for photos that do not see it; a photo turned about as far as the view sees that side itself
+    (its ear and hair), so the render samples the true points there (`Renderer._with_true_side`):
+    a 70-degree photo's 75-degree view equals the one of the table baked without borrowing on the
+    borrowed pixels, and a near-frontal photo's view keeps the borrowed texture."""
+    plain_scene, tables = borrowed_tables
+    true_table, _, mirrored = tables[75]
+    assert mirrored.side_index is not None and len(mirrored.side_index) > 100
+    side = np.zeros(mirrored.size, bool)
+    side.reshape(-1)[mirrored.side_index] = True
+    assert not np.allclose(mirrored.U[side], true_table.U[side], atol=1e-3)  # it was borrowed
+    restored = mirrored.with_true_side()
+    assert np.array_equal(restored.U[side], true_table.U[side].astype(np.float32))
+    assert np.array_equal(restored.U[~side], mirrored.U[~side], equal_nan=True)
+
+    turned_photo, turned_lm = synthetic_photo(plain_scene, (70, 0, 0))
+    head = turned_photo[:, :, 2] > 200
+    turned_photo[head, 0] = np.broadcast_to(np.arange(250, dtype=np.uint8), (250, 250))[head]
+    view_true = _render_one(true_table, 75, turned_photo, turned_lm)
+    view_mirrored = _render_one(mirrored, 75, turned_photo, turned_lm)
+    assert np.abs(view_mirrored[side] - view_true[side]).max() <= 2.0  # the photo's own side of the head
+
+    photo, landmarks = _column_coded_photo(plain_scene)  # 5 degrees: does not see that side
+    near = _render_one(mirrored, 75, photo, landmarks)
+    far = _render_one(true_table, 75, photo, landmarks)
+    assert np.abs(near[side] - far[side]).mean() > 5.0  # the borrowed texture stays
+
+
+def test_tables_keep_the_true_points_of_the_borrowed_side(tmp_path, borrowed_tables):
+    """The borrowed pixels' true points survive a save and load; a table without borrowing has none."""
+    _, tables = borrowed_tables
+    true_table, _, mirrored = tables[55]
+    from facesynth.tables import LookupTable
+
+    back = LookupTable.load(mirrored.save(tmp_path / "m.npz"))
+    assert np.array_equal(back.side_index, mirrored.side_index)
+    assert np.array_equal(back.side_points, mirrored.side_points)
+    assert LookupTable.load(true_table.save(tmp_path / "t.npz")).side_index is None

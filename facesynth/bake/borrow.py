@@ -131,13 +131,16 @@ def even_head_side(region: np.ndarray, U: np.ndarray, front: FrontalView, weight
 
 
 def borrow_from_frontal(scene, yaw: float, pitch: float, roll: float, view: ViewSpec, U: np.ndarray,
-                        region: np.ndarray) -> None:
+                        region: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     """Apply the scene's `head_side` to one baked view in place (U: float (H, W, 3); region:
     uint8 (H, W)); only views turned about the vertical axis by at least `head_side_from`
-    degrees, with a head."""
+    degrees, with a head. Returns (int64 (N,) flat indices of the changed pixels, float (N, 3)
+    their true points) or None when nothing changed."""
     if scene.head_side <= 0 or abs(yaw) < max(scene.head_side_from, 1e-6) or pitch != 0 or roll != 0 \
             or scene.background is None:
-        return
+        return None
     changed, pts = even_head_side(region, U, frontal_view(scene, view), scene.head_side, left=yaw > 0,
                                   texture=scene.head_side_texture)
+    true = U[changed].copy()
     U[changed] = pts
+    return np.flatnonzero(changed), true

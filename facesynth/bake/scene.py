@@ -220,7 +220,7 @@ def bake_view(scene: Scene, yaw: float, pitch: float = 0.0, roll: float = 0.0,
         n = np.where(norm > 1e-6, n / np.maximum(norm, 1e-12), flat)
         normal[hit] = n
     region = tidy_face_region(region.reshape(h, w)).ravel()
-    borrow_from_frontal(scene, yaw, pitch, roll, view, U.reshape(h, w, 3), region.reshape(h, w))  # views: in place
+    side = borrow_from_frontal(scene, yaw, pitch, roll, view, U.reshape(h, w, 3), region.reshape(h, w))  # views: in place
     eye = np.zeros(h * w, bool)
     face = np.flatnonzero(region == REGION_FACE)
     for c, r in zip(scene.eye_centers, scene.eye_radii):
@@ -237,4 +237,6 @@ def bake_view(scene: Scene, yaw: float, pitch: float = 0.0, roll: float = 0.0,
                        normal=normal.reshape(h, w, 3).astype(np.float32), eye_mask=eye.reshape(h, w),
                        landmarks3d=scene.landmarks3d.astype(np.float32), landmarks_visible=vis,
                        K=K, R=R, t=t, yaw=float(yaw), pitch=float(pitch), roll=float(roll),
-                       shape_index=int(scene.shape_index), meta=meta)
+                       shape_index=int(scene.shape_index), meta=meta,
+                       side_index=None if side is None else side[0],
+                       side_points=None if side is None else side[1].astype(np.float32))

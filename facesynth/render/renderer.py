@@ -60,6 +60,12 @@ class ItemRender:
 
 
 NEAR_VIEW_MARGIN = 6.0  # degrees: see Renderer.render
+# degrees: a photo whose camera sees the head turned at least the view's |yaw| minus this sees the
+# side of the head behind the face itself (ear and hair), so the view samples its true points
+# there, not the frontal band the bake textured it with for less turned photos (`bake.head_side`:
+# repeated or spread, that band of a turned photo is its ear, copied several times). On UMIST's
+# sweeps the true points look right from 36-degree photos on for the 55-degree view.
+SIDE_SEEN_MARGIN = 20.0
 
 
 class Renderer:
@@ -75,6 +81,10 @@ class Renderer:
         self.view_center = next((_view_center(t) for t in tables if isinstance(t, LookupTable)), camera.HEAD_CENTER)
         # (pose, shape) -> mirror data of the frontalized views of turned inputs (`frontalize`)
         self.frontalizers: dict[tuple, object] = {}
+        # (pose, shape) -> (table with the bake's borrowed head side, how to prepare it): its
+        # true-side twin is prepared the first time a photo turned that far needs it
+        self._side_tables: dict[tuple, tuple] = {}
+        self._true_side: dict[tuple, PreparedTable] = {}
         sym_contexts = settings.symmetry
         for t in tables:
             if isinstance(t, LookupTable):
@@ -85,9 +95,12 @@ class Renderer:
                     self.frontalizers[(pose_key(t.yaw, t.pitch, t.roll), int(t.shape_index))] = prepare_frontalizer(t)
                 contexts = tuple(dict.fromkeys((settings.context, "face" if settings.unseen_views == "face"
                                                 else settings.context)))
-                t = prepare_table(t, contexts=contexts, symmetry=sym, eye_feather=settings.eye_feather,
-                                  grazing=settings.destreak and settings.context == "head+background",
-                                  occlusion=settings.occlusion_fill and settings.context == "head+background")
+                how = dict(contexts=contexts, symmetry=sym, eye_feather=settings.eye_feather,
+                           grazing=settings.destreak and settings.context == "head+background",
+                           occlusion=settings.occlusion_fill and settings.context == "head+background")
+                if t.side_index is not None and len(t.side_index):
+                    self._side_tables[(pose_key(t.yaw, t.pitch, t.roll), int(t.shape_index))] = (t, how)
+                t = prepare_table(t, **how)
             self.tables.setdefault(pose_key(t.yaw, t.pitch, t.roll), {})[t.shape_index] = t
         if not self.tables:
             raise ConfigError("no tables to render with")
@@ -207,8 +220,9 @@ class Renderer:
             chosen = [b for b in best if b in by_shape] if best is not None else \
                 choose_shapes(key, pname, sorted(by_shape), s.shapes, s.seed)
             hidden = unseen_share(view_landmarks(pose), shown)  # the pose's, whatever the shape
+            sees_side = seen_yaw >= abs(pose[0]) - SIDE_SEEN_MARGIN
             for shape in chosen:
-                table = by_shape[shape]
+                table = self._with_true_side(pose, shape) if sees_side else by_shape[shape]
                 front = self.frontalizers.get((pose, shape)) if turned else None
                 if front is not None:  # a turned input's frontal view: its near half, mirrored
                     use_sym = None
@@ -253,6 +267,18 @@ class Renderer:
         main = camera_for(shaped[0] if shaped else first_shape)  # the fit the index reports
         return ItemRender(views=views, flipped=flipped, camera=main, image_size=(w, h), skipped=skipped,
                           face_only=face_only, view_center=self.view_center)
+
+    def _with_true_side(self, pose: tuple, shape: int) -> PreparedTable:
+        """The prepared table of (pose, shape) for a photo that sees the side of the head behind
+        the face: with the bake's borrowed side pixels on their true points (prepared on first use;
+        the table itself when the bake borrowed none)."""
+        key = (pose, shape)
+        if key not in self._side_tables:
+            return self.tables[pose][shape]
+        if key not in self._true_side:
+            t, how = self._side_tables[key]
+            self._true_side[key] = prepare_table(t.with_true_side(), **how)
+        return self._true_side[key]
 
     def view_yaw(self, cam: Camera) -> float:
         """The yaw (degrees) at which `cam` sees the head (`Camera.viewing_angles`; R's yaw plus
