@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import functools
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -25,7 +25,7 @@ from .camera import Camera
 from .destreak import DestreakParams
 from .frontalize import frontalize_inplace, prepare_frontalizer
 from .outputs import VIEW_ALIGNED
-from .prepared import PreparedTable, prepare_table
+from .prepared import PreparedTable, Warp, prepare_table
 from .settings import RenderSettings
 from .source import Source, flip_input, prepare_source, should_flip
 from .targets import choose_shapes, near_view_targets, parse_targets, pose_key, pose_name
@@ -81,9 +81,10 @@ class Renderer:
         self.view_center = next((_view_center(t) for t in tables if isinstance(t, LookupTable)), camera.HEAD_CENTER)
         # (pose, shape) -> mirror data of the frontalized views of turned inputs (`frontalize`)
         self.frontalizers: dict[tuple, object] = {}
-        # (pose, shape) -> (table with the bake's borrowed head side, how to prepare it): its
-        # true-side twin is prepared the first time a photo turned that far needs it
-        self._side_tables: dict[tuple, tuple] = {}
+        # (pose, shape) -> (the head+background warp's indices of the pixels whose head side the
+        # bake borrowed, their true points): the table's true-side twin is made the first time a
+        # photo turned that far needs it
+        self._side_points: dict[tuple, tuple] = {}
         self._true_side: dict[tuple, PreparedTable] = {}
         sym_contexts = settings.symmetry
         for t in tables:
@@ -95,12 +96,13 @@ class Renderer:
                     self.frontalizers[(pose_key(t.yaw, t.pitch, t.roll), int(t.shape_index))] = prepare_frontalizer(t)
                 contexts = tuple(dict.fromkeys((settings.context, "face" if settings.unseen_views == "face"
                                                 else settings.context)))
-                how = dict(contexts=contexts, symmetry=sym, eye_feather=settings.eye_feather,
-                           grazing=settings.destreak and settings.context == "head+background",
-                           occlusion=settings.occlusion_fill and settings.context == "head+background")
-                if t.side_index is not None and len(t.side_index):
-                    self._side_tables[(pose_key(t.yaw, t.pitch, t.roll), int(t.shape_index))] = (t, how)
-                t = prepare_table(t, **how)
+                side = (t.side_index, t.side_points, t.size[1])
+                t = prepare_table(t, contexts=contexts, symmetry=sym, eye_feather=settings.eye_feather,
+                                  grazing=settings.destreak and settings.context == "head+background",
+                                  occlusion=settings.occlusion_fill and settings.context == "head+background")
+                local = _side_in_warp(t, *side)
+                if local is not None:
+                    self._side_points[(pose_key(t.yaw, t.pitch, t.roll), int(t.shape_index))] = local
             self.tables.setdefault(pose_key(t.yaw, t.pitch, t.roll), {})[t.shape_index] = t
         if not self.tables:
             raise ConfigError("no tables to render with")
@@ -273,11 +275,15 @@ class Renderer:
         the face: with the bake's borrowed side pixels on their true points (prepared on first use;
         the table itself when the bake borrowed none)."""
         key = (pose, shape)
-        if key not in self._side_tables:
-            return self.tables[pose][shape]
+        table = self.tables[pose][shape]
+        if key not in self._side_points:
+            return table
         if key not in self._true_side:
-            t, how = self._side_tables[key]
-            self._true_side[key] = prepare_table(t.with_true_side(), **how)
+            index, points = self._side_points[key]
+            w = table.warps["head+background"]
+            U = w.U.copy()
+            U.reshape(-1, 3)[index] = points
+            self._true_side[key] = replace(table, warps={**table.warps, "head+background": Warp(w.box, U, w.hole)})
         return self._true_side[key]
 
     def view_yaw(self, cam: Camera) -> float:
@@ -311,6 +317,20 @@ def unseen_share(view_visible: np.ndarray, shown: np.ndarray | None) -> float:
     need = np.asarray(view_visible, bool)
     n = int(need.sum())
     return float((need & ~np.asarray(shown, bool)).sum() / n) if n else 0.0
+
+
+def _side_in_warp(table: PreparedTable, index: np.ndarray | None, points: np.ndarray | None,
+                  width: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """(int64 (N,) flat indices into `table`'s head+background warp box, float32 (N, 3) points)
+    of the bake's borrowed head-side pixels (`index`: flat in the full table of `width` px,
+    `points`: their true points), or None when there are none or no such warp."""
+    w = table.warps.get("head+background")
+    if index is None or points is None or not len(index) or w is None:
+        return None
+    y, x = np.divmod(np.asarray(index, np.int64), width)
+    y0, y1, x0, x1 = w.box
+    inside = (y >= y0) & (y < y1) & (x >= x0) & (x < x1)
+    return (y[inside] - y0) * (x1 - x0) + (x[inside] - x0), np.asarray(points, np.float32).reshape(-1, 3)[inside]
 
 
 def _view_center(table: LookupTable) -> tuple:
