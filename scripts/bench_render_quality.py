@@ -192,7 +192,8 @@ def ghost_shares(co, cam, out, img, lm, settings, view_pixels: int) -> tuple[flo
     size = (img.shape[1], img.shape[0])
     far = settings.fill_fade * max(img.shape[:2]) if settings.fill in ("extend", "smooth") else 0.0
     grow = settings.occlusion_grow if settings.occlusion_fill else None
-    return ghost_share(co, cam.P, cam.center, size, view_pixels, grow, far, lm, kernel=settings.kernel)
+    return ghost_share(co, cam.P, cam.viewing_yaw(out.view_center), size, view_pixels, grow, far, lm,
+                       kernel=settings.kernel)
 
 
 def context_occlusions(tables: Path) -> dict:
@@ -205,7 +206,7 @@ def context_occlusions(tables: Path) -> dict:
     for t in render.load_tables(tables):
         U = np.asarray(t.U, np.float32)
         w = _warp(U, np.isfinite(U).all(2) & (np.asarray(t.region) != REGION_NONE))
-        co = None if w is None else prepare_context_occlusion(U, np.asarray(t.region), w.box, w.U, t.K, t.R, t.t,
+        co = None if w is None else prepare_context_occlusion(U, np.asarray(t.region), w.box, w.U, t.K, t.R, t.t, t.yaw,
                                                               min_yaw=0.0)
         out[(float(t.yaw), int(t.shape_index))] = co
     return out

@@ -278,6 +278,60 @@ def test_hidden_samples_are_the_pixels_the_face_hides(disocclusion):
     assert np.median(np.abs(new_xy[i1] - xy2[i2]).max(1)) < 0.5
 
 
+def test_occlusion_fill_never_mirrors_the_throat_out_under_the_chin(disocclusion, monkeypatch):
+    """A real profile's throat stands in front of the generic neck. Painted white here below the
+    chin (from the generic neck's front to just past the chin, down to the photo's frame) with a
+    jaw line from the ear to the chin: without the neck in the fill's silhouette the fill takes
+    the nearest photo pixels beyond it, the throat, and mirrors it out under the chin (the dark
+    patch on UMIST profiles); with the lower jaw's hull swept down (`neck_points`) it does not."""
+    from facesynth.render import occlusion
+
+    table, photo, landmarks = disocclusion
+    photo, landmarks = photo.copy(), landmarks.copy()
+    chin = landmarks[8].copy()
+    h = 1.3 * np.ptp(landmarks[17:, 1])
+    ear = chin + (-0.45 * h, -0.3 * h)
+    for k in range(4, 13):  # the synthetic face has no jaw points but the chin
+        landmarks[k] = ear + (1 - abs(k - 8) / 4.0) * (chin - ear)
+    head = photo[:, :, 2] > 120
+    for y in range(int(chin[1]) + 1, photo.shape[0]):
+        xs = np.flatnonzero(head[y])
+        photo[y, (xs.max() if len(xs) else int(chin[0])):int(chin[0] + 8)] = 255
+    background = np.isin(table.region, (REGION_BACK_PLANE, REGION_SIDE_PLANE))
+
+    def throat_pixels() -> int:
+        return int((background & (_view(table, photo, landmarks, True)[0].image.min(2) > 200)).sum())
+
+    with_neck = throat_pixels()
+    monkeypatch.setattr(occlusion, "neck_points", lambda *a, **k: np.empty((0, 2)))
+    without = throat_pixels()
+    assert without > 100, without  # the patch
+    assert with_neck < 0.2 * without, (with_neck, without)
+
+
+def test_neck_points_sweep_the_lower_jaw_down_inside_the_frame():
+    """The neck's hull: the lower jaw's points (iBUG 4-12) and the same one face height down the
+    head's vertical axis in the photo, clipped to the frame; nothing for a jaw stacked on a spot."""
+    from facesynth.render.occlusion import neck_points, prepare_occluders
+
+    U = np.zeros((4, 4, 3), np.float32)
+    U[..., 0], U[..., 1] = np.meshgrid(np.linspace(-50, 50, 4), np.linspace(-60, 60, 4))
+    occ = prepare_occluders(U, np.ones((4, 4), bool))
+    M = np.array([[1.0, 0, 0, 100], [0, -1.0, 0, 100], [0, 0, 0, 1]])  # y up in the model, down in the photo
+    lm = np.full((68, 2), np.nan)
+    lm[27] = (100, 60)
+    lm[4:13, 0] = np.linspace(60, 140, 9)
+    lm[4:13, 1] = 150 + 20 * np.cos(np.linspace(-1.2, 1.2, 9))
+    pts = neck_points(lm, M, occ, (200, 400))
+    height = np.nanmax(lm[:, 1]) - np.nanmin(lm[:, 1])
+    assert pts.shape == (18, 2)
+    assert np.allclose(pts[:9], lm[4:13]) and np.allclose(pts[9:, 0], lm[4:13, 0])
+    assert np.allclose(pts[9:, 1], lm[4:13, 1] + height)
+    assert (neck_points(lm, M, occ, (200, 200))[:, 1] <= 199).all()  # held inside the frame
+    lm[4:13] = (100, 170)
+    assert len(neck_points(lm, M, occ, (200, 400))) == 0
+
+
 def test_occlusion_fill_leaves_views_turned_further_than_the_photo(scene_tables):
     """A 40-degree view of a frontal photo uncovers nothing the face hid: unchanged."""
     scene, tables = scene_tables

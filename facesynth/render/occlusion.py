@@ -9,7 +9,10 @@ more and not further round than the photo, `uncovers_face_side`):
 1. the view's face and head points are splatted with M into a coarse depth buffer over the head's
    projected extent (`depth_grid`, shared with soft symmetry's occlusion test), joined by the hull
    of the photo's landmarks (the person's nose and chin where they stand past the generic face)
-   and grown by `grow` x the head's projected size to absorb the generic shape's misfit;
+   and by the lower jaw's hull swept one face height down (`neck_points`: the person's throat,
+   which stands in front of the generic neck; left out, it was mirrored outwards as a dark patch
+   under the chin), and grown by `grow` x the head's projected size to absorb the generic
+   shape's misfit;
 2. every cell inside that silhouette gets the offset to its reflection across the nearest cell
    outside it that the fill may sample (`fill_offsets`: not the band just beyond the photo's frame,
    where the out-of-image fill still carries the frame's own pixels): what the photo shows just
@@ -121,7 +124,7 @@ class ContextOcclusion:
             within REACH of the face and head in the view (farther ones are never hidden).
         warp_points: float32 (h, w, 3) the context warp's points (`Warp.U`, shared, not a copy).
         gap: uint8 (N,) each pixel's distance to the face and head in the view, half table px.
-        yaw: degrees, the direction of the table's camera centre (atan2(x, z), model frame).
+        yaw: degrees, the table's viewing yaw (its pose's yaw; `camera.viewing_yaw`).
         px_per_mm: table px per mm, vertically, at the occluders' centre.
     """
 
@@ -154,17 +157,17 @@ FILL_MIN_YAW = 39.0
 
 
 def prepare_context_occlusion(U: np.ndarray, region: np.ndarray, box: tuple, warp_points: np.ndarray,
-                              K: np.ndarray, R: np.ndarray, t: np.ndarray, regions=FILL_REGIONS,
+                              K: np.ndarray, R: np.ndarray, t: np.ndarray, yaw: float, regions=FILL_REGIONS,
                               min_yaw: float = FILL_MIN_YAW) -> ContextOcclusion | None:
     """The table's `ContextOcclusion` for the context warp with bounding box `box` (y0, y1, x0,
     x1) and points `warp_points` (float32 (y1 - y0, x1 - x0, 3)): U float32 (H, W, 3), region
-    uint8 (H, W), K, R, t the table's camera. None when the view is turned less than `min_yaw`
-    (FILL_MIN_YAW: never filled; 0 for benches that measure every view), has no face or no
-    background pixel near it."""
+    uint8 (H, W), K, R, t the table's camera, `yaw` its pose's yaw (degrees; a baked view's viewing
+    yaw, `camera.viewing_yaw`). None when the view is turned less than `min_yaw` (FILL_MIN_YAW:
+    never filled; 0 for benches that measure every view), has no face or no background pixel
+    near it."""
     R = np.asarray(R, np.float64)
     t = np.asarray(t, np.float64).reshape(3)
-    C = -R.T @ t
-    yaw = float(np.degrees(np.arctan2(C[0], C[2])))
+    yaw = float(yaw)
     if abs(yaw) < min_yaw:
         return None
     finite = np.isfinite(U).all(2)
@@ -192,14 +195,13 @@ def _px_per_mm(M: np.ndarray, occ: Occluders) -> float:
     return float(np.hypot(*(p[1] - p[0])))
 
 
-def uncovers_face_side(co: ContextOcclusion, cam_center: np.ndarray) -> bool:
+def uncovers_face_side(co: ContextOcclusion, photo_yaw: float) -> bool:
     """Whether the occlusion fill applies to this view and photo: a view turned at least
     FILL_MIN_YAW degrees (its profile edge meets the background), and not more than
-    TURNED_FURTHER degrees further round than the photo's camera (then the face moves over
-    background the photo shows, it uncovers none)."""
-    C = np.asarray(cam_center, np.float64).reshape(3)
-    yaw = float(np.degrees(np.arctan2(C[0], C[2])))
-    further = (co.yaw - yaw) * np.sign(co.yaw)  # how much further round the view is turned
+    TURNED_FURTHER degrees further round than the photo (`photo_yaw`: the viewing yaw of its
+    camera, `camera.viewing_yaw`, the yaw `near_view` and the index use; further round, the face
+    moves over background the photo shows and uncovers none)."""
+    further = (co.yaw - float(photo_yaw)) * np.sign(co.yaw)  # how much further round the view is turned
     return abs(co.yaw) >= FILL_MIN_YAW and further <= TURNED_FURTHER
 
 
@@ -278,6 +280,33 @@ def add_hull(zb: np.ndarray, A: np.ndarray, points: np.ndarray) -> None:
     zb[(m > 0) & ~covered] = zb[covered].min()
 
 
+MIN_JAW_SPAN = 0.2  # of the face's height: a lower jaw narrower than this across gives no neck
+
+
+def neck_points(landmarks: np.ndarray, M: np.ndarray, occ: Occluders, size: tuple, reach: float = 1.0
+                ) -> np.ndarray:
+    """float (2k, 2) photo px: the lower jaw's landmarks (iBUG 4-12) and the same moved `reach` x the
+    face's height down the head's vertical axis in the photo (camera M), held inside the photo's
+    frame (`size` (w, h); beyond it the out-of-image fill's band is never a source anyway): their
+    hull is the person's neck and throat below the chin, which the generic neck (thinner, further
+    back) does not cover. Empty when the jaw's points span less than MIN_JAW_SPAN x the face's
+    height across."""
+    p = np.asarray(landmarks, np.float64)
+    jaw = p[4:13][np.isfinite(p[4:13]).all(1)]
+    if len(jaw) < 2:
+        return np.empty((0, 2))
+    c = occ.box.reshape(-1, 3).astype(np.float64).mean(0)
+    q = np.column_stack([np.stack([c, c - (0.0, 1.0, 0.0)]), np.ones(2)]) @ np.asarray(M, np.float64).T
+    down = q[1, :2] / q[1, 2] - q[0, :2] / q[0, 2]
+    down /= max(np.hypot(*down), 1e-9)
+    ok = np.isfinite(p).all(1)
+    height = float(np.ptp(p[ok] @ down)) if ok.sum() > 1 else 0.0
+    if np.ptp(jaw @ np.array([down[1], -down[0]])) < MIN_JAW_SPAN * height:
+        return np.empty((0, 2))  # no jaw line to sweep (points stacked on one spot)
+    w, h = size
+    return np.clip(np.vstack([jaw, jaw + reach * height * down]), 0.0, (w - 1.0, h - 1.0))
+
+
 def hidden_samples(co: ContextOcclusion, M: np.ndarray, grow: float, size: tuple, far: float = 0.0,
                    landmarks: np.ndarray | None = None, tol: float = 15.0, kernel: str = "opencv"
                    ) -> tuple[np.ndarray, np.ndarray, int]:
@@ -291,7 +320,8 @@ def hidden_samples(co: ContextOcclusion, M: np.ndarray, grow: float, size: tuple
             still carries the frame's own pixels (`Source.far`): never sampled for the fill.
         landmarks: float (68, 2) the photo's landmarks (px; NaN rows ignored) or None: their
             convex hull joins the face's silhouette (the person's nose, lips and chin where they
-            stand past the generic face's outline).
+            stand past the generic face's outline), and so does the neck below the chin
+            (`neck_points`).
         tol: mm; a pixel this far or less behind the nearest occluder counts as seen.
         kernel: ``auto`` = the C passes (`native`), ``opencv`` = numpy and OpenCV.
     Returns:
@@ -307,6 +337,7 @@ def hidden_samples(co: ContextOcclusion, M: np.ndarray, grow: float, size: tuple
     zf, Mg, A = depth_grid(co.occluders, Mf, margin, kernel)
     if landmarks is not None:
         add_hull(zf, A, landmarks)
+        add_hull(zf, A, neck_points(landmarks, Mf, co.occluders, size))
     # signed distance (cells) of each cell to the head's outline in the photo, < 0 inside
     head = (zf < EMPTY_DEPTH).astype(np.uint8)
     sd = cv2.distanceTransform(1 - head, cv2.DIST_L2, 3) - cv2.distanceTransform(head, cv2.DIST_L2, 3)
@@ -373,14 +404,14 @@ def sample_photo(source, xy: np.ndarray, interpolation: str, kernel: str) -> np.
     return res.reshape(k, 3)
 
 
-def occlusion_fill_inplace(res: np.ndarray, source, co: ContextOcclusion, M: np.ndarray, cam_center: np.ndarray,
+def occlusion_fill_inplace(res: np.ndarray, source, co: ContextOcclusion, M: np.ndarray, photo_yaw: float,
                            grow: float, landmarks: np.ndarray | None = None, interpolation: str = "cubic",
                            kernel: str = "auto") -> int:
     """Resample, in `res` (uint8 (h, w, 3), the warp's box of a view just sampled), the
     background pixels the face hides in the photo from beside the head (`hidden_samples`);
     nothing when the view is turned further round than the photo (`uncovers_face_side`).
     Returns the number of hidden pixels."""
-    if not uncovers_face_side(co, cam_center):
+    if not uncovers_face_side(co, photo_yaw):
         return 0
     sel, xy, hidden = hidden_samples(co, M, grow, (source.width, source.height), source.far, landmarks,
                                      kernel=kernel)
@@ -390,7 +421,7 @@ def occlusion_fill_inplace(res: np.ndarray, source, co: ContextOcclusion, M: np.
     return hidden
 
 
-def ghost_share(co: ContextOcclusion, M: np.ndarray, cam_center: np.ndarray, size: tuple, view_pixels: int,
+def ghost_share(co: ContextOcclusion, M: np.ndarray, photo_yaw: float, size: tuple, view_pixels: int,
                 grow: float | None = None, far: float = 0.0, landmarks: np.ndarray | None = None,
                 tol: float = 15.0, kernel: str = "auto") -> tuple[float, float]:
     """(hidden, ghost): the shares of a view's `view_pixels` that are background-plane pixels
@@ -413,7 +444,7 @@ def ghost_share(co: ContextOcclusion, M: np.ndarray, cam_center: np.ndarray, siz
         return int((q[:, 0, 2] > z + tol).sum())
 
     before = behind(xy)
-    if grow is not None and uncovers_face_side(co, cam_center):
+    if grow is not None and uncovers_face_side(co, photo_yaw):
         sel, moved, _ = hidden_samples(co, Mf, grow, size, far, landmarks, tol, kernel)
         xy[sel] = moved
     return before / view_pixels, behind(xy) / view_pixels

@@ -141,6 +141,6 @@ def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
         warps=warps, symmetry=prepare_symmetry(table, eye_feather, mirror_tol) if symmetry else None,
         grazing=prepare_grazing(table) if grazing and "head+background" in warps else None,
         occlusion=prepare_context_occlusion(U, region, warps["head+background"].box, warps["head+background"].U,
-                                            table.K, table.R, table.t)
+                                            table.K, table.R, table.t, table.yaw)
         if occlusion and "head+background" in warps else None)
 

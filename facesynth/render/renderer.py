@@ -244,7 +244,8 @@ class Renderer:
                 cam = camera_for(shape)
                 img = render_view(src, cam.P, table, context, s.interpolation, s.background,
                                   symmetry=use_sym, cam_center=cam.center, destreak_params=streak, kernel=s.kernel,
-                                  occlusion_grow=s.occlusion_grow if s.occlusion_fill else None, landmarks=lm)
+                                  occlusion_grow=s.occlusion_grow if s.occlusion_fill else None, landmarks=lm,
+                                  photo_yaw=self.view_yaw(cam) if s.occlusion_fill else None)
                 if front is not None:
                     frontalize_inplace(img, cam.center, front, face_only=context == "face", kernel=s.kernel)
                 # the table's landmarks are where this view shows them, whatever the photo

@@ -85,7 +85,8 @@ def to_uint8(img: np.ndarray) -> np.ndarray:
 def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context: str = "head+background",
                 interpolation: str = "cubic", background=(0, 0, 0), symmetry=None,
                 cam_center: np.ndarray | None = None, destreak_params=None, kernel: str = "auto",
-                occlusion_grow: float | None = None, landmarks: np.ndarray | None = None) -> np.ndarray:
+                occlusion_grow: float | None = None, landmarks: np.ndarray | None = None,
+                photo_yaw: float | None = None) -> np.ndarray:
     """Render the input to the table's view (paper Eq. 1-2).
 
     Args:
@@ -105,10 +106,12 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
             symmetry). Both give the same view to within one grey level.
         occlusion_grow: None, or resample the background pixels the head hides in the photo from
             beside the head (`occlusion`; head+background context, needs a prepared
-            `occlusion`; needs `cam_center`), the silhouettes grown by this fraction of the head's
+            `occlusion`; needs `photo_yaw`), the silhouettes grown by this fraction of the head's
             size.
         landmarks: float (68, 2) the photo's landmarks (px), for the occlusion fill (their hull
-            joins the head's silhouette).
+            joins the head's silhouette, and the lower jaw's, moved down, the neck's).
+        photo_yaw: the input camera's viewing yaw (degrees, `camera.viewing_yaw`), for the
+            occlusion fill (a view turned further round than the photo uncovers nothing).
     Returns:
         uint8 (H, W, 3) BGR view.
     """
@@ -123,7 +126,7 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
         res = cv2.remap(img, maps, None, INTERPOLATIONS[interpolation], borderMode=border, borderValue=value)
         res = to_uint8(res)
     if occlusion_grow is not None and table.occlusion is not None and context == "head+background":
-        occlusion_fill_inplace(res, source, table.occlusion, cam_P, cam_center, occlusion_grow, landmarks,
+        occlusion_fill_inplace(res, source, table.occlusion, cam_P, photo_yaw, occlusion_grow, landmarks,
                                interpolation, kernel)
     if warp.hole is not None:
         cv2.copyTo(np.full_like(res, background), warp.hole, res)  # in place, C++ masked copy
