@@ -57,9 +57,9 @@ render:
   destreak: false          # head/background pixels the photo sees at a grazing angle (stretched from a thin
                            # strip of it: streaks) fade into a blurred copy of the view; face pixels never
   destreak_sigma: 6.0      # its blur width in pixels
-  occlusion_fill: false    # views turned >= 40 deg and less far round than the photo: background pixels whose
-                           # photo sample lies behind the head (a second profile line) sample the photo
-                           # beyond the head's outline instead, mirrored outwards
+  occlusion_fill: true     # views turned >= 40 deg and less far round than the photo: background pixels whose
+                           # photo sample lies behind the head or neck (a second profile line or face) sample
+                           # the photo beyond the head's outline instead, mirrored outwards
   occlusion_grow: 0.05     # the head's silhouette in the photo grows by this fraction of its size
   flip: auto               # auto: mirror photos that show the other side than the baked tables; never
   focal: 3.0               # input focal length K^I as a multiple of the photo's longer side (measured on LFW)

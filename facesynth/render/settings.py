@@ -135,11 +135,11 @@ SCHEMA = {
                           "angle (stretched from a thin strip of it) fade into a blurred copy of the view; "
                           "face pixels are never changed"),
         "destreak_sigma": Field(6.0, float, "destreak: blur width in pixels", check=_pos),
-        "occlusion_fill": Field(False, bool, "head+background views turned 40 degrees or more and less far round than "
+        "occlusion_fill": Field(True, bool, "head+background views turned 40 degrees or more and less far round than "
                                 "the photo (a 75-degree view of a profile the camera sees from 82): background "
-                                "pixels whose photo sample lies behind the head (the person's nose, lips, chin: a "
-                                "second profile line) sample what the photo shows beyond the head's outline "
-                                "instead, mirrored outwards; other views unchanged"),
+                                "pixels whose photo sample lies behind the head or neck (the person's nose, lips, "
+                                "chin: a second profile line, or a second face) sample what the photo shows beyond "
+                                "the head's outline instead, mirrored outwards; other views unchanged"),
         "occlusion_grow": Field(0.05, float, "occlusion_fill: the head's silhouette in the photo (the generic head "
                                 "and the hull of the landmarks) grows by this fraction of the head's size, for the "
                                 "person's outline that the generic head does not match", check=within(0, 0.2)),
