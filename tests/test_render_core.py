@@ -596,3 +596,35 @@ def test_destreak_smooths_grazing_background_and_keeps_the_face(scene):
     # stripes are gone where it changed: less high-frequency energy there
     lap = lambda im: np.abs(cv2.Laplacian(cv2.cvtColor(im, cv2.COLOR_BGR2GRAY), cv2.CV_32F))
     assert lap(smooth)[changed].mean() < 0.7 * lap(plain)[changed].mean()
+
+
+def test_face_stretch_blur_smooths_only_the_face_the_view_stretches(scene):
+    """Frontal photo -> 55-degree view: the cheek towards the ear is stretched from a thin strip of
+    the photo (streaks); `face_stretch` smooths the face pixels the view shows more than 1.5x
+    wider than the photo does, where the stretch is large, and leaves the face the photo sees
+    about as well as the view (stretch under 1.2) untouched."""
+    from facesynth.bake import bake_view
+
+    t55 = bake_view(scene, 55.0)
+    pt = prepared.prepare_table(t55, contexts=("head+background",), symmetry=False, grazing=True)
+    t_in, img, lm = input_view(scene, 0.0)
+    cam = camera.estimate_camera(lm, t55, t_in.K)
+    src = source.prepare_source(img)
+    plain = warp.render_view(src, cam.P, pt)
+    params = destreak.DestreakParams(context=False, face_stretch=1.5)
+    smooth = warp.render_view(src, cam.P, pt, cam_center=cam.center, destreak_params=params)
+    g = pt.grazing
+    cos = destreak.facing(g, cam.center.astype(np.float32))
+    stretch = np.full(g.small[0] * g.small[1], np.nan, np.float32)
+    stretch[g.idx] = np.where(g.face, g.view_cos / np.maximum(cos, 1e-3), np.nan)
+    stretch = cv2.resize(stretch.reshape(g.small), t55.size[::-1], interpolation=cv2.INTER_NEAREST)
+    face = t55.region == REGION_FACE
+    changed = (plain != smooth).any(2)
+    assert np.array_equal(plain[~face & (cv2.dilate(face.astype(np.uint8), np.ones((9, 9))) == 0)],
+                          smooth[~face & (cv2.dilate(face.astype(np.uint8), np.ones((9, 9))) == 0)])
+    low = face & (stretch < 1.2) & (cv2.dilate((stretch > 1.4).astype(np.uint8), np.ones((9, 9))) == 0)
+    assert low.sum() > 500 and not changed[low].any()  # the face the photo sees well
+    high = face & (stretch > 3.0)
+    assert high.sum() > 100 and changed[high].mean() > 0.9
+    lap = lambda im: np.abs(cv2.Laplacian(cv2.cvtColor(im, cv2.COLOR_BGR2GRAY), cv2.CV_32F))
+    assert lap(smooth)[high].mean() < 0.7 * lap(plain)[high].mean()

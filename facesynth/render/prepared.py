@@ -139,7 +139,7 @@ def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
         eye_mask=np.asarray(table.eye_mask, bool).copy(), landmarks3d=L3.copy(),
         landmarks_visible=np.asarray(table.landmarks_visible, bool).copy(), landmarks2d=L2,
         warps=warps, symmetry=prepare_symmetry(table, eye_feather, mirror_tol) if symmetry else None,
-        grazing=prepare_grazing(table) if grazing and "head+background" in warps else None,
+        grazing=prepare_grazing(table) if grazing else None,
         occlusion=prepare_context_occlusion(U, region, warps["head+background"].box, warps["head+background"].U,
                                             table.K, table.R, table.t, table.yaw)
         if occlusion and "head+background" in warps else None)

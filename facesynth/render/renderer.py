@@ -98,7 +98,8 @@ class Renderer:
                                                 else settings.context)))
                 side = (t.side_index, t.side_points, t.size[1])
                 t = prepare_table(t, contexts=contexts, symmetry=sym, eye_feather=settings.eye_feather,
-                                  grazing=settings.destreak and settings.context == "head+background",
+                                  grazing=settings.destreak and settings.context == "head+background"
+                                  or settings.face_stretch_blur is not None,
                                   occlusion=settings.occlusion_fill and settings.context == "head+background")
                 local = _side_in_warp(t, *side)
                 if local is not None:
@@ -207,7 +208,10 @@ class Renderer:
         out_size = s.size
         views = []
         sym_params = s.symmetry_params if s.symmetry else None
-        streak = DestreakParams(sigma=s.destreak_sigma) if s.destreak else None
+        streak = DestreakParams(sigma=s.destreak_sigma, context=s.destreak, face_stretch=s.face_stretch_blur) \
+            if s.destreak or s.face_stretch_blur is not None else None
+        # soft symmetry gives the face a frontal view's photo hides from its mirror: no smoothing there
+        streak_sym = DestreakParams(sigma=s.destreak_sigma) if s.destreak else None
         best = None
         skipped, face_only = {}, {}
         if isinstance(s.shapes, dict) and "best" in s.shapes:
@@ -243,7 +247,8 @@ class Renderer:
                     face_only[pname] = round(hidden, 3)
                 cam = camera_for(shape)
                 img = render_view(src, cam.P, table, context, s.interpolation, s.background,
-                                  symmetry=use_sym, cam_center=cam.center, destreak_params=streak, kernel=s.kernel,
+                                  symmetry=use_sym, cam_center=cam.center, kernel=s.kernel,
+                                  destreak_params=streak if use_sym is None else streak_sym,
                                   occlusion_grow=s.occlusion_grow if s.occlusion_fill else None, landmarks=lm,
                                   photo_yaw=self.view_yaw(cam) if s.occlusion_fill else None)
                 if front is not None:

@@ -8,6 +8,8 @@ cv2.remap on H x W maps. Soft symmetry and destreak then touch up the view (`ren
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 
@@ -99,7 +101,8 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
         symmetry: None, or a `SymmetryParams` to apply soft symmetry (needs `cam_center`).
         cam_center: float (3,) input camera centre in the model frame (mm).
         destreak_params: None, or `DestreakParams` to wash out streaks on grazing non-face
-            pixels (head+background context; needs `cam_center` and a prepared `grazing`).
+            pixels (head+background context) and stretched face pixels (`face_stretch`, either
+            context); needs `cam_center` and a prepared `grazing`.
         kernel: ``auto`` samples cubic views with the fused kernel (`sample_cubic`) when it is
             built and the CPU has AVX2/FMA (AVX-512 used where present), and the C soft-symmetry
             passes; ``opencv`` always uses cv2.transform + cv2.remap (and numpy/OpenCV for the
@@ -137,7 +140,10 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
         out = np.empty((H, W, 3), np.uint8)
         out[:] = background
         out[y0:y1, x0:x1] = res
-    if destreak_params is not None and table.grazing is not None and context == "head+background":
+    if destreak_params is not None and table.grazing is not None and (
+            context == "head+background" or destreak_params.face_stretch is not None):
+        if context != "head+background":  # the face alone: its own smoothing only
+            destreak_params = replace(destreak_params, context=False)
         destreak_inplace(out, cam_center, table.grazing, destreak_params)
     if symmetry is not None and table.symmetry is not None:
         soft_symmetry_inplace(out, cam_center, table.symmetry, symmetry, face_only=context == "face", M=cam_P,
