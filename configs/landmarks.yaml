@@ -30,6 +30,7 @@ landmarks:
   fallback:
     - {detector: dlib-hog, upsample: 1}
     - {detector: dlib-cnn, max_side: 640}
+    - {detector: dlib-cnn, upsample: 1, max_side: 320}  # faces under ~80 px (small crops, e.g. 92x112 profiles)
     - {detector: blazeface, threshold: 0.6}   # MediaPipe BlazeFace on the padded photo: finds profiles that fill it
   select: largest             # largest | center (nearest the image centre) | all (key "<key>#face<i>", largest first)
   min_face_size: 20           # ignore boxes narrower than this (px); only such faces -> too_small

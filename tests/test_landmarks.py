@@ -136,23 +136,45 @@ def test_umist_profile_falls_back_to_cnn_or_records_no_face(umist_dir, models):
 
 def test_blazeface_step_finds_a_profile_every_dlib_detector_misses(umist_dir, models, facemesh_mirror):
     """UMIST subject 19, image 1 (a full profile filling the 92 x 112 photo): dlib's HOG and CNN
-    find nothing; the chain's last step, BlazeFace on the padded photo, finds it, and its
-    keypoints read the face turned."""
+    at the photo's size find nothing; a chain's last step, BlazeFace on the padded photo, finds
+    it, and its keypoints read the face turned (the default chain's upsampled CNN step finds it
+    before)."""
     rgb = _rgb(umist_dir / "subject_19" / "01.png")
     dlib_only = L.FaceLandmarker(L.parse_chain({"fallback": [{"detector": "dlib-hog", "upsample": 1},
                                                              {"detector": "dlib-cnn", "max_side": 640}]}),
                                  models=models, rules=L.LandmarksSettings(pose_model="none"))
     with pytest.raises(ItemError, match="no_face"):
         dlib_only.find(rgb)
-    (face,) = _default(models).find(rgb)
+    (face,) = _default(models, fallback=[{"detector": "dlib-hog", "upsample": 1}, {"detector": "dlib-cnn", "max_side": 640},
+                                         {"detector": "blazeface", "threshold": 0.6}]).find(rgb)
     assert face.detector == "blazeface" and face.pose.source == "keypoints" and abs(face.pose.yaw) >= 60
     assert face.predictor == "blazeface" and 20 <= face.box[2] <= 92
+    (face,) = _default(models).find(rgb)  # the default chain's upsampled CNN step finds it first
+    assert face.detector == "dlib-cnn+up1" and abs(face.pose.yaw) >= 60
+
+
+def test_small_faces_are_found_by_the_upsampled_cnn_step(umist_dir, models, facemesh_mirror):
+    """UMIST's full profiles at the start of a sweep (faces of 60-80 px in 92 x 112 photos): dlib's
+    CNN at the photo's size and BlazeFace find nothing; the chain's CNN step upsampled once finds
+    them. Subject 14's reads its turn and is kept; subject 1's, whose pose nothing can measure,
+    fails with that reason instead of `no_face`."""
+    without = [{"detector": "dlib-hog", "upsample": 1}, {"detector": "dlib-cnn", "max_side": 640},
+               {"detector": "blazeface", "threshold": 0.6}]
+    for s in (1, 14):
+        rgb = _rgb(umist_dir / f"subject_{s:02d}" / "01.png")
+        with pytest.raises(ItemError, match="no_face"):
+            _default(models, fallback=without).find(rgb)
+    (face,) = _default(models).find(_rgb(umist_dir / "subject_14" / "01.png"))
+    assert face.detector == "dlib-cnn+up1" and abs(face.pose.yaw) >= 60
+    with pytest.raises(ItemError) as e:
+        _default(models).find(_rgb(umist_dir / "subject_01" / "01.png"))
+    assert e.value.code == "unreliable_landmarks" and "dlib-cnn+up1" in e.value.message
 
 
 def test_center_box_is_an_honest_last_resort(umist_dir, models):
-    rgb = _rgb(umist_dir / "subject_01" / "01.png")  # full profile: no detector of the default chain
+    rgb = _rgb(umist_dir / "subject_01" / "01.png")  # full profile: no detector of this chain
     with pytest.raises(ItemError) as e:
-        _default(models).find(rgb)
+        _default(models, fallback=["dlib-cnn"]).find(rgb)
     assert e.value.code == "no_face"
     lm = _default(models, fallback=["dlib-cnn", "center-box"], center_box_size=0.5, pose_model="none")
     (face,) = lm.find(rgb)

@@ -52,6 +52,7 @@ SCHEMA = {
                                  "(box mapped back; landmarks use full resolution); 0: never downscale",
                                  check=_nonneg),
         "fallback": Field([{"detector": "dlib-hog", "upsample": 1}, {"detector": "dlib-cnn", "max_side": 640},
+                           {"detector": "dlib-cnn", "upsample": 1, "max_side": 320},
                            {"detector": "blazeface", "threshold": 0.6}],
                           list, "detectors tried in order when the previous ones find no usable face: names or "
                           "mappings {detector, upsample, threshold, max_side}", check=_check_chain),
