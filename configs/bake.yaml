@@ -16,8 +16,10 @@ bake:
   head_side: 1.0           # the side of the head behind a turned face takes the frontal view's band between the
                            # head's outline and the face (0: the true points, a horizontal smear)
   head_side_from: 50.0     # ... on views turned at least this far (degrees; at 40 the identity distance rose)
-  head_side_texture: mirror  # mirror: the band repeated from the face outward at the photo's own scale, mirrored
-                           # at each end (hair texture); stretch: spread once, 2-8x wider (horizontal streaks)
+  head_side_texture: temple  # temple: each row's band once at the face, then the temple rows' band repeated (hair
+                           # or skin: no ear, earring or collar repeated down the side of the head); mirror: each
+                           # row's own band repeated from the face outward at the photo's own scale, mirrored at
+                           # each end; stretch: spread once, 2-8x wider (horizontal streaks)
   hair: 16.0               # mm of hair volume around the generic skull, so that the photo's hair lands on the head
   belt: 20.0               # radius r (mm) of the soft blending belt between face and head (paper: 2 cm)
   size: [224, 224]         # output size [height, width] in pixels

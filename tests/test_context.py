@@ -175,7 +175,7 @@ def test_side_of_the_head_takes_evenly_spread_texture(borrowed_tables, yaw):
 
 @pytest.mark.parametrize("yaw", [55, 75])
 def test_mirrored_side_of_the_head_keeps_the_photo_texture_scale(borrowed_tables, yaw):
-    """bake.head_side_texture mirror (the default): the band is repeated from the face outward
+    """bake.head_side_texture mirror: the band is repeated from the face outward
     at the frontal view's scale, mirrored at each end, instead of being spread once 2-8x wider
     (horizontal streaks). On the column-coded photo: every row still takes only columns of the
     stretched band's range (the frontal band between the head's outline and the face: never the
@@ -201,6 +201,72 @@ def test_mirrored_side_of_the_head_keeps_the_photo_texture_scale(borrowed_tables
     assert np.median(speed) > 2.2, speed  # the photo's own texture scale, not a 2-8x stretch
     assert np.mean(np.array(turns) >= 1) > 0.9, turns  # mirrored at the band's ends
     assert np.median(at_face) <= 3, at_face  # continuous with the face's edge
+
+
+def _band_tables(size=200):
+    """A synthetic frontal view and a turned view (face on the right of a head), as label maps
+    with rows 20..179 of face: the frontal band between the head's outline and the face is
+    15 px wide on the temple rows (20..69), 3 px at the ear's height (70..119) and widens again
+    to 15 px at the jaw's (120..179); the view's band is 45 px on every row. The frontal view's
+    points are its own pixel coordinates (x, y, 0), so a borrowed point tells which frontal
+    pixel it took; the view's true points are (0, 0, 1000)."""
+    from facesynth.bake.borrow import FrontalView
+
+    H = W = size
+    rows = np.arange(H)
+    band_f = np.where(rows < 70, 15, np.where(rows < 120, 3, 3 + (rows - 120) * 12 // 59))
+    face_f = np.full(H, 50)
+    reg_f, reg_v = np.zeros((H, W), np.uint8), np.zeros((H, W), np.uint8)
+    for y in range(20, 180):
+        reg_f[y, face_f[y] - band_f[y]:] = REGION_HEAD
+        reg_f[y, face_f[y]:W - face_f[y]] = REGION_FACE
+        reg_v[y, 10:] = REGION_HEAD
+        reg_v[y, 55:150] = REGION_FACE
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
+    front = FrontalView(reg_f, np.stack([xs, ys, np.zeros_like(xs)], -1), np.eye(3), np.eye(3), np.zeros(3))
+    U_v = np.broadcast_to(np.array([0.0, 0.0, 1000.0]), (H, W, 3)).copy()
+    return reg_v, U_v, front, face_f, band_f
+
+
+@pytest.mark.parametrize("texture", ["temple", "mirror"])
+def test_temple_texture_repeats_no_ear_or_collar_down_the_side_of_the_head(texture):
+    """bake.head_side_texture temple (the default): each row lays its own frontal band once at
+    the face, as `mirror` does (the face's edge and the contrast beside the jaw unchanged), and
+    the rest of the view's band takes the inner 3/4 of the band of the temple rows (where it is
+    wide: hair or skin), so what the band holds at the ear's height (3 px of ear, earring or
+    glasses arm) or at the jaw's (the collar beside the chin) is not repeated along the row;
+    `mirror` repeats it (the contrast the test also asserts). Synthetic label maps and points
+    (`_band_tables`); only the rows the fade from the face's first and last rows leaves alone."""
+    from facesynth.bake.borrow import MIRROR_MIN_PERIOD, even_head_side
+
+    reg_v, U_v, front, face_f, band_f = _band_tables()
+    changed, pts = even_head_side(reg_v, U_v, front, 1.0, left=True, texture=texture)
+    ys, xs = np.nonzero(changed)
+    full = pts[:, 2] < 1e-6  # weight 1 (the fade from the face's top and bottom rows left out)
+    assert full.sum() > 3000 and (reg_v[ys, xs] == REGION_HEAD).all()
+    ys, xs, src_x, src_y = ys[full], xs[full], pts[full, 0], pts[full, 1]
+    d = 55 - 0.5 - xs  # view px from the face's edge
+    first = d < np.maximum(band_f[ys] - 0.5, MIRROR_MIN_PERIOD)  # the row's first copy
+    # the first copy is the row's own band, in the frontal band, from the face's edge outward
+    assert np.allclose(src_y[first], ys[first], atol=0.01)
+    assert ((src_x[first] >= face_f[ys[first]] - band_f[ys[first]] - 1) & (src_x[first] <= face_f[ys[first]])).all()
+    rest, temple = ~first, ys < 70
+    assert (rest & ~temple).sum() > 1500
+    if texture == "mirror":  # the ear's 3 px and the collar beside the chin, repeated along each row
+        assert np.allclose(src_y[rest], ys[rest], atol=0.01)
+        return
+    # temple rows: as `mirror`, but only the inner 3/4 of the band beyond the first copy
+    assert np.allclose(src_y[rest & temple], ys[rest & temple], atol=0.01)
+    # rows below: the temple rows' band, reflected back into them (no jump between neighbouring rows)
+    low = rest & ~temple
+    assert ((src_y[low] >= 20 - 0.01) & (src_y[low] <= 69 + 0.01)).all()
+    assert (src_x[low] >= face_f[0] - 0.75 * 15 - 1).all() and (src_x[low] <= face_f[0]).all()
+    by_row = {y: src_y[low & (ys == y)][0] for y in np.unique(ys[low])}
+    assert max(abs(by_row[y + 1] - by_row[y]) for y in by_row if y + 1 in by_row) <= 1.01
+    # so a row at the ear's or the jaw's height crosses its own band at most once
+    for y in (90, 110, 140, 150):
+        on_row = (ys == y) & (src_y == y)
+        assert 0 < on_row.sum() <= MIRROR_MIN_PERIOD + 1
 
 
 # ---- the background a view turned back towards the camera uncovers (render.occlusion_fill)

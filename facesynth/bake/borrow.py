@@ -9,14 +9,19 @@ the side the view shows — sees that side as a thin strip along the head's outl
 points stretch a few photo pixels over tens of view pixels (the horizontal smear of hair and
 skull) and, near the outline, reach points hidden behind the head (a fold: a second contour).
 
-`even_head_side` keeps each pixel's row and lays the frontal view's band between the head's
-outline and the face over the view's band between the head's outline and the face, never
-folding: by default (``bake.head_side_texture: mirror``) repeated from the face outward at the
+`even_head_side` lays the frontal view's band between the head's outline and the face over the
+view's band between the head's outline and the face, never folding. ``bake.head_side_texture``:
+``mirror`` keeps each pixel's row and repeats that row's band from the face outward at the
 frontal view's own scale, mirrored at each end, so the hair keeps the photo's texture scale
-instead of being stretched 2-8x into horizontal streaks (``stretch``: spread once, evenly). The
-borrowed points are the head points the frontal view (same shape, same framing: `frontal_view`)
-sees there, blended with the true points by the option's weight and faded in from the rows
-where the face begins and ends (no seam in the hair above and below).
+instead of being stretched 2-8x into horizontal streaks (``stretch``: spread once, evenly). But
+what the band holds is repeated with it: at the ear's height a few px of ear, earring or glasses
+arm, three or four times; at the jaw's, the collar, neck or background beside the chin. The
+default, ``temple``, lays each row's own band once at the face (the face's edge and the contrast
+beside the jaw as ``mirror``) and fills the rest from the temple rows (`temple_rows`: where the
+frontal band is wide, hair or skin over the side of the head), their inner part, mirrored like
+``mirror``. The borrowed points are the head points the frontal view (same shape, same framing:
+`frontal_view`) sees there, blended with the true points by the option's weight and faded in
+from the rows where the face begins and ends (no seam in the hair above and below).
 
 All coordinates: millimetres, model frame; images (H, W) row-major, pixel centres at integers.
 """
@@ -67,9 +72,12 @@ def frontal_view(scene, view: ViewSpec) -> FrontalView:
     return base._views[key]
 
 
-TEXTURES = ("mirror", "stretch")  # bake.head_side_texture
+TEXTURES = ("temple", "mirror", "stretch")  # bake.head_side_texture
 MIRROR_SMOOTH_ROWS = 6.0  # rows (sigma) over which the mirrored band's length is smoothed: no zigzag between rows
 MIRROR_MIN_PERIOD = 8.0  # view px: the least run of one mirrored copy (rows whose band is a few px wide)
+TEMPLE_MIN_BAND = 0.09  # of the frontal face's widest row: the least frontal band of a temple row
+TEMPLE_INNER = 0.75  # of a temple row's band, the part next to the face `temple` repeats (less background
+# beyond a head narrower than the generic outline)
 
 
 def _mirror_band(d: np.ndarray, length: np.ndarray, period: np.ndarray) -> np.ndarray:
@@ -77,6 +85,30 @@ def _mirror_band(d: np.ndarray, length: np.ndarray, period: np.ndarray) -> np.nd
     band repeated, mirrored at each end, once every `period` px of d."""
     ph = np.mod(d / period, 2.0)
     return np.where(ph <= 1.0, ph, 2.0 - ph) * length
+
+
+def temple_rows(face: np.ndarray, band: np.ndarray, rows: np.ndarray, min_band: float = TEMPLE_MIN_BAND) -> np.ndarray:
+    """int (H,): the frontal row each row takes its band from with ``temple``. The temple rows
+    (from the face's top down to the first row whose frontal band, `band` px, is under
+    `min_band` of the face's widest row: hair or skin over the side of the head) are their
+    own; the rows below them (the ear's height, where the band is a few px of ear, earring or
+    glasses arm, and the jaw's, where it holds the collar, neck or background beside the chin)
+    take the temple rows again, reflected back into them (continuous from row to row). `face`:
+    bool (H, W) the frontal view's face; `rows`: bool (H,) the rows with a band."""
+    out = np.arange(len(rows))
+    r = np.flatnonzero(rows)
+    if not len(r):
+        return out
+    top = int(r.min())
+    narrow = r[(band[r] < min_band * face[r].sum(1).max()) & (r > top + 1)]
+    bottom = int(narrow.min()) - 1 if len(narrow) else int(r.max())
+    period = 2 * (bottom - top)
+    if period <= 0:
+        out[r] = top
+        return out
+    ph = np.mod(r - top, period)
+    out[r] = np.where(r <= bottom, r, top + np.where(ph <= period // 2, ph, period - ph))
+    return out
 
 
 def _smoothed_length(length: np.ndarray, rows: np.ndarray, sigma: float) -> np.ndarray:
@@ -96,7 +128,10 @@ def even_head_side(region: np.ndarray, U: np.ndarray, front: FrontalView, weight
     `weight` (0..1). `texture` ``stretch``: the band spread once over the view's, at the same
     fraction of it (2-8x wider: horizontal streaks); ``mirror``: the band repeated from the
     face outward at the frontal view's scale, mirrored at each end (each copy at least
-    `MIRROR_MIN_PERIOD` px), so the hair keeps the photo's own texture scale."""
+    `MIRROR_MIN_PERIOD` px), so the hair keeps the photo's own texture scale; ``temple``: the
+    row's own band once, as ``mirror``, then the inner `TEMPLE_INNER` of the band of the row's
+    `temple_rows` row, repeated the same way (no ear, earring or collar repeated down the side of
+    the head)."""
     H, W = region.shape
     if not left:
         ch, pts = even_head_side(region[:, ::-1], U[:, ::-1], FrontalView(
@@ -113,16 +148,22 @@ def even_head_side(region: np.ndarray, U: np.ndarray, front: FrontalView, weight
     cols = np.arange(W)[None, :]
     changed = rows[:, None] & (region == REGION_HEAD) & (cols < f_v[:, None]) & (cols >= a_v[:, None])
     ys, xs = np.nonzero(changed)
+    src = ys  # the frontal row each pixel samples
     if texture == "stretch":
         tt = (xs - a_v[ys]) / np.maximum(f_v[ys] - a_v[ys], 1.0)
         xf = a_f[ys] + tt * (f_f[ys] - a_f[ys])
-    elif texture == "mirror":
-        L = _smoothed_length(np.maximum(f_f - 0.5 - a_f, 1.0), rows, MIRROR_SMOOTH_ROWS)[ys]
-        xf = f_f[ys] - 0.5 - _mirror_band(f_v[ys] - 0.5 - xs, L, np.maximum(L, MIRROR_MIN_PERIOD))
+    elif texture in ("mirror", "temple"):
+        L = _smoothed_length(np.maximum(f_f - 0.5 - a_f, 1.0), rows, MIRROR_SMOOTH_ROWS)
+        d, length = f_v[ys] - 0.5 - xs, L[ys]
+        if texture == "temple":
+            own = d < np.maximum(length, MIRROR_MIN_PERIOD)  # the first copy, at the face
+            src = np.where(own, ys, temple_rows(face_f, f_f - a_f, rows)[ys])
+            length = np.where(own, length, TEMPLE_INNER * L[src])
+        xf = f_f[src] - 0.5 - _mirror_band(d, length, np.maximum(length, MIRROR_MIN_PERIOD))
     else:
         raise ValueError(f"head_side texture {texture!r}: expected one of {TEXTURES}")
     Uf = np.nan_to_num(front.U.astype(np.float32))
-    borrowed = cv2.remap(Uf, xf.astype(np.float32).reshape(-1, 1), ys.astype(np.float32).reshape(-1, 1),
+    borrowed = cv2.remap(Uf, xf.astype(np.float32).reshape(-1, 1), src.astype(np.float32).reshape(-1, 1),
                          cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(-1, 3).astype(np.float64)
     r = np.flatnonzero(rows)
     to_edge = np.minimum(np.arange(H) - r.min(), r.max() - np.arange(H)) if len(r) else np.zeros(H)

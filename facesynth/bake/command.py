@@ -107,9 +107,11 @@ SCHEMA = {
         "head_side_from": Field(50.0, float, "views turned at least this far (degrees) get bake.head_side (measured: "
                                 "more faces found at 55 and 75 deg; at 40 the identity distance rose; see "
                                 "docs/benchmarks.md)", check=within(0, 90)),
-        "head_side_texture": Field("mirror", str, "how bake.head_side lays the frontal band on: 'mirror' repeats it "
-                                   "from the face outward at the photo's own scale, mirrored at each end (hair "
-                                   "texture); 'stretch' spreads it once, 2-8x wider (horizontal streaks)",
+        "head_side_texture": Field("temple", str, "how bake.head_side lays the frontal band on: 'temple' lays "
+                                   "each row's band once at the face, then repeats the band of the temple rows (hair "
+                                   "or skin; no ear, earring or collar repeated down the side of the head); 'mirror' "
+                                   "repeats each row's own band from the face outward at the photo's own scale, "
+                                   "mirrored at each end; 'stretch' spreads it once, 2-8x wider (horizontal streaks)",
                                    choices=TEXTURES),
         "hair": Field(HAIR, float, "mm of hair volume the generic head adds around the skull, so that the "
                       "photo's hair lands on the head (0: a bald skull)",

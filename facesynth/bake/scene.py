@@ -53,7 +53,7 @@ class Scene:
     background: object = None
     head_side: float = 0.0
     head_side_from: float = 0.0
-    head_side_texture: str = "mirror"
+    head_side_texture: str = "temple"
     _views: dict = field(default_factory=dict, init=False, repr=False)
     _base: "Scene | None" = field(default=None, init=False, repr=False)  # the scene a view's copy came from
 
@@ -108,7 +108,7 @@ def eye_regions(landmarks3d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def scene_from_shape(shape, context: str = "head+background", ears: bool = False,
                      belt_radius: float = 20.0, hair: float = HAIR,
                      head_side: float = 0.0, head_side_from: float = 0.0,
-                     head_side_texture: str = "mirror") -> tuple[Scene, Assembly]:
+                     head_side_texture: str = "temple") -> tuple[Scene, Assembly]:
     """Assemble a `model.FaceShape` into a Scene (face stitched into a head with a background,
     or the face alone). Returns (scene, head.Assembly)."""
     asm = assemble(shape.vertices, shape.faces, context=context, ears=ears,
