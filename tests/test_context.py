@@ -236,21 +236,27 @@ def test_temple_texture_repeats_no_ear_or_collar_down_the_side_of_the_head(textu
     wide: hair or skin), so what the band holds at the ear's height (3 px of ear, earring or
     glasses arm) or at the jaw's (the collar beside the chin) is not repeated along the row;
     `mirror` repeats it (the contrast the test also asserts). Synthetic label maps and points
-    (`_band_tables`); only the rows the fade from the face's first and last rows leaves alone."""
+    (`_band_tables`); only the points the fade from the face's first and last rows leaves alone."""
     from facesynth.bake.borrow import MIRROR_MIN_PERIOD, even_head_side
 
     reg_v, U_v, front, face_f, band_f = _band_tables()
     changed, pts = even_head_side(reg_v, U_v, front, 1.0, left=True, texture=texture)
     ys, xs = np.nonzero(changed)
     full = pts[:, 2] < 1e-6  # weight 1 (the fade from the face's top and bottom rows left out)
+    near_chin = ys == 175  # 4 rows above the face's last: the first copy fades into the true points
+    assert (pts[near_chin & (55 - 0.5 - xs < 8), 2] > 100).all()
+    # the rest: `temple`'s points from the temple rows run on unfaded (a blend of two points
+    # that far apart would sample the cheek between them); `mirror`'s fade too
+    assert (pts[near_chin & (55 - 0.5 - xs > 16), 2] < 1e-6).all() == (texture == "temple")
     assert full.sum() > 3000 and (reg_v[ys, xs] == REGION_HEAD).all()
     ys, xs, src_x, src_y = ys[full], xs[full], pts[full, 0], pts[full, 1]
     d = 55 - 0.5 - xs  # view px from the face's edge
-    first = d < np.maximum(band_f[ys] - 0.5, MIRROR_MIN_PERIOD)  # the row's first copy
+    copy = np.maximum(band_f[ys] - 0.5, MIRROR_MIN_PERIOD)  # the row's first copy (its band's length
+    first, rest = d < copy - 3, d > copy  # is smoothed over a few rows: 3 px of margin)
     # the first copy is the row's own band, in the frontal band, from the face's edge outward
     assert np.allclose(src_y[first], ys[first], atol=0.01)
     assert ((src_x[first] >= face_f[ys[first]] - band_f[ys[first]] - 1) & (src_x[first] <= face_f[ys[first]])).all()
-    rest, temple = ~first, ys < 70
+    temple = ys < 70
     assert (rest & ~temple).sum() > 1500
     if texture == "mirror":  # the ear's 3 px and the collar beside the chin, repeated along each row
         assert np.allclose(src_y[rest], ys[rest], atol=0.01)

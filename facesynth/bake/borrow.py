@@ -21,7 +21,8 @@ beside the jaw as ``mirror``) and fills the rest from the temple rows (`temple_r
 frontal band is wide, hair or skin over the side of the head), their inner part, mirrored like
 ``mirror``. The borrowed points are the head points the frontal view (same shape, same framing:
 `frontal_view`) sees there, blended with the true points by the option's weight and faded in
-from the rows where the face begins and ends (no seam in the hair above and below).
+from the rows where the face begins and ends (no seam in the hair above and below; the temple
+rows' points run on to the face's last row, where they meet the neck's true points).
 
 All coordinates: millimetres, model frame; images (H, W) row-major, pixel centres at integers.
 """
@@ -166,8 +167,12 @@ def even_head_side(region: np.ndarray, U: np.ndarray, front: FrontalView, weight
     borrowed = cv2.remap(Uf, xf.astype(np.float32).reshape(-1, 1), src.astype(np.float32).reshape(-1, 1),
                          cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(-1, 3).astype(np.float64)
     r = np.flatnonzero(rows)
-    to_edge = np.minimum(np.arange(H) - r.min(), r.max() - np.arange(H)) if len(r) else np.zeros(H)
-    w = weight * smoothstep(to_edge / FEATHER_ROWS)[ys, None]
+    to_top, to_bottom = (np.arange(H) - r.min(), r.max() - np.arange(H)) if len(r) else (np.zeros(H), np.zeros(H))
+    fade = smoothstep(np.minimum(to_top, to_bottom) / FEATHER_ROWS)[ys]
+    # points taken from the temple rows run on to the face's last row: faded into the true
+    # points there, their blend would sample the cheek between the two (a skin-coloured slab)
+    fade = np.where(src != ys, smoothstep(to_top / FEATHER_ROWS)[ys], fade)
+    w = weight * fade[:, None]
     return changed, (1.0 - w) * U[ys, xs] + w * borrowed
 
 
