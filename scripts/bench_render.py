@@ -110,7 +110,7 @@ def render_only(tables_dir: Path, data, repeats: int = 1) -> None:
         s = render.RenderSettings(targets=[0] if sym else [0, 40, 75], shapes={"random": 1}, aligned=False,
                                   symmetry=sym, **kw)
         r = render.Renderer.from_folder(tables_dir, s)
-        jobs = []  # (source, camera P, centre, table) with pose and prep done beforehand
+        jobs = []  # (source, camera P, centre, table, landmarks, viewing yaw) with pose and prep done beforehand
         prep = []
         for key, path, lm in data:
             img = imageio.read_image(path)
@@ -131,14 +131,14 @@ def render_only(tables_dir: Path, data, repeats: int = 1) -> None:
                 for pose in r.targets(0.0):
                     shape = targets.choose_shapes(key, targets.pose_name(*pose), r.shapes, s.shapes, s.seed)[0]
                     cam = r.fitter.fit(lm, shape, K)
-                    jobs.append((src, cam.P, cam.center, r.tables[pose][shape], lm))
+                    jobs.append((src, cam.P, cam.center, r.tables[pose][shape], lm, r.view_yaw(cam)))
             except Exception:
                 continue
         sp = s.symmetry_params if sym else None
         if label == "head+background, bicubic":
             # the floor: one bare cv2.remap per view with the same (precomputed) maps and source
             floor, fcpu = [], []
-            for src, P, C, t, _ in jobs:
+            for src, P, C, t, *_ in jobs:
                 img, maps, border, value = warp.sampling_maps(src, t.warps[s.context], np.float32(P))
                 a, b = time.perf_counter(), time.thread_time()
                 cv2.remap(img, maps, None, cv2.INTER_CUBIC, borderMode=border, borderValue=value)
@@ -152,10 +152,11 @@ def render_only(tables_dir: Path, data, repeats: int = 1) -> None:
         ds = destreak.DestreakParams(sigma=s.destreak_sigma) if s.destreak else None
         grow = s.occlusion_grow if s.occlusion_fill else None  # as the renderer does (render.occlusion_fill)
         for _ in range(repeats):
-            for src, P, C, t, lm in jobs:
+            for src, P, C, t, lm, photo_yaw in jobs:
                 a, b = time.perf_counter(), time.thread_time()
                 warp.render_view(src, P, t, s.context, s.interpolation, s.background, symmetry=sp, cam_center=C,
-                                 destreak_params=ds, kernel=s.kernel, occlusion_grow=grow, landmarks=lm)
+                                 destreak_params=ds, kernel=s.kernel, occlusion_grow=grow, landmarks=lm,
+                                 photo_yaw=photo_yaw)
                 cpus.append((time.thread_time() - b) * 1e3)
                 times.append((time.perf_counter() - a) * 1e3)
         wall = time.perf_counter() - w0

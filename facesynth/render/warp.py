@@ -129,6 +129,9 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
         res = cv2.remap(img, maps, None, INTERPOLATIONS[interpolation], borderMode=border, borderValue=value)
         res = to_uint8(res)
     if occlusion_grow is not None and table.occlusion is not None and context == "head+background":
+        if photo_yaw is None:
+            raise ValueError("render_view: the occlusion fill (occlusion_grow) needs photo_yaw, the input "
+                             "camera's viewing yaw")
         occlusion_fill_inplace(res, source, table.occlusion, cam_P, photo_yaw, occlusion_grow, landmarks,
                                interpolation, kernel)
     if warp.hole is not None:
