@@ -581,3 +581,26 @@ def test_views_record_their_landmarks(photos, tables_dir, tmp_path, writer):
     pts_, vis = idx.landmarks(key, "yaw40_s00")
     assert pts_.shape == (68, 2) and vis.dtype == bool
     assert abs(idx.yaw(key, "yaw40_s00") - 40.0) < 1e-6 and np.isfinite(idx.yaw(key))
+
+
+def test_bench_render_runs_every_variant_on_synthetic_tables(photos, tables_dir, capsys):
+    """scripts/bench_render.py's render-only pass (every variant, the occlusion fill as the
+    renderer's defaults have it) runs against the library's current signatures and reports a
+    time for each; the figures themselves are the bench's, not a test's."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_render", ROOT / "scripts" / "bench_render.py")
+    bench = importlib.util.module_from_spec(spec)
+    sys.modules["bench_render"] = bench  # its dataclasses look their module up
+    try:
+        spec.loader.exec_module(bench)
+    finally:
+        sys.modules.pop("bench_render", None)
+    _, out = photos
+    data = [(name, p, lm) for name, (p, lm, _) in out.items()]
+    bench.render_only(tables_dir, data)
+    text = capsys.readouterr().out
+    for label in ("head+background, bicubic", "face only, bicubic", "frontal + soft symmetry, bicubic",
+                  "head+background + destreak, bicubic"):
+        assert f"{label}" in text and "per view: median" in text, text
+    assert text.count("per view: median") >= 7, text
