@@ -15,7 +15,7 @@ bake:
   ears: false              # give the generic head ears (off: the hair volume covers where they are)
   head_side: 1.0           # the side of the head behind a turned face takes the frontal view's band between the
                            # head's outline and the face (0: the true points, a horizontal smear)
-  head_side_from: 50.0     # ... on views turned at least this far (degrees; at 40 the identity distance rose)
+  head_side_from: 35.0     # ... on views turned at least this far (degrees; with `temple` the 40-degree views too)
   head_side_texture: temple  # temple: each row's band once at the face, then the temple rows' band repeated (hair
                            # or skin: no ear, earring or collar repeated down the side of the head); mirror: each
                            # row's own band repeated from the face outward at the photo's own scale, mirrored at

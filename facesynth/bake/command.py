@@ -104,9 +104,9 @@ SCHEMA = {
                            "0: the true points, which a frontal photo sees edge-on: a horizontal smear of hair "
                            "and skull)",
                            check=within(0, 1)),
-        "head_side_from": Field(50.0, float, "views turned at least this far (degrees) get bake.head_side (measured: "
-                                "more faces found at 55 and 75 deg; at 40 the identity distance rose; see "
-                                "docs/benchmarks.md)", check=within(0, 90)),
+        "head_side_from": Field(35.0, float, "views turned at least this far (degrees) get bake.head_side (measured: "
+                                "more faces found at 40, 55 and 75 deg with the temple texture, identity unchanged; "
+                                "see docs/benchmarks.md)", check=within(0, 90)),
         "head_side_texture": Field("temple", str, "how bake.head_side lays the frontal band on: 'temple' lays "
                                    "each row's band once at the face, then repeats the band of the temple rows (hair "
                                    "or skin; no ear, earring or collar repeated down the side of the head); 'mirror' "
