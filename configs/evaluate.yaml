@@ -24,7 +24,8 @@ io:
   # yaw_model.npz from train-features (train.yaw_model: true): reads the |yaw| of photos without a
   # recorded pose from their embedding, for match: cross variants
   yaw_model: null
-  # feature cache folder (null: <out>/features); reruns reuse or resume it
+  # feature cache folder (null: <out>/features); reruns reuse or resume it (renders or landmarks
+  # written again since get fresh features)
   cache: null
 
 evaluate:

@@ -318,13 +318,32 @@ def cache_folder(base: str | os.PathLike, embed_cfg: dict, items: Sequence[Item]
     """Feature cache folder for one (embedder config, render folders, landmarks, item set).
 
     A different embedder setting, render folder, landmarks source or item list gets its own
-    folder, so cached features are never mixed across configurations; rerunning a command with
-    other pooling variants reuses it (every view is cached, see `extract_features`).
+    folder, and so do the same folders written again (`written_stamp`: renders made again with
+    other tables or code), so cached features are never mixed across configurations or stale;
+    rerunning a command with other pooling variants reuses it (every view is cached, see
+    `extract_features`), and so does resuming it.
     """
     tag = config_hash({"embed": embed_cfg, "render_dirs": [str(Path(d).resolve()) for d in render_dirs],
                        "landmarks": str(Path(landmarks).resolve()) if landmarks else None,
+                       "written": [written_stamp(d) for d in render_dirs] + ([written_stamp(landmarks)] if landmarks
+                                                                            else []),
                        "items": keys_sha256(it.key for it in items)[:12], "format": FEATURES_FORMAT})
     return Path(base) / f"{EmbedSettings.from_config(embed_cfg).embedder}-{tag}"
+
+
+STAMPED = ("index-*.csv", "landmarks-*.npz", "config.resolved.yaml")  # what a render / landmarks run rewrites
+
+
+def written_stamp(path: str | os.PathLike) -> list:
+    """[(name, size, mtime ns)] of the files a render or landmarks run (re)writes in the output
+    folder `path` (or of the file itself): they change whenever the folder is written again."""
+    p = Path(path)
+    files = [p] if p.is_file() else sorted(f for pat in STAMPED for f in p.glob(pat)) if p.is_dir() else []
+    out = []
+    for f in files:
+        st = f.stat()
+        out.append((f.name, st.st_size, st.st_mtime_ns))
+    return out
 
 
 @dataclass

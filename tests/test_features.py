@@ -156,3 +156,29 @@ def test_a_profile_with_large_pose_landmarks_is_aligned_by_the_detector_chain(um
                            landmarks=str(tmp_path / "lm"), progress=False)
     faces = dict(zip(*(load_features(ext.cache).keys.tolist(), load_features(ext.cache).faces.tolist())))
     assert faces["subject_01/05"].startswith("dlib-") and faces["subject_08/19"] == "landmarks"
+
+
+def test_feature_cache_is_not_reused_for_renders_made_again(tmp_path):
+    """The same render and landmarks folders written again (other tables or code) get a fresh
+    feature cache; unchanged ones (a rerun with other variants, a resumed run) the same one."""
+    import os
+
+    from facesynth.features import cache_folder
+    from facesynth.manifest import Item
+
+    renders, lm = tmp_path / "renders", tmp_path / "lm"
+    renders.mkdir()
+    lm.mkdir()
+    (renders / "index-00000.csv").write_text("key,view\na/a_1,yaw40_s00\n")
+    (lm / "landmarks-00000.npz").write_bytes(b"x" * 10)
+    items = [Item(key="a/a_1", path=tmp_path / "a.jpg", subject="a")]
+    cfg = {"embedder": "dlib-resnet"}
+    first = cache_folder(tmp_path / "c", cfg, items, [str(renders)], str(lm))
+    assert cache_folder(tmp_path / "c", cfg, items, [str(renders)], str(lm)) == first
+    st = (renders / "index-00000.csv").stat()
+    os.utime(renders / "index-00000.csv", ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))  # rendered again
+    again = cache_folder(tmp_path / "c", cfg, items, [str(renders)], str(lm))
+    assert again != first
+    st = (lm / "landmarks-00000.npz").stat()
+    os.utime(lm / "landmarks-00000.npz", ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    assert cache_folder(tmp_path / "c", cfg, items, [str(renders)], str(lm)) not in (first, again)
