@@ -577,18 +577,24 @@ def test_finish_view_and_contact_sheet():
     assert sheet.dtype == np.uint8 and sheet.shape[0] > 2 * 64
 
 
+def _plain_and_destreaked(scene, yaw: float, params):
+    """(table, prepared table, input camera, view without destreak, view with `params`) of a
+    frontal photo of the textured synthetic head rendered to `yaw`."""
+    from facesynth.bake import bake_view
+
+    table = bake_view(scene, yaw)
+    pt = prepared.prepare_table(table, contexts=("head+background",), symmetry=False, grazing=True)
+    t_in, img, lm = input_view(scene, 0.0)
+    cam = camera.estimate_camera(lm, table, t_in.K)
+    src = source.prepare_source(img)
+    plain = warp.render_view(src, cam.P, pt)
+    return table, pt, cam, plain, warp.render_view(src, cam.P, pt, cam_center=cam.center, destreak_params=params)
+
+
 def test_destreak_smooths_grazing_background_and_keeps_the_face(scene):
     """Frontal photo -> profile view: the side of the head and the side plane come from thin
     strips of the photo; destreak smooths them and never touches face pixels."""
-    from facesynth.bake import bake_view
-
-    t75 = bake_view(scene, 75.0)
-    pt = prepared.prepare_table(t75, contexts=("head+background",), symmetry=False, grazing=True)
-    t_in, img, lm = input_view(scene, 0.0)
-    cam = camera.estimate_camera(lm, t75, t_in.K)
-    src = source.prepare_source(img)
-    plain = warp.render_view(src, cam.P, pt)
-    smooth = warp.render_view(src, cam.P, pt, cam_center=cam.center, destreak_params=destreak.DestreakParams())
+    t75, _, _, plain, smooth = _plain_and_destreaked(scene, 75.0, destreak.DestreakParams())
     face = t75.region == REGION_FACE
     assert np.array_equal(plain[face], smooth[face])
     changed = (plain != smooth).any(2) & ~face
@@ -603,20 +609,13 @@ def test_face_stretch_blur_smooths_only_the_face_the_view_stretches(scene):
     the photo (streaks); `face_stretch` smooths the face pixels the view shows more than 1.5x
     wider than the photo does, where the stretch is large, and leaves the face the photo sees
     about as well as the view (stretch under 1.2) untouched."""
-    from facesynth.bake import bake_view
-
-    t55 = bake_view(scene, 55.0)
-    pt = prepared.prepare_table(t55, contexts=("head+background",), symmetry=False, grazing=True)
-    t_in, img, lm = input_view(scene, 0.0)
-    cam = camera.estimate_camera(lm, t55, t_in.K)
-    src = source.prepare_source(img)
-    plain = warp.render_view(src, cam.P, pt)
-    params = destreak.DestreakParams(context=False, face_stretch=1.5)
-    smooth = warp.render_view(src, cam.P, pt, cam_center=cam.center, destreak_params=params)
+    t55, pt, cam, plain, smooth = _plain_and_destreaked(scene, 55.0,
+                                                        destreak.DestreakParams(context=False, face_stretch=1.5))
     g = pt.grazing
     cos = destreak.facing(g, cam.center.astype(np.float32))
     stretch = np.full(g.small[0] * g.small[1], np.nan, np.float32)
-    stretch[g.idx] = np.where(g.face, g.view_cos / np.maximum(cos, 1e-3), np.nan)
+    face_samples = g.idx[g.face_idx]
+    stretch[face_samples] = g.view_cos[g.face_idx] / np.maximum(cos[g.face_idx], 1e-3)
     stretch = cv2.resize(stretch.reshape(g.small), t55.size[::-1], interpolation=cv2.INTER_NEAREST)
     face = t55.region == REGION_FACE
     changed = (plain != smooth).any(2)

@@ -22,22 +22,15 @@ class Grazing(SurfaceSamples):
     at a grazing angle — their colour comes from a thin strip of the photo and shows as streaks.
 
     Attributes (besides the `SurfaceSamples`, stride 2):
-        face: bool (N,) the sample is a face pixel.
-        view_cos: float32 (N,) cos of the angle at which the table's own camera sees it.
+        face_idx: int (F,) indices of the samples that are face pixels.
+        view_cos: float32 (N,) cos of the angle at which the table's own camera sees each sample.
         allow: float32 (H, W) 1 on the non-face pixels, 0 on the face (exactly): without the face's
             own smoothing its pixels stay untouched.
     """
 
-    face: np.ndarray
+    face_idx: np.ndarray
     view_cos: np.ndarray
     allow: np.ndarray
-
-    @property
-    def face_idx(self) -> np.ndarray:
-        """int (F,) indices of the face samples."""
-        if not hasattr(self, "_face_idx"):
-            self._face_idx = np.flatnonzero(self.face)
-        return self._face_idx
 
 
 def prepare_grazing(table: LookupTable) -> Grazing | None:
@@ -48,10 +41,10 @@ def prepare_grazing(table: LookupTable) -> Grazing | None:
     fields, flat = surface_samples(table, ok, 2)
     if not len(flat):
         return None
-    g = Grazing(**fields, face=region.reshape(-1)[flat] == REGION_FACE, view_cos=np.zeros(len(flat), np.float32),
-                allow=(ok & (region != REGION_FACE)).astype(np.float32))
-    g.view_cos = np.maximum(facing(g, table_camera_center(table)), 0.0).astype(np.float32)
-    return g
+    samples = SurfaceSamples(**fields)
+    return Grazing(**fields, face_idx=np.flatnonzero(region.reshape(-1)[flat] == REGION_FACE),
+                   view_cos=np.maximum(facing(samples, table_camera_center(table)), 0.0).astype(np.float32),
+                   allow=(ok & (region != REGION_FACE)).astype(np.float32))
 
 
 @dataclass(frozen=True)
@@ -78,7 +71,7 @@ def destreak_inplace(view: np.ndarray, cam_center: np.ndarray, g: Grazing, param
     if params.context:
         w = 1.0 - smoothstep(params.lo, params.hi, cos)
         if params.face_stretch is None:
-            w[g.face] = 0.0
+            w[g.face_idx] = 0.0
     else:
         w = np.zeros(len(cos), np.float32)
     if params.face_stretch is not None:

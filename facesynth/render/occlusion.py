@@ -187,12 +187,18 @@ def prepare_context_occlusion(U: np.ndarray, region: np.ndarray, box: tuple, war
                             _px_per_mm(np.asarray(K, np.float64) @ np.column_stack([R, t]), occ))
 
 
+def _vertical_step(M: np.ndarray, occ: Occluders, dy: float) -> np.ndarray:
+    """float64 (2,) px: where a step of `dy` mm up the model's vertical axis from the occluders'
+    centre moves in the image of camera M (3, 4)."""
+    c = occ.box.reshape(-1, 3).astype(np.float64).mean(0)
+    q = np.column_stack([np.stack([c, c + (0.0, dy, 0.0)]), np.ones(2)]) @ np.asarray(M, np.float64).T
+    p = q[:, :2] / q[:, 2:3]
+    return p[1] - p[0]
+
+
 def _px_per_mm(M: np.ndarray, occ: Occluders) -> float:
     """px per mm, vertically, at the occluders' centre in the view of camera M (3, 4)."""
-    c = occ.box.reshape(-1, 3).astype(np.float64).mean(0)
-    q = np.column_stack([np.stack([c, c + (0.0, 1.0, 0.0)]), np.ones(2)]) @ np.asarray(M, np.float64).T
-    p = q[:, :2] / q[:, 2:3]
-    return float(np.hypot(*(p[1] - p[0])))
+    return float(np.hypot(*_vertical_step(M, occ, 1.0)))
 
 
 def uncovers_face_side(co: ContextOcclusion, photo_yaw: float) -> bool:
@@ -295,9 +301,7 @@ def neck_points(landmarks: np.ndarray, M: np.ndarray, occ: Occluders, size: tupl
     jaw = p[4:13][np.isfinite(p[4:13]).all(1)]
     if len(jaw) < 2:
         return np.empty((0, 2))
-    c = occ.box.reshape(-1, 3).astype(np.float64).mean(0)
-    q = np.column_stack([np.stack([c, c - (0.0, 1.0, 0.0)]), np.ones(2)]) @ np.asarray(M, np.float64).T
-    down = q[1, :2] / q[1, 2] - q[0, :2] / q[0, 2]
+    down = _vertical_step(M, occ, -1.0)
     down /= max(np.hypot(*down), 1e-9)
     ok = np.isfinite(p).all(1)
     height = float(np.ptp(p[ok] @ down)) if ok.sum() > 1 else 0.0

@@ -98,7 +98,7 @@ class Renderer:
                                                 else settings.context)))
                 side = (t.side_index, t.side_points, t.size[1])
                 t = prepare_table(t, contexts=contexts, symmetry=sym, eye_feather=settings.eye_feather,
-                                  grazing=settings.destreak and settings.context == "head+background"
+                                  grazing=(settings.destreak and settings.context == "head+background")
                                   or settings.face_stretch_blur is not None,
                                   occlusion=settings.occlusion_fill and settings.context == "head+background")
                 local = _side_in_warp(t, *side)
