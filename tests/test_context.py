@@ -65,7 +65,9 @@ def test_background_of_a_turned_view_is_the_plane_never_the_head(scene_tables, p
     outline = cv2.dilate((~background).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
     far = background & ~outline
     assert not (view[far][:, 2] > 120).any(), f"{(view[far][:, 2] > 120).sum()} background pixels took the head's red"
-    # where the photo sees the plane, the view shows its texture at the table's 3D point
+    # where the photo sees the plane, the view shows its texture at the table's 3D point (beyond
+    # the band beside the head that render.contour_blur softens: `test_contour_blur_...`)
+    far &= cv2.distanceTransform(outline.astype(np.uint8) ^ 1, cv2.DIST_L2, 3) > r.settings.contour_blur
     cam = out.views[0].camera
     U = table.U.astype(np.float64)
     if out.flipped:  # the mirrored photo of the (symmetric) scene: the texture is mirrored too
@@ -74,7 +76,7 @@ def test_background_of_a_turned_view_is_the_plane_never_the_head(scene_tables, p
     xy = (q[:, :2] / q[:, 2:3]).reshape(224, 224, 2)
     in_photo = (xy > 3).all(2) & (xy < 246).all(2)
     plane = far & in_photo & (table.region == REGION_BACK_PLANE)
-    assert plane.sum() > 5000
+    assert plane.sum() > 3000
     err = np.abs(view[plane].astype(np.float64) - plane_texture(U[plane])).max(1)
     assert np.median(err) < 4 and np.percentile(err, 95) < 12
 
@@ -88,6 +90,38 @@ def test_the_head_keeps_its_colour_in_the_view(scene_tables):
     body = ~np.isin(tables[1].region, (REGION_BACK_PLANE, REGION_SIDE_PLANE))
     inner = cv2.erode(body.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
     assert np.median(view[inner][:, 2]) > 200
+
+
+def test_contour_blur_softens_only_the_background_beside_the_head_of_turned_views(scene_tables):
+    """render.contour_blur (default 25 px): in the 40-degree view, background pixels within the
+    band beside the head's outline fade into the blurred view (softer: the plane's stripes there
+    lose most of their contrast), fully on the nearer half of the band; face and head pixels,
+    background beyond the band and the views turned less than 39 degrees are untouched."""
+    from facesynth.render.destreak import CONTOUR_MIN_YAW
+
+    scene, tables = scene_tables
+    photo, landmarks = synthetic_photo(scene, (0, 0, 0))
+    t22 = bake.bake_view(scene, 22.0)
+    views = {}
+    for band in (None, 25.0):
+        r = render.Renderer([*tables, t22], render.RenderSettings(targets=[22, 40], aligned=False, symmetry=False,
+                                                                  contour_blur=band))
+        views[band] = {v.pose[0]: v.image for v in r.render(photo, landmarks, "synthetic").views}
+    assert render.RenderSettings().contour_blur == 25.0 and 22.0 < CONTOUR_MIN_YAW <= 40.0
+    assert np.array_equal(views[None][22.0], views[25.0][22.0])
+    plain, soft = views[None][40.0], views[25.0][40.0]
+    table = tables[1]
+    background = np.isin(table.region, (REGION_BACK_PLANE, REGION_SIDE_PLANE))
+    dist = cv2.distanceTransform(background.astype(np.uint8), cv2.DIST_L2, 3)  # px from the head
+    changed = (plain != soft).any(2)
+    assert not changed[~background].any()
+    assert not changed[background & (dist > 26)].any()
+    near = background & (dist > 2) & (dist < 12)
+    assert near.sum() > 300 and changed[near].mean() > 0.9
+    # there the view is (nearly) its blur: the stripes' detail is gone
+    blurred = cv2.GaussianBlur(plain.astype(np.float32), (0, 0), 6.0)
+    detail = lambda im: np.abs(im.astype(np.float32) - blurred)[near].mean()
+    assert detail(plain) > 5 and detail(soft) < 0.4 * detail(plain)
 
 
 # ---- the side of the head behind a turned face, borrowed from the frontal view (bake/borrow.py)
@@ -289,7 +323,7 @@ def disocclusion():
 
 def _view(table, photo, landmarks, fill: bool, kernel: str = "auto"):
     r = render.Renderer([table], render.RenderSettings(targets=[55], aligned=False, symmetry=False,
-                                                       occlusion_fill=fill, kernel=kernel))
+                                                       occlusion_fill=fill, kernel=kernel, contour_blur=None))
     out = r.render(photo, landmarks, "synthetic")
     assert not out.flipped
     return out.views[0], r.tables[next(iter(r.tables))][table.shape_index]

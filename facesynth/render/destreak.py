@@ -1,8 +1,20 @@
-"""Destreak: pixels the photo sees at a grazing angle take their colour from a thin strip of the
-photo and show as streaks; they fade into a blurred copy of the view. Head and background pixels
-(``render.destreak``) by how grazing the photo sees them; face pixels (``render.face_stretch_blur``)
-by how much wider the view shows them than the photo does (the cheek towards the ear of a 40-75
-degree view of a frontal photo), so the face the photo sees well is never changed."""
+"""Pixels whose colour the photo cannot give faithfully fade into a blurred copy of the view.
+
+Destreak: pixels the photo sees at a grazing angle take their colour from a thin strip of the
+photo and show as streaks. Head and background pixels (``render.destreak``) fade by how grazing
+the photo sees them; face pixels (``render.face_stretch_blur``) by how much wider the view shows
+them than the photo does (the cheek towards the ear of a 40-75 degree view of a frontal photo),
+so the face the photo sees well is never changed.
+
+Contour blur (``render.contour_blur``, `Contour`): in a view turned CONTOUR_MIN_YAW degrees or
+more the outline of face and head against the background is the generic head's, not the
+person's, and the background just beyond it samples the photo just beside the person's head:
+their own far cheek, ear or hair where they stand past the generic outline (a second ear, a
+second copy of the head's edge). Those background pixels fade into the blurred view, fully next
+to the head and not at all `band` px away: the generic outline shows as a soft edge, and what the
+photo cannot place beside it as soft colour, not as a sharp detail in the wrong place. (A blur
+of the background alone, keeping the outline hard, gains less identity and loses faces at
+75 degrees: docs/benchmarks.md.)"""
 
 from __future__ import annotations
 
@@ -11,7 +23,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..tables import REGION_FACE, REGION_NONE, LookupTable
+from ..tables import REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_NONE, REGION_SIDE_PLANE, LookupTable
 from .surface import SurfaceSamples, facing, smoothstep, surface_samples, table_camera_center
 
 
@@ -85,19 +97,89 @@ def destreak_inplace(view: np.ndarray, cam_center: np.ndarray, g: Grazing, param
     small[g.idx] = w
     small = small.reshape(g.small)
     # only the box of the pixels that change (and the blur's reach) is resized, blurred, blended
-    k = 4
-    pad = int(np.ceil(3 * params.sigma)) + 2 * k
+    pad = int(np.ceil(3 * params.sigma)) + 2 * BLUR_STEP
     ys, xs = np.divmod(g.idx[on], g.small[1])
-    y0, x0 = (max(0, (int(a.min()) * 2 - pad) // k * k) for a in (ys, xs))
-    y1, x1 = (min(n, -(-(int(a.max()) * 2 + 2 + pad) // k) * k) for a, n in ((ys, H), (xs, W)))
-    box = view[y0:y1, x0:x1]
-    h, wd = box.shape[:2]
+    y0, y1, x0, x1 = _blur_box(int(ys.min()) * 2, int(ys.max()) * 2 + 2, int(xs.min()) * 2, int(xs.max()) * 2 + 2,
+                               pad, (H, W))
     wmap = cv2.resize(small, (W, H), interpolation=cv2.INTER_LINEAR)[y0:y1, x0:x1]
     if params.face_stretch is None:
         wmap *= g.allow[y0:y1, x0:x1]
-    # blur on a 1/4 copy: cheap, and wide enough to wash out stripes
-    tiny = cv2.resize(box, (max(1, wd // k), max(1, h // k)), interpolation=cv2.INTER_AREA)
-    tiny = cv2.GaussianBlur(tiny, (0, 0), params.sigma / k)
+    return blend_blurred_inplace(view, wmap, (y0, y1, x0, x1), params.sigma)
+
+
+BLUR_STEP = 4  # the blur runs on a 1/BLUR_STEP copy: cheap, and wide enough to wash out stripes
+
+
+def _blur_box(y0: int, y1: int, x0: int, x1: int, pad: int, size: tuple[int, int]) -> tuple[int, int, int, int]:
+    """The box (y0, y1, x0, x1) of pixels y0..y1, x0..x1 (exclusive ends) grown by `pad` and
+    aligned to BLUR_STEP, clipped to `size` (H, W)."""
+    k = BLUR_STEP
+    H, W = size
+    return (max(0, (y0 - pad) // k * k), min(H, -(-(y1 + pad) // k) * k),
+            max(0, (x0 - pad) // k * k), min(W, -(-(x1 + pad) // k) * k))
+
+
+def blend_blurred_inplace(view: np.ndarray, wmap: np.ndarray, box: tuple[int, int, int, int],
+                          sigma: float) -> np.ndarray:
+    """Blend the `box` (y0, y1, x0, x1) of `view` (uint8 (H, W, 3)) with its Gaussian blur of
+    `sigma` px by `wmap` (float32 (y1 - y0, x1 - x0): 0 keeps the pixel, 1 takes the blur), in
+    place. Returns `view`."""
+    y0, y1, x0, x1 = box
+    k = BLUR_STEP
+    part = view[y0:y1, x0:x1]
+    h, wd = part.shape[:2]
+    tiny = cv2.resize(part, (max(1, wd // k), max(1, h // k)), interpolation=cv2.INTER_AREA)
+    tiny = cv2.GaussianBlur(tiny, (0, 0), sigma / k)
     blurred = cv2.resize(tiny, (wd, h), interpolation=cv2.INTER_LINEAR)
-    view[y0:y1, x0:x1] = cv2.blendLinear(box, blurred, 1.0 - wmap, wmap)
+    view[y0:y1, x0:x1] = cv2.blendLinear(part, blurred, 1.0 - wmap, wmap)
     return view
+
+
+@dataclass
+class Contour:
+    """Per-table data of the contour blur: the weight of the blurred view on each pixel of `box`.
+
+    Attributes: box: (y0, y1, x0, x1) the pixels it changes and the blur's reach (aligned to
+    BLUR_STEP); weight: float32 (y1 - y0, x1 - x0) 1 on background pixels next to the face or
+    head, falling smoothly to 0 at `band` px from them, 0 on face and head pixels."""
+
+    box: tuple[int, int, int, int]
+    weight: np.ndarray
+
+    @property
+    def nbytes(self) -> int:
+        return self.weight.nbytes
+
+
+CONTOUR_SIGMA_PAD = 3.0  # sigmas of blur reach around the changed pixels
+# degrees: views turned less show the head's outline about where the photo shows the person's
+# (what lies beside it there is what the photo shows beside them): left sharp
+CONTOUR_MIN_YAW = 39.0
+
+
+def prepare_contour(table: LookupTable, band: float, sigma: float, min_yaw: float = CONTOUR_MIN_YAW
+                    ) -> Contour | None:
+    """The table's `Contour` for background pixels within `band` px of the face and head (full
+    weight on the nearer half of the band; `sigma`: the blur's, for the box's reach), or None when
+    the view is turned less than `min_yaw` degrees or no background pixel is that near."""
+    region = np.asarray(table.region)
+    back = np.isin(region, (REGION_BACK_PLANE, REGION_SIDE_PLANE)) & np.isfinite(np.asarray(table.U)).all(2)
+    if abs(float(table.yaw)) < min_yaw or not (region == REGION_FACE).any() or not back.any():
+        return None
+    body = np.isin(region, (REGION_FACE, REGION_HEAD))
+    dist = cv2.distanceTransform((~body).astype(np.uint8), cv2.DIST_L2, 3)
+    w = np.where(back, 1.0 - smoothstep(0.5 * band, band, dist), 0.0).astype(np.float32)
+    on = w > 1.0 / 512
+    if not on.any():
+        return None
+    ys, xs = np.nonzero(on)
+    box = _blur_box(int(ys.min()), int(ys.max()) + 1, int(xs.min()), int(xs.max()) + 1,
+                    int(np.ceil(CONTOUR_SIGMA_PAD * sigma)) + 2 * BLUR_STEP, region.shape)
+    y0, y1, x0, x1 = box
+    return Contour(box, np.ascontiguousarray(w[y0:y1, x0:x1]))
+
+
+def contour_blur_inplace(view: np.ndarray, c: Contour, sigma: float) -> np.ndarray:
+    """Fade the background beside the head of a rendered view into the view's blur (`Contour`),
+    in place. Returns `view`."""
+    return blend_blurred_inplace(view, c.weight, c.box, sigma)

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..tables import REGION_FACE, REGION_NONE, LookupTable
-from .destreak import Grazing, prepare_grazing
+from .destreak import Contour, Grazing, prepare_contour, prepare_grazing
 from .occlusion import ContextOcclusion, prepare_context_occlusion
 from .surface import project_points
 from .symmetry import Symmetry, prepare_symmetry
@@ -56,6 +56,7 @@ class PreparedTable:
         warps: context name -> Warp. symmetry: Symmetry or None (not prepared / no face).
         grazing: Grazing (for `destreak`) or None (not prepared / nothing but face).
         occlusion: ContextOcclusion (for `occlusion_fill`, head+background) or None.
+        contour: Contour (for `contour_blur`, head+background) or None.
     """
 
     name: str
@@ -73,6 +74,7 @@ class PreparedTable:
     symmetry: Symmetry | None = None
     grazing: Grazing | None = None
     occlusion: ContextOcclusion | None = None
+    contour: Contour | None = None
 
     @property
     def nbytes(self) -> int:
@@ -86,6 +88,8 @@ class PreparedTable:
             n += self.grazing.nbytes
         if self.occlusion is not None:
             n += self.occlusion.nbytes
+        if self.contour is not None:
+            n += self.contour.nbytes
         return n
 
 
@@ -106,7 +110,7 @@ def _warp(U: np.ndarray, mask: np.ndarray) -> Warp | None:
 
 def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
                   eye_feather: float = 3.0, mirror_tol: float = 6.0, grazing: bool = False,
-                  occlusion: bool = False) -> PreparedTable:
+                  occlusion: bool = False, contour: tuple[float, float] | None = None) -> PreparedTable:
     """Precompute what rendering with `table` needs and does not depend on the input.
 
     Args:
@@ -119,6 +123,8 @@ def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
         grazing: also prepare `destreak` (`Grazing`).
         occlusion: also prepare the occlusion fill of the head+background context
             (`ContextOcclusion`).
+        contour: (band px, blur sigma px), or None: also prepare the contour blur of the
+            head+background context (`Contour`).
     """
     U = np.asarray(table.U, np.float32)
     finite = np.isfinite(U).all(2)
@@ -142,5 +148,6 @@ def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
         grazing=prepare_grazing(table) if grazing else None,
         occlusion=prepare_context_occlusion(U, region, warps["head+background"].box, warps["head+background"].U,
                                             table.K, table.R, table.t, table.yaw)
-        if occlusion and "head+background" in warps else None)
+        if occlusion and "head+background" in warps else None,
+        contour=prepare_contour(table, *contour) if contour is not None and "head+background" in warps else None)
 

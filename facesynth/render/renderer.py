@@ -100,7 +100,10 @@ class Renderer:
                 t = prepare_table(t, contexts=contexts, symmetry=sym, eye_feather=settings.eye_feather,
                                   grazing=(settings.destreak and settings.context == "head+background")
                                   or settings.face_stretch_blur is not None,
-                                  occlusion=settings.occlusion_fill and settings.context == "head+background")
+                                  occlusion=settings.occlusion_fill and settings.context == "head+background",
+                                  contour=(settings.contour_blur, settings.destreak_sigma)
+                                  if settings.contour_blur is not None and settings.context == "head+background"
+                                  else None)
                 local = _side_in_warp(t, *side)
                 if local is not None:
                     self._side_points[(pose_key(t.yaw, t.pitch, t.roll), int(t.shape_index))] = local
@@ -250,7 +253,8 @@ class Renderer:
                                   symmetry=use_sym, cam_center=cam.center, kernel=s.kernel,
                                   destreak_params=streak if use_sym is None else streak_sym,
                                   occlusion_grow=s.occlusion_grow if s.occlusion_fill else None, landmarks=lm,
-                                  photo_yaw=self.view_yaw(cam) if s.occlusion_fill else None)
+                                  photo_yaw=self.view_yaw(cam) if s.occlusion_fill else None,
+                                  contour_sigma=s.destreak_sigma if s.contour_blur is not None else None)
                 if front is not None:
                     frontalize_inplace(img, cam.center, front, face_only=context == "face", kernel=s.kernel)
                 # the table's landmarks are where this view shows them, whatever the photo
