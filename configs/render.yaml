@@ -67,6 +67,8 @@ render:
                            # the photo beyond the head's outline instead, mirrored outwards
   occlusion_grow: 0.05     # the head's silhouette in the photo grows by this fraction of its size
   flip: auto               # auto: mirror photos that show the other side than the baked tables; never
+  mirror_back: true        # ... and mirror their views back: the person as they are (their own left and right),
+                           # turned the photo's way (yaw, roll negated: yawm40_s03); false: the person's mirror image
   focal: 3.0               # input focal length K^I as a multiple of the photo's longer side (measured on LFW)
   focal_px: null           # input focal length in pixels; overrides focal
   max_pose_error: 0.2      # bad_pose_fit when the landmark reprojection error exceeds this x inter-ocular

@@ -212,10 +212,11 @@ def context_occlusions(tables: Path) -> dict:
     return out
 
 
-def nme_view(pred: np.ndarray, table) -> float:
-    """NME of predicted (68, 2) points vs the table's landmarks (fixed and visible only)."""
-    ref = table.landmarks2d.astype(np.float64)
-    ok = table.landmarks_visible & np.isfinite(ref).all(1)
+def nme_view(pred: np.ndarray, view) -> float:
+    """NME of predicted (68, 2) points vs where the view shows the table's landmarks (fixed and
+    visible only; a view mirrored back shows them mirrored)."""
+    ref = view.landmarks.astype(np.float64)
+    ok = view.visible & np.isfinite(ref).all(1)
     iod = float(np.hypot(*(ref[ibug.LEFT_EYE_OUTER] - ref[ibug.RIGHT_EYE_OUTER])))
     return float(np.mean(np.hypot(*(pred[ok] - ref[ok]).T)) / iod)
 
@@ -254,18 +255,18 @@ class Run:
         row, lab = [img], [f"yaw {out.camera.yaw:+.0f}{' flip' if out.flipped else ''}"]
         got = {}
         ims, shapes = [], []
-        for v in sorted((v for v in out.views if v.pose is not None), key=lambda v: v.pose[0]):
-            t = r.tables[self.poses[v.pose[0]]][v.shape]
-            box = t.landmarks2d[np.isfinite(t.landmarks2d).all(1)]
+        for v in sorted((v for v in out.views if v.pose is not None), key=lambda v: v.table_pose[0]):
+            y = v.table_pose[0]  # the baked yaw (a mirrored photo's view mirrored back shows -y)
+            t = r.tables[v.table_pose][v.shape]
+            box = v.landmarks[np.isfinite(v.landmarks).all(1)]
             s_v, det = dl.shape(v.image, box)
             ims.append(v.image)
             shapes.append(s_v)
-            nme = nme_view(dl.points(s_v), t) if v.pose[0] in (0.0, 22.0) else np.nan
+            nme = nme_view(dl.points(s_v), v) if y in (0.0, 22.0) else np.nan
             found_cnn = int(dl.cnn_found(v.image, box)) if cnn else -1
-            got[v.pose[0]] = (det, nme, found_cnn, outside_share(t, v.camera, img.shape),
-                              ghost_shares(self.occlusion.get((float(v.pose[0]), v.shape)) if v.context ==
-                                           "head+background" else None, v.camera, out, img, d["lm"], r.settings,
-                                           t.size[0] * t.size[1]))
+            got[y] = (det, nme, found_cnn, outside_share(t, v.camera, img.shape),
+                      ghost_shares(self.occlusion.get((float(y), v.shape)) if v.context == "head+background"
+                                   else None, v.camera, out, img, d["lm"], r.settings, t.size[0] * t.size[1]))
             row.append(v.image)
             lab.append(f"{v.view} {'' if det else 'no face'}")
         dist = np.linalg.norm(dl.embeddings(ims, shapes) - d["emb"], axis=1) if ims else []

@@ -53,7 +53,8 @@ def scene_tables():
 def test_background_of_a_turned_view_is_the_plane_never_the_head(scene_tables, pose):
     scene, tables = scene_tables
     photo, landmarks = synthetic_photo(scene, pose)
-    r = render.Renderer(tables, render.RenderSettings(targets=[40], aligned=False, symmetry=False))
+    # the view as the table frames it (a mirrored photo's view not mirrored back: render.mirror_back)
+    r = render.Renderer(tables, render.RenderSettings(targets=[40], aligned=False, symmetry=False, mirror_back=False))
     out = r.render(photo, landmarks, "synthetic")
     view, table = out.views[0].image, tables[1]
     if pose[0]:
@@ -85,7 +86,7 @@ def test_the_head_keeps_its_colour_in_the_view(scene_tables):
     """The other direction: the head and face of the view come from the head in the photo."""
     scene, tables = scene_tables
     photo, landmarks = synthetic_photo(scene, (0, 0, 0))
-    r = render.Renderer(tables, render.RenderSettings(targets=[40], aligned=False, symmetry=False))
+    r = render.Renderer(tables, render.RenderSettings(targets=[40], aligned=False, symmetry=False, mirror_back=False))
     view = r.render(photo, landmarks, "synthetic").views[0].image
     body = ~np.isin(tables[1].region, (REGION_BACK_PLANE, REGION_SIDE_PLANE))
     inner = cv2.erode(body.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
@@ -105,8 +106,8 @@ def test_contour_blur_softens_only_the_background_beside_the_head_of_turned_view
     views = {}
     for band in (None, 25.0):
         r = render.Renderer([*tables, t22], render.RenderSettings(targets=[22, 40], aligned=False, symmetry=False,
-                                                                  contour_blur=band))
-        views[band] = {v.pose[0]: v.image for v in r.render(photo, landmarks, "synthetic").views}
+                                                                  contour_blur=band, mirror_back=False))
+        views[band] = {v.table_pose[0]: v.image for v in r.render(photo, landmarks, "synthetic").views}
     assert render.RenderSettings().contour_blur == 25.0 and 22.0 < CONTOUR_MIN_YAW <= 40.0
     assert np.array_equal(views[None][22.0], views[25.0][22.0])
     plain, soft = views[None][40.0], views[25.0][40.0]

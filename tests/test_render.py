@@ -125,6 +125,35 @@ def check_outputs(out: Path, n_items: int, views_per_item: int | None = None) ->
 
 # --------------------------------------------------------------------------- renderer logic
 
+def test_views_of_a_mirrored_photo_are_mirrored_back_to_the_person_as_they_are(scene, tables_dir):
+    """A photo showing the other side than the tables is mirrored for the warp; its views are
+    mirrored back (render.mirror_back, default): the same pixels as the paper's way, left-right
+    mirrored, at the mirrored pose, with their landmarks mirrored and permuted — so a mark on the
+    subject's cheek stays on the same side of the nose as in the photo (their own left and right)."""
+    from facesynth import ibug
+
+    img, lm = photo(scene, -30.0)
+    img = img.copy()
+    nose = lm[30]
+    cheek = (int(round(nose[0] + 0.6 * (lm[2, 0] - nose[0]))), int(round(nose[1])))  # the cheek the photo shows
+    cv2.circle(img, cheek, 4, (255, 0, 0), -1)
+    side = np.sign(cheek[0] - nose[0])
+    kw = dict(targets=[40], aligned=False, shapes={"random": 1})
+    back = render.Renderer.from_folder(tables_dir, render.RenderSettings(**kw)).render(img, lm, "k")
+    paper = render.Renderer.from_folder(tables_dir, render.RenderSettings(mirror_back=False, **kw)).render(img, lm, "k")
+    (vb,), (vp,) = back.views, paper.views
+    assert back.flipped and back.mirrored_back and paper.flipped and not paper.mirrored_back
+    assert vb.view == vp.view.replace("yaw40", "yawm40") and vb.pose == (-40.0, 0.0, 0.0) and vp.pose == (40.0, 0.0, 0.0)
+    assert vb.table_pose == vp.table_pose == (40.0, 0.0, 0.0) and vb.shape == vp.shape
+    np.testing.assert_array_equal(vb.image, cv2.flip(vp.image, 1))
+    np.testing.assert_allclose(vb.landmarks, ibug.flip_landmarks(vp.landmarks, vp.image.shape[1]), equal_nan=True)
+    np.testing.assert_array_equal(vb.visible, vp.visible[ibug.FLIP_PERMUTATION])
+    for v, want in ((vb, side), (vp, -side)):
+        blue = (v.image[:, :, 0] > 200) & (v.image[:, :, 1] < 80) & (v.image[:, :, 2] < 80)
+        assert blue.sum() > 5
+        assert np.sign(np.nonzero(blue)[1].mean() - v.landmarks[30, 0]) == want
+
+
 def test_flip_near_view_and_pose(scene, tables_dir):
     r = render.Renderer.from_folder(tables_dir)
     assert r.baked_side == 1 and len(r.poses) == 5 and r.shapes == [0, 1]
@@ -132,7 +161,10 @@ def test_flip_near_view_and_pose(scene, tables_dir):
     out = r.render(img, lm, "k")
     assert out.flipped and abs(out.camera.yaw - 30.0) < 2.0
     names = [v.view for v in out.views]
-    assert [n.split("_")[0] for n in names] == ["yaw40", "yaw55", "yaw75", "aligned"]  # near_view 15-40
+    # near_view 15-40; the views of the mirrored photo mirrored back (render.mirror_back): turned its way
+    assert [n.split("_")[0] for n in names] == ["yawm40", "yawm55", "yawm75", "aligned"]
+    assert out.mirrored_back and [v.table_pose[0] for v in out.views[:3]] == [40.0, 55.0, 75.0]
+    assert [v.pose[0] for v in out.views[:3]] == [-40.0, -55.0, -75.0]
     img, lm = photo(scene, 5.0)
     out = r.render(img, lm, "k")
     assert not out.flipped and len(out.views) == 6  # |yaw| < 15: all five poses + aligned
@@ -279,7 +311,11 @@ def test_files_writer_index_and_preview(photos, tables_dir, tmp_path):
     by_key = {r["key"]: r for r in rows}
     assert by_key["synth/left30"]["flipped"] == "1" and by_key["synth/right30"]["flipped"] == "0"
     assert abs(float(by_key["synth/left30"]["input_yaw"]) - 30) < 3  # after the flip
-    assert {r["view"] for r in rows} == {"yaw00_s00", "yaw00_s01", "yaw40_s00", "yaw40_s01", "aligned"}
+    assert {r["view"] for r in rows if r["key"] == "synth/right30"} == \
+        {"yaw00_s00", "yaw00_s01", "yaw40_s00", "yaw40_s01", "aligned"}
+    assert {r["view"] for r in rows if r["key"] == "synth/left30"} == \
+        {"yaw00_s00", "yaw00_s01", "yawm40_s00", "yawm40_s01", "aligned"}  # mirrored back: turned its way
+    assert {float(r["target_yaw"]) for r in rows if r["key"] == "synth/left30" and r["target_yaw"]} == {0.0, -40.0}
     assert set(rows[0]) == set(render.INDEX_COLUMNS)
     assert {r["context"] for r in rows if r["view"] != "aligned"} == {"head+background"}
     assert {r["context"] for r in rows if r["view"] == "aligned"} == {""}
@@ -557,15 +593,20 @@ def test_views_record_their_landmarks(photos, tables_dir, tmp_path, writer):
             np.testing.assert_allclose(pts_, want, atol=0.06)
             assert vis.all()
             continue
-        t = tables[(int(r["shape"]), round(float(r["target_yaw"])))]
+        yaw = float(r["target_yaw"])
+        t = tables[(int(r["shape"]), abs(round(yaw)))]
         p = camera.Camera(K=t.K, R=t.R, t=t.t).project(t.landmarks3d.astype(np.float64))
         h, w = t.U.shape[:2]
         cw, ch = int(round(w * crop)), int(round(h * crop))
         p = (p - ((w - cw) // 2, (h - ch) // 2) + 0.5) * (size / cw) - 0.5
         known = np.isfinite(t.landmarks3d).all(1)
+        want_vis = t.landmarks_visible & known
+        if r["flipped"] == "1":  # the view mirrored back (render.mirror_back): its points are mirrored too
+            assert yaw <= 0
+            p, known, want_vis = ibug.flip_landmarks(p, size), known[ibug.FLIP_PERMUTATION], want_vis[ibug.FLIP_PERMUTATION]
         np.testing.assert_allclose(pts_[known], p[known], atol=0.06)  # index rounds to 0.1 px
         assert np.isnan(pts_[~known]).all()
-        np.testing.assert_array_equal(vis, t.landmarks_visible & known)
+        np.testing.assert_array_equal(vis, want_vis)
     if writer == "tar":
         with tarfile.open(next(out.glob("render-*.tar"))) as tf:
             metas = [json.loads(tf.extractfile(m).read()) for m in tf.getmembers() if m.name.endswith(".json")]

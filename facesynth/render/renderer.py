@@ -44,6 +44,8 @@ class RenderedView:
     landmarks: np.ndarray | None = None  # float32 (68, 2) px in `image`; NaN rows: not known
     visible: np.ndarray | None = None    # bool (68,): the point is seen in `image`
     context: str | None = None  # what the view shows: head+background or face; None for the aligned view
+    table_pose: tuple | None = None  # the baked pose it was rendered with: `pose`, or `pose` mirrored
+    # (yaw and roll negated) for a mirrored input's view mirrored back (render.mirror_back)
 
 
 @dataclass
@@ -57,6 +59,21 @@ class ItemRender:
     skipped: dict = field(default_factory=dict)  # target view (e.g. yaw55) -> share of its landmarks the photo hides
     face_only: dict = field(default_factory=dict)  # the same, of views rendered face alone (unseen_views: face)
     view_center: tuple = camera.HEAD_CENTER  # the model point the tables' views look at (`Camera.viewing_angles`)
+    mirrored_back: bool = False  # flipped, and the views mirrored back (render.mirror_back): they show the photo's side
+
+
+def mirrored_pose(pose: tuple) -> tuple:
+    """The (yaw, pitch, roll) a view of `pose` shows once mirrored left-right (degrees)."""
+    yaw, pitch, roll = pose
+    return (-yaw + 0.0, pitch, -roll + 0.0)  # + 0.0: no -0.0 in names and indexes
+
+
+def mirror_view(img: np.ndarray, points: np.ndarray, visible: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A view mirrored left-right: the image, its (68, 2) landmarks (x mirrored, rows permuted so
+    each index keeps its facial point) and their (68,) visibility, permuted alike."""
+    return (cv2.flip(img, 1), ibug.flip_landmarks(points, img.shape[1]),
+            np.asarray(visible, bool)[ibug.FLIP_PERMUTATION])
 
 
 NEAR_VIEW_MARGIN = 6.0  # degrees: see Renderer.render
@@ -223,8 +240,11 @@ class Renderer:
         # a baked view looks straight at the head, a photo's camera at an off-centre face does not)
         seen_yaw = abs(self.view_yaw(guess))
         turned = s.frontalize and s.frontalize_min_yaw <= seen_yaw < s.frontalize_max_yaw
+        back = flipped and s.mirror_back  # a mirrored photo's views are mirrored back: the person as they are
         for pose in self.targets(seen_yaw):
-            pname = pose_name(*pose)
+            pname = pose_name(*pose)  # the table's: the shapes drawn per view do not depend on the mirroring
+            shown_pose = mirrored_pose(pose) if back else pose
+            view_name = pose_name(*shown_pose)
             by_shape = self.tables[pose]
             chosen = [b for b in best if b in by_shape] if best is not None else \
                 choose_shapes(key, pname, sorted(by_shape), s.shapes, s.seed)
@@ -244,10 +264,10 @@ class Renderer:
                 context = s.context
                 if use_sym is None and front is None and hidden > s.max_unseen:
                     if s.unseen_views == "skip" or "face" not in table.warps:
-                        skipped[pname] = round(hidden, 3)
+                        skipped[view_name] = round(hidden, 3)
                         break  # so no other shape of this pose is written either
                     context = "face"  # the face alone: no second face on the planes beside it
-                    face_only[pname] = round(hidden, 3)
+                    face_only[view_name] = round(hidden, 3)
                 cam = camera_for(shape)
                 img = render_view(src, cam.P, table, context, s.interpolation, s.background,
                                   symmetry=use_sym, cam_center=cam.center, kernel=s.kernel,
@@ -260,8 +280,11 @@ class Renderer:
                 # the table's landmarks are where this view shows them, whatever the photo
                 points = finish_points(table.landmarks2d, table.size, out_size, s.crop)
                 img = finish_view(img, out_size, s.crop)
-                views.append(RenderedView(f"{pname}_s{shape:02d}", img, shape, pose, cam, points,
-                                          table.landmarks_visible & np.isfinite(points).all(1), context))
+                visible = table.landmarks_visible & np.isfinite(points).all(1)
+                if back:
+                    img, points, visible = mirror_view(img, points, visible)
+                views.append(RenderedView(f"{view_name}_s{shape:02d}", img, shape, shown_pose, cam, points, visible,
+                                          context, table_pose=pose))
         if s.aligned:
             size = s.aligned_size or out_size or self._table_side()
             al, A = align_inplane(src, lm, size, s.aligned_scale, s.interpolation, kernel=s.kernel)
@@ -277,7 +300,8 @@ class Renderer:
                             f"{s.max_unseen})")
         shaped = [v.shape for v in views if v.shape is not None]
         main = camera_for(shaped[0] if shaped else first_shape)  # the fit the index reports
-        return ItemRender(views=views, flipped=flipped, camera=main, image_size=(w, h), skipped=skipped,
+        return ItemRender(views=views, flipped=flipped, mirrored_back=back, camera=main, image_size=(w, h),
+                          skipped=skipped,
                           face_only=face_only, view_center=self.view_center)
 
     def _with_true_side(self, pose: tuple, shape: int) -> PreparedTable:

@@ -152,6 +152,11 @@ SCHEMA = {
         "occlusion_grow": Field(0.05, float, "occlusion_fill: the head's silhouette in the photo (the generic head "
                                 "and the hull of the landmarks) grows by this fraction of the head's size, for the "
                                 "person's outline that the generic head does not match", check=within(0, 0.2)),
+        "mirror_back": Field(True, bool, "the views of a mirrored input (flip) are mirrored back: they show the "
+                             "person as they are (their own left and right, as in the photo) turned the way the "
+                             "photo is turned, at the mirrored pose (yaw and roll negated in the index and the "
+                             "view names, e.g. yawm40_s03); false: as the paper's code, every view turned the "
+                             "tables' way, which for a mirrored input is the person's mirror image"),
         "flip": Field("auto", str, "auto: mirror inputs that show the other side than the baked tables; never",
                       choices=("auto", "never")),
         "focal": Field(DEFAULT_FOCAL, float, "input focal length K^I as a multiple of the image's longer "

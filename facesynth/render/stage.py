@@ -66,6 +66,7 @@ class RenderStage(Stage):
         blobs = {f"{v.view}.{ext}": imageio.encode_image(v.image, ext, s.quality) for v in r.views}
         c = r.camera
         record = {"subject": item.subject, "path": str(item.path), "flipped": bool(r.flipped),
+                  "mirrored_back": bool(r.mirrored_back),
                   "image_size": list(photo.size), "input_yaw": round(c.yaw, 3), "input_pitch": round(c.pitch, 3),
                   "input_roll": round(c.roll, 3), "input_view_yaw": round(c.viewing_yaw(r.view_center), 3),
                   "reprojection_error": round(float(c.error), 5),
@@ -126,8 +127,8 @@ def view_records(item: Item, r: ItemRender, ext: str) -> list[dict]:
 
 
 def write_preview(out_dir: Path, records: list[dict], n: int, cell: int = 128) -> Path | None:
-    """``out/preview.png``: one row per item (input as rendered — mirrored when flipped — with
-    its landmarks | aligned | each view) for the first `n` OK records."""
+    """``out/preview.png``: one row per item (input as its views show it — mirrored when flipped
+    and not mirrored back — | aligned | each view) for the first `n` OK records."""
     rows, labels = [], []
     reader = OutputReader(out_dir)
     for r in records[:n]:
@@ -135,7 +136,7 @@ def write_preview(out_dir: Path, records: list[dict], n: int, cell: int = 128) -
             img = imageio.read_image(r["path"])
         except ItemError:
             continue
-        if r.get("flipped"):
+        if r.get("flipped") and not r.get("mirrored_back"):
             img = cv2.flip(img, 1)
         row = [img]
         lab = [f"{'flipped ' if r.get('flipped') else ''}yaw {r.get('input_view_yaw', r.get('input_yaw', 0)):.0f}"]
