@@ -59,9 +59,9 @@ render:
   destreak_sigma: 6.0      # its blur width in pixels (and face_stretch_blur's and contour_blur's)
   face_stretch_blur: null  # e.g. 1.5: face pixels a turned view shows more than 1.5x wider than the photo
                            # (the cheek towards the ear, streaked) fade into a blurred copy, fully at 2x that
-  contour_blur: 25.0       # views turned >= 39 deg: background pixels within this many px of the head's outline
-                           # (the generic head's; just beyond it the photo shows the person's own cheek, ear or
-                           # hair) fade into a blurred copy of the view, fully on the nearer half; null: off
+  contour_blur: null       # e.g. 25: views turned >= 39 deg: background pixels within this many px of the head's
+                           # outline (the generic head's; just beyond it the photo shows the person's own cheek,
+                           # ear or hair) fade into a blurred copy of the view, fully on the nearer half
   occlusion_fill: true     # views turned >= 40 deg and less far round than the photo: background pixels whose
                            # photo sample lies behind the head or neck (a second profile line or face) sample
                            # the photo beyond the head's outline instead, mirrored outwards

@@ -404,7 +404,9 @@ def umist_baseline(folder: Path, dl: Dlib) -> None:
 def paired(run: Run, ref: Run, boot: int = 2000, seed: int = 0) -> None:
     """`run` against `ref` photo by photo: views found by one and not the other, and the
     median change of the identity distance with a bootstrap 95 % interval (the noise of a
-    difference between two settings on the same photos is far below that of either figure)."""
+    difference between two settings on the same photos is far below that of either figure),
+    and the median change over the photos whose distance changed at all (a change that leaves
+    most photos alone, e.g. one for mirrored photos only, has a median change of 0)."""
     common = sorted(set(run.keys) & set(ref.keys))
     ia = {k: i for i, k in enumerate(run.keys)}
     ib = {k: i for i, k in enumerate(ref.keys)}
@@ -412,7 +414,8 @@ def paired(run: Run, ref: Run, boot: int = 2000, seed: int = 0) -> None:
     b_idx = np.array([ib[k] for k in common], int)
     rng = np.random.default_rng(seed)
     print(f"  {run.label} vs {ref.label}, paired on {len(common)} photos:")
-    print("  yaw  | found by both / only this / only that | identity change median [95 %]  | NME change mean")
+    print("  yaw  | found by both / only this / only that | identity change median [95 %]  | NME change mean "
+          "| changed photos: n, median change [95 %]")
     for yaw in sorted(set(run.yaw) & set(ref.yaw)):
         da, xa, na = (v[a_idx] for v in run.arrays(yaw))
         db, xb, nb = (v[b_idx] for v in ref.arrays(yaw))
@@ -427,8 +430,14 @@ def paired(run: Run, ref: Run, boot: int = 2000, seed: int = 0) -> None:
         nd = (na - nb)[ok]
         nd = nd[np.isfinite(nd)]
         nd_s = f"{nd.mean():+.4f}" if len(nd) else "-"
+        moved = diff[diff != 0]
+        if len(moved):
+            mm = np.median(moved[rng.integers(0, len(moved), (boot, len(moved)))], axis=1)
+            moved_s = f"{len(moved)}, {np.median(moved):+.4f} [{np.percentile(mm, 2.5):+.4f}, {np.percentile(mm, 97.5):+.4f}]"
+        else:
+            moved_s = "0"
         print(f"  {yaw:4.0f} | {both:4d} / {only_a:3d} / {only_b:3d}                      | {np.median(diff):+.4f} "
-              f"[{lo:+.4f}, {hi:+.4f}] | {nd_s}")
+              f"[{lo:+.4f}, {hi:+.4f}] | {nd_s} | {moved_s}")
 
 
 def pose_stability(data: list[dict], L3: np.ndarray, focal: float, n: int = 200, seed: int = 1) -> tuple[float, float]:

@@ -66,9 +66,10 @@ def test_background_of_a_turned_view_is_the_plane_never_the_head(scene_tables, p
     outline = cv2.dilate((~background).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
     far = background & ~outline
     assert not (view[far][:, 2] > 120).any(), f"{(view[far][:, 2] > 120).sum()} background pixels took the head's red"
-    # where the photo sees the plane, the view shows its texture at the table's 3D point (beyond
-    # the band beside the head that render.contour_blur softens: `test_contour_blur_...`)
-    far &= cv2.distanceTransform(outline.astype(np.uint8) ^ 1, cv2.DIST_L2, 3) > r.settings.contour_blur
+    # where the photo sees the plane, the view shows its texture at the table's 3D point (with
+    # render.contour_blur on, beyond the band beside the head that it softens)
+    if r.settings.contour_blur is not None:
+        far &= cv2.distanceTransform(outline.astype(np.uint8) ^ 1, cv2.DIST_L2, 3) > r.settings.contour_blur
     cam = out.views[0].camera
     U = table.U.astype(np.float64)
     if out.flipped:  # the mirrored photo of the (symmetric) scene: the texture is mirrored too
@@ -77,7 +78,7 @@ def test_background_of_a_turned_view_is_the_plane_never_the_head(scene_tables, p
     xy = (q[:, :2] / q[:, 2:3]).reshape(224, 224, 2)
     in_photo = (xy > 3).all(2) & (xy < 246).all(2)
     plane = far & in_photo & (table.region == REGION_BACK_PLANE)
-    assert plane.sum() > 3000
+    assert plane.sum() > 5000 if r.settings.contour_blur is None else plane.sum() > 3000
     err = np.abs(view[plane].astype(np.float64) - plane_texture(U[plane])).max(1)
     assert np.median(err) < 4 and np.percentile(err, 95) < 12
 
@@ -94,7 +95,7 @@ def test_the_head_keeps_its_colour_in_the_view(scene_tables):
 
 
 def test_contour_blur_softens_only_the_background_beside_the_head_of_turned_views(scene_tables):
-    """render.contour_blur (default 25 px): in the 40-degree view, background pixels within the
+    """render.contour_blur (25 px; off by default): in the 40-degree view, background pixels within the
     band beside the head's outline fade into the blurred view (softer: the plane's stripes there
     lose most of their contrast), fully on the nearer half of the band; face and head pixels,
     background beyond the band and the views turned less than 39 degrees are untouched."""
@@ -108,7 +109,7 @@ def test_contour_blur_softens_only_the_background_beside_the_head_of_turned_view
         r = render.Renderer([*tables, t22], render.RenderSettings(targets=[22, 40], aligned=False, symmetry=False,
                                                                   contour_blur=band, mirror_back=False))
         views[band] = {v.table_pose[0]: v.image for v in r.render(photo, landmarks, "synthetic").views}
-    assert render.RenderSettings().contour_blur == 25.0 and 22.0 < CONTOUR_MIN_YAW <= 40.0
+    assert render.RenderSettings().contour_blur is None and 22.0 < CONTOUR_MIN_YAW <= 40.0
     assert np.array_equal(views[None][22.0], views[25.0][22.0])
     plain, soft = views[None][40.0], views[25.0][40.0]
     table = tables[1]

@@ -139,11 +139,11 @@ SCHEMA = {
                                    "the photo does (the cheek towards the ear of a turned view of a frontal photo, "
                                    "stretched from a thin strip of it: streaks) fade into a blurred copy of the view, "
                                    "fully at twice that; null: off", nullable=True, check=within(1.0, 10.0)),
-        "contour_blur": Field(25.0, float, "views turned 39 degrees or more: background pixels within this many "
-                              "px of the head's outline (the generic head's, not the person's; just beyond it "
-                              "the photo shows the person's own far cheek, ear or hair: a second ear or head "
-                              "edge) fade into a blurred copy of the view (destreak_sigma), fully on the nearer "
-                              "half; null: off", nullable=True, check=_pos),
+        "contour_blur": Field(None, float, "e.g. 25: views turned 39 degrees or more: background pixels within "
+                              "this many px of the head's outline (the generic head's, not the person's; just "
+                              "beyond it the photo shows the person's own far cheek, ear or hair: a second ear "
+                              "or head edge) fade into a blurred copy of the view (destreak_sigma), fully on the "
+                              "nearer half; null: off", nullable=True, check=_pos),
         "occlusion_fill": Field(True, bool, "head+background views turned 40 degrees or more and less far round than "
                                 "the photo (a 75-degree view of a profile the camera sees from 82): background "
                                 "pixels whose photo sample lies behind the head or neck (the person's nose, lips, "
