@@ -140,7 +140,8 @@ def write_preview(out_dir: Path, records: list[dict], n: int, cell: int = 128) -
             img = cv2.flip(img, 1)
         row = [img]
         lab = [f"{'flipped ' if r.get('flipped') else ''}yaw {r.get('input_view_yaw', r.get('input_yaw', 0)):.0f}"]
-        views = sorted(r.get("views", []), key=lambda v: (v["view"] != VIEW_ALIGNED, v.get("target_yaw") or 0))
+        # by |yaw|: a mirrored photo's views mirrored back (negative yaws) in the same order as the others
+        views = sorted(r.get("views", []), key=lambda v: (v["view"] != VIEW_ALIGNED, abs(v.get("target_yaw") or 0)))
         for v in views:
             try:
                 row.append(reader.read_image(v["path"]))
