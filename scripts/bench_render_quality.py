@@ -3,7 +3,9 @@
 
 On `--images` photos spread evenly over LFW View 1's sorted file list (their landmarks from
 dlib's HOG detector + 68-point predictor, cached), every baked yaw, defaults (head+background,
-one random shape of ten per view):
+one random shape of ten per view; the views of a mirrored photo mirrored back, facing the photo's
+way — `--set render.mirror_back=false` faces every view the tables' way, as the paper's code
+does; dlib's detector and embedder do not read the two facings alike):
 
 (a) face detection: the share of views in which dlib's HOG detector (upsample 1) finds the
     rendered face (a detection whose box holds the centre of the face's landmarks in the view;
