@@ -141,10 +141,12 @@ class Contour:
 
     Attributes: box: (y0, y1, x0, x1) the pixels it changes and the blur's reach (aligned to
     BLUR_STEP); weight: float32 (y1 - y0, x1 - x0) 1 on background pixels next to the face or
-    head, falling smoothly to 0 at `band` px from them, 0 on face and head pixels."""
+    head, falling smoothly to 0 at `band` px from them, 0 on face and head pixels; sigma: the
+    blur's width in px (the box reaches far enough for it)."""
 
     box: tuple[int, int, int, int]
     weight: np.ndarray
+    sigma: float
 
     @property
     def nbytes(self) -> int:
@@ -176,10 +178,10 @@ def prepare_contour(table: LookupTable, band: float, sigma: float, min_yaw: floa
     box = _blur_box(int(ys.min()), int(ys.max()) + 1, int(xs.min()), int(xs.max()) + 1,
                     int(np.ceil(CONTOUR_SIGMA_PAD * sigma)) + 2 * BLUR_STEP, region.shape)
     y0, y1, x0, x1 = box
-    return Contour(box, np.ascontiguousarray(w[y0:y1, x0:x1]))
+    return Contour(box, np.ascontiguousarray(w[y0:y1, x0:x1]), float(sigma))
 
 
-def contour_blur_inplace(view: np.ndarray, c: Contour, sigma: float) -> np.ndarray:
+def contour_blur_inplace(view: np.ndarray, c: Contour) -> np.ndarray:
     """Fade the background beside the head of a rendered view into the view's blur (`Contour`),
     in place. Returns `view`."""
-    return blend_blurred_inplace(view, c.weight, c.box, sigma)
+    return blend_blurred_inplace(view, c.weight, c.box, c.sigma)

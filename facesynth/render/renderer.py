@@ -274,7 +274,7 @@ class Renderer:
                                   destreak_params=streak if use_sym is None else streak_sym,
                                   occlusion_grow=s.occlusion_grow if s.occlusion_fill else None, landmarks=lm,
                                   photo_yaw=self.view_yaw(cam) if s.occlusion_fill else None,
-                                  contour_sigma=s.destreak_sigma if s.contour_blur is not None else None)
+                                  contour_blur=s.contour_blur is not None)
                 if front is not None:
                     frontalize_inplace(img, cam.center, front, face_only=context == "face", kernel=s.kernel)
                 # the table's landmarks are where this view shows them, whatever the photo
@@ -289,10 +289,10 @@ class Renderer:
             size = s.aligned_size or out_size or self._table_side()
             al, A = align_inplane(src, lm, size, s.aligned_scale, s.interpolation, kernel=s.kernel)
             points = (lm.astype(np.float64) @ A[:, :2].T + A[:, 2]).astype(np.float32)
+            visible = np.isfinite(points).all(1)
             if flipped:  # the layout is symmetric: un-mirror to align the real, unflipped image
-                al = cv2.flip(al, 1)
-                points = ibug.flip_landmarks(points, size)
-            views.append(RenderedView(VIEW_ALIGNED, al, landmarks=points, visible=np.isfinite(points).all(1)))
+                al, points, visible = mirror_view(al, points, visible)
+            views.append(RenderedView(VIEW_ALIGNED, al, landmarks=points, visible=visible))
         if skipped and not views:
             raise ItemError("unseen_face", "every target view needs a part of the face the photo does not show "
                             f"(share of each view's landmarks hidden in the photo: "

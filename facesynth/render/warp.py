@@ -88,7 +88,7 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
                 interpolation: str = "cubic", background=(0, 0, 0), symmetry=None,
                 cam_center: np.ndarray | None = None, destreak_params=None, kernel: str = "auto",
                 occlusion_grow: float | None = None, landmarks: np.ndarray | None = None,
-                photo_yaw: float | None = None, contour_sigma: float | None = None) -> np.ndarray:
+                photo_yaw: float | None = None, contour_blur: bool = False) -> np.ndarray:
     """Render the input to the table's view (paper Eq. 1-2).
 
     Args:
@@ -115,9 +115,9 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
             joins the head's silhouette, and the lower jaw's, moved down, the neck's).
         photo_yaw: the input camera's viewing yaw (degrees, `camera.viewing_yaw`), for the
             occlusion fill (a view turned further round than the photo uncovers nothing).
-        contour_sigma: None, or fade the background beside the face into the view blurred by
-            this many px (`destreak.Contour`; head+background context, needs a prepared
-            `contour`).
+        contour_blur: fade the background beside the head into the blurred view
+            (`destreak.Contour`: band and blur width as prepared; head+background context,
+            needs a prepared `contour`).
     Returns:
         uint8 (H, W, 3) BGR view.
     """
@@ -151,8 +151,8 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
         if context != "head+background":  # the face alone: its own smoothing only
             destreak_params = replace(destreak_params, context=False)
         destreak_inplace(out, cam_center, table.grazing, destreak_params)
-    if contour_sigma is not None and table.contour is not None and context == "head+background":
-        contour_blur_inplace(out, table.contour, contour_sigma)
+    if contour_blur and table.contour is not None and context == "head+background":
+        contour_blur_inplace(out, table.contour)
     if symmetry is not None and table.symmetry is not None:
         soft_symmetry_inplace(out, cam_center, table.symmetry, symmetry, face_only=context == "face", M=cam_P,
                               kernel=kernel)
