@@ -62,6 +62,9 @@ render:
   contour_blur: null       # e.g. 25: views turned >= 39 deg: background pixels within this many px of the head's
                            # outline (the generic head's; just beyond it the photo shows the person's own cheek,
                            # ear or hair) fade into a blurred copy of the view, fully on the nearer half
+  jaw_side: auto           # behind the jaw of views turned >= 35 deg (tables of bake.head_side_texture temple):
+                           # auto: hair where the photo shows hair beside the jaw too (long hair), else the jaw's
+                           # own skin in its shade (short hair: no dark lock behind the jaw); hair; skin
   occlusion_fill: true     # views turned >= 40 deg and less far round than the photo: background pixels whose
                            # photo sample lies behind the head or neck (a second profile line or face) sample
                            # the photo beyond the head's outline instead, mirrored outwards

@@ -16,6 +16,8 @@ import numpy as np
 
 REGION_NONE, REGION_FACE, REGION_HEAD, REGION_BACK_PLANE, REGION_SIDE_PLANE = 0, 1, 2, 3, 4
 REGION_NAMES = {0: "none", 1: "face", 2: "head", 3: "back_plane", 4: "side_plane"}
+# LookupTable.side_role: what a borrowed side pixel is to render's choice of hair or skin behind the jaw
+ROLE_NONE, ROLE_BAND, ROLE_HAIR, ROLE_JAW = 0, 1, 2, 3
 
 
 @dataclass
@@ -39,6 +41,11 @@ class LookupTable:
             (`bake.head_side`: the side of the head behind a turned face, textured for photos
             that do not see it), or None; side_points: float32 (N, 3) their true points (mm),
             for photos turned far enough to see that side themselves.
+        side_role: uint8 (N,) or None: what each borrowed pixel is to render's per-photo choice
+            of hair or skin behind the jaw (`bake.borrow.jaw_skin`: 1 the band beside the jaw, 2
+            the temple rows, 3 the rest of the jaw rows, 0 none); side_skin_points: float32 (N, 3)
+            the jaw rows' skin alternative (mm; NaN: none); side_skin_weight: float32 (N,) its
+            weight (0..1).
     """
 
     U: np.ndarray
@@ -57,6 +64,9 @@ class LookupTable:
     meta: dict = field(default_factory=dict)
     side_index: np.ndarray | None = None
     side_points: np.ndarray | None = None
+    side_role: np.ndarray | None = None
+    side_skin_points: np.ndarray | None = None
+    side_skin_weight: np.ndarray | None = None
 
     def with_true_side(self) -> "LookupTable":
         """This table with its borrowed side pixels back on their true points (itself when none
@@ -65,7 +75,8 @@ class LookupTable:
             return self
         U = self.U.copy()
         U.reshape(-1, 3)[self.side_index] = self.side_points
-        return replace(self, U=U, side_index=None, side_points=None)
+        return replace(self, U=U, side_index=None, side_points=None, side_role=None, side_skin_points=None,
+                       side_skin_weight=None)
 
     @property
     def size(self) -> tuple[int, int]:
@@ -94,6 +105,10 @@ class LookupTable:
         if self.side_index is not None:
             arrays.update(side_index=np.asarray(self.side_index, np.int64),
                           side_points=np.asarray(self.side_points, np.float32).reshape(-1, 3))
+        if self.side_index is not None and self.side_skin_points is not None:
+            arrays.update(side_role=np.asarray(self.side_role, np.uint8),
+                          side_skin_points=np.asarray(self.side_skin_points, np.float32).reshape(-1, 3),
+                          side_skin_weight=np.asarray(self.side_skin_weight, np.float32))
         fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=path.parent)
         try:
             with os.fdopen(fd, "wb") as f:
@@ -118,6 +133,7 @@ class LookupTable:
                 meta=json.loads(str(z["meta"])),
                 side_index=z["side_index"] if "side_index" in z.files else None,
                 side_points=z["side_points"] if "side_points" in z.files else None,
+                **{k: z[k] if k in z.files else None for k in ("side_role", "side_skin_points", "side_skin_weight")},
             )
 
 

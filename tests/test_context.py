@@ -489,3 +489,143 @@ def test_tables_keep_the_true_points_of_the_borrowed_side(tmp_path, borrowed_tab
     assert np.array_equal(back.side_index, mirrored.side_index)
     assert np.array_equal(back.side_points, mirrored.side_points)
     assert LookupTable.load(true_table.save(tmp_path / "t.npz")).side_index is None
+
+
+# ---- hair or skin behind the jaw, chosen per photo (bake/borrow.py jaw_skin, render/jaw_side.py)
+
+def test_jaw_rows_carry_the_jaws_own_skin_as_an_alternative():
+    """`jaw_skin` marks the same pixels `even_head_side` changes: the temple rows as the hair's
+    reference (no alternative), and below them (the ear's height to the chin) the first copy (what
+    the photo shows beside the jaw) and the rest, whose alternative is the frontal face's own
+    skin just inside its edge on the same row, faded in over `JAW_FADE_ROWS` rows below the
+    temple rows; the right side of a face is the mirror image of the left."""
+    from facesynth.bake.borrow import (JAW_FADE_ROWS, JAW_SKIN_BAND, JAW_SKIN_INSET, FrontalView, even_head_side,
+                                       jaw_skin)
+    from facesynth.tables import ROLE_BAND, ROLE_HAIR, ROLE_JAW
+
+    reg_v, U_v, front, face_f, _ = _band_tables()
+    changed, _ = even_head_side(reg_v, U_v, front, 1.0, left=True, texture="temple")
+    ch, role, skin, wt = jaw_skin(reg_v, U_v, front, 1.0, left=True)
+    assert np.array_equal(ch, changed)
+    ys, xs = np.nonzero(ch)
+    temple = ys < 70  # `_band_tables`: the frontal band is wide on rows 20..69
+    assert (role[temple] == ROLE_HAIR).all() and np.isnan(skin[temple]).all() and (wt[temple] == 0).all()
+    jaw = ~temple
+    assert set(np.unique(role[jaw])) == {ROLE_BAND, ROLE_JAW}
+    assert np.median(xs[role == ROLE_BAND]) > np.median(xs[role == ROLE_JAW])  # the band: next to the face
+    assert np.isfinite(skin[jaw]).all()
+    unfaded = jaw & (ys <= 179 - 24)  # rows the fade into the face's last row leaves alone
+    assert np.allclose(skin[unfaded, 1], ys[unfaded], atol=0.01)  # the same row of the frontal view
+    x0 = face_f[0] + 0.5 + JAW_SKIN_INSET
+    assert ((skin[unfaded, 0] >= x0 - 0.01) & (skin[unfaded, 0] <= x0 + JAW_SKIN_BAND + 0.01)).all()  # inside the face
+    assert (wt[ys == 70] < 0.05).all() and (wt[jaw & (ys >= 70 + JAW_FADE_ROWS)] == 1).all()
+    assert np.all(np.diff([wt[ys == y].mean() for y in range(70, 70 + int(JAW_FADE_ROWS) + 1)]) >= 0)
+
+    flipped = FrontalView(front.region[:, ::-1], front.U[:, ::-1], front.K, front.R, front.t)
+    ch_r, role_r, skin_r, wt_r = jaw_skin(reg_v[:, ::-1], U_v[:, ::-1], flipped, 1.0, left=False)
+    assert np.array_equal(ch_r, ch[:, ::-1])
+    order = np.argsort(np.ravel_multi_index((ys, reg_v.shape[1] - 1 - xs), reg_v.shape))
+    assert np.array_equal(role_r, role[order]) and np.allclose(wt_r, wt[order])
+    assert np.allclose(skin_r, skin[order], equal_nan=True, atol=1e-4)
+
+
+@pytest.mark.parametrize("band, hair, skin, background, expected", [
+    ((40, 40, 60), (40, 40, 60), (90, 130, 200), (150, 150, 150), 0.0),  # long hair beside the jaw
+    ((150, 150, 150), (40, 40, 60), (90, 130, 200), (150, 150, 150), 1.0),  # the wall: short hair
+    ((85, 125, 195), (40, 40, 60), (90, 130, 200), (150, 150, 150), 1.0),  # the neck's skin
+    ((40, 40, 60), (40, 40, 60), (90, 130, 200), (40, 40, 60), 0.5),  # dark hair on a dark wall: between
+])
+def test_the_photo_chooses_hair_or_skin_behind_the_jaw(band, hair, skin, background, expected):
+    from facesynth.render.jaw_side import skin_share
+
+    rng = np.random.default_rng(0)
+    noisy = lambda c: np.clip(np.array(c) + rng.normal(0, 2, (50, 3)), 0, 255).astype(np.uint8)
+    share = skin_share(noisy(band), noisy(hair), noisy(skin), noisy(background))
+    assert share == pytest.approx(expected, abs=0.15)
+    assert skin_share(noisy(band), noisy(hair), noisy(skin), np.zeros((0, 3), np.uint8)) <= share + 1e-6
+
+
+@pytest.fixture(scope="module")
+def temple_scene_tables():
+    """The synthetic head baked with the default head side (``temple``) at 0 and 40 degrees."""
+    from synthetic import synthetic_face
+
+    scene = bake.scene_from_shape(synthetic_face(), ears=False, head_side=1.0, head_side_from=35.0,
+                                  head_side_texture="temple")[0]
+    return scene, [bake.bake_view(scene, yaw) for yaw in (0, 40)]
+
+
+SKIN_BGR, HAIR_BGR, WALL_BGR = (70, 110, 210), (35, 30, 45), (170, 160, 120)
+
+
+def _painted_photo(scene, short_hair: bool):
+    """A near-frontal photo of the synthetic scene (5 degrees: not mirrored) painted by what each
+    pixel sees: face skin, head hair (or, `short_hair`, the wall's colour on the head below the
+    eyes: what a photo of a short-haired face shows beside the jaw), the back plane the wall."""
+    photo, landmarks = synthetic_photo(scene, (5, 0, 0))
+    K, R, t = bake.target_camera(5, 0, 0, PHOTO)
+    C, d = pixel_rays(K, R, t, PHOTO.size)
+    front = scene.for_yaw(0.0)
+    tri, _ = bake.first_hits(front, C, d)
+    region = front.tri_region[tri].reshape(250, 250)
+    img = np.empty((250, 250, 3), np.uint8)
+    img[:] = WALL_BGR
+    img[region == REGION_HEAD] = HAIR_BGR
+    img[region == REGION_FACE] = SKIN_BGR
+    if short_hair:
+        below_eyes = np.arange(250)[:, None] > landmarks[36:48, 1].max()
+        img[(region == REGION_HEAD) & below_eyes] = WALL_BGR
+    return img, landmarks
+
+
+def test_a_short_haired_photo_gets_skin_behind_the_jaw_and_a_long_haired_one_keeps_the_hair(temple_scene_tables):
+    """render.jaw_side auto: a photo whose head beside the jaw is hair-coloured (long hair) keeps
+    the bake's hair there, the view unchanged to the byte against ``hair``; one that shows the
+    wall beside the jaw gets the jaw's skin, in its shade, on the jaw rows behind the face, and
+    nothing else changes; ``skin`` lays the skin on either."""
+    scene, tables = temple_scene_tables
+    assert tables[1].side_skin_points is not None
+    views = {}
+    for short in (False, True):
+        photo, landmarks = _painted_photo(scene, short)
+        for mode in ("hair", "auto", "skin"):
+            r = render.Renderer(tables, render.RenderSettings(targets=[40], aligned=False, symmetry=False,
+                                                               jaw_side=mode))
+            out = r.render(photo, landmarks, "synthetic")
+            assert not out.flipped
+            views[short, mode] = out.views[0].image.astype(np.float64)
+    js = r.tables[(40.0, 0.0, 0.0)][tables[1].shape_index].jaw_side
+    assert js is not None and len(js.skin_idx) > 200
+    on = np.zeros(224 * 224, bool)
+    on[js.skin_idx] = True
+    on = on.reshape(224, 224)
+    assert np.array_equal(views[False, "auto"], views[False, "hair"])  # long hair: the hair stays
+    for short in (False, True):
+        assert np.array_equal(views[short, "auto"][~on], views[short, "hair"][~on])
+    full = js.skin_idx[js.skin_weight[:, 0] > 0.99]
+    gain = js.skin_gain[js.skin_weight[:, 0] > 0.99]
+    for key in ((True, "auto"), (True, "skin"), (False, "skin")):
+        got = views[key].reshape(-1, 3)[full]
+        err = np.abs(got - gain * np.array(SKIN_BGR)).max(1)
+        assert len(full) > 100 and np.median(err) < 12, key
+        assert np.median(np.abs(views[key[0], "hair"].reshape(-1, 3)[full] - got).max(1)) > 40  # it changed
+
+
+def test_tables_keep_the_jaws_skin_alternative(tmp_path, temple_scene_tables):
+    """The skin alternative survives a save and load, lines up with the borrowed pixels, and a
+    table put back on its true side has none (nothing borrowed, nothing to choose)."""
+    from facesynth.tables import ROLE_BAND, ROLE_HAIR, ROLE_JAW, LookupTable
+
+    _, tables = temple_scene_tables
+    t = tables[1]
+    back = LookupTable.load(t.save(tmp_path / "t.npz"))
+    for k in ("side_index", "side_role", "side_skin_weight"):
+        assert np.array_equal(getattr(back, k), getattr(t, k)), k
+    assert np.array_equal(back.side_skin_points, t.side_skin_points, equal_nan=True)
+    n = len(back.side_index)
+    assert back.side_role.shape == back.side_skin_weight.shape == (n,) and back.side_skin_points.shape == (n, 3)
+    assert set(np.unique(back.side_role)) == {ROLE_BAND, ROLE_HAIR, ROLE_JAW}
+    assert np.isfinite(back.side_skin_points[back.side_role != ROLE_HAIR]).all()
+    true = back.with_true_side()
+    assert true.side_skin_points is None and true.side_role is None
+    assert LookupTable.load(tables[0].save(tmp_path / "f.npz")).side_skin_points is None  # frontal: no side

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..tables import REGION_FACE, REGION_HEAD
+from ..tables import REGION_FACE, REGION_HEAD, ROLE_BAND, ROLE_HAIR, ROLE_JAW
 from .mesh import smoothstep
 from .views import ViewSpec, pixel_rays, target_camera
 
@@ -120,6 +120,57 @@ def _smoothed_length(length: np.ndarray, rows: np.ndarray, sigma: float) -> np.n
     return np.minimum(length, np.where(den > 1e-6, num / np.maximum(den, 1e-6), length))
 
 
+def _flipped(region: np.ndarray, U: np.ndarray, front: FrontalView) -> tuple:
+    """The view's and the frontal view's arrays mirrored left to right (the right side of the
+    face done as the left)."""
+    return region[:, ::-1], U[:, ::-1], FrontalView(front.region[:, ::-1], front.U[:, ::-1], front.K, front.R, front.t)
+
+
+@dataclass
+class _Bands:
+    """Per row, where the head's outline and the face begin on the left of the view (`a_v`,
+    `f_v`) and of the frontal view (`a_f`, `f_f`; float (H,) columns); `rows`: bool (H,) the
+    rows with both in both views; `changed`: bool (H, W) the view's head pixels between the two
+    (ys, xs: their rows and columns, in `np.nonzero` order); `face_f`: the frontal face."""
+
+    rows: np.ndarray
+    a_v: np.ndarray
+    f_v: np.ndarray
+    a_f: np.ndarray
+    f_f: np.ndarray
+    face_f: np.ndarray
+    changed: np.ndarray
+    ys: np.ndarray
+    xs: np.ndarray
+
+
+def _bands(region: np.ndarray, front_region: np.ndarray) -> _Bands:
+    W = region.shape[1]
+    body_v, face_v = np.isin(region, (REGION_FACE, REGION_HEAD)), region == REGION_FACE
+    body_f, face_f = np.isin(front_region, (REGION_FACE, REGION_HEAD)), front_region == REGION_FACE
+    rows = face_v.any(1) & face_f.any(1) & body_v.any(1) & body_f.any(1)
+    a_v, f_v = body_v.argmax(1).astype(np.float64), face_v.argmax(1).astype(np.float64)
+    a_f, f_f = body_f.argmax(1).astype(np.float64), face_f.argmax(1).astype(np.float64)
+    cols = np.arange(W)[None, :]
+    changed = rows[:, None] & (region == REGION_HEAD) & (cols < f_v[:, None]) & (cols >= a_v[:, None])
+    ys, xs = np.nonzero(changed)
+    return _Bands(rows, a_v, f_v, a_f, f_f, face_f, changed, ys, xs)
+
+
+def _sample_points(front: FrontalView, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """float64 (N, 3) the frontal view's points at float pixels (x, y) (bilinear)."""
+    Uf = np.nan_to_num(front.U.astype(np.float32))
+    return cv2.remap(Uf, x.astype(np.float32).reshape(-1, 1), y.astype(np.float32).reshape(-1, 1),
+                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(-1, 3).astype(np.float64)
+
+
+def _row_fades(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """float (H,) each row's distance (rows) below the first and above the last of `rows`."""
+    H = len(rows)
+    r = np.flatnonzero(rows)
+    return (np.arange(H) - r.min(), r.max() - np.arange(H)) if len(r) else (np.zeros(H), np.zeros(H))
+
+
 def even_head_side(region: np.ndarray, U: np.ndarray, front: FrontalView, weight: float,
                    left: bool = True, texture: str = "mirror") -> tuple[np.ndarray, np.ndarray]:
     """(bool (H, W) changed pixels, float64 (N, 3) their new points): in each row with face in
@@ -135,20 +186,13 @@ def even_head_side(region: np.ndarray, U: np.ndarray, front: FrontalView, weight
     the head)."""
     H, W = region.shape
     if not left:
-        ch, pts = even_head_side(region[:, ::-1], U[:, ::-1], FrontalView(
-            front.region[:, ::-1], front.U[:, ::-1], front.K, front.R, front.t), weight, True, texture)
+        ch, pts = even_head_side(*_flipped(region, U, front), weight, True, texture)
         full = np.zeros((H, W, 3))
         full[ch] = pts
         ch, full = ch[:, ::-1], full[:, ::-1]
         return ch, full[ch]
-    body_v, face_v = np.isin(region, (REGION_FACE, REGION_HEAD)), region == REGION_FACE
-    body_f, face_f = np.isin(front.region, (REGION_FACE, REGION_HEAD)), front.region == REGION_FACE
-    rows = face_v.any(1) & face_f.any(1) & body_v.any(1) & body_f.any(1)
-    a_v, f_v = body_v.argmax(1).astype(np.float64), face_v.argmax(1).astype(np.float64)
-    a_f, f_f = body_f.argmax(1).astype(np.float64), face_f.argmax(1).astype(np.float64)
-    cols = np.arange(W)[None, :]
-    changed = rows[:, None] & (region == REGION_HEAD) & (cols < f_v[:, None]) & (cols >= a_v[:, None])
-    ys, xs = np.nonzero(changed)
+    b = _bands(region, front.region)
+    rows, a_v, f_v, a_f, f_f, ys, xs = b.rows, b.a_v, b.f_v, b.a_f, b.f_f, b.ys, b.xs
     src = ys  # the frontal row each pixel samples
     if texture == "stretch":
         tt = (xs - a_v[ys]) / np.maximum(f_v[ys] - a_v[ys], 1.0)
@@ -158,35 +202,101 @@ def even_head_side(region: np.ndarray, U: np.ndarray, front: FrontalView, weight
         d, length = f_v[ys] - 0.5 - xs, L[ys]
         if texture == "temple":
             own = d < np.maximum(length, MIRROR_MIN_PERIOD)  # the first copy, at the face
-            src = np.where(own, ys, temple_rows(face_f, f_f - a_f, rows)[ys])
+            src = np.where(own, ys, temple_rows(b.face_f, f_f - a_f, rows)[ys])
             length = np.where(own, length, TEMPLE_INNER * L[src])
         xf = f_f[src] - 0.5 - _mirror_band(d, length, np.maximum(length, MIRROR_MIN_PERIOD))
     else:
         raise ValueError(f"head_side texture {texture!r}: expected one of {TEXTURES}")
-    Uf = np.nan_to_num(front.U.astype(np.float32))
-    borrowed = cv2.remap(Uf, xf.astype(np.float32).reshape(-1, 1), src.astype(np.float32).reshape(-1, 1),
-                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(-1, 3).astype(np.float64)
-    r = np.flatnonzero(rows)
-    to_top, to_bottom = (np.arange(H) - r.min(), r.max() - np.arange(H)) if len(r) else (np.zeros(H), np.zeros(H))
+    borrowed = _sample_points(front, xf, src)
+    to_top, to_bottom = _row_fades(rows)
     fade = smoothstep(np.minimum(to_top, to_bottom) / FEATHER_ROWS)[ys]
     # points taken from the temple rows run on to the face's last row: faded into the true
     # points there, their blend would sample the cheek between the two (a skin-coloured slab)
     fade = np.where(src != ys, smoothstep(to_top / FEATHER_ROWS)[ys], fade)
     w = weight * fade[:, None]
-    return changed, (1.0 - w) * U[ys, xs] + w * borrowed
+    return b.changed, (1.0 - w) * U[ys, xs] + w * borrowed
+
+
+JAW_SKIN_INSET = 3.0  # frontal px inside the face's edge where the jaw's skin is taken (its outline's shade left out)
+JAW_SKIN_BAND = 10.0  # frontal px of the jaw's skin repeated outwards, mirrored at each end
+JAW_FADE_ROWS = 12.0  # rows below the temple rows over which the skin fades in (ear height)
+
+
+def jaw_skin(region: np.ndarray, U: np.ndarray, front: FrontalView, weight: float,
+             left: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """For the pixels `even_head_side` changes (same mask, same order): (bool (H, W) the mask,
+    uint8 (N,) role, float64 (N, 3) skin points (NaN: none), float32 (N,) skin weight).
+
+    Below the temple rows (`temple_rows`: the ear's height down to the chin) ``temple`` lays the
+    temple rows' hair behind the jaw: right for long hair, a dark lock behind the jaw of a
+    short-haired face. The alternative, chosen per photo at render time: the skin just inside the
+    face's edge on the same row (`JAW_SKIN_INSET`, `JAW_SKIN_BAND` px of it repeated outwards,
+    mirrored at each end), faded into the true points at the face's last row as the row's own band
+    is, and faded in, in colour, over `JAW_FADE_ROWS` rows below the temple rows (the weight).
+    Roles: `ROLE_BAND` the first copy of a jaw row (what the photo shows beside the jaw: hair,
+    neck or background), `ROLE_HAIR` the temple rows (the photo's hair or skin beside the
+    temples), `ROLE_JAW` the rest of the jaw rows; `ROLE_NONE` elsewhere."""
+    H, W = region.shape
+    if not left:
+        ch, role, skin, wt = jaw_skin(*_flipped(region, U, front), weight, True)
+        full = np.zeros((H, W, 5))
+        full[ch] = np.c_[role, skin, wt]
+        ch, full = ch[:, ::-1], full[:, ::-1]
+        f = full[ch]
+        return ch, f[:, 0].astype(np.uint8), f[:, 1:4], f[:, 4].astype(np.float32)
+    b = _bands(region, front.region)
+    rows, f_v, a_f, f_f, ys, xs = b.rows, b.f_v, b.a_f, b.f_f, b.ys, b.xs
+    n = len(ys)
+    role = np.zeros(n, np.uint8)
+    skin = np.full((n, 3), np.nan)
+    wt = np.zeros(n, np.float32)
+    jaw_rows = rows & (temple_rows(b.face_f, f_f - a_f, rows) != np.arange(H))
+    if not jaw_rows.any() or weight <= 0:
+        return b.changed, role, skin, wt
+    bottom = int(np.flatnonzero(jaw_rows).min()) - 1  # the temple rows' last
+    L = _smoothed_length(np.maximum(f_f - 0.5 - a_f, 1.0), rows, MIRROR_SMOOTH_ROWS)
+    d = f_v[ys] - 0.5 - xs
+    own = d < np.maximum(L[ys], MIRROR_MIN_PERIOD)
+    jaw = jaw_rows[ys]
+    role[~jaw] = ROLE_HAIR
+    role[jaw] = np.where(own[jaw], ROLE_BAND, ROLE_JAW)
+    band = np.full(int(jaw.sum()), JAW_SKIN_BAND)
+    xj = f_f[ys[jaw]] + 0.5 + JAW_SKIN_INSET + _mirror_band(d[jaw], band, band)
+    to_top, to_bottom = _row_fades(rows)
+    w = weight * smoothstep(np.minimum(to_top, to_bottom) / FEATHER_ROWS)[ys[jaw], None]
+    skin[jaw] = (1.0 - w) * U[ys[jaw], xs[jaw]] + w * _sample_points(front, xj, ys[jaw])
+    wt[jaw] = smoothstep((ys[jaw] - bottom) / JAW_FADE_ROWS)
+    return b.changed, role, skin, wt
+
+
+@dataclass
+class BorrowedSide:
+    """What `borrow_from_frontal` changed in one view (the table's ``side_*`` arrays).
+
+    Attributes: index: int64 (N,) flat pixel indices; true_points: float (N, 3) their true points
+    (mm); role, skin_points, skin_weight: `jaw_skin`'s (None unless ``temple``)."""
+
+    index: np.ndarray
+    true_points: np.ndarray
+    role: np.ndarray | None = None
+    skin_points: np.ndarray | None = None
+    skin_weight: np.ndarray | None = None
 
 
 def borrow_from_frontal(scene, yaw: float, pitch: float, roll: float, view: ViewSpec, U: np.ndarray,
-                        region: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+                        region: np.ndarray) -> BorrowedSide | None:
     """Apply the scene's `head_side` to one baked view in place (U: float (H, W, 3); region:
     uint8 (H, W)); only views turned about the vertical axis by at least `head_side_from`
-    degrees, with a head. Returns (int64 (N,) flat indices of the changed pixels, float (N, 3)
-    their true points) or None when nothing changed."""
+    degrees, with a head. Returns what changed (`BorrowedSide`, with the jaw rows' skin
+    alternative for ``temple``) or None when nothing did."""
     if scene.head_side <= 0 or abs(yaw) < max(scene.head_side_from, 1e-6) or pitch != 0 or roll != 0 \
             or scene.background is None:
         return None
-    changed, pts = even_head_side(region, U, frontal_view(scene, view), scene.head_side, left=yaw > 0,
-                                  texture=scene.head_side_texture)
-    true = U[changed].copy()
+    front = frontal_view(scene, view)
+    changed, pts = even_head_side(region, U, front, scene.head_side, left=yaw > 0, texture=scene.head_side_texture)
+    side = BorrowedSide(np.flatnonzero(changed), U[changed].copy())
+    if scene.head_side_texture == "temple":
+        ch, side.role, side.skin_points, side.skin_weight = jaw_skin(region, U, front, scene.head_side, left=yaw > 0)
+        assert np.array_equal(ch, changed)
     U[changed] = pts
-    return np.flatnonzero(changed), true
+    return side

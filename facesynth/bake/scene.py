@@ -238,5 +238,9 @@ def bake_view(scene: Scene, yaw: float, pitch: float = 0.0, roll: float = 0.0,
                        landmarks3d=scene.landmarks3d.astype(np.float32), landmarks_visible=vis,
                        K=K, R=R, t=t, yaw=float(yaw), pitch=float(pitch), roll=float(roll),
                        shape_index=int(scene.shape_index), meta=meta,
-                       side_index=None if side is None else side[0],
-                       side_points=None if side is None else side[1].astype(np.float32))
+                       side_index=None if side is None else side.index,
+                       side_points=None if side is None else side.true_points.astype(np.float32),
+                       side_role=None if side is None else side.role,
+                       side_skin_points=None if side is None or side.skin_points is None
+                       else side.skin_points.astype(np.float32),
+                       side_skin_weight=None if side is None else side.skin_weight)

@@ -10,6 +10,7 @@ import numpy as np
 
 from ..tables import REGION_FACE, REGION_NONE, LookupTable
 from .destreak import Contour, Grazing, prepare_contour, prepare_grazing
+from .jaw_side import JawSide, prepare_jaw_side
 from .occlusion import ContextOcclusion, prepare_context_occlusion
 from .surface import project_points
 from .symmetry import Symmetry, prepare_symmetry
@@ -57,6 +58,7 @@ class PreparedTable:
         grazing: Grazing (for `destreak`) or None (not prepared / nothing but face).
         occlusion: ContextOcclusion (for `occlusion_fill`, head+background) or None.
         contour: Contour (for `contour_blur`, head+background) or None.
+        jaw_side: JawSide (for `jaw_side`, head+background) or None.
     """
 
     name: str
@@ -75,6 +77,7 @@ class PreparedTable:
     grazing: Grazing | None = None
     occlusion: ContextOcclusion | None = None
     contour: Contour | None = None
+    jaw_side: JawSide | None = None
 
     @property
     def nbytes(self) -> int:
@@ -90,6 +93,8 @@ class PreparedTable:
             n += self.occlusion.nbytes
         if self.contour is not None:
             n += self.contour.nbytes
+        if self.jaw_side is not None:
+            n += self.jaw_side.nbytes
         return n
 
 
@@ -110,7 +115,8 @@ def _warp(U: np.ndarray, mask: np.ndarray) -> Warp | None:
 
 def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
                   eye_feather: float = 3.0, mirror_tol: float = 6.0, grazing: bool = False,
-                  occlusion: bool = False, contour: tuple[float, float] | None = None) -> PreparedTable:
+                  occlusion: bool = False, contour: tuple[float, float] | None = None,
+                  jaw_side: bool = False) -> PreparedTable:
     """Precompute what rendering with `table` needs and does not depend on the input.
 
     Args:
@@ -125,6 +131,7 @@ def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
             (`ContextOcclusion`).
         contour: (band px, blur sigma px), or None: also prepare the contour blur of the
             head+background context (`Contour`).
+        jaw_side: also prepare the per-photo hair or skin behind the jaw (`JawSide`).
     """
     U = np.asarray(table.U, np.float32)
     finite = np.isfinite(U).all(2)
@@ -149,5 +156,6 @@ def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
         occlusion=prepare_context_occlusion(U, region, warps["head+background"].box, warps["head+background"].U,
                                             table.K, table.R, table.t, table.yaw)
         if occlusion and "head+background" in warps else None,
-        contour=prepare_contour(table, *contour) if contour is not None and "head+background" in warps else None)
+        contour=prepare_contour(table, *contour) if contour is not None and "head+background" in warps else None,
+        jaw_side=prepare_jaw_side(table) if jaw_side and "head+background" in warps else None)
 

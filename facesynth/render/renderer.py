@@ -120,7 +120,8 @@ class Renderer:
                                   occlusion=settings.occlusion_fill and settings.context == "head+background",
                                   contour=(settings.contour_blur, settings.destreak_sigma)
                                   if settings.contour_blur is not None and settings.context == "head+background"
-                                  else None)
+                                  else None,
+                                  jaw_side=settings.jaw_side != "hair" and settings.context == "head+background")
                 local = _side_in_warp(t, *side)
                 if local is not None:
                     self._side_points[(pose_key(t.yaw, t.pitch, t.roll), int(t.shape_index))] = local
@@ -274,7 +275,8 @@ class Renderer:
                                   destreak_params=streak if use_sym is None else streak_sym,
                                   occlusion_grow=s.occlusion_grow if s.occlusion_fill else None, landmarks=lm,
                                   photo_yaw=self.view_yaw(cam) if s.occlusion_fill else None,
-                                  contour_blur=s.contour_blur is not None)
+                                  contour_blur=s.contour_blur is not None,
+                                  jaw_side=None if s.jaw_side == "hair" else s.jaw_side)
                 if front is not None:
                     frontalize_inplace(img, cam.center, front, face_only=context == "face", kernel=s.kernel)
                 # the table's landmarks are where this view shows them, whatever the photo
@@ -317,7 +319,8 @@ class Renderer:
             w = table.warps["head+background"]
             U = w.U.copy()
             U.reshape(-1, 3)[index] = points
-            self._true_side[key] = replace(table, warps={**table.warps, "head+background": Warp(w.box, U, w.hole)})
+            self._true_side[key] = replace(table, warps={**table.warps, "head+background": Warp(w.box, U, w.hole)},
+                                           jaw_side=None)  # no borrowed side: nothing to choose
         return self._true_side[key]
 
     def view_yaw(self, cam: Camera) -> float:

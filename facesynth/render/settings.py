@@ -8,6 +8,7 @@ from ..config import Field, settings_class, within
 from ..imageio import IMAGE_SCHEMA
 from ..manifest import MANIFEST_FIELDS
 from .camera import DEFAULT_FOCAL, DEFAULT_MAX_ERROR
+from .jaw_side import MODES as JAW_MODES
 from .native import KERNELS
 from .prepared import CONTEXTS
 from .source import FILLS
@@ -144,6 +145,11 @@ SCHEMA = {
                               "beyond it the photo shows the person's own far cheek, ear or hair: a second ear "
                               "or head edge) fade into a blurred copy of the view (destreak_sigma), fully on the "
                               "nearer half; null: off", nullable=True, check=_pos),
+        "jaw_side": Field("auto", str, "the side of the head behind the jaw of a turned view (tables baked with "
+                          "bake.head_side_texture temple): auto: the hair beside the temples where the photo shows "
+                          "hair beside the jaw too (long hair), else the jaw's own skin (short hair: no dark lock "
+                          "behind the jaw); hair: the bake's hair always; skin: the skin always",
+                          choices=JAW_MODES),
         "occlusion_fill": Field(True, bool, "head+background views turned 40 degrees or more and less far round than "
                                 "the photo (a 75-degree view of a profile the camera sees from 82): background "
                                 "pixels whose photo sample lies behind the head or neck (the person's nose, lips, "

@@ -15,6 +15,7 @@ import numpy as np
 
 from . import native
 from .destreak import contour_blur_inplace, destreak_inplace
+from .jaw_side import jaw_side_inplace
 from .occlusion import occlusion_fill_inplace
 from .prepared import PreparedTable, Warp
 from .source import Source
@@ -88,7 +89,8 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
                 interpolation: str = "cubic", background=(0, 0, 0), symmetry=None,
                 cam_center: np.ndarray | None = None, destreak_params=None, kernel: str = "auto",
                 occlusion_grow: float | None = None, landmarks: np.ndarray | None = None,
-                photo_yaw: float | None = None, contour_blur: bool = False) -> np.ndarray:
+                photo_yaw: float | None = None, contour_blur: bool = False,
+                jaw_side: str | None = None) -> np.ndarray:
     """Render the input to the table's view (paper Eq. 1-2).
 
     Args:
@@ -118,6 +120,9 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
         contour_blur: fade the background beside the head into the blurred view
             (`destreak.Contour`: band and blur width as prepared; head+background context,
             needs a prepared `contour`).
+        jaw_side: None, ``auto`` or ``skin``: hair or skin behind the jaw of a turned view, chosen
+            by the photo (`jaw_side.jaw_side_inplace`; head+background context, needs a prepared
+            `jaw_side`).
     Returns:
         uint8 (H, W, 3) BGR view.
     """
@@ -146,6 +151,8 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
         out = np.empty((H, W, 3), np.uint8)
         out[:] = background
         out[y0:y1, x0:x1] = res
+    if jaw_side is not None and table.jaw_side is not None and context == "head+background":
+        jaw_side_inplace(out, source, table.jaw_side, cam_P, jaw_side, interpolation, kernel)
     if destreak_params is not None and table.grazing is not None and (
             context == "head+background" or destreak_params.face_stretch is not None):
         if context != "head+background":  # the face alone: its own smoothing only

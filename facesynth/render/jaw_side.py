@@ -1,0 +1,138 @@
+"""Hair or skin behind the jaw of a turned view, chosen per photo (``render.jaw_side``).
+
+The bake lays the photo's hair from beside the temples over the side of the head behind a
+turned face (``bake.head_side_texture: temple``), down to the chin's row. For long hair that is
+what a turned head shows there; for short hair it is a dark lock behind the jaw ending in a hard
+line at the chin. The tables also carry, for the rows below the temples, the skin just inside
+the face's edge repeated outwards (`bake.borrow.jaw_skin`). Per view, the photo decides: what it
+shows beside the jaw (the first copy of those rows, `ROLE_BAND`) is compared with the hair beside
+the temples, the jaw's skin and the background beyond the head's outline (median colours in
+CIELAB). Beside the jaw like the hair: the hair stays; like skin or background (a short-haired
+face: neck, collar or wall there): the skin, faded in over the ear's height. All photo samples
+but the skin are pixels the view has already sampled.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..tables import REGION_BACK_PLANE, REGION_FACE, REGION_SIDE_PLANE, ROLE_BAND, ROLE_HAIR, ROLE_JAW, LookupTable
+from .occlusion import sample_photo
+
+MODES = ("auto", "hair", "skin")  # render.jaw_side
+SOFTNESS = 8.0  # CIELAB units (OpenCV's 8-bit scale) over which the choice passes from hair to skin
+REF_SAMPLES = 200  # pixels at most whose median colour stands for each reference (evenly spread)
+BG_REACH = 16  # view px beyond the head's outline, on the jaw's rows, whose background is the reference
+# the neck behind the jaw lies in the jaw's shade: the skin is darkened by SHADE_EDGE at the face's
+# edge, falling to SHADE_FAR over SHADE_PX view px (without it the jaw merges into the neck: a
+# wider jaw, and fewer faces found)
+SHADE_EDGE, SHADE_FAR, SHADE_PX = 0.3, 0.1, 10.0
+
+
+@dataclass
+class JawSide:
+    """Per-table data of the choice (flat pixel indices into the (H, W) view).
+
+    Attributes: skin_idx: int64 (N,) the pixels with a skin alternative; skin_points: float32
+    (N, 3) their points (mm); skin_weight: float32 (N, 1) its full weight (0..1); skin_gain:
+    float32 (N, 1) the jaw's shade on it (`SHADE_EDGE`: colour x 0.7 at the face); band_idx,
+    hair_idx, bg_idx: int64 the pixels showing what the photo has beside the jaw, the hair beside
+    the temples, and the background beyond the head's outline on the jaw's rows."""
+
+    skin_idx: np.ndarray
+    skin_points: np.ndarray
+    skin_weight: np.ndarray
+    skin_gain: np.ndarray
+    band_idx: np.ndarray
+    hair_idx: np.ndarray
+    bg_idx: np.ndarray
+
+    @property
+    def nbytes(self) -> int:
+        return sum(v.nbytes for v in vars(self).values())
+
+
+def prepare_jaw_side(table: LookupTable) -> JawSide | None:
+    """The table's `JawSide`, or None when its bake left no skin alternative (other textures,
+    tables baked before it, views without a borrowed side)."""
+    if table.side_index is None or table.side_skin_points is None or table.side_role is None:
+        return None
+    idx = np.asarray(table.side_index, np.int64)
+    role = np.asarray(table.side_role)
+    pts = np.asarray(table.side_skin_points, np.float32).reshape(-1, 3)
+    wt = np.asarray(table.side_skin_weight, np.float32)
+    has = np.isfinite(pts).all(1) & (wt > 0)
+    band, hair = idx[role == ROLE_BAND], idx[role == ROLE_HAIR]
+    if not has.any() or not len(band) or not len(hair):
+        return None
+    H, W = table.size
+    ys, xs = np.divmod(idx[np.isin(role, (ROLE_BAND, ROLE_JAW))], W)
+    left = float(table.yaw) > 0  # the side borrowed: left of the face for views turned to the image's right
+    rows = np.unique(ys)
+    outer = np.array([xs[ys == r].min() if left else xs[ys == r].max() for r in rows])
+    step = np.arange(1, BG_REACH + 1)
+    cx = (outer[:, None] - step) if left else (outer[:, None] + step)
+    cy = np.broadcast_to(rows[:, None], cx.shape)
+    ok = (cx >= 0) & (cx < W)
+    cx, cy = cx[ok], cy[ok]
+    region = np.asarray(table.region)
+    back = np.isin(region[cy, cx], (REGION_BACK_PLANE, REGION_SIDE_PLANE)) & \
+        np.isfinite(np.asarray(table.U)[cy, cx]).all(1)
+    dist = cv2.distanceTransform((region != REGION_FACE).astype(np.uint8), cv2.DIST_L2, 3).reshape(-1)[idx[has]]
+    gain = (1.0 - SHADE_FAR - (SHADE_EDGE - SHADE_FAR) * np.exp(-dist / SHADE_PX)).astype(np.float32)
+    return JawSide(idx[has], np.ascontiguousarray(pts[has]), wt[has].reshape(-1, 1), gain.reshape(-1, 1),
+                   _spread(band), _spread(hair), _spread((cy[back] * W + cx[back]).astype(np.int64)))
+
+
+def _spread(idx: np.ndarray, k: int = REF_SAMPLES) -> np.ndarray:
+    """At most `k` of `idx`, evenly spread."""
+    return idx if len(idx) <= k else idx[np.linspace(0, len(idx) - 1, k).astype(np.int64)]
+
+
+def _median_labs(*parts: np.ndarray) -> list[np.ndarray | None]:
+    """Per uint8 (k, 3) BGR array, its median colour in CIELAB (float32 (3,); None when empty)."""
+    lab = cv2.cvtColor(np.ascontiguousarray(np.concatenate(parts), np.uint8).reshape(-1, 1, 3), cv2.COLOR_BGR2LAB)
+    lab = lab.reshape(-1, 3).astype(np.float32)
+    out, i = [], 0
+    for p in parts:
+        k = len(p)
+        out.append(np.sort(lab[i:i + k], 0)[k // 2] if k else None)
+        i += k
+    return out
+
+
+def skin_share(band: np.ndarray, hair: np.ndarray, skin: np.ndarray, background: np.ndarray) -> float:
+    """0 (hair) .. 1 (skin) behind the jaw, from uint8 (k, 3) BGR samples of what the photo shows
+    beside the jaw, of its hair beside the temples, of the jaw's skin and of the background
+    (may be empty): skin unless the band beside the jaw looks more like the hair than like the
+    skin or the background, smoothly over `SOFTNESS`."""
+    b, h, s, g = _median_labs(band, hair, skin, background)
+    to_hair = float(np.linalg.norm(b - h))
+    to_other = float(np.linalg.norm(b - s))
+    if g is not None:
+        to_other = min(to_other, float(np.linalg.norm(b - g)))
+    return float(np.clip(0.5 + (to_hair - to_other) / (2.0 * SOFTNESS), 0.0, 1.0))
+
+
+def jaw_side_inplace(view: np.ndarray, source, js: JawSide, M: np.ndarray, mode: str = "auto",
+                     interpolation: str = "cubic", kernel: str = "auto") -> float:
+    """Blend the skin alternative into a view just sampled (uint8 (H, W, 3), in place) by the
+    photo's choice (`skin_share`; ``skin``: always) with the input camera M (3, 4). Returns the
+    share of skin applied (0: the view is unchanged)."""
+    if mode not in ("auto", "skin"):
+        raise ValueError(f"jaw_side mode {mode!r}: expected 'auto' or 'skin'")
+    q = cv2.transform(js.skin_points.reshape(-1, 1, 3), np.asarray(M, np.float64)).reshape(-1, 3)
+    xy = q[:, :2] / np.maximum(q[:, 2:3], np.float32(1e-6))
+    skin = sample_photo(source, xy, interpolation, kernel)
+    flat = view.reshape(-1, 3)
+    share = 1.0 if mode == "skin" else skin_share(flat[js.band_idx], flat[js.hair_idx],
+                                                  skin[::max(1, len(skin) // REF_SAMPLES)], flat[js.bg_idx])
+    if share > 0:
+        w = np.float32(share) * js.skin_weight
+        mixed = flat[js.skin_idx] * (np.float32(1.0) - w) + skin * (w * js.skin_gain)
+        mixed += np.float32(0.5)
+        flat[js.skin_idx] = np.clip(mixed, 0, 255).astype(np.uint8)
+    return share
