@@ -629,3 +629,21 @@ def test_tables_keep_the_jaws_skin_alternative(tmp_path, temple_scene_tables):
     true = back.with_true_side()
     assert true.side_skin_points is None and true.side_role is None
     assert LookupTable.load(tables[0].save(tmp_path / "f.npz")).side_skin_points is None  # frontal: no side
+
+
+def test_jaw_side_skin_is_refused_for_tables_without_the_alternative(tmp_path, borrowed_tables, temple_scene_tables):
+    """render.jaw_side skin cannot be honoured by tables baked without the alternative (another
+    head_side_texture, or older tables): refused before any work, naming the folder; auto renders
+    them as they are."""
+    from facesynth.errors import ConfigError
+    from facesynth.render.renderer import check_tables
+
+    _, tables = borrowed_tables
+    old = tmp_path / "old"
+    tables[55][2].save(old / "t55.npz")  # bake.head_side_texture mirror: no skin alternative
+    with pytest.raises(ConfigError, match="jaw_side skin.*old"):
+        check_tables(old, render.RenderSettings(targets=[55], jaw_side="skin"))
+    check_tables(old, render.RenderSettings(targets=[55], jaw_side="auto"))
+    new = tmp_path / "new"
+    temple_scene_tables[1][1].save(new / "t40.npz")
+    check_tables(new, render.RenderSettings(targets=[40], jaw_side="skin"))

@@ -411,8 +411,27 @@ def check_tables(folder: str | os.PathLike, settings: RenderSettings) -> None:
         if not poses:
             raise ConfigError(f"io.tables {p}: index.json lists no tables")
         parse_targets(settings.targets, poses)
+        if settings.jaw_side == "skin":
+            _check_jaw_skin(p, [p / e["file"] for e in entries])
     else:
-        Renderer(load_tables(p), settings)
+        tables = load_tables(p)
+        Renderer(tables, settings)
+        if settings.jaw_side == "skin" and not any(t.side_skin_points is not None for t in tables):
+            _check_jaw_skin(p, [])
+
+
+def _check_jaw_skin(folder: Path, files: list[Path]) -> None:
+    """Raise ConfigError unless one of `files` carries the jaw's skin alternative (render.jaw_side skin)."""
+    for f in files:
+        try:
+            with np.load(f, allow_pickle=False) as z:
+                if "side_skin_points" in z.files:
+                    return
+        except (OSError, ValueError):
+            continue
+    raise ConfigError(f"render.jaw_side skin: the tables in {folder} carry no skin alternative behind the jaw "
+                      "(baked with bake.head_side_texture other than temple, or by a facesynth before it): "
+                      "bake them again, or use jaw_side auto or hair")
 
 
 def load_tables(folder: str | os.PathLike) -> list[LookupTable]:
