@@ -217,8 +217,8 @@ def even_head_side(region: np.ndarray, U: np.ndarray, front: FrontalView, weight
     return b.changed, (1.0 - w) * U[ys, xs] + w * borrowed
 
 
-JAW_SKIN_INSET = 3.0  # frontal px inside the face's edge where the jaw's skin is taken (its outline's shade left out)
-JAW_SKIN_BAND = 10.0  # frontal px of the jaw's skin repeated outwards, mirrored at each end
+JAW_SKIN_INSET = 6.0  # frontal px inside the face's edge where the jaw's skin is taken (its outline's shade left out)
+JAW_SKIN_BAND = 8.0  # frontal px of the jaw's skin repeated outwards, mirrored at each end
 JAW_FADE_ROWS = 12.0  # rows below the temple rows over which the skin fades in (ear height)
 
 
