@@ -24,7 +24,7 @@ from .occlusion import sample_photo
 
 MODES = ("auto", "hair", "skin")  # render.jaw_side
 SOFTNESS = 8.0  # CIELAB units (OpenCV's 8-bit scale) over which the choice passes from hair to skin
-REF_SAMPLES = 200  # pixels at most whose median colour stands for each reference (evenly spread)
+REF_SAMPLES = 64  # pixels at most whose median colour stands for each reference (evenly spread)
 BG_REACH = 16  # view px beyond the head's outline, on the jaw's rows, whose background is the reference
 # the neck behind the jaw lies in the jaw's shade: the skin is darkened by SHADE_EDGE at the face's
 # edge, falling to SHADE_FAR over SHADE_PX view px (without it the jaw merges into the neck: a
@@ -49,6 +49,11 @@ class JawSide:
     band_idx: np.ndarray
     hair_idx: np.ndarray
     bg_idx: np.ndarray
+    planar: np.ndarray = None  # float32 (3, 1, N) the skin points as the fused sampler reads them
+
+    def __post_init__(self):
+        if self.planar is None:
+            self.planar = np.ascontiguousarray(self.skin_points.T.reshape(3, 1, -1))
 
     @property
     def nbytes(self) -> int:
@@ -124,15 +129,28 @@ def jaw_side_inplace(view: np.ndarray, source, js: JawSide, M: np.ndarray, mode:
     share of skin applied (0: the view is unchanged)."""
     if mode not in ("auto", "skin"):
         raise ValueError(f"jaw_side mode {mode!r}: expected 'auto' or 'skin'")
-    q = cv2.transform(js.skin_points.reshape(-1, 1, 3), np.asarray(M, np.float64)).reshape(-1, 3)
-    xy = q[:, :2] / np.maximum(q[:, 2:3], np.float32(1e-6))
-    skin = sample_photo(source, xy, interpolation, kernel)
+    skin = _sample(source, js, M, interpolation, kernel)
     flat = view.reshape(-1, 3)
     share = 1.0 if mode == "skin" else skin_share(flat[js.band_idx], flat[js.hair_idx],
                                                   skin[::max(1, len(skin) // REF_SAMPLES)], flat[js.bg_idx])
-    if share > 0:
-        w = np.float32(share) * js.skin_weight
-        mixed = flat[js.skin_idx] * (np.float32(1.0) - w) + skin * (w * js.skin_gain)
-        mixed += np.float32(0.5)
-        flat[js.skin_idx] = np.clip(mixed, 0, 255).astype(np.uint8)
+    if share > 0:  # v + share * w * (gain * skin - v): between the two, so within 0..255
+        v = flat[js.skin_idx].astype(np.float32)
+        t = skin.astype(np.float32)
+        t *= js.skin_gain
+        t -= v
+        t *= js.skin_weight
+        t *= np.float32(share)
+        v += t
+        v += np.float32(0.5)
+        flat[js.skin_idx] = v.astype(np.uint8)
     return share
+
+
+def _sample(source, js: JawSide, M: np.ndarray, interpolation: str, kernel: str) -> np.ndarray:
+    """uint8 (N, 3) the photo at the skin points seen by M (3, 4), by the views' own sampler."""
+    from .warp import sample_cubic, uses_fused_sampler
+
+    if uses_fused_sampler(kernel, interpolation, source):  # projection and sampling in one pass
+        return sample_cubic(source, js.planar, M).reshape(-1, 3)
+    q = cv2.transform(js.skin_points.reshape(-1, 1, 3), np.asarray(M, np.float64)).reshape(-1, 3)
+    return sample_photo(source, q[:, :2] / np.maximum(q[:, 2:3], np.float32(1e-6)), interpolation, kernel)
