@@ -609,6 +609,11 @@ def test_a_short_haired_photo_gets_skin_behind_the_jaw_and_a_long_haired_one_kee
         err = np.abs(got - gain * np.array(SKIN_BGR)).max(1)
         assert len(full) > 100 and np.median(err) < 12, key
         assert np.median(np.abs(views[key[0], "hair"].reshape(-1, 3)[full] - got).max(1)) > 40  # it changed
+    # OpenCV's sampler (render.kernel opencv) makes the same choice and the same skin
+    photo, landmarks = _painted_photo(scene, True)
+    r = render.Renderer(tables, render.RenderSettings(targets=[40], aligned=False, symmetry=False, kernel="opencv"))
+    cv_view = r.render(photo, landmarks, "synthetic").views[0].image.astype(np.float64)
+    assert np.median(np.abs(cv_view.reshape(-1, 3)[full] - views[True, "auto"].reshape(-1, 3)[full]).max(1)) <= 2
 
 
 def test_tables_keep_the_jaws_skin_alternative(tmp_path, temple_scene_tables):
