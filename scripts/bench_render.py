@@ -151,7 +151,7 @@ def render_only(tables_dir: Path, data, repeats: int = 1) -> None:
         w0 = time.perf_counter()
         ds = destreak.DestreakParams(sigma=s.destreak_sigma) if s.destreak else None
         grow = s.occlusion_grow if s.occlusion_fill else None  # as the renderer does (render.occlusion_fill)
-        jaw = None if s.jaw_side == "hair" else s.jaw_side  # ... and render.jaw_side
+        jaw = None if s.jaw_side == "hair" else s.jaw_side  # ... and render.jaw_side (chosen anew each view: its cost at most)
         for _ in range(repeats):
             for src, P, C, t, lm, photo_yaw in jobs:
                 a, b = time.perf_counter(), time.thread_time()

@@ -652,3 +652,31 @@ def test_jaw_side_skin_is_refused_for_tables_without_the_alternative(tmp_path, b
     new = tmp_path / "new"
     temple_scene_tables[1][1].save(new / "t40.npz")
     check_tables(new, render.RenderSettings(targets=[40], jaw_side="skin"))
+
+
+def test_a_photo_makes_one_choice_for_all_its_views(temple_scene_tables):
+    """The first view a `JawChoice` meets makes the choice and the others reuse it (one person,
+    one hair style in every view of a photo): the long-haired photo's choice (hair), applied to the
+    short-haired photo's view, leaves it as the hair; its own fresh choice gives the skin."""
+    from facesynth.render.jaw_side import JawChoice, jaw_side_inplace
+    from facesynth.render.warp import render_view
+
+    scene, tables = temple_scene_tables
+    r = render.Renderer(tables, render.RenderSettings(targets=[40], aligned=False, symmetry=False))
+    table = r.tables[(40.0, 0.0, 0.0)][tables[1].shape_index]
+    views = {}
+    for short in (False, True):
+        photo, landmarks = _painted_photo(scene, short)
+        cam = r.render(photo, landmarks, "synthetic").views[0].camera
+        src = r.source(photo)
+        views[short] = (render_view(src, cam.P, table, symmetry=None, occlusion_grow=None), src, cam.P)
+    choice = JawChoice("auto")
+    long_view, src, P = views[False]
+    assert jaw_side_inplace(long_view.copy(), src, table.jaw_side, P, choice) == 0.0 and choice.share == 0.0
+    short_view, src, P = views[True]
+    reused = short_view.copy()
+    assert jaw_side_inplace(reused, src, table.jaw_side, P, choice) == 0.0
+    assert np.array_equal(reused, short_view)
+    assert jaw_side_inplace(short_view.copy(), src, table.jaw_side, P, JawChoice("auto")) == 1.0
+    with pytest.raises(ValueError, match="jaw_side mode"):
+        JawChoice("hair")

@@ -9,7 +9,8 @@ shows beside the jaw (the first copy of those rows, `ROLE_BAND`) is compared wit
 the temples, the jaw's skin and the background beyond the head's outline (median colours in
 CIELAB). Beside the jaw like the hair: the hair stays; like skin or background (a short-haired
 face: neck, collar or wall there): the skin, faded in over the ear's height. All photo samples
-but the skin are pixels the view has already sampled.
+but the skin are pixels the view has already sampled. A photo's first turned view decides and
+its other views take the same choice (`JawChoice`): one person, one hair style in every view.
 """
 
 from __future__ import annotations
@@ -30,6 +31,19 @@ BG_REACH = 16  # view px beyond the head's outline, on the jaw's rows, whose bac
 # edge, falling to SHADE_FAR over SHADE_PX view px (without it the jaw merges into the neck: a
 # wider jaw, and fewer faces found)
 SHADE_EDGE, SHADE_FAR, SHADE_PX = 0.3, 0.1, 10.0
+
+
+@dataclass
+class JawChoice:
+    """One photo's choice: `mode` (``auto`` or ``skin``) and, once its first view has made it,
+    `share` (0 hair .. 1 skin), which its other views reuse."""
+
+    mode: str = "auto"
+    share: float | None = None
+
+    def __post_init__(self):
+        if self.mode not in ("auto", "skin"):
+            raise ValueError(f"jaw_side mode {self.mode!r}: expected 'auto' or 'skin'")
 
 
 @dataclass
@@ -122,17 +136,22 @@ def skin_share(band: np.ndarray, hair: np.ndarray, skin: np.ndarray, background:
     return float(np.clip(0.5 + (to_hair - to_other) / (2.0 * SOFTNESS), 0.0, 1.0))
 
 
-def jaw_side_inplace(view: np.ndarray, source, js: JawSide, M: np.ndarray, mode: str = "auto",
+def jaw_side_inplace(view: np.ndarray, source, js: JawSide, M: np.ndarray, choice: JawChoice | str = "auto",
                      interpolation: str = "cubic", kernel: str = "auto") -> float:
-    """Blend the skin alternative into a view just sampled (uint8 (H, W, 3), in place) by the
-    photo's choice (`skin_share`; ``skin``: always) with the input camera M (3, 4). Returns the
-    share of skin applied (0: the view is unchanged)."""
-    if mode not in ("auto", "skin"):
-        raise ValueError(f"jaw_side mode {mode!r}: expected 'auto' or 'skin'")
+    """Blend the skin alternative into a view just sampled (uint8 (H, W, 3), in place) with the
+    input camera M (3, 4), by the photo's `choice` (made here by `skin_share` if it has not been
+    yet; ``skin``: always; a mode string: a choice for this view alone). Returns the share of skin
+    applied (0: the view is unchanged)."""
+    if isinstance(choice, str):
+        choice = JawChoice(choice)
     skin = _sample(source, js, M, interpolation, kernel)
     flat = view.reshape(-1, 3)
-    share = 1.0 if mode == "skin" else skin_share(flat[js.band_idx], flat[js.hair_idx],
-                                                  skin[::max(1, len(skin) // REF_SAMPLES)], flat[js.bg_idx])
+    if choice.mode == "skin":
+        choice.share = 1.0
+    elif choice.share is None:
+        choice.share = skin_share(flat[js.band_idx], flat[js.hair_idx], skin[::max(1, len(skin) // REF_SAMPLES)],
+                                  flat[js.bg_idx])
+    share = choice.share
     if share > 0:  # v + share * w * (gain * skin - v): between the two, so within 0..255
         v = flat[js.skin_idx].astype(np.float32)
         t = skin.astype(np.float32)

@@ -24,6 +24,7 @@ from .aligned import align_inplane
 from .camera import Camera
 from .destreak import DestreakParams
 from .frontalize import frontalize_inplace, prepare_frontalizer
+from .jaw_side import JawChoice
 from .outputs import VIEW_ALIGNED
 from .prepared import PreparedTable, Warp, prepare_table
 from .settings import RenderSettings
@@ -242,6 +243,7 @@ class Renderer:
         seen_yaw = abs(self.view_yaw(guess))
         turned = s.frontalize and s.frontalize_min_yaw <= seen_yaw < s.frontalize_max_yaw
         back = flipped and s.mirror_back  # a mirrored photo's views are mirrored back: the person as they are
+        jaw = None if s.jaw_side == "hair" else JawChoice(s.jaw_side)  # one choice for all the photo's views
         for pose in self.targets(seen_yaw):
             pname = pose_name(*pose)  # the table's: the shapes drawn per view do not depend on the mirroring
             shown_pose = mirrored_pose(pose) if back else pose
@@ -276,7 +278,7 @@ class Renderer:
                                   occlusion_grow=s.occlusion_grow if s.occlusion_fill else None, landmarks=lm,
                                   photo_yaw=self.view_yaw(cam) if s.occlusion_fill else None,
                                   contour_blur=s.contour_blur is not None,
-                                  jaw_side=None if s.jaw_side == "hair" else s.jaw_side)
+                                  jaw_side=jaw)
                 if front is not None:
                     frontalize_inplace(img, cam.center, front, face_only=context == "face", kernel=s.kernel)
                 # the table's landmarks are where this view shows them, whatever the photo

@@ -15,7 +15,7 @@ import numpy as np
 
 from . import native
 from .destreak import contour_blur_inplace, destreak_inplace
-from .jaw_side import jaw_side_inplace
+from .jaw_side import JawChoice, jaw_side_inplace
 from .occlusion import occlusion_fill_inplace
 from .prepared import PreparedTable, Warp
 from .source import Source
@@ -90,7 +90,7 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
                 cam_center: np.ndarray | None = None, destreak_params=None, kernel: str = "auto",
                 occlusion_grow: float | None = None, landmarks: np.ndarray | None = None,
                 photo_yaw: float | None = None, contour_blur: bool = False,
-                jaw_side: str | None = None) -> np.ndarray:
+                jaw_side: JawChoice | str | None = None) -> np.ndarray:
     """Render the input to the table's view (paper Eq. 1-2).
 
     Args:
@@ -120,9 +120,9 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
         contour_blur: fade the background beside the head into the blurred view
             (`destreak.Contour`: band and blur width as prepared; head+background context,
             needs a prepared `contour`).
-        jaw_side: None, ``auto`` or ``skin``: hair or skin behind the jaw of a turned view, chosen
-            by the photo (`jaw_side.jaw_side_inplace`; head+background context, needs a prepared
-            `jaw_side`).
+        jaw_side: None, or the photo's `JawChoice` (a mode, ``auto`` or ``skin``: this view's own):
+            hair or skin behind the jaw of a turned view, chosen by the photo
+            (`jaw_side.jaw_side_inplace`; head+background context, needs a prepared `jaw_side`).
     Returns:
         uint8 (H, W, 3) BGR view.
     """
