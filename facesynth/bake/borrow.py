@@ -164,6 +164,15 @@ def _sample_points(front: FrontalView, x: np.ndarray, y: np.ndarray) -> np.ndarr
                      cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(-1, 3).astype(np.float64)
 
 
+def _first_copy(b: _Bands) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(float (H,) each row's frontal band length, smoothed over rows; float (N,) each changed
+    pixel's distance from the view's face edge; bool (N,) the pixels of a row's first copy, at the
+    face) as ``mirror`` and ``temple`` lay the band."""
+    L = _smoothed_length(np.maximum(b.f_f - 0.5 - b.a_f, 1.0), b.rows, MIRROR_SMOOTH_ROWS)
+    d = b.f_v[b.ys] - 0.5 - b.xs
+    return L, d, d < np.maximum(L[b.ys], MIRROR_MIN_PERIOD)
+
+
 def _row_fades(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """float (H,) each row's distance (rows) below the first and above the last of `rows`."""
     H = len(rows)
@@ -198,10 +207,9 @@ def even_head_side(region: np.ndarray, U: np.ndarray, front: FrontalView, weight
         tt = (xs - a_v[ys]) / np.maximum(f_v[ys] - a_v[ys], 1.0)
         xf = a_f[ys] + tt * (f_f[ys] - a_f[ys])
     elif texture in ("mirror", "temple"):
-        L = _smoothed_length(np.maximum(f_f - 0.5 - a_f, 1.0), rows, MIRROR_SMOOTH_ROWS)
-        d, length = f_v[ys] - 0.5 - xs, L[ys]
+        L, d, own = _first_copy(b)
+        length = L[ys]
         if texture == "temple":
-            own = d < np.maximum(length, MIRROR_MIN_PERIOD)  # the first copy, at the face
             src = np.where(own, ys, temple_rows(b.face_f, f_f - a_f, rows)[ys])
             length = np.where(own, length, TEMPLE_INNER * L[src])
         xf = f_f[src] - 0.5 - _mirror_band(d, length, np.maximum(length, MIRROR_MIN_PERIOD))
@@ -245,7 +253,7 @@ def jaw_skin(region: np.ndarray, U: np.ndarray, front: FrontalView, weight: floa
         f = full[ch]
         return ch, f[:, 0].astype(np.uint8), f[:, 1:4], f[:, 4].astype(np.float32)
     b = _bands(region, front.region)
-    rows, f_v, a_f, f_f, ys, xs = b.rows, b.f_v, b.a_f, b.f_f, b.ys, b.xs
+    rows, a_f, f_f, ys, xs = b.rows, b.a_f, b.f_f, b.ys, b.xs
     n = len(ys)
     role = np.zeros(n, np.uint8)
     skin = np.full((n, 3), np.nan)
@@ -254,9 +262,7 @@ def jaw_skin(region: np.ndarray, U: np.ndarray, front: FrontalView, weight: floa
     if not jaw_rows.any() or weight <= 0:
         return b.changed, role, skin, wt
     bottom = int(np.flatnonzero(jaw_rows).min()) - 1  # the temple rows' last
-    L = _smoothed_length(np.maximum(f_f - 0.5 - a_f, 1.0), rows, MIRROR_SMOOTH_ROWS)
-    d = f_v[ys] - 0.5 - xs
-    own = d < np.maximum(L[ys], MIRROR_MIN_PERIOD)
+    _, d, own = _first_copy(b)
     jaw = jaw_rows[ys]
     role[~jaw] = ROLE_HAIR
     role[jaw] = np.where(own[jaw], ROLE_BAND, ROLE_JAW)
