@@ -65,6 +65,9 @@ render:
   jaw_side: auto           # behind the jaw of views turned >= 35 deg (tables of bake.head_side_texture temple):
                            # auto: hair where the photo shows hair beside the jaw too (long hair), else the jaw's
                            # own skin in its shade (short hair: no dark lock behind the jaw); hair; skin
+  hair_reach: auto         # the side of the head of views turned >= 35 deg (tables of head_side_texture temple):
+                           # auto: sampled only as far out as the photo's hair beside the temples reaches (short
+                           # or flat hair: no wall repeated between the locks); full: to the generic outline
   occlusion_fill: true     # views turned >= 40 deg and less far round than the photo: background pixels whose
                            # photo sample lies behind the head or neck (a second profile line or face) sample
                            # the photo beyond the head's outline instead, mirrored outwards

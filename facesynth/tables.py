@@ -18,6 +18,8 @@ REGION_NONE, REGION_FACE, REGION_HEAD, REGION_BACK_PLANE, REGION_SIDE_PLANE = 0,
 REGION_NAMES = {0: "none", 1: "face", 2: "head", 3: "back_plane", 4: "side_plane"}
 # LookupTable.side_role: what a borrowed side pixel is to render's choice of hair or skin behind the jaw
 ROLE_NONE, ROLE_BAND, ROLE_HAIR, ROLE_JAW = 0, 1, 2, 3
+# LookupTable.side_reach_points: each point drawn in to this fraction of its distance from the face's edge
+REACH_MIN = 0.3
 
 
 @dataclass
@@ -46,6 +48,12 @@ class LookupTable:
             the temple rows, 3 the rest of the jaw rows, 0 none); side_skin_points: float32 (N, 3)
             the jaw rows' skin alternative (mm; NaN: none); side_skin_weight: float32 (N,) its
             weight (0..1).
+        side_reach_extent: float32 (N,) or None: the fraction of the band beside the temples
+            each borrowed pixel's copy spans (`bake.borrow.temple_reach`; 0: not the temples');
+            side_reach_points: float32 (N, 3) its point drawn in towards the face's edge (mm; NaN:
+            none); side_reach_row: float32 (N,) where its temple row lies among the probe's rows;
+            side_probe: float32 (R, S, 3) points across R temple rows' bands at
+            side_probe_fractions: float32 (S,) (0 the face's edge, 1 the head's outline; NaN: none).
     """
 
     U: np.ndarray
@@ -67,6 +75,11 @@ class LookupTable:
     side_role: np.ndarray | None = None
     side_skin_points: np.ndarray | None = None
     side_skin_weight: np.ndarray | None = None
+    side_reach_extent: np.ndarray | None = None
+    side_reach_points: np.ndarray | None = None
+    side_reach_row: np.ndarray | None = None
+    side_probe: np.ndarray | None = None
+    side_probe_fractions: np.ndarray | None = None
 
     def with_true_side(self) -> "LookupTable":
         """This table with its borrowed side pixels back on their true points (itself when none
@@ -75,8 +88,8 @@ class LookupTable:
             return self
         U = self.U.copy()
         U.reshape(-1, 3)[self.side_index] = self.side_points
-        return replace(self, U=U, side_index=None, side_points=None, side_role=None, side_skin_points=None,
-                       side_skin_weight=None)
+        return replace(self, U=U, side_index=None, side_points=None,
+                       **{k: None for k in _SIDE_EXTRAS})
 
     @property
     def size(self) -> tuple[int, int]:
@@ -109,6 +122,12 @@ class LookupTable:
             arrays.update(side_role=np.asarray(self.side_role, np.uint8),
                           side_skin_points=np.asarray(self.side_skin_points, np.float32).reshape(-1, 3),
                           side_skin_weight=np.asarray(self.side_skin_weight, np.float32))
+        if self.side_index is not None and self.side_reach_points is not None:
+            arrays.update(side_reach_extent=np.asarray(self.side_reach_extent, np.float32),
+                          side_reach_points=np.asarray(self.side_reach_points, np.float32).reshape(-1, 3),
+                          side_reach_row=np.asarray(self.side_reach_row, np.float32),
+                          side_probe=np.asarray(self.side_probe, np.float32),
+                          side_probe_fractions=np.asarray(self.side_probe_fractions, np.float32))
         fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=path.parent)
         try:
             with os.fdopen(fd, "wb") as f:
@@ -133,8 +152,13 @@ class LookupTable:
                 meta=json.loads(str(z["meta"])),
                 side_index=z["side_index"] if "side_index" in z.files else None,
                 side_points=z["side_points"] if "side_points" in z.files else None,
-                **{k: z[k] if k in z.files else None for k in ("side_role", "side_skin_points", "side_skin_weight")},
+                **{k: z[k] if k in z.files else None for k in _SIDE_EXTRAS},
             )
+
+
+# the borrowed side's per-photo alternatives (`LookupTable`), each stored only with side_index
+_SIDE_EXTRAS = ("side_role", "side_skin_points", "side_skin_weight", "side_reach_extent", "side_reach_points",
+                "side_reach_row", "side_probe", "side_probe_fractions")
 
 
 def table_name(shape_index: int, yaw: float, pitch: float, roll: float = 0.0) -> str:

@@ -152,12 +152,13 @@ def render_only(tables_dir: Path, data, repeats: int = 1) -> None:
         ds = destreak.DestreakParams(sigma=s.destreak_sigma) if s.destreak else None
         grow = s.occlusion_grow if s.occlusion_fill else None  # as the renderer does (render.occlusion_fill)
         jaw = None if s.jaw_side == "hair" else s.jaw_side  # ... and render.jaw_side (chosen anew each view: its cost at most)
+        reach = None if s.hair_reach == "full" else s.hair_reach  # ... and render.hair_reach (read anew each view too)
         for _ in range(repeats):
             for src, P, C, t, lm, photo_yaw in jobs:
                 a, b = time.perf_counter(), time.thread_time()
                 warp.render_view(src, P, t, s.context, s.interpolation, s.background, symmetry=sp, cam_center=C,
                                  destreak_params=ds, kernel=s.kernel, occlusion_grow=grow, landmarks=lm,
-                                 photo_yaw=photo_yaw, jaw_side=jaw)
+                                 photo_yaw=photo_yaw, jaw_side=jaw, hair_reach=reach)
                 cpus.append((time.thread_time() - b) * 1e3)
                 times.append((time.perf_counter() - a) * 1e3)
         wall = time.perf_counter() - w0

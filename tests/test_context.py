@@ -680,3 +680,129 @@ def test_a_photo_makes_one_choice_for_all_its_views(temple_scene_tables):
     assert jaw_side_inplace(short_view.copy(), src, table.jaw_side, P, JawChoice("auto")) == 1.0
     with pytest.raises(ValueError, match="jaw_side mode"):
         JawChoice("hair")
+
+
+# ---- how far out the hair beside the temples reaches, read per photo (bake/borrow.py temple_reach,
+# render/hair_reach.py)
+
+def test_temple_pixels_carry_their_points_drawn_in_towards_the_face():
+    """`temple_reach` marks the same pixels `even_head_side` changes: those from the temple rows'
+    band (the temple rows, and the jaw rows past their own first copy) carry the fraction of the
+    band their copy spans and their point drawn in to `REACH_MIN` of its distance from the face's
+    edge, on the same frontal row; the jaw rows' own band carries none. The probe crosses the
+    temple rows' bands from the face's edge to beyond the outline; the right side of a face is the
+    mirror image of the left."""
+    from facesynth.bake.borrow import PROBE_FRACTIONS, TEMPLE_INNER, FrontalView, even_head_side, temple_reach
+    from facesynth.tables import REACH_MIN
+
+    reg_v, U_v, front, face_f, band_f = _band_tables()
+    changed, pts = even_head_side(reg_v, U_v, front, 1.0, left=True, texture="temple")
+    ch, ext, short, prow, probe = temple_reach(reg_v, U_v, front, 1.0, left=True)
+    assert np.array_equal(ch, changed)
+    ys, xs = np.nonzero(ch)
+    temple = ys < 70
+    assert set(np.unique(ext[temple]).round(3)) == {1.0, TEMPLE_INNER}
+    jaw_own = ~temple & (ext == 0)
+    assert jaw_own.any() and np.isnan(short[jaw_own]).all()
+    assert np.median(xs[jaw_own]) > np.median(xs[~temple & (ext > 0)])  # the own band: next to the face
+    unfaded = (ext > 0) & (ys >= 20 + 24) & (ys <= 179 - 24)
+    edge = face_f[0] - 0.5
+    assert np.allclose(short[unfaded, 1], pts[unfaded, 1], atol=0.01)  # the same frontal row
+    assert np.allclose(edge - short[unfaded, 0], REACH_MIN * (edge - pts[unfaded, 0]), atol=0.05)
+    assert probe.shape[1:] == (len(PROBE_FRACTIONS), 3) and 2 <= probe.shape[0] <= 12
+    assert (probe[..., 1] < 70).all() and (probe[..., 1] >= 20).all()  # the temple rows
+    assert np.allclose(edge - probe[0, :, 0], PROBE_FRACTIONS * (band_f[20] - 0.5), atol=0.01)  # L: outline to edge
+    assert prow.min() >= 0 and prow.max() <= probe.shape[0] - 1
+
+    flipped = FrontalView(front.region[:, ::-1], front.U[:, ::-1], front.K, front.R, front.t)
+    ch_r, ext_r, short_r, prow_r, probe_r = temple_reach(reg_v[:, ::-1], U_v[:, ::-1], flipped, 1.0, left=False)
+    assert np.array_equal(ch_r, ch[:, ::-1])
+    order = np.argsort(np.ravel_multi_index((ys, reg_v.shape[1] - 1 - xs), reg_v.shape))
+    assert np.allclose(ext_r, ext[order]) and np.allclose(prow_r, prow[order])
+    assert np.allclose(short_r, short[order], equal_nan=True, atol=1e-4)
+    assert np.allclose(probe_r, probe, equal_nan=True)  # the same frontal points (the arrays, not the 3D, mirrored)
+
+
+@pytest.mark.parametrize("hair_to, background, expected", [
+    (0.5, (200, 128, 128), 0.5),   # flat hair: half the band, then the wall
+    (1.5, (200, 128, 128), 1.0),   # a full head of hair, past the outline: as baked
+    (0.2, (200, 128, 128), 0.3),   # the wall just beside the face: drawn in as far as it goes
+    (0.5, (42, 130, 126), 1.0),    # hair and wall alike: cannot tell, as baked
+])
+def test_the_photo_reads_how_far_out_its_hair_reaches(hair_to, background, expected):
+    from facesynth.bake.borrow import PROBE_FRACTIONS
+    from facesynth.render.hair_reach import read_reach
+
+    rng = np.random.default_rng(1)
+    hair = np.array([40.0, 130, 125])
+    row = np.where((PROBE_FRACTIONS <= hair_to + 1e-6)[:, None], hair, np.array(background, np.float64))
+    lab = row[None] + rng.normal(0, 2, (8, len(PROBE_FRACTIONS), 3))
+    lab[2, 5:9] = np.nan  # nothing there
+    reach = read_reach(lab.astype(np.float32), PROBE_FRACTIONS.astype(np.float32))
+    assert reach.shape == (8,)
+    assert np.allclose(reach, expected, atol=0.08), reach
+
+
+def test_a_flat_haired_photo_has_no_wall_repeated_over_the_side_of_the_head(temple_scene_tables):
+    """render.hair_reach auto: a photo whose hair beside the temples stops halfway to the generic
+    head's outline (the wall beyond) gets a side of the head sampled only that far out: hair,
+    where ``full`` repeats the wall between the copies; the rest of the view is unchanged, and a
+    photo with hair out to the outline is left as baked."""
+    from facesynth.render.hair_reach import HairReach
+
+    scene, tables = temple_scene_tables
+    assert tables[1].side_probe is not None
+    photo, landmarks = _painted_photo(scene, False)
+    wall = (photo == WALL_BGR).all(2)
+    hair = (photo == HAIR_BGR).all(2)
+    # flat hair: the hair's outer half beside the temples (above the eyes) painted as the wall
+    dist = cv2.distanceTransform((~wall).astype(np.uint8), cv2.DIST_L2, 3)
+    above = np.arange(250)[:, None] < landmarks[36:48, 1].min()
+    flat = photo.copy()
+    flat[hair & above & (dist <= 10)] = WALL_BGR
+    views, reach = {}, {}
+    for name, img in (("full hair", photo), ("flat hair", flat)):
+        for mode in ("full", "auto"):
+            r = render.Renderer(tables, render.RenderSettings(targets=[40], aligned=False, symmetry=False,
+                                                               hair_reach=mode, jaw_side="hair"))
+            views[name, mode] = r.render(img, landmarks, "synthetic").views[0].image.astype(np.float64)
+    rs = r.tables[(40.0, 0.0, 0.0)][tables[1].shape_index].hair_reach
+    assert rs is not None and len(rs.idx) > 200
+    on = np.zeros(224 * 224, bool)
+    on[rs.idx] = True
+    on = on.reshape(224, 224)
+    for name in ("full hair", "flat hair"):
+        assert np.array_equal(views[name, "auto"][~on], views[name, "full"][~on])
+    is_wall = lambda v: (np.abs(v.reshape(-1, 3)[rs.idx] - WALL_BGR).max(1) < 30).mean()
+    assert is_wall(views["flat hair", "full"]) > 0.1
+    assert is_wall(views["flat hair", "auto"]) < 0.5 * is_wall(views["flat hair", "full"])
+    assert is_wall(views["full hair", "auto"]) <= is_wall(views["full hair", "full"]) + 0.01
+    src = r.source(flat)
+    choice = HairReach()
+    from facesynth.render.hair_reach import hair_reach_inplace
+    from facesynth.render.warp import render_view
+    cam = r.render(flat, landmarks, "synthetic").views[0].camera
+    table = r.tables[(40.0, 0.0, 0.0)][tables[1].shape_index]
+    v = render_view(src, cam.P, table, symmetry=None, occlusion_grow=None)
+    got = hair_reach_inplace(v, src, rs, cam.P, choice)
+    assert got is choice.reach and 0.3 <= choice.reach.mean() < 0.9  # read once, kept for the photo's other views
+    with pytest.raises(ValueError, match="hair_reach mode"):
+        HairReach("full")
+
+
+def test_tables_keep_the_temples_reach(tmp_path, temple_scene_tables):
+    """The reach's arrays survive a save and load and line up with the borrowed pixels; a table put
+    back on its true side has none."""
+    from facesynth.tables import LookupTable
+
+    _, tables = temple_scene_tables
+    t = tables[1]
+    back = LookupTable.load(t.save(tmp_path / "t.npz"))
+    for k in ("side_reach_extent", "side_reach_row", "side_probe_fractions"):
+        assert np.array_equal(getattr(back, k), getattr(t, k)), k
+    for k in ("side_reach_points", "side_probe"):
+        assert np.array_equal(getattr(back, k), getattr(t, k), equal_nan=True), k
+    n = len(back.side_index)
+    assert back.side_reach_extent.shape == back.side_reach_row.shape == (n,) and back.side_reach_points.shape == (n, 3)
+    assert (back.side_reach_extent > 0).mean() > 0.5
+    assert back.with_true_side().side_probe is None

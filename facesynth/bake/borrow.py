@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..tables import REGION_FACE, REGION_HEAD, ROLE_BAND, ROLE_HAIR, ROLE_JAW
+from ..tables import REACH_MIN, REGION_FACE, REGION_HEAD, ROLE_BAND, ROLE_HAIR, ROLE_JAW
 from .mesh import smoothstep
 from .views import ViewSpec, pixel_rays, target_camera
 
@@ -207,22 +207,85 @@ def even_head_side(region: np.ndarray, U: np.ndarray, front: FrontalView, weight
         tt = (xs - a_v[ys]) / np.maximum(f_v[ys] - a_v[ys], 1.0)
         xf = a_f[ys] + tt * (f_f[ys] - a_f[ys])
     elif texture in ("mirror", "temple"):
-        L, d, own = _first_copy(b)
-        length = L[ys]
-        if texture == "temple":
-            src = np.where(own, ys, temple_rows(b.face_f, f_f - a_f, rows)[ys])
-            length = np.where(own, length, TEMPLE_INNER * L[src])
-        xf = f_f[src] - 0.5 - _mirror_band(d, length, np.maximum(length, MIRROR_MIN_PERIOD))
+        src, pos, _ = _band_positions(b, texture)
+        xf = f_f[src] - 0.5 - pos
     else:
         raise ValueError(f"head_side texture {texture!r}: expected one of {TEXTURES}")
-    borrowed = _sample_points(front, xf, src)
-    to_top, to_bottom = _row_fades(rows)
-    fade = smoothstep(np.minimum(to_top, to_bottom) / FEATHER_ROWS)[ys]
+    w = _blend_weight(b, src, weight)
+    return b.changed, (1.0 - w) * U[ys, xs] + w * _sample_points(front, xf, src)
+
+
+def _band_positions(b: _Bands, texture: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``mirror`` and ``temple``'s layout of the changed pixels: (int (N,) the frontal row each
+    samples, float (N,) its distance (frontal px) from that row's face edge, float (N,) the
+    fraction of that row's band its copy spans: 1, or `TEMPLE_INNER` for ``temple``'s copies of
+    the temple rows after their first)."""
+    L, d, own = _first_copy(b)
+    src, length = b.ys, L[b.ys]
+    if texture == "temple":
+        src = np.where(own, b.ys, temple_rows(b.face_f, b.f_f - b.a_f, b.rows)[b.ys])
+        length = np.where(own, length, TEMPLE_INNER * L[src])
+    return src, _mirror_band(d, length, np.maximum(length, MIRROR_MIN_PERIOD)), np.where(own, 1.0, length / L[src])
+
+
+def _blend_weight(b: _Bands, src: np.ndarray, weight: float) -> np.ndarray:
+    """float (N, 1) each changed pixel's weight of its borrowed point against its true one:
+    `weight`, faded in from the rows where the face begins and ends."""
+    to_top, to_bottom = _row_fades(b.rows)
+    fade = smoothstep(np.minimum(to_top, to_bottom) / FEATHER_ROWS)[b.ys]
     # points taken from the temple rows run on to the face's last row: faded into the true
     # points there, their blend would sample the cheek between the two (a skin-coloured slab)
-    fade = np.where(src != ys, smoothstep(to_top / FEATHER_ROWS)[ys], fade)
-    w = weight * fade[:, None]
-    return b.changed, (1.0 - w) * U[ys, xs] + w * borrowed
+    fade = np.where(src != b.ys, smoothstep(to_top / FEATHER_ROWS)[b.ys], fade)
+    return weight * fade[:, None]
+
+
+PROBE_ROWS = 12  # temple rows on which `temple_reach`'s probe crosses the frontal band
+PROBE_FRACTIONS = np.linspace(0.0, 1.5, 31)  # where along the band (0 the face's edge, 1 the head's outline)
+
+
+def temple_reach(region: np.ndarray, U: np.ndarray, front: FrontalView, weight: float,
+                 left: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """For ``temple``'s changed pixels (same mask, same order as `even_head_side`): (bool (H, W)
+    the mask, float32 (N,) the fraction of the band each one's copy spans (0: the jaw rows' own
+    band, not the temple rows'), float64 (N, 3) its point drawn in to `REACH_MIN` of its distance
+    from the face's edge (mm, blended as its point is; NaN where the fraction is 0), float32 (N,)
+    where its temple row lies among the probe's rows (0 .. R - 1), float32 (R, S, 3) the probe:
+    frontal points across R temple rows' bands at `PROBE_FRACTIONS` (NaN: nothing there)).
+
+    The generic head's outline holds the volume of a full head of hair. Beside the temples of a
+    photo with short or flat hair, or of a narrower head, the band's outer part is the
+    background, and ``temple`` repeats it over the side of the head (light ribs between dark
+    locks). Render reads per photo and probe row, from the probe, how far out the hair reaches,
+    and draws the points in that far (linearly between the two points stored)."""
+    H, W = region.shape
+    if not left:
+        ch, ext, short, prow, probe = temple_reach(*_flipped(region, U, front), weight, True)
+        full = np.zeros((H, W, 5))
+        full[ch] = np.c_[ext, short, prow]
+        ch, full = ch[:, ::-1], full[:, ::-1]
+        f = full[ch]
+        return ch, f[:, 0].astype(np.float32), f[:, 1:4], f[:, 4].astype(np.float32), probe
+    b = _bands(region, front.region)
+    src, pos, ext = _band_positions(b, "temple")
+    temple = temple_rows(b.face_f, b.f_f - b.a_f, b.rows)
+    ext = np.where((temple[b.ys] == b.ys) | (src != b.ys), ext, 0.0)  # the jaw rows' own band: not the temples'
+    w = _blend_weight(b, src, weight)
+    short = (1.0 - w) * U[b.ys, b.xs] + w * _sample_points(front, b.f_f[src] - 0.5 - REACH_MIN * pos, src)
+    short[ext <= 0] = np.nan
+    L, _, _ = _first_copy(b)
+    rows = np.flatnonzero(b.rows & (temple == np.arange(H)))
+    if not len(rows):
+        return b.changed, np.zeros(len(src), np.float32), short, np.zeros(len(src), np.float32), \
+            np.full((0, len(PROBE_FRACTIONS), 3), np.nan, np.float32)
+    rows = rows[np.unique(np.linspace(0, len(rows) - 1, PROBE_ROWS).round().astype(int))]
+    x = b.f_f[rows, None] - 0.5 - PROBE_FRACTIONS[None, :] * L[rows, None]
+    y = np.broadcast_to(rows[:, None], x.shape).astype(np.float64)
+    probe = _sample_points(front, x.ravel(), y.ravel()).reshape(x.shape + (3,))
+    seen = cv2.remap(np.isfinite(front.U).all(2).astype(np.float32), x.astype(np.float32),
+                     y.astype(np.float32), cv2.INTER_NEAREST, borderValue=0.0) > 0
+    probe[~seen] = np.nan
+    prow = np.interp(src, rows, np.arange(len(rows))).astype(np.float32)
+    return b.changed, ext.astype(np.float32), short, prow, probe.astype(np.float32)
 
 
 JAW_SKIN_INSET = 6.0  # frontal px inside the face's edge where the jaw's skin is taken (its outline's shade left out)
@@ -280,13 +343,18 @@ class BorrowedSide:
     """What `borrow_from_frontal` changed in one view (the table's ``side_*`` arrays).
 
     Attributes: index: int64 (N,) flat pixel indices; true_points: float (N, 3) their true points
-    (mm); role, skin_points, skin_weight: `jaw_skin`'s (None unless ``temple``)."""
+    (mm); role, skin_points, skin_weight: `jaw_skin`'s, reach_extent, reach_points, reach_row,
+    probe: `temple_reach`'s (None unless ``temple``)."""
 
     index: np.ndarray
     true_points: np.ndarray
     role: np.ndarray | None = None
     skin_points: np.ndarray | None = None
     skin_weight: np.ndarray | None = None
+    reach_extent: np.ndarray | None = None
+    reach_points: np.ndarray | None = None
+    reach_row: np.ndarray | None = None
+    probe: np.ndarray | None = None
 
 
 def borrow_from_frontal(scene, yaw: float, pitch: float, roll: float, view: ViewSpec, U: np.ndarray,
@@ -294,7 +362,7 @@ def borrow_from_frontal(scene, yaw: float, pitch: float, roll: float, view: View
     """Apply the scene's `head_side` to one baked view in place (U: float (H, W, 3); region:
     uint8 (H, W)); only views turned about the vertical axis by at least `head_side_from`
     degrees, with a head. Returns what changed (`BorrowedSide`, with the jaw rows' skin
-    alternative for ``temple``) or None when nothing did."""
+    alternative and the temples' reach for ``temple``) or None when nothing did."""
     if scene.head_side <= 0 or abs(yaw) < max(scene.head_side_from, 1e-6) or pitch != 0 or roll != 0 \
             or scene.background is None:
         return None
@@ -303,6 +371,9 @@ def borrow_from_frontal(scene, yaw: float, pitch: float, roll: float, view: View
     side = BorrowedSide(np.flatnonzero(changed), U[changed].copy())
     if scene.head_side_texture == "temple":
         ch, side.role, side.skin_points, side.skin_weight = jaw_skin(region, U, front, scene.head_side, left=yaw > 0)
+        assert np.array_equal(ch, changed)
+        ch, side.reach_extent, side.reach_points, side.reach_row, side.probe = temple_reach(
+            region, U, front, scene.head_side, left=yaw > 0)
         assert np.array_equal(ch, changed)
     U[changed] = pts
     return side

@@ -13,7 +13,7 @@ import trimesh
 
 from .. import __version__
 from ..tables import REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_SIDE_PLANE, LookupTable
-from .borrow import borrow_from_frontal
+from .borrow import PROBE_FRACTIONS, borrow_from_frontal
 from .head import HAIR, Assembly, assemble
 from .views import ViewSpec, pixel_rays, target_camera
 
@@ -243,4 +243,11 @@ def bake_view(scene: Scene, yaw: float, pitch: float = 0.0, roll: float = 0.0,
                        side_role=None if side is None else side.role,
                        side_skin_points=None if side is None or side.skin_points is None
                        else side.skin_points.astype(np.float32),
-                       side_skin_weight=None if side is None else side.skin_weight)
+                       side_skin_weight=None if side is None else side.skin_weight,
+                       side_reach_extent=None if side is None else side.reach_extent,
+                       side_reach_points=None if side is None or side.reach_points is None
+                       else side.reach_points.astype(np.float32),
+                       side_reach_row=None if side is None else side.reach_row,
+                       side_probe=None if side is None else side.probe,
+                       side_probe_fractions=None if side is None or side.probe is None
+                       else PROBE_FRACTIONS.astype(np.float32))

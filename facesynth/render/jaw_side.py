@@ -21,7 +21,6 @@ import cv2
 import numpy as np
 
 from ..tables import REGION_BACK_PLANE, REGION_FACE, REGION_SIDE_PLANE, ROLE_BAND, ROLE_HAIR, ROLE_JAW, LookupTable
-from .occlusion import sample_photo
 
 MODES = ("auto", "hair", "skin")  # render.jaw_side
 SOFTNESS = 8.0  # CIELAB units (OpenCV's 8-bit scale) over which the choice passes from hair to skin
@@ -144,7 +143,9 @@ def jaw_side_inplace(view: np.ndarray, source, js: JawSide, M: np.ndarray, choic
     applied (0: the view is unchanged)."""
     if isinstance(choice, str):
         choice = JawChoice(choice)
-    skin = _sample(source, js, M, interpolation, kernel)
+    from .warp import sample_points
+
+    skin = sample_points(source, js.skin_points, js.planar, M, interpolation, kernel)
     flat = view.reshape(-1, 3)
     if choice.mode == "skin":
         choice.share = 1.0
@@ -163,13 +164,3 @@ def jaw_side_inplace(view: np.ndarray, source, js: JawSide, M: np.ndarray, choic
         v += np.float32(0.5)
         flat[js.skin_idx] = v.astype(np.uint8)
     return share
-
-
-def _sample(source, js: JawSide, M: np.ndarray, interpolation: str, kernel: str) -> np.ndarray:
-    """uint8 (N, 3) the photo at the skin points seen by M (3, 4), by the views' own sampler."""
-    from .warp import sample_cubic, uses_fused_sampler
-
-    if uses_fused_sampler(kernel, interpolation, source):  # projection and sampling in one pass
-        return sample_cubic(source, js.planar, M).reshape(-1, 3)
-    q = cv2.transform(js.skin_points.reshape(-1, 1, 3), np.asarray(M, np.float64)).reshape(-1, 3)
-    return sample_photo(source, q[:, :2] / np.maximum(q[:, 2:3], np.float32(1e-6)), interpolation, kernel)

@@ -10,6 +10,7 @@ import numpy as np
 
 from ..tables import REGION_FACE, REGION_NONE, LookupTable
 from .destreak import Contour, Grazing, prepare_contour, prepare_grazing
+from .hair_reach import ReachSide, prepare_hair_reach
 from .jaw_side import JawSide, prepare_jaw_side
 from .occlusion import ContextOcclusion, prepare_context_occlusion
 from .surface import project_points
@@ -59,6 +60,7 @@ class PreparedTable:
         occlusion: ContextOcclusion (for `occlusion_fill`, head+background) or None.
         contour: Contour (for `contour_blur`, head+background) or None.
         jaw_side: JawSide (for `jaw_side`, head+background) or None.
+        hair_reach: ReachSide (for `hair_reach`, head+background) or None.
     """
 
     name: str
@@ -78,6 +80,7 @@ class PreparedTable:
     occlusion: ContextOcclusion | None = None
     contour: Contour | None = None
     jaw_side: JawSide | None = None
+    hair_reach: ReachSide | None = None
 
     @property
     def nbytes(self) -> int:
@@ -85,16 +88,8 @@ class PreparedTable:
         for w in self.warps.values():
             n += w.U.nbytes + (w.hole.nbytes if w.hole is not None else 0)
             n += w._planar.nbytes if w._planar is not None else 0
-        if self.symmetry is not None:
-            n += self.symmetry.nbytes
-        if self.grazing is not None:
-            n += self.grazing.nbytes
-        if self.occlusion is not None:
-            n += self.occlusion.nbytes
-        if self.contour is not None:
-            n += self.contour.nbytes
-        if self.jaw_side is not None:
-            n += self.jaw_side.nbytes
+        for part in (self.symmetry, self.grazing, self.occlusion, self.contour, self.jaw_side, self.hair_reach):
+            n += part.nbytes if part is not None else 0
         return n
 
 
@@ -116,7 +111,7 @@ def _warp(U: np.ndarray, mask: np.ndarray) -> Warp | None:
 def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
                   eye_feather: float = 3.0, mirror_tol: float = 6.0, grazing: bool = False,
                   occlusion: bool = False, contour: tuple[float, float] | None = None,
-                  jaw_side: bool = False) -> PreparedTable:
+                  jaw_side: bool = False, hair_reach: bool = False) -> PreparedTable:
     """Precompute what rendering with `table` needs and does not depend on the input.
 
     Args:
@@ -132,6 +127,7 @@ def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
         contour: (band px, blur sigma px), or None: also prepare the contour blur of the
             head+background context (`Contour`).
         jaw_side: also prepare the per-photo hair or skin behind the jaw (`JawSide`).
+        hair_reach: also prepare the per-photo reach of the hair beside the temples (`ReachSide`).
     """
     U = np.asarray(table.U, np.float32)
     finite = np.isfinite(U).all(2)
@@ -157,5 +153,6 @@ def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
                                             table.K, table.R, table.t, table.yaw)
         if occlusion and "head+background" in warps else None,
         contour=prepare_contour(table, *contour) if contour is not None and "head+background" in warps else None,
-        jaw_side=prepare_jaw_side(table) if jaw_side and "head+background" in warps else None)
+        jaw_side=prepare_jaw_side(table) if jaw_side and "head+background" in warps else None,
+        hair_reach=prepare_hair_reach(table) if hair_reach and "head+background" in warps else None)
 

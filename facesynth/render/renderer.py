@@ -24,6 +24,7 @@ from .aligned import align_inplane
 from .camera import Camera
 from .destreak import DestreakParams
 from .frontalize import frontalize_inplace, prepare_frontalizer
+from .hair_reach import HairReach
 from .jaw_side import JawChoice
 from .outputs import VIEW_ALIGNED
 from .prepared import PreparedTable, Warp, prepare_table
@@ -122,7 +123,8 @@ class Renderer:
                                   contour=(settings.contour_blur, settings.destreak_sigma)
                                   if settings.contour_blur is not None and settings.context == "head+background"
                                   else None,
-                                  jaw_side=settings.jaw_side != "hair" and settings.context == "head+background")
+                                  jaw_side=settings.jaw_side != "hair" and settings.context == "head+background",
+                                  hair_reach=settings.hair_reach == "auto" and settings.context == "head+background")
                 local = _side_in_warp(t, *side)
                 if local is not None:
                     self._side_points[(pose_key(t.yaw, t.pitch, t.roll), int(t.shape_index))] = local
@@ -244,6 +246,7 @@ class Renderer:
         turned = s.frontalize and s.frontalize_min_yaw <= seen_yaw < s.frontalize_max_yaw
         back = flipped and s.mirror_back  # a mirrored photo's views are mirrored back: the person as they are
         jaw = None if s.jaw_side == "hair" else JawChoice(s.jaw_side)  # one choice for all the photo's views
+        reach = HairReach() if s.hair_reach == "auto" else None  # one reach too
         for pose in self.targets(seen_yaw):
             pname = pose_name(*pose)  # the table's: the shapes drawn per view do not depend on the mirroring
             shown_pose = mirrored_pose(pose) if back else pose
@@ -278,7 +281,7 @@ class Renderer:
                                   occlusion_grow=s.occlusion_grow if s.occlusion_fill else None, landmarks=lm,
                                   photo_yaw=self.view_yaw(cam) if s.occlusion_fill else None,
                                   contour_blur=s.contour_blur is not None,
-                                  jaw_side=jaw)
+                                  jaw_side=jaw, hair_reach=reach)
                 if front is not None:
                     frontalize_inplace(img, cam.center, front, face_only=context == "face", kernel=s.kernel)
                 # the table's landmarks are where this view shows them, whatever the photo
@@ -322,7 +325,7 @@ class Renderer:
             U = w.U.copy()
             U.reshape(-1, 3)[index] = points
             self._true_side[key] = replace(table, warps={**table.warps, "head+background": Warp(w.box, U, w.hole)},
-                                           jaw_side=None)  # no borrowed side: nothing to choose
+                                           jaw_side=None, hair_reach=None)  # no borrowed side: nothing to choose
         return self._true_side[key]
 
     def view_yaw(self, cam: Camera) -> float:

@@ -8,6 +8,7 @@ from ..config import Field, settings_class, within
 from ..imageio import IMAGE_SCHEMA
 from ..manifest import MANIFEST_FIELDS
 from .camera import DEFAULT_FOCAL, DEFAULT_MAX_ERROR
+from .hair_reach import MODES as REACH_MODES
 from .jaw_side import MODES as JAW_MODES
 from .native import KERNELS
 from .prepared import CONTEXTS
@@ -150,6 +151,11 @@ SCHEMA = {
                           "hair beside the jaw too (long hair), else the jaw's own skin (short hair: no dark lock "
                           "behind the jaw); hair: the bake's hair always; skin: the skin always",
                           choices=JAW_MODES),
+        "hair_reach": Field("auto", str, "the side of the head of a turned view (tables baked with "
+                            "bake.head_side_texture temple): auto: sampled only as far out from the face as the "
+                            "photo's hair beside the temples reaches (short hair or a narrow head: no wall "
+                            "repeated between the locks); full: the band to the generic head's outline, as baked",
+                            choices=REACH_MODES),
         "occlusion_fill": Field(True, bool, "head+background views turned 40 degrees or more and less far round than "
                                 "the photo (a 75-degree view of a profile the camera sees from 82): background "
                                 "pixels whose photo sample lies behind the head or neck (the person's nose, lips, "

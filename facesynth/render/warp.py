@@ -15,8 +15,9 @@ import numpy as np
 
 from . import native
 from .destreak import contour_blur_inplace, destreak_inplace
+from .hair_reach import HairReach, hair_reach_inplace
 from .jaw_side import JawChoice, jaw_side_inplace
-from .occlusion import occlusion_fill_inplace
+from .occlusion import occlusion_fill_inplace, sample_photo
 from .prepared import PreparedTable, Warp
 from .source import Source
 from .symmetry import soft_symmetry_inplace
@@ -75,6 +76,17 @@ def sample_cubic(source: Source, U: np.ndarray, M: np.ndarray) -> np.ndarray:
     return out
 
 
+def sample_points(source: Source, points: np.ndarray, planar: np.ndarray, M: np.ndarray, interpolation: str = "cubic",
+                  kernel: str = "auto") -> np.ndarray:
+    """uint8 (N, 3) the photo at float32 (N, 3) points (mm; `planar`: the same as (3, 1, N)) seen
+    by M (3, 4), by the views' own sampler (a few pixels a view resampled: the jaw's skin, the
+    temples' reach)."""
+    if uses_fused_sampler(kernel, interpolation, source):  # projection and sampling in one pass
+        return sample_cubic(source, planar, M).reshape(-1, 3)
+    q = cv2.transform(points.reshape(-1, 1, 3), np.asarray(M, np.float64)).reshape(-1, 3)
+    return sample_photo(source, q[:, :2] / np.maximum(q[:, 2:3], np.float32(1e-6)), interpolation, kernel)
+
+
 def to_uint8(img: np.ndarray) -> np.ndarray:
     """uint8 of a sampler's float32 result, rounded and saturated; clips `img` itself on the way
     (callers pass a result they just made)."""
@@ -90,7 +102,7 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
                 cam_center: np.ndarray | None = None, destreak_params=None, kernel: str = "auto",
                 occlusion_grow: float | None = None, landmarks: np.ndarray | None = None,
                 photo_yaw: float | None = None, contour_blur: bool = False,
-                jaw_side: JawChoice | str | None = None) -> np.ndarray:
+                jaw_side: JawChoice | str | None = None, hair_reach: HairReach | str | None = None) -> np.ndarray:
     """Render the input to the table's view (paper Eq. 1-2).
 
     Args:
@@ -123,6 +135,9 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
         jaw_side: None, or the photo's `JawChoice` (a mode, ``auto`` or ``skin``: this view's own):
             hair or skin behind the jaw of a turned view, chosen by the photo
             (`jaw_side.jaw_side_inplace`; head+background context, needs a prepared `jaw_side`).
+        hair_reach: None, or the photo's `HairReach` (``auto``: this view's own): the side of the
+            head sampled only as far out as the photo's hair beside the temples reaches
+            (`hair_reach.hair_reach_inplace`; head+background context, needs a prepared `hair_reach`).
     Returns:
         uint8 (H, W, 3) BGR view.
     """
@@ -151,6 +166,9 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
         out = np.empty((H, W, 3), np.uint8)
         out[:] = background
         out[y0:y1, x0:x1] = res
+    if hair_reach is not None and table.hair_reach is not None and context == "head+background":
+        hair_reach_inplace(out, source, table.hair_reach, cam_P, hair_reach, interpolation, kernel)  # before the
+        # jaw's choice, which reads the temples' hair
     if jaw_side is not None and table.jaw_side is not None and context == "head+background":
         jaw_side_inplace(out, source, table.jaw_side, cam_P, jaw_side, interpolation, kernel)
     if destreak_params is not None and table.grazing is not None and (
