@@ -737,8 +737,10 @@ def test_the_photo_reads_how_far_out_its_hair_reaches(hair_to, background, expec
     hair = np.array([40.0, 130, 125])
     row = np.where((PROBE_FRACTIONS <= hair_to + 1e-6)[:, None], hair, np.array(background, np.float64))
     lab = row[None] + rng.normal(0, 2, (8, len(PROBE_FRACTIONS), 3))
-    lab[2, 5:9] = np.nan  # nothing there
-    reach = read_reach(lab.astype(np.float32), PROBE_FRACTIONS.astype(np.float32))
+    seen = np.ones(lab.shape[:2], bool)
+    seen[2, 5:9] = False  # nothing there
+    rows, cols = np.nonzero(seen)
+    reach = read_reach(lab[seen].astype(np.float32), rows, PROBE_FRACTIONS[cols].astype(np.float32), 8)
     assert reach.shape == (8,)
     assert np.allclose(reach, expected, atol=0.08), reach
 

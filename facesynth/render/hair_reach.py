@@ -46,28 +46,26 @@ class HairReach:
 class ReachSide:
     """Per-table data of the reach (flat pixel indices into the (H, W) view).
 
-    Attributes: idx: int64 (N,) the pixels from the temples' band; points, short: float32 (N, 3)
-    their points as baked and drawn in to `REACH_MIN` (mm); extent: float32 (N,) the fraction of
-    the band their copy spans; row: float32 (N,) where their temple row lies among the probe's
-    rows; probe: float32 (M, 3) the probe's points that see something (mm),
-    at probe_row, probe_col: int64 (M,) of an (R, S) grid across R temple rows at `fractions`:
-    float32 (S,) of the band."""
+    Attributes: idx: int64 (N,) the pixels from the temples' band; short, delta: float32 (3, 1, N)
+    their points drawn in to `REACH_MIN` and the way from there to their points as baked (mm,
+    planar: the fused sampler's layout); extent: float32 (N,) the fraction of the band their copy
+    spans; row0, row1: int64 (N,), row_w: float32 (N,) the two probe rows around theirs and the
+    second one's weight; probe: float32 (M, 3) the probe's points that see something (mm) and
+    probe_planar, the same (3, 1, M); probe_row: int64 (M,) their row of the R (`n_rows`) temple
+    rows; probe_fraction: float32 (M,) where along the band (0 the face's edge, 1 the outline)."""
 
     idx: np.ndarray
-    points: np.ndarray
     short: np.ndarray
+    delta: np.ndarray
     extent: np.ndarray
-    row: np.ndarray
+    row0: np.ndarray
+    row1: np.ndarray
+    row_w: np.ndarray
     probe: np.ndarray
+    probe_planar: np.ndarray
     probe_row: np.ndarray
-    probe_col: np.ndarray
-    fractions: np.ndarray
-    n_rows: int = 0  # R
-    planar: np.ndarray = None  # float32 (3, 1, M) the probe as the fused sampler reads it
-
-    def __post_init__(self):
-        if self.planar is None:
-            self.planar = np.ascontiguousarray(self.probe.T.reshape(3, 1, -1))
+    probe_fraction: np.ndarray
+    n_rows: int
 
     @property
     def nbytes(self) -> int:
@@ -88,33 +86,37 @@ def prepare_hair_reach(table: LookupTable) -> ReachSide | None:
         return None
     idx = np.asarray(table.side_index, np.int64)[has]
     points = np.asarray(table.U, np.float32).reshape(-1, 3)[idx]
-    row, col = np.nonzero(seen)
-    return ReachSide(idx, np.ascontiguousarray(points), np.ascontiguousarray(short[has]), ext[has],
-                     np.asarray(table.side_reach_row, np.float32)[has], np.ascontiguousarray(probe[seen]),
-                     row.astype(np.int64), col.astype(np.int64), np.asarray(table.side_probe_fractions, np.float32),
-                     int(probe.shape[0]))
+    R = int(probe.shape[0])
+    row = np.clip(np.asarray(table.side_reach_row, np.float32)[has], 0, R - 1)
+    row0 = np.floor(row).astype(np.int64)
+    row1 = np.minimum(row0 + 1, R - 1)
+    planar = lambda a: np.ascontiguousarray(a.T.reshape(3, 1, -1), np.float32)
+    prow, pcol = np.nonzero(seen)
+    return ReachSide(idx, planar(short[has]), planar(points - short[has]), ext[has], row0, row1,
+                     (row - row0).astype(np.float32), np.ascontiguousarray(probe[seen]), planar(probe[seen]),
+                     prow.astype(np.int64), np.asarray(table.side_probe_fractions, np.float32)[pcol], R)
 
 
-def read_reach(lab: np.ndarray, fractions: np.ndarray) -> np.ndarray:
+def read_reach(lab: np.ndarray, row: np.ndarray, fraction: np.ndarray, n_rows: int) -> np.ndarray:
     """float (R,) per temple row, the share of the band beside the temples that is hair
-    (`REACH_MIN` .. 1), from float32 (R, S, 3) CIELAB colours of the photo across the R rows at
-    `fractions` (S,) of the band (NaN: nothing there): the share of the band, up to the outline,
+    (`REACH_MIN` .. 1), from float32 (M, 3) CIELAB colours of the photo on the R = `n_rows` rows
+    (`row`: int (M,)) at `fraction` (M,) of the band: the share of the band, up to the outline,
     whose colour is nearer the hair's (next to the face) than the background's (beyond the
     outline), smoothed over neighbouring rows. All 1 when the two references are missing or look
     alike (`CONTRAST`)."""
-    R = lab.shape[0]
-    seen = np.isfinite(lab).all(2)
-    near = seen & ((fractions >= HAIR_FRACTIONS[0]) & (fractions <= HAIR_FRACTIONS[1]))[None, :]
-    far = seen & (fractions >= BACKGROUND_FROM)[None, :]
+    near = (fraction >= HAIR_FRACTIONS[0]) & (fraction <= HAIR_FRACTIONS[1])
+    far = fraction >= BACKGROUND_FROM
     if not near.any() or not far.any():
-        return np.ones(R)
+        return np.ones(n_rows)
     hair, bg = np.median(lab[near], 0), np.median(lab[far], 0)
-    if float(np.linalg.norm(hair - bg)) < CONTRAST:
-        return np.ones(R)
-    like_hair = np.linalg.norm(lab - hair, axis=2) <= np.linalg.norm(lab - bg, axis=2)
-    band = seen & (fractions <= 1.0)[None, :]
-    n = band.sum(1)
-    share = (like_hair & band).sum(1) / np.maximum(n, 1)
+    gap = hair - bg
+    if float(gap @ gap) < CONTRAST ** 2:
+        return np.ones(n_rows)
+    band = fraction <= 1.0
+    to_hair, to_bg = lab[band] - hair, lab[band] - bg
+    like_hair = np.einsum("ij,ij->i", to_hair, to_hair) <= np.einsum("ij,ij->i", to_bg, to_bg)
+    n = np.bincount(row[band], minlength=n_rows)
+    share = np.bincount(row[band], weights=like_hair, minlength=n_rows) / np.maximum(n, 1)
     share = np.where(n > 0, share, share[n > 0].mean() if (n > 0).any() else 1.0)
     padded = np.r_[share[:1], share, share[-1:]]
     share = 0.25 * padded[:-2] + 0.5 * padded[1:-1] + 0.25 * padded[2:]  # no row alone decides
@@ -122,7 +124,7 @@ def read_reach(lab: np.ndarray, fractions: np.ndarray) -> np.ndarray:
 
 
 def hair_reach_inplace(view: np.ndarray, source, rs: ReachSide, M: np.ndarray, choice: HairReach | str = "auto",
-                       interpolation: str = "cubic", kernel: str = "auto") -> float:
+                       interpolation: str = "cubic", kernel: str = "auto") -> np.ndarray:
     """Resample, in a view just sampled (uint8 (H, W, 3), in place) with the input camera M
     (3, 4), the temples' pixels at their points drawn in to the photo's reach (`choice`'s,
     read here by `read_reach` if it has not been yet; a mode string: read for this view alone).
@@ -132,19 +134,18 @@ def hair_reach_inplace(view: np.ndarray, source, rs: ReachSide, M: np.ndarray, c
     if isinstance(choice, str):
         choice = HairReach(choice)
     if choice.reach is None:
-        rgb = sample_points(source, rs.probe, rs.planar, M, interpolation, kernel)
+        rgb = sample_points(source, rs.probe, rs.probe_planar, M, interpolation, kernel)
         lab = cv2.cvtColor(rgb.reshape(-1, 1, 3), cv2.COLOR_BGR2LAB).reshape(-1, 3).astype(np.float32)
-        grid = np.full((rs.n_rows, len(rs.fractions), 3), np.nan, np.float32)
-        grid[rs.probe_row, rs.probe_col] = lab
-        choice.reach = read_reach(grid, rs.fractions)
-    reach = np.interp(rs.row, np.arange(len(choice.reach)), choice.reach).astype(np.float32)
-    c = np.clip(reach / rs.extent, REACH_MIN, 1.0)
-    move = c < 0.999
-    if not move.any():
+        choice.reach = read_reach(lab, rs.probe_row, rs.probe_fraction, rs.n_rows)
+    reach = np.asarray(choice.reach, np.float32)
+    if reach.min() >= 1.0:
         return choice.reach
-    t = ((c[move] - REACH_MIN) / (1.0 - REACH_MIN))[:, None]
-    short = rs.short[move]
-    pts = np.ascontiguousarray(short + t * (rs.points[move] - short), np.float32)
-    view.reshape(-1, 3)[rs.idx[move]] = sample_points(source, pts, np.ascontiguousarray(pts.T.reshape(3, 1, -1)), M,
-                                                       interpolation, kernel)
+    if len(reach) != rs.n_rows:  # read on a table with other probe rows: the same heights
+        reach = np.interp(np.linspace(0, len(reach) - 1, rs.n_rows), np.arange(len(reach)), reach).astype(np.float32)
+    at = reach[rs.row0] + rs.row_w * (reach[rs.row1] - reach[rs.row0])
+    c = np.minimum(at / rs.extent, np.float32(1.0))  # >= REACH_MIN / extent >= REACH_MIN
+    t = (c - np.float32(REACH_MIN)) * np.float32(1.0 / (1.0 - REACH_MIN))
+    planar = rs.delta * t  # (3, 1, N); the pixels left at their point sample what they had
+    planar += rs.short
+    view.reshape(-1, 3)[rs.idx] = sample_points(source, planar.reshape(3, -1).T, planar, M, interpolation, kernel)
     return choice.reach
