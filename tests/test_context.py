@@ -808,3 +808,12 @@ def test_tables_keep_the_temples_reach(tmp_path, temple_scene_tables):
     assert back.side_reach_extent.shape == back.side_reach_row.shape == (n,) and back.side_reach_points.shape == (n, 3)
     assert (back.side_reach_extent > 0).mean() > 0.5
     assert back.with_true_side().side_probe is None
+    from dataclasses import replace
+
+    from facesynth.render.hair_reach import prepare_hair_reach
+
+    assert prepare_hair_reach(back) is not None
+    old = replace(back, side_reach_extent=None, side_reach_points=None, side_reach_row=None, side_probe=None,
+                  side_probe_fractions=None)  # tables baked before the reach: their views as they were
+    assert prepare_hair_reach(old) is None
+    assert LookupTable.load(old.save(tmp_path / "old.npz")).side_probe is None
