@@ -817,3 +817,18 @@ def test_tables_keep_the_temples_reach(tmp_path, temple_scene_tables):
                   side_probe_fractions=None)  # tables baked before the reach: their views as they were
     assert prepare_hair_reach(old) is None
     assert LookupTable.load(old.save(tmp_path / "old.npz")).side_probe is None
+
+
+def test_only_what_looks_like_the_wall_counts_as_beyond_the_hair():
+    """Skin next to the face (the generic face's edge inside the hairline), dark hair, then a grey
+    wall: the dark hair is nearer the wall's colour than the skin's, but far from both, so it is
+    head, not wall; the reach ends where the wall begins (no bald side of the head)."""
+    from facesynth.bake.borrow import PROBE_FRACTIONS
+    from facesynth.render.hair_reach import read_reach
+
+    skin, hair, wall = (170.0, 140, 150), (40.0, 128, 128), (120.0, 128, 128)
+    f = PROBE_FRACTIONS
+    row = np.where((f <= 0.3)[:, None], skin, np.where((f <= 0.7)[:, None], hair, wall))
+    lab = np.broadcast_to(row, (6,) + row.shape).reshape(-1, 3).astype(np.float32)
+    reach = read_reach(lab, np.repeat(np.arange(6), len(f)), np.tile(f, 6).astype(np.float32), 6)
+    assert np.allclose(reach, 0.7, atol=0.06), reach

@@ -8,7 +8,8 @@ ribs between dark locks over the side of the head. The tables carry a probe acro
 rows' bands and, per borrowed pixel, its point drawn in towards the face's edge
 (`bake.borrow.temple_reach`). Per photo: the probe's colours (CIELAB) are compared with the hair
 next to the face and with the background beyond the outline; on each probe row, the share of the
-band that looks like hair is the reach there, and the temples' pixels sample their points drawn in
+band that does not look like the background (nearer its colour than the hair's, and close to it)
+is the reach there, and the temples' pixels sample their points drawn in
 that far (the hair's texture a little wider, no wall). A photo's first view with a probe reads the reach and its other
 views take it (`HairReach`); photos whose hair and background look alike keep the band as baked.
 """
@@ -25,6 +26,7 @@ from ..tables import REACH_MIN, LookupTable
 MODES = ("auto", "full")  # render.hair_reach
 CONTRAST = 16.0  # CIELAB units (OpenCV's 8-bit scale): hair and background nearer than this cannot be told apart
 HAIR_FRACTIONS = (0.05, 0.3)  # of the band, from the face's edge: the hair's reference
+WALL_NEAR = 20.0  # CIELAB units: a band sample further than this from the background's colour is not the wall
 BACKGROUND_FROM = 1.2  # of the band, from the face's edge: beyond the outline, the background's reference
 
 
@@ -114,9 +116,10 @@ def read_reach(lab: np.ndarray, row: np.ndarray, fraction: np.ndarray, n_rows: i
         return np.ones(n_rows)
     band = fraction <= 1.0
     to_hair, to_bg = lab[band] - hair, lab[band] - bg
-    like_hair = np.einsum("ij,ij->i", to_hair, to_hair) <= np.einsum("ij,ij->i", to_bg, to_bg)
+    d_bg = np.einsum("ij,ij->i", to_bg, to_bg)
+    not_wall = (np.einsum("ij,ij->i", to_hair, to_hair) <= d_bg) | (d_bg > WALL_NEAR ** 2)
     n = np.bincount(row[band], minlength=n_rows)
-    share = np.bincount(row[band], weights=like_hair, minlength=n_rows) / np.maximum(n, 1)
+    share = np.bincount(row[band], weights=not_wall, minlength=n_rows) / np.maximum(n, 1)
     share = np.where(n > 0, share, share[n > 0].mean() if (n > 0).any() else 1.0)
     padded = np.r_[share[:1], share, share[-1:]]
     share = 0.25 * padded[:-2] + 0.5 * padded[1:-1] + 0.25 * padded[2:]  # no row alone decides
