@@ -32,6 +32,8 @@ sys.path.insert(0, str(REPO))
 
 from facesynth import imageio, render
 from facesynth.render import destreak, native, source, targets, warp
+from facesynth.render.hair_reach import HairReach
+from facesynth.render.jaw_side import JawChoice
 
 CASIA_IMAGES = 494_414
 PAPER_CORE_HOURS = 384.0  # 4 h on 96 cores (paper Sec. VI-A)
@@ -151,10 +153,14 @@ def render_only(tables_dir: Path, data, repeats: int = 1) -> None:
         w0 = time.perf_counter()
         ds = destreak.DestreakParams(sigma=s.destreak_sigma) if s.destreak else None
         grow = s.occlusion_grow if s.occlusion_fill else None  # as the renderer does (render.occlusion_fill)
-        jaw = None if s.jaw_side == "hair" else s.jaw_side  # ... and render.jaw_side (chosen anew each view: its cost at most)
-        reach = None if s.hair_reach == "full" else s.hair_reach  # ... and render.hair_reach (read anew each view too)
         for _ in range(repeats):
+            choices = {}  # ... and render.jaw_side / hair_reach: one choice a photo, made on its first view, as
+            # the renderer makes them
             for src, P, C, t, lm, photo_yaw in jobs:
+                if id(src) not in choices:
+                    choices[id(src)] = (None if s.jaw_side == "hair" else JawChoice(s.jaw_side),
+                                        None if s.hair_reach == "full" else HairReach(s.hair_reach))
+                jaw, reach = choices[id(src)]
                 a, b = time.perf_counter(), time.thread_time()
                 warp.render_view(src, P, t, s.context, s.interpolation, s.background, symmetry=sp, cam_center=C,
                                  destreak_params=ds, kernel=s.kernel, occlusion_grow=grow, landmarks=lm,
