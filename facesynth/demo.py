@@ -14,6 +14,7 @@ import numpy as np
 
 from . import bake, landmarks, render
 from .config import load_config
+from .errors import JobError
 from .io import atomic_write_bytes
 from .imageio import encode_image
 from .manifest import write_manifest
@@ -58,6 +59,11 @@ def run_demo(out: Path, workers: int | None = None) -> dict:
     res = render.run(load_config({**RUN_SCHEMA, **render.SCHEMA}, extra={
         "io": {"manifest": str(manifest), "landmarks": str(lm_out), "tables": str(tables),
                "out": str(r_out), "preview": 4}, "run": run}))
+    failed = res.get("failed", 0)
+    if failed:  # a demo that renders nothing must not look like one that worked
+        reasons = ", ".join(f"{c} ({k})" for c, k in (res.get("failure_counts") or {}).items())
+        raise JobError(f"demo: {failed} of the {res.get('total', failed)} sample photos failed to render "
+                       f"({reasons}); see {r_out}/shards/*.journal.jsonl")
     sheet = r_out / "preview.png"
     text = (f"{res.get('text', '')}\n\nsample inputs: {manifest.parent / 'images'}\n"
             f"tables: {tables}\nlandmarks: {lm_out}\nrenders: {r_out}\n"

@@ -232,8 +232,20 @@ def _check_duplicates(items: list[Item], mpath: Path) -> None:
 
 def write_manifest(items_or_paths, path: str | os.PathLike) -> Path:
     """Write a CSV manifest with a ``path`` column (and key, subject -- and landmarks and the
-    face box where any item has them -- for Items): `read_manifest` gives the items back."""
+    face box where any item has them -- for Items): `read_manifest` gives the items back.
+    Relative paths (to the working folder) are written relative to the manifest's folder, which
+    `read_manifest` resolves them against (absolute when they lie outside it); absolute ones as
+    they are."""
     from .io import atomic_write_text
+
+    folder = os.path.abspath(os.path.dirname(os.fspath(path)) or ".")
+
+    def as_written(p) -> str:
+        p = os.fspath(p)
+        if os.path.isabs(p):
+            return p
+        rel = os.path.relpath(os.path.abspath(p), folder)
+        return os.path.abspath(p) if rel.split(os.sep)[0] == os.pardir else Path(rel).as_posix()
 
     rows = list(items_or_paths)
     items = [it for it in rows if isinstance(it, Item)]
@@ -244,11 +256,11 @@ def write_manifest(items_or_paths, path: str | os.PathLike) -> Path:
     w.writerow(["path", "key", "subject"] + ["landmarks"] * with_lm + ["face_x", "face_y", "face_w", "face_h"] * with_box)
     for it in rows:
         if not isinstance(it, Item):
-            w.writerow([str(it), "", ""] + [""] * (with_lm + 4 * with_box))
+            w.writerow([as_written(it), "", ""] + [""] * (with_lm + 4 * with_box))
             continue
-        row = [str(it.path), it.key, it.subject]
+        row = [as_written(it.path), it.key, it.subject]
         if with_lm:
-            row.append("" if it.landmarks is None else str(it.landmarks))
+            row.append("" if it.landmarks is None else as_written(it.landmarks))
         if with_box:
             row += ["", "", "", ""] if it.box is None else [repr(float(v)) for v in it.box]
         w.writerow(row)

@@ -10,9 +10,12 @@ from click.testing import CliRunner
 from facesynth.cli import main
 
 
-def test_demo_runs_the_whole_pipeline(tmp_path, sfm_env):
+def test_demo_runs_the_whole_pipeline(tmp_path, sfm_env, monkeypatch):
+    """As the README runs it: a relative --out (the sample manifest's paths are relative to its
+    own folder, which is where they resolve)."""
+    monkeypatch.chdir(tmp_path)
     out = tmp_path / "sample-out"
-    r = CliRunner().invoke(main, ["demo", "--out", str(out), "--workers", "1"])
+    r = CliRunner().invoke(main, ["demo", "--out", "sample-out", "--workers", "1"])
     assert r.exit_code == 0, r.output
     assert "4 done" in r.output and "0 failed" in r.output
     sheet = cv2.imread(str(out / "renders" / "preview.png"))
@@ -27,3 +30,17 @@ def test_demo_runs_the_whole_pipeline(tmp_path, sfm_env):
     # the mirrored sample shows the other side of the same face as the original
     assert flipped["images/sample/astronaut"] != flipped["images/sample/astronaut_mirrored"]
     assert len(list((out / "tables").glob("*.npz"))) == 50
+
+
+def test_a_demo_whose_samples_fail_says_so(tmp_path, sfm_env, monkeypatch):
+    """A demo that renders nothing exits non-zero naming the reason, instead of pointing at a
+    contact sheet that was never written."""
+    import facesynth.demo as demo
+
+    monkeypatch.setattr(demo.render, "run", lambda cfg: {"failed": 4, "total": 4,
+                                                         "failure_counts": {"missing_file": 4}, "text": ""})
+    monkeypatch.setattr(demo.bake, "run", lambda cfg: None)
+    monkeypatch.setattr(demo.landmarks, "run", lambda cfg: None)
+    r = CliRunner().invoke(main, ["demo", "--out", str(tmp_path / "o")])
+    assert r.exit_code == 3, r.output
+    assert "4 of the 4 sample photos failed" in r.output and "missing_file" in r.output

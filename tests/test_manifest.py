@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import pytest
 
@@ -133,3 +134,21 @@ def test_written_manifest_reads_back_with_landmarks_and_boxes(tmp_path):
     back = read_manifest(write_manifest(items, tmp_path / "m.csv"))
     assert [(i.key, i.path, i.subject, i.landmarks, i.box) for i in back] == \
         [(i.key, i.path, i.subject, i.landmarks, i.box) for i in items]
+
+
+def test_relative_paths_are_written_relative_to_the_manifests_folder(tmp_path, monkeypatch):
+    """Paths given relative to the working folder are written relative to the manifest's folder,
+    where `read_manifest` resolves them (a manifest written into a sub-folder finds its photos)."""
+    from facesynth.manifest import Item, write_manifest
+
+    photo = tmp_path / "out" / "images" / "a.jpg"
+    photo.parent.mkdir(parents=True)
+    photo.write_bytes(b"x")
+    monkeypatch.chdir(tmp_path)
+    m = write_manifest([Path("out/images/a.jpg")], Path("out/manifest.csv"))
+    items = read_manifest(m)
+    assert [it.path for it in items] == [photo] and items[0].key == "images/a"
+    m2 = write_manifest([Item("k", Path("out/images/a.jpg"), "s")], Path("out/sub/m.csv"))
+    assert read_manifest(m2)[0].path == photo
+    m3 = write_manifest([photo], tmp_path / "elsewhere" / "m.csv")  # absolute: as it is
+    assert read_manifest(m3)[0].path == photo and str(photo) in m3.read_text()
