@@ -129,7 +129,7 @@ def test_a_face_the_gate_refused_is_aligned_by_the_detector_chain(umist_dir, tmp
     (root / "m.csv").write_text("path\nsubject_01/05.png\nblank/blank_0001.png\n")
     cfg = load_config({**RUN_SCHEMA, **L.SCHEMA}, overrides=[
         f"io.manifest={root / 'm.csv'}", f"io.out={tmp_path / 'lm'}", "run.workers=1", "run.quiet=true",
-        "landmarks.predictor=dlib"])
+        "landmarks.predictor=dlib", "run.max_failure_rate=1.0"])  # every item fails, as meant
     res = L.run(cfg, progress=False)
     assert res["done"] == 0 and res["failure_counts"] == {"unreliable_landmarks": 1, "no_face": 1}
     ext = extract_features(read_manifest(root / "m.csv"), _embed_cfg(), tmp_path / "cache", RUN,

@@ -213,7 +213,8 @@ def test_degenerate_points_and_file_contents_in_messages(small_job, tmp_path):
     items = [Item(k, small_job["paths"][i], "s", landmarks=f)
              for i, (k, f) in enumerate([("secret", secret), ("flat", flat), ("line", line)])]
     m = write_manifest(items, tmp_path / "m.csv")
-    _render(small_job, tmp_path / "out", "--manifest", str(m))
+    r = _render(small_job, tmp_path / "out", "--manifest", str(m), check=False)
+    assert r.returncode == 3 and "all 3 items tried failed; most common: bad_landmarks (3)" in r.stderr, r.stderr
     assert realjob.done_failures(tmp_path / "out") == {"secret": "bad_landmarks", "flat": "bad_landmarks",
                                                        "line": "bad_landmarks"}
     text = (tmp_path / "out" / "shards" / "shard-00000.done.json").read_text()

@@ -102,6 +102,21 @@ def test_max_failure_rate_fails_loudly(tmp_path):
                 progress=False)
 
 
+def test_a_small_job_in_which_every_item_fails_fails_loudly(tmp_path):
+    """Under the rate's floor of items, a job in which nothing worked (a wrong --root, a manifest of
+    the wrong files) still exits as a failure naming the reason, its journals kept; one item that
+    worked, or run.max_failure_rate 1, lets it finish."""
+    stage = job_driver.SlowStage({"fail_every": 1})
+    with pytest.raises(JobError, match="all 5 items tried failed; most common: injected"):
+        run_job(stage, job_driver.items(5), tmp_path / "a", {"workers": 1}, progress=False)
+    assert list((tmp_path / "a").glob("shards/*.journal.jsonl"))
+    s = run_job(stage, job_driver.items(5), tmp_path / "b", {"workers": 1, "max_failure_rate": 1.0}, progress=False)
+    assert s.failed == 5 and s.done == 0
+    s = run_job(job_driver.SlowStage({"fail_every": 2}), job_driver.items(5), tmp_path / "c", {"workers": 1},
+                progress=False)
+    assert s.done >= 1 and s.failed >= 1
+
+
 def test_resume_skips_finished_and_overwrite_redoes(tmp_path):
     stage = job_driver.SlowStage({})
     run_job(stage, job_driver.items(30), tmp_path, {"workers": 1, "shard_size": 10}, progress=False)

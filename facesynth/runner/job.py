@@ -170,6 +170,10 @@ def run_job(stage: Stage, items: list[Item], out_dir: str | os.PathLike, run_cfg
     summary.peak_rss_main = W.peak_rss()
     summary.seconds = time.time() - t0
     log.event("job_done", summary.text().replace("\n", "; "), **summary.to_dict())
+    if cfg["max_failure_rate"] < 1.0 and summary.failed_now and not summary.done and not summary.skipped:
+        # too few items for the rate to judge, but none worked: a pipeline must not go on as if it had
+        raise JobError(_failure_text(summary, f"all {summary.failed_now} items tried failed")
+                       + " Nothing else was lost: the journals keep each item's reason.")
     return summary
 
 
@@ -324,11 +328,14 @@ def _check_failure_rate(summary: JobSummary, cfg: dict) -> None:
     n = summary.done + summary.failed_now
     rate = cfg["max_failure_rate"]
     if rate < 1.0 and n >= MIN_ITEMS_FOR_FAILURE_RATE and summary.failed_now / n > rate:
-        top = ", ".join(f"{c} ({k})" for c, k in collections.Counter(summary.failure_counts).most_common(3))
-        example = summary.failures[-1]["message"] if summary.failures else ""
-        raise JobError(f"{summary.failed_now} of {n} items failed (> run.max_failure_rate = {rate}); "
-                       f"most common: {top}; e.g. {example}. Check --root and the manifest; "
-                       "raise --max-failure-rate to go on anyway.")
+        raise JobError(_failure_text(summary, f"{summary.failed_now} of {n} items failed (> run.max_failure_rate "
+                                              f"= {rate})") + " Raise --max-failure-rate to go on anyway.")
+
+
+def _failure_text(summary: JobSummary, head: str) -> str:
+    top = ", ".join(f"{c} ({k})" for c, k in collections.Counter(summary.failure_counts).most_common(3))
+    example = summary.failures[-1]["message"] if summary.failures else ""
+    return f"{head}; most common: {top}; e.g. {example}. Check --root and the manifest."
 
 
 def _lib_versions() -> dict:

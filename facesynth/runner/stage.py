@@ -28,7 +28,7 @@ RUN_SCHEMA = {
                            "with other output settings)"),
         "retry_failed": Field(False, bool, "retry items that failed before, finished shards included"),
         "max_failure_rate": Field(0.5, float, "fail the job when more than this fraction of the items tried "
-                                  "fails (checked after 20 items); 1.0 disables",
+                                  "fails (checked after 20 items; a smaller job fails when all of them do); 1.0 disables",
                                   check=lambda v: None if 0.0 <= v <= 1.0 else "must be in [0, 1]"),
         "quiet": Field(False, bool, "no progress bar"),
         "log_json": Field(False, bool, "structured JSON log lines on stderr (for cluster logs)"),
