@@ -6,11 +6,11 @@ holds the volume of a full head of hair; beside the temples of short or flat hai
 narrower head, the band's outer part is the wall behind the person, and the views repeat it: light
 ribs between dark locks over the side of the head. The tables carry a probe across the temple
 rows' bands and, per borrowed pixel, its point drawn in towards the face's edge
-(`bake.borrow.temple_reach`). Per photo: the probe's colours (CIELAB) are compared with the hair
-next to the face and with the background beyond the outline; on each probe row, the share of the
-band that does not look like the background (nearer its colour than the hair's, and close to it)
-is the reach there, and the temples' pixels sample their points drawn in
-that far (the hair's texture a little wider, no wall). A photo's first view with a probe reads the reach and its other
+(`bake.borrow.temple_reach`). Per photo, the probe's colours (CIELAB) are compared with the colour
+next to the face and with the background beyond the outline. On each probe row, the share of the
+band that is not the wall (nearer the wall's colour than the colour next to the face, and close to
+it) is the reach there, and the temples' pixels sample their points drawn in that far (the hair's
+texture a little wider, no wall). A photo's first view with a probe reads the reach and its other
 views take it (`HairReach`); photos whose hair and background look alike keep the band as baked.
 """
 
@@ -33,8 +33,8 @@ BACKGROUND_FROM = 1.2  # of the band, from the face's edge: beyond the outline, 
 @dataclass
 class HairReach:
     """One photo's reach: `mode` (``auto``) and, once its first view has read it, `reach` (float
-    (R,): per probe row, the fraction of the band beside the temples that is hair, `REACH_MIN`
-    .. 1), which its other views reuse."""
+    (R,): per probe row, the fraction of the band beside the temples that is not the wall,
+    `REACH_MIN` .. 1), which its other views reuse."""
 
     mode: str = "auto"
     reach: np.ndarray | None = None
