@@ -195,6 +195,9 @@ def main() -> None:
     Pipeline: bake (once) -> landmarks -> render -> train-features -> evaluate.
     Run `facesynth demo` for a first look on a built-in sample.
     """
+    from .runner.worker import dump_stacks_on_signal
+
+    dump_stacks_on_signal()  # kill -USR2 <pid>: a stuck job's stacks on stderr
 
 
 @main.command("demo")

@@ -84,6 +84,21 @@ def chaos_data(tmp_path_factory):
     return data
 
 
+def _stacks(p: subprocess.Popen) -> str:
+    """The Python stacks of a hung job and its workers (`kill -USR2`, the CLI's faulthandler),
+    then the job killed: the tail of its stderr."""
+    from facesynth.runner.worker import STACK_SIGNAL
+
+    workers = proctools.python_children(p.pid)
+    for pid in [p.pid, *workers]:
+        proctools.kill(pid, STACK_SIGNAL)
+    time.sleep(2.0)
+    for pid in [p.pid, *workers]:
+        proctools.kill(pid)
+    _, err = p.communicate()
+    return (err or "")[-6000:]
+
+
 def _kill_round(job: Job, out: Path, kind: str, rng: random.Random, limit: float) -> str | None:
     """One round: start, SIGKILL what `kind` says at a random moment, finish and check.
     Returns what happened, or None when the kill came too late (the job had ended): redo."""
@@ -106,7 +121,10 @@ def _kill_round(job: Job, out: Path, kind: str, rng: random.Random, limit: float
         workers = proctools.python_children(p.pid)
         killed = [v for v in victims if proctools.kill(v)]
         at = time.time() - t0
-        stdout, stderr = p.communicate(timeout=max(limit * 3, 120))
+        try:
+            stdout, stderr = p.communicate(timeout=max(limit * 3, 120))
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"{kind} killed at {at:.2f} s: the job hung; its stacks:\n{_stacks(p)}") from None
     finally:
         if p.poll() is None:
             p.kill()

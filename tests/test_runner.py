@@ -454,3 +454,23 @@ def test_peak_memory_of_main_and_workers_is_measured(tmp_path):
     done = json.loads((tmp_path / "shards" / "shard-00000.done.json").read_text())
     assert done["peak_rss_mb"]["workers"] >= 64 and done["peak_rss_mb"]["main"] >= 64
     assert s.peak_rss_workers >= 64 << 20 and "peak memory (RSS)" in s.text()
+
+
+def test_a_stuck_job_prints_its_stacks_on_sigusr2_and_goes_on(tmp_path):
+    """`kill -USR2 <pid>` on a facesynth process (the CLI and every worker register it) prints
+    each thread's Python stack to stderr, and the process carries on."""
+    import signal
+    import subprocess
+    import sys
+
+    if not hasattr(signal, "SIGUSR2"):
+        pytest.skip("no SIGUSR2 on this platform")
+    code = ("import os, signal, sys, time\n"
+            "from facesynth.runner.worker import dump_stacks_on_signal\n"
+            "dump_stacks_on_signal()\n"
+            "os.kill(os.getpid(), signal.SIGUSR2)\n"
+            "time.sleep(0.2)\n"
+            "print('still here')\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "still here" in r.stdout, r.stderr
+    assert "Current thread" in r.stderr or "Thread 0x" in r.stderr, r.stderr

@@ -73,6 +73,25 @@ def _die_with_parent(parent_pid: int) -> None:
     threading.Thread(target=watch, name="facesynth-parent-watch", daemon=True).start()
 
 
+STACK_SIGNAL = getattr(signal, "SIGUSR2", None)  # `kill -USR2 <pid>`: every thread's stack on stderr
+
+
+def dump_stacks_on_signal() -> None:
+    """Print every thread's Python stack to stderr on `STACK_SIGNAL` (a job that seems stuck:
+    what each process is waiting on), and go on."""
+    import faulthandler
+
+    if STACK_SIGNAL is None:
+        return
+    for stream in (sys.stderr, sys.__stderr__):  # stderr may be a capture without a file (tests, notebooks)
+        try:
+            stream.fileno()
+        except (AttributeError, OSError, ValueError):
+            continue
+        faulthandler.register(STACK_SIGNAL, file=stream, all_threads=True)
+        return
+
+
 def child_init(stage_file: str, parent_pid: int) -> None:
     """Initializer of a worker process; cannot fail (errors come back with the first batch)."""
     global _INIT_ERROR
@@ -80,6 +99,7 @@ def child_init(stage_file: str, parent_pid: int) -> None:
     # Ctrl-C reaches the whole process group: the main process alone handles it (and stops
     # the workers), so the terminal shows one message, not a traceback per worker
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    dump_stacks_on_signal()
     try:
         with open(stage_file, "rb") as f:
             bind(pickle.load(f))
