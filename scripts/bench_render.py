@@ -32,8 +32,7 @@ sys.path.insert(0, str(REPO))
 
 from facesynth import imageio, render
 from facesynth.render import destreak, native, source, targets, warp
-from facesynth.render.hair_reach import HairReach
-from facesynth.render.jaw_side import JawChoice
+from facesynth.render.renderer import photo_choices
 
 CASIA_IMAGES = 494_414
 PAPER_CORE_HOURS = 384.0  # 4 h on 96 cores (paper Sec. VI-A)
@@ -158,8 +157,7 @@ def render_only(tables_dir: Path, data, repeats: int = 1) -> None:
             # the renderer makes them
             for src, P, C, t, lm, photo_yaw in jobs:
                 if id(src) not in choices:
-                    choices[id(src)] = (None if s.jaw_side == "hair" else JawChoice(s.jaw_side),
-                                        None if s.hair_reach == "full" else HairReach(s.hair_reach))
+                    choices[id(src)] = photo_choices(s)
                 jaw, reach = choices[id(src)]
                 a, b = time.perf_counter(), time.thread_time()
                 warp.render_view(src, P, t, s.context, s.interpolation, s.background, symmetry=sp, cam_center=C,

@@ -64,6 +64,13 @@ class ItemRender:
     mirrored_back: bool = False  # flipped, and the views mirrored back (render.mirror_back): they show the photo's side
 
 
+def photo_choices(settings: RenderSettings) -> tuple[JawChoice | None, HairReach | None]:
+    """A photo's fresh per-photo choices (`render_view`'s ``jaw_side`` and ``hair_reach``): made on
+    its first view that has them, taken by its other views; None where the setting turns one off."""
+    return (None if settings.jaw_side == "hair" else JawChoice(settings.jaw_side),
+            HairReach() if settings.hair_reach == "auto" else None)
+
+
 def mirrored_pose(pose: tuple) -> tuple:
     """The (yaw, pitch, roll) a view of `pose` shows once mirrored left-right (degrees)."""
     yaw, pitch, roll = pose
@@ -245,8 +252,7 @@ class Renderer:
         seen_yaw = abs(self.view_yaw(guess))
         turned = s.frontalize and s.frontalize_min_yaw <= seen_yaw < s.frontalize_max_yaw
         back = flipped and s.mirror_back  # a mirrored photo's views are mirrored back: the person as they are
-        jaw = None if s.jaw_side == "hair" else JawChoice(s.jaw_side)  # one choice for all the photo's views
-        reach = HairReach() if s.hair_reach == "auto" else None  # one reach too
+        jaw, reach = photo_choices(s)  # one choice for all the photo's views
         for pose in self.targets(seen_yaw):
             pname = pose_name(*pose)  # the table's: the shapes drawn per view do not depend on the mirroring
             shown_pose = mirrored_pose(pose) if back else pose
