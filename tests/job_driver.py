@@ -80,6 +80,37 @@ class CrashingStage(SlowStage):
             raise RuntimeError("cannot load the models (injected)")
 
 
+class HalfResultStage(CrashingStage):
+    """Its worker dies part-way through sending back the result of an item in config["half"]
+    (the OOM killer or a `kill -9` landing mid-write), once: the parent holds half a message in
+    the pool's shared result pipe (and the pipe's write lock stays taken). `config["once"]`: a file
+    that marks the death as done, so the item's retry succeeds."""
+
+    MARK = b"facesynth-test-half-result"
+
+    def setup_worker(self):
+        import multiprocessing.connection as C
+        import signal
+        import struct
+
+        send_bytes, once = C.Connection._send_bytes, self.config["once"]
+
+        def half_then_die(conn, buf):
+            if self.MARK in bytes(buf) and not os.path.exists(once):
+                Path(once).touch()
+                conn._send(struct.pack("!i", len(buf)) + bytes(buf[:len(buf) // 2]))
+                os.kill(os.getpid(), signal.SIGKILL)
+            send_bytes(conn, buf)
+
+        C.Connection._send_bytes = half_then_die
+
+    def process(self, item):
+        r = super().process(item)
+        if r.record["n"] in self.config.get("half", ()):
+            r.blobs["text"] += self.MARK
+        return r
+
+
 class StillbornStage(SlowStage):
     """Its worker processes die as they start (as with a script that starts a job without an
     ``if __name__ == "__main__":`` guard): unpickling it in another process exits."""

@@ -82,6 +82,27 @@ def test_a_dying_worker_fails_its_item_and_the_rest_complete(tmp_path):
     assert len(keys) == 40 and len(set(keys)) == 40
 
 
+def test_no_hang_when_a_worker_dies_while_sending_its_result(tmp_path):
+    """A worker killed mid-write of its result left half a message in the executor's shared
+    result pipe: the executor's thread waited for the rest for ever, never saw the death, and the
+    job hung (about 1 in 20 chaos runs). Now the pool sees a dead worker that the executor has not
+    noticed, kills the pool and goes on; the item is retried and done."""
+    code = ("import sys, json; sys.path.insert(0, sys.argv[1]); import job_driver\n"
+            "from pathlib import Path\nfrom facesynth.runner import run_job\n"
+            "if __name__ == '__main__':\n"
+            "    s = run_job(job_driver.HalfResultStage({'half': [5], 'once': sys.argv[3]}), job_driver.items(30),\n"
+            "                Path(sys.argv[2]), {'workers': 3, 'quiet': True}, progress=False)\n"
+            "    print(json.dumps({'done': s.done, 'failed': s.failed}))\n")
+    out = tmp_path / "job"
+    r = subprocess.run([sys.executable, "-c", code, str(DRIVER.parent), str(out), str(tmp_path / "died")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "died").exists(), "the worker never sent the marked result"
+    assert json.loads(r.stdout.strip().splitlines()[-1]) == {"done": 30, "failed": 0}
+    keys = _journal_keys(out)
+    assert len(keys) == 30 and len(set(keys)) == 30
+
+
 def test_a_worker_failing_its_setup_is_a_job_error(tmp_path):
     with pytest.raises(JobError, match="could not set up.*cannot load the models"):
         run_job(job_driver.CrashingStage({"fail_setup": True}), job_driver.items(10), tmp_path,
@@ -166,7 +187,7 @@ def test_kill_and_resume(tmp_path):
     finished_before = {p.name: p.stat().st_mtime_ns for p in (out / "shards").glob("*.done.json")}
     assert 1 <= len(finished_before) < 6
 
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     # finished shards were not redone
     for name, mtime in finished_before.items():
@@ -199,7 +220,7 @@ def test_ctrl_c_stops_cleanly_and_resumes(tmp_path):
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     assert "interrupted" in err and "Traceback" not in err
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     keys = _journal_keys(out)
     assert len(keys) == 200 and len(set(keys)) == 200
@@ -314,7 +335,7 @@ def test_sigterm_stops_cleanly_like_ctrl_c(tmp_path, group):
     assert not proctools.wait_gone(workers, 5)
     journaled = read_journal(out / "shards" / "shard-00000.journal.jsonl")
     assert journaled and all(r["status"] == "ok" for r in journaled)  # nothing blamed on the signal
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     keys = _journal_keys(out)
     assert len(keys) == 300 and len(set(keys)) == 300

@@ -9,6 +9,12 @@ A worker process that dies (a crash in native code, the OOM killer, a stray ``ki
 hang or stop the job: the pool is restarted, the items that were in flight are retried one at a
 time, and one that kills a worker on its own twice is failed as ``worker_crashed`` (twice, so
 that a single kill from outside never costs an item).
+
+The executor notices a dead worker itself, except when the worker died part-way through writing
+its result into the pool's one result pipe: the executor's thread then waits for the rest of that
+message for ever. So the pool watches its workers too: one dead for `UNNOTICED_DEATH_SECONDS` with
+the executor none the wiser, and the pool kills its workers and closes its own end of that pipe;
+the executor reads the end of the pipe, and breaks as after any death.
 """
 
 from __future__ import annotations
@@ -35,6 +41,8 @@ MAX_START_FAILURES = 2  # pools in a row whose every worker died before it could
 SOLO_DEATHS_TO_BLAME = 2  # an item alone in a worker when it died, this many times: its fault
 QUEUED_PER_WORKER = 2  # one running, one waiting: a worker never idles for want of work
 SHUTDOWN_GRACE_SECONDS = 30.0  # idle workers exit at once; one still busy after this is killed
+UNNOTICED_DEATH_SECONDS = 3.0  # a worker dead this long and no future broken: the executor is stuck
+WATCH_SECONDS = 0.5  # how often a pool waiting for results looks at its workers
 
 
 def default_workers() -> int:
@@ -91,6 +99,7 @@ class Pool:
         self.started = False
         self.ready = 0
         self.broke = False  # a worker of this pool died (seen by its warm-up task)
+        self.dead_since = None  # when a dead worker of this pool was first seen by the pool itself
         self.generation += 1
         for _ in range(n):  # processes start on demand: start (and set up) them all now
             self.executor.submit(W.child_setup).add_done_callback(functools.partial(self._warmed_up, self.generation))
@@ -144,7 +153,7 @@ class Pool:
                     continue
                 if not inflight:  # the pool was just restarted: submit again
                     continue
-                done.append(finished.get())
+                done.append(self._next_finished(finished))
             broken = []
             for fut in done:
                 batch = inflight.pop(fut, None)
@@ -181,6 +190,26 @@ class Pool:
                         continue
                 suspects.extend(it for batch in broken for it in batch)
 
+    def _next_finished(self, finished: "queue.SimpleQueue"):
+        """The next finished future; meanwhile, a pool whose executor missed a death is unstuck."""
+        while True:
+            try:
+                return finished.get(timeout=WATCH_SECONDS)
+            except queue.Empty:
+                pass
+            procs = self._processes()
+            if not procs or not mp.connection.wait([p.sentinel for p in procs], timeout=0):
+                self.dead_since = None
+                continue
+            now = time.monotonic()
+            self.dead_since = self.dead_since or now
+            if now - self.dead_since >= UNNOTICED_DEATH_SECONDS:
+                self.dead_since = None
+                _unstick(procs, _result_writer(self.executor))
+
+    def _processes(self) -> list:
+        return list((getattr(self.executor, "_processes", None) or {}).values())
+
     def _submit(self, batch: list[Item], inflight: dict, finished, source: collections.deque) -> bool:
         """Hand `batch` to a worker; False (batch put back at the front of `source`) if the pool broke."""
         try:
@@ -203,13 +232,8 @@ class Pool:
         if self.restarts > MAX_RESTARTS_WITHOUT_RESULT:
             raise JobError(f"worker processes died {self.restarts - 1} times in a row without finishing any "
                            "work (see the errors above: do they crash as they start?)")
-        for fut in list(inflight):
-            try:
-                fut.result()
-            except Exception:
-                pass
-            broken.append(inflight.pop(fut))
-        self._shutdown(kill=True)
+        self._shutdown(kill=True)  # never wait on the old futures: they may never finish
+        broken.extend(inflight.pop(fut) for fut in list(inflight))
         self._start()
 
     def _shutdown(self, kill: bool) -> None:
@@ -217,20 +241,41 @@ class Pool:
         if ex is None:
             return
         procs = list((getattr(ex, "_processes", None) or {}).values())
+        writer = _result_writer(ex)
         if not kill:  # let idle workers exit, but never wait on a wedged one for good
             ex.shutdown(wait=False)
             deadline = time.monotonic() + SHUTDOWN_GRACE_SECONDS
             while procs and deadline > time.monotonic():
                 exited = mp.connection.wait([p.sentinel for p in procs], timeout=deadline - time.monotonic())
                 procs = [p for p in procs if p.sentinel not in exited]
-        for proc in procs:  # SIGKILL: a worker in native code may not honour SIGTERM soon
-            try:
-                proc.kill()
-            except (OSError, ValueError, AttributeError):
-                pass
+        _unstick(procs, writer)  # so that joining the executor's thread below cannot hang
         ex.shutdown(wait=True, cancel_futures=True)
 
     def close(self, terminate: bool = False) -> None:
         """Stop the workers: with `terminate` at once (the job stops); else let them finish, but
         do not wait for workers still starting -- there is no work left for them."""
         self._shutdown(kill=terminate or (self.executor is not None and self.ready < self.children))
+
+
+def _result_writer(executor):
+    """This process's write end of `executor`'s result pipe (None where CPython has none)."""
+    return getattr(getattr(executor, "_result_queue", None), "_writer", None)
+
+
+def _unstick(procs: list, writer) -> None:
+    """Kill `procs` (every worker of an executor), wait for them, then close `writer`: with no
+    writer left, the executor's thread reads the pipe's end instead of waiting for the rest of a
+    half-written result, and the executor breaks (its futures fail with BrokenProcessPool, as
+    after any death) or finishes its shutdown."""
+    for proc in procs:  # SIGKILL: a worker in native code may not honour SIGTERM soon
+        try:
+            proc.kill()
+        except (OSError, ValueError, AttributeError):
+            pass
+    alive = [p.sentinel for p in procs]
+    deadline = time.monotonic() + SHUTDOWN_GRACE_SECONDS
+    while alive and deadline > time.monotonic():
+        exited = mp.connection.wait(alive, timeout=deadline - time.monotonic())
+        alive = [s for s in alive if s not in exited]
+    if writer is not None:
+        writer.close()
