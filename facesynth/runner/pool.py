@@ -198,7 +198,11 @@ class Pool:
             except queue.Empty:
                 pass
             procs = self._processes()
-            if not procs or not mp.connection.wait([p.sentinel for p in procs], timeout=0):
+            try:
+                dead = bool(procs) and bool(mp.connection.wait([p.sentinel for p in procs], timeout=0))
+            except (OSError, ValueError):  # the executor closed a sentinel as it broke: its futures follow
+                dead = False
+            if not dead:
                 self.dead_since = None
                 continue
             now = time.monotonic()
