@@ -350,6 +350,9 @@ def report(run: Run) -> None:
         print(f"  {yaw:4.0f} | {100 * det[ok].mean():5.1f} % of {ok.sum():<4d}  | {np.median(d):.3f} "
               f"({d.mean():.3f}, {100 * (d < 0.6).mean():5.1f} %)          | {nme_s:15s} | {fill_s:>6s}"
               f"                 | {ghost_s}")
+    print("  the photo sample's own noise (95 %: bootstrap of the median over the photos; Wilson interval of "
+          "the HOG share): " + "; ".join(_sample_noise(*run.arrays(y)[:2], y) for y in sorted(run.yaw)
+                                          if (run.arrays(y)[0] >= 0).any()))
     cnn = {y: np.asarray(m.get("cnn", [])) for y, m in run.yaw.items()}
     if any((c >= 0).any() for c in cnn.values()):
         print("  detector calibration on the views both detectors saw: HOG (upsample 1) | dlib CNN MMOD (upsample 0)")
@@ -359,6 +362,19 @@ def report(run: Run) -> None:
             if ok.any():
                 print(f"  {yaw:4.0f} | HOG {100 * det[ok].mean():5.1f} % | CNN {100 * c[ok].mean():5.1f} % of {ok.sum()}")
     print(f"  input PnP reprojection error / inter-ocular: median {np.median(run.err):.4f}")
+
+
+def _sample_noise(det: np.ndarray, dist: np.ndarray, yaw: float, boot: int = 2000, seed: int = 0) -> str:
+    """``yaw: HOG [lo, hi] %, identity [lo, hi]``: how far another photo sample of the same size
+    could put the two figures (so a target a figure misses by less is not told apart from it)."""
+    ok = det >= 0
+    k, n = float(det[ok].sum()), int(ok.sum())
+    z, p = 1.96, k / n
+    mid, half = (p + z * z / (2 * n)) / (1 + z * z / n), z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    d = dist[ok]
+    med = np.median(d[np.random.default_rng(seed).integers(0, len(d), (boot, len(d)))], axis=1)
+    lo, hi = np.percentile(med, [2.5, 97.5])
+    return f"{yaw:.0f}: HOG [{100 * (mid - half):.1f}, {100 * (mid + half):.1f}] %, identity [{lo:.3f}, {hi:.3f}]"
 
 
 def umist_baseline(folder: Path, dl: Dlib) -> None:
