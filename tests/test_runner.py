@@ -103,6 +103,21 @@ def test_no_hang_when_a_worker_dies_while_sending_its_result(tmp_path):
     assert len(keys) == 30 and len(set(keys)) == 30
 
 
+def test_a_long_wait_for_results_names_the_items_in_flight(tmp_path, monkeypatch, capsys):
+    """A worker stuck on an item (a pathological image in native code) stalls its batch: after
+    STALL_WARN_SECONDS without any result the job says which items and which pids, once a wait,
+    and goes on waiting."""
+    from facesynth.runner import pool as P
+
+    monkeypatch.setattr(P, "STALL_WARN_SECONDS", 0.5)
+    s = run_job(job_driver.CrashingStage({"sleep": 1.5}), job_driver.items(2), tmp_path,
+                {"workers": 2, "shard_size": 2, "quiet": True}, progress=False)
+    assert s.done == 2
+    err = capsys.readouterr().err
+    assert "no result from the worker processes for" in err and "subj0/item_0" in err, err
+    assert "kill -USR2 " in err and "<pid>" not in err
+
+
 def test_a_worker_failing_its_setup_is_a_job_error(tmp_path):
     with pytest.raises(JobError, match="could not set up.*cannot load the models"):
         run_job(job_driver.CrashingStage({"fail_setup": True}), job_driver.items(10), tmp_path,

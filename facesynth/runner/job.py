@@ -5,6 +5,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import errno
+import functools
 import json
 import os
 import pickle
@@ -143,6 +144,7 @@ def run_job(stage: Stage, items: list[Item], out_dir: str | os.PathLike, run_cfg
                         scratch, pool = _start_work(stage, [it for i in [shard] + rest
                                                             for it in items[bounds[i][0]:bounds[i][1]]],
                                                     out, min(workers, max(1, summary.total)))
+                        pool.on_stall = functools.partial(log.event, "warning")
                     _run_shard(stage, items[s:e], out, files, cfg, pool, summary, bar, log)
                 finally:
                     files.unlock()

@@ -43,6 +43,7 @@ QUEUED_PER_WORKER = 2  # one running, one waiting: a worker never idles for want
 SHUTDOWN_GRACE_SECONDS = 30.0  # idle workers exit at once; one still busy after this is killed
 UNNOTICED_DEATH_SECONDS = 3.0  # a worker dead this long and no future broken: the executor is stuck
 WATCH_SECONDS = 0.5  # how often a pool waiting for results looks at its workers
+STALL_WARN_SECONDS = 600.0  # waiting this long for any result: say which items are in flight (once a wait)
 
 
 def default_workers() -> int:
@@ -76,6 +77,7 @@ class Pool:
         self.generation = 0
         self.solo_deaths: collections.Counter = collections.Counter()
         self.peak_rss_workers = 0
+        self.on_stall = None  # callable(message, **fields): told of a long wait for results (the job's log)
         self.main_works = workers <= 1 or stage.main_process_works
         if workers > 1:
             if stage_file is None:
@@ -153,7 +155,7 @@ class Pool:
                     continue
                 if not inflight:  # the pool was just restarted: submit again
                     continue
-                done.append(self._next_finished(finished))
+                done.append(self._next_finished(finished, inflight))
             broken = []
             for fut in done:
                 batch = inflight.pop(fut, None)
@@ -190,14 +192,20 @@ class Pool:
                         continue
                 suspects.extend(it for batch in broken for it in batch)
 
-    def _next_finished(self, finished: "queue.SimpleQueue"):
-        """The next finished future; meanwhile, a pool whose executor missed a death is unstuck."""
+    def _next_finished(self, finished: "queue.SimpleQueue", inflight: dict):
+        """The next finished future; meanwhile, a pool whose executor missed a death is unstuck,
+        and a wait of `STALL_WARN_SECONDS` is reported (`on_stall`) with the items in flight."""
+        since, warned = time.monotonic(), False
         while True:
             try:
                 return finished.get(timeout=WATCH_SECONDS)
             except queue.Empty:
                 pass
             procs = self._processes()
+            if not warned and self.on_stall is not None and time.monotonic() - since >= STALL_WARN_SECONDS:
+                warned = True
+                message, fields = stall_message(time.monotonic() - since, inflight, procs)
+                self.on_stall(message, **fields)
             try:
                 dead = bool(procs) and bool(mp.connection.wait([p.sentinel for p in procs], timeout=0))
             except (OSError, ValueError):  # the executor closed a sentinel as it broke: its futures follow
@@ -259,6 +267,17 @@ class Pool:
         """Stop the workers: with `terminate` at once (the job stops); else let them finish, but
         do not wait for workers still starting -- there is no work left for them."""
         self._shutdown(kill=terminate or (self.executor is not None and self.ready < self.children))
+
+
+def stall_message(seconds: float, inflight: dict, procs: list) -> tuple[str, dict]:
+    """What a pool waiting `seconds` for any result says: the items in flight (at most 5 named)
+    and the workers' pids, for ``kill -USR2``."""
+    keys = [it.key for batch in inflight.values() for it in batch]
+    pids = sorted(p.pid for p in procs if p.pid is not None)
+    named = ", ".join(keys[:5]) + (f" and {len(keys) - 5} more" if len(keys) > 5 else "")
+    return (f"no result from the worker processes for {seconds:.0f} s; in flight: {named or 'nothing'}. Still "
+            f"waiting: `kill -USR2 {' '.join(map(str, pids)) or '<pid>'}` prints where each worker is",
+            {"in_flight": keys[:50], "worker_pids": pids, "seconds": round(seconds)})
 
 
 def _result_writer(executor):
