@@ -36,7 +36,8 @@ class ItemError(FacesynthError):
     (bytes or pixels), ``too_small``, ``no_face``, ``no_landmarks``, ``bad_landmarks``,
     ``unreliable_landmarks`` (landmarks that cannot be trusted for the face's pose),
     ``bad_pose_fit``, ``unseen_face`` (every target view needs a part of the face the photo does not
-    show), ``unsafe_output_path``, ``worker_crashed``, ``out_of_memory``, ``error``
+    show), ``unsafe_output_path``, ``worker_crashed``, ``timed_out`` (``run.item_timeout``),
+    ``out_of_memory``, ``error``
     (unexpected exception).
     """
 

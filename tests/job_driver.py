@@ -46,6 +46,8 @@ class SlowStage(Stage):
             raise ItemError("injected", f"{item.key}: failure injected for the test")
         if n in self.config.get("crash", ()):
             os._exit(3)  # a worker dying in native code: no exception, no result
+        if n in self.config.get("hang", ()):
+            time.sleep(3600)  # a worker spinning on a pathological file
         return Result({"n": n, "pid": os.getpid()}, {"text": (f"item {n}\n" * 50).encode()})
 
     def make_writer(self, out_dir, shard):

@@ -118,6 +118,22 @@ def test_a_long_wait_for_results_names_the_items_in_flight(tmp_path, monkeypatch
     assert "kill -USR2 " in err and "<pid>" not in err
 
 
+def test_an_item_that_hangs_its_worker_fails_as_timed_out_and_the_rest_complete(tmp_path, capsys):
+    """run.item_timeout: no result from any worker for that long and the workers are stopped; the
+    items in flight are retried one at a time, and the one that stalls its worker alone twice
+    fails as timed_out (a hang is not a crash: its own reason)."""
+    t0 = time.monotonic()
+    s = run_job(job_driver.CrashingStage({"hang": [3]}), job_driver.items(12), tmp_path,
+                {"workers": 2, "shard_size": 12, "item_timeout": 1.5, "max_failure_rate": 1.0, "quiet": True},
+                progress=False)
+    assert s.done == 11 and s.failure_counts == {"timed_out": 1}, s.failure_counts
+    assert s.failures[0]["key"] == "subj3/item_3" and "run.item_timeout" in s.failures[0]["message"]
+    assert "stopping the workers" in capsys.readouterr().err
+    assert time.monotonic() - t0 < 60
+    keys = _journal_keys(tmp_path)
+    assert len(keys) == 12 and len(set(keys)) == 12
+
+
 def test_a_worker_failing_its_setup_is_a_job_error(tmp_path):
     with pytest.raises(JobError, match="could not set up.*cannot load the models"):
         run_job(job_driver.CrashingStage({"fail_setup": True}), job_driver.items(10), tmp_path,

@@ -28,7 +28,7 @@ from .job import MIN_ITEMS_FOR_FAILURE_RATE, run_job
 from .pool import default_workers
 from .stage import RUN_SCHEMA, Result, RunSettings, ShardWriter, Stage
 from .summary import JobSummary
-from .worker import WORKER_CRASHED
+from .worker import TIMED_OUT, WORKER_CRASHED
 
 __all__ = ["RUN_SCHEMA", "Result", "RunSettings", "ShardWriter", "Stage", "JobSummary", "run_job", "read_journal",
-           "shard_name", "latest_records", "default_workers", "WORKER_CRASHED", "MIN_ITEMS_FOR_FAILURE_RATE"]
+           "shard_name", "latest_records", "default_workers", "WORKER_CRASHED", "TIMED_OUT", "MIN_ITEMS_FOR_FAILURE_RATE"]

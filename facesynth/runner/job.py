@@ -143,7 +143,7 @@ def run_job(stage: Stage, items: list[Item], out_dir: str | os.PathLike, run_cfg
                         rest = [i for i in todo[todo.index(shard) + 1:] if _needs_work(ShardFiles(out, i), cfg)]
                         scratch, pool = _start_work(stage, [it for i in [shard] + rest
                                                             for it in items[bounds[i][0]:bounds[i][1]]],
-                                                    out, min(workers, max(1, summary.total)))
+                                                    out, min(workers, max(1, summary.total)), cfg["item_timeout"])
                         pool.on_stall = functools.partial(log.event, "warning")
                     _run_shard(stage, items[s:e], out, files, cfg, pool, summary, bar, log)
                 finally:
@@ -179,7 +179,8 @@ def run_job(stage: Stage, items: list[Item], out_dir: str | os.PathLike, run_cfg
     return summary
 
 
-def _start_work(stage: Stage, items: list[Item], out: Path, workers: int) -> tuple[ProcessScratch, Pool]:
+def _start_work(stage: Stage, items: list[Item], out: Path, workers: int,
+                item_timeout: float = 0.0) -> tuple[ProcessScratch, Pool]:
     """This process's scratch folder, the stage prepared for `items`, and the pool. Workers
     load the stage pickled now, before any `setup_worker` (what that loads in this process is
     never shipped to them)."""
@@ -193,7 +194,7 @@ def _start_work(stage: Stage, items: list[Item], out: Path, workers: int) -> tup
         if workers > 1:
             stage_file = scratch.dir / "stage.pickle"
             fio.atomic_write_bytes(stage_file, pickle.dumps(stage, protocol=pickle.HIGHEST_PROTOCOL), fsync=False)
-        return scratch, Pool(stage, workers, stage_file)
+        return scratch, Pool(stage, workers, stage_file, item_timeout)
     except OSError as e:
         scratch.remove()
         raise _system_error(e, "preparing the work") from None

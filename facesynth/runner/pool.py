@@ -64,8 +64,10 @@ class Pool:
     """See the module docstring. `stage_file`: the stage pickled before any set-up (what each
     spawned worker loads); needed when workers > 1."""
 
-    def __init__(self, stage: Stage, workers: int, stage_file: Path | None = None):
+    def __init__(self, stage: Stage, workers: int, stage_file: Path | None = None, item_timeout: float = 0.0):
         self.stage = stage
+        self.item_timeout = float(item_timeout)  # run.item_timeout: 0 waits for ever
+        self.stall_killed = False  # the pool stopped its workers for a stall (their deaths are that)
         self.workers = workers
         self.stage_file = stage_file
         self.executor = None
@@ -179,16 +181,23 @@ class Pool:
                 yield from results
             if broken:
                 alone = len(broken) == 1 and len(broken[0]) == 1 and not inflight
+                stalled, self.stall_killed = self.stall_killed, False
                 self._restart(inflight, broken)
                 if alone:
                     it = broken[0][0]
                     self.solo_deaths[it.key] += 1
                     if self.solo_deaths[it.key] >= SOLO_DEATHS_TO_BLAME:
                         self.restarts = 0  # the restarts named their item: progress
-                        yield (it.key, "failed", W.WORKER_CRASHED,
-                               f"{it.path}: the worker process died while working on it, "
-                               f"{SOLO_DEATHS_TO_BLAME} times (a crash in native code or the out-of-memory "
-                               "killer); the other items went on")
+                        if stalled:
+                            yield (it.key, "failed", W.TIMED_OUT,
+                                   f"{it.path}: no result for {self.item_timeout:g} s (run.item_timeout) with the "
+                                   f"item alone in its worker, {SOLO_DEATHS_TO_BLAME} times; the worker was stopped "
+                                   "and the other items went on")
+                        else:
+                            yield (it.key, "failed", W.WORKER_CRASHED,
+                                   f"{it.path}: the worker process died while working on it, "
+                                   f"{SOLO_DEATHS_TO_BLAME} times (a crash in native code or the out-of-memory "
+                                   "killer); the other items went on")
                         continue
                 suspects.extend(it for batch in broken for it in batch)
 
@@ -202,10 +211,21 @@ class Pool:
             except queue.Empty:
                 pass
             procs = self._processes()
-            if not warned and self.on_stall is not None and time.monotonic() - since >= STALL_WARN_SECONDS:
+            waited = time.monotonic() - since
+            if procs and self.item_timeout and waited >= self.item_timeout:
+                message, fields = stall_message(waited, inflight, procs)
+                if self.on_stall is not None:
+                    self.on_stall(f"{message}: stopping the workers (run.item_timeout {self.item_timeout:g} s); "
+                                  "their items are retried one at a time", **fields)
+                self.stall_killed = True
+                _unstick(procs, _result_writer(self.executor))  # the executor breaks: the futures follow
+                since = time.monotonic()
+                continue
+            if not warned and self.on_stall is not None and waited >= STALL_WARN_SECONDS:
                 warned = True
-                message, fields = stall_message(time.monotonic() - since, inflight, procs)
-                self.on_stall(message, **fields)
+                message, fields = stall_message(waited, inflight, procs)
+                pids = " ".join(map(str, fields["worker_pids"])) or "<pid>"
+                self.on_stall(f"{message}. Still waiting: `kill -USR2 {pids}` prints where each worker is", **fields)
             try:
                 dead = bool(procs) and bool(mp.connection.wait([p.sentinel for p in procs], timeout=0))
             except (OSError, ValueError):  # the executor closed a sentinel as it broke: its futures follow
@@ -270,13 +290,12 @@ class Pool:
 
 
 def stall_message(seconds: float, inflight: dict, procs: list) -> tuple[str, dict]:
-    """What a pool waiting `seconds` for any result says: the items in flight (at most 5 named)
-    and the workers' pids, for ``kill -USR2``."""
+    """(message, log fields) of a pool waiting `seconds` for any result: the items in flight (at
+    most 5 named) and the workers' pids (for ``kill -USR2``)."""
     keys = [it.key for batch in inflight.values() for it in batch]
     pids = sorted(p.pid for p in procs if p.pid is not None)
     named = ", ".join(keys[:5]) + (f" and {len(keys) - 5} more" if len(keys) > 5 else "")
-    return (f"no result from the worker processes for {seconds:.0f} s; in flight: {named or 'nothing'}. Still "
-            f"waiting: `kill -USR2 {' '.join(map(str, pids)) or '<pid>'}` prints where each worker is",
+    return (f"no result from the worker processes for {seconds:.0f} s; in flight: {named or 'nothing'}",
             {"in_flight": keys[:50], "worker_pids": pids, "seconds": round(seconds)})
 
 

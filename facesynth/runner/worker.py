@@ -24,6 +24,7 @@ from ..manifest import Item
 from .stage import Stage
 
 WORKER_CRASHED = "worker_crashed"
+TIMED_OUT = "timed_out"  # an item that stalled its worker alone twice (``run.item_timeout``)
 PARENT_POLL_SECONDS = 1.0
 
 _STAGE: Stage | None = None
