@@ -141,16 +141,22 @@ if __name__ == "__main__":
     ap.add_argument("--shard-size", type=int, default=50)
     ap.add_argument("--fail-every", type=int, default=0)
     ap.add_argument("--crash", type=int, nargs="*", default=[])
+    ap.add_argument("--hang", type=int, nargs="*", default=[], help="items that sleep an hour (only while the "
+                    "file --hang-while exists, when given)")
+    ap.add_argument("--hang-while", default=None)
+    ap.add_argument("--item-timeout", type=float, default=0.0)
     ap.add_argument("--setup-mb", type=int, default=0)
     ap.add_argument("--retry-failed", action="store_true")
     ap.add_argument("--num-shards", type=int, default=None)
     ap.add_argument("--shard-index", type=int, default=None)
     a = ap.parse_args()
-    config = {"sleep": a.sleep, "fail_every": a.fail_every, "crash": a.crash, "setup_mb": a.setup_mb}
+    hang = a.hang if a.hang_while is None or os.path.exists(a.hang_while) else []
+    config = {"sleep": a.sleep, "fail_every": a.fail_every, "crash": a.crash, "setup_mb": a.setup_mb, "hang": hang}
     try:
         s = run_job(HeavyStage(config), items(a.n), Path(a.out),
                     {"workers": a.workers, "shard_size": a.shard_size, "quiet": True, "max_failure_rate": 1.0,
-                     "retry_failed": a.retry_failed, "num_shards": a.num_shards, "shard_index": a.shard_index},
+                     "retry_failed": a.retry_failed, "num_shards": a.num_shards, "shard_index": a.shard_index,
+                     "item_timeout": a.item_timeout},
                     progress=False)
     except JobInterrupted as e:  # as the CLI does
         print(f"error: {e}", file=sys.stderr)

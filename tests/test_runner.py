@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from facesynth.errors import ConfigError, JobError
-from facesynth.runner import read_journal, run_job
+from facesynth.runner import latest_records, read_journal, run_job
 from facesynth.shards import plan, shard_bounds, slurm_shard
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -132,6 +132,26 @@ def test_an_item_that_hangs_its_worker_fails_as_timed_out_and_the_rest_complete(
     assert time.monotonic() - t0 < 60
     keys = _journal_keys(tmp_path)
     assert len(keys) == 12 and len(set(keys)) == 12
+
+
+def test_an_item_that_hangs_the_main_process_is_journaled_and_the_rerun_goes_on(tmp_path):
+    """The main process's own items cannot be stopped from inside: after run.item_timeout its
+    watchdog journals the item as timed_out and ends the run (exit 3); the rerun resumes
+    without it and finishes the rest."""
+    out = tmp_path / "job"
+    cmd = _driver(out, 30, "--workers", "1", "--shard-size", "30", "--hang", "7", "--item-timeout", "1")
+    t0 = time.monotonic()
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 3, r.stderr
+    assert time.monotonic() - t0 < 30
+    assert "subj2/item_7 has run for" in r.stderr and "rerun the same command" in r.stderr
+    rec = latest_records(read_journal(out / "shards" / "shard-00000.journal.jsonl"))["subj2/item_7"]
+    assert rec["status"] == "failed" and rec["code"] == "timed_out"
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=60)  # it would hang again if retried
+    assert r.returncode == 0, r.stderr
+    assert "done=22" in r.stdout and "skipped=7" in r.stdout and "failed_before=1" in r.stdout, r.stdout
+    keys = _journal_keys(out)
+    assert len(set(keys)) == 30
 
 
 def test_a_worker_failing_its_setup_is_a_job_error(tmp_path):

@@ -12,6 +12,7 @@ import pickle
 import platform
 import shutil
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -260,6 +261,7 @@ def _run_shard(stage: Stage, items: list[Item], out: Path, files: ShardFiles, cf
         raise _system_error(e, f"opening the journal of shard {shard}") from None
     with jf:
         n_since_sync = 0
+        pool.on_main_timeout = functools.partial(_main_timed_out, jf, shard, log)
         for res in pool.map(pending):
             key, status = res[0], res[1]
             item = by_key[key]
@@ -324,6 +326,30 @@ def _run_shard(stage: Stage, items: list[Item], out: Path, files: ShardFiles, cf
     summary.records.extend(ok)
     log.event("shard_done", f"shard {shard} finished: {len(ok)} ok, {len(failed)} failed",
               shard=shard, done=len(ok), failed=len(failed), seconds=done["seconds"])
+
+
+def _main_timed_out(jf, shard: int, log: Log, item: Item, seconds: float) -> None:
+    """This process has worked on `item` for `run.item_timeout` seconds (native code spinning on
+    it: nothing here can stop it): journal it as timed_out, say so, and end the run with exit
+    code 3, so that a rerun resumes without it. Runs in the pool's watchdog thread while the
+    main thread is stuck in the item (so it alone writes the journal); the shard's lock and
+    scratch go with the process, its workers with it."""
+    rec = {"key": item.key, "status": "failed", "code": W.TIMED_OUT,
+           "message": f"{item.path}: still being worked on after {seconds:.0f} s (run.item_timeout) in the main "
+                      "process, which cannot be stopped from inside; the run was ended to resume without it"}
+    try:
+        jf.write(json.dumps(rec, default=str) + "\n")
+        jf.flush()
+        os.fsync(jf.fileno())
+    except (OSError, ValueError):
+        pass
+    log.event("error", f"{item.key} has run for {seconds:.0f} s in the main process (run.item_timeout): "
+              f"recorded as timed_out in shard {shard}; this run stops here (exit 3): rerun the same command to "
+              "resume without it", shard=shard, key=item.key, seconds=round(seconds))
+    try:
+        sys.stderr.flush()
+    finally:
+        os._exit(3)
 
 
 def _check_failure_rate(summary: JobSummary, cfg: dict) -> None:

@@ -8,7 +8,10 @@ N + 1 competing for them (unless the stage sets ``main_process_works = False``).
 A worker process that dies (a crash in native code, the OOM killer, a stray ``kill``) does not
 hang or stop the job: the pool is restarted, the items that were in flight are retried one at a
 time, and one that kills a worker on its own twice is failed as ``worker_crashed`` (twice, so
-that a single kill from outside never costs an item).
+that a single kill from outside never costs an item). Workers that send no result for
+``run.item_timeout`` seconds are stopped the same way (an item that stalls one alone twice fails
+as ``timed_out``); an item this process itself works on that long cannot be stopped from inside,
+so a watchdog thread hands it to `on_main_timeout` (the job journals it and ends the run).
 
 The executor notices a dead worker itself, except when the worker died part-way through writing
 its result into the pool's one result pipe: the executor's thread then waits for the rest of that
@@ -25,6 +28,7 @@ import multiprocessing as mp
 import multiprocessing.connection
 import os
 import queue
+import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -68,6 +72,9 @@ class Pool:
         self.stage = stage
         self.item_timeout = float(item_timeout)  # run.item_timeout: 0 waits for ever
         self.stall_killed = False  # the pool stopped its workers for a stall (their deaths are that)
+        self.main_item: tuple | None = None  # (item, monotonic start) while this process works on one
+        self.on_main_timeout = None  # callable(item, seconds): this process stuck on an item (it must not return)
+        self._watchdog = None
         self.workers = workers
         self.stage_file = stage_file
         self.executor = None
@@ -122,10 +129,31 @@ class Pool:
         else:
             self.started = True
 
+    def _run_here(self, item: Item) -> tuple:
+        """`item` worked on in this process, under the watchdog's eye (`run.item_timeout`)."""
+        if self.item_timeout and self.on_main_timeout is not None and self._watchdog is None:
+            self._watchdog = threading.Thread(target=self._watch_main, name="facesynth-item-watchdog", daemon=True)
+            self._watchdog.start()
+        self.main_item = (item, time.monotonic())
+        try:
+            return W.run_item(item)
+        finally:
+            self.main_item = None
+
+    def _watch_main(self) -> None:
+        """An item this process has worked on for `item_timeout` cannot be stopped from here (a
+        thread cannot interrupt native code): `on_main_timeout` records it and ends the run."""
+        step = min(5.0, max(0.05, self.item_timeout / 4))
+        while True:
+            time.sleep(step)
+            cur = self.main_item
+            if cur is not None and time.monotonic() - cur[1] >= self.item_timeout and cur is self.main_item:
+                self.on_main_timeout(cur[0], time.monotonic() - cur[1])
+
     def map(self, items: list[Item]) -> Iterator[tuple]:
         if self.executor is None:
             for it in items:
-                yield W.run_item(it)
+                yield self._run_here(it)
             return
         todo = collections.deque(items)
         suspects: collections.deque = collections.deque()  # in flight when a worker died
@@ -153,7 +181,7 @@ class Pool:
                 done.append(finished.get())
             if not done:
                 if todo and self.main_works and not suspects:
-                    yield W.run_item(todo.popleft())
+                    yield self._run_here(todo.popleft())
                     continue
                 if not inflight:  # the pool was just restarted: submit again
                     continue

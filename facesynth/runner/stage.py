@@ -32,8 +32,9 @@ RUN_SCHEMA = {
                                   check=lambda v: None if 0.0 <= v <= 1.0 else "must be in [0, 1]"),
         "item_timeout": Field(1800.0, float, "seconds without any result from the worker processes after which "
                               "they are stopped and their items retried one at a time; an item that stalls a worker "
-                              "alone twice fails as timed_out (a hang in native code on a pathological file; items "
-                              "the main process works on itself are not covered). 0: wait for ever",
+                              "alone twice fails as timed_out (a hang in native code on a pathological file); an "
+                              "item the main process has worked on this long is journaled as timed_out and the run "
+                              "ends (exit 3) to resume without it. 0: wait for ever",
                               check=lambda v: None if v >= 0 else "must be >= 0"),
         "quiet": Field(False, bool, "no progress bar"),
         "log_json": Field(False, bool, "structured JSON log lines on stderr (for cluster logs)"),

@@ -80,7 +80,7 @@ class Log:
         if self.json_lines:
             rec = {"time": round(time.time(), 3), "event": event, "message": message, **fields}
             print(json.dumps(rec, default=str), file=sys.stderr, flush=True)
-        elif event == "warning" or (event == "job_start" and not self.quiet):
+        elif event in ("warning", "error") or (event == "job_start" and not self.quiet):
             # per-shard events only in JSON logs: the progress bar already shows them
             from tqdm import tqdm
 
