@@ -154,6 +154,24 @@ def test_an_item_that_hangs_the_main_process_is_journaled_and_the_rerun_goes_on(
     assert len(set(keys)) == 30
 
 
+def test_the_item_watchdog_ends_with_its_job(tmp_path):
+    """The main process's watchdog thread must not outlive its job (it would keep the pool, and
+    the stage's models, alive in a process that runs many jobs)."""
+    import threading
+
+    def watchdogs():
+        return [t for t in threading.enumerate() if t.name == "facesynth-item-watchdog"]
+
+    before = len(watchdogs())
+    s = run_job(job_driver.SlowStage({}), job_driver.items(5), tmp_path, {"workers": 1, "item_timeout": 60,
+                                                                         "quiet": True}, progress=False)
+    assert s.done == 5
+    deadline = time.monotonic() + 30
+    while len(watchdogs()) > before and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert len(watchdogs()) == before
+
+
 def test_a_worker_failing_its_setup_is_a_job_error(tmp_path):
     with pytest.raises(JobError, match="could not set up.*cannot load the models"):
         run_job(job_driver.CrashingStage({"fail_setup": True}), job_driver.items(10), tmp_path,

@@ -30,6 +30,7 @@ import os
 import queue
 import threading
 import time
+import weakref
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
@@ -75,6 +76,7 @@ class Pool:
         self.main_item: tuple | None = None  # (item, monotonic start) while this process works on one
         self.on_main_timeout = None  # callable(item, seconds): this process stuck on an item (it must not return)
         self._watchdog = None
+        self._closed = threading.Event()  # ends the watchdog (close)
         self.workers = workers
         self.stage_file = stage_file
         self.executor = None
@@ -132,23 +134,14 @@ class Pool:
     def _run_here(self, item: Item) -> tuple:
         """`item` worked on in this process, under the watchdog's eye (`run.item_timeout`)."""
         if self.item_timeout and self.on_main_timeout is not None and self._watchdog is None:
-            self._watchdog = threading.Thread(target=self._watch_main, name="facesynth-item-watchdog", daemon=True)
+            self._watchdog = threading.Thread(target=_watch_main, args=(weakref.ref(self), self._closed),
+                                              name="facesynth-item-watchdog", daemon=True)
             self._watchdog.start()
         self.main_item = (item, time.monotonic())
         try:
             return W.run_item(item)
         finally:
             self.main_item = None
-
-    def _watch_main(self) -> None:
-        """An item this process has worked on for `item_timeout` cannot be stopped from here (a
-        thread cannot interrupt native code): `on_main_timeout` records it and ends the run."""
-        step = min(5.0, max(0.05, self.item_timeout / 4))
-        while True:
-            time.sleep(step)
-            cur = self.main_item
-            if cur is not None and time.monotonic() - cur[1] >= self.item_timeout and cur is self.main_item:
-                self.on_main_timeout(cur[0], time.monotonic() - cur[1])
 
     def map(self, items: list[Item]) -> Iterator[tuple]:
         if self.executor is None:
@@ -314,7 +307,25 @@ class Pool:
     def close(self, terminate: bool = False) -> None:
         """Stop the workers: with `terminate` at once (the job stops); else let them finish, but
         do not wait for workers still starting -- there is no work left for them."""
+        self._closed.set()
         self._shutdown(kill=terminate or (self.executor is not None and self.ready < self.children))
+
+
+def _watch_main(pool_ref, closed: threading.Event) -> None:
+    """The watchdog of a pool's own items (`Pool._run_here`): an item this process has worked on
+    for `item_timeout` cannot be stopped from here (a thread cannot interrupt native code), so
+    `on_main_timeout` records it and ends the run. Holds the pool weakly; ends with `close`."""
+    pool = pool_ref()
+    step = min(5.0, max(0.05, pool.item_timeout / 4)) if pool is not None else 0.0
+    del pool
+    while step and not closed.wait(step):
+        pool = pool_ref()
+        if pool is None:
+            return
+        cur = pool.main_item
+        if cur is not None and time.monotonic() - cur[1] >= pool.item_timeout and cur is pool.main_item:
+            pool.on_main_timeout(cur[0], time.monotonic() - cur[1])
+        del pool
 
 
 def stall_message(seconds: float, inflight: dict, procs: list) -> tuple[str, dict]:
