@@ -364,6 +364,13 @@ def report(run: Run) -> None:
     print(f"  input PnP reprojection error / inter-ocular: median {np.median(run.err):.4f}")
 
 
+def median_interval(x: np.ndarray, rng: np.random.Generator, boot: int = 2000) -> tuple[float, float]:
+    """95 % bootstrap interval of the median of `x` (resampled `boot` times with `rng`)."""
+    meds = np.median(x[rng.integers(0, len(x), (boot, len(x)))], axis=1)
+    lo, hi = np.percentile(meds, [2.5, 97.5])
+    return float(lo), float(hi)
+
+
 def _sample_noise(det: np.ndarray, dist: np.ndarray, yaw: float, boot: int = 2000, seed: int = 0) -> str:
     """``yaw: HOG [lo, hi] %, identity [lo, hi]``: how far another photo sample of the same size
     could put the two figures (so a target a figure misses by less is not told apart from it)."""
@@ -371,9 +378,7 @@ def _sample_noise(det: np.ndarray, dist: np.ndarray, yaw: float, boot: int = 200
     k, n = float(det[ok].sum()), int(ok.sum())
     z, p = 1.96, k / n
     mid, half = (p + z * z / (2 * n)) / (1 + z * z / n), z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    d = dist[ok]
-    med = np.median(d[np.random.default_rng(seed).integers(0, len(d), (boot, len(d)))], axis=1)
-    lo, hi = np.percentile(med, [2.5, 97.5])
+    lo, hi = median_interval(dist[ok], np.random.default_rng(seed), boot)
     return f"{yaw:.0f}: HOG [{100 * (mid - half):.1f}, {100 * (mid + half):.1f}] %, identity [{lo:.3f}, {hi:.3f}]"
 
 
@@ -443,15 +448,14 @@ def paired(run: Run, ref: Run, boot: int = 2000, seed: int = 0) -> None:
         both, only_a, only_b = int(((da == 1) & (db == 1))[ok].sum()), int(((da == 1) & (db == 0))[ok].sum()), \
             int(((da == 0) & (db == 1))[ok].sum())
         diff = (xa - xb)[ok]
-        meds = np.median(diff[rng.integers(0, len(diff), (boot, len(diff)))], axis=1)
-        lo, hi = np.percentile(meds, [2.5, 97.5])
+        lo, hi = median_interval(diff, rng, boot)
         nd = (na - nb)[ok]
         nd = nd[np.isfinite(nd)]
         nd_s = f"{nd.mean():+.4f}" if len(nd) else "-"
         moved = diff[diff != 0]
         if len(moved):
-            mm = np.median(moved[rng.integers(0, len(moved), (boot, len(moved)))], axis=1)
-            moved_s = f"{len(moved)}, {np.median(moved):+.4f} [{np.percentile(mm, 2.5):+.4f}, {np.percentile(mm, 97.5):+.4f}]"
+            mlo, mhi = median_interval(moved, rng, boot)
+            moved_s = f"{len(moved)}, {np.median(moved):+.4f} [{mlo:+.4f}, {mhi:+.4f}]"
         else:
             moved_s = "0"
         print(f"  {yaw:4.0f} | {both:4d} / {only_a:3d} / {only_b:3d}                      | {np.median(diff):+.4f} "

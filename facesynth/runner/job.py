@@ -281,8 +281,7 @@ def _run_shard(stage: Stage, items: list[Item], out: Path, files: ShardFiles, cf
                 summary.add_failure(rec)
             finished[key] = rec
             try:
-                jf.write(json.dumps(rec, default=str) + "\n")
-                jf.flush()  # survives a kill of this process; fsync below guards power loss
+                _journal(jf, rec)  # survives a kill of this process; fsync below guards power loss
                 n_since_sync += 1
                 if n_since_sync >= 256:
                     os.fsync(jf.fileno())
@@ -328,6 +327,12 @@ def _run_shard(stage: Stage, items: list[Item], out: Path, files: ShardFiles, cf
               shard=shard, done=len(ok), failed=len(failed), seconds=done["seconds"])
 
 
+def _journal(jf, rec: dict) -> None:
+    """Append one item's record to its shard's open journal, flushed to the OS."""
+    jf.write(json.dumps(rec, default=str) + "\n")
+    jf.flush()
+
+
 def _main_timed_out(jf, shard: int, log: Log, item: Item, seconds: float) -> None:
     """This process has worked on `item` for `run.item_timeout` seconds (native code spinning on
     it: nothing here can stop it): journal it as timed_out, say so, and end the run with exit
@@ -338,8 +343,7 @@ def _main_timed_out(jf, shard: int, log: Log, item: Item, seconds: float) -> Non
            "message": f"{item.path}: still being worked on after {seconds:.0f} s (run.item_timeout) in the main "
                       "process, which cannot be stopped from inside; the run was ended to resume without it"}
     try:
-        jf.write(json.dumps(rec, default=str) + "\n")
-        jf.flush()
+        _journal(jf, rec)
         os.fsync(jf.fileno())
     except (OSError, ValueError):
         pass

@@ -261,7 +261,7 @@ class Pool:
                 _unstick(procs, _result_writer(self.executor))
 
     def _processes(self) -> list:
-        return list((getattr(self.executor, "_processes", None) or {}).values())
+        return _worker_processes(self.executor)
 
     def _submit(self, batch: list[Item], inflight: dict, finished, source: collections.deque) -> bool:
         """Hand `batch` to a worker; False (batch put back at the front of `source`) if the pool broke."""
@@ -293,8 +293,7 @@ class Pool:
         ex, self.executor = self.executor, None
         if ex is None:
             return
-        procs = list((getattr(ex, "_processes", None) or {}).values())
-        writer = _result_writer(ex)
+        procs, writer = _worker_processes(ex), _result_writer(ex)
         if not kill:  # let idle workers exit, but never wait on a wedged one for good
             ex.shutdown(wait=False)
             deadline = time.monotonic() + SHUTDOWN_GRACE_SECONDS
@@ -336,6 +335,11 @@ def stall_message(seconds: float, inflight: dict, procs: list) -> tuple[str, dic
     named = ", ".join(keys[:5]) + (f" and {len(keys) - 5} more" if len(keys) > 5 else "")
     return (f"no result from the worker processes for {seconds:.0f} s; in flight: {named or 'nothing'}",
             {"in_flight": keys[:50], "worker_pids": pids, "seconds": round(seconds)})
+
+
+def _worker_processes(executor) -> list:
+    """`executor`'s worker processes (multiprocessing.Process; none once it is shut down)."""
+    return list((getattr(executor, "_processes", None) or {}).values())
 
 
 def _result_writer(executor):
