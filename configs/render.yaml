@@ -68,6 +68,9 @@ render:
   hair_reach: auto         # the side of the head of views turned >= 35 deg (tables of head_side_texture temple):
                            # auto: sampled only as far out as the photo's hair beside the temples reaches (short
                            # or flat hair: no wall repeated between the locks); full: to the generic outline
+  beyond_jaw: skin         # views turned >= 35 deg of photos turned less far: face pixels of the revealed cheek whose
+                           # photo sample lies beyond the person's jaw line (a narrower face: wall, collar or hair
+                           # inside the cheek) take the jaw's skin in the neck's shade; photo: the photo as it is
   occlusion_fill: true     # views turned >= 40 deg and less far round than the photo: background pixels whose
                            # photo sample lies behind the head or neck (a second profile line or face) sample
                            # the photo beyond the head's outline instead, mirrored outwards

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..tables import REGION_FACE, REGION_NONE, LookupTable
+from .beyond_jaw import CheekSide, prepare_beyond_jaw
 from .destreak import Contour, Grazing, prepare_contour, prepare_grazing
 from .hair_reach import ReachSide, prepare_hair_reach
 from .jaw_side import JawSide, prepare_jaw_side
@@ -61,6 +62,7 @@ class PreparedTable:
         contour: Contour (for `contour_blur`, head+background) or None.
         jaw_side: JawSide (for `jaw_side`, head+background) or None.
         hair_reach: ReachSide (for `hair_reach`, head+background) or None.
+        beyond_jaw: CheekSide (for `beyond_jaw`, head+background, views turned 35 degrees or more) or None.
     """
 
     name: str
@@ -81,6 +83,7 @@ class PreparedTable:
     contour: Contour | None = None
     jaw_side: JawSide | None = None
     hair_reach: ReachSide | None = None
+    beyond_jaw: CheekSide | None = None
 
     @property
     def nbytes(self) -> int:
@@ -88,7 +91,8 @@ class PreparedTable:
         for w in self.warps.values():
             n += w.U.nbytes + (w.hole.nbytes if w.hole is not None else 0)
             n += w._planar.nbytes if w._planar is not None else 0
-        for part in (self.symmetry, self.grazing, self.occlusion, self.contour, self.jaw_side, self.hair_reach):
+        for part in (self.symmetry, self.grazing, self.occlusion, self.contour, self.jaw_side, self.hair_reach,
+                     self.beyond_jaw):
             n += part.nbytes if part is not None else 0
         return n
 
@@ -111,7 +115,7 @@ def _warp(U: np.ndarray, mask: np.ndarray) -> Warp | None:
 def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
                   eye_feather: float = 3.0, mirror_tol: float = 6.0, grazing: bool = False,
                   occlusion: bool = False, contour: tuple[float, float] | None = None,
-                  jaw_side: bool = False, hair_reach: bool = False) -> PreparedTable:
+                  jaw_side: bool = False, hair_reach: bool = False, beyond_jaw: bool = False) -> PreparedTable:
     """Precompute what rendering with `table` needs and does not depend on the input.
 
     Args:
@@ -128,6 +132,8 @@ def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
             head+background context (`Contour`).
         jaw_side: also prepare the per-photo hair or skin behind the jaw (`JawSide`).
         hair_reach: also prepare the per-photo reach of the hair beside the temples (`ReachSide`).
+        beyond_jaw: also prepare the revealed face pixels that sample the photo's jaw skin beyond the
+            person's jaw line (`CheekSide`).
     """
     U = np.asarray(table.U, np.float32)
     finite = np.isfinite(U).all(2)
@@ -154,5 +160,6 @@ def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
         if occlusion and "head+background" in warps else None,
         contour=prepare_contour(table, *contour) if contour is not None and "head+background" in warps else None,
         jaw_side=prepare_jaw_side(table) if jaw_side and "head+background" in warps else None,
-        hair_reach=prepare_hair_reach(table) if hair_reach and "head+background" in warps else None)
+        hair_reach=prepare_hair_reach(table) if hair_reach and "head+background" in warps else None,
+        beyond_jaw=prepare_beyond_jaw(table) if beyond_jaw and "head+background" in warps else None)
 

@@ -21,6 +21,7 @@ from ..tables import LookupTable, load_index
 from . import camera
 from . import input_pose as ip
 from .aligned import align_inplane
+from .beyond_jaw import JawPhoto
 from .camera import Camera
 from .destreak import DestreakParams
 from .frontalize import frontalize_inplace, prepare_frontalizer
@@ -131,7 +132,8 @@ class Renderer:
                                   if settings.contour_blur is not None and settings.context == "head+background"
                                   else None,
                                   jaw_side=settings.jaw_side != "hair" and settings.context == "head+background",
-                                  hair_reach=settings.hair_reach == "auto" and settings.context == "head+background")
+                                  hair_reach=settings.hair_reach == "auto" and settings.context == "head+background",
+                                  beyond_jaw=settings.beyond_jaw == "skin" and settings.context == "head+background")
                 local = _side_in_warp(t, *side)
                 if local is not None:
                     self._side_points[(pose_key(t.yaw, t.pitch, t.roll), int(t.shape_index))] = local
@@ -253,6 +255,7 @@ class Renderer:
         turned = s.frontalize and s.frontalize_min_yaw <= seen_yaw < s.frontalize_max_yaw
         back = flipped and s.mirror_back  # a mirrored photo's views are mirrored back: the person as they are
         jaw, reach = photo_choices(s)  # one choice for all the photo's views
+        jaw_photo = JawPhoto(src, lm) if s.beyond_jaw == "skin" else None  # retouched on first use
         for pose in self.targets(seen_yaw):
             pname = pose_name(*pose)  # the table's: the shapes drawn per view do not depend on the mirroring
             shown_pose = mirrored_pose(pose) if back else pose
@@ -281,13 +284,17 @@ class Renderer:
                     context = "face"  # the face alone: no second face on the planes beside it
                     face_only[view_name] = round(hidden, 3)
                 cam = camera_for(shape)
+                cheek = table.beyond_jaw
+                # a photo turned as far as the view shows its own side of the face: nothing to retouch
+                jaw_src = jaw_photo.source(cheek.left) if jaw_photo is not None and cheek is not None and \
+                    not sees_side and context == "head+background" else None
                 img = render_view(src, cam.P, table, context, s.interpolation, s.background,
                                   symmetry=use_sym, cam_center=cam.center, kernel=s.kernel,
                                   destreak_params=streak if use_sym is None else streak_sym,
                                   occlusion_grow=s.occlusion_grow if s.occlusion_fill else None, landmarks=lm,
                                   photo_yaw=self.view_yaw(cam) if s.occlusion_fill else None,
                                   contour_blur=s.contour_blur is not None,
-                                  jaw_side=jaw, hair_reach=reach)
+                                  jaw_side=jaw, hair_reach=reach, jaw_source=jaw_src)
                 if front is not None:
                     frontalize_inplace(img, cam.center, front, face_only=context == "face", kernel=s.kernel)
                 # the table's landmarks are where this view shows them, whatever the photo

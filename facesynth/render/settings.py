@@ -8,6 +8,7 @@ from ..config import Field, settings_class, within
 from ..imageio import IMAGE_SCHEMA
 from ..manifest import MANIFEST_FIELDS
 from .camera import DEFAULT_FOCAL, DEFAULT_MAX_ERROR
+from .beyond_jaw import MODES as BEYOND_JAW_MODES
 from .hair_reach import MODES as REACH_MODES
 from .jaw_side import MODES as JAW_MODES
 from .native import KERNELS
@@ -156,6 +157,12 @@ SCHEMA = {
                             "photo's hair beside the temples reaches (short hair or a narrow head: no wall "
                             "repeated between the locks); full: the band to the generic head's outline, as baked",
                             choices=REACH_MODES),
+        "beyond_jaw": Field("skin", str, "views turned 35 degrees or more, of photos turned less far: the face "
+                            "pixels of the revealed cheek whose photo sample lies beyond the person's jaw line (a "
+                            "face narrower than the generic one: a wedge of wall, collar or hair inside the cheek) "
+                            "take the jaw's skin mirrored across the line, in the neck's shade (skin; the jaw line "
+                            "stays where the person's is); photo: the photo as it is there",
+                            choices=BEYOND_JAW_MODES),
         "occlusion_fill": Field(True, bool, "head+background views turned 40 degrees or more and less far round than "
                                 "the photo (a 75-degree view of a profile the camera sees from 82): background "
                                 "pixels whose photo sample lies behind the head or neck (the person's nose, lips, "

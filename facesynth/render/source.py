@@ -115,6 +115,15 @@ class Source:
     def padded_built(self) -> bool:
         return self._padded is not None
 
+    def with_photo(self, photo: np.ndarray) -> Source:
+        """The same preparation (interpolation, fill and its far field) of another uint8 photo of
+        this one's size: a retouched copy (`beyond_jaw.jaw_skin_photo`)."""
+        if photo.shape != self.photo.shape:
+            raise ValueError(f"with_photo: a photo of shape {photo.shape}, expected {self.photo.shape}")
+        src = Source(photo, self._build, self.interpolation, self.fill)
+        src.far = self.far
+        return src
+
     def inside(self, lo: tuple[float, float], hi: tuple[float, float]) -> bool:
         """Whether samples with coordinates in [lo, hi] (x, y) and their cubic footprint stay
         inside the photo."""

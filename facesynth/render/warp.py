@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 
 from . import native
+from .beyond_jaw import beyond_jaw_inplace
 from .destreak import contour_blur_inplace, destreak_inplace
 from .hair_reach import HairReach, hair_reach_inplace
 from .jaw_side import JawChoice, jaw_side_inplace
@@ -102,7 +103,8 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
                 cam_center: np.ndarray | None = None, destreak_params=None, kernel: str = "auto",
                 occlusion_grow: float | None = None, landmarks: np.ndarray | None = None,
                 photo_yaw: float | None = None, contour_blur: bool = False,
-                jaw_side: JawChoice | str | None = None, hair_reach: HairReach | str | None = None) -> np.ndarray:
+                jaw_side: JawChoice | str | None = None, hair_reach: HairReach | str | None = None,
+                jaw_source: Source | None = None) -> np.ndarray:
     """Render the input to the table's view (paper Eq. 1-2).
 
     Args:
@@ -138,6 +140,9 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
         hair_reach: None, or the photo's `HairReach` (``auto``: this view's own): the side of the
             head sampled only as far out as the photo's hair beside the temples reaches
             (`hair_reach.hair_reach_inplace`; head+background context, needs a prepared `hair_reach`).
+        jaw_source: None, or the photo retouched beyond the person's jaw line (`beyond_jaw.JawPhoto`):
+            the revealed cheek of a turned view samples it (`beyond_jaw.beyond_jaw_inplace`;
+            head+background context, needs a prepared `beyond_jaw`).
     Returns:
         uint8 (H, W, 3) BGR view.
     """
@@ -166,6 +171,9 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
         out = np.empty((H, W, 3), np.uint8)
         out[:] = background
         out[y0:y1, x0:x1] = res
+    if jaw_source is not None and table.beyond_jaw is not None and context == "head+background":
+        beyond_jaw_inplace(out, jaw_source, table.beyond_jaw, cam_P, interpolation, kernel)  # the face's own
+        # samples: before the side of the head's choices, which read the view
     if hair_reach is not None and table.hair_reach is not None and context == "head+background":
         hair_reach_inplace(out, source, table.hair_reach, cam_P, hair_reach, interpolation, kernel)  # before the
         # jaw's choice, which reads the temples' hair
