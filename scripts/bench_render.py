@@ -32,7 +32,8 @@ sys.path.insert(0, str(REPO))
 
 from facesynth import imageio, render
 from facesynth.render import destreak, native, source, targets, warp
-from facesynth.render.renderer import photo_choices
+from facesynth.render.beyond_jaw import JawPhoto
+from facesynth.render.renderer import SIDE_SEEN_MARGIN, photo_choices
 
 CASIA_IMAGES = 494_414
 PAPER_CORE_HOURS = 384.0  # 4 h on 96 cores (paper Sec. VI-A)
@@ -154,15 +155,18 @@ def render_only(tables_dir: Path, data, repeats: int = 1) -> None:
         grow = s.occlusion_grow if s.occlusion_fill else None  # as the renderer does (render.occlusion_fill)
         for _ in range(repeats):
             choices = {}  # ... and render.jaw_side / hair_reach: one choice a photo, made on its first view, as
-            # the renderer makes them
+            # the renderer makes them; render.beyond_jaw's copy of the photo, made on its first view that needs it
             for src, P, C, t, lm, photo_yaw in jobs:
                 if id(src) not in choices:
-                    choices[id(src)] = photo_choices(s)
-                jaw, reach = choices[id(src)]
+                    choices[id(src)] = (*photo_choices(s), JawPhoto(src, lm) if s.beyond_jaw == "skin" else None)
+                jaw, reach, jaw_photo = choices[id(src)]
                 a, b = time.perf_counter(), time.thread_time()
+                cheek = t.beyond_jaw
+                jaw_src = jaw_photo.source(cheek.left) if jaw_photo is not None and cheek is not None and \
+                    abs(photo_yaw) < abs(t.yaw) - SIDE_SEEN_MARGIN else None
                 warp.render_view(src, P, t, s.context, s.interpolation, s.background, symmetry=sp, cam_center=C,
                                  destreak_params=ds, kernel=s.kernel, occlusion_grow=grow, landmarks=lm,
-                                 photo_yaw=photo_yaw, jaw_side=jaw, hair_reach=reach)
+                                 photo_yaw=photo_yaw, jaw_side=jaw, hair_reach=reach, jaw_source=jaw_src)
                 cpus.append((time.thread_time() - b) * 1e3)
                 times.append((time.perf_counter() - a) * 1e3)
         wall = time.perf_counter() - w0
