@@ -15,7 +15,7 @@ from ..config import Field, config_hash, within
 from ..errors import ConfigError
 from ..tables import LookupTable, table_name
 from .borrow import TEXTURES
-from .head import HAIR
+from .head import BELT_RADIUS, HAIR
 from .mesh import write_ply
 from .previews import contact_sheet, preview_image
 from .scene import bake_view, scene_from_shape
@@ -116,7 +116,7 @@ SCHEMA = {
         "hair": Field(HAIR, float, "mm of hair volume the generic head adds around the skull, so that the "
                       "photo's hair lands on the head (0: a bald skull)",
                       check=within(0, 40, "mm")),
-        "belt": Field(20.0, float, "radius r (mm) of the soft blending belt between face and head (paper: 2 cm)",
+        "belt": Field(BELT_RADIUS, float, "radius r (mm) of the soft blending belt between face and head (paper: 2 cm)",
                       check=within(1, 60, "mm")),
         "size": Field([224, 224], list, "output image size [height, width] in pixels", check=_check_size),
         "focal": Field(750.0, float, "target focal length in pixels",

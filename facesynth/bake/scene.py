@@ -14,7 +14,7 @@ import trimesh
 from .. import __version__
 from ..tables import REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_SIDE_PLANE, LookupTable
 from .borrow import PROBE_FRACTIONS, borrow_from_frontal
-from .head import HAIR, Assembly, assemble
+from .head import BELT_RADIUS, HAIR, Assembly, assemble
 from .views import ViewSpec, pixel_rays, target_camera
 
 RIGHT_EYE, LEFT_EYE = np.arange(36, 42), np.arange(42, 48)  # 0-based iBUG indices
@@ -106,7 +106,7 @@ def eye_regions(landmarks3d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def scene_from_shape(shape, context: str = "head+background", ears: bool = False,
-                     belt_radius: float = 20.0, hair: float = HAIR,
+                     belt_radius: float = BELT_RADIUS, hair: float = HAIR,
                      head_side: float = 0.0, head_side_from: float = 0.0,
                      head_side_texture: str = "temple") -> tuple[Scene, Assembly]:
     """Assemble a `model.FaceShape` into a Scene (face stitched into a head with a background,
