@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from facesynth import bake, ibug, render
-from facesynth.render.beyond_jaw import REACH, jaw_skin_photo
+from facesynth.render.beyond_jaw import INSET, REACH, jaw_skin_photo
 from facesynth.tables import REGION_FACE
 
 SKIN, WALL = np.array([60.0, 110.0, 200.0]), np.array([235.0, 225.0, 215.0])
@@ -57,8 +57,12 @@ def test_the_wall_beyond_one_side_of_the_jaw_takes_the_jaws_skin_in_its_shade():
     near, far = (out[tuple(_outwards(lm, 6, px)[::-1])].astype(float).sum() for px in (4, 16))
     assert near < far
     # unchanged: the face itself, the other side, beside the ear, and beyond the reach
-    inside = np.abs(photo.astype(int) - SKIN).max(2) < 1
-    assert not changed[inside].any()
+    import cv2
+
+    inside = (np.abs(photo.astype(int) - SKIN).max(2) < 1).astype(np.uint8)
+    deep = cv2.distanceTransform(inside, cv2.DIST_L2, 3) > INSET * width + 2  # inside the drawn-in line
+    assert not changed[deep > 0].any()
+    assert changed[(inside > 0) & ~deep].any()  # the cheek's outermost pixels, just inside the landmarks
     for i in (9, 11, 13):
         x, y = _outwards(lm, i, 6)
         assert not changed[y, x]
@@ -144,12 +148,17 @@ def test_a_turned_view_of_a_narrower_face_shows_skin_not_wall_inside_the_cheek(n
     on[cheek.idx] = True
     assert (np.asarray(tables[1].region).reshape(-1)[cheek.idx] == REGION_FACE).all()
     before, after = photo[40.0].reshape(-1, 3), skin[40.0].reshape(-1, 3)
-    assert np.array_equal(before[~on], after[~on])  # only the revealed cheek's face pixels
+    behind = np.zeros(224 * 224, bool)  # the skin behind the jaw (render.jaw_side) samples the same copy
+    behind[r.tables[(40.0, 0.0, 0.0)][tables[1].shape_index].jaw_side.skin_idx] = True
+    assert np.array_equal(before[~on & ~behind], after[~on & ~behind])  # only the revealed cheek and behind it
     wall = np.abs(before - WALL).max(1) < 25  # the wedge of wall inside the cheek
-    changed = np.abs(after - before).max(1) > 30
-    assert changed.sum() > 50 and (wall[changed]).mean() > 0.9  # the wall, and only the wall, repainted
+    changed = on & (np.abs(after - before).max(1) > 30)
+    assert (changed & wall).sum() > 50  # the wall repainted ...
     gain, off_skin = _as_shaded_skin(after[changed])
-    assert 0.55 < np.median(gain) < 0.95 and np.median(off_skin) < 20  # with the skin, shaded
+    assert 0.55 < np.median(gain) < 0.95 and np.median(off_skin) < 20  # ... with the skin, shaded
+    # the skin laid behind the jaw was the wall beside the narrower jaw, and is the jaw's skin now
+    walled = behind & (np.abs(before - WALL).max(1) < 40)
+    assert walled.sum() > 50 and np.median(np.abs(after[walled] - WALL).max(1)) > 60
     # the skin already there stays
     face_skin = on & (np.abs(before - SKIN).max(1) < 3)
     assert face_skin.sum() > 100 and np.median(np.abs(after[face_skin] - before[face_skin]).max(1)) == 0

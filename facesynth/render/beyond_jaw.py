@@ -9,12 +9,15 @@ height). Filling the wedge with the cheek's skin removes the person's outline to
 descriptor reads (the identity distance rises). ``skin`` keeps the outline:
 
 - `jaw_skin_photo`: the photo's pixels just beyond the jaw line (the landmarks' contour on the side
-  the views turn towards) take the jaw's skin mirrored across that line, darkened as the neck is
-  in the jaw's shade (`jaw_side`'s shade: darkest at the line);
+  the views turn towards, drawn in a little: it often lies on the wall just beyond the cheek) take
+  the colour of the jaw's skin just inside it, darkened as the neck is in the jaw's shade
+  (`jaw_side`'s shade: darkest at the line);
 - `prepare_beyond_jaw`: per table turned `MIN_YAW` or more, the face pixels on the side the view
   reveals (beyond the nose line) near the face's edge;
 - `beyond_jaw_inplace`: those pixels sample that copy of the photo instead of the photo. Beyond
-  the jaw line the copy differs; elsewhere it is the photo, so the view is unchanged there.
+  the jaw line the copy differs; elsewhere it is the photo, so the view is unchanged there. The
+  skin `jaw_side` lays behind the jaw samples the same copy (its points lie on the generic face's
+  edge, beyond a narrower jaw: the wall too).
 
 Photos turned as far as the view (their own side of the face is in the photo: the renderer's
 true-side tables) are left as they are. Coordinates: photo px, pixel centres at integers.
@@ -42,6 +45,7 @@ WORK_WIDTH = 48.0  # px across the jaw of the grid the repaint is worked out on 
 SHADE_SPAN = 0.1  # of the photo's jaw width: the shade's fall-off from the line (jaw_side's SHADE_PX in view px)
 SUBPIXEL = 3  # fractional bits of the polygon rasterisation
 SKIN_DEPTH = 0.1  # of the photo's jaw width: the skin inside the line whose colour the shade takes
+INSET = 0.05  # of the photo's jaw width: how far inside the landmarks' jaw line the repaint starts
 JAW_TAPER = (1, 3)  # iBUG contour points over which the repaint fades in from the ear down (the ear stays)
 
 
@@ -120,6 +124,13 @@ def jaw_skin_photo(photo: np.ndarray, landmarks: np.ndarray, left: bool) -> np.n
     normal = np.stack([tangent[:, 1], -tangent[:, 0]], 1)
     normal /= np.maximum(np.hypot(normal[:, :1], normal[:, 1:]), 1e-9)
     normal *= np.sign(((jaw - lm[ibug.NOSE_TIP]) * normal).sum(1, keepdims=True) + 1e-9)  # outwards
+    # the line drawn in by INSET: the landmarks' contour often lies on the wall just beyond the cheek
+    jaw = jaw - normal * (INSET * width)
+    outline = outline.copy()
+    if left:
+        outline[a:9] = jaw
+    else:
+        outline[8:17 - a] = jaw[::-1]
     ribbon = np.concatenate([jaw - normal, (jaw + normal * (reach + 2 * k))[::-1]])
     inside = np.zeros((gh, gw), np.uint8)
     cv2.fillPoly(inside, fixed(outline), 1, cv2.LINE_8, SUBPIXEL)

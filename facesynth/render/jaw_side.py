@@ -136,10 +136,12 @@ def skin_share(band: np.ndarray, hair: np.ndarray, skin: np.ndarray, background:
 
 
 def jaw_side_inplace(view: np.ndarray, source, js: JawSide, M: np.ndarray, choice: JawChoice | str = "auto",
-                     interpolation: str = "cubic", kernel: str = "auto") -> float:
+                     interpolation: str = "cubic", kernel: str = "auto", skin_source=None) -> float:
     """Blend the skin alternative into a view just sampled (uint8 (H, W, 3), in place) with the
     input camera M (3, 4), by the photo's `choice` (made here by `skin_share` if it has not been
-    yet; ``skin``: always; a mode string: a choice for this view alone). Returns the share of skin
+    yet; ``skin``: always; a mode string: a choice for this view alone). `skin_source`: the Source
+    the laid skin is sampled from (`beyond_jaw`'s copy of the photo, whose wall beyond a narrower
+    jaw is the jaw's skin; None: `source`); the choice reads `source`. Returns the share of skin
     applied (0: the view is unchanged)."""
     if isinstance(choice, str):
         choice = JawChoice(choice)
@@ -153,6 +155,8 @@ def jaw_side_inplace(view: np.ndarray, source, js: JawSide, M: np.ndarray, choic
         choice.share = skin_share(flat[js.band_idx], flat[js.hair_idx], skin[::max(1, len(skin) // REF_SAMPLES)],
                                   flat[js.bg_idx])
     share = choice.share
+    if share > 0 and skin_source is not None and skin_source is not source:
+        skin = sample_points(skin_source, js.skin_points, js.planar, M, interpolation, kernel)
     if share > 0:  # v + share * w * (gain * skin - v): between the two, so within 0..255
         v = flat[js.skin_idx].astype(np.float32)
         t = skin.astype(np.float32)

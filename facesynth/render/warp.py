@@ -178,7 +178,7 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
         hair_reach_inplace(out, source, table.hair_reach, cam_P, hair_reach, interpolation, kernel)  # before the
         # jaw's choice, which reads the temples' hair
     if jaw_side is not None and table.jaw_side is not None and context == "head+background":
-        jaw_side_inplace(out, source, table.jaw_side, cam_P, jaw_side, interpolation, kernel)
+        jaw_side_inplace(out, source, table.jaw_side, cam_P, jaw_side, interpolation, kernel, skin_source=jaw_source)
     if destreak_params is not None and table.grazing is not None and (
             context == "head+background" or destreak_params.face_stretch is not None):
         if context != "head+background":  # the face alone: its own smoothing only
