@@ -85,7 +85,8 @@ def prepare_beyond_jaw(table: LookupTable) -> CheekSide | None:
     revealed = (xs < line_x) if left else (xs > line_x)
     width = float(np.ptp(np.nonzero(face)[1])) + 1.0
     edge = cv2.distanceTransform(face.astype(np.uint8), cv2.DIST_L2, 3)
-    pick = face & revealed & (edge <= EDGE_BAND * width)
+    below_eyes = ys > np.nanmin(L2[ibug.EYES, 1])  # the jaw line starts below the ear: nothing above the eyes
+    pick = face & revealed & below_eyes & (edge <= EDGE_BAND * width)
     idx = np.flatnonzero(pick)
     if not len(idx):
         return None

@@ -147,16 +147,18 @@ def jaw_side_inplace(view: np.ndarray, source, js: JawSide, M: np.ndarray, choic
         choice = JawChoice(choice)
     from .warp import sample_points
 
-    skin = sample_points(source, js.skin_points, js.planar, M, interpolation, kernel)
+    laid = source if skin_source is None else skin_source
     flat = view.reshape(-1, 3)
+    skin = None
     if choice.mode == "skin":
         choice.share = 1.0
-    elif choice.share is None:
+    elif choice.share is None:  # the photo's first view with the choice: made on the photo's own skin
+        skin = sample_points(source, js.skin_points, js.planar, M, interpolation, kernel)
         choice.share = skin_share(flat[js.band_idx], flat[js.hair_idx], skin[::max(1, len(skin) // REF_SAMPLES)],
                                   flat[js.bg_idx])
     share = choice.share
-    if share > 0 and skin_source is not None and skin_source is not source:
-        skin = sample_points(skin_source, js.skin_points, js.planar, M, interpolation, kernel)
+    if share > 0 and (skin is None or laid is not source):
+        skin = sample_points(laid, js.skin_points, js.planar, M, interpolation, kernel)
     if share > 0:  # v + share * w * (gain * skin - v): between the two, so within 0..255
         v = flat[js.skin_idx].astype(np.float32)
         t = skin.astype(np.float32)
