@@ -70,7 +70,7 @@ render:
                            # or flat hair: no wall repeated between the locks); full: to the generic outline
   beyond_jaw: skin         # views turned >= 35 deg of photos turned less far: face pixels of the revealed cheek whose
                            # photo sample lies beyond the person's jaw line (a narrower face: wall, collar or hair
-                           # inside the cheek) take the jaw's skin in the neck's shade; photo: the photo as it is
+                           # inside the cheek) take the colour of the jaw's skin in the neck's shade; photo: as it is
   occlusion_fill: true     # views turned >= 40 deg and less far round than the photo: background pixels whose
                            # photo sample lies behind the head or neck (a second profile line or face) sample
                            # the photo beyond the head's outline instead, mirrored outwards

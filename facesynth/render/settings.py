@@ -160,8 +160,9 @@ SCHEMA = {
         "beyond_jaw": Field("skin", str, "views turned 35 degrees or more, of photos turned less far: the face "
                             "pixels of the revealed cheek whose photo sample lies beyond the person's jaw line (a "
                             "face narrower than the generic one: a wedge of wall, collar or hair inside the cheek) "
-                            "take the jaw's skin mirrored across the line, in the neck's shade (skin; the jaw line "
-                            "stays where the person's is); photo: the photo as it is there",
+                            "take the colour of the jaw's skin just inside the line, in the neck's shade, and so does the "
+                            "skin jaw_side lays behind the jaw (skin; the jaw line stays where the person's is); "
+                            "photo: the photo as it is there",
                             choices=BEYOND_JAW_MODES),
         "occlusion_fill": Field(True, bool, "head+background views turned 40 degrees or more and less far round than "
                                 "the photo (a 75-degree view of a profile the camera sees from 82): background "
