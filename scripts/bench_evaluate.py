@@ -37,6 +37,7 @@ Features are cached under ``--out`` (rerunning is instant). Uses $FACESYNTH_SHAR
 from __future__ import annotations
 
 import argparse
+import csv
 import os
 import sys
 import time
@@ -475,9 +476,11 @@ def bench_umist(out: Path, prepared: Path | None, variants: list[str]) -> None:
     for f, people in enumerate(folds):
         a, b, same = umist_pairs(people)
         (out / f"pairs-{f}.csv").write_text("a,b,same\n" + "".join(f"{x},{y},{z}\n" for x, y, z in zip(a, b, same)))
-        keys = {f"subject_{s:02d}/" for s in people}
-        rows = [ln for ln in manifest.read_text().splitlines()[1:] if any(ln.startswith(k) for k in keys)]
-        (out / f"train-{f}.csv").write_text(manifest.read_text().splitlines()[0] + "\n" + "\n".join(rows) + "\n")
+        keys = tuple(f"subject_{s:02d}/" for s in people)
+        lines = manifest.read_text().splitlines()
+        col = next(csv.reader(lines[:1])).index("key")  # the manifest's own column order (write_manifest: path first)
+        rows = [ln for ln, rec in zip(lines[1:], csv.reader(lines[1:])) if rec and rec[col].startswith(keys)]
+        (out / f"train-{f}.csv").write_text(lines[0] + "\n" + "\n".join(rows) + "\n")
     common = [f"io.manifest={manifest}", f"io.landmarks={lm}", f"io.renders={renders}", "run.quiet=true",
               f"io.cache={out / 'features'}", "evaluate.protocol=pairs", f"evaluate.variants=[{', '.join(variants)}]",
               "evaluate.fars=[0.01]", "evaluate.plots=false"]
