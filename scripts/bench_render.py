@@ -33,7 +33,7 @@ sys.path.insert(0, str(REPO))
 from facesynth import imageio, render
 from facesynth.render import destreak, native, source, targets, warp
 from facesynth.render.beyond_jaw import JawPhoto
-from facesynth.render.renderer import SIDE_SEEN_MARGIN, photo_choices
+from facesynth.render.renderer import photo_choices, sees_own_side
 
 CASIA_IMAGES = 494_414
 PAPER_CORE_HOURS = 384.0  # 4 h on 96 cores (paper Sec. VI-A)
@@ -163,7 +163,7 @@ def render_only(tables_dir: Path, data, repeats: int = 1) -> None:
                 a, b = time.perf_counter(), time.thread_time()
                 cheek = t.beyond_jaw
                 jaw_src = jaw_photo.source(cheek.left) if jaw_photo is not None and cheek is not None and \
-                    abs(photo_yaw) < abs(t.yaw) - SIDE_SEEN_MARGIN else None
+                    not sees_own_side(photo_yaw, (t.yaw, t.pitch, t.roll)) else None
                 warp.render_view(src, P, t, s.context, s.interpolation, s.background, symmetry=sp, cam_center=C,
                                  destreak_params=ds, kernel=s.kernel, occlusion_grow=grow, landmarks=lm,
                                  photo_yaw=photo_yaw, jaw_side=jaw, hair_reach=reach, jaw_source=jaw_src)

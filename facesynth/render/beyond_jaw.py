@@ -32,7 +32,7 @@ import numpy as np
 
 from .. import ibug
 from ..tables import REGION_FACE, LookupTable
-from .jaw_side import SHADE_EDGE, SHADE_FAR
+from .jaw_side import neck_shade
 from .surface import project_points
 
 MODES = ("skin", "photo")  # render.beyond_jaw
@@ -146,9 +146,7 @@ def jaw_skin_photo(photo: np.ndarray, landmarks: np.ndarray, left: bool) -> np.n
     small = cv2.resize(crop, (gw, gh), interpolation=cv2.INTER_LINEAR) if k > 1.0 else crop  # blurred below
     skin_w = ((inside > 0) & (cv2.distanceTransform(inside, cv2.DIST_L2, 3) * k <= SKIN_DEPTH * width))
     colour = _carried_colour(small, skin_w.astype(np.float32), (REACH + SKIN_DEPTH) * width / k)
-    edge, far = SHADE_EDGE, SHADE_FAR  # the neck in the jaw's shade, as behind the jaw (`jaw_side`)
-    colour *= (np.float32(1.0 - far) - np.float32(edge - far) *
-               np.exp(dist * np.float32(-1.0 / (SHADE_SPAN * width))))[..., None]
+    colour *= neck_shade(dist, SHADE_SPAN * width)[..., None]  # the neck in the jaw's shade, as behind the jaw
     # faded in from beside the ear (along the chord from the taper's first point to its last), with a
     # soft step at the line and no edge where the reach ends
     p0, chord = grid(jaw[0]), grid(jaw[b - a]) - grid(jaw[0])

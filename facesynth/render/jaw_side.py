@@ -32,6 +32,13 @@ BG_REACH = 16  # view px beyond the head's outline, on the jaw's rows, whose bac
 SHADE_EDGE, SHADE_FAR, SHADE_PX = 0.3, 0.1, 10.0
 
 
+def neck_shade(dist: np.ndarray, span: float = SHADE_PX) -> np.ndarray:
+    """float32 gain (same shape as `dist`) of skin `dist` px from the face's edge, in the jaw's
+    shade: 1 - SHADE_EDGE at the edge, rising to 1 - SHADE_FAR over `span` px."""
+    d = np.asarray(dist, np.float32)
+    return np.float32(1.0 - SHADE_FAR) - np.float32(SHADE_EDGE - SHADE_FAR) * np.exp(d * np.float32(-1.0 / span))
+
+
 @dataclass
 class JawChoice:
     """One photo's choice: `mode` (``auto`` or ``skin``) and, once its first view has made it,
@@ -100,7 +107,7 @@ def prepare_jaw_side(table: LookupTable) -> JawSide | None:
     back = np.isin(region[cy, cx], (REGION_BACK_PLANE, REGION_SIDE_PLANE)) & \
         np.isfinite(np.asarray(table.U)[cy, cx]).all(1)
     dist = cv2.distanceTransform((region != REGION_FACE).astype(np.uint8), cv2.DIST_L2, 3).reshape(-1)[idx[has]]
-    gain = (1.0 - SHADE_FAR - (SHADE_EDGE - SHADE_FAR) * np.exp(-dist / SHADE_PX)).astype(np.float32)
+    gain = neck_shade(dist)
     return JawSide(idx[has], np.ascontiguousarray(pts[has]), wt[has].reshape(-1, 1), gain.reshape(-1, 1),
                    _spread(band), _spread(hair), _spread((cy[back] * W + cx[back]).astype(np.int64)))
 

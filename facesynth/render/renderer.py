@@ -95,6 +95,13 @@ NEAR_VIEW_MARGIN = 6.0  # degrees: see Renderer.render
 SIDE_SEEN_MARGIN = 20.0
 
 
+def sees_own_side(seen_yaw: float, pose: tuple) -> bool:
+    """Whether a photo whose camera sees the head turned `seen_yaw` degrees (|viewing yaw|) shows
+    the side of the head a view of `pose` shows (`SIDE_SEEN_MARGIN`): its true points are sampled
+    there, and nothing is borrowed or retouched for it."""
+    return abs(seen_yaw) >= abs(pose[0]) - SIDE_SEEN_MARGIN
+
+
 class Renderer:
     """Worker-side state: the prepared tables, grouped by pose and shape, and the settings.
 
@@ -264,7 +271,7 @@ class Renderer:
             chosen = [b for b in best if b in by_shape] if best is not None else \
                 choose_shapes(key, pname, sorted(by_shape), s.shapes, s.seed)
             hidden = unseen_share(view_landmarks(pose), shown)  # the pose's, whatever the shape
-            sees_side = seen_yaw >= abs(pose[0]) - SIDE_SEEN_MARGIN
+            sees_side = sees_own_side(seen_yaw, pose)
             for shape in chosen:
                 table = self._with_true_side(pose, shape) if sees_side else by_shape[shape]
                 front = self.frontalizers.get((pose, shape)) if turned else None
