@@ -208,8 +208,7 @@ def context_occlusions(tables: Path) -> dict:
     for t in render.load_tables(tables):
         U = np.asarray(t.U, np.float32)
         w = _warp(U, np.isfinite(U).all(2) & (np.asarray(t.region) != REGION_NONE))
-        co = None if w is None else prepare_context_occlusion(U, np.asarray(t.region), w.box, w.U, t.K, t.R, t.t, t.yaw,
-                                                              min_yaw=0.0)
+        co = None if w is None else prepare_context_occlusion(U, np.asarray(t.region), w.box, w.U, t.K, t.R, t.t, t.yaw)
         out[(float(t.yaw), int(t.shape_index))] = co
     return out
 

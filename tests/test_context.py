@@ -450,6 +450,39 @@ def test_occlusion_fill_leaves_views_turned_further_than_the_photo(scene_tables)
     assert np.array_equal(views[0].image, views[1].image)
 
 
+@pytest.fixture(scope="module")
+def less_turned_tables():
+    scene = synthetic_scene(ears=False)
+    return scene, {yaw: bake.bake_view(scene, yaw) for yaw in (0, 22)}
+
+
+@pytest.mark.parametrize("target", [0, 22])
+def test_a_view_much_less_turned_than_the_photo_shows_no_second_head(less_turned_tables, target):
+    """A photo turned 38 degrees hides a wide strip of background behind the far side of the
+    head; sampled as it is, the frontal and 22-degree views show the head's edge a second time
+    beside the head (the double head of issue 13). With the fill those pixels show the plane's
+    texture; a photo turned a few degrees is left as it was (its strip is a few px, and a fill
+    would cut the person's own hair past the generic head)."""
+    scene, tables = less_turned_tables
+    table = tables[target]
+    background = np.isin(table.region, (REGION_BACK_PLANE, REGION_SIDE_PLANE))
+    outline = cv2.dilate((~background).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    far = background & ~outline
+    far[-12:] = False  # the photo's frame cuts the neck: beyond it the out-of-image fill carries its colour
+
+    def view(pose, fill):
+        photo, landmarks = synthetic_photo(scene, pose)
+        r = render.Renderer([table], render.RenderSettings(targets=[target], aligned=False, symmetry=False,
+                                                           occlusion_fill=fill, contour_blur=None, mirror_back=False))
+        return r.render(photo, landmarks, "s").views[0].image
+
+    before, after = view((38, 0, 0), False), view((38, 0, 0), True)
+    assert (before[far][:, 2] > 120).sum() > 200  # the second head's edge
+    red = after[far][:, 2] > 120
+    assert red.sum() < 0.05 * (before[far][:, 2] > 120).sum(), f"{red.sum()} background pixels took the head's red"
+    assert np.array_equal(view((6, 0, 0), False), view((6, 0, 0), True))
+
+
 def test_a_photo_turned_like_the_view_samples_the_true_side_of_the_head(borrowed_tables):
     """bake.head_side textures the side of the head behind a turned face with the frontal band
     for photos that do not see it; a photo turned about as far as the view sees that side itself

@@ -3,8 +3,10 @@
 A view less turned than the photo (a 75-degree view of a profile whose camera sees it from 82
 degrees) shows background in front of the face that the face hides in the photo: those
 background-plane pixels sample the person's own nose, lips and chin there (a second profile
-line). Per view and input camera M (`occlusion_fill_inplace`; only views turned FILL_MIN_YAW or
-more and not further round than the photo, `uncovers_face_side`):
+line); a frontal or 22-degree view of a photo turned 15 degrees or more further round shows,
+beside the far side of the head, background the head hides in the photo (the head's edge a
+second time). Per view and input camera M (`occlusion_fill_inplace`; which views and photos:
+`uncovers_face_side`):
 
 1. the view's face and head points are splatted with M into a coarse depth buffer over the head's
    projected extent (`depth_grid`, shared with soft symmetry's occlusion test), joined by the hull
@@ -150,26 +152,26 @@ FILL_REGIONS = (REGION_BACK_PLANE, REGION_SIDE_PLANE)
 GAP_SLACK = 0.03  # of the head's size: how much nearer the head a sample may lie than its pixel does
 REACH = 0.3  # fraction of the view's width: background pixels farther from the head are never hidden
 TURNED_FURTHER = 3.0  # degrees: a view turned this much further round than the photo uncovers nothing the face hid
-# degrees: views less turned than this are left alone. Their face meets the head (hair, ears) on
-# both sides, the person's hair stands past the generic head there, and a fill from beyond the
-# head's outline would copy that hair outwards (soft symmetry mirrors the frontal view's instead)
+# degrees: views less turned than this (their face meets the head, hair and ears on both sides)
+# are filled only for photos turned at least LESS_TURNED further round: there the head hides a
+# wide strip of background in the photo (a second head's edge beside the view's). For photos
+# nearer the view's own yaw the strip is a few px, the person's hair and beard stand past the
+# generic head there, and a fill from beyond its outline cuts them with the wall's colour
 FILL_MIN_YAW = 39.0
+LESS_TURNED = 15.0
 
 
 def prepare_context_occlusion(U: np.ndarray, region: np.ndarray, box: tuple, warp_points: np.ndarray,
-                              K: np.ndarray, R: np.ndarray, t: np.ndarray, yaw: float, regions=FILL_REGIONS,
-                              min_yaw: float = FILL_MIN_YAW) -> ContextOcclusion | None:
+                              K: np.ndarray, R: np.ndarray, t: np.ndarray, yaw: float,
+                              regions=FILL_REGIONS) -> ContextOcclusion | None:
     """The table's `ContextOcclusion` for the context warp with bounding box `box` (y0, y1, x0,
     x1) and points `warp_points` (float32 (y1 - y0, x1 - x0, 3)): U float32 (H, W, 3), region
     uint8 (H, W), K, R, t the table's camera, `yaw` its pose's yaw (degrees; a baked view's viewing
-    yaw, `camera.viewing_yaw`). None when the view is turned less than `min_yaw` (FILL_MIN_YAW:
-    never filled; 0 for benches that measure every view), has no face or no background pixel
-    near it."""
+    yaw, `camera.viewing_yaw`). None when the view has no face or no background pixel near it.
+    Every view gets one: whether a photo's view is filled is `uncovers_face_side`'s choice."""
     R = np.asarray(R, np.float64)
     t = np.asarray(t, np.float64).reshape(3)
     yaw = float(yaw)
-    if abs(yaw) < min_yaw:
-        return None
     finite = np.isfinite(U).all(2)
     solid = finite & np.isin(region, (REGION_FACE, REGION_HEAD))
     face = finite & (region == REGION_FACE)
@@ -202,13 +204,19 @@ def _px_per_mm(M: np.ndarray, occ: Occluders) -> float:
 
 
 def uncovers_face_side(co: ContextOcclusion, photo_yaw: float) -> bool:
-    """Whether the occlusion fill applies to this view and photo: a view turned at least
-    FILL_MIN_YAW degrees (its profile edge meets the background), and not more than
-    TURNED_FURTHER degrees further round than the photo (`photo_yaw`: the viewing yaw of its
-    camera, `camera.viewing_yaw`, the yaw `near_view` and the index use; further round, the face
-    moves over background the photo shows and uncovers none)."""
-    further = (co.yaw - float(photo_yaw)) * np.sign(co.yaw)  # how much further round the view is turned
-    return abs(co.yaw) >= FILL_MIN_YAW and further <= TURNED_FURTHER
+    """Whether the occlusion fill applies to this view and photo (`photo_yaw`: the viewing yaw
+    of its camera, `camera.viewing_yaw`, the yaw `near_view` and the index use): a view turned at
+    least FILL_MIN_YAW degrees (its profile edge meets the background) and not more than
+    TURNED_FURTHER degrees further round than the photo (further round, the face moves over
+    background the photo shows and uncovers none); a view turned less, when the photo is turned
+    at least LESS_TURNED degrees further round than it (a frontal view: either way)."""
+    if co.yaw == 0:
+        further = -abs(float(photo_yaw))
+    else:  # how much further round the view is turned than the photo
+        further = (co.yaw - float(photo_yaw)) * np.sign(co.yaw)
+    if abs(co.yaw) >= FILL_MIN_YAW:
+        return further <= TURNED_FURTHER
+    return further <= -LESS_TURNED
 
 
 def grown(zb: np.ndarray, cells: int) -> np.ndarray:

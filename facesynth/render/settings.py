@@ -165,10 +165,12 @@ SCHEMA = {
                             "photo: the photo as it is there",
                             choices=BEYOND_JAW_MODES),
         "occlusion_fill": Field(True, bool, "head+background views turned 40 degrees or more and less far round than "
-                                "the photo (a 75-degree view of a profile the camera sees from 82): background "
-                                "pixels whose photo sample lies behind the head or neck (the person's nose, lips, "
-                                "chin: a second profile line, or a second face) sample what the photo shows beyond "
-                                "the head's outline instead, mirrored outwards; other views unchanged"),
+                                "the photo (a 75-degree view of a profile the camera sees from 82), and views "
+                                "turned less of photos turned at least 15 degrees further round (the frontal view "
+                                "of a 30-degree photo): background pixels whose photo sample lies behind the head "
+                                "or neck (the person's nose, lips, chin, the head's edge: a second profile line, a "
+                                "second face or head) sample what the photo shows beyond the head's outline "
+                                "instead, mirrored outwards; other views unchanged"),
         "occlusion_grow": Field(0.05, float, "occlusion_fill: the head's silhouette in the photo (the generic head "
                                 "and the hull of the landmarks) grows by this fraction of the head's size, for the "
                                 "person's outline that the generic head does not match", check=within(0, 0.2)),
