@@ -268,8 +268,9 @@ def _band_tables(size=200):
 def test_temple_texture_repeats_no_ear_or_collar_down_the_side_of_the_head(texture):
     """bake.head_side_texture temple (the default): each row lays its own frontal band once at
     the face, as `mirror` does (the face's edge and the contrast beside the jaw unchanged), and
-    the rest of the view's band takes the inner 3/4 of the band of the temple rows (where it is
-    wide: hair or skin), so what the band holds at the ear's height (3 px of ear, earring or
+    the rest of the view's band takes the band of the temple rows (where it is wide: hair or
+    skin) from 0.35 to 0.75 of it out from the face (no skin beside the temple repeated between
+    locks of hair: chevrons; less of the wall beyond a narrower head), so what the band holds at the ear's height (3 px of ear, earring or
     glasses arm) or at the jaw's (the collar beside the chin) is not repeated along the row;
     `mirror` repeats it (the contrast the test also asserts). Synthetic label maps and points
     (`_band_tables`); only the points the fade from the face's first and last rows leaves alone."""
@@ -297,12 +298,15 @@ def test_temple_texture_repeats_no_ear_or_collar_down_the_side_of_the_head(textu
     if texture == "mirror":  # the ear's 3 px and the collar beside the chin, repeated along each row
         assert np.allclose(src_y[rest], ys[rest], atol=0.01)
         return
-    # temple rows: as `mirror`, but only the inner 3/4 of the band beyond the first copy
+    # temple rows: as `mirror`, but only 0.35 .. 0.75 of the band beyond the first copy
     assert np.allclose(src_y[rest & temple], ys[rest & temple], atol=0.01)
+    repeats = src_x[rest]
+    # (the band's length is smoothed over a few rows near the ear's height: 2 px of margin)
+    assert (repeats >= face_f[0] - 0.75 * 15 - 1).all() and (repeats <= face_f[0] - 0.35 * 15 + 2).all()
+    assert np.ptp(repeats) > 0.3 * 15  # the part kept is laid on in full
     # rows below: the temple rows' band, reflected back into them (no jump between neighbouring rows)
     low = rest & ~temple
     assert ((src_y[low] >= 20 - 0.01) & (src_y[low] <= 69 + 0.01)).all()
-    assert (src_x[low] >= face_f[0] - 0.75 * 15 - 1).all() and (src_x[low] <= face_f[0]).all()
     by_row = {y: src_y[low & (ys == y)][0] for y in np.unique(ys[low])}
     assert max(abs(by_row[y + 1] - by_row[y]) for y in by_row if y + 1 in by_row) <= 1.01
     # so a row at the ear's or the jaw's height crosses its own band at most once

@@ -18,8 +18,8 @@ what the band holds is repeated with it: at the ear's height a few px of ear, ea
 arm, three or four times; at the jaw's, the collar, neck or background beside the chin. The
 default, ``temple``, lays each row's own band once at the face (the face's edge and the contrast
 beside the jaw as ``mirror``) and fills the rest from the temple rows (`temple_rows`: where the
-frontal band is wide, hair or skin over the side of the head), their inner part, mirrored like
-``mirror``. The borrowed points are the head points the frontal view (same shape, same framing:
+frontal band is wide, hair or skin over the side of the head), their inner part without the skin
+next to the face (`TEMPLE_OUTER_FROM` .. `TEMPLE_INNER` of the band), mirrored like ``mirror``. The borrowed points are the head points the frontal view (same shape, same framing:
 `frontal_view`) sees there, blended with the true points by the option's weight and faded in
 from the rows where the face begins and ends (no seam in the hair above and below; the temple
 rows' points run on to the face's last row, where they meet the neck's true points).
@@ -79,6 +79,8 @@ MIRROR_MIN_PERIOD = 8.0  # view px: the least run of one mirrored copy (rows who
 TEMPLE_MIN_BAND = 0.09  # of the frontal face's widest row: the least frontal band of a temple row
 TEMPLE_INNER = 0.75  # of a temple row's band, the part next to the face `temple` repeats (less background
 # beyond a head narrower than the generic outline)
+TEMPLE_OUTER_FROM = 0.35  # ... from this far out: the repeats leave out the skin beside the temple, so
+# they do not alternate skin and hair (chevrons over the side of the head); the first copy keeps it
 
 
 def _mirror_band(d: np.ndarray, length: np.ndarray, period: np.ndarray) -> np.ndarray:
@@ -190,8 +192,8 @@ def even_head_side(region: np.ndarray, U: np.ndarray, front: FrontalView, weight
     fraction of it (2-8x wider: horizontal streaks); ``mirror``: the band repeated from the
     face outward at the frontal view's scale, mirrored at each end (each copy at least
     `MIRROR_MIN_PERIOD` px), so the hair keeps the photo's own texture scale; ``temple``: the
-    row's own band once, as ``mirror``, then the inner `TEMPLE_INNER` of the band of the row's
-    `temple_rows` row, repeated the same way (no ear, earring or collar repeated down the side of
+    row's own band once, as ``mirror``, then the band of the row's `temple_rows` row from
+    `TEMPLE_OUTER_FROM` to `TEMPLE_INNER` of it out from the face, repeated the same way (no ear, earring or collar repeated down the side of
     the head)."""
     H, W = region.shape
     if not left:
@@ -218,14 +220,17 @@ def even_head_side(region: np.ndarray, U: np.ndarray, front: FrontalView, weight
 def _band_positions(b: _Bands, texture: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``mirror`` and ``temple``'s layout of the changed pixels: (int (N,) the frontal row each
     samples, float (N,) its distance (frontal px) from that row's face edge, float (N,) the
-    fraction of that row's band its copy spans: 1, or `TEMPLE_INNER` for ``temple``'s copies of
-    the temple rows after their first)."""
+    fraction of that row's band its copy reaches out to: 1, or `TEMPLE_INNER` for ``temple``'s
+    copies of the temple rows after their first, which start at `TEMPLE_OUTER_FROM` of it)."""
     L, d, own = _first_copy(b)
     src, length = b.ys, L[b.ys]
+    start = np.zeros_like(length)
     if texture == "temple":
         src = np.where(own, b.ys, temple_rows(b.face_f, b.f_f - b.a_f, b.rows)[b.ys])
-        length = np.where(own, length, TEMPLE_INNER * L[src])
-    return src, _mirror_band(d, length, np.maximum(length, MIRROR_MIN_PERIOD)), np.where(own, 1.0, length / L[src])
+        start = np.where(own, 0.0, TEMPLE_OUTER_FROM * L[src])
+        length = np.where(own, length, (TEMPLE_INNER - TEMPLE_OUTER_FROM) * L[src])
+    pos = start + _mirror_band(d, length, np.maximum(length, MIRROR_MIN_PERIOD))
+    return src, pos, np.where(own, 1.0, (start + length) / L[src])
 
 
 def _blend_weight(b: _Bands, src: np.ndarray, weight: float) -> np.ndarray:
