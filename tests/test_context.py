@@ -481,10 +481,25 @@ def test_a_view_much_less_turned_than_the_photo_shows_no_second_head(less_turned
         return r.render(photo, landmarks, "s").views[0].image
 
     before, after = view((38, 0, 0), False), view((38, 0, 0), True)
-    assert (before[far][:, 2] > 120).sum() > 200  # the second head's edge
+    ghost = far & (before[:, :, 2] > 120)
+    assert ghost.sum() > 200  # the second head's edge
     red = after[far][:, 2] > 120
-    assert red.sum() < 0.05 * (before[far][:, 2] > 120).sum(), f"{red.sum()} background pixels took the head's red"
+    assert red.sum() < 0.05 * ghost.sum(), f"{red.sum()} background pixels took the head's red"
     assert np.array_equal(view((6, 0, 0), False), view((6, 0, 0), True))
+    # the fill looks only at the side of the head away from the photo's camera: every ghost
+    # pixel is there, and so is about half of the background it could have looked at
+    prepared = render.Renderer([table], render.RenderSettings(targets=[target])).tables
+    pt = next(iter(prepared.values()))[table.shape_index]
+    co, (y0, y1, x0, x1) = pt.occlusion, pt.warps["head+background"].box
+    part = co.far_side(38.0)
+    assert 0.3 < len(part.idx) / len(co.idx) < 0.7
+    assert np.array_equal(co.idx[part.of_parent], part.idx)
+    box = np.zeros((y1 - y0) * (x1 - x0), bool)
+    box[part.idx] = True
+    looked = np.zeros(table.region.shape, bool)
+    looked[y0:y1, x0:x1] = box.reshape(y1 - y0, x1 - x0)
+    assert looked[ghost].all()
+    assert co.far_side(float(target)) is co  # a photo turned as the view: no side
 
 
 def test_a_photo_turned_like_the_view_samples_the_true_side_of_the_head(borrowed_tables):

@@ -30,13 +30,14 @@ second time). Per view and input camera M (`occlusion_fill_inplace`; which views
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
 
 from ..tables import REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_SIDE_PLANE
 from . import native
+from .camera import HEAD_CENTER
 
 EMPTY_DEPTH = 1e9  # depth-buffer value of a cell no occluder covers
 OFFSET_SIGMA = 1.5  # cells: smoothing of the fill's offset field
@@ -128,6 +129,9 @@ class ContextOcclusion:
         gap: uint8 (N,) each pixel's distance to the face and head in the view, half table px.
         yaw: degrees, the table's viewing yaw (its pose's yaw; `camera.viewing_yaw`).
         px_per_mm: table px per mm, vertically, at the occluders' centre.
+        side: int8 (N,) each pixel's side of the head: -1 / +1 its point more than SIDE_MARGIN mm
+            left / right of the head's centre (model x), 0 between (`far_side`).
+        of_parent: int (N,) for a `far_side` subset, its pixels' positions in the whole table's.
     """
 
     occluders: Occluders
@@ -136,6 +140,24 @@ class ContextOcclusion:
     gap: np.ndarray
     yaw: float
     px_per_mm: float
+    side: np.ndarray | None = None
+    of_parent: np.ndarray | None = None
+    _far: dict = field(default_factory=dict, repr=False)  # far_side's subsets, made on first use
+
+    def far_side(self, photo_yaw: float) -> "ContextOcclusion":
+        """The pixels on the side of the head away from a photo turned further round than this
+        view (`photo_yaw` degrees, viewing yaw): only there does the head hide background the
+        view shows (the other side's pixels moved by the fill: under 1 %, none more than
+        SIDE_MARGIN mm past the head's centre on LFW). Itself when its yaw is the view's."""
+        turn = float(photo_yaw) - self.yaw
+        if self.side is None or turn == 0:
+            return self
+        key = 1 if turn > 0 else -1
+        if key not in self._far:
+            keep = self.side != -key
+            self._far[key] = replace(self, idx=self.idx[keep], gap=self.gap[keep], side=None,
+                                     of_parent=np.flatnonzero(keep), _far={})
+        return self._far[key]
 
     @property
     def points(self) -> np.ndarray:
@@ -159,6 +181,9 @@ TURNED_FURTHER = 3.0  # degrees: a view turned this much further round than the 
 # generic head there, and a fill from beyond its outline cuts them with the wall's colour
 FILL_MIN_YAW = 39.0
 LESS_TURNED = 15.0
+# mm: on those views the fill looks at the side of the head away from the photo's camera and this
+# far past the head's centre (`camera.HEAD_CENTER`): half the pixels, the fill's cost
+SIDE_MARGIN = 20.0
 
 
 def prepare_context_occlusion(U: np.ndarray, region: np.ndarray, box: tuple, warp_points: np.ndarray,
@@ -185,8 +210,10 @@ def prepare_context_occlusion(U: np.ndarray, region: np.ndarray, box: tuple, war
         return None
     idx = np.flatnonzero(sub)
     half_px = np.minimum(np.rint(2 * gap[y0:y1, x0:x1].reshape(-1)[idx]), 255).astype(np.uint8)
+    x = warp_points.reshape(-1, 3)[idx, 0] - HEAD_CENTER[0]
+    side = np.where(x > SIDE_MARGIN, 1, np.where(x < -SIDE_MARGIN, -1, 0)).astype(np.int8)
     return ContextOcclusion(occ, idx.astype(np.int32), warp_points, half_px, yaw,
-                            _px_per_mm(np.asarray(K, np.float64) @ np.column_stack([R, t]), occ))
+                            _px_per_mm(np.asarray(K, np.float64) @ np.column_stack([R, t]), occ), side)
 
 
 def _vertical_step(M: np.ndarray, occ: Occluders, dy: float) -> np.ndarray:
@@ -425,6 +452,8 @@ def occlusion_fill_inplace(res: np.ndarray, source, co: ContextOcclusion, M: np.
     Returns the number of hidden pixels."""
     if not uncovers_face_side(co, photo_yaw):
         return 0
+    if abs(co.yaw) < FILL_MIN_YAW:
+        co = co.far_side(photo_yaw)
     sel, xy, hidden = hidden_samples(co, M, grow, (source.width, source.height), source.far, landmarks,
                                      kernel=kernel)
     if len(sel):
@@ -457,6 +486,7 @@ def ghost_share(co: ContextOcclusion, M: np.ndarray, photo_yaw: float, size: tup
 
     before = behind(xy)
     if grow is not None and uncovers_face_side(co, photo_yaw):
-        sel, moved, _ = hidden_samples(co, Mf, grow, size, far, landmarks, tol, kernel)
-        xy[sel] = moved
+        part = co.far_side(photo_yaw) if abs(co.yaw) < FILL_MIN_YAW else co  # as the fill does
+        sel, moved, _ = hidden_samples(part, Mf, grow, size, far, landmarks, tol, kernel)
+        xy[sel if part.of_parent is None else part.of_parent[sel]] = moved
     return before / view_pixels, behind(xy) / view_pixels
