@@ -460,9 +460,9 @@ def less_turned_tables():
     return scene, {yaw: bake.bake_view(scene, yaw) for yaw in (0, 22)}
 
 
-@pytest.mark.parametrize("target", [0, 22])
-def test_a_view_much_less_turned_than_the_photo_shows_no_second_head(less_turned_tables, target):
-    """A photo turned 38 degrees hides a wide strip of background behind the far side of the
+@pytest.mark.parametrize("target, side", [(0, 1), (0, -1), (22, 1), (22, -1)])
+def test_a_view_much_less_turned_than_the_photo_shows_no_second_head(less_turned_tables, target, side):
+    """A photo turned 38 degrees (either way; the 22-degree view mirrors the other) hides a wide strip of background behind the far side of the
     head; sampled as it is, the frontal and 22-degree views show the head's edge a second time
     beside the head (the double head of issue 13). With the fill those pixels show the plane's
     texture; a photo turned a few degrees is left as it was (its strip is a few px, and a fill
@@ -474,13 +474,14 @@ def test_a_view_much_less_turned_than_the_photo_shows_no_second_head(less_turned
     far = background & ~outline
     far[-12:] = False  # the photo's frame cuts the neck: beyond it the out-of-image fill carries its colour
 
-    def view(pose, fill):
+    def view(pose, fill, photo_yaw=False):
         photo, landmarks = synthetic_photo(scene, pose)
         r = render.Renderer([table], render.RenderSettings(targets=[target], aligned=False, symmetry=False,
                                                            occlusion_fill=fill, contour_blur=None, mirror_back=False))
-        return r.render(photo, landmarks, "s").views[0].image
+        v = r.render(photo, landmarks, "s").views[0]
+        return r.view_yaw(v.camera) if photo_yaw else v.image
 
-    before, after = view((38, 0, 0), False), view((38, 0, 0), True)
+    before, after = view((38 * side, 0, 0), False), view((38 * side, 0, 0), True)
     ghost = far & (before[:, :, 2] > 120)
     assert ghost.sum() > 200  # the second head's edge
     red = after[far][:, 2] > 120
@@ -491,7 +492,7 @@ def test_a_view_much_less_turned_than_the_photo_shows_no_second_head(less_turned
     prepared = render.Renderer([table], render.RenderSettings(targets=[target])).tables
     pt = next(iter(prepared.values()))[table.shape_index]
     co, (y0, y1, x0, x1) = pt.occlusion, pt.warps["head+background"].box
-    part = co.far_side(38.0)
+    part = co.far_side(view((38 * side, 0, 0), True, photo_yaw=True))
     assert 0.3 < len(part.idx) / len(co.idx) < 0.7
     assert np.array_equal(co.idx[part.of_parent], part.idx)
     box = np.zeros((y1 - y0) * (x1 - x0), bool)
