@@ -72,9 +72,9 @@ render:
                            # photo sample lies beyond the person's jaw line (a narrower face: wall, collar or hair
                            # inside the cheek) take the colour of the jaw's skin in the neck's shade; photo: as it is
   occlusion_fill: true     # views turned >= 40 deg and less far round than the photo, and views turned less of
-                           # photos turned >= 15 deg further round: background pixels whose photo sample lies
-                           # behind the head or neck (a second profile line, face or head edge) sample the
-                           # photo beyond the head's outline instead, mirrored outwards
+                           # photos turned >= 15 deg (10 for views >= 20 deg) further round: background pixels
+                           # whose photo sample lies behind the head or neck (a second profile line, face or
+                           # head edge) sample the photo beyond the head's outline instead, mirrored outwards
   occlusion_grow: 0.05     # the head's silhouette in the photo grows by this fraction of its size
   flip: auto               # auto: mirror photos that show the other side than the baked tables; never
   mirror_back: true        # ... and mirror their views back: the person as they are (their own left and right),

@@ -503,6 +503,43 @@ def test_a_view_much_less_turned_than_the_photo_shows_no_second_head(less_turned
     assert co.far_side(float(target)) is co  # a photo turned as the view: no side
 
 
+def test_the_less_turned_fill_worked_out_once_matches_the_photos_own(less_turned_tables):
+    """A view turned less than 40 degrees takes its fill from the table's, worked out once on the
+    generic head for the nearest of a few turns (`ContextOcclusion.turned_fill`): for a photo of
+    the synthetic head turned exactly that far, it moves the pixels the photo's own fill moves
+    (`hidden_samples` with the photo's camera) to nearly the same photo pixels, on the plane."""
+    from facesynth.render.occlusion import LESS_TURNED_BINS, hidden_samples
+
+    scene, tables = less_turned_tables
+    for target, turn in ((0, 30.0), (22, 15.0)):
+        assert turn in LESS_TURNED_BINS
+        photo, landmarks = synthetic_photo(scene, (target + turn, 0, 0))
+        r = render.Renderer([tables[target]], render.RenderSettings(targets=[target], aligned=False, mirror_back=False))
+        v = r.render(photo, landmarks, "s").views[0]
+        co = next(iter(r.tables.values()))[tables[target].shape_index].occlusion
+        photo_yaw = r.view_yaw(v.camera)
+        assert abs(photo_yaw - (target + turn)) < 1.0
+        tf = co.turned_fill(photo_yaw, 0.05)
+        assert tf is co.turned_fill(photo_yaw + 1.0, 0.05)  # the same turn: made once
+        assert tf.sel.dtype == np.uint16 and tf.delta.dtype == np.float16
+        part = co.far_side(photo_yaw)
+        sel, xy, _ = hidden_samples(part, v.camera.P, 0.05, (250, 250), 0.0, None)
+        own = dict(zip(part.of_parent[sel].tolist(), xy))
+        baked = dict(zip(tf.sel.tolist(), cv2.convertPointsFromHomogeneous(
+            cv2.transform(tf.points(co)[0].reshape(-1, 1, 3), np.asarray(v.camera.P, np.float32))).reshape(-1, 2)))
+        both = set(own) & set(baked)
+        assert len(both) > 0.8 * max(len(own), len(baked)) > 500
+        # (the photo's camera is not the table's: its own distance and focal length, so a few px
+        # of parallax between the two) ...
+        gap = np.array([np.hypot(*(own[k] - baked[k])) for k in both])
+        assert np.median(gap) < 3.0, np.median(gap)  # photo px
+        # ... and the samples show the plane, never the head
+        q = np.rint(np.array(list(baked.values()))).astype(int)
+        inside = ((q >= 0) & (q < 250)).all(1)
+        assert inside.mean() > 0.9
+        assert (photo[q[inside, 1], q[inside, 0], 2] > 120).mean() < 0.02
+
+
 def test_a_photo_turned_like_the_view_samples_the_true_side_of_the_head(borrowed_tables):
     """bake.head_side textures the side of the head behind a turned face with the frontal band
     for photos that do not see it; a photo turned about as far as the view sees that side itself

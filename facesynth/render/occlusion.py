@@ -3,10 +3,10 @@
 A view less turned than the photo (a 75-degree view of a profile whose camera sees it from 82
 degrees) shows background in front of the face that the face hides in the photo: those
 background-plane pixels sample the person's own nose, lips and chin there (a second profile
-line); a frontal or 22-degree view of a photo turned 15 degrees or more further round shows,
-beside the far side of the head, background the head hides in the photo (the head's edge a
-second time). Per view and input camera M (`occlusion_fill_inplace`; which views and photos:
-`uncovers_face_side`):
+line); a frontal view of a photo turned 15 degrees or more, or a 22-degree view of one turned
+10 degrees or more further round, shows beside the far side of the head background the head
+hides in the photo (the head's edge, or the face, a second time). Per view and input camera M
+(`occlusion_fill_inplace`; which views and photos: `uncovers_face_side`):
 
 1. the view's face and head points are splatted with M into a coarse depth buffer over the head's
    projected extent (`depth_grid`, shared with soft symmetry's occlusion test), joined by the hull
@@ -26,6 +26,13 @@ second time). Per view and input camera M (`occlusion_fill_inplace`; which views
    inside its outline, samples the photo at its point plus that offset, weighted smoothly by how
    much nearer (`hidden_samples`: one C pass over the pixels, then the view's own sampler on the
    moved ones), so it shows the photo's background beside the head.
+
+Views turned less than FILL_MIN_YAW take the same fill worked out once per table, on the generic
+head, for the nearest of a few turns of the photo (`ContextOcclusion.turned_fill`): each moved
+pixel keeps the point on the background beside the head that the fill found, so a photo's view
+only resamples those pixels (the frontal views of turned photos are common, and the fill's
+depth buffer a photo costs as much as the view itself). What it leaves out there: the hull of
+the photo's landmarks, and the photo's own pitch and distance.
 """
 
 from __future__ import annotations
@@ -132,6 +139,7 @@ class ContextOcclusion:
         side: int8 (N,) each pixel's side of the head: -1 / +1 its point more than SIDE_MARGIN mm
             left / right of the head's centre (model x), 0 between (`far_side`).
         of_parent: int (N,) for a `far_side` subset, its pixels' positions in the whole table's.
+        camera: (K, R, t) float64 the table's camera, for `turned_fill`.
     """
 
     occluders: Occluders
@@ -142,7 +150,19 @@ class ContextOcclusion:
     px_per_mm: float
     side: np.ndarray | None = None
     of_parent: np.ndarray | None = None
+    camera: tuple | None = None
     _far: dict = field(default_factory=dict, repr=False)  # far_side's subsets, made on first use
+    _turned: dict = field(default_factory=dict, repr=False)  # turned_fill's, made on first use
+
+    def turned_fill(self, photo_yaw: float, grow: float) -> "TurnedFill":
+        """The fill of this view (turned less than FILL_MIN_YAW) for a photo turned `photo_yaw`
+        degrees (viewing yaw), from the nearest of LESS_TURNED_BINS (`turned_fill_for`)."""
+        turn = float(photo_yaw) - self.yaw
+        step = min(LESS_TURNED_BINS, key=lambda b: abs(b - abs(turn)))
+        key = (step if turn > 0 else -step, round(float(grow), 4))
+        if key not in self._turned:
+            self._turned[key] = turned_fill_for(self, *key)
+        return self._turned[key]
 
     def far_side(self, photo_yaw: float) -> "ContextOcclusion":
         """The pixels on the side of the head away from a photo turned further round than this
@@ -156,7 +176,7 @@ class ContextOcclusion:
         if key not in self._far:
             keep = self.side != -key
             self._far[key] = replace(self, idx=self.idx[keep], gap=self.gap[keep], side=None,
-                                     of_parent=np.flatnonzero(keep), _far={})
+                                     of_parent=np.flatnonzero(keep), _far={}, _turned={})
         return self._far[key]
 
     @property
@@ -178,12 +198,20 @@ TURNED_FURTHER = 3.0  # degrees: a view turned this much further round than the 
 # are filled only for photos turned at least LESS_TURNED further round: there the head hides a
 # wide strip of background in the photo (a second head's edge beside the view's). For photos
 # nearer the view's own yaw the strip is a few px, the person's hair and beard stand past the
-# generic head there, and a fill from beyond its outline cuts them with the wall's colour
+# generic head there, and a fill from beyond its outline cuts them with the wall's colour. A view
+# turned FACE_EDGE_YAW or more shows background beside its face's far cheek: there a photo turned
+# LESS_TURNED_FACE_EDGE further already copies the face itself beside it (a second face)
 FILL_MIN_YAW = 39.0
 LESS_TURNED = 15.0
+FACE_EDGE_YAW = 20.0
+LESS_TURNED_FACE_EDGE = 10.0
 # mm: on those views the fill looks at the side of the head away from the photo's camera and this
 # far past the head's centre (`camera.HEAD_CENTER`): half the pixels, the fill's cost
 SIDE_MARGIN = 20.0
+# degrees further round: such a view's fill is worked out once per table for each of these turns
+# (the nearest used), on the generic head, so a photo's view only resamples its pixels
+LESS_TURNED_BINS = (10.0, 15.0, 20.0, 25.0, 30.0, 35.0, 40.0, 50.0, 60.0)
+MIN_SHIFT = 0.5  # px: a pixel whose sample the fill moves less than this keeps its own
 
 
 def prepare_context_occlusion(U: np.ndarray, region: np.ndarray, box: tuple, warp_points: np.ndarray,
@@ -212,8 +240,56 @@ def prepare_context_occlusion(U: np.ndarray, region: np.ndarray, box: tuple, war
     half_px = np.minimum(np.rint(2 * gap[y0:y1, x0:x1].reshape(-1)[idx]), 255).astype(np.uint8)
     x = warp_points.reshape(-1, 3)[idx, 0] - HEAD_CENTER[0]
     side = np.where(x > SIDE_MARGIN, 1, np.where(x < -SIDE_MARGIN, -1, 0)).astype(np.int8)
+    K = np.asarray(K, np.float64)
     return ContextOcclusion(occ, idx.astype(np.int32), warp_points, half_px, yaw,
-                            _px_per_mm(np.asarray(K, np.float64) @ np.column_stack([R, t]), occ), side)
+                            _px_per_mm(K @ np.column_stack([R, t]), occ), side, camera=(K, R, t))
+
+
+@dataclass
+class TurnedFill:
+    """What the fill changes in a view turned less than FILL_MIN_YAW for photos turned some
+    degrees further round: sel uint16 / int32 (k,) positions into the table's
+    `ContextOcclusion.idx`; delta float16 (k, 3) the way (mm) from each one's own point to the
+    point it samples instead, on the background beside the head (a few cm: float16 holds it to
+    hundredths of a mm, half the memory)."""
+
+    sel: np.ndarray
+    delta: np.ndarray
+
+    def points(self, co: "ContextOcclusion") -> tuple[np.ndarray, np.ndarray]:
+        """(float32 (k, 3), the same (3, 1, k)): the points the pixels sample instead (mm)."""
+        P = co.warp_points.reshape(-1, 3)[co.idx[self.sel]] + self.delta.astype(np.float32)
+        return P, np.ascontiguousarray(P.T.reshape(3, 1, -1))
+
+    @property
+    def nbytes(self) -> int:
+        return self.sel.nbytes + self.delta.nbytes
+
+
+def turned_fill_for(co: ContextOcclusion, turn: float, grow: float) -> TurnedFill:
+    """`co`'s fill for a photo turned `turn` degrees further round than its view, worked out once
+    on the generic head: the fill (`hidden_samples`, on the side away from the photo) with the
+    table's camera turned that far about the head's centre, each moved pixel's new sample carried
+    back to the background (the plane through the pixel's own point, facing the view's axis)."""
+    from .camera import rotation_from_angles
+
+    K, R, t = co.camera
+    H = np.asarray(HEAD_CENTER, np.float64)
+    Rs = R @ np.diag([1.0, -1.0, -1.0]) @ rotation_from_angles(turn)  # R(yaw + turn, pitch, roll)
+    ts = R @ H + t - Rs @ H  # the head's centre where the table's camera has it
+    part = co.far_side(co.yaw + turn)
+    M = K @ np.column_stack([Rs, ts])
+    sel, xy, _ = hidden_samples(part, M, grow, (1 << 20, 1 << 20), 0.0, None, kernel="auto")
+    P = part.points.reshape(-1, 3)[sel].astype(np.float64)
+    C = -Rs.T @ ts
+    d = np.column_stack([xy, np.ones(len(xy))]) @ np.linalg.inv(K).T @ Rs  # rays, model frame
+    lam = (P[:, 2] - C[2]) / np.where(np.abs(d[:, 2]) > 1e-9, d[:, 2], 1e-9)
+    Q = C + lam[:, None] * d
+    own = P @ M[:, :3].T + M[:, 3]
+    moved = np.hypot(*(xy - own[:, :2] / own[:, 2:3]).T) > MIN_SHIFT
+    sel = (sel if part.of_parent is None else part.of_parent[sel])[moved]
+    return TurnedFill(sel.astype(np.uint16 if len(co.idx) <= 1 << 16 else np.int32),
+                      (Q - P)[moved].astype(np.float16))
 
 
 def _vertical_step(M: np.ndarray, occ: Occluders, dy: float) -> np.ndarray:
@@ -236,14 +312,15 @@ def uncovers_face_side(co: ContextOcclusion, photo_yaw: float) -> bool:
     least FILL_MIN_YAW degrees (its profile edge meets the background) and not more than
     TURNED_FURTHER degrees further round than the photo (further round, the face moves over
     background the photo shows and uncovers none); a view turned less, when the photo is turned
-    at least LESS_TURNED degrees further round than it (a frontal view: either way)."""
+    at least LESS_TURNED degrees further round than it (a frontal view: either way;
+    LESS_TURNED_FACE_EDGE for views turned FACE_EDGE_YAW or more)."""
     if co.yaw == 0:
         further = -abs(float(photo_yaw))
     else:  # how much further round the view is turned than the photo
         further = (co.yaw - float(photo_yaw)) * np.sign(co.yaw)
     if abs(co.yaw) >= FILL_MIN_YAW:
         return further <= TURNED_FURTHER
-    return further <= -LESS_TURNED
+    return further <= -(LESS_TURNED_FACE_EDGE if abs(co.yaw) >= FACE_EDGE_YAW else LESS_TURNED)
 
 
 def grown(zb: np.ndarray, cells: int) -> np.ndarray:
@@ -453,7 +530,12 @@ def occlusion_fill_inplace(res: np.ndarray, source, co: ContextOcclusion, M: np.
     if not uncovers_face_side(co, photo_yaw):
         return 0
     if abs(co.yaw) < FILL_MIN_YAW:
-        co = co.far_side(photo_yaw)
+        from .warp import sample_points
+
+        tf = co.turned_fill(photo_yaw, grow)
+        if len(tf.sel):
+            res.reshape(-1, 3)[co.idx[tf.sel]] = sample_points(source, *tf.points(co), M, interpolation, kernel)
+        return len(tf.sel)
     sel, xy, hidden = hidden_samples(co, M, grow, (source.width, source.height), source.far, landmarks,
                                      kernel=kernel)
     if len(sel):
@@ -486,7 +568,11 @@ def ghost_share(co: ContextOcclusion, M: np.ndarray, photo_yaw: float, size: tup
 
     before = behind(xy)
     if grow is not None and uncovers_face_side(co, photo_yaw):
-        part = co.far_side(photo_yaw) if abs(co.yaw) < FILL_MIN_YAW else co  # as the fill does
-        sel, moved, _ = hidden_samples(part, Mf, grow, size, far, landmarks, tol, kernel)
-        xy[sel if part.of_parent is None else part.of_parent[sel]] = moved
+        if abs(co.yaw) < FILL_MIN_YAW:  # as the fill does
+            tf = co.turned_fill(photo_yaw, grow)
+            pts = tf.points(co)[0].reshape(-1, 1, 3)
+            xy[tf.sel] = cv2.convertPointsFromHomogeneous(cv2.transform(pts, Mf)).reshape(-1, 2)
+        else:
+            sel, moved, _ = hidden_samples(co, Mf, grow, size, far, landmarks, tol, kernel)
+            xy[sel] = moved
     return before / view_pixels, behind(xy) / view_pixels

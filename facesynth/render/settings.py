@@ -166,8 +166,9 @@ SCHEMA = {
                             choices=BEYOND_JAW_MODES),
         "occlusion_fill": Field(True, bool, "head+background views turned 40 degrees or more and less far round than "
                                 "the photo (a 75-degree view of a profile the camera sees from 82), and views "
-                                "turned less of photos turned at least 15 degrees further round (the frontal view "
-                                "of a 30-degree photo): background pixels whose photo sample lies behind the head "
+                                "turned less of photos turned at least 15 degrees further round (10 for views "
+                                "turned 20 or more; the frontal view of a 30-degree photo, the 22-degree view of a "
+                                "35-degree one): background pixels whose photo sample lies behind the head "
                                 "or neck (the person's nose, lips, chin, the head's edge: a second profile line, a "
                                 "second face or head) sample what the photo shows beyond the head's outline "
                                 "instead, mirrored outwards; other views unchanged"),
