@@ -474,10 +474,11 @@ def test_a_view_much_less_turned_than_the_photo_shows_no_second_head(less_turned
     far = background & ~outline
     far[-12:] = False  # the photo's frame cuts the neck: beyond it the out-of-image fill carries its colour
 
-    def view(pose, fill, photo_yaw=False):
+    def view(pose, fill, photo_yaw=False, kernel="auto"):
         photo, landmarks = synthetic_photo(scene, pose)
         r = render.Renderer([table], render.RenderSettings(targets=[target], aligned=False, symmetry=False,
-                                                           occlusion_fill=fill, contour_blur=None, mirror_back=False))
+                                                           occlusion_fill=fill, contour_blur=None, mirror_back=False,
+                                                           kernel=kernel))
         v = r.render(photo, landmarks, "s").views[0]
         return r.view_yaw(v.camera) if photo_yaw else v.image
 
@@ -486,6 +487,8 @@ def test_a_view_much_less_turned_than_the_photo_shows_no_second_head(less_turned
     assert ghost.sum() > 200  # the second head's edge
     red = after[far][:, 2] > 120
     assert red.sum() < 0.05 * ghost.sum(), f"{red.sum()} background pixels took the head's red"
+    if side == 1:  # numpy and OpenCV's sampler: the same
+        assert (view((38, 0, 0), True, kernel="opencv")[far][:, 2] > 120).sum() < 0.05 * ghost.sum()
     assert np.array_equal(view((6, 0, 0), False), view((6, 0, 0), True))
     # the fill looks only at the side of the head away from the photo's camera: every ghost
     # pixel is there, and so is about half of the background it could have looked at
@@ -521,12 +524,13 @@ def test_the_less_turned_fill_worked_out_once_matches_the_photos_own(less_turned
         assert abs(photo_yaw - (target + turn)) < 1.0
         tf = co.turned_fill(photo_yaw, 0.05)
         assert tf is co.turned_fill(photo_yaw + 1.0, 0.05)  # the same turn: made once
-        assert tf.sel.dtype == np.uint16 and tf.delta.dtype == np.float16
+        assert tf.sel.dtype == np.uint16 and tf.planar.dtype == np.float32
         part = co.far_side(photo_yaw)
         sel, xy, _ = hidden_samples(part, v.camera.P, 0.05, (250, 250), 0.0, None)
         own = dict(zip(part.of_parent[sel].tolist(), xy))
         baked = dict(zip(tf.sel.tolist(), cv2.convertPointsFromHomogeneous(
-            cv2.transform(tf.points(co)[0].reshape(-1, 1, 3), np.asarray(v.camera.P, np.float32))).reshape(-1, 2)))
+            cv2.transform(np.ascontiguousarray(tf.points).reshape(-1, 1, 3), np.asarray(v.camera.P, np.float32))
+        ).reshape(-1, 2)))
         both = set(own) & set(baked)
         assert len(both) > 0.8 * max(len(own), len(baked)) > 500
         # (the photo's camera is not the table's: its own distance and focal length, so a few px

@@ -249,21 +249,20 @@ def prepare_context_occlusion(U: np.ndarray, region: np.ndarray, box: tuple, war
 class TurnedFill:
     """What the fill changes in a view turned less than FILL_MIN_YAW for photos turned some
     degrees further round: sel uint16 / int32 (k,) positions into the table's
-    `ContextOcclusion.idx`; delta float16 (k, 3) the way (mm) from each one's own point to the
-    point it samples instead, on the background beside the head (a few cm: float16 holds it to
-    hundredths of a mm, half the memory)."""
+    `ContextOcclusion.idx`; planar float32 (3, 1, k) the points they sample instead (mm, on the
+    background beside the head; the fused sampler's layout, so a view reads them as they are)."""
 
     sel: np.ndarray
-    delta: np.ndarray
+    planar: np.ndarray
 
-    def points(self, co: "ContextOcclusion") -> tuple[np.ndarray, np.ndarray]:
-        """(float32 (k, 3), the same (3, 1, k)): the points the pixels sample instead (mm)."""
-        P = co.warp_points.reshape(-1, 3)[co.idx[self.sel]] + self.delta.astype(np.float32)
-        return P, np.ascontiguousarray(P.T.reshape(3, 1, -1))
+    @property
+    def points(self) -> np.ndarray:
+        """float32 (k, 3) the same points (a view of `planar`)."""
+        return self.planar.reshape(3, -1).T
 
     @property
     def nbytes(self) -> int:
-        return self.sel.nbytes + self.delta.nbytes
+        return self.sel.nbytes + self.planar.nbytes
 
 
 def turned_fill_for(co: ContextOcclusion, turn: float, grow: float) -> TurnedFill:
@@ -289,7 +288,7 @@ def turned_fill_for(co: ContextOcclusion, turn: float, grow: float) -> TurnedFil
     moved = np.hypot(*(xy - own[:, :2] / own[:, 2:3]).T) > MIN_SHIFT
     sel = (sel if part.of_parent is None else part.of_parent[sel])[moved]
     return TurnedFill(sel.astype(np.uint16 if len(co.idx) <= 1 << 16 else np.int32),
-                      (Q - P)[moved].astype(np.float16))
+                      np.ascontiguousarray(Q[moved].T.reshape(3, 1, -1), np.float32))
 
 
 def _vertical_step(M: np.ndarray, occ: Occluders, dy: float) -> np.ndarray:
@@ -534,7 +533,7 @@ def occlusion_fill_inplace(res: np.ndarray, source, co: ContextOcclusion, M: np.
 
         tf = co.turned_fill(photo_yaw, grow)
         if len(tf.sel):
-            res.reshape(-1, 3)[co.idx[tf.sel]] = sample_points(source, *tf.points(co), M, interpolation, kernel)
+            res.reshape(-1, 3)[co.idx[tf.sel]] = sample_points(source, tf.points, tf.planar, M, interpolation, kernel)
         return len(tf.sel)
     sel, xy, hidden = hidden_samples(co, M, grow, (source.width, source.height), source.far, landmarks,
                                      kernel=kernel)
@@ -570,7 +569,7 @@ def ghost_share(co: ContextOcclusion, M: np.ndarray, photo_yaw: float, size: tup
     if grow is not None and uncovers_face_side(co, photo_yaw):
         if abs(co.yaw) < FILL_MIN_YAW:  # as the fill does
             tf = co.turned_fill(photo_yaw, grow)
-            pts = tf.points(co)[0].reshape(-1, 1, 3)
+            pts = np.ascontiguousarray(tf.points).reshape(-1, 1, 3)
             xy[tf.sel] = cv2.convertPointsFromHomogeneous(cv2.transform(pts, Mf)).reshape(-1, 2)
         else:
             sel, moved, _ = hidden_samples(co, Mf, grow, size, far, landmarks, tol, kernel)
