@@ -675,8 +675,9 @@ def _painted_photo(scene, short_hair: bool):
 def test_a_short_haired_photo_gets_skin_behind_the_jaw_and_a_long_haired_one_keeps_the_hair(temple_scene_tables):
     """render.jaw_side auto: a photo whose head beside the jaw is hair-coloured (long hair) keeps
     the bake's hair there, the view unchanged to the byte against ``hair``; one that shows the
-    wall beside the jaw gets the jaw's skin, in its shade, on the jaw rows behind the face, and
-    nothing else changes; ``skin`` lays the skin on either."""
+    wall beside the jaw gets the jaw's skin, in its shade, on the jaw rows behind the face, the
+    neck below it fading from the skin (no straight line at the chin's row), and nothing else
+    changes; ``skin`` lays the skin on either."""
     scene, tables = temple_scene_tables
     assert tables[1].side_skin_points is not None
     views = {}
@@ -692,8 +693,19 @@ def test_a_short_haired_photo_gets_skin_behind_the_jaw_and_a_long_haired_one_kee
     assert js is not None and len(js.skin_idx) > 200
     on = np.zeros(224 * 224, bool)
     on[js.skin_idx] = True
+    assert js.under is not None and len(js.under.idx) > 50 and not on[js.under.idx].any()
+    on[js.under.idx] = True
     on = on.reshape(224, 224)
     assert np.array_equal(views[False, "auto"], views[False, "hair"])  # long hair: the hair stays
+    # the neck just below the skin takes most of the skin's colour, ten rows down none of it
+    under = js.under
+    first = under.idx[under.weight[:, 0] > 0.85]
+    for key in ((True, "auto"), (True, "skin")):
+        before = views[key[0], "hair"].reshape(-1, 3)[first]
+        after = views[key].reshape(-1, 3)[first]
+        skin_colour = np.median(views[key].reshape(-1, 3)[under.last[0]], 0)
+        assert np.median(np.abs(after - skin_colour).max(1)) < 0.5 * np.median(np.abs(before - skin_colour).max(1))
+    assert (under.weight > 0).all() and under.weight.max() < 1.0
     for short in (False, True):
         assert np.array_equal(views[short, "auto"][~on], views[short, "hair"][~on])
     full = js.skin_idx[js.skin_weight[:, 0] > 0.99]

@@ -20,7 +20,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..tables import REGION_BACK_PLANE, REGION_FACE, REGION_SIDE_PLANE, ROLE_BAND, ROLE_HAIR, ROLE_JAW, LookupTable
+from ..tables import (REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_SIDE_PLANE, ROLE_BAND, ROLE_HAIR,
+                      ROLE_JAW, LookupTable)
 
 MODES = ("auto", "hair", "skin")  # render.jaw_side
 SOFTNESS = 8.0  # CIELAB units (OpenCV's 8-bit scale) over which the choice passes from hair to skin
@@ -30,6 +31,11 @@ BG_REACH = 16  # view px beyond the head's outline, on the jaw's rows, whose bac
 # edge, falling to SHADE_FAR over SHADE_PX view px (without it the jaw merges into the neck: a
 # wider jaw, and fewer faces found)
 SHADE_EDGE, SHADE_FAR, SHADE_PX = 0.3, 0.1, 10.0
+# the skin ends at the face's last row, and the neck's own points below it sample the collar: a
+# straight line across the neck at the chin's row. The neck's UNDER_ROWS rows below the skin fade
+# from it into the view as sampled: the mean of the skin's last UNDER_LAST rows, smoothed over
+# UNDER_WIDTH columns (no streaks down from a single pixel)
+UNDER_ROWS, UNDER_LAST, UNDER_WIDTH = 10, 3, 9
 
 
 def neck_shade(dist: np.ndarray, span: float = SHADE_PX) -> np.ndarray:
@@ -60,7 +66,8 @@ class JawSide:
     (N, 3) their points (mm); skin_weight: float32 (N, 1) its full weight (0..1); skin_gain:
     float32 (N, 1) the jaw's shade on it (`SHADE_EDGE`: colour x 0.7 at the face); band_idx,
     hair_idx, bg_idx: int64 the pixels showing what the photo has beside the jaw, the hair beside
-    the temples, and the background beyond the head's outline on the jaw's rows."""
+    the temples, and the background beyond the head's outline on the jaw's rows; under: the neck
+    below the skin (`under_neck`) or None."""
 
     skin_idx: np.ndarray
     skin_points: np.ndarray
@@ -70,6 +77,7 @@ class JawSide:
     hair_idx: np.ndarray
     bg_idx: np.ndarray
     planar: np.ndarray = None  # float32 (3, 1, N) the skin points as the fused sampler reads them
+    under: "UnderNeck | None" = None
 
     def __post_init__(self):
         if self.planar is None:
@@ -77,7 +85,50 @@ class JawSide:
 
     @property
     def nbytes(self) -> int:
+        return sum(v.nbytes for v in vars(self).values() if isinstance(v, np.ndarray)) + \
+            (self.under.nbytes if self.under is not None else 0)
+
+
+@dataclass
+class UnderNeck:
+    """The neck below the skin behind the jaw (flat pixel indices into the (H, W) view).
+
+    Attributes: last: int64 (UNDER_LAST, C) per column of the skin, its last rows' pixels; idx:
+    int64 (M,) the neck pixels below them (head region, within UNDER_ROWS rows); column: int64 (M,)
+    each one's column (0 .. C - 1); weight: float32 (M, 1) the skin's share there, falling from
+    1 - 1 / (UNDER_ROWS + 1) under the skin to 0."""
+
+    last: np.ndarray
+    idx: np.ndarray
+    column: np.ndarray
+    weight: np.ndarray
+
+    @property
+    def nbytes(self) -> int:
         return sum(v.nbytes for v in vars(self).values())
+
+
+def under_neck(skin_idx: np.ndarray, region: np.ndarray) -> UnderNeck | None:
+    """The `UnderNeck` of the skin pixels `skin_idx` (flat, into the (H, W) `region`), or None
+    when no head pixel lies below them."""
+    H, W = region.shape
+    ys, xs = np.divmod(np.asarray(skin_idx, np.int64), W)
+    bottom = np.full(W, -1, np.int64)
+    np.maximum.at(bottom, xs, ys)
+    cols = np.flatnonzero(bottom >= 0)
+    if not len(cols):
+        return None
+    last = np.stack([np.maximum(bottom[cols] - j, 0) * W + cols for j in range(UNDER_LAST)])
+    d = np.arange(1, UNDER_ROWS + 1)
+    y = bottom[cols][None, :] + d[:, None]  # (UNDER_ROWS, C)
+    c = np.broadcast_to(np.arange(len(cols)), y.shape)
+    x = np.broadcast_to(cols, y.shape)
+    ok = y < H
+    ok[ok] = region[y[ok], x[ok]] == REGION_HEAD  # the neck: never the face or the background
+    if not ok.any():
+        return None
+    w = np.broadcast_to((1.0 - d / (UNDER_ROWS + 1.0))[:, None], y.shape)
+    return UnderNeck(last, (y * W + x)[ok], c[ok], w[ok].astype(np.float32).reshape(-1, 1))
 
 
 def prepare_jaw_side(table: LookupTable) -> JawSide | None:
@@ -109,7 +160,8 @@ def prepare_jaw_side(table: LookupTable) -> JawSide | None:
     dist = cv2.distanceTransform((region != REGION_FACE).astype(np.uint8), cv2.DIST_L2, 3).reshape(-1)[idx[has]]
     gain = neck_shade(dist)
     return JawSide(idx[has], np.ascontiguousarray(pts[has]), wt[has].reshape(-1, 1), gain.reshape(-1, 1),
-                   _spread(band), _spread(hair), _spread((cy[back] * W + cx[back]).astype(np.int64)))
+                   _spread(band), _spread(hair), _spread((cy[back] * W + cx[back]).astype(np.int64)),
+                   under=under_neck(idx[has][wt[has] > 0], region))
 
 
 def _spread(idx: np.ndarray, k: int = REF_SAMPLES) -> np.ndarray:
@@ -176,4 +228,17 @@ def jaw_side_inplace(view: np.ndarray, source, js: JawSide, M: np.ndarray, choic
         v += t
         v += np.float32(0.5)
         flat[js.skin_idx] = v.astype(np.uint8)
+        if js.under is not None:
+            fade_under_inplace(flat, js.under, share)
     return share
+
+
+def fade_under_inplace(flat: np.ndarray, un: UnderNeck, share: float) -> None:
+    """Fade the neck below the skin (uint8 (H * W, 3) view, in place) from the skin's colour, by
+    `share` of `un`'s weights."""
+    c = flat[un.last].astype(np.float32).mean(0)  # (C, 3)
+    c = cv2.blur(c.reshape(-1, 1, 3), (1, UNDER_WIDTH), borderType=cv2.BORDER_REPLICATE).reshape(-1, 3)
+    v = flat[un.idx].astype(np.float32)
+    v += (c[un.column] - v) * (un.weight * np.float32(share))
+    v += np.float32(0.5)
+    flat[un.idx] = v.astype(np.uint8)
