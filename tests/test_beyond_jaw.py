@@ -148,9 +148,13 @@ def test_a_turned_view_of_a_narrower_face_shows_skin_not_wall_inside_the_cheek(n
     on[cheek.idx] = True
     assert (np.asarray(tables[1].region).reshape(-1)[cheek.idx] == REGION_FACE).all()
     before, after = photo[40.0].reshape(-1, 3), skin[40.0].reshape(-1, 3)
-    behind = np.zeros(224 * 224, bool)  # the skin behind the jaw (render.jaw_side) samples the same copy
-    behind[r.tables[(40.0, 0.0, 0.0)][tables[1].shape_index].jaw_side.skin_idx] = True
-    assert np.array_equal(before[~on & ~behind], after[~on & ~behind])  # only the revealed cheek and behind it
+    behind = np.zeros(224 * 224, bool)  # the skin behind the jaw (render.jaw_side) samples the same copy,
+    js = r.tables[(40.0, 0.0, 0.0)][tables[1].shape_index].jaw_side
+    behind[js.skin_idx] = True
+    under = np.zeros(224 * 224, bool)  # and the neck below it fades from that skin
+    if js.under is not None:
+        under[js.under.idx] = True
+    assert np.array_equal(before[~on & ~behind & ~under], after[~on & ~behind & ~under])  # only the cheek, behind it
     wall = np.abs(before - WALL).max(1) < 25  # the wedge of wall inside the cheek
     changed = on & (np.abs(after - before).max(1) > 30)
     assert (changed & wall).sum() > 50  # the wall repainted ...
