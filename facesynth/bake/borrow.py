@@ -19,7 +19,8 @@ arm, three or four times; at the jaw's, the collar, neck or background beside th
 default, ``temple``, lays each row's own band once at the face (the face's edge and the contrast
 beside the jaw as ``mirror``) and fills the rest from the temple rows (`temple_rows`: where the
 frontal band is wide, hair or skin over the side of the head), their inner part without the skin
-next to the face (`TEMPLE_OUTER_FROM` .. `TEMPLE_INNER` of the band), mirrored like ``mirror``. The borrowed points are the head points the frontal view (same shape, same framing:
+next to the face (`TEMPLE_OUTER_FROM` .. `TEMPLE_INNER` of the band), mirrored like ``mirror``.
+The borrowed points are the head points the frontal view (same shape, same framing:
 `frontal_view`) sees there, blended with the true points by the option's weight and faded in
 from the rows where the face begins and ends (no seam in the hair above and below; the temple
 rows' points run on to the face's last row, where they meet the neck's true points).
@@ -193,8 +194,8 @@ def even_head_side(region: np.ndarray, U: np.ndarray, front: FrontalView, weight
     face outward at the frontal view's scale, mirrored at each end (each copy at least
     `MIRROR_MIN_PERIOD` px), so the hair keeps the photo's own texture scale; ``temple``: the
     row's own band once, as ``mirror``, then the band of the row's `temple_rows` row from
-    `TEMPLE_OUTER_FROM` to `TEMPLE_INNER` of it out from the face, repeated the same way (no ear, earring or collar repeated down the side of
-    the head)."""
+    `TEMPLE_OUTER_FROM` to `TEMPLE_INNER` of it out from the face, repeated the same way (no ear,
+    earring or collar repeated down the side of the head)."""
     H, W = region.shape
     if not left:
         ch, pts = even_head_side(*_flipped(region, U, front), weight, True, texture)

@@ -119,6 +119,12 @@ def rotation_from_angles(yaw: float, pitch: float = 0.0, roll: float = 0.0) -> n
     return _R_FRONT @ _rz(r) @ _rx(p) @ _ry(y)
 
 
+def turned_yaw(R: np.ndarray, degrees: float) -> np.ndarray:
+    """The rotation `rotation_from_angles` gives for the same pitch and roll and `degrees` more yaw
+    (R(yaw + d, pitch, roll) = R(yaw, pitch, roll) Ry(d): the yaw turns the model first)."""
+    return np.asarray(R, np.float64) @ _ry(np.radians(degrees))
+
+
 def pose_angles(R: np.ndarray) -> tuple[float, float, float]:
     """(yaw, pitch, roll) in degrees of a rotation, the inverse of `rotation_from_angles`.
 

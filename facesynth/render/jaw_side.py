@@ -163,7 +163,7 @@ def prepare_jaw_side(table: LookupTable) -> JawSide | None:
     gain = neck_shade(dist)
     return JawSide(idx[has], np.ascontiguousarray(pts[has]), wt[has].reshape(-1, 1), gain.reshape(-1, 1),
                    _spread(band), _spread(hair), _spread((cy[back] * W + cx[back]).astype(np.int64)),
-                   under=under_neck(idx[has][wt[has] > 0], region) if abs(float(table.yaw)) >= UNDER_MIN_YAW else None)
+                   under=under_neck(idx[has], region) if abs(float(table.yaw)) >= UNDER_MIN_YAW else None)
 
 
 def _spread(idx: np.ndarray, k: int = REF_SAMPLES) -> np.ndarray:

@@ -166,9 +166,10 @@ class ContextOcclusion:
 
     def far_side(self, photo_yaw: float) -> "ContextOcclusion":
         """The pixels on the side of the head away from a photo turned further round than this
-        view (`photo_yaw` degrees, viewing yaw): only there does the head hide background the
-        view shows (the other side's pixels moved by the fill: under 1 %, none more than
-        SIDE_MARGIN mm past the head's centre on LFW). Itself when its yaw is the view's."""
+        view (`photo_yaw` degrees, viewing yaw): there the head hides the background the view
+        shows (on LFW, 99.1 % of the pixels the whole fill moves in the median view, and 0.8 %
+        more than SIDE_MARGIN mm past the head's centre on the other side). Itself when its yaw
+        is the view's."""
         turn = float(photo_yaw) - self.yaw
         if self.side is None or turn == 0:
             return self
@@ -187,7 +188,11 @@ class ContextOcclusion:
 
     @property
     def nbytes(self) -> int:
-        return self.occluders.nbytes + self.idx.nbytes + self.gap.nbytes
+        """The table's arrays and the subsets and fills made so far (`far_side`, `turned_fill`)."""
+        own = self.idx.nbytes + self.gap.nbytes + (self.side.nbytes if self.side is not None else 0)
+        made = sum(p.idx.nbytes + p.gap.nbytes + p.of_parent.nbytes for p in self._far.values()) + \
+            sum(f.nbytes for f in self._turned.values())
+        return self.occluders.nbytes + own + made
 
 
 FILL_REGIONS = (REGION_BACK_PLANE, REGION_SIDE_PLANE)
@@ -270,11 +275,11 @@ def turned_fill_for(co: ContextOcclusion, turn: float, grow: float) -> TurnedFil
     on the generic head: the fill (`hidden_samples`, on the side away from the photo) with the
     table's camera turned that far about the head's centre, each moved pixel's new sample carried
     back to the background (the plane through the pixel's own point, facing the view's axis)."""
-    from .camera import rotation_from_angles
+    from .camera import turned_yaw
 
     K, R, t = co.camera
     H = np.asarray(HEAD_CENTER, np.float64)
-    Rs = R @ np.diag([1.0, -1.0, -1.0]) @ rotation_from_angles(turn)  # R(yaw + turn, pitch, roll)
+    Rs = turned_yaw(R, turn)
     ts = R @ H + t - Rs @ H  # the head's centre where the table's camera has it
     part = co.far_side(co.yaw + turn)
     M = K @ np.column_stack([Rs, ts])
