@@ -182,6 +182,61 @@ def test_fused_kernel_builds_the_padded_copy_only_when_needed(scene, frontal):
     assert src.padded_built
 
 
+@pytest.mark.parametrize("kernel", ["auto", "opencv"])
+def test_resample_pixels_writes_those_pixels_only(kernel):
+    """`warp.resample_pixels` (the fused kernel's scatter, or a sample and `put_pixels`) gives the
+    chosen pixels of a view exactly what `sample_points` gives them, also where their footprints
+    leave the photo (the padded copy, built on the way), and leaves every other pixel as it was."""
+    if kernel == "auto" and not native.available("sampling"):
+        pytest.skip("the fused kernel is not built here")
+    rng = np.random.default_rng(5)
+    photo = cv2.GaussianBlur(rng.integers(0, 256, (40, 52, 3), np.uint8), (3, 3), 0)
+    src = source.prepare_source(photo, black_borders=False)
+    view = rng.integers(0, 256, (30, 33, 3), np.uint8)
+    idx = np.sort(rng.choice(view.shape[0] * view.shape[1], 301, replace=False)).astype(np.int64)
+    pts = np.stack([rng.uniform(-20, 70, 301), rng.uniform(-20, 60, 301), np.ones(301)], 1).astype(np.float32)
+    planar = np.ascontiguousarray(pts.T.reshape(3, 1, -1))
+    M = np.hstack([np.eye(3), np.zeros((3, 1))])
+    want = view.copy()
+    want.reshape(-1, 3)[idx] = warp.sample_points(src, pts, planar, M, kernel=kernel)
+    got = view.copy()
+    warp.resample_pixels(got, idx, src, pts, planar, M, kernel=kernel)
+    assert np.array_equal(got, want)
+    if kernel == "auto":
+        assert src.padded_built  # the points beyond the photo resumed on the padded copy
+
+
+@needs_kernel
+def test_fused_kernel_scatter_refuses_pixels_outside_the_view():
+    from facesynth.render import _kernels as _warp
+
+    U = np.full((3, 4), 3.0, np.float32)
+    base = np.zeros((8, 8, 4), np.uint8)
+    out = np.zeros((5, 3), np.uint8)
+    assert _warp.cubic(U, np.eye(3, 4), base, 8, 8, None, 0, 0, 0, 0, out, 0, np.array([4, 0, 2, 1])) == 4
+    for bad in ([0, 1, 2, 5], [0, -1, 2, 3]):
+        with pytest.raises(IndexError, match="outside out's 5 pixels"):
+            _warp.cubic(U, np.eye(3, 4), base, 8, 8, None, 0, 0, 0, 0, out, 0, np.array(bad, np.int64))
+    with pytest.raises(ValueError, match="sizes"):  # one index a point
+        _warp.cubic(U, np.eye(3, 4), base, 8, 8, None, 0, 0, 0, 0, out, 0, np.array([0, 1, 2], np.int64))
+
+
+def test_take_and_put_pixels_are_fancy_indexing():
+    from facesynth.render.pixels import put_pixels, take_pixels
+
+    rng = np.random.default_rng(6)
+    view = rng.integers(0, 256, (20, 17, 3), np.uint8)
+    idx = rng.choice(20 * 17, 50, replace=False)
+    assert np.array_equal(take_pixels(view, idx), view.reshape(-1, 3)[idx])
+    values = rng.integers(0, 256, (50, 3), np.uint8)
+    want = view.copy()
+    want.reshape(-1, 3)[idx] = values
+    put_pixels(view.reshape(-1, 3), idx, values)  # (H * W, 3) or (H, W, 3): the same pixels
+    assert np.array_equal(view, want)
+    with pytest.raises(ValueError, match="C-contiguous uint8"):
+        take_pixels(view[:, ::2], idx)
+
+
 @needs_kernel
 def test_fused_kernel_refuses_mismatched_buffers():
     from facesynth.render import _kernels as _warp

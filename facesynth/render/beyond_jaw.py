@@ -186,9 +186,9 @@ def beyond_jaw_inplace(view: np.ndarray, jaw_source, cheek: CheekSide, M: np.nda
                        kernel: str = "auto") -> None:
     """Resample the table's revealed face pixels of a view just sampled (uint8 (H, W, 3), in
     place) from `jaw_source` (the `Source` of `jaw_skin_photo`) with the input camera M (3, 4)."""
-    from .warp import sample_points
+    from .warp import resample_pixels
 
-    view.reshape(-1, 3)[cheek.idx] = sample_points(jaw_source, cheek.points, cheek.planar, M, interpolation, kernel)
+    resample_pixels(view, cheek.idx, jaw_source, cheek.points, cheek.planar, M, interpolation, kernel)
 
 
 class JawPhoto:

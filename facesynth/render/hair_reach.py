@@ -132,7 +132,7 @@ def hair_reach_inplace(view: np.ndarray, source, rs: ReachSide, M: np.ndarray, c
     (3, 4), the temples' pixels at their points drawn in to the photo's reach (`choice`'s,
     read here by `read_reach` if it has not been yet; a mode string: read for this view alone).
     Returns the reach per probe row (all 1: the view is unchanged)."""
-    from .warp import sample_points
+    from .warp import resample_pixels, sample_points
 
     if isinstance(choice, str):
         choice = HairReach(choice)
@@ -150,5 +150,5 @@ def hair_reach_inplace(view: np.ndarray, source, rs: ReachSide, M: np.ndarray, c
     t = (c - np.float32(REACH_MIN)) * np.float32(1.0 / (1.0 - REACH_MIN))
     planar = rs.delta * t  # (3, 1, N); the pixels left at their point sample what they had
     planar += rs.short
-    view.reshape(-1, 3)[rs.idx] = sample_points(source, planar.reshape(3, -1).T, planar, M, interpolation, kernel)
+    resample_pixels(view, rs.idx, source, planar.reshape(3, -1).T, planar, M, interpolation, kernel)
     return choice.reach

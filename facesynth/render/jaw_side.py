@@ -22,6 +22,7 @@ import numpy as np
 
 from ..tables import (REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_SIDE_PLANE, ROLE_BAND, ROLE_HAIR,
                       ROLE_JAW, LookupTable)
+from .pixels import put_pixels, take_pixels
 
 MODES = ("auto", "hair", "skin")  # render.jaw_side
 SOFTNESS = 8.0  # CIELAB units (OpenCV's 8-bit scale) over which the choice passes from hair to skin
@@ -215,13 +216,13 @@ def jaw_side_inplace(view: np.ndarray, source, js: JawSide, M: np.ndarray, choic
         choice.share = 1.0
     elif choice.share is None:  # the photo's first view with the choice: made on the photo's own skin
         skin = sample_points(source, js.skin_points, js.planar, M, interpolation, kernel)
-        choice.share = skin_share(flat[js.band_idx], flat[js.hair_idx], skin[::max(1, len(skin) // REF_SAMPLES)],
-                                  flat[js.bg_idx])
+        choice.share = skin_share(take_pixels(flat, js.band_idx), take_pixels(flat, js.hair_idx),
+                                  skin[::max(1, len(skin) // REF_SAMPLES)], take_pixels(flat, js.bg_idx))
     share = choice.share
     if share > 0 and (skin is None or laid is not source):
         skin = sample_points(laid, js.skin_points, js.planar, M, interpolation, kernel)
     if share > 0:  # v + share * w * (gain * skin - v): between the two, so within 0..255
-        v = flat[js.skin_idx].astype(np.float32)
+        v = take_pixels(flat, js.skin_idx).astype(np.float32)
         t = skin.astype(np.float32)
         t *= js.skin_gain
         t -= v
@@ -229,7 +230,7 @@ def jaw_side_inplace(view: np.ndarray, source, js: JawSide, M: np.ndarray, choic
         t *= np.float32(share)
         v += t
         v += np.float32(0.5)
-        flat[js.skin_idx] = v.astype(np.uint8)
+        put_pixels(flat, js.skin_idx, v.astype(np.uint8))
         if js.under is not None:
             fade_under_inplace(flat, js.under, share)
     return share
@@ -238,9 +239,9 @@ def jaw_side_inplace(view: np.ndarray, source, js: JawSide, M: np.ndarray, choic
 def fade_under_inplace(flat: np.ndarray, un: UnderNeck, share: float) -> None:
     """Fade the neck below the skin (uint8 (H * W, 3) view, in place) from the skin's colour, by
     `share` of `un`'s weights."""
-    c = flat[un.last].astype(np.float32).mean(0)  # (C, 3)
+    c = take_pixels(flat, un.last.reshape(-1)).reshape(*un.last.shape, 3).astype(np.float32).mean(0)  # (C, 3)
     c = cv2.blur(c.reshape(-1, 1, 3), (1, UNDER_WIDTH), borderType=cv2.BORDER_REPLICATE).reshape(-1, 3)
-    v = flat[un.idx].astype(np.float32)
+    v = take_pixels(flat, un.idx).astype(np.float32)
     v += (c[un.column] - v) * (un.weight * np.float32(share))
     v += np.float32(0.5)
-    flat[un.idx] = v.astype(np.uint8)
+    put_pixels(flat, un.idx, v.astype(np.uint8))

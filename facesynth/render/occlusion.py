@@ -45,6 +45,7 @@ import numpy as np
 from ..tables import REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_SIDE_PLANE
 from . import native
 from .camera import HEAD_CENTER
+from .pixels import put_pixels
 
 EMPTY_DEPTH = 1e9  # depth-buffer value of a cell no occluder covers
 OFFSET_SIGMA = 1.5  # cells: smoothing of the fill's offset field
@@ -534,17 +535,16 @@ def occlusion_fill_inplace(res: np.ndarray, source, co: ContextOcclusion, M: np.
     if not uncovers_face_side(co, photo_yaw):
         return 0
     if abs(co.yaw) < FILL_MIN_YAW:
-        from .warp import sample_points
+        from .warp import resample_pixels
 
         tf = co.turned_fill(photo_yaw, grow)
         if len(tf.sel):
-            res.reshape(-1, 3)[co.idx[tf.sel]] = sample_points(source, tf.points, tf.planar, M, interpolation, kernel)
+            resample_pixels(res, co.idx[tf.sel], source, tf.points, tf.planar, M, interpolation, kernel)
         return len(tf.sel)
     sel, xy, hidden = hidden_samples(co, M, grow, (source.width, source.height), source.far, landmarks,
                                      kernel=kernel)
     if len(sel):
-        flat = res.reshape(-1, 3)
-        flat[co.idx[sel]] = sample_photo(source, xy, interpolation, kernel)
+        put_pixels(res, co.idx[sel], sample_photo(source, xy, interpolation, kernel))
     return hidden
 
 

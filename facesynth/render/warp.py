@@ -19,6 +19,7 @@ from .destreak import contour_blur_inplace, destreak_inplace
 from .hair_reach import HairReach, hair_reach_inplace
 from .jaw_side import JawChoice, jaw_side_inplace
 from .occlusion import occlusion_fill_inplace, sample_photo
+from .pixels import put_pixels
 from .prepared import PreparedTable, Warp
 from .source import Source
 from .symmetry import soft_symmetry_inplace
@@ -86,6 +87,23 @@ def sample_points(source: Source, points: np.ndarray, planar: np.ndarray, M: np.
         return sample_cubic(source, planar, M).reshape(-1, 3)
     q = cv2.transform(points.reshape(-1, 1, 3), np.asarray(M, np.float64)).reshape(-1, 3)
     return sample_photo(source, q[:, :2] / np.maximum(q[:, 2:3], np.float32(1e-6)), interpolation, kernel)
+
+
+def resample_pixels(view: np.ndarray, idx: np.ndarray, source: Source, points: np.ndarray, planar: np.ndarray,
+                    M: np.ndarray, interpolation: str = "cubic", kernel: str = "auto") -> None:
+    """Resample the pixels int64 (N,) `idx` (flat) of a uint8 (H, W, 3) view in place: the photo
+    at float32 (N, 3) points (mm; `planar`: the same as (3, 1, N)) seen by M (3, 4), as
+    `sample_points`. The fused sampler writes them straight into the view."""
+    if uses_fused_sampler(kernel, interpolation, source):
+        flat = view.reshape(-1, 3)
+        U = np.ascontiguousarray(planar, np.float32)
+        M = np.ascontiguousarray(M, np.float64)
+        at = np.ascontiguousarray(idx, np.int64)
+        done = native.cubic(U, M, source.base4, None, 0, 0, flat, at)
+        if done < len(at):
+            native.cubic(U, M, source.base4, source.image4, source.pad, done, flat, at)
+        return
+    put_pixels(view, idx, sample_points(source, points, planar, M, interpolation, kernel))
 
 
 def to_uint8(img: np.ndarray) -> np.ndarray:

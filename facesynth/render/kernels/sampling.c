@@ -18,14 +18,15 @@
 #include "kernels.h"
 
 #if FS_X86
-/* Point i's BGRA sums r4 written to out as its 3 bytes (in the kernel body below) */
+/* Point i's BGRA sums r4 written to out as its 3 bytes (in the kernel body below): at pixel i, or
+ * at pixel at[i] when the caller scatters into a whole view */
 #define FS_STORE_POINT(r4, i)                                                                            \
     {                                                                                                    \
         __m128i q = _mm_cvtps_epi32(r4); /* round to nearest even, then saturate to 0..255 */            \
         q = _mm_packus_epi16(_mm_packs_epi32(q, q), q);                                                  \
         uint32_t b4 = (uint32_t)_mm_cvtsi128_si32(q);                                                    \
-        uint8_t *o = out + 3 * (i);                                                                      \
-        if ((i) + 1 < n) { /* one 4-byte store: its 4th byte is the next point's, written next */        \
+        uint8_t *o = out + 3 * (at != NULL ? at[i] : (i));                                               \
+        if (at == NULL && (i) + 1 < n) { /* one 4-byte store: its 4th byte is the next point's, written next */ \
             memcpy(o, &b4, 4);                                                                           \
         } else {                                                                                         \
             o[0] = (uint8_t)b4;                                                                          \
@@ -41,7 +42,8 @@
 #define FS_DEFINE_CUBIC(NAME, TARGET, ZERO, ROW, SUM)                                                   \
 __attribute__((target(TARGET)))                                                                          \
 static Py_ssize_t NAME(const float *U, Py_ssize_t n, const double *Md, const uint8_t *base, int H, int W, \
-                       const uint8_t *padded, int Hp, int Wp, int pad, Py_ssize_t start, uint8_t *out)    \
+                       const uint8_t *padded, int Hp, int Wp, int pad, Py_ssize_t start, uint8_t *out,    \
+                       const int64_t *at)                                                                 \
 {                                                                                                        \
     const __m256 one = _mm256_set1_ps(1.0f);                                                             \
     const float a = -0.75f;                                                                              \
@@ -229,26 +231,30 @@ static int isa_level(void)
 static int available(void) { return isa_level() > 0; }
 
 const char cubic_doc[] = PyDoc_STR(
-"cubic(U, M, base, H, W, padded, Hp, Wp, pad, start, out, isa=0) -> int\n\n"
+"cubic(U, M, base, H, W, padded, Hp, Wp, pad, start, out, isa=0, at=None) -> int\n\n"
 "Project float32 points U (planar: n x's, n y's, n z's) with the float64 3x4 matrix M (row-major) and\n"
 "write their cubic samples of the BGRA uint8 photo `base` (H x W x 4) to out (n x 3 uint8), from\n"
 "point `start` on. Footprints leaving the photo read `padded` (Hp x Wp x 4, the photo padded by\n"
 "`pad` px; clamped beyond); when `padded` is None the call stops there. Returns the index of the\n"
 "first point not written (n when all are). `isa`: 0 the best this CPU runs, 1 AVX2 + FMA, 2 AVX-512\n"
-"(the variants give identical results).");
+"(the variants give identical results). `at`: None, or int64 (n,) the pixel of out (m x 3 uint8,\n"
+"every at[i] in 0..m-1) each point's sample goes to (the rest of out is left as it is).");
 
 PyObject *cubic(PyObject *self, PyObject *args)
 {
-    Py_buffer U, M, base, out, padded = {0};
-    PyObject *padded_obj;
+    Py_buffer U, M, base, out, padded = {0}, at = {0};
+    PyObject *padded_obj, *at_obj = Py_None;
     int H, W, Hp, Wp, pad, isa = 0;
     Py_ssize_t start;
-    if (!PyArg_ParseTuple(args, "y*y*y*iiOiiinw*|i", &U, &M, &base, &H, &W, &padded_obj, &Hp, &Wp, &pad, &start, &out,
-                          &isa))
+    if (!PyArg_ParseTuple(args, "y*y*y*iiOiiinw*|iO", &U, &M, &base, &H, &W, &padded_obj, &Hp, &Wp, &pad, &start, &out,
+                          &isa, &at_obj))
         return NULL;
     PyObject *result = NULL;
     int have_padded = padded_obj != Py_None;
     if (have_padded && PyObject_GetBuffer(padded_obj, &padded, PyBUF_C_CONTIGUOUS) < 0)
+        goto done;
+    int have_at = at_obj != Py_None;
+    if (have_at && PyObject_GetBuffer(at_obj, &at, PyBUF_C_CONTIGUOUS) < 0)
         goto done;
     Py_ssize_t n = U.len / 12;
     if (!available()) {
@@ -263,12 +269,23 @@ PyObject *cubic(PyObject *self, PyObject *args)
     }
     if (isa == 0)
         isa = isa_level();
-    if (U.len % 12 || M.len != 12 * (Py_ssize_t)sizeof(double) || out.len != 3 * n || H < 4 || W < 4 ||
+    if (U.len % 12 || M.len != 12 * (Py_ssize_t)sizeof(double) || (have_at ? out.len % 3 || at.len != 8 * n :
+                                                                   out.len != 3 * n) || H < 4 || W < 4 ||
         base.len != (Py_ssize_t)H * W * 4 || start < 0 || start > n ||
         (have_padded && (Hp < 1 || Wp < 1 || pad < 0 || padded.len != (Py_ssize_t)Hp * Wp * 4))) {
         PyErr_SetString(PyExc_ValueError,
                         "facesynth.render._kernels.cubic: buffer sizes do not match the shapes given");
         goto done;
+    }
+    if (have_at) { /* every pixel inside out: a bad index is an error, never a stray write */
+        const int64_t *a = (const int64_t *)at.buf;
+        Py_ssize_t m = out.len / 3;
+        for (Py_ssize_t i = 0; i < n; i++)
+            if (a[i] < 0 || a[i] >= m) {
+                PyErr_Format(PyExc_IndexError, "facesynth.render._kernels.cubic: at[%zd] = %lld is outside out's %zd pixels",
+                             i, (long long)a[i], m);
+                goto done;
+            }
     }
     Py_ssize_t stop;
 #if FS_X86
@@ -276,7 +293,8 @@ PyObject *cubic(PyObject *self, PyObject *args)
     stop = (isa == 2 ? cubic_avx512 : cubic_avx2)((const float *)U.buf, n, (const double *)M.buf,
                                                    (const uint8_t *)base.buf, H, W,
                                                    have_padded ? (const uint8_t *)padded.buf : NULL, Hp, Wp, pad,
-                                                   start, (uint8_t *)out.buf);
+                                                   start, (uint8_t *)out.buf,
+                                                   have_at ? (const int64_t *)at.buf : NULL);
     Py_END_ALLOW_THREADS
 #else
     stop = 0;
@@ -289,6 +307,8 @@ done:
     PyBuffer_Release(&out);
     if (have_padded && padded.obj != NULL)
         PyBuffer_Release(&padded);
+    if (at.obj != NULL)
+        PyBuffer_Release(&at);
     return result;
 }
 
