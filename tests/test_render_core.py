@@ -198,12 +198,22 @@ def test_resample_pixels_writes_those_pixels_only(kernel):
     planar = np.ascontiguousarray(pts.T.reshape(3, 1, -1))
     M = np.hstack([np.eye(3), np.zeros((3, 1))])
     want = view.copy()
-    want.reshape(-1, 3)[idx] = warp.sample_points(src, pts, planar, M, kernel=kernel)
+    sample = warp.sample_points(src, pts, planar, M, kernel=kernel)
+    want.reshape(-1, 3)[idx] = sample
     got = view.copy()
     warp.resample_pixels(got, idx, src, pts, planar, M, kernel=kernel)
     assert np.array_equal(got, want)
     if kernel == "auto":
         assert src.padded_built  # the points beyond the photo resumed on the padded copy
+    # blended: keep * pixel + take * sample (jaw_side's skin), to within one grey level
+    keep = rng.uniform(0, 1, 301).astype(np.float32)
+    take = (1 - keep) * rng.uniform(0.5, 1.0, 301).astype(np.float32)
+    blended = view.copy()
+    warp.resample_pixels(blended, idx, src, pts, planar, M, kernel=kernel, mix=np.stack([keep, take]))
+    ref = view.reshape(-1, 3)[idx] * keep[:, None] + sample.astype(np.float32) * take[:, None]
+    d = np.abs(blended.reshape(-1, 3)[idx].astype(np.float32) - ref)
+    assert d.max() <= 1.0 and np.array_equal(np.delete(blended.reshape(-1, 3), idx, 0),
+                                              np.delete(view.reshape(-1, 3), idx, 0))
 
 
 @needs_kernel
@@ -219,6 +229,9 @@ def test_fused_kernel_scatter_refuses_pixels_outside_the_view():
             _warp.cubic(U, np.eye(3, 4), base, 8, 8, None, 0, 0, 0, 0, out, 0, np.array(bad, np.int64))
     with pytest.raises(ValueError, match="sizes"):  # one index a point
         _warp.cubic(U, np.eye(3, 4), base, 8, 8, None, 0, 0, 0, 0, out, 0, np.array([0, 1, 2], np.int64))
+    with pytest.raises(ValueError, match="sizes"):  # a (keep, take) pair a point
+        _warp.cubic(U, np.eye(3, 4), base, 8, 8, None, 0, 0, 0, 0, out, 0, np.array([4, 0, 2, 1]),
+                    np.ones((2, 3), np.float32))
 
 
 def test_take_and_put_pixels_are_fancy_indexing():

@@ -207,30 +207,23 @@ def jaw_side_inplace(view: np.ndarray, source, js: JawSide, M: np.ndarray, choic
     applied (0: the view is unchanged)."""
     if isinstance(choice, str):
         choice = JawChoice(choice)
-    from .warp import sample_points
+    from .warp import resample_pixels, sample_points
 
     laid = source if skin_source is None else skin_source
     flat = view.reshape(-1, 3)
-    skin = None
     if choice.mode == "skin":
         choice.share = 1.0
     elif choice.share is None:  # the photo's first view with the choice: made on the photo's own skin
-        skin = sample_points(source, js.skin_points, js.planar, M, interpolation, kernel)
-        choice.share = skin_share(take_pixels(flat, js.band_idx), take_pixels(flat, js.hair_idx),
-                                  skin[::max(1, len(skin) // REF_SAMPLES)], take_pixels(flat, js.bg_idx))
+        step = max(1, len(js.skin_idx) // REF_SAMPLES)
+        skin = sample_points(source, js.skin_points[::step], np.ascontiguousarray(js.planar[..., ::step]), M,
+                             interpolation, kernel)
+        choice.share = skin_share(take_pixels(flat, js.band_idx), take_pixels(flat, js.hair_idx), skin,
+                                  take_pixels(flat, js.bg_idx))
     share = choice.share
-    if share > 0 and (skin is None or laid is not source):
-        skin = sample_points(laid, js.skin_points, js.planar, M, interpolation, kernel)
-    if share > 0:  # v + share * w * (gain * skin - v): between the two, so within 0..255
-        v = take_pixels(flat, js.skin_idx).astype(np.float32)
-        t = skin.astype(np.float32)
-        t *= js.skin_gain
-        t -= v
-        t *= js.skin_weight
-        t *= np.float32(share)
-        v += t
-        v += np.float32(0.5)
-        put_pixels(flat, js.skin_idx, v.astype(np.uint8))
+    if share > 0:  # (1 - share * w) * v + share * w * gain * skin: between the two, so within 0..255
+        take = js.skin_weight.reshape(-1) * np.float32(share)
+        mix = np.stack([np.float32(1.0) - take, take * js.skin_gain.reshape(-1)])
+        resample_pixels(view, js.skin_idx, laid, js.skin_points, js.planar, M, interpolation, kernel, mix=mix)
         if js.under is not None:
             fade_under_inplace(flat, js.under, share)
     return share

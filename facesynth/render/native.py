@@ -57,17 +57,19 @@ def sampler_isas() -> list[str]:
 # --------------------------------------------------------------------------- the calls
 
 def cubic(U: np.ndarray, M: np.ndarray, base: np.ndarray, padded: np.ndarray | None, pad: int, start: int,
-          out: np.ndarray, at: np.ndarray | None = None) -> int:
+          out: np.ndarray, at: np.ndarray | None = None, mix: np.ndarray | None = None) -> int:
     """Project float32 planar points U (3, n) with the float64 (3, 4) M and write their cubic
     samples of the uint8 BGRA photo `base` (H, W, 4) into `out` (uint8 (n, 3)), from point
     `start` on; with `at` (int64 (n,)), point i's sample goes to pixel at[i] of `out` (uint8 (m, 3),
-    e.g. a whole view: the scatter costs nothing beyond the writes; IndexError outside it).
+    e.g. a whole view: the scatter costs nothing beyond the writes; IndexError outside it); with
+    `mix` (float32 (2, n): keep, take), each pixel becomes keep * pixel + take * sample.
     Footprints leaving the photo read `padded` (the photo padded by `pad` px, BGRA); with `padded`
     None the call stops there. Returns the index of the first point not written."""
     H, W = base.shape[:2]
     if padded is None:
-        return _lib.cubic(U, M, base, H, W, None, 0, 0, 0, start, out, sampler_isa, at)
-    return _lib.cubic(U, M, base, H, W, padded, padded.shape[0], padded.shape[1], pad, start, out, sampler_isa, at)
+        return _lib.cubic(U, M, base, H, W, None, 0, 0, 0, start, out, sampler_isa, at, mix)
+    return _lib.cubic(U, M, base, H, W, padded, padded.shape[0], padded.shape[1], pad, start, out, sampler_isa, at,
+                      mix)
 
 
 def refine_pose(X: np.ndarray, x: np.ndarray, k: np.ndarray, R: np.ndarray, t: np.ndarray, iterations: int,

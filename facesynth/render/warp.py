@@ -19,7 +19,7 @@ from .destreak import contour_blur_inplace, destreak_inplace
 from .hair_reach import HairReach, hair_reach_inplace
 from .jaw_side import JawChoice, jaw_side_inplace
 from .occlusion import occlusion_fill_inplace, sample_photo
-from .pixels import put_pixels
+from .pixels import put_pixels, take_pixels
 from .prepared import PreparedTable, Warp
 from .source import Source
 from .symmetry import soft_symmetry_inplace
@@ -90,20 +90,32 @@ def sample_points(source: Source, points: np.ndarray, planar: np.ndarray, M: np.
 
 
 def resample_pixels(view: np.ndarray, idx: np.ndarray, source: Source, points: np.ndarray, planar: np.ndarray,
-                    M: np.ndarray, interpolation: str = "cubic", kernel: str = "auto") -> None:
+                    M: np.ndarray, interpolation: str = "cubic", kernel: str = "auto",
+                    mix: np.ndarray | None = None) -> None:
     """Resample the pixels int64 (N,) `idx` (flat) of a uint8 (H, W, 3) view in place: the photo
     at float32 (N, 3) points (mm; `planar`: the same as (3, 1, N)) seen by M (3, 4), as
-    `sample_points`. The fused sampler writes them straight into the view."""
+    `sample_points`; with `mix` (float32 (2, N): keep, take), each pixel becomes keep * pixel +
+    take * sample instead (rounded; within one grey level of the two samplers alike). The fused
+    sampler writes them straight into the view."""
+    if mix is not None:
+        mix = np.ascontiguousarray(mix, np.float32)
     if uses_fused_sampler(kernel, interpolation, source):
         flat = view.reshape(-1, 3)
         U = np.ascontiguousarray(planar, np.float32)
         M = np.ascontiguousarray(M, np.float64)
         at = np.ascontiguousarray(idx, np.int64)
-        done = native.cubic(U, M, source.base4, None, 0, 0, flat, at)
+        done = native.cubic(U, M, source.base4, None, 0, 0, flat, at, mix)
         if done < len(at):
-            native.cubic(U, M, source.base4, source.image4, source.pad, done, flat, at)
+            native.cubic(U, M, source.base4, source.image4, source.pad, done, flat, at, mix)
         return
-    put_pixels(view, idx, sample_points(source, points, planar, M, interpolation, kernel))
+    sample = sample_points(source, points, planar, M, interpolation, kernel)
+    if mix is not None:
+        v = take_pixels(view, idx).astype(np.float32)
+        v *= mix[0][:, None]
+        v += sample * mix[1][:, None]
+        v += np.float32(0.5)  # round half up; the fused sampler rounds half to even
+        sample = np.clip(v, 0, 255).astype(np.uint8)
+    put_pixels(view, idx, sample)
 
 
 def to_uint8(img: np.ndarray) -> np.ndarray:

@@ -19,14 +19,18 @@
 
 #if FS_X86
 /* Point i's BGRA sums r4 written to out as its 3 bytes (in the kernel body below): at pixel i, or
- * at pixel at[i] when the caller scatters into a whole view */
+ * at pixel at[i] when the caller scatters into a whole view; with `mix`, blended with what that
+ * pixel holds (keep = mix[i], take = mix[n + i]: keep * pixel + take * sample) */
 #define FS_STORE_POINT(r4, i)                                                                            \
     {                                                                                                    \
+        uint8_t *o = out + 3 * (at != NULL ? at[i] : (i));                                               \
+        if (mix != NULL)                                                                                 \
+            r4 = _mm_fmadd_ps(_mm_set1_ps(mix[n + (i)]), r4,                                             \
+                              _mm_mul_ps(_mm_set1_ps(mix[i]), _mm_setr_ps(o[0], o[1], o[2], 0.0f)));     \
         __m128i q = _mm_cvtps_epi32(r4); /* round to nearest even, then saturate to 0..255 */            \
         q = _mm_packus_epi16(_mm_packs_epi32(q, q), q);                                                  \
         uint32_t b4 = (uint32_t)_mm_cvtsi128_si32(q);                                                    \
-        uint8_t *o = out + 3 * (at != NULL ? at[i] : (i));                                               \
-        if (at == NULL && (i) + 1 < n) { /* one 4-byte store: its 4th byte is the next point's, written next */ \
+        if (at == NULL && mix == NULL && (i) + 1 < n) { /* one 4-byte store: its 4th byte is the next point's */ \
             memcpy(o, &b4, 4);                                                                           \
         } else {                                                                                         \
             o[0] = (uint8_t)b4;                                                                          \
@@ -43,7 +47,7 @@
 __attribute__((target(TARGET)))                                                                          \
 static Py_ssize_t NAME(const float *U, Py_ssize_t n, const double *Md, const uint8_t *base, int H, int W, \
                        const uint8_t *padded, int Hp, int Wp, int pad, Py_ssize_t start, uint8_t *out,    \
-                       const int64_t *at)                                                                 \
+                       const int64_t *at, const float *mix)                                               \
 {                                                                                                        \
     const __m256 one = _mm256_set1_ps(1.0f);                                                             \
     const float a = -0.75f;                                                                              \
@@ -231,23 +235,24 @@ static int isa_level(void)
 static int available(void) { return isa_level() > 0; }
 
 const char cubic_doc[] = PyDoc_STR(
-"cubic(U, M, base, H, W, padded, Hp, Wp, pad, start, out, isa=0, at=None) -> int\n\n"
+"cubic(U, M, base, H, W, padded, Hp, Wp, pad, start, out, isa=0, at=None, mix=None) -> int\n\n"
 "Project float32 points U (planar: n x's, n y's, n z's) with the float64 3x4 matrix M (row-major) and\n"
 "write their cubic samples of the BGRA uint8 photo `base` (H x W x 4) to out (n x 3 uint8), from\n"
 "point `start` on. Footprints leaving the photo read `padded` (Hp x Wp x 4, the photo padded by\n"
 "`pad` px; clamped beyond); when `padded` is None the call stops there. Returns the index of the\n"
 "first point not written (n when all are). `isa`: 0 the best this CPU runs, 1 AVX2 + FMA, 2 AVX-512\n"
 "(the variants give identical results). `at`: None, or int64 (n,) the pixel of out (m x 3 uint8,\n"
-"every at[i] in 0..m-1) each point's sample goes to (the rest of out is left as it is).");
+"every at[i] in 0..m-1) each point's sample goes to (the rest of out is left as it is). `mix`: None,\n"
+"or float32 (2, n) (keep, take): each point's pixel becomes keep * pixel + take * sample, rounded.");
 
 PyObject *cubic(PyObject *self, PyObject *args)
 {
-    Py_buffer U, M, base, out, padded = {0}, at = {0};
-    PyObject *padded_obj, *at_obj = Py_None;
+    Py_buffer U, M, base, out, padded = {0}, at = {0}, mix = {0};
+    PyObject *padded_obj, *at_obj = Py_None, *mix_obj = Py_None;
     int H, W, Hp, Wp, pad, isa = 0;
     Py_ssize_t start;
-    if (!PyArg_ParseTuple(args, "y*y*y*iiOiiinw*|iO", &U, &M, &base, &H, &W, &padded_obj, &Hp, &Wp, &pad, &start, &out,
-                          &isa, &at_obj))
+    if (!PyArg_ParseTuple(args, "y*y*y*iiOiiinw*|iOO", &U, &M, &base, &H, &W, &padded_obj, &Hp, &Wp, &pad, &start,
+                          &out, &isa, &at_obj, &mix_obj))
         return NULL;
     PyObject *result = NULL;
     int have_padded = padded_obj != Py_None;
@@ -255,6 +260,9 @@ PyObject *cubic(PyObject *self, PyObject *args)
         goto done;
     int have_at = at_obj != Py_None;
     if (have_at && PyObject_GetBuffer(at_obj, &at, PyBUF_C_CONTIGUOUS) < 0)
+        goto done;
+    int have_mix = mix_obj != Py_None;
+    if (have_mix && PyObject_GetBuffer(mix_obj, &mix, PyBUF_C_CONTIGUOUS) < 0)
         goto done;
     Py_ssize_t n = U.len / 12;
     if (!available()) {
@@ -271,6 +279,7 @@ PyObject *cubic(PyObject *self, PyObject *args)
         isa = isa_level();
     if (U.len % 12 || M.len != 12 * (Py_ssize_t)sizeof(double) || (have_at ? out.len % 3 || at.len != 8 * n :
                                                                    out.len != 3 * n) || H < 4 || W < 4 ||
+        (have_mix && mix.len != 8 * n) ||
         base.len != (Py_ssize_t)H * W * 4 || start < 0 || start > n ||
         (have_padded && (Hp < 1 || Wp < 1 || pad < 0 || padded.len != (Py_ssize_t)Hp * Wp * 4))) {
         PyErr_SetString(PyExc_ValueError,
@@ -294,7 +303,8 @@ PyObject *cubic(PyObject *self, PyObject *args)
                                                    (const uint8_t *)base.buf, H, W,
                                                    have_padded ? (const uint8_t *)padded.buf : NULL, Hp, Wp, pad,
                                                    start, (uint8_t *)out.buf,
-                                                   have_at ? (const int64_t *)at.buf : NULL);
+                                                   have_at ? (const int64_t *)at.buf : NULL,
+                                                   have_mix ? (const float *)mix.buf : NULL);
     Py_END_ALLOW_THREADS
 #else
     stop = 0;
@@ -309,6 +319,8 @@ done:
         PyBuffer_Release(&padded);
     if (at.obj != NULL)
         PyBuffer_Release(&at);
+    if (mix.obj != NULL)
+        PyBuffer_Release(&mix);
     return result;
 }
 
