@@ -672,20 +672,14 @@ def _painted_photo(scene, short_hair: bool):
     return img, landmarks
 
 
-def test_a_short_haired_photo_gets_skin_behind_the_jaw_and_a_long_haired_one_keeps_the_hair(temple_scene_tables,
-                                                                                             monkeypatch):
+def test_a_short_haired_photo_gets_skin_behind_the_jaw_and_a_long_haired_one_keeps_the_hair(temple_scene_tables):
     """render.jaw_side auto: a photo whose head beside the jaw is hair-coloured (long hair) keeps
     the bake's hair there, the view unchanged to the byte against ``hair``; one that shows the
     wall beside the jaw gets the jaw's skin, in its shade, on the jaw rows behind the face, the
     neck below it fading from the skin (no straight line at the chin's row), and nothing else
-    changes; ``skin`` lays the skin on either. (The neck's fade is for views turned 50 degrees or
-    more, where the skin's end shows; the scene's 40-degree table stands in for them here.)"""
-    from facesynth.render import jaw_side
-
+    changes; ``skin`` lays the skin on either."""
     scene, tables = temple_scene_tables
     assert tables[1].side_skin_points is not None
-    assert jaw_side.prepare_jaw_side(tables[1]).under is None  # 40 degrees: no fade by default
-    monkeypatch.setattr(jaw_side, "UNDER_MIN_YAW", 0.0)
     views = {}
     for short in (False, True):
         photo, landmarks = _painted_photo(scene, short)

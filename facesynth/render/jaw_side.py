@@ -35,10 +35,9 @@ SHADE_EDGE, SHADE_FAR, SHADE_PX = 0.3, 0.1, 10.0
 # the skin ends at the face's last row, and the neck's own points below it sample the collar: a
 # straight line across the neck at the chin's row. The neck's UNDER_ROWS rows below the skin fade
 # from it into the view as sampled: the mean of the skin's last UNDER_LAST rows, smoothed over
-# UNDER_WIDTH columns (no streaks down from a single pixel); on views turned UNDER_MIN_YAW or more
-# (on 40-degree views the skin behind the jaw is a narrow strip, and its end hardly shows)
+# UNDER_WIDTH columns (no streaks down from a single pixel). On every view with the skin: at 40
+# degrees its end is a line across the neck from the chin back, as at 55-75
 UNDER_ROWS, UNDER_LAST, UNDER_WIDTH = 10, 3, 9
-UNDER_MIN_YAW = 50.0
 
 
 def neck_shade(dist: np.ndarray, span: float = SHADE_PX) -> np.ndarray:
@@ -164,7 +163,7 @@ def prepare_jaw_side(table: LookupTable) -> JawSide | None:
     gain = neck_shade(dist)
     return JawSide(idx[has], np.ascontiguousarray(pts[has]), wt[has].reshape(-1, 1), gain.reshape(-1, 1),
                    _spread(band), _spread(hair), _spread((cy[back] * W + cx[back]).astype(np.int64)),
-                   under=under_neck(idx[has], region) if abs(float(table.yaw)) >= UNDER_MIN_YAW else None)
+                   under=under_neck(idx[has], region))
 
 
 def _spread(idx: np.ndarray, k: int = REF_SAMPLES) -> np.ndarray:
