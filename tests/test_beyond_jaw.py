@@ -89,11 +89,10 @@ def test_no_repaint_without_a_jaw_to_paint_beyond():
     assert jaw_skin_photo(photo, far, left=True) is None
 
 
-@pytest.fixture(scope="module")
-def narrow_face():
-    """The synthetic head baked at 0 and 40 degrees, and a near-frontal photo of it whose face is
-    painted narrower than the generic one: skin inside a jaw line drawn within the face's outline
-    (a person with a narrower jaw), the wall beyond it."""
+def _narrow_face(narrower: float = 0.15, yaws: tuple = (0, 40)):
+    """The synthetic head baked at `yaws`, and a near-frontal photo of it whose face is painted
+    narrower than the generic one: skin inside a jaw line drawn within the face's outline by
+    `narrower` of its radius towards the nose (a person with a narrower jaw), the wall beyond it."""
     import cv2
 
     from facesynth.bake.views import pixel_rays
@@ -102,7 +101,7 @@ def narrow_face():
 
     scene = bake.scene_from_shape(synthetic_face(), ears=False, head_side=1.0, head_side_from=35.0,
                                   head_side_texture="temple")[0]
-    tables = [bake.bake_view(scene, yaw) for yaw in (0, 40)]
+    tables = [bake.bake_view(scene, yaw) for yaw in yaws]
     _, lm = synthetic_photo(scene, (5, 0, 0))
     K, R, t = bake.target_camera(5, 0, 0, PHOTO)
     C, d = pixel_rays(K, R, t, PHOTO.size)
@@ -110,7 +109,7 @@ def narrow_face():
     h, w = PHOTO.size
     face = (scene.for_yaw(0.0).tri_region[tri] == REGION_FACE).reshape(h, w)
     # the synthetic face has no jaw vertices: its jaw points are laid on its outline, from beside
-    # the eyes round the chin, and drawn in by 15 % towards the nose (the person's narrower jaw)
+    # the eyes round the chin, and drawn in towards the nose (the person's narrower jaw)
     centre = lm[ibug.NOSE_TIP]
     ys, xs = np.nonzero(face)
     angle = np.arctan2(ys - centre[1], xs - centre[0])
@@ -119,7 +118,7 @@ def narrow_face():
     for a in np.linspace(np.pi, 0.0, 17):  # image left (point 0), down through the chin, to the right
         sel = np.abs(np.angle(np.exp(1j * (angle - a)))) < 0.05
         r_max = radius[sel].max()
-        jaw.append(centre + 0.85 * r_max * np.array([np.cos(a), np.sin(a)]))
+        jaw.append(centre + (1.0 - narrower) * r_max * np.array([np.cos(a), np.sin(a)]))
     lm = lm.copy()
     lm[ibug.JAW] = np.array(jaw)
     img = np.empty((h, w, 3), np.uint8)
@@ -129,8 +128,14 @@ def narrow_face():
     return tables, img, lm
 
 
-def _views(tables, img, lm, mode: str, **kw) -> dict:
-    r = render.Renderer(tables, render.RenderSettings(targets=[0, 40], aligned=False, symmetry=False,
+@pytest.fixture(scope="module")
+def narrow_face():
+    """`_narrow_face`: 15 % narrower, views at 0 and 40 degrees."""
+    return _narrow_face()
+
+
+def _views(tables, img, lm, mode: str, targets=(0, 40), **kw) -> dict:
+    r = render.Renderer(tables, render.RenderSettings(targets=list(targets), aligned=False, symmetry=False,
                                                        beyond_jaw=mode, **kw))
     out = r.render(img, lm, "narrow")
     assert not out.flipped
@@ -173,3 +178,26 @@ def test_the_opencv_sampler_repaints_the_same_cheek(narrow_face):
     fused, _ = _views(tables, img, lm, "skin")
     cv, _ = _views(tables, img, lm, "skin", kernel="opencv")
     assert np.abs(fused[40.0] - cv[40.0]).max() <= 2
+
+
+def test_a_much_narrower_face_leaves_no_wall_in_the_cheek_of_a_profile_view():
+    """A face 30 % narrower than the generic one seen at 75 degrees: the face pixels whose photo
+    sample lies in the repainted wall beyond its jaw reach far into the view's cheek (the light
+    fleck at mouth height of the demo's 55-75 degree views, before `EDGE_BAND` covered them);
+    with ``skin`` every one of them shows the jaw's skin, none the wall."""
+    tables, img, lm = _narrow_face(0.3, (0, 75))
+    skin, r = _views(tables, img, lm, "skin", targets=(0, 75))
+    photo, _ = _views(tables, img, lm, "photo", targets=(0, 75))
+    t = r.tables[(75.0, 0.0, 0.0)][tables[1].shape_index]
+    face = np.flatnonzero(np.asarray(t.region).reshape(-1) == REGION_FACE)
+    cam = r.fitter.fit(lm, r.shapes[tables[1].shape_index], r.intrinsics(img.shape[1], img.shape[0]))
+    U = np.asarray(tables[1].U, np.float64).reshape(-1, 3)[face]
+    q = np.c_[U, np.ones(len(U))] @ cam.P.T
+    x, y = np.round(q[:, :2] / q[:, 2:]).astype(int).T
+    repainted = np.abs(jaw_skin_photo(img, lm, left=True).astype(int) - img).max(2) > 30
+    inside = (x >= 0) & (x < img.shape[1]) & (y >= 0) & (y < img.shape[0])
+    hit = face[inside][repainted[y[inside], x[inside]]]  # view pixels sampling the repainted wall
+    assert len(hit) > 300
+    wall_before = np.abs(photo[75.0].reshape(-1, 3)[hit] - WALL).max(1) < 25
+    wall_after = np.abs(skin[75.0].reshape(-1, 3)[hit] - WALL).max(1) < 25
+    assert wall_before.mean() > 0.8 and wall_after.mean() < 0.02

@@ -38,7 +38,9 @@ from .surface import project_points
 MODES = ("skin", "photo")  # render.beyond_jaw
 MIN_YAW = 35.0  # degrees: views turned this far (measured on LFW: the 22-degree view's wedge is a sliver,
 # and its fill cost identity there)
-EDGE_BAND = 0.2  # of the face's width in the view: the face pixels near its revealed edge that are resampled
+EDGE_BAND = 0.35  # of the face's width in the view: the face pixels near its revealed edge that are resampled
+# (at 55-75 degrees samples beyond a narrower jaw lie up to a third of the width in: at 0.2 the demo
+# kept a light fleck of wall at mouth height)
 REACH = 0.3  # of the photo's jaw width: how far beyond the jaw line the photo's pixels are repainted
 FADE_OUT = 0.4  # of REACH: the outer part of it over which the repaint fades back into the photo
 WORK_WIDTH = 48.0  # px across the jaw of the grid the repaint is worked out on (a smooth field)
