@@ -6,9 +6,11 @@ one and two workers, worker memory, and the CASIA-WebFace projection. Prints mea
 
 Render-only (paper Table I: pose estimation excluded) times `render.warp.render_view` per view
 at 224x224 — projection of the table with K^I[R|t] + one cv2.remap + composition — on ~3 views
-per image; the per-image input preparation (out-of-image fill) is timed separately and also
-shown amortised per view. OpenCV runs single-threaded. The machine is shared: the script prints
-`uptime` and the CPU time of each section, and should be rerun when the load is low.
+per image, over `--passes` passes: the first pass (which also makes what a worker makes once) and
+each view's best (timeit's convention) are printed; the per-image input preparation (out-of-image
+fill) is timed separately and also shown amortised per view. OpenCV runs single-threaded. The
+machine is shared: the script prints `uptime` and the CPU time of each section, and should be
+rerun when the load is low.
 """
 
 from __future__ import annotations
@@ -90,8 +92,12 @@ def stats(ms: list[float]) -> str:
             f"p90 {np.percentile(a, 90):.3f} (n = {len(a)})")
 
 
-def render_only(tables_dir: Path, data, repeats: int = 1) -> None:
-    print("\n== render-only, 224x224, one core (pose estimation excluded) ==")
+def render_only(tables_dir: Path, data, passes: int = 3) -> None:
+    """Per view, over `passes` passes over the same views: the first pass's time (it also makes
+    what a worker makes once: the fills worked out per table) and the best of the passes
+    (timeit's convention: the least a view took, with the shared machine's slow moments left out)."""
+    print(f"\n== render-only, 224x224, one core (pose estimation excluded; per view: first pass, and the best of "
+          f"{passes} passes) ==")
     for _, path, _ in data[:40]:  # warm-up (allocator, caches): the first images are not timed
         src = source.prepare_source(imageio.read_image(path))
         src.image, src.base, src.base4, src.image4
@@ -139,24 +145,25 @@ def render_only(tables_dir: Path, data, repeats: int = 1) -> None:
         sp = s.symmetry_params if sym else None
         if label == "head+background, bicubic":
             # the floor: one bare cv2.remap per view with the same (precomputed) maps and source
-            floor, fcpu = [], []
-            for src, P, C, t, *_ in jobs:
-                img, maps, border, value = warp.sampling_maps(src, t.warps[s.context], np.float32(P))
-                a, b = time.perf_counter(), time.thread_time()
-                cv2.remap(img, maps, None, cv2.INTER_CUBIC, borderMode=border, borderValue=value)
-                fcpu.append((time.thread_time() - b) * 1e3)
-                floor.append((time.perf_counter() - a) * 1e3)
-            print(f"{'bare cv2.remap (floor), bicubic':34s} per view: {stats(floor)}; CPU time median "
-                  f"{np.median(fcpu):.3f} ms")
-        times, cpus = [], []
+            floor = np.zeros((passes, len(jobs)))
+            for k in range(passes):
+                for j, (src, P, C, t, *_) in enumerate(jobs):
+                    img, maps, border, value = warp.sampling_maps(src, t.warps[s.context], np.float32(P))
+                    a = time.perf_counter()
+                    cv2.remap(img, maps, None, cv2.INTER_CUBIC, borderMode=border, borderValue=value)
+                    floor[k, j] = (time.perf_counter() - a) * 1e3
+            print(f"{'bare cv2.remap (floor), bicubic':34s} per view: first pass {stats(floor[0])}")
+            print(f"{'':34s} best of {passes}: {stats(floor.min(0))}")
+        times = np.zeros((passes, len(jobs)))
+        cpus = np.zeros((passes, len(jobs)))
         c0 = time.process_time()
         w0 = time.perf_counter()
         ds = destreak.DestreakParams(sigma=s.destreak_sigma) if s.destreak else None
         grow = s.occlusion_grow if s.occlusion_fill else None  # as the renderer does (render.occlusion_fill)
-        for _ in range(repeats):
+        for k in range(passes):
             choices = {}  # ... and render.jaw_side / hair_reach: one choice a photo, made on its first view, as
             # the renderer makes them; render.beyond_jaw's copy of the photo, made on its first view that needs it
-            for src, P, C, t, lm, photo_yaw in jobs:
+            for j, (src, P, C, t, lm, photo_yaw) in enumerate(jobs):
                 if id(src) not in choices:
                     choices[id(src)] = (*photo_choices(s), JawPhoto(src, lm) if s.beyond_jaw == "skin" else None)
                 jaw, reach, jaw_photo = choices[id(src)]
@@ -167,17 +174,19 @@ def render_only(tables_dir: Path, data, repeats: int = 1) -> None:
                 warp.render_view(src, P, t, s.context, s.interpolation, s.background, symmetry=sp, cam_center=C,
                                  destreak_params=ds, kernel=s.kernel, occlusion_grow=grow, landmarks=lm,
                                  photo_yaw=photo_yaw, jaw_side=jaw, hair_reach=reach, jaw_source=jaw_src)
-                cpus.append((time.thread_time() - b) * 1e3)
-                times.append((time.perf_counter() - a) * 1e3)
+                cpus[k, j] = (time.thread_time() - b) * 1e3
+                times[k, j] = (time.perf_counter() - a) * 1e3
         wall = time.perf_counter() - w0
         cpu = time.process_time() - c0
         per_item_views = len(jobs) / max(1, len(prep))
-        print(f"{label:34s} per view: {stats(times)}; CPU time median {np.median(cpus):.3f} ms")
+        print(f"{label:34s} per view: first pass {stats(times[0])}; CPU time median {np.median(cpus[0]):.3f} ms")
+        print(f"{'':34s} best of {passes}: {stats(times.min(0))}; CPU time median {np.median(cpus.min(0)):.3f} ms")
         print(f"{'':34s} input prep per image (black-border fill + padded copy): median {np.median(prep):.3f} ms "
               f"-> +{np.median(prep) / per_item_views:.3f} ms per view amortised over {per_item_views:.1f} views; "
               f"cpu/wall {cpu / wall:.2f}")
         if label.startswith("head+background, bicubic"):
-            print(f"{'':34s} vs the bare cv2.remap: {np.median(times) - np.median(floor):+.3f} ms per view")
+            print(f"{'':34s} vs the bare cv2.remap, best of {passes}: "
+                  f"{np.median(times.min(0)) - np.median(floor.min(0)):+.3f} ms per view")
 
 
 def end_to_end_in_process(tables_dir: Path, data, landmarks_dir: Path, symmetry: bool = True,
@@ -382,6 +391,8 @@ def main() -> None:
     ap.add_argument("--lfw", type=Path, default=REPO.parent / "shared" / "faces" / "lfw-view1")
     ap.add_argument("--landmarks", type=Path, default=REPO.parent / "lfw-landmarks")
     ap.add_argument("--images", type=int, default=700, help="LFW images (3 views each) for render-only")
+    ap.add_argument("--passes", type=int, default=3, help="passes over the render-only views (the best of them and "
+                    "the first are printed)")
     ap.add_argument("--skip-jobs", action="store_true", help="skip the 1- and 2-worker job runs")
     ap.add_argument("--only-jobs", action="store_true", help="run only the job runs (and the projection)")
     ap.add_argument("--rounds", type=int, default=5, help="interleaved rounds of 1- and 2-worker jobs")
@@ -397,7 +408,7 @@ def main() -> None:
         pts.write_points(lm_dir / f"{k}.pts", lm, "pts", base=1)
     try:
         if not args.only_jobs:
-            render_only(args.tables, data)
+            render_only(args.tables, data, args.passes)
             rate1 = end_to_end_in_process(args.tables, data[:400], lm_dir)
             end_to_end_in_process(args.tables, data[:400], lm_dir, symmetry=False)
             memory(args.tables, data, lm_dir)
