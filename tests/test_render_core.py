@@ -214,6 +214,8 @@ def test_resample_pixels_writes_those_pixels_only(kernel):
     d = np.abs(blended.reshape(-1, 3)[idx].astype(np.float32) - ref)
     assert d.max() <= 1.0 and np.array_equal(np.delete(blended.reshape(-1, 3), idx, 0),
                                               np.delete(view.reshape(-1, 3), idx, 0))
+    with pytest.raises(ValueError, match="C-contiguous"):  # a strided view would be written to a copy
+        warp.resample_pixels(np.zeros((30, 66, 3), np.uint8)[:, ::2], idx, src, pts, planar, M, kernel=kernel)
 
 
 @needs_kernel

@@ -97,6 +97,8 @@ def resample_pixels(view: np.ndarray, idx: np.ndarray, source: Source, points: n
     `sample_points`; with `mix` (float32 (2, N): keep, take), each pixel becomes keep * pixel +
     take * sample instead (rounded; within one grey level of the two samplers alike). The fused
     sampler writes them straight into the view."""
+    if view.dtype != np.uint8 or view.shape[-1] != 3 or not view.flags.c_contiguous:  # else reshape copies: lost writes
+        raise ValueError(f"resample_pixels: expected a C-contiguous uint8 (..., 3) view, got {view.dtype} {view.shape}")
     if mix is not None:
         mix = np.ascontiguousarray(mix, np.float32)
     if uses_fused_sampler(kernel, interpolation, source):
