@@ -639,9 +639,9 @@ def test_bench_render_runs_every_variant_on_synthetic_tables(photos, tables_dir,
         sys.modules.pop("bench_render", None)
     _, out = photos
     data = [(name, p, lm) for name, (p, lm, _) in out.items()]
-    bench.render_only(tables_dir, data)
+    bench.render_only(tables_dir, data, passes=2)
     text = capsys.readouterr().out
     for label in ("head+background, bicubic", "face only, bicubic", "frontal + soft symmetry, bicubic",
                   "head+background + destreak, bicubic"):
-        assert f"{label}" in text and "per view: median" in text, text
-    assert text.count("per view: median") >= 7, text
+        assert f"{label}" in text and "per view: first pass median" in text, text
+    assert text.count("per view: first pass median") >= 7 and text.count("best of 2: median") >= 7, text
