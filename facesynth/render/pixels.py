@@ -9,10 +9,16 @@ from __future__ import annotations
 import numpy as np
 
 
+def check_view(view: np.ndarray, who: str = "pixels") -> None:
+    """ValueError unless `view` is a C-contiguous uint8 (..., 3) array (a strided one would be
+    reshaped into a copy, and writes to it lost)."""
+    if view.dtype != np.uint8 or view.shape[-1] != 3 or not view.flags.c_contiguous:
+        raise ValueError(f"{who}: expected a C-contiguous uint8 (..., 3) view, got {view.dtype} {view.shape}")
+
+
 def _items(view: np.ndarray) -> np.ndarray:
     """A uint8 (H, W, 3) or (H * W, 3) C-contiguous view's pixels as (H * W,) 3-byte items (shares memory)."""
-    if view.dtype != np.uint8 or view.shape[-1] != 3 or not view.flags.c_contiguous:
-        raise ValueError(f"pixels: expected a C-contiguous uint8 (..., 3) view, got {view.dtype} {view.shape}")
+    check_view(view)
     return view.reshape(-1).view("V3")
 
 

@@ -19,7 +19,7 @@ from .destreak import contour_blur_inplace, destreak_inplace
 from .hair_reach import HairReach, hair_reach_inplace
 from .jaw_side import JawChoice, jaw_side_inplace
 from .occlusion import occlusion_fill_inplace, sample_photo
-from .pixels import put_pixels, take_pixels
+from .pixels import check_view, put_pixels, take_pixels
 from .prepared import PreparedTable, Warp
 from .source import Source
 from .symmetry import soft_symmetry_inplace
@@ -97,8 +97,7 @@ def resample_pixels(view: np.ndarray, idx: np.ndarray, source: Source, points: n
     `sample_points`; with `mix` (float32 (2, N): keep, take), each pixel becomes keep * pixel +
     take * sample instead (rounded; within one grey level of the two samplers alike). The fused
     sampler writes them straight into the view."""
-    if view.dtype != np.uint8 or view.shape[-1] != 3 or not view.flags.c_contiguous:  # else reshape copies: lost writes
-        raise ValueError(f"resample_pixels: expected a C-contiguous uint8 (..., 3) view, got {view.dtype} {view.shape}")
+    check_view(view, "resample_pixels")
     if mix is not None:
         mix = np.ascontiguousarray(mix, np.float32)
     if uses_fused_sampler(kernel, interpolation, source):
