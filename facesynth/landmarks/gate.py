@@ -49,6 +49,11 @@ TURNED_MIN_YAW = 30.0   # |yaw| from which the pose model reading a face turned 
 SIDE_MIN_YAW = 25.0     # |yaw| from which the pose model's side of the face wins over dlib's points'
 MAX_FIT_RESIDUAL = 0.12  # large-pose layout vs FaceMesh's visible points, RMS / face size
 MAX_KEYPOINT_RESIDUAL = 0.12  # the same vs BlazeFace's keypoints
+# |yaw| at least, of a face the detector found on which neither FaceMesh nor BlazeFace finds a face
+# layout: BlazeFace finds every UMIST face to 75 deg by eye (63 of 66 at 90) and every one of 4,992
+# LFW faces, so it misses a face turned beyond profile, which the HOG prior (trained on renders to
+# 90) reads as 37-51 deg. The face still fails (no layout to write); its reading says why.
+BEYOND_CUES_YAW = 75.0
 
 
 @dataclass
@@ -65,6 +70,7 @@ class Evidence:
     mirror_mesh: MeshFit | None = None  # FaceMesh on the mirrored photo (turned faces): its pose is averaged in
     keypoints: np.ndarray | None = None  # float (6, 2) BlazeFace's keypoints (`blazeface.KEYPOINTS`)
     keypoint_pose: P.Pose | None = None  # their pose (`pose.keypoint_pose`), confidence set
+    cue_missed: bool = False  # BlazeFace was run around the face and found none
 
 
 @dataclass
@@ -109,7 +115,7 @@ def mesh_pose(mesh: MeshFit, mesh68: np.ndarray, mirror: MeshFit | None = None, 
 
 
 def fused_pose(mesh: MeshFit, mesh68: np.ndarray, prior_yaw: float | None, points: P.Pose | None = None,
-               mirror: MeshFit | None = None, cue: P.Pose | None = None) -> P.Pose:
+               mirror: MeshFit | None = None, cue: P.Pose | None = None, cue_missed: bool = False) -> P.Pose:
     """The face's pose from FaceMesh, the image cue and dlib's points (`points`: their PnP pose),
     with its confidence (0..1, FaceMesh's face score — or the cue's own where FaceMesh finds no
     face — times how well the estimates agree). The image cue is `cue` (BlazeFace's keypoints'
@@ -126,7 +132,9 @@ def fused_pose(mesh: MeshFit, mesh68: np.ndarray, prior_yaw: float | None, point
     With the keypoint cue, from `BLEND_MIN_YAW` degrees of the (calibrated) keypoint yaw on, a
     FaceMesh reading (the more turned of photo and mirror) that agrees with it (`AGREEMENT`) is
     averaged with it instead
-    (`pose.blend_yaw`; named ``facemesh`` where FaceMesh weighs more, else ``keypoints``)."""
+    (`pose.blend_yaw`; named ``facemesh`` where FaceMesh weighs more, else ``keypoints``).
+    Where neither FaceMesh nor BlazeFace (`cue_missed`: run, and found no face) finds a face, the
+    prior's yaw is read at least `BEYOND_CUES_YAW` turned (source ``beyond_cues``)."""
     mpose = mesh_pose(mesh, mesh68, mirror)
     if cue is not None and cue.source == "keypoints":
         cue = P.Pose(P.calibrated_yaw(cue.yaw), cue.pitch, cue.roll, cue.confidence, cue.source)
@@ -137,6 +145,8 @@ def fused_pose(mesh: MeshFit, mesh68: np.ndarray, prior_yaw: float | None, point
     if mesh.score < MESH_MIN_SCORE:  # FaceMesh's layout is not on a face: its pose means nothing
         if cue is not None:
             return P.Pose(cue.yaw, cue.pitch, cue.roll, cue.confidence, label)
+        if cue_missed and abs(prior_yaw) < BEYOND_CUES_YAW:
+            return P.Pose(math.copysign(BEYOND_CUES_YAW, prior_yaw), 0.0, 0.0, mesh.score, "beyond_cues")
         return P.Pose(prior_yaw, 0.0, 0.0, mesh.score, "prior")
     d = points.yaw if points is not None and abs(points.yaw) < POINTS_RANGE else None
 
@@ -204,7 +214,7 @@ def decide(ev: Evidence, rules: LandmarksSettings) -> Decision:
         vis = P.visible_landmarks(*dlib_pose.angles) if dlib_pose else np.ones(68, bool)
         return Decision(ev.dlib_points, dlib_pose, "dlib", vis)
     mesh68 = ev.mesh.ibug()
-    pose = fused_pose(ev.mesh, mesh68, ev.prior_yaw, dlib_pose, ev.mirror_mesh, ev.keypoint_pose)
+    pose = fused_pose(ev.mesh, mesh68, ev.prior_yaw, dlib_pose, ev.mirror_mesh, ev.keypoint_pose, ev.cue_missed)
     where = f"pose model: yaw {pose.yaw:.0f} deg ({pose.source}), confidence {pose.confidence:.2f}; detector {ev.detector}"
     dlib_yaw = dlib_pose.yaw if dlib_pose else math.nan
     use_dlib = rules.predictor == "dlib" or (rules.predictor == "auto" and abs(pose.yaw) < rules.frontal_max_yaw)
@@ -250,7 +260,9 @@ def _large_pose_points(ev: Evidence, mesh68: np.ndarray, pose: P.Pose, where: st
             return Decision(points, pose, "blazeface", vis)
         why.append(f"BlazeFace's keypoints do not fit it either (residual {residual:.2f})")
     else:
-        why.append("no BlazeFace keypoints (yaw_cue: hog, or BlazeFace finds no face here)")
+        why.append("BlazeFace finds no face here" + (f" (read as turned at least {BEYOND_CUES_YAW:g} deg: beyond "
+                   "profile)" if pose.source == "beyond_cues" else "") if ev.cue_missed
+                   else "no BlazeFace keypoints (landmarks.yaw_cue: hog)")
     raise unreliable("; ".join(why) + f", so no 68 points can be placed for a face turned this far ({where})", pose)
 
 

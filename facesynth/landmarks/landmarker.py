@@ -207,6 +207,8 @@ class FaceLandmarker:
                     if other is not None:
                         kp_pose.yaw = 0.5 * (kp_pose.yaw - pose_mod.keypoint_pose(other.keypoints)[0].yaw)
                 evidence.keypoints, evidence.keypoint_pose = keypoints, kp_pose
+            else:
+                evidence.cue_missed = True
         if evidence.keypoint_pose is None:
             evidence.prior_yaw = self.models.pose_prior.yaw(rgb, face.box)
         if abs(pose_mod.mesh_pose(evidence.mesh.ibug())[0].yaw) >= MIRROR_MIN_YAW:

@@ -47,7 +47,7 @@ def records_to_arrays(records: list[dict]) -> dict[str, np.ndarray]:
     score float32 (N,) (NaN: none); detector (str); image_size int32 (N, 2) width, height;
     face_index, n_faces int16 (N,); pose float32 (N, 3) yaw, pitch, roll in degrees (the tables'
     convention; NaN: unknown); pose_confidence float32 (N,) 0..1 (NaN: no pose model);
-    pose_source (str: facemesh, prior, points); predictor (str: which 68 points: dlib, facemesh,
+    pose_source (str: facemesh, keypoints, prior, points); predictor (str: which 68 points: dlib, facemesh,
     fitted, file); visible bool (N, 68) the points that side of the face shows.
     """
     rows = [(r, f) for r in records for f in r.get("faces", [])]
