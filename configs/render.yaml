@@ -24,6 +24,10 @@ render:
     - {max_yaw: 15.0, yaws: all}              # near-frontal input: every baked pose
     - {max_yaw: 40.0, yaws: [40.0, 55.0, 75.0]}
     - {max_yaw: 181.0, yaws: [55.0, 75.0]}
+  pitch: all               # tables baked at several pitches (bake.poses [yaw, pitch, 0]): per target yaw
+                           # every one (all), the one nearest the photo's own pitch (nearest: the head
+                           # turns and keeps its tilt: views nearer the photo, less pose-normalized),
+                           # or the one nearest 0 (level)
   shapes: {random: 1}      # generic shapes per pose: all, or {random: k} drawn per item and view,
                            # deterministic in (seed, key, view); the paper trains with one of ten;
                            # or {best: k}: the k shapes whose camera fits the item's landmarks best

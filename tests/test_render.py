@@ -28,6 +28,7 @@ from facesynth.render import camera, native, targets
 from facesynth.runner import RUN_SCHEMA
 from facesynth.manifest import Item
 from facesynth.render.stage import view_records
+from facesynth.tables import LookupTable
 
 ROOT = Path(__file__).resolve().parents[1]
 POSES = (0.0, 22.0, 40.0, 55.0, 75.0)
@@ -172,6 +173,44 @@ def test_flip_near_view_and_pose(scene, tables_dir):
     assert [v.pose[0] for v in fixed.render(img, lm, "k").views] == [0.0, 75.0]
     with pytest.raises(Exception, match="not among the baked"):
         render.Renderer.from_folder(tables_dir, render.RenderSettings(targets=[30]))
+
+
+@pytest.fixture(scope="module")
+def pitched_tables_dir(tmp_path_factory, scene):
+    """Synthetic tables of one shape: 0 and 22 degrees at pitch -12, 0 and +12, 40 level only."""
+    from facesynth.bake import bake_view
+
+    d = tmp_path_factory.mktemp("pitched")
+    entries = []
+    for y, pitch in [(0.0, -12.0), (0.0, 0.0), (0.0, 12.0), (22.0, -12.0), (22.0, 0.0), (22.0, 12.0), (40.0, 0.0)]:
+        t = bake_view(scene, y, pitch, 0.0)
+        t.save(d / f"{t.name}.npz")
+        entries.append({"file": f"{t.name}.npz", "shape_index": 0, "yaw": y, "pitch": pitch, "roll": 0.0})
+    (d / "index.json").write_text(json.dumps({"tables": entries}))
+    return d
+
+
+def test_views_keep_the_photos_tilt_from_the_nearest_baked_pitch(scene, pitched_tables_dir):
+    """A photo looking 12 degrees down turns its head and keeps the tilt (render.pitch: nearest),
+    and its view shows the head's own texture there; 40 degrees, baked level only, is level;
+    `level` levels every view, `all` (the default) writes every baked pitch."""
+    img, lm = photo(scene, 5.0, 12.0)
+    r = render.Renderer.from_folder(pitched_tables_dir, render.RenderSettings(aligned=False, pitch="nearest"))
+    assert r.poses[0] == (0.0, 0.0, 0.0)  # the PnP's first fit: the frontal-most, level table
+    out = r.render(img, lm, "k")
+    assert abs(out.camera.pitch - 12.0) < 2.0
+    assert [v.view.rsplit("_", 1)[0] for v in out.views] == ["yaw00_pitch12", "yaw22_pitch12", "yaw40"]
+    level = render.Renderer.from_folder(pitched_tables_dir, render.RenderSettings(aligned=False, pitch="level"))
+    assert [v.pose for v in level.render(img, lm, "k").views] == [(0.0, 0.0, 0.0), (22.0, 0.0, 0.0), (40.0, 0.0, 0.0)]
+    table = LookupTable.load(pitched_tables_dir / "shape00_yaw00_pitch12.npz")
+    face = np.asarray(table.region) == 1
+    err = np.abs(out.views[0].image.astype(np.float32) - texture(np.asarray(table.U)))[face]
+    assert np.median(err) < 6.0, np.median(err)
+    every = render.Renderer.from_folder(pitched_tables_dir, render.RenderSettings(aligned=False))  # the default
+    assert len(every.render(img, lm, "k").views) == 7
+    fixed = render.Renderer.from_folder(pitched_tables_dir, render.RenderSettings(aligned=False, pitch="nearest",
+                                                                                  targets=[0, [22, 0, 0]]))
+    assert [v.pose for v in fixed.render(img, lm, "k").views] == [(0.0, 12.0, 0.0), (22.0, 0.0, 0.0)]
 
 
 @pytest.mark.parametrize("yaw, n_views", [(12.0, 6), (18.0, 4), (37.0, 4), (43.0, 3)])

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from facesynth import ibug
+from facesynth.errors import ConfigError
 from facesynth.render import aligned, camera, destreak, native, prepared, source, stage, symmetry, targets, warp
 from facesynth.tables import REGION_FACE
 
@@ -596,6 +597,25 @@ def test_flip_input_mirrors_image_and_landmarks(scene):
     cf = camera.estimate_camera(f_lm, scene.landmarks3d, t_in.K)
     assert abs(c.yaw + cf.yaw) < 2.0  # the mirrored photo shows the other side
     assert source.should_flip(-20.0, +1) and not source.should_flip(20.0, +1) and not source.should_flip(-20.0, 0)
+
+
+def test_choose_pitch_keeps_the_photos_tilt_or_levels_it():
+    poses = [(0.0, 0.0, 0.0), (0.0, -10.0, 0.0), (0.0, 10.0, 0.0), (40.0, 0.0, 0.0), (40.0, -10.0, 0.0)]
+    assert targets.choose_pitch(poses, -12.0) == [(0.0, -10.0, 0.0), (40.0, -10.0, 0.0)]
+    assert targets.choose_pitch(poses, 7.0) == [(0.0, 10.0, 0.0), (40.0, 0.0, 0.0)]
+    assert targets.choose_pitch(poses, -5.0) == [(0.0, 0.0, 0.0), (40.0, 0.0, 0.0)]  # a tie: the smaller tilt
+    assert targets.choose_pitch(poses, -12.0, "level") == [(0.0, 0.0, 0.0), (40.0, 0.0, 0.0)]
+    assert targets.choose_pitch(poses, -12.0, "all") == poses
+    only = [(55.0, 0.0, 0.0)]  # tables baked level only: every photo gets them
+    assert targets.choose_pitch(only, -18.0) == only
+
+
+def test_fixed_targets_bare_yaws_take_every_baked_pitch_exact_poses_one():
+    avail = [(0.0, -10.0, 0.0), (0.0, 0.0, 0.0), (40.0, 0.0, 0.0), (40.0, 0.0, 10.0)]
+    assert targets.parse_targets([0, [40, 0, 10]], avail) == [((0.0, -10.0, 0.0), False), ((0.0, 0.0, 0.0), False),
+                                                              ((40.0, 0.0, 10.0), True)]
+    with pytest.raises(ConfigError, match="not among the baked"):
+        targets.parse_targets([[0, 10]], avail)
 
 
 def test_near_view_targets():

@@ -31,7 +31,7 @@ from .outputs import VIEW_ALIGNED
 from .prepared import PreparedTable, Warp, prepare_table
 from .settings import RenderSettings
 from .source import Source, flip_input, prepare_source, should_flip
-from .targets import choose_shapes, near_view_targets, parse_targets, pose_key, pose_name
+from .targets import choose_pitch, choose_shapes, near_view_targets, parse_targets, pose_key, pose_name
 from .warp import finish_points, finish_view, render_view
 
 
@@ -147,16 +147,22 @@ class Renderer:
             self.tables.setdefault(pose_key(t.yaw, t.pitch, t.roll), {})[t.shape_index] = t
         if not self.tables:
             raise ConfigError("no tables to render with")
-        self.poses = sorted(self.tables, key=lambda p: (abs(p[0]), p[1], p[2]))
+        # frontal-most first: the PnP's first fit uses each shape's first table's visibility
+        self.poses = sorted(self.tables, key=lambda p: (abs(p[0]), abs(p[1]), abs(p[2]), p))
         self.shapes = sorted({s for d in self.tables.values() for s in d})
         yaws = [p[0] for p in self.poses if p[0] != 0]
         self.baked_side = 0 if not yaws else (1 if min(yaws) > 0 else (-1 if max(yaws) < 0 else 0))
         self.fixed_targets = parse_targets(settings.targets, self.poses)
-        # per shape: its tables sorted by |yaw| (frontal first) for the PnP visibility masks
+        # per shape: its tables sorted by |yaw| (frontal first) for the PnP visibility masks; the
+        # level ones where baked (a tilted table's mask moved the fit of tilted photos' turned views)
+        level = [p for p in self.poses if abs(p[1]) < 0.51 and abs(p[2]) < 0.51]
         by_shape: dict[int, list[PreparedTable]] = {}
         for p in self.poses:
             for s, t in self.tables[p].items():
                 by_shape.setdefault(s, []).append(t)
+        for s in by_shape:
+            own = [self.tables[p][s] for p in level if s in self.tables[p]]
+            by_shape[s] = own or by_shape[s]
         self.fitter = camera.PoseFitter(by_shape, settings.refit_visible, settings.max_pose_error, settings.kernel)
 
     @classmethod
@@ -173,12 +179,16 @@ class Renderer:
         s = self.settings
         return camera.intrinsics(width, height, s.focal, s.focal_px)
 
-    def targets(self, abs_yaw: float) -> list[tuple]:
-        """Target poses for an input of |yaw| `abs_yaw` (baked side)."""
+    def targets(self, abs_yaw: float, pitch: float = 0.0) -> list[tuple]:
+        """Target poses for an input of |yaw| `abs_yaw` and pitch `pitch` (its viewing angles,
+        degrees; baked side): per target yaw the baked pitch ``render.pitch`` chooses."""
+        rule = self.settings.pitch
         if self.fixed_targets is not None:
-            return list(self.fixed_targets)
+            exact = [p for p, is_exact in self.fixed_targets if is_exact]
+            chosen = choose_pitch([p for p, is_exact in self.fixed_targets if not is_exact], pitch, rule)
+            return list(dict.fromkeys(p for p, _ in self.fixed_targets if p in exact or p in chosen))
         yaws = near_view_targets(abs_yaw, [p[0] for p in self.poses], self.settings.near_view)
-        out = [p for p in self.poses if any(abs(p[0] - y) < 0.51 for y in yaws)]
+        out = choose_pitch([p for p in self.poses if any(abs(p[0] - y) < 0.51 for y in yaws)], pitch, rule)
         if self.settings.frontalize:
             out = ip.frontalize_targets(abs_yaw, out, self.poses, self.settings.frontalize_min_yaw,
                                         self.settings.frontalize_max_yaw)
@@ -259,11 +269,12 @@ class Renderer:
         # the views are chosen by how far round the photo's camera sees the face (its viewing yaw:
         # a baked view looks straight at the head, a photo's camera at an off-centre face does not)
         seen_yaw = abs(self.view_yaw(guess))
+        seen_pitch = guess.viewing_angles(self.view_center)[1]
         turned = s.frontalize and s.frontalize_min_yaw <= seen_yaw < s.frontalize_max_yaw
         back = flipped and s.mirror_back  # a mirrored photo's views are mirrored back: the person as they are
         jaw, reach = photo_choices(s)  # one choice for all the photo's views
         jaw_photo = JawPhoto(src, lm) if s.beyond_jaw == "skin" else None  # retouched on first use
-        for pose in self.targets(seen_yaw):
+        for pose in self.targets(seen_yaw, seen_pitch):
             pname = pose_name(*pose)  # the table's: the shapes drawn per view do not depend on the mirroring
             shown_pose = mirrored_pose(pose) if back else pose
             view_name = pose_name(*shown_pose)

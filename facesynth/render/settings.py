@@ -15,7 +15,7 @@ from .native import KERNELS
 from .prepared import CONTEXTS
 from .source import FILLS
 from .symmetry import SymmetryParams
-from .targets import DEFAULT_NEAR_VIEW
+from .targets import DEFAULT_NEAR_VIEW, PITCH_CHOICES
 from .warp import INTERPOLATIONS
 
 
@@ -94,6 +94,9 @@ SCHEMA = {
                            "near_view rules, first match wins: |input viewing yaw| < max_yaw -> yaws ('all' = every "
                            "baked yaw); default as the paper's code: <15 all, 15-40 -> 40,55,75, >40 -> 55,75",
                            check=_check_near_view),
+        "pitch": Field("all", str, "tables baked at several pitches (bake.poses): per target yaw every one (all), "
+                       "the one nearest the input's own pitch (nearest: the head turns and keeps its tilt) or the one "
+                       "nearest 0 (level: the tilt levelled, as in the paper's tables)", choices=PITCH_CHOICES),
         "shapes": Field({"random": 1}, (str, dict), "generic shapes per target pose: 'all', {random: k} "
                         "(k shapes drawn per item and view, deterministic in key and seed; the paper uses 1), or "
                         "{best: k} (the k shapes whose input camera fits the item's landmarks best, every view)",

@@ -30,6 +30,25 @@ def near_view_targets(abs_yaw: float, available: list[float],
     return []
 
 
+PITCH_CHOICES = ("nearest", "level", "all")  # render.pitch
+
+
+def choose_pitch(poses: list[tuple], pitch: float, rule: str = "nearest") -> list[tuple]:
+    """Of `poses` (baked (yaw, pitch, roll) keys), per (yaw, roll) the one whose pitch is nearest
+    the photo's `pitch` (degrees; ``nearest``: the head turns and keeps its tilt) or nearest 0
+    (``level``: the tilt levelled, as the paper's tables are baked); ``all``: every one. Ties go
+    to the smaller |pitch|. The order of `poses` is kept."""
+    if rule == "all":
+        return list(poses)
+    want = 0.0 if rule == "level" else float(pitch)
+    best: dict[tuple, tuple] = {}
+    for p in poses:
+        k = (p[0], p[2])
+        if k not in best or (abs(p[1] - want), abs(p[1])) < (abs(best[k][1] - want), abs(best[k][1])):
+            best[k] = p
+    return [p for p in poses if best[(p[0], p[2])] == p]
+
+
 def pose_key(yaw: float, pitch: float = 0.0, roll: float = 0.0) -> tuple[float, float, float]:
     """(yaw, pitch, roll) rounded to 0.1 deg: the key of a baked pose."""
     return (round(float(yaw), 1), round(float(pitch), 1), round(float(roll), 1))
@@ -41,20 +60,25 @@ def pose_name(yaw: float, pitch: float = 0.0, roll: float = 0.0) -> str:
     return name.replace("_pitch00", "") if not pitch else name
 
 
-def parse_targets(targets, available: list[tuple[float, float, float]]) -> list[tuple[float, float, float]] | None:
-    """Fixed target poses -> baked pose keys (None for near_view). Raises ConfigError when a
-    pose was not baked."""
+def parse_targets(targets, available: list[tuple[float, float, float]]) -> list[tuple[tuple, bool]] | None:
+    """Fixed target poses -> [(baked pose key, exact)] (None for near_view): a [yaw, pitch, roll]
+    is that pose (exact); a bare yaw is every baked pose of that yaw with roll 0 (`choose_pitch`
+    picks among them per photo). Raises ConfigError when a pose was not baked."""
     if targets == "near_view":
         return None
     out = []
     for t in targets:
-        p = [float(t)] if isinstance(t, (int, float)) else [float(a) for a in t]
+        bare = isinstance(t, (int, float))
+        p = [float(t)] if bare else [float(a) for a in t]
         key = pose_key(*(p + [0.0] * (3 - len(p))))
-        match = [a for a in available if all(abs(x - y) < 0.51 for x, y in zip(a, key))]
+        if bare:
+            match = [a for a in available if abs(a[0] - key[0]) < 0.51 and abs(a[2]) < 0.51]
+        else:
+            match = [a for a in available if all(abs(x - y) < 0.51 for x, y in zip(a, key))][:1]
         if not match:
             have = ", ".join(f"[{a[0]:g}, {a[1]:g}, {a[2]:g}]" for a in sorted(available))
             raise ConfigError(f"render.targets: pose {list(key)} is not among the baked tables ({have})")
-        out.append(match[0])
+        out += [(a, not bare) for a in match]
     return out
 
 
