@@ -24,6 +24,9 @@ render:
     - {max_yaw: 15.0, yaws: all}              # near-frontal input: every baked pose
     - {max_yaw: 40.0, yaws: [40.0, 55.0, 75.0]}
     - {max_yaw: 181.0, yaws: [55.0, 75.0]}
+  tilt_levelled: 0.65      # share of the photo's head tilt (its fitted pitch against the view's) the views
+                           # level; the rest stays in the face's texture on the level head (1: all, as the
+                           # paper; levelling re-poses the face through the generic shape's depth)
   pitch: all               # tables baked at several pitches (bake.poses [yaw, pitch, 0]): per target yaw
                            # every one (all), the one nearest the photo's own pitch (nearest: the head
                            # turns and keeps its tilt: views nearer the photo, less pose-normalized),

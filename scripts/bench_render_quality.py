@@ -265,9 +265,9 @@ class Run:
             shapes.append(s_v)
             nme = nme_view(dl.points(s_v), v) if y in (0.0, 22.0) else np.nan
             found_cnn = int(dl.cnn_found(v.image, box)) if cnn else -1
-            got[y] = (det, nme, found_cnn, outside_share(t, v.camera, img.shape),
+            got[y] = (det, nme, found_cnn, outside_share(t, v.warp_camera or v.camera, img.shape),
                       ghost_shares(self.occlusion.get((float(y), v.shape)) if v.context == "head+background"
-                                   else None, v.camera, out, img, d["lm"], r.settings, t.size[0] * t.size[1]))
+                                   else None, v.warp_camera or v.camera, out, img, d["lm"], r.settings, t.size[0] * t.size[1]))
             row.append(v.image)
             lab.append(f"{v.view} {'' if det else 'no face'}")
         dist = np.linalg.norm(dl.embeddings(ims, shapes) - d["emb"], axis=1) if ims else []

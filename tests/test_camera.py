@@ -197,3 +197,21 @@ def test_head_center_is_the_point_the_baked_views_orbit():
     from facesynth.bake import DEFAULT_CENTER
 
     assert tuple(camera.HEAD_CENTER) == tuple(DEFAULT_CENTER)
+
+
+def test_retilted_camera_changes_the_pitch_alone_and_keeps_the_face_in_place():
+    """The render's warp camera for render.tilt_levelled < 1: pitch moved, yaw and roll kept, the
+    translation refitted so the landmarks stay where the photo has them (in the least squares)."""
+    rng = np.random.default_rng(3)
+    X = rng.normal(0.0, 40.0, (50, 3))
+    K = camera.intrinsics(250, 250)
+    cam = camera.Camera(K=K, R=camera.rotation_from_angles(12.0, -15.0, 4.0), t=np.array([6.0, -9.0, 950.0]))
+    cam.yaw, cam.pitch, cam.roll = camera.pose_angles(cam.R)
+    x = cam.project(X)
+    same = camera.retilted(cam, 0.0, X, x)
+    assert np.allclose(same.t, cam.t) and np.allclose(same.R, cam.R)
+    half = camera.retilted(cam, 7.5, X, x)
+    assert np.allclose((half.yaw, half.pitch, half.roll), (12.0, -7.5, 4.0))
+    centre = x.mean(0)
+    assert np.linalg.norm(half.project(X).mean(0) - centre) < 1.0  # the face where the photo shows it
+    assert abs(np.linalg.norm(half.t) - np.linalg.norm(cam.t)) < 0.02 * np.linalg.norm(cam.t)  # same size

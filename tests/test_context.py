@@ -53,10 +53,14 @@ def scene_tables():
 def test_background_of_a_turned_view_is_the_plane_never_the_head(scene_tables, pose):
     scene, tables = scene_tables
     photo, landmarks = synthetic_photo(scene, pose)
-    # the view as the table frames it (a mirrored photo's view not mirrored back: render.mirror_back)
-    r = render.Renderer(tables, render.RenderSettings(targets=[40], aligned=False, symmetry=False, mirror_back=False))
+    # the view as the table frames it (a mirrored photo's view not mirrored back: render.mirror_back),
+    # the photo's tilt levelled all through the scene's own geometry (render.tilt_levelled: 1): by
+    # default part of a tilted photo's pitch stays in the texture, the plane's with it
+    settings = dict(targets=[40], aligned=False, symmetry=False, mirror_back=False)
+    r = render.Renderer(tables, render.RenderSettings(**settings, tilt_levelled=1.0))
     out = r.render(photo, landmarks, "synthetic")
     view, table = out.views[0].image, tables[1]
+    default = render.Renderer(tables, render.RenderSettings(**settings)).render(photo, landmarks, "synthetic")
     if pose[0]:
         assert out.flipped == (pose[0] < 0)  # a photo showing the other side is mirrored first
     background = np.isin(table.region, (REGION_BACK_PLANE, REGION_SIDE_PLANE))
@@ -66,6 +70,10 @@ def test_background_of_a_turned_view_is_the_plane_never_the_head(scene_tables, p
     outline = cv2.dilate((~background).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
     far = background & ~outline
     assert not (view[far][:, 2] > 120).any(), f"{(view[far][:, 2] > 120).sum()} background pixels took the head's red"
+    # by default a tilted photo's head lands a few pixels off the table's outline (the pitch left in
+    # the texture): a sliver of it at most, 37 pixels of 16,000 at 8 degrees
+    sliver = (default.views[0].image[far][:, 2] > 120).mean()
+    assert sliver < 0.005 if pose[1] else sliver == 0, sliver
     # where the photo sees the plane, the view shows its texture at the table's 3D point (with
     # render.contour_blur on, beyond the band beside the head that it softens)
     if r.settings.contour_blur is not None:

@@ -213,6 +213,28 @@ def test_views_keep_the_photos_tilt_from_the_nearest_baked_pitch(scene, pitched_
     assert [v.pose for v in fixed.render(img, lm, "k").views] == [(0.0, 12.0, 0.0), (22.0, 0.0, 0.0)]
 
 
+def test_views_level_a_share_of_the_photos_tilt(scene, tables_dir):
+    """render.tilt_levelled: the warp re-poses that share of the photo's pitch through the generic
+    shape (1: all of it); the view's own camera stays the fit (the index's input pose)."""
+    img, lm = photo(scene, 5.0, 14.0)
+    full = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, tilt_levelled=1.0,
+                                                                         targets=[0, 40]))
+    half = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, tilt_levelled=0.5,
+                                                                         targets=[0, 40]))
+    a, b = full.render(img, lm, "k"), half.render(img, lm, "k")
+    for va, vb in zip(a.views, b.views):
+        assert va.warp_camera is va.camera and abs(va.camera.pitch - 14.0) < 2.0
+        assert abs(vb.camera.pitch - va.camera.pitch) < 1e-6  # the fit is the same
+        seen = vb.camera.viewing_angles(half.view_center)[1]
+        assert abs(vb.warp_camera.viewing_angles(half.view_center)[1] - 0.5 * seen) < 0.5
+        assert abs(vb.warp_camera.yaw - vb.camera.yaw) < 1e-6
+        assert np.abs(va.image.astype(int) - vb.image).mean() > 1.0  # the texture moved
+    level = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, targets=[0]))
+    flat, flat_lm = photo(scene, 5.0, 0.0)
+    v = level.render(flat, flat_lm, "k").views[0]
+    assert abs(v.warp_camera.pitch - v.camera.pitch) < 0.5  # a level photo: nothing to level
+
+
 @pytest.mark.parametrize("yaw, n_views", [(12.0, 6), (18.0, 4), (37.0, 4), (43.0, 3)])
 def test_near_view_choice_next_to_a_rule_bound(scene, tables_dir, yaw, n_views):
     """Inputs a few degrees from the 15 / 40 degree bounds get the targets of their refined

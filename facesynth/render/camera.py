@@ -316,6 +316,27 @@ def check_camera(cam: Camera, points3d: np.ndarray, max_error: float) -> None:
                         f"distance exceeds render.max_pose_error = {max_error}")
 
 
+def retilted(cam: Camera, pitch_change: float, points3d: np.ndarray, points2d: np.ndarray) -> Camera:
+    """`cam` with `pitch_change` degrees more pitch (yaw and roll kept) and its translation
+    refitted to the landmarks by linear least squares (each point's ray through its pixel:
+    [u]x (R X + t) = 0), so the face stays where the photo shows it.
+
+    Args: points3d float (N, 3) model points (mm); points2d float (N, 2) their pixels (N >= 2).
+    Returns: a Camera with pose angles set and the fit's error and n_points kept."""
+    R = rotation_from_angles(cam.yaw, cam.pitch + pitch_change, cam.roll)
+    X = np.asarray(points3d, np.float64).reshape(-1, 3)
+    u = np.c_[np.asarray(points2d, np.float64).reshape(-1, 2), np.ones(len(X))] @ np.linalg.inv(cam.K).T
+    RX = X @ R.T
+    # rows 0 and 1 of [u]x: (u1 t2 - u2 t1... ) written out for all points at once
+    zero = np.zeros(len(X))
+    A = np.stack([np.stack([zero, -u[:, 2], u[:, 1]], 1), np.stack([u[:, 2], zero, -u[:, 0]], 1)], 1)  # (N, 2, 3)
+    b = -np.einsum("nij,nj->ni", A, RX)
+    t = np.linalg.lstsq(A.reshape(-1, 3), b.reshape(-1), rcond=None)[0]
+    out = Camera(K=cam.K, R=R, t=t, error=cam.error, n_points=cam.n_points)
+    out.yaw, out.pitch, out.roll = pose_angles(R)
+    return out
+
+
 def mirrored(cam: Camera) -> Camera:
     """The camera that sees the mirrored photo of a (nearly) symmetric head as `cam` sees the
     photo: R' = Fx R Fx, t' = Fx t (Fx = diag(-1, 1, 1)); its pose angles set, error and points
@@ -387,6 +408,15 @@ class PoseFitter:
                                       kernel=self.kernel, guess=cam, scale=scale)
         check_camera(cam, self.fixed_landmarks[shape], self.max_error)
         return cam
+
+    def fit_points(self, landmarks: np.ndarray, shape: int, shown: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """(float (N, 3) mm, float (N, 2) px): the landmarks of `shape` with a fixed 3D point that
+        its frontal-most view sees and the photo shows (`shown`), paired with their pixels."""
+        t = self.views[shape][0]
+        L3 = np.asarray(t.landmarks3d, np.float64)
+        ok = fit_mask(landmarks, L3, fit_visible(t.landmarks_visible, shown))
+        return L3[ok], np.asarray(landmarks, np.float64)[ok]
 
 
 MIN_FIT_POINTS = 6  # fewer shown points than this: the view's visibility alone

@@ -49,6 +49,8 @@ class RenderedView:
     context: str | None = None  # what the view shows: head+background or face; None for the aligned view
     table_pose: tuple | None = None  # the baked pose it was rendered with: `pose`, or `pose` mirrored
     # (yaw and roll negated) for a mirrored input's view mirrored back (render.mirror_back)
+    warp_camera: Camera | None = None  # the camera the table was projected with: `camera` (the fit) with
+    # the share of the photo's tilt render.tilt_levelled leaves in the face's texture
 
 
 @dataclass
@@ -254,6 +256,18 @@ class Renderer:
                 cams[shape] = self.fitter.fit(lm, shape, K, guess=guess, scale=scale, shown=shown)
             return cams[shape]
 
+        warp_cams = {}
+
+        def warp_camera_for(shape: int, pose: tuple) -> Camera:
+            """The fit of `shape`, its tilt against the view's pitch levelled by tilt_levelled only."""
+            fit = camera_for(shape)
+            key = (shape, pose[1])
+            if key not in warp_cams:
+                change = (1.0 - s.tilt_levelled) * (pose[1] - fit.viewing_angles(self.view_center)[1])
+                warp_cams[key] = fit if abs(change) < 1e-3 else \
+                    camera.retilted(fit, change, *self.fitter.fit_points(lm, shape, shown))
+            return warp_cams[key]
+
         src = self.source(image)
         out_size = s.size
         views = []
@@ -301,7 +315,8 @@ class Renderer:
                         break  # so no other shape of this pose is written either
                     context = "face"  # the face alone: no second face on the planes beside it
                     face_only[view_name] = round(hidden, 3)
-                cam = camera_for(shape)
+                fit = camera_for(shape)
+                cam = warp_camera_for(shape, pose)
                 cheek = table.beyond_jaw
                 # a photo turned as far as the view shows its own side of the face: nothing to retouch
                 jaw_src = jaw_photo.source(cheek.left) if jaw_photo is not None and cheek is not None and \
@@ -321,8 +336,8 @@ class Renderer:
                 visible = table.landmarks_visible & np.isfinite(points).all(1)
                 if back:
                     img, points, visible = mirror_view(img, points, visible)
-                views.append(RenderedView(f"{view_name}_s{shape:02d}", img, shape, shown_pose, cam, points, visible,
-                                          context, table_pose=pose))
+                views.append(RenderedView(f"{view_name}_s{shape:02d}", img, shape, shown_pose, fit, points, visible,
+                                          context, table_pose=pose, warp_camera=cam))
         if s.aligned:
             size = s.aligned_size or out_size or self._table_side()
             al, A = align_inplane(src, lm, size, s.aligned_scale, s.interpolation, kernel=s.kernel)

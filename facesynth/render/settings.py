@@ -94,6 +94,10 @@ SCHEMA = {
                            "near_view rules, first match wins: |input viewing yaw| < max_yaw -> yaws ('all' = every "
                            "baked yaw); default as the paper's code: <15 all, 15-40 -> 40,55,75, >40 -> 55,75",
                            check=_check_near_view),
+        "tilt_levelled": Field(0.65, float, "share of the photo's head tilt (its pitch as the fit reads it, against "
+                               "the view's) the views level: the rest stays in the face's texture on the level head "
+                               "(1: all levelled, as in the paper; levelling re-poses the face through the generic "
+                               "shape's depth, where it is least like the person)", check=within(0.0, 1.0)),
         "pitch": Field("all", str, "tables baked at several pitches (bake.poses): per target yaw every one (all), "
                        "the one nearest the input's own pitch (nearest: the head turns and keeps its tilt) or the one "
                        "nearest 0 (level: the tilt levelled, as in the paper's tables)", choices=PITCH_CHOICES),
