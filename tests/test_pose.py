@@ -175,20 +175,20 @@ def test_gate_fails_a_frontal_layout_on_a_profile():
 
 
 def test_a_face_neither_facemesh_nor_blazeface_finds_reads_beyond_profile_and_fails():
-    """The HOG prior under-reads faces turned beyond profile (UMIST 1.01: 37 deg): where BlazeFace
-    ran and found no face, and FaceMesh none either, the reading is at least BEYOND_CUES_YAW —
-    so even with min_confidence 0 dlib's frontal-shaped layout is never written for it."""
+    """The HOG prior under-reads full profiles (UMIST 1.01: 37 deg): where BlazeFace ran and found
+    no face, and FaceMesh none either, the reading is BEYOND_CUES_YAW (90) — so even with
+    min_confidence 0 dlib's frontal-shaped layout is never written for it."""
     ev = gate.Evidence(reference_view(0.0), (400, 400), "dlib-cnn", _FakeMesh(10.0, score=0.0), -37.0, cue_missed=True)
     for rules in (LandmarksSettings(), LandmarksSettings(min_confidence=0.0)):
         with pytest.raises(ItemError, match="BlazeFace finds no face here") as e:
             gate.decide(ev, rules)
         assert e.value.pose.yaw == -gate.BEYOND_CUES_YAW and e.value.pose.source == "beyond_cues"
-        assert "beyond profile" in e.value.message
-    further = gate.Evidence(reference_view(0.0), (400, 400), "dlib-cnn", _FakeMesh(10.0, score=0.0), 84.0,
+        assert "full profile" in e.value.message
+    further = gate.Evidence(reference_view(0.0), (400, 400), "dlib-cnn", _FakeMesh(10.0, score=0.0), 96.0,
                             cue_missed=True)
     with pytest.raises(ItemError) as e:  # the prior reading further stands
         gate.decide(further, LandmarksSettings())
-    assert e.value.pose.yaw == 84.0 and e.value.pose.source == "prior"
+    assert e.value.pose.yaw == 96.0 and e.value.pose.source == "prior"
     not_run = gate.Evidence(reference_view(0.0), (400, 400), "dlib-cnn", _FakeMesh(10.0, score=0.0), -37.0)
     with pytest.raises(ItemError, match="confidence") as e:  # yaw_cue: hog — no BlazeFace, no such evidence
         gate.decide(not_run, LandmarksSettings())
@@ -452,7 +452,7 @@ def test_umist_full_profiles_read_turned(umist_dir, facemesh_mirror, landmarker,
 
 def test_umist_faces_beyond_profile_read_turned_and_fail(umist_dir, facemesh_mirror, landmarker):
     """UMIST 1.01, 1.02 and 12.01 (90 degrees by eye, the face turned a little away): neither
-    FaceMesh nor BlazeFace finds them, the prior read 37-51; they read >= 75 and fail with why."""
+    FaceMesh nor BlazeFace finds them, the prior read 37-51; they read 90 and fail with why."""
     for s, i in ((1, 1), (1, 2), (12, 1)):
         with pytest.raises(ItemError) as e:
             landmarker.find(_umist(umist_dir, s, i))

@@ -50,10 +50,11 @@ SIDE_MIN_YAW = 25.0     # |yaw| from which the pose model's side of the face win
 MAX_FIT_RESIDUAL = 0.12  # large-pose layout vs FaceMesh's visible points, RMS / face size
 MAX_KEYPOINT_RESIDUAL = 0.12  # the same vs BlazeFace's keypoints
 # |yaw| at least, of a face the detector found on which neither FaceMesh nor BlazeFace finds a face
-# layout: BlazeFace finds every UMIST face to 75 deg by eye (63 of 66 at 90) and every one of 4,992
-# LFW faces, so it misses a face turned beyond profile, which the HOG prior (trained on renders to
-# 90) reads as 37-51 deg. The face still fails (no layout to write); its reading says why.
-BEYOND_CUES_YAW = 75.0
+# layout: a full profile. BlazeFace finds every UMIST face to 75 deg by eye and 63 of 66 at 90 (the
+# 3 it misses are 90 by eye, turned a little away), and every one of 4,992 LFW faces; the HOG prior
+# (trained on renders to 90) read those 3 as 37-51 deg. The face still fails (no layout to write);
+# its reading says why.
+BEYOND_CUES_YAW = 90.0
 
 
 @dataclass
@@ -260,8 +261,8 @@ def _large_pose_points(ev: Evidence, mesh68: np.ndarray, pose: P.Pose, where: st
             return Decision(points, pose, "blazeface", vis)
         why.append(f"BlazeFace's keypoints do not fit it either (residual {residual:.2f})")
     else:
-        why.append("BlazeFace finds no face here" + (f" (read as turned at least {BEYOND_CUES_YAW:g} deg: beyond "
-                   "profile)" if pose.source == "beyond_cues" else "") if ev.cue_missed
+        why.append("BlazeFace finds no face here" + (f" (read as a full profile, {BEYOND_CUES_YAW:g} deg)"
+                   if pose.source == "beyond_cues" else "") if ev.cue_missed
                    else "no BlazeFace keypoints (landmarks.yaw_cue: hog)")
     raise unreliable("; ".join(why) + f", so no 68 points can be placed for a face turned this far ({where})", pose)
 
