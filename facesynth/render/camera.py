@@ -318,21 +318,23 @@ def check_camera(cam: Camera, points3d: np.ndarray, max_error: float) -> None:
 
 def retilted(cam: Camera, pitch_change: float, points3d: np.ndarray, points2d: np.ndarray) -> Camera:
     """`cam` with `pitch_change` degrees more pitch (yaw and roll kept) and its translation
-    refitted to the landmarks by linear least squares (each point's ray through its pixel:
-    [u]x (R X + t) = 0), so the face stays where the photo shows it.
+    refitted to the landmarks by linear least squares, so the face stays where the photo shows it:
+    with (w, v) a point's normalized image coordinates, t0 - w t2 = w (RX)2 - (RX)0 and
+    t1 - v t2 = v (RX)2 - (RX)1, solved through their 3 x 3 normal equations.
 
     Args: points3d float (N, 3) model points (mm); points2d float (N, 2) their pixels (N >= 2).
     Returns: a Camera with pose angles set and the fit's error and n_points kept."""
     R = rotation_from_angles(cam.yaw, cam.pitch + pitch_change, cam.roll)
-    X = np.asarray(points3d, np.float64).reshape(-1, 3)
-    u = np.c_[np.asarray(points2d, np.float64).reshape(-1, 2), np.ones(len(X))] @ np.linalg.inv(cam.K).T
-    RX = X @ R.T
-    # rows 0 and 1 of [u]x: (u1 t2 - u2 t1... ) written out for all points at once
-    zero = np.zeros(len(X))
-    A = np.stack([np.stack([zero, -u[:, 2], u[:, 1]], 1), np.stack([u[:, 2], zero, -u[:, 0]], 1)], 1)  # (N, 2, 3)
-    b = -np.einsum("nij,nj->ni", A, RX)
-    t = np.linalg.lstsq(A.reshape(-1, 3), b.reshape(-1), rcond=None)[0]
-    out = Camera(K=cam.K, R=R, t=t, error=cam.error, n_points=cam.n_points)
+    K = cam.K
+    x = np.asarray(points2d, np.float64).reshape(-1, 2)
+    w = (x[:, 0] - K[0, 2] - K[0, 1] * (x[:, 1] - K[1, 2]) / K[1, 1]) / K[0, 0]
+    v = (x[:, 1] - K[1, 2]) / K[1, 1]
+    RX = np.asarray(points3d, np.float64).reshape(-1, 3) @ R.T
+    b0, b1 = w * RX[:, 2] - RX[:, 0], v * RX[:, 2] - RX[:, 1]
+    n, sw, sv = float(len(x)), w.sum(), v.sum()
+    M = np.array([[n, 0.0, -sw], [0.0, n, -sv], [-sw, -sv, float((w * w + v * v).sum())]])
+    t = np.linalg.solve(M, [b0.sum(), b1.sum(), -float((w * b0 + v * b1).sum())])
+    out = Camera(K=K, R=R, t=t, error=cam.error, n_points=cam.n_points)
     out.yaw, out.pitch, out.roll = pose_angles(R)
     return out
 
@@ -367,6 +369,9 @@ class PoseFitter:
         self.kernel = kernel
         # per shape: float (M, 3) its landmarks with a fixed 3D point (all but the jaw)
         self.fixed_landmarks = {s: v[0].landmarks3d[np.isfinite(v[0].landmarks3d).all(1)] for s, v in views.items()}
+        # per shape: which landmarks its frontal-most view fits (a fixed point it sees), and all 68 (mm)
+        self._front = {s: (np.isfinite(v[0].landmarks3d).all(1) & np.asarray(v[0].landmarks_visible, bool),
+                           np.asarray(v[0].landmarks3d, np.float64)) for s, v in views.items()}
 
     def frontal(self, landmarks: np.ndarray, shape: int, K: np.ndarray, refine: bool = True,
                 scale: float | None = None, shown: np.ndarray | None = None) -> Camera:
@@ -413,10 +418,12 @@ class PoseFitter:
                    ) -> tuple[np.ndarray, np.ndarray]:
         """(float (N, 3) mm, float (N, 2) px): the landmarks of `shape` with a fixed 3D point that
         its frontal-most view sees and the photo shows (`shown`), paired with their pixels."""
-        t = self.views[shape][0]
-        L3 = np.asarray(t.landmarks3d, np.float64)
-        ok = fit_mask(landmarks, L3, fit_visible(t.landmarks_visible, shown))
-        return L3[ok], np.asarray(landmarks, np.float64)[ok]
+        seen, L3 = self._front[shape]
+        L2 = np.asarray(landmarks, np.float64)
+        ok = seen & np.isfinite(L2).all(1)
+        if shown is not None and (ok & shown).sum() >= MIN_FIT_POINTS:  # as `fit_visible`
+            ok &= np.asarray(shown, bool)
+        return L3[ok], L2[ok]
 
 
 MIN_FIT_POINTS = 6  # fewer shown points than this: the view's visibility alone
