@@ -135,7 +135,7 @@ def fused_pose(mesh: MeshFit, mesh68: np.ndarray, prior_yaw: float | None, point
     averaged with it instead
     (`pose.blend_yaw`; named ``facemesh`` where FaceMesh weighs more, else ``keypoints``).
     Where neither FaceMesh nor BlazeFace (`cue_missed`: run, and found no face) finds a face, the
-    prior's yaw is read at least `BEYOND_CUES_YAW` turned (source ``beyond_cues``)."""
+    yaw is a full profile's, `BEYOND_CUES_YAW` on the prior's side (source ``beyond_cues``)."""
     mpose = mesh_pose(mesh, mesh68, mirror)
     if cue is not None and cue.source == "keypoints":
         cue = P.Pose(P.calibrated_yaw(cue.yaw), cue.pitch, cue.roll, cue.confidence, cue.source)
