@@ -369,9 +369,6 @@ class PoseFitter:
         self.kernel = kernel
         # per shape: float (M, 3) its landmarks with a fixed 3D point (all but the jaw)
         self.fixed_landmarks = {s: v[0].landmarks3d[np.isfinite(v[0].landmarks3d).all(1)] for s, v in views.items()}
-        # per shape: which landmarks its frontal-most view fits (a fixed point it sees), and all 68 (mm)
-        self._front = {s: (np.isfinite(v[0].landmarks3d).all(1) & np.asarray(v[0].landmarks_visible, bool),
-                           np.asarray(v[0].landmarks3d, np.float64)) for s, v in views.items()}
 
     def frontal(self, landmarks: np.ndarray, shape: int, K: np.ndarray, refine: bool = True,
                 scale: float | None = None, shown: np.ndarray | None = None) -> Camera:
@@ -418,12 +415,10 @@ class PoseFitter:
                    ) -> tuple[np.ndarray, np.ndarray]:
         """(float (N, 3) mm, float (N, 2) px): the landmarks of `shape` with a fixed 3D point that
         its frontal-most view sees and the photo shows (`shown`), paired with their pixels."""
-        seen, L3 = self._front[shape]
-        L2 = np.asarray(landmarks, np.float64)
-        ok = seen & np.isfinite(L2).all(1)
-        if shown is not None and (ok & shown).sum() >= MIN_FIT_POINTS:  # as `fit_visible`
-            ok &= np.asarray(shown, bool)
-        return L3[ok], L2[ok]
+        t = self.views[shape][0]
+        L3 = np.asarray(t.landmarks3d, np.float64)
+        ok = fit_mask(landmarks, L3, fit_visible(t.landmarks_visible, shown))
+        return L3[ok], np.asarray(landmarks, np.float64)[ok]
 
 
 MIN_FIT_POINTS = 6  # fewer shown points than this: the view's visibility alone
