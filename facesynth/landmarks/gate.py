@@ -260,10 +260,12 @@ def _large_pose_points(ev: Evidence, mesh68: np.ndarray, pose: P.Pose, where: st
         if residual <= MAX_KEYPOINT_RESIDUAL:
             return Decision(points, pose, "blazeface", vis)
         why.append(f"BlazeFace's keypoints do not fit it either (residual {residual:.2f})")
+    elif not ev.cue_missed:
+        why.append("no BlazeFace keypoints (landmarks.yaw_cue: hog)")
+    elif pose.source == "beyond_cues":
+        why.append(f"BlazeFace finds no face here (read as a full profile, {BEYOND_CUES_YAW:g} deg)")
     else:
-        why.append("BlazeFace finds no face here" + (f" (read as a full profile, {BEYOND_CUES_YAW:g} deg)"
-                   if pose.source == "beyond_cues" else "") if ev.cue_missed
-                   else "no BlazeFace keypoints (landmarks.yaw_cue: hog)")
+        why.append("BlazeFace finds no face here")
     raise unreliable("; ".join(why) + f", so no 68 points can be placed for a face turned this far ({where})", pose)
 
 
