@@ -51,18 +51,22 @@ def scene():
 @pytest.fixture(scope="module")
 def tables_dir(tmp_path_factory, scene):
     """Synthetic tables: 2 shapes x the default yaws, with an index.json like `facesynth bake`."""
+    return bake_folder(tmp_path_factory.mktemp("tables"), scene, [(y, 0.0) for y in POSES], shapes=(0, 1))
+
+
+def bake_folder(d: Path, scene, poses, shapes=(0,)) -> Path:
+    """Tables of `scene` at each (yaw, pitch) of `poses` for each shape index, and their index.json."""
     from dataclasses import replace
 
     from facesynth.bake import bake_view
 
-    d = tmp_path_factory.mktemp("tables")
     entries = []
-    for s in (0, 1):
+    for s in shapes:
         sc = replace(scene, shape_index=s)
-        for y in POSES:
-            t = bake_view(sc, y)
+        for y, pitch in poses:
+            t = bake_view(sc, y, pitch, 0.0)
             t.save(d / f"{t.name}.npz")
-            entries.append({"file": f"{t.name}.npz", "shape_index": s, "yaw": y, "pitch": 0.0, "roll": 0.0})
+            entries.append({"file": f"{t.name}.npz", "shape_index": s, "yaw": y, "pitch": pitch, "roll": 0.0})
     (d / "index.json").write_text(json.dumps({"tables": entries}))
     return d
 
@@ -178,16 +182,8 @@ def test_flip_near_view_and_pose(scene, tables_dir):
 @pytest.fixture(scope="module")
 def pitched_tables_dir(tmp_path_factory, scene):
     """Synthetic tables of one shape: 0 and 22 degrees at pitch -12, 0 and +12, 40 level only."""
-    from facesynth.bake import bake_view
-
-    d = tmp_path_factory.mktemp("pitched")
-    entries = []
-    for y, pitch in [(0.0, -12.0), (0.0, 0.0), (0.0, 12.0), (22.0, -12.0), (22.0, 0.0), (22.0, 12.0), (40.0, 0.0)]:
-        t = bake_view(scene, y, pitch, 0.0)
-        t.save(d / f"{t.name}.npz")
-        entries.append({"file": f"{t.name}.npz", "shape_index": 0, "yaw": y, "pitch": pitch, "roll": 0.0})
-    (d / "index.json").write_text(json.dumps({"tables": entries}))
-    return d
+    return bake_folder(tmp_path_factory.mktemp("pitched"), scene,
+                       [(0.0, -12.0), (0.0, 0.0), (0.0, 12.0), (22.0, -12.0), (22.0, 0.0), (22.0, 12.0), (40.0, 0.0)])
 
 
 def test_views_keep_the_photos_tilt_from_the_nearest_baked_pitch(scene, pitched_tables_dir):
