@@ -158,9 +158,10 @@ def _column_coded_photo(scene):
     return photo, landmarks
 
 
-def _render_one(table, yaw, photo, landmarks) -> np.ndarray:
-    """float (H, W): the blue channel of the one view of `table` (soft symmetry off)."""
-    r = render.Renderer([table], render.RenderSettings(targets=[yaw], aligned=False, symmetry=False))
+def _render_one(table, yaw, photo, landmarks, **settings) -> np.ndarray:
+    """float (H, W): the blue channel of the one view of `table` (soft symmetry off; `settings`:
+    other render settings)."""
+    r = render.Renderer([table], render.RenderSettings(targets=[yaw], aligned=False, symmetry=False, **settings))
     out = r.render(photo, landmarks, "synthetic")
     assert not out.flipped
     return out.views[0].image[:, :, 0].astype(np.float64)
@@ -579,6 +580,25 @@ def test_a_photo_turned_like_the_view_samples_the_true_side_of_the_head(borrowed
     near = _render_one(mirrored, 75, photo, landmarks)
     far = _render_one(true_table, 75, photo, landmarks)
     assert np.abs(near[side] - far[side]).mean() > 5.0  # the borrowed texture stays
+
+
+def test_true_side_within_sets_how_far_short_of_the_view_a_photo_samples_the_true_side(borrowed_tables):
+    """render.true_side_within: a 52-degree photo is 23 degrees short of the 75-degree view. Within
+    20 degrees it keeps the borrowed side; within 30 it samples its own side of the head there,
+    as the table baked without borrowing does."""
+    plain_scene, tables = borrowed_tables
+    true_table, _, mirrored = tables[75]
+    side = np.zeros(mirrored.size, bool)
+    side.reshape(-1)[mirrored.side_index] = True
+    photo, lm = synthetic_photo(plain_scene, (52, 0, 0))
+    head = photo[:, :, 2] > 200
+    photo[head, 0] = np.broadcast_to(np.arange(250, dtype=np.uint8), (250, 250))[head]
+    true = _render_one(true_table, 75, photo, lm)
+    within20 = _render_one(mirrored, 75, photo, lm, true_side_within=20.0)
+    within30 = _render_one(mirrored, 75, photo, lm, true_side_within=30.0)
+    assert np.abs(within30[side] - true[side]).max() <= 2.0
+    assert np.abs(within20[side] - true[side]).mean() > 5.0
+    assert np.array_equal(within20[~side], within30[~side])  # nothing else changes
 
 
 def test_tables_keep_the_true_points_of_the_borrowed_side(tmp_path, borrowed_tables):

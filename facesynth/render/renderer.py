@@ -89,19 +89,15 @@ def mirror_view(img: np.ndarray, points: np.ndarray, visible: np.ndarray
 
 
 NEAR_VIEW_MARGIN = 6.0  # degrees: see Renderer.render
-# degrees: a photo whose camera sees the head turned at least the view's |yaw| minus this sees the
-# side of the head behind the face itself (ear and hair), so the view samples its true points
-# there, not the frontal band the bake textured it with for less turned photos (`bake.head_side`:
-# repeated or spread, that band of a turned photo is its ear, copied several times). On UMIST's
-# sweeps the true points look right from 36-degree photos on for the 55-degree view.
-SIDE_SEEN_MARGIN = 20.0
 
 
-def sees_own_side(seen_yaw: float, pose: tuple) -> bool:
+def sees_own_side(seen_yaw: float, pose: tuple, within: float) -> bool:
     """Whether a photo whose camera sees the head turned `seen_yaw` degrees (|viewing yaw|) shows
-    the side of the head a view of `pose` shows (`SIDE_SEEN_MARGIN`): its true points are sampled
-    there, and nothing is borrowed or retouched for it."""
-    return abs(seen_yaw) >= abs(pose[0]) - SIDE_SEEN_MARGIN
+    the side of the head a view of `pose` shows (``render.true_side_within``: turned to within
+    `within` degrees of it): its true points are sampled there, and nothing is borrowed or
+    retouched for it (`bake.head_side`: the frontal view's band, repeated, which in a turned
+    photo is its ear and the hair beside it, copied several times)."""
+    return abs(seen_yaw) >= abs(pose[0]) - within
 
 
 class Renderer:
@@ -296,7 +292,7 @@ class Renderer:
             chosen = [b for b in best if b in by_shape] if best is not None else \
                 choose_shapes(key, pname, sorted(by_shape), s.shapes, s.seed)
             hidden = unseen_share(view_landmarks(pose), shown)  # the pose's, whatever the shape
-            sees_side = sees_own_side(seen_yaw, pose)
+            sees_side = sees_own_side(seen_yaw, pose, s.true_side_within)
             for shape in chosen:
                 table = self._with_true_side(pose, shape) if sees_side else by_shape[shape]
                 front = self.frontalizers.get((pose, shape)) if turned else None
