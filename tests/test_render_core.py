@@ -396,6 +396,37 @@ def test_black_border_wedges_are_filled():
     assert source.black_border_mask(np.full((50, 50, 3), 100, np.uint8)) is None
 
 
+def _antialiased_wedge(h: int = 120, w: int = 120, level: int = 200) -> np.ndarray:
+    """A grey photo with two funnelling wedges drawn with their edges antialiased (16x16
+    supersampled coverage): x > 100 + 0.35 (y - 60) on the right (blend pixels between black and
+    the photo along the edge) and a sliver along the left border, x < 0.06 (y - 70) - 0.5, whose
+    tip runs out along the border (a column of half-dark pixels there)."""
+    ss = 16
+    yy, xx = np.mgrid[:h * ss, :w * ss]
+    x, y = (xx + 0.5) / ss - 0.5, (yy + 0.5) / ss - 0.5
+    inside = (x > 100 + 0.35 * (y - 60)) | (x < 0.06 * (y - 70) - 0.5)
+    cover = inside.reshape(h, ss, w, ss).mean((1, 3))
+    img = np.full((h, w, 3), level, np.float64) * (1 - cover)[..., None]
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def test_a_wedges_antialiased_edge_and_tip_are_filled_too():
+    """The warp's blend of black and photo along a wedge's edge (inside the real pixels' hull) and
+    at its tip on the border would stay a dark line beside the fill, which the views' background
+    and the out-of-image fill carry on as dark strokes: the fill takes them too."""
+    img = _antialiased_wedge()
+    edge = (img.max(2) > 20) & (img.max(2) < 130)  # blends darker than 0.65 of the photo
+    assert edge.sum() > 60  # are there
+    for kernel in ("opencv", "auto"):
+        mask = source.black_border_mask(img, kernel=kernel)
+        assert mask is not None and mask[edge].all(), kernel
+        filled = source.fill_masked(img, mask, kernel=kernel)
+        assert filled.max(2).min() >= 130, kernel  # no dark pixel left anywhere
+        yy, xx = np.mgrid[:120, :120]
+        photo = (xx < 100 + 0.35 * (yy - 60) - 4) & (yy >= 4) & (xx >= 7)  # beyond the blends and the tips
+        assert not mask[photo].any(), kernel  # stays the photo's own
+
+
 def test_dark_content_at_the_border_is_not_a_wedge():
     """Dark hair or clothes touching the border beside a wedge stay the photo's own: only what
     lies outside the convex region of the photo's pixels is filled (a brown smudge otherwise)."""

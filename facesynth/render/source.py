@@ -161,24 +161,67 @@ def black_border_mask(image: np.ndarray, threshold: int = 10, grow: int = 2, wea
     Regions of pixels <= `threshold` (all channels) touching the border, extended by up to
     `reach` px into pixels <= `weak` (the JPEG noise at a wedge's edge), plus the pixels <=
     `weak` of the outermost 2 px (thin seams along the border), dilated by `grow` px; of those,
-    only what lies outside the convex region of the remaining pixels (`outside_photo_frame`).
+    only what lies outside the convex region of the remaining pixels, with the wedges' blended
+    edges (`outside_photo_frame`) and their tips along the border (`_wedge_tips`).
 
     `kernel`: ``auto`` = facesynth's C pass where built (bit-identical), ``opencv``.
     """
     frame = 2  # the outermost px whose weakly dark pixels count (thin seams)
     if native.use(kernel, "prep") and image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3:
-        return outside_photo_frame(native.black_border_mask(image, threshold, weak, reach, frame, grow))
-    return outside_photo_frame(_dark_border_regions(image, threshold, grow, weak, reach, frame))
+        mask = outside_photo_frame(native.black_border_mask(image, threshold, weak, reach, frame, grow))
+    else:
+        mask = outside_photo_frame(_dark_border_regions(image, threshold, grow, weak, reach, frame))
+    return None if mask is None else _wedge_tips(image, mask, frame)
+
+
+TIP_INWARD = 4  # px inwards of the pixel a border pixel is compared with
+TIP_RATIO = 0.7  # darker than this share of it: a wedge's tip
+
+
+def _wedge_tips(image: np.ndarray, mask: np.ndarray, frame: int) -> np.ndarray:
+    """`mask` (uint8 (H, W), changed in place and returned) with the runs of pixels of the
+    outermost `frame` px, joined to it, that are darker than `TIP_RATIO` of the pixel `TIP_INWARD`
+    px further in: where a wedge narrows to its tip along the border, the warp's blend of black
+    and photo lies inside the real pixels' hull, and the out-of-image fill would carry it outwards
+    as a dark streak. Works on the four border bands only (each seen as the top one)."""
+    h, w = mask.shape
+    k = frame - 1 + TIP_INWARD
+    if h <= 2 * k or w <= 2 * k:
+        return mask
+    def brightest(a: np.ndarray) -> np.ndarray:  # float32: the brightest channel (OpenCV: numpy's axis max is slow)
+        return (cv2.max(cv2.max(a[..., 0], a[..., 1]), a[..., 2]) if a.ndim == 3 else a).astype(np.float32)
+
+    # each border band as the top one: rows 0 .. k from the border inwards
+    for b, m in ((brightest(image[:k + 1]), mask), (brightest(image[h - 1 - k:])[::-1], mask[::-1]),
+                 (brightest(image[:, :k + 1]).T, mask.T), (brightest(image[:, w - 1 - k:])[:, ::-1].T, mask[:, ::-1].T)):
+        dark = b[:frame] < TIP_RATIO * b[k]
+        if not dark.any():
+            continue
+        band = np.ascontiguousarray(m[:frame + 1])
+        both = band.copy()
+        both[:frame] |= dark.astype(np.uint8)
+        n, labels = cv2.connectedComponents(both, connectivity=8)
+        joined = np.zeros(n, bool)
+        joined[labels[band > 0]] = True
+        joined[0] = False
+        m[:frame] |= (dark & joined[labels[:frame]]).astype(np.uint8)
+    return mask
+
+
+WEDGE_SEAM = 1  # px of the photo along a wedge's edge that count as outside too (`outside_photo_frame`)
 
 
 def outside_photo_frame(mask: np.ndarray | None) -> np.ndarray | None:
-    """The part of a dark-border `mask` outside the convex hull of the pixels it leaves (or None
-    when nothing is left).
+    """The part of a dark-border `mask` outside the convex hull of the pixels it leaves, grown by
+    `WEDGE_SEAM` px (or None when nothing is left).
 
     An aligning warp maps the original photo's rectangle to a convex quadrilateral, so what it
     leaves empty lies outside the convex region of the real pixels; dark hair, clothes or
     shadows that touch the border bite into that region from inside and are real content (an
-    inpainted blur there is a brown smudge under the chin, over the shoulders)."""
+    inpainted blur there is a brown smudge under the chin, over the shoulders). The hull runs
+    through the outermost real pixels, and along a wedge's edge those are the warp's blend of
+    black and photo: kept, they are a dark line beside the fill, which a view's background
+    shows stretched into a thin dark stroke."""
     if mask is None:
         return None
     contours, _ = cv2.findContours((mask == 0).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
@@ -190,7 +233,9 @@ def outside_photo_frame(mask: np.ndarray | None) -> np.ndarray | None:
     inside = np.zeros_like(mask)
     cv2.fillConvexPoly(inside, hull, 1)
     mask = mask & (1 - inside)
-    return mask if mask.any() else None
+    if not mask.any():
+        return None
+    return cv2.dilate(mask, np.ones((2 * WEDGE_SEAM + 1,) * 2, np.uint8)) if WEDGE_SEAM > 0 else mask
 
 
 def _dark_border_regions(image: np.ndarray, threshold: int, grow: int, weak: int, reach: int,
