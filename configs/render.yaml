@@ -54,7 +54,8 @@ render:
                            # into the far field
   fill_value: [127, 127, 127]  # BGR of the constant fill
   black_borders: true      # near-black regions touching the photo's border (the empty wedges of aligned
-                           # datasets such as LFW deep-funneled) count as outside the photo and are filled
+                           # datasets such as LFW deep-funneled, with their blended edges and tips) count as
+                           # outside the photo and are filled
   black_threshold: 10      # near-black: all channels <= this
   symmetry: true           # soft symmetry on frontal targets: self-occluded / foreshortened pixels take their
                            # mirror's colour with a smooth weight; eye regions never
