@@ -188,6 +188,7 @@ def _wedge_tips(image: np.ndarray, mask: np.ndarray, frame: int) -> np.ndarray:
     k = frame - 1 + TIP_INWARD
     if h <= 2 * k or w <= 2 * k:
         return mask
+
     def brightest(a: np.ndarray) -> np.ndarray:  # float32: the brightest channel (OpenCV: numpy's axis max is slow)
         return (cv2.max(cv2.max(a[..., 0], a[..., 1]), a[..., 2]) if a.ndim == 3 else a).astype(np.float32)
 
