@@ -601,6 +601,34 @@ def test_true_side_within_sets_how_far_short_of_the_view_a_photo_samples_the_tru
     assert np.array_equal(within20[~side], within30[~side])  # nothing else changes
 
 
+def test_the_jaw_rows_never_take_the_band_of_the_faces_first_rows():
+    """borrow.temple_rows: the rows below the temple rows take their band again, reflected back
+    into them. The face's first rows are a cap of a few px, anywhere along the row, whose band is
+    the forehead: a jaw row mapped there drew a line of forehead across the side of the head (one
+    of the ten default shapes, at 40, 55 and 75 deg). The reflection turns at the first row whose
+    face is TEMPLE_TOP_WIDTH of its widest."""
+    from facesynth.bake.borrow import TEMPLE_TOP_WIDTH, temple_rows
+
+    H, W = 160, 120
+    face = np.zeros((H, W), bool)
+    face[20, 90:92] = True  # the cap: 2 px right of centre
+    face[21, 50:64] = True
+    for y in range(22, 130):
+        face[y, 30:90] = True
+    band = np.zeros(H)
+    band[20:130] = 40.0
+    band[60:130] = 2.0  # below row 60 the frontal band is a few px: the ear's and the jaw's rows
+    rows = np.zeros(H, bool)
+    rows[20:130] = True
+    out = temple_rows(face, band, rows)
+    assert (out[20:60] == np.arange(20, 60)).all()  # the temple rows are their own
+    width = face.sum(1)
+    taken = out[60:130]
+    assert (taken < 60).all() and (width[taken] >= TEMPLE_TOP_WIDTH * width.max()).all()
+    assert np.abs(np.diff(taken)).max() <= 1  # continuous from row to row
+    assert not (taken == 20).any()  # the 2 px cap
+
+
 def test_tables_keep_the_true_points_of_the_borrowed_side(tmp_path, borrowed_tables):
     """The borrowed pixels' true points survive a save and load; a table without borrowing has none."""
     _, tables = borrowed_tables

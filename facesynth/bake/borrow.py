@@ -78,6 +78,7 @@ TEXTURES = ("temple", "mirror", "stretch")  # bake.head_side_texture
 MIRROR_SMOOTH_ROWS = 6.0  # rows (sigma) over which the mirrored band's length is smoothed: no zigzag between rows
 MIRROR_MIN_PERIOD = 8.0  # view px: the least run of one mirrored copy (rows whose band is a few px wide)
 TEMPLE_MIN_BAND = 0.09  # of the frontal face's widest row: the least frontal band of a temple row
+TEMPLE_TOP_WIDTH = 0.2  # of the frontal face's widest row: the least face of a row the jaw rows take the band of
 TEMPLE_INNER = 0.75  # of a temple row's band, the part next to the face `temple` repeats (less background
 # beyond a head narrower than the generic outline)
 TEMPLE_OUTER_FROM = 0.35  # ... from this far out: the repeats leave out the skin beside the temple, so
@@ -97,8 +98,10 @@ def temple_rows(face: np.ndarray, band: np.ndarray, rows: np.ndarray, min_band: 
     `min_band` of the face's widest row: hair or skin over the side of the head) are their
     own; the rows below them (the ear's height, where the band is a few px of ear, earring or
     glasses arm, and the jaw's, where it holds the collar, neck or background beside the chin)
-    take the temple rows again, reflected back into them (continuous from row to row). `face`:
-    bool (H, W) the frontal view's face; `rows`: bool (H,) the rows with a band."""
+    take the temple rows again, reflected back into them (continuous from row to row) from the
+    first one whose face is `TEMPLE_TOP_WIDTH` of its widest row (not the face's first few rows,
+    a cap whose band is the forehead). `face`: bool (H, W) the frontal view's face; `rows`: bool
+    (H,) the rows with a band."""
     out = np.arange(len(rows))
     r = np.flatnonzero(rows)
     if not len(r):
@@ -106,12 +109,18 @@ def temple_rows(face: np.ndarray, band: np.ndarray, rows: np.ndarray, min_band: 
     top = int(r.min())
     narrow = r[(band[r] < min_band * face[r].sum(1).max()) & (r > top + 1)]
     bottom = int(narrow.min()) - 1 if len(narrow) else int(r.max())
-    period = 2 * (bottom - top)
+    # the reflection turns within the rows where the face is already wide: the face's first rows
+    # are a cap of a few px, anywhere along the row, and their band spans the forehead (taken
+    # once for a jaw row, a line of forehead across the side of the head)
+    width = face[r].sum(1)
+    wide = r[(width >= TEMPLE_TOP_WIDTH * width.max()) & (r <= bottom)]
+    first = int(wide.min()) if len(wide) else top
+    period = 2 * (bottom - first)
     if period <= 0:
-        out[r] = top
+        out[r] = np.where(r <= bottom, r, first)
         return out
-    ph = np.mod(r - top, period)
-    out[r] = np.where(r <= bottom, r, top + np.where(ph <= period // 2, ph, period - ph))
+    ph = np.mod(r - first, period)
+    out[r] = np.where(r <= bottom, r, first + np.where(ph <= period // 2, ph, period - ph))
     return out
 
 
