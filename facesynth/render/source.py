@@ -174,6 +174,12 @@ def black_border_mask(image: np.ndarray, threshold: int = 10, grow: int = 2, wea
     return None if mask is None else _wedge_tips(image, mask, frame)
 
 
+def _brightest(image: np.ndarray) -> np.ndarray:
+    """(H, W) each pixel's brightest channel of a (H, W, 3) image, in its dtype (a (H, W) image as
+    it is); OpenCV's, where numpy's max over the channel axis is several times slower."""
+    return cv2.max(cv2.max(image[..., 0], image[..., 1]), image[..., 2]) if image.ndim == 3 else image
+
+
 TIP_INWARD = 4  # px inwards of the pixel a border pixel is compared with
 TIP_RATIO = 0.7  # darker than this share of it: a wedge's tip
 
@@ -189,12 +195,9 @@ def _wedge_tips(image: np.ndarray, mask: np.ndarray, frame: int) -> np.ndarray:
     if h <= 2 * k or w <= 2 * k:
         return mask
 
-    def brightest(a: np.ndarray) -> np.ndarray:  # float32: the brightest channel (OpenCV: numpy's axis max is slow)
-        return (cv2.max(cv2.max(a[..., 0], a[..., 1]), a[..., 2]) if a.ndim == 3 else a).astype(np.float32)
-
     # each border band as the top one: rows 0 .. k from the border inwards
-    for b, m in ((brightest(image[:k + 1]), mask), (brightest(image[h - 1 - k:])[::-1], mask[::-1]),
-                 (brightest(image[:, :k + 1]).T, mask.T), (brightest(image[:, w - 1 - k:])[:, ::-1].T, mask[:, ::-1].T)):
+    for b, m in ((_brightest(image[:k + 1]), mask), (_brightest(image[h - 1 - k:])[::-1], mask[::-1]),
+                 (_brightest(image[:, :k + 1]).T, mask.T), (_brightest(image[:, w - 1 - k:])[:, ::-1].T, mask[:, ::-1].T)):
         dark = b[:frame] < TIP_RATIO * b[k]
         if not dark.any():
             continue
@@ -246,8 +249,7 @@ def _dark_border_regions(image: np.ndarray, threshold: int, grow: int, weak: int
     edge = np.concatenate([image[0], image[-1], image[:, 0], image[:, -1]])
     if not (edge.max(1) <= threshold).any():
         return None
-    b, g, r = cv2.split(image)
-    brightest = cv2.max(cv2.max(b, g), r)  # a pixel is dark when its brightest channel is
+    brightest = _brightest(image)  # a pixel is dark when its brightest channel is
     strong = cv2.threshold(brightest, threshold, 255, cv2.THRESH_BINARY_INV)[1]
     # connected components on a max-pooled half-resolution copy (4x cheaper; thin strips survive)
     half = np.ascontiguousarray(cv2.dilate(strong, np.ones((2, 2), np.uint8))[::2, ::2])
