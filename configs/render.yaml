@@ -27,9 +27,10 @@ render:
   tilt_levelled: 0.65      # share of the photo's head tilt (its fitted pitch against the view's) the views
                            # level; the rest stays in the face's texture on the level head (1: all, as the
                            # paper; levelling re-poses the face through the generic shape's depth)
-  true_side_within: 25.0   # degrees: a photo turned to within this of a view's |yaw| shows the side of the head the
-                           # view shows (ear, hair, neck): sampled on the head's true points there; views turned
-                           # further show the side the bake textured from the frontal view's band (bake.head_side)
+  true_side_from: 15.0     # degrees: a photo turned this far or further shows the side of its head (ear, hair, the
+                           # neck behind the jaw): its views sample it on the head's true points there; a photo
+                           # turned less sees it edge-on and gets the side the bake textured from the frontal
+                           # view's band (bake.head_side)
   pitch: all               # tables baked at several pitches (bake.poses [yaw, pitch, 0]): per target yaw
                            # every one (all), the one nearest the photo's own pitch (nearest: the head
                            # turns and keeps its tilt: views nearer the photo, less pose-normalized),

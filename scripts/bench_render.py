@@ -170,7 +170,7 @@ def render_only(tables_dir: Path, data, passes: int = 3) -> None:
                 a, b = time.perf_counter(), time.thread_time()
                 cheek = t.beyond_jaw
                 jaw_src = jaw_photo.source(cheek.left) if jaw_photo is not None and cheek is not None and \
-                    not sees_own_side(photo_yaw, (t.yaw, t.pitch, t.roll), s.true_side_within) else None
+                    not sees_own_side(photo_yaw, s.true_side_from) else None
                 warp.render_view(src, P, t, s.context, s.interpolation, s.background, symmetry=sp, cam_center=C,
                                  destreak_params=ds, kernel=s.kernel, occlusion_grow=grow, landmarks=lm,
                                  photo_yaw=photo_yaw, jaw_side=jaw, hair_reach=reach, jaw_source=jaw_src)

@@ -582,10 +582,10 @@ def test_a_photo_turned_like_the_view_samples_the_true_side_of_the_head(borrowed
     assert np.abs(near[side] - far[side]).mean() > 5.0  # the borrowed texture stays
 
 
-def test_true_side_within_sets_how_far_short_of_the_view_a_photo_samples_the_true_side(borrowed_tables):
-    """render.true_side_within: a 52-degree photo is 23 degrees short of the 75-degree view. Within
-    20 degrees it keeps the borrowed side; within 30 it samples its own side of the head there,
-    as the table baked without borrowing does."""
+def test_true_side_from_sets_how_far_turned_a_photo_samples_its_own_side(borrowed_tables):
+    """render.true_side_from: a photo turned 52 degrees keeps the borrowed side of the head in
+    its 75-degree view when the bound is 60 degrees; from 45 it samples its own side there, as
+    the table baked without borrowing does, and nothing else in the view changes."""
     plain_scene, tables = borrowed_tables
     true_table, _, mirrored = tables[75]
     side = np.zeros(mirrored.size, bool)
@@ -594,11 +594,11 @@ def test_true_side_within_sets_how_far_short_of_the_view_a_photo_samples_the_tru
     head = photo[:, :, 2] > 200
     photo[head, 0] = np.broadcast_to(np.arange(250, dtype=np.uint8), (250, 250))[head]
     true = _render_one(true_table, 75, photo, lm)
-    within20 = _render_one(mirrored, 75, photo, lm, true_side_within=20.0)
-    within30 = _render_one(mirrored, 75, photo, lm, true_side_within=30.0)
-    assert np.abs(within30[side] - true[side]).max() <= 2.0
-    assert np.abs(within20[side] - true[side]).mean() > 5.0
-    assert np.array_equal(within20[~side], within30[~side])  # nothing else changes
+    from60 = _render_one(mirrored, 75, photo, lm, true_side_from=60.0)
+    from45 = _render_one(mirrored, 75, photo, lm, true_side_from=45.0)
+    assert np.abs(from45[side] - true[side]).max() <= 2.0
+    assert np.abs(from60[side] - true[side]).mean() > 5.0
+    assert np.array_equal(from60[~side], from45[~side])  # nothing else changes
 
 
 def test_the_jaw_rows_never_take_the_band_of_the_faces_first_rows():

@@ -91,13 +91,13 @@ def mirror_view(img: np.ndarray, points: np.ndarray, visible: np.ndarray
 NEAR_VIEW_MARGIN = 6.0  # degrees: see Renderer.render
 
 
-def sees_own_side(seen_yaw: float, pose: tuple, within: float) -> bool:
+def sees_own_side(seen_yaw: float, turned_from: float) -> bool:
     """Whether a photo whose camera sees the head turned `seen_yaw` degrees (|viewing yaw|) shows
-    the side of the head a view of `pose` shows (``render.true_side_within``: turned to within
-    `within` degrees of it): its true points are sampled there, and nothing is borrowed or
-    retouched for it (`bake.head_side`: the frontal view's band, repeated, which in a turned
-    photo is its ear and the hair beside it, copied several times)."""
-    return abs(seen_yaw) >= abs(pose[0]) - within
+    the side of its head behind the face (``render.true_side_from``: turned `turned_from` degrees
+    or more): its views sample it on its true points, and nothing is borrowed or retouched for it
+    (`bake.head_side`: the frontal view's band, repeated, which in a turned photo is its ear and
+    the hair beside it, copied several times: a second ear and a flat sling of skin behind the jaw)."""
+    return abs(seen_yaw) >= turned_from
 
 
 class Renderer:
@@ -284,6 +284,7 @@ class Renderer:
         back = flipped and s.mirror_back  # a mirrored photo's views are mirrored back: the person as they are
         jaw, reach = photo_choices(s)  # one choice for all the photo's views
         jaw_photo = JawPhoto(src, lm) if s.beyond_jaw == "skin" else None  # retouched on first use
+        sees_side = sees_own_side(seen_yaw, s.true_side_from)  # one answer for all the photo's views
         for pose in self.targets(seen_yaw, seen_pitch):
             pname = pose_name(*pose)  # the table's: the shapes drawn per view do not depend on the mirroring
             shown_pose = mirrored_pose(pose) if back else pose
@@ -292,7 +293,6 @@ class Renderer:
             chosen = [b for b in best if b in by_shape] if best is not None else \
                 choose_shapes(key, pname, sorted(by_shape), s.shapes, s.seed)
             hidden = unseen_share(view_landmarks(pose), shown)  # the pose's, whatever the shape
-            sees_side = sees_own_side(seen_yaw, pose, s.true_side_within)
             for shape in chosen:
                 table = self._with_true_side(pose, shape) if sees_side else by_shape[shape]
                 front = self.frontalizers.get((pose, shape)) if turned else None

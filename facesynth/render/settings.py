@@ -98,11 +98,11 @@ SCHEMA = {
                                "the view's) the views level: the rest stays in the face's texture on the level head "
                                "(1: all levelled, as in the paper; levelling re-poses the face through the generic "
                                "shape's depth, where it is least like the person)", check=within(0.0, 1.0)),
-        "true_side_within": Field(25.0, float, "degrees: a photo whose camera sees the head turned to within this of "
-                                  "a view's |yaw| shows the side of the head that view shows (ear, hair, neck), so the "
-                                  "view samples it on the head's true points there; views turned further than that "
-                                  "show the side the bake textured from the frontal view's band (bake.head_side)",
-                                  check=within(0.0, 90.0)),
+        "true_side_from": Field(15.0, float, "degrees: a photo whose camera sees the head turned this far or further "
+                                "shows the side of its head (ear, hair, the neck behind the jaw), so its views sample "
+                                "it on the head's true points there; a photo turned less (it sees that side edge-on) "
+                                "gets the side the bake textured from the frontal view's band (bake.head_side)",
+                                check=within(0.0, 90.0)),
         "pitch": Field("all", str, "tables baked at several pitches (bake.poses): per target yaw every one (all), "
                        "the one nearest the input's own pitch (nearest: the head turns and keeps its tilt) or the one "
                        "nearest 0 (level: the tilt levelled, as in the paper's tables)", choices=PITCH_CHOICES),
