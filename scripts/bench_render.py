@@ -139,7 +139,10 @@ def render_only(tables_dir: Path, data, passes: int = 3) -> None:
                 for pose in r.targets(0.0):
                     shape = targets.choose_shapes(key, targets.pose_name(*pose), r.shapes, s.shapes, s.seed)[0]
                     cam = r.fitter.fit(lm, shape, K)
-                    jobs.append((src, cam.P, cam.center, r.tables[pose][shape], lm, r.view_yaw(cam)))
+                    photo_yaw = r.view_yaw(cam)  # the table the renderer takes: its true side for a turned photo
+                    table = r.with_true_side(pose, shape) if sees_own_side(photo_yaw, s.true_side_from) \
+                        else r.tables[pose][shape]
+                    jobs.append((src, cam.P, cam.center, table, lm, photo_yaw))
             except Exception:
                 continue
         sp = s.symmetry_params if sym else None

@@ -556,7 +556,7 @@ def test_the_less_turned_fill_worked_out_once_matches_the_photos_own(less_turned
 def test_a_photo_turned_like_the_view_samples_the_true_side_of_the_head(borrowed_tables):
     """bake.head_side textures the side of the head behind a turned face with the frontal band
     for photos that do not see it; a photo turned about as far as the view sees that side itself
-    (its ear and hair), so the render samples the true points there (`Renderer._with_true_side`):
+    (its ear and hair), so the render samples the true points there (`Renderer.with_true_side`):
     a 70-degree photo's 75-degree view equals the one of the table baked without borrowing on the
     borrowed pixels, and a near-frontal photo's view keeps the borrowed texture."""
     plain_scene, tables = borrowed_tables

@@ -294,7 +294,7 @@ class Renderer:
                 choose_shapes(key, pname, sorted(by_shape), s.shapes, s.seed)
             hidden = unseen_share(view_landmarks(pose), shown)  # the pose's, whatever the shape
             for shape in chosen:
-                table = self._with_true_side(pose, shape) if sees_side else by_shape[shape]
+                table = self.with_true_side(pose, shape) if sees_side else by_shape[shape]
                 front = self.frontalizers.get((pose, shape)) if turned else None
                 if front is not None:  # a turned input's frontal view: its near half, mirrored
                     use_sym = None
@@ -353,7 +353,7 @@ class Renderer:
                           skipped=skipped,
                           face_only=face_only, view_center=self.view_center)
 
-    def _with_true_side(self, pose: tuple, shape: int) -> PreparedTable:
+    def with_true_side(self, pose: tuple, shape: int) -> PreparedTable:
         """The prepared table of (pose, shape) for a photo that sees the side of the head behind
         the face: with the bake's borrowed side pixels on their true points (prepared on first use;
         the table itself when the bake borrowed none)."""
