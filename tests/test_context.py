@@ -778,6 +778,33 @@ def test_a_short_haired_photo_gets_skin_behind_the_jaw_and_a_long_haired_one_kee
     assert np.median(np.abs(cv_view.reshape(-1, 3)[full] - views[True, "auto"].reshape(-1, 3)[full]).max(1)) <= 2
 
 
+def test_the_jaws_shade_on_the_skin_begins_below_the_ear(temple_scene_tables):
+    """The skin behind the jaw lies in the jaw's shade (`jaw_side.neck_shade`), but only below the
+    ear: in front of it the cheek runs on into the side of the head, and a shade there drew the
+    face's edge as a dark crease from the ear down. Above the nose's base the skin keeps its
+    colour; from the lower lip down the whole shade applies, darkest next to the face."""
+    from facesynth.render.jaw_side import SHADE_EDGE, SHADE_FROM, neck_shade, prepare_jaw_side
+    from facesynth.render.surface import project_points
+
+    _, tables = temple_scene_tables
+    t = tables[1]
+    js = prepare_jaw_side(t)
+    assert js is not None
+    ya, yb = project_points(np.asarray(t.landmarks3d, np.float64)[list(SHADE_FROM)], t.K, t.R, t.t)[:, 1]
+    assert yb - ya > 5
+    rows = js.skin_idx // t.size[1]
+    gain = js.skin_gain[:, 0]
+    above, below = rows <= ya, rows >= yb
+    assert above.sum() > 20 and below.sum() > 20
+    assert np.allclose(gain[above], 1.0)
+    dist = cv2.distanceTransform((np.asarray(t.region) != REGION_FACE).astype(np.uint8), cv2.DIST_L2, 3)
+    d = dist.reshape(-1)[js.skin_idx[below]]
+    assert np.allclose(gain[below], neck_shade(d), atol=1e-6)
+    assert gain[below][d <= 1.5].max() < 1.0 - 0.8 * SHADE_EDGE  # dark next to the face
+    between = ~above & ~below
+    assert (gain[between] <= 1.0 + 1e-6).all() and (gain[between] >= neck_shade(dist.reshape(-1)[js.skin_idx[between]]) - 1e-6).all()
+
+
 def test_tables_keep_the_jaws_skin_alternative(tmp_path, temple_scene_tables):
     """The skin alternative survives a save and load, lines up with the borrowed pixels, and a
     table put back on its true side has none (nothing borrowed, nothing to choose)."""

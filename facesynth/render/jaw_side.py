@@ -32,6 +32,11 @@ BG_REACH = 16  # view px beyond the head's outline, on the jaw's rows, whose bac
 # edge, falling to SHADE_FAR over SHADE_PX view px (without it the jaw merges into the neck: a
 # wider jaw, and fewer faces found)
 SHADE_EDGE, SHADE_FAR, SHADE_PX = 0.3, 0.1, 10.0
+# ... but only below the ear: in front of the ear the cheek runs on into the side of the head, and a
+# shade there drew the face's edge as a dark crease from the ear down. It fades in from the row of
+# iBUG point SHADE_FROM[0] (the nose's base: about the ear lobe's height) to that of SHADE_FROM[1]
+# (the lower lip: about the jaw's angle; the contour points have no fixed point on the shape)
+SHADE_FROM = (33, 57)
 # the skin ends at the face's last row, and the neck's own points below it sample the collar: a
 # straight line across the neck at the chin's row. The neck's UNDER_ROWS rows below the skin fade
 # from it into the view as sampled: the mean of the skin's last UNDER_LAST rows, smoothed over
@@ -160,10 +165,24 @@ def prepare_jaw_side(table: LookupTable) -> JawSide | None:
     back = np.isin(region[cy, cx], (REGION_BACK_PLANE, REGION_SIDE_PLANE)) & \
         np.isfinite(np.asarray(table.U)[cy, cx]).all(1)
     dist = cv2.distanceTransform((region != REGION_FACE).astype(np.uint8), cv2.DIST_L2, 3).reshape(-1)[idx[has]]
-    gain = neck_shade(dist)
+    gain = 1.0 - (1.0 - neck_shade(dist)) * below_ear(table, idx[has] // W)
     return JawSide(idx[has], np.ascontiguousarray(pts[has]), wt[has].reshape(-1, 1), gain.reshape(-1, 1),
                    _spread(band), _spread(hair), _spread((cy[back] * W + cx[back]).astype(np.int64)),
                    under=under_neck(idx[has], region))
+
+
+def below_ear(table: LookupTable, rows: np.ndarray) -> np.ndarray:
+    """float32 (N,) per view row in `rows`, the share of the jaw's shade there: 0 down to the ear
+    lobe's height, 1 from the jaw's angle on (`SHADE_FROM`, smooth in between; 1 everywhere when
+    the table does not place those points)."""
+    from .surface import project_points
+
+    ya, yb = project_points(np.asarray(table.landmarks3d, np.float64)[list(SHADE_FROM)], table.K, table.R,
+                            table.t)[:, 1]
+    if not (np.isfinite(ya) and np.isfinite(yb)) or yb - ya < 1.0:
+        return np.ones(len(rows), np.float32)
+    f = np.clip((np.asarray(rows, np.float32) - np.float32(ya)) / np.float32(yb - ya), 0.0, 1.0)
+    return f * f * (3.0 - 2.0 * f)
 
 
 def _spread(idx: np.ndarray, k: int = REF_SAMPLES) -> np.ndarray:
