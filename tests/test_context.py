@@ -584,8 +584,9 @@ def test_a_photo_turned_like_the_view_samples_the_true_side_of_the_head(borrowed
 
 def test_true_side_from_sets_how_far_turned_a_photo_samples_its_own_side(borrowed_tables):
     """render.true_side_from: a photo turned 52 degrees keeps the borrowed side of the head in
-    its 75-degree view when the bound is 60 degrees; from 45 it samples its own side there, as
-    the table baked without borrowing does, and nothing else in the view changes."""
+    its 75-degree view when the bound is 60 degrees; from 45 (and at the default, 15) it samples
+    its own side there, as the table baked without borrowing does, and nothing else in the view
+    changes."""
     plain_scene, tables = borrowed_tables
     true_table, _, mirrored = tables[75]
     side = np.zeros(mirrored.size, bool)
@@ -599,6 +600,7 @@ def test_true_side_from_sets_how_far_turned_a_photo_samples_its_own_side(borrowe
     assert np.abs(from45[side] - true[side]).max() <= 2.0
     assert np.abs(from60[side] - true[side]).mean() > 5.0
     assert np.array_equal(from60[~side], from45[~side])  # nothing else changes
+    assert np.array_equal(_render_one(mirrored, 75, photo, lm), from45)  # the default, 15: its own side
 
 
 def test_the_jaw_rows_never_take_the_band_of_the_faces_first_rows():
