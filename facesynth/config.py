@@ -142,8 +142,7 @@ def load_config(schema: Schema, path: str | os.PathLike | None = None,
         if section not in schema:
             raise ConfigError(f"{source}: unknown section {section!r} (expected one of: {', '.join(schema)})")
         if key not in schema[section]:
-            raise ConfigError(f"{source}: unknown key {section}.{key} (known keys in {section}: "
-                              f"{', '.join(schema[section])})")
+            raise ConfigError(f"{source}: {unknown_key(section, key, schema[section])}")
         cfg[section][key] = value
         given[(section, key)] = source
 
@@ -197,6 +196,22 @@ def checked(f: Field, value: Any, where: str) -> Any:
     return value
 
 
+RETIRED_KEYS: dict[tuple[str, str], str] = {}  # (section, key) -> what replaced it (`retire`)
+
+
+def retire(section: str, key: str, replaced_by: str) -> None:
+    """Record that `section.key` is no longer a setting and what replaced it, so that a config
+    that still sets it is refused with that (it would otherwise only read as a typo)."""
+    RETIRED_KEYS[(section, key)] = replaced_by
+
+
+def unknown_key(section: str, key: str, known) -> str:
+    """The message refusing `section.key`, which the section does not know (`known`: its keys)."""
+    if (section, key) in RETIRED_KEYS:
+        return f"{section}.{key} is no longer a setting: {RETIRED_KEYS[section, key]}"
+    return f"unknown key {section}.{key} (known keys in {section}: {', '.join(known)})"
+
+
 class Settings:
     """One config section as a typed, frozen object. `settings_class` generates a subclass per
     schema section, so its fields, defaults and checks are the schema's: one source for each.
@@ -218,8 +233,7 @@ class Settings:
         values = dict(section or {})
         unknown = [k for k in values if k not in cls.FIELDS]
         if unknown:
-            raise ConfigError(f"unknown key {cls.SECTION}.{unknown[0]} (known keys in {cls.SECTION}: "
-                              f"{', '.join(cls.FIELDS)})")
+            raise ConfigError(unknown_key(cls.SECTION, unknown[0], cls.FIELDS))
         return cls(**values)
 
     def to_config(self) -> dict:

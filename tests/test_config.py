@@ -148,3 +148,21 @@ def test_generated_settings_pickle_to_worker_processes():
 
     for s in (RunSettings(workers=2), RenderSettings(size=160, targets=[0, 40])):
         assert pickle.loads(pickle.dumps(s)) == s
+
+
+def test_a_retired_key_is_refused_with_what_replaced_it(tmp_path):
+    """A setting that was replaced (`config.retire`) is refused with its replacement named, from a
+    config file, from --set and from a settings class: not as a typo with a list of keys."""
+    from facesynth import render
+    from facesynth.render.settings import SCHEMA as RENDER_SCHEMA
+
+    f = tmp_path / "c.yaml"
+    f.write_text("render:\n  true_side_within: 25\n")
+    for path, sets in ((f, []), (None, ["render.true_side_within=25"])):
+        with pytest.raises(ConfigError, match=r"render.true_side_within is no longer a setting: "
+                                              r"render.true_side_from replaced it"):
+            load_config(RENDER_SCHEMA, path, sets)
+    with pytest.raises(ConfigError, match="no longer a setting: render.true_side_from"):
+        render.RenderSettings.from_config({"true_side_within": 25})
+    with pytest.raises(ConfigError, match=r"unknown key render.true_side_withn \(known keys"):
+        load_config(RENDER_SCHEMA, None, ["render.true_side_withn=25"])

@@ -4,7 +4,7 @@ type, check and help are written; configs/render.yaml, ``--help`` and the README
 
 from __future__ import annotations
 
-from ..config import Field, settings_class, within
+from ..config import Field, retire, settings_class, within
 from ..imageio import IMAGE_SCHEMA
 from ..manifest import MANIFEST_FIELDS
 from .camera import DEFAULT_FOCAL, DEFAULT_MAX_ERROR
@@ -242,6 +242,9 @@ SCHEMA = {
                        "renames only, which survive a killed job but not a power cut"),
     },
 }
+
+retire("render", "true_side_within", "render.true_side_from replaced it: how far the photo itself is turned "
+       "(degrees) for its views to sample its own side of the head; 15 by default")
 
 
 class RenderSettings(settings_class("render", SCHEMA["render"], "RenderSettingsFields")):
