@@ -803,8 +803,9 @@ def test_the_jaws_shade_on_the_skin_begins_below_the_ear(temple_scene_tables):
     d = dist.reshape(-1)[js.skin_idx[below]]
     assert np.allclose(gain[below], neck_shade(d), atol=1e-6)
     assert gain[below][d <= 1.5].max() < 1.0 - 0.8 * SHADE_EDGE  # dark next to the face
-    between = ~above & ~below
-    assert (gain[between] <= 1.0 + 1e-6).all() and (gain[between] >= neck_shade(dist.reshape(-1)[js.skin_idx[between]]) - 1e-6).all()
+    between = ~above & ~below  # the shade fading in: between none and all of it
+    full_shade = neck_shade(dist.reshape(-1)[js.skin_idx[between]])
+    assert (gain[between] <= 1.0 + 1e-6).all() and (gain[between] >= full_shade - 1e-6).all()
 
 
 def test_tables_keep_the_jaws_skin_alternative(tmp_path, temple_scene_tables):
