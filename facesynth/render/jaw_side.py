@@ -23,6 +23,7 @@ import numpy as np
 from ..tables import (REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_SIDE_PLANE, ROLE_BAND, ROLE_HAIR,
                       ROLE_JAW, LookupTable)
 from .pixels import put_pixels, take_pixels
+from .surface import project_points, smoothstep
 
 MODES = ("auto", "hair", "skin")  # render.jaw_side
 SOFTNESS = 8.0  # CIELAB units (OpenCV's 8-bit scale) over which the choice passes from hair to skin
@@ -175,14 +176,11 @@ def below_ear(table: LookupTable, rows: np.ndarray) -> np.ndarray:
     """float32 (N,) per view row in `rows`, the share of the jaw's shade there: 0 down to the ear
     lobe's height, 1 from the jaw's angle on (`SHADE_FROM`, smooth in between; 1 everywhere when
     the table does not place those points)."""
-    from .surface import project_points
-
     ya, yb = project_points(np.asarray(table.landmarks3d, np.float64)[list(SHADE_FROM)], table.K, table.R,
                             table.t)[:, 1]
     if not (np.isfinite(ya) and np.isfinite(yb)) or yb - ya < 1.0:
         return np.ones(len(rows), np.float32)
-    f = np.clip((np.asarray(rows, np.float32) - np.float32(ya)) / np.float32(yb - ya), 0.0, 1.0)
-    return f * f * (3.0 - 2.0 * f)
+    return smoothstep(float(ya), float(yb), np.asarray(rows, np.float32))
 
 
 def _spread(idx: np.ndarray, k: int = REF_SAMPLES) -> np.ndarray:
