@@ -54,6 +54,17 @@ class LookupTable:
             none); side_reach_row: float32 (N,) where its temple row lies among the probe's rows;
             side_probe: float32 (R, S, 3) points across R temple rows' bands at
             side_probe_fractions: float32 (S,) (0 the face's edge, 1 the head's outline; NaN: none).
+        crown_index: int64 (M,) or None: flat indices of the head pixels over the crown
+            (`bake.borrow.crown_reach`: the generic outline's hair volume above the brows);
+            crown_edge, crown_inner: float32 (M, 3) the frontal points on each one's ray (from the
+            bridge of the nose) at the face's top edge and inside it (mm); crown_fraction and
+            crown_inner_fraction: float32 (M,) how far out along the ray its true point and how far in
+            the inner point lie (of the dome's depth: 0 the edge, 1 the head's outline);
+            crown_weight: float32 (M,) the share of the crown's layout there (fading out towards
+            the temples); crown_keep: float32 (M,) the true point's share of the pixel's U (1 but
+            on the borrowed side); crown_ray: float32 (M,) where its ray lies among the probe's
+            rays; crown_probe: float32 (R, S, 3) points along R rays over the crown at
+            crown_probe_fractions: float32 (S,) (0 the face's top edge; NaN: none).
     """
 
     U: np.ndarray
@@ -80,15 +91,26 @@ class LookupTable:
     side_reach_row: np.ndarray | None = None
     side_probe: np.ndarray | None = None
     side_probe_fractions: np.ndarray | None = None
+    crown_index: np.ndarray | None = None
+    crown_edge: np.ndarray | None = None
+    crown_inner: np.ndarray | None = None
+    crown_inner_fraction: np.ndarray | None = None
+    crown_fraction: np.ndarray | None = None
+    crown_weight: np.ndarray | None = None
+    crown_keep: np.ndarray | None = None
+    crown_ray: np.ndarray | None = None
+    crown_probe: np.ndarray | None = None
+    crown_probe_fractions: np.ndarray | None = None
 
     def with_true_side(self) -> "LookupTable":
         """This table with its borrowed side pixels back on their true points (itself when none
-        were borrowed)."""
+        were borrowed; the crown's draw-in kept, on the true points alone)."""
         if self.side_index is None or not len(self.side_index):
             return self
         U = self.U.copy()
         U.reshape(-1, 3)[self.side_index] = self.side_points
-        return replace(self, U=U, side_index=None, side_points=None,
+        keep = None if self.crown_keep is None else np.ones_like(self.crown_keep)
+        return replace(self, U=U, side_index=None, side_points=None, crown_keep=keep,
                        **{k: None for k in _SIDE_EXTRAS})
 
     @property
@@ -128,6 +150,17 @@ class LookupTable:
                           side_reach_row=np.asarray(self.side_reach_row, np.float32),
                           side_probe=np.asarray(self.side_probe, np.float32),
                           side_probe_fractions=np.asarray(self.side_probe_fractions, np.float32))
+        if self.crown_index is not None:
+            arrays.update(crown_index=np.asarray(self.crown_index, np.int64),
+                          crown_edge=np.asarray(self.crown_edge, np.float32).reshape(-1, 3),
+                          crown_inner=np.asarray(self.crown_inner, np.float32).reshape(-1, 3),
+                          crown_inner_fraction=np.asarray(self.crown_inner_fraction, np.float32),
+                          crown_fraction=np.asarray(self.crown_fraction, np.float32),
+                          crown_weight=np.asarray(self.crown_weight, np.float32),
+                          crown_keep=np.asarray(self.crown_keep, np.float32),
+                          crown_ray=np.asarray(self.crown_ray, np.float32),
+                          crown_probe=np.asarray(self.crown_probe, np.float32),
+                          crown_probe_fractions=np.asarray(self.crown_probe_fractions, np.float32))
         fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=path.parent)
         try:
             with os.fdopen(fd, "wb") as f:
@@ -152,13 +185,16 @@ class LookupTable:
                 meta=json.loads(str(z["meta"])),
                 side_index=z["side_index"] if "side_index" in z.files else None,
                 side_points=z["side_points"] if "side_points" in z.files else None,
-                **{k: z[k] if k in z.files else None for k in _SIDE_EXTRAS},
+                **{k: z[k] if k in z.files else None for k in _SIDE_EXTRAS + _CROWN},
             )
 
 
 # the borrowed side's per-photo alternatives (`LookupTable`), each stored only with side_index
 _SIDE_EXTRAS = ("side_role", "side_skin_points", "side_skin_weight", "side_reach_extent", "side_reach_points",
                 "side_reach_row", "side_probe", "side_probe_fractions")
+# the crown's draw-in (`LookupTable`), all or none
+_CROWN = ("crown_index", "crown_edge", "crown_inner", "crown_inner_fraction", "crown_fraction", "crown_weight",
+          "crown_keep", "crown_ray", "crown_probe", "crown_probe_fractions")
 
 
 def table_name(shape_index: int, yaw: float, pitch: float, roll: float = 0.0) -> str:

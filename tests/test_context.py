@@ -1006,7 +1006,7 @@ def test_tables_keep_the_temples_reach(tmp_path, temple_scene_tables):
 
     assert prepare_hair_reach(back) is not None
     old = replace(back, side_reach_extent=None, side_reach_points=None, side_reach_row=None, side_probe=None,
-                  side_probe_fractions=None)  # tables baked before the reach: their views as they were
+                  side_probe_fractions=None, crown_index=None)  # tables baked before the reach: as they were
     assert prepare_hair_reach(old) is None
     assert LookupTable.load(old.save(tmp_path / "old.npz")).side_probe is None
 
@@ -1024,3 +1024,154 @@ def test_only_what_looks_like_the_wall_counts_as_beyond_the_hair():
     lab = np.broadcast_to(row, (6,) + row.shape).reshape(-1, 3).astype(np.float32)
     reach = read_reach(lab, np.repeat(np.arange(6), len(f)), np.tile(f, 6).astype(np.float32), 6)
     assert np.allclose(reach, 0.7, atol=0.06), reach
+
+
+# ---- the crown's hair volume over a bald or close-cropped head (bake/borrow.py crown_reach,
+# render/hair_reach.py)
+
+def test_crown_pixels_carry_their_rays_from_the_bridge_of_the_nose(temple_scene_tables):
+    """A turned table's crown: head pixels above the face whose true points the frontal camera sees
+    beyond the face's top edge, each with the frontal points at that edge and inside it on its ray
+    from the bridge of the nose, how far out it lies, its share of the layout (fading out towards
+    the temples) and its ray among the probe's; the probe runs along those rays from inside the
+    face's edge to beyond the head's outline."""
+    from facesynth.bake.borrow import CROWN_FRACTIONS, CROWN_INNER, CROWN_RAYS, CROWN_SECTOR
+
+    scene, tables = temple_scene_tables
+    t = tables[1]
+    assert tables[0].crown_index is None  # the frontal view borrows nothing
+    n = len(t.crown_index)
+    assert n > 300
+    region = np.asarray(t.region).reshape(-1)
+    assert (region[t.crown_index] == REGION_HEAD).all()
+    for k in ("crown_edge", "crown_inner"):
+        assert getattr(t, k).shape == (n, 3) and np.isfinite(getattr(t, k)).all(), k
+    assert (t.crown_fraction > 0).all() and (t.crown_inner_fraction > 0).all()
+    assert (t.crown_inner_fraction <= CROWN_INNER + 1e-6).all()
+    assert ((t.crown_weight >= 0) & (t.crown_weight <= 1)).all() and (t.crown_weight == 1).mean() > 0.5
+    assert ((t.crown_keep >= 0) & (t.crown_keep <= 1)).all()
+    off_side = ~np.isin(t.crown_index, t.side_index)
+    assert off_side.any() and (t.crown_keep[off_side] == 1).all()
+    assert t.crown_ray.min() >= 0 and t.crown_ray.max() <= len(CROWN_RAYS) - 1
+    assert t.crown_probe.shape == (len(CROWN_RAYS), len(CROWN_FRACTIONS), 3)
+    assert np.array_equal(t.crown_probe_fractions, CROWN_FRACTIONS.astype(np.float32))
+    # frontal camera: the edge points lie on the face's top edge, above the bridge of the nose
+    K, R, tt = bake.target_camera(0, 0, 0, bake.ViewSpec())
+    q = (np.asarray(t.crown_edge, np.float64) @ R.T + tt) @ K.T
+    xy = q[:, :2] / q[:, 2:3]
+    front = np.asarray(tables[0].region) == REGION_FACE
+    dist_out = cv2.distanceTransform((~front).astype(np.uint8), cv2.DIST_L2, 3)
+    dist_in = cv2.distanceTransform(front.astype(np.uint8), cv2.DIST_L2, 3)
+    x, y = np.clip(xy.round().astype(int), 0, 223).T
+    assert np.median(np.maximum(dist_out[y, x], dist_in[y, x])) <= 1.5
+    q27 = (np.asarray(scene.landmarks3d, np.float64)[27] @ R.T + tt) @ K.T
+    assert (xy[:, 1] < q27[1] / q27[2]).all()
+    assert CROWN_SECTOR[0] < CROWN_SECTOR[1] < 90
+
+
+@pytest.mark.parametrize("reach", [0.0, 0.3, 0.7, 1.0])
+def test_the_crown_is_laid_out_of_what_lies_within_the_reach(reach):
+    """Within the reach each crown pixel keeps its own place; beyond it the layout runs back in,
+    through the face's top edge, to the inner point and out again: always within the reach and the
+    inner depth, continuous, and moving by the pixel's own step (the photo's texture scale)."""
+    from facesynth.render.hair_reach import crown_layout
+
+    f = np.linspace(0.001, 1.2, 600).astype(np.float32)
+    inner = np.full_like(f, 0.6)
+    u = crown_layout(f, np.full_like(f, reach), inner)
+    assert np.allclose(u[f <= reach], f[f <= reach])
+    assert (u <= reach + 1e-5).all() and (u >= -0.6 - 1e-5).all()
+    step = np.abs(np.diff(u))
+    assert step.max() <= (f[1] - f[0]) * 1.01  # no jump: mirrored, never wrapped
+    assert np.isclose(step, f[1] - f[0], atol=1e-4).mean() > 0.98  # but where it turns
+    beyond = f > reach + 0.01
+    assert (u[beyond] < f[beyond]).all()  # drawn in: the wall beyond the reach is never sampled
+
+
+def _bald_photo(scene):
+    """The near-frontal painted photo with a bald head: skin on the face and on the head above the
+    eyes out to the middle of the generic hair volume over the crown, the wall beyond it (what
+    a photo of a head smaller than the generic outline shows there)."""
+    photo, landmarks = _painted_photo(scene, False)
+    head = (photo == HAIR_BGR).all(2)
+    wall = (photo == WALL_BGR).all(2)
+    dist = cv2.distanceTransform((~wall).astype(np.uint8), cv2.DIST_L2, 3)
+    above = np.arange(250)[:, None] < landmarks[17:27, 1].min()
+    bald = photo.copy()
+    bald[head & above] = SKIN_BGR
+    bald[head & above & (dist <= 7)] = WALL_BGR
+    return bald, landmarks
+
+
+def test_a_bald_photo_has_no_wall_over_the_crown(temple_scene_tables):
+    """render.hair_reach auto: a bald photo's turned view lays the crown out of its scalp (skin),
+    where ``full`` shows a dome of the wall over the head; pixels off the reach's are unchanged,
+    and a photo with hair out to the outline keeps its crown as baked. The photo reads the
+    crown's reach once, below 1 over the bald top."""
+    from facesynth.render.hair_reach import HairReach, hair_reach_inplace
+    from facesynth.render.warp import render_view
+
+    scene, tables = temple_scene_tables
+    bald, landmarks = _bald_photo(scene)
+    full_hair, _ = _painted_photo(scene, False)
+    views = {}
+    for name, img in (("bald", bald), ("hair", full_hair)):
+        for mode in ("full", "auto"):
+            r = render.Renderer(tables, render.RenderSettings(targets=[40], aligned=False, symmetry=False,
+                                                               hair_reach=mode, jaw_side="hair"))
+            views[name, mode] = r.render(img, landmarks, "synthetic").views[0].image.astype(np.float64)
+    table = r.tables[(40.0, 0.0, 0.0)][tables[1].shape_index]
+    rs = table.hair_reach
+    crown = rs.idx[rs.share >= 0.99]
+    assert len(crown) > 200
+    on = np.zeros(224 * 224, bool)
+    on[rs.idx] = True
+    for name in ("bald", "hair"):
+        assert np.array_equal(views[name, "auto"].reshape(-1, 3)[~on], views[name, "full"].reshape(-1, 3)[~on])
+    is_wall = lambda v: (np.abs(v.reshape(-1, 3)[crown] - WALL_BGR).max(1) < 30).mean()
+    assert is_wall(views["bald", "full"]) > 0.2
+    assert is_wall(views["bald", "auto"]) < 0.25 * is_wall(views["bald", "full"])
+    assert is_wall(views["hair", "auto"]) <= is_wall(views["hair", "full"]) + 0.01
+    src = r.source(bald)
+    cam = r.render(bald, landmarks, "synthetic").views[0].camera
+    choice = HairReach()
+    v = render_view(src, cam.P, table, symmetry=None, occlusion_grow=None)
+    hair_reach_inplace(v, src, rs, cam.P, choice)
+    assert choice.crown is not None and choice.crown.min() < 0.8
+    before = choice.crown
+    hair_reach_inplace(v, src, rs, cam.P, choice)
+    assert choice.crown is before  # read once, kept for the photo's other views
+
+
+def test_tables_keep_the_crown_and_its_true_side_twin_keeps_the_layout(tmp_path, temple_scene_tables):
+    """The crown's arrays survive a save and load; a table put back on its true side keeps them,
+    on the true points alone (the photo sees its own side: the crown's wall is still the wall); the
+    renderer's true-side table draws the crown in, not the temples; tables baked before the crown
+    read the temples' reach alone, as they did."""
+    from dataclasses import replace
+
+    from facesynth.render.hair_reach import prepare_hair_reach
+    from facesynth.tables import LookupTable
+
+    _, tables = temple_scene_tables
+    t = tables[1]
+    back = LookupTable.load(t.save(tmp_path / "t.npz"))
+    for k in ("crown_index", "crown_edge", "crown_inner", "crown_inner_fraction", "crown_fraction", "crown_weight",
+              "crown_keep", "crown_ray", "crown_probe_fractions"):
+        assert np.array_equal(getattr(back, k), getattr(t, k)), k
+    assert np.array_equal(back.crown_probe, t.crown_probe, equal_nan=True)
+    true = back.with_true_side()
+    assert np.array_equal(true.crown_index, back.crown_index) and (true.crown_keep == 1).all()
+    twin = prepare_hair_reach(back, true_side=True)
+    assert twin is not None and twin.temple_probe is None and twin.crown_probe is not None
+    assert np.array_equal(twin.idx, np.asarray(back.crown_index))
+    assert np.allclose(twin.base.reshape(3, -1).T, np.asarray(true.U).reshape(-1, 3)[twin.idx])
+    both = prepare_hair_reach(back)
+    assert both.temple_probe is not None and np.isin(back.crown_index, both.idx).all()
+    old = replace(back, **{k: None for k in ("crown_index", "crown_edge", "crown_inner", "crown_inner_fraction",
+                                             "crown_fraction", "crown_weight", "crown_keep", "crown_ray",
+                                             "crown_probe", "crown_probe_fractions")})
+    rs = prepare_hair_reach(old)
+    assert rs.crown_probe is None and (rs.share == 0).all()
+    assert prepare_hair_reach(old, true_side=True) is None
+    assert LookupTable.load(old.save(tmp_path / "old.npz")).crown_index is None

@@ -23,7 +23,9 @@ next to the face (`TEMPLE_OUTER_FROM` .. `TEMPLE_INNER` of the band), mirrored l
 The borrowed points are the head points the frontal view (same shape, same framing:
 `frontal_view`) sees there, blended with the true points by the option's weight and faded in
 from the rows where the face begins and ends (no seam in the hair above and below; the temple
-rows' points run on to the face's last row, where they meet the neck's true points).
+rows' points run on to the face's last row, where they meet the neck's true points). Above the
+face, `crown_reach` gives each head pixel over the crown its ray from the bridge of the nose and a
+probe along those rays, for render to lay a bald head's crown out of its scalp (``hair_reach``).
 
 All coordinates: millimetres, model frame; images (H, W) row-major, pixel centres at integers.
 """
@@ -303,6 +305,119 @@ def temple_reach(region: np.ndarray, U: np.ndarray, front: FrontalView, weight: 
     return b.changed, ext.astype(np.float32), short, prow, probe.astype(np.float32)
 
 
+# the crown: above the brows, the generic head's outline holds a full head of hair too. Over a bald or
+# close-cropped scalp its outer part is the wall behind the person, which a turned view shows as a
+# glassy dome of wall over the head. Each head pixel there carries, along a ray from the bridge of
+# the nose in the frontal view, the frontal points at the face's top edge and CROWN_INNER of the
+# dome's depth inside it, and a probe crosses the dome on CROWN_RAYS rays (`crown_reach`): render
+# reads per photo how far the scalp or hair reaches and lays the crown out of what lies inside that
+CROWN_RAYS = np.linspace(-60.0, 60.0, 9)  # degrees from straight up, the probe's rays
+CROWN_SECTOR = (45.0, 70.0)  # degrees from straight up: the crown's pixels fade back to their own points between
+# these (the temples' rows beside the face are `temple_reach`'s)
+CROWN_INNER = 1.0  # of the dome's depth: how far inside the face's top edge render may mirror the crown from
+# (a head narrower than the generic face at the temples has its outline there)...
+CROWN_FLOOR = 0.6  # ... but no further in than this share of the way from the bridge of the nose (no brow)
+CROWN_FRACTIONS = np.linspace(-CROWN_INNER, 1.5, 41)  # the crown probe's points along each ray (0 the face's top
+# edge, 1 the head's outline; its first, where the inner points lie)
+NOSE_BRIDGE = 27  # iBUG point the crown's rays leave from (the top of the nose's bridge)
+CROWN_BIN = 1.0  # degrees: the polar bins the face's edge and the head's outline are read in
+
+
+def _frontal_pixels(front: FrontalView, P: np.ndarray) -> np.ndarray:
+    """float64 (N, 2) where the frontal camera sees float (N, 3) points (mm; NaN behind it)."""
+    q = (np.asarray(P, np.float64) @ front.R.T + np.asarray(front.t, np.float64).reshape(3)) @ front.K.T
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(q[:, 2:3] > 0, q[:, :2] / q[:, 2:3], np.nan)
+
+
+def _polar(center: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(angle from straight up, degrees, positive to the image's right; radius, px) of frontal pixels."""
+    dx, dy = xs - center[0], ys - center[1]
+    return np.degrees(np.arctan2(dx, -dy)), np.hypot(dx, dy)
+
+
+def _outline_radii(center: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """float (B,) per CROWN_BIN bin of angles -90 .. 90 degrees, the farthest pixel of `mask`
+    (bool (H, W)) from `center` (frontal px), bins without one interpolated from their neighbours."""
+    ys, xs = np.nonzero(mask)
+    ang, rad = _polar(center, xs.astype(np.float64), ys.astype(np.float64))
+    n = int(round(180.0 / CROWN_BIN))
+    b = np.floor((ang + 90.0) / CROWN_BIN).astype(np.int64)
+    ok = (b >= 0) & (b < n)
+    out = np.full(n, -np.inf)
+    np.maximum.at(out, b[ok], rad[ok])
+    have = np.isfinite(out)
+    if not have.any():
+        return np.zeros(n)
+    return np.interp(np.arange(n), np.flatnonzero(have), out[have])
+
+
+def _at_angle(radii: np.ndarray, ang: np.ndarray) -> np.ndarray:
+    """The `_outline_radii` at angles `ang` (degrees), linearly between bin centres."""
+    centres = -90.0 + CROWN_BIN * (np.arange(len(radii)) + 0.5)
+    return np.interp(ang, centres, radii)
+
+
+def crown_reach(region: np.ndarray, U: np.ndarray, front: FrontalView, center: np.ndarray,
+                keep: np.ndarray) -> dict:
+    """The crown's data for one turned view, as `BorrowedSide`'s ``crown`` (the arrays of
+    `LookupTable`'s ``crown_*``): index: int64 (N,) flat indices of the view's head pixels over
+    the crown; edge, inner: float64 (N, 3) the frontal points on each one's ray at the face's top
+    edge and `CROWN_INNER` of the dome's depth inside it, at most `CROWN_FLOOR` of the way in (mm);
+    fraction: float32 (N,) how far out its true point lies (0 the face's top edge, 1 the head's
+    outline); inner_fraction: float32 (N,) how far inside the edge the inner point lies (same
+    units); weight: float32 (N,) the share of the crown's layout there (fading out between the
+    `CROWN_SECTOR` angles); keep: float32 (N,) the true point's share of its baked point (`keep`'s
+    value, float (H, W): 1 but on the borrowed side); ray: float32 (N,) where its ray lies among
+    `CROWN_RAYS` (0 .. R - 1); probe: float32 (R, S, 3) frontal points along each ray at
+    `CROWN_FRACTIONS` (NaN: nothing).
+
+    Rays leave `center` (frontal px, the bridge of the nose); along each, the frontal face's edge
+    and the head's outline (`_outline_radii`) bound the dome. U: float (H, W, 3) the view's true
+    points (mm, NaN: none)."""
+    face_f = front.region == REGION_FACE
+    body_f = np.isin(front.region, (REGION_FACE, REGION_HEAD))
+    r_face, r_out = _outline_radii(center, face_f), _outline_radii(center, body_f)
+    head = np.flatnonzero((region == REGION_HEAD).ravel() & np.isfinite(U.reshape(-1, 3)).all(1))
+    xy = _frontal_pixels(front, U.reshape(-1, 3)[head])
+    ang, rad = _polar(center, xy[:, 0], xy[:, 1])
+    re, ro = _at_angle(r_face, ang), _at_angle(r_out, ang)
+    on = np.isfinite(rad) & (np.abs(ang) < CROWN_SECTOR[1]) & (rad > re + 0.5) & (ro > re + 1.0)
+    idx, ang, rad, re, ro = head[on], ang[on], rad[on], re[on], ro[on]
+    a = np.radians(ang)
+    along = lambda r: _sample_points(front, center[0] + np.sin(a) * r, center[1] - np.cos(a) * r)
+    depth = ro - re
+    fade = smoothstep((CROWN_SECTOR[1] - np.abs(ang)) / (CROWN_SECTOR[1] - CROWN_SECTOR[0]))
+    ra = np.radians(CROWN_RAYS)
+    e, o = _at_angle(r_face, CROWN_RAYS), _at_angle(r_out, CROWN_RAYS)
+    r_probe = e[:, None] + CROWN_FRACTIONS[None, :] * (o - e)[:, None]
+    px = center[0] + np.sin(ra)[:, None] * r_probe
+    py = center[1] - np.cos(ra)[:, None] * r_probe
+    probe = _sample_points(front, px.ravel(), py.ravel()).reshape(px.shape + (3,))
+    seen = cv2.remap(np.isfinite(front.U).all(2).astype(np.float32), px.astype(np.float32),
+                     py.astype(np.float32), cv2.INTER_NEAREST, borderValue=0.0) > 0
+    probe[~seen] = np.nan
+    r_in = np.maximum(re - CROWN_INNER * depth, CROWN_FLOOR * re)
+    return dict(index=idx.astype(np.int64), edge=along(re), inner=along(r_in),
+                inner_fraction=((re - r_in) / depth).astype(np.float32),
+                fraction=((rad - re) / depth).astype(np.float32), weight=fade.astype(np.float32),
+                keep=keep.reshape(-1)[idx].astype(np.float32),
+                ray=np.interp(ang, CROWN_RAYS, np.arange(len(CROWN_RAYS))).astype(np.float32),
+                probe=probe.astype(np.float32))
+
+
+def side_keep(region: np.ndarray, front: FrontalView, weight: float, left: bool = True) -> np.ndarray:
+    """float (H, W): per pixel of the view, its true point's share of its baked point: 1 but on the
+    pixels ``temple`` borrows (`even_head_side`), 1 - their blend weight there."""
+    if not left:
+        flipped = FrontalView(front.region[:, ::-1], front.U[:, ::-1], front.K, front.R, front.t)
+        return side_keep(region[:, ::-1], flipped, weight, True)[:, ::-1]
+    b = _bands(region, front.region)
+    keep = np.ones(region.shape)
+    keep[b.changed] = 1.0 - _blend_weight(b, _band_positions(b, "temple")[0], weight)[:, 0]
+    return keep
+
+
 JAW_SKIN_INSET = 6.0  # frontal px inside the face's edge where the jaw's skin is taken (its outline's shade left out)
 JAW_SKIN_BAND = 8.0  # frontal px of the jaw's skin repeated outwards, mirrored at each end
 JAW_FADE_ROWS = 12.0  # rows below the temple rows over which the skin fades in (ear height)
@@ -359,7 +474,7 @@ class BorrowedSide:
 
     Attributes: index: int64 (N,) flat pixel indices; true_points: float (N, 3) their true points
     (mm); role, skin_points, skin_weight: `jaw_skin`'s, reach_extent, reach_points, reach_row,
-    probe: `temple_reach`'s (None unless ``temple``)."""
+    probe: `temple_reach`'s; crown: `crown_reach`'s (None unless ``temple``)."""
 
     index: np.ndarray
     true_points: np.ndarray
@@ -370,6 +485,7 @@ class BorrowedSide:
     reach_points: np.ndarray | None = None
     reach_row: np.ndarray | None = None
     probe: np.ndarray | None = None
+    crown: dict | None = None
 
 
 def borrow_from_frontal(scene, yaw: float, pitch: float, roll: float, view: ViewSpec, U: np.ndarray,
@@ -390,5 +506,7 @@ def borrow_from_frontal(scene, yaw: float, pitch: float, roll: float, view: View
         ch, side.reach_extent, side.reach_points, side.reach_row, side.probe = temple_reach(
             region, U, front, scene.head_side, left=yaw > 0)
         assert np.array_equal(ch, changed)
+        center = _frontal_pixels(front, np.asarray(scene.landmarks3d, np.float64)[NOSE_BRIDGE:NOSE_BRIDGE + 1])[0]
+        side.crown = crown_reach(region, U, front, center, side_keep(region, front, scene.head_side, left=yaw > 0))
     U[changed] = pts
     return side

@@ -145,13 +145,14 @@ _NOT_HASHED = ("previews", "meshes_dir")
 
 
 # bumped when the same config bakes different geometry, so that existing tables are rebaked
-GEOMETRY_VERSION = 8  # 2: the back plane through the head, hair volume, side plane from 60 deg; 3: face/head
+GEOMETRY_VERSION = 9  # 2: the back plane through the head, hair volume, side plane from 60 deg; 3: face/head
 # labels by majority (`scene.tidy_face_region`: no speckled boundary where the face lies on the head);
 # 4: tables keep the true points of the borrowed side of the head (`LookupTable.side_points`);
 # 5: and the jaw rows' skin alternative (`LookupTable.side_skin_points`); 6: and the temples' reach
 # (`LookupTable.side_reach_points`, `side_probe`); 7: the temple rows' repeats leave out the skin next to the
 # face (`borrow.TEMPLE_OUTER_FROM`); 8: no jaw row takes the band of the face's first rows
-# (`borrow.TEMPLE_TOP_WIDTH`: a line of forehead across the side of the head)
+# (`borrow.TEMPLE_TOP_WIDTH`: a line of forehead across the side of the head); 9: and the crown's draw-in
+# (`LookupTable.crown_points`, `crown_probe`)
 # (bake.head_side is hashed as an option: its default's tables differ from version 2's)
 
 

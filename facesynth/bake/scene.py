@@ -13,7 +13,7 @@ import trimesh
 
 from .. import __version__
 from ..tables import REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_SIDE_PLANE, LookupTable
-from .borrow import PROBE_FRACTIONS, borrow_from_frontal
+from .borrow import CROWN_FRACTIONS, PROBE_FRACTIONS, borrow_from_frontal
 from .head import BELT_RADIUS, HAIR, Assembly, assemble
 from .views import ViewSpec, pixel_rays, target_camera
 
@@ -250,4 +250,15 @@ def bake_view(scene: Scene, yaw: float, pitch: float = 0.0, roll: float = 0.0,
                        side_reach_row=None if side is None else side.reach_row,
                        side_probe=None if side is None else side.probe,
                        side_probe_fractions=None if side is None or side.probe is None
-                       else PROBE_FRACTIONS.astype(np.float32))
+                       else PROBE_FRACTIONS.astype(np.float32),
+                       **crown_arrays(None if side is None else side.crown),
+                       crown_probe_fractions=None if side is None or side.crown is None
+                       else CROWN_FRACTIONS.astype(np.float32))
+
+
+def crown_arrays(crown: dict | None) -> dict:
+    """`borrow.crown_reach`'s arrays as `LookupTable`'s ``crown_*`` fields (all None without)."""
+    keys = ("index", "edge", "inner", "inner_fraction", "fraction", "weight", "keep", "ray", "probe")
+    if crown is None:
+        return {f"crown_{k}": None for k in keys}
+    return {f"crown_{k}": crown[k] if k == "index" else np.asarray(crown[k], np.float32) for k in keys}

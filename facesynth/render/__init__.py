@@ -11,7 +11,7 @@ warp (paper Sec. III-B, IV-B, V-A). One module per concern:
 - `warp`: one view, the table's points projected with the input camera and sampled;
 - `symmetry`, `frontalize`, `destreak`, `surface`: the touch-ups of a view and the per-table data they use;
 - `jaw_side`, `hair_reach`: the per-photo choices on the borrowed side of the head (hair or skin behind
-  the jaw, how far out the hair beside the temples reaches);
+  the jaw, how far out the hair beside the temples and over the crown reaches);
 - `aligned`: the in-plane aligned view;
 - `landmark_index`: a job's landmarks, looked up by key in every worker;
 - `outputs`: the output format (files or tar shards, index CSVs), its writers and readers;

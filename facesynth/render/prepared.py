@@ -61,7 +61,8 @@ class PreparedTable:
         occlusion: ContextOcclusion (for `occlusion_fill`, head+background) or None.
         contour: Contour (for `contour_blur`, head+background) or None.
         jaw_side: JawSide (for `jaw_side`, head+background) or None.
-        hair_reach: ReachSide (for `hair_reach`, head+background) or None.
+        hair_reach: ReachSide (for `hair_reach`, head+background) or None; true_side_reach: the
+            crown's alone on the borrowed side's true points (`Renderer.with_true_side`) or None.
         beyond_jaw: CheekSide (for `beyond_jaw`, head+background, views turned 35 degrees or more) or None.
     """
 
@@ -83,6 +84,7 @@ class PreparedTable:
     contour: Contour | None = None
     jaw_side: JawSide | None = None
     hair_reach: ReachSide | None = None
+    true_side_reach: ReachSide | None = None
     beyond_jaw: CheekSide | None = None
 
     @property
@@ -92,7 +94,7 @@ class PreparedTable:
             n += w.U.nbytes + (w.hole.nbytes if w.hole is not None else 0)
             n += w._planar.nbytes if w._planar is not None else 0
         for part in (self.symmetry, self.grazing, self.occlusion, self.contour, self.jaw_side, self.hair_reach,
-                     self.beyond_jaw):
+                     self.true_side_reach, self.beyond_jaw):
             n += part.nbytes if part is not None else 0
         return n
 
@@ -131,7 +133,8 @@ def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
         contour: (band px, blur sigma px), or None: also prepare the contour blur of the
             head+background context (`Contour`).
         jaw_side: also prepare the per-photo hair or skin behind the jaw (`JawSide`).
-        hair_reach: also prepare the per-photo reach of the hair beside the temples (`ReachSide`).
+        hair_reach: also prepare the per-photo reach of the hair beside the temples and over the
+            crown (`ReachSide`, and the crown's for the table on its true side).
         beyond_jaw: also prepare the revealed face pixels that sample the photo's jaw skin beyond the
             person's jaw line (`CheekSide`).
     """
@@ -161,5 +164,7 @@ def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
         contour=prepare_contour(table, *contour) if contour is not None and "head+background" in warps else None,
         jaw_side=prepare_jaw_side(table) if jaw_side and "head+background" in warps else None,
         hair_reach=prepare_hair_reach(table) if hair_reach and "head+background" in warps else None,
+        true_side_reach=prepare_hair_reach(table, true_side=True) if hair_reach and "head+background" in warps
+        else None,
         beyond_jaw=prepare_beyond_jaw(table) if beyond_jaw and "head+background" in warps else None)
 

@@ -367,7 +367,8 @@ class Renderer:
             U = w.U.copy()
             U.reshape(-1, 3)[index] = points
             self._true_side[key] = replace(table, warps={**table.warps, "head+background": Warp(w.box, U, w.hole)},
-                                           jaw_side=None, hair_reach=None)  # no borrowed side: nothing to choose
+                                           jaw_side=None, hair_reach=table.true_side_reach)  # no borrowed
+            # side: nothing to choose but the crown's reach
         return self._true_side[key]
 
     def view_yaw(self, cam: Camera) -> float:

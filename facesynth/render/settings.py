@@ -167,7 +167,9 @@ SCHEMA = {
         "hair_reach": Field("auto", str, "the side of the head of a turned view (tables baked with "
                             "bake.head_side_texture temple): auto: sampled only as far out from the face as the "
                             "photo's hair beside the temples reaches (short hair or a narrow head: no wall "
-                            "repeated between the locks); full: the band to the generic head's outline, as baked",
+                            "repeated between the locks), and the crown above the face laid out of the scalp or "
+                            "hair the photo shows over it (a bald head: no dome of wall over it); full: the band "
+                            "and the crown to the generic head's outline, as baked",
                             choices=REACH_MODES),
         "beyond_jaw": Field("skin", str, "views turned 35 degrees or more, of photos turned less far: the face "
                             "pixels of the revealed cheek whose photo sample lies beyond the person's jaw line (a "
