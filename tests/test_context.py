@@ -1088,6 +1088,30 @@ def test_the_crown_is_laid_out_of_what_lies_within_the_reach(reach):
     assert (u[beyond] < f[beyond]).all()  # drawn in: the wall beyond the reach is never sampled
 
 
+def test_a_dark_wall_counts_over_the_crown_only_beyond_a_long_scalp():
+    """Over the crown the reference is the forehead's skin. Before a wall darker than the skin, a
+    short read is a hairline (dark hair that looks like the wall, which would turn a dark-haired
+    head bald) and the crown is left as baked; a bald scalp that runs far over the face's edge is
+    read. Before a wall lighter than the skin, even a short read stands (hair is darker)."""
+    from facesynth.render.hair_reach import CROWN_NEAR, CROWN_SCALP, read_reach
+
+    f = np.linspace(-1.0, 1.5, 41).astype(np.float32)
+    rays = 9
+    skin, dark_hair, dark_wall, light_wall = (190.0, 140, 145), (60.0, 128, 130), (70.0, 128, 128), (235.0, 128, 128)
+
+    def read(scalp_to, beyond, wall):
+        row = np.where((f <= scalp_to)[:, None], skin, np.where((f <= 1.0)[:, None], beyond, wall))
+        lab = np.broadcast_to(row, (rays,) + row.shape).reshape(-1, 3).astype(np.float32)
+        return read_reach(lab, np.repeat(np.arange(rays), len(f)), np.tile(f, rays), rays, near=CROWN_NEAR,
+                          floor=0.0, dark_wall_reach=CROWN_SCALP)
+
+    assert np.all(read(0.15, dark_hair, dark_wall) == 1.0)  # a hairline before a dark wall: as baked
+    bald = read(0.8, dark_wall, dark_wall)  # a bald scalp out to 0.8 before the same wall
+    assert np.allclose(bald, 0.8, atol=0.07), bald
+    short = read(0.15, light_wall, light_wall)  # a short read before a light wall stands
+    assert np.allclose(short, 0.15, atol=0.07), short
+
+
 def _bald_photo(scene):
     """The near-frontal painted photo with a bald head: skin on the face and on the head above the
     eyes out to the middle of the generic hair volume over the crown, the wall beyond it (what

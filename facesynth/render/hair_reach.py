@@ -41,6 +41,8 @@ WALL_NEAR = 20.0  # CIELAB units: a band sample further than this from the backg
 BACKGROUND_FROM = 1.2  # of the band, from the face's edge: beyond the outline, the background's reference
 CROWN_NEAR = (-0.3, -0.05)  # of the dome's depth, from the face's top edge: the crown's reference (inside the face's
 # edge: the forehead's top, scalp or hair; above it a bald head's dome is the wall already)
+CROWN_SCALP = 0.6  # of the dome's depth: before a wall darker than the forehead, the least reach read as a bald
+# scalp's (shorter: a hairline, dark hair that looks like the wall; the crown is left as baked)
 
 
 @dataclass
@@ -198,14 +200,19 @@ def prepare_hair_reach(table: LookupTable, true_side: bool = False) -> ReachSide
 
 
 def read_reach(lab: np.ndarray, row: np.ndarray, fraction: np.ndarray, n_rows: int,
-               near: tuple[float, float] = HAIR_FRACTIONS, floor: float = REACH_MIN) -> np.ndarray:
+               near: tuple[float, float] = HAIR_FRACTIONS, floor: float = REACH_MIN,
+               dark_wall_reach: float | None = None) -> np.ndarray:
     """float (R,) per temple row, the share of the band beside the temples that is hair
     (`REACH_MIN` .. 1), from float32 (M, 3) CIELAB colours of the photo on the R = `n_rows` rows
     (`row`: int (M,)) at `fraction` (M,) of the band: the share of the band, up to the outline,
     whose colour is nearer the hair's (next to the face) than the background's (beyond the
     outline), smoothed over neighbouring rows. All 1 when the two references are missing or look
     alike (`CONTRAST`). `near`: where along the band the hair's reference lies; `floor`: the least
-    reach returned."""
+    reach returned; `dark_wall_reach`: where the background is not lighter than the reference,
+    all 1 too unless the share reaches this over the middle half of the rows (the crown, whose
+    reference is the forehead's top: hair is darker than skin, so a wall darker than the skin
+    passes for the hair, except beyond a bald scalp, which runs far over the face's edge; a short
+    read there is a hairline)."""
     near = (fraction >= near[0]) & (fraction <= near[1])
     far = fraction >= BACKGROUND_FROM
     if not near.any() or not far.any():
@@ -223,6 +230,8 @@ def read_reach(lab: np.ndarray, row: np.ndarray, fraction: np.ndarray, n_rows: i
     share = np.where(n > 0, share, share[n > 0].mean() if (n > 0).any() else 1.0)
     padded = np.r_[share[:1], share, share[-1:]]
     share = 0.25 * padded[:-2] + 0.5 * padded[1:-1] + 0.25 * padded[2:]  # no row alone decides
+    if dark_wall_reach is not None and bg[0] <= hair[0] and share[n_rows // 4:n_rows - n_rows // 4].mean() < dark_wall_reach:
+        return np.ones(n_rows)
     return np.clip(share, floor, 1.0)
 
 
@@ -271,7 +280,8 @@ def hair_reach_inplace(view: np.ndarray, source, rs: ReachSide, M: np.ndarray, c
     if tp is not None and choice.reach is None:
         choice.reach = _read(source, tp, M, interpolation, kernel)
     if cp is not None and choice.crown is None:
-        choice.crown = _read(source, cp, M, interpolation, kernel, near=CROWN_NEAR, floor=0.0)
+        choice.crown = _read(source, cp, M, interpolation, kernel, near=CROWN_NEAR, floor=0.0,
+                             dark_wall_reach=CROWN_SCALP)
     use_t = tp is not None and float(np.min(choice.reach)) < 1.0
     use_c = cp is not None and float(np.min(choice.crown)) < 1.0
     if not (use_t or use_c):
