@@ -44,8 +44,9 @@ render:
   background: [0, 0, 0]    # BGR of pixels with nothing to show (face context; pixels no ray hit)
   interpolation: cubic     # sampling of the input: cubic or linear
   kernel: auto             # auto = facesynth's C kernels where built (fused cubic sampling, pose refinement,
-                           # soft symmetry, input preparation; see docs/benchmarks.md); opencv = numpy and
-                           # OpenCV for all four (the same views to within one grey level)
+                           # soft symmetry, input preparation, occlusion fill, the crown's layout; see
+                           # docs/benchmarks.md); opencv = numpy and OpenCV for all of them (the same views to
+                           # within one grey level)
   fill: extend             # points projecting outside the photo: extend (the photo's border carried outward,
                            # smoothed along the border more the farther out: nothing mirrored, no holes), smooth
                            # (mirror fading into a blurred copy: shows a face cut by the frame twice), reflect,

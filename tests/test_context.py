@@ -12,6 +12,7 @@ import pytest
 
 from facesynth import bake, render
 from facesynth.bake.views import pixel_rays
+from facesynth.render import native
 from synthetic import synthetic_scene
 from facesynth.tables import REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_SIDE_PLANE
 
@@ -1086,6 +1087,43 @@ def test_the_crown_is_laid_out_of_what_lies_within_the_reach(reach):
     assert np.isclose(step, f[1] - f[0], atol=1e-4).mean() > 0.98  # but where it turns
     beyond = f > reach + 0.01
     assert (u[beyond] < f[beyond]).all()  # drawn in: the wall beyond the reach is never sampled
+
+
+@pytest.mark.skipif(not native.available("reach"), reason="facesynth.render._kernels is not built")
+def test_the_crown_kernel_moves_the_points_as_the_numpy_path():
+    """native.crown_move (one C pass) and hair_reach._crown_shift (numpy) move every crown pixel
+    alike, the second fold (a pixel beyond two reach-and-inner spans) and pixels within the
+    reach (unmoved) included; pixels after the crown's columns are left alone."""
+    from types import SimpleNamespace
+
+    from facesynth.render.hair_reach import _crown_shift
+
+    rng = np.random.default_rng(3)
+    n, extra, rays = 3000, 500, 9
+    pos = rng.uniform(0, rays - 1, n).astype(np.float32)
+    ray0 = np.floor(pos).astype(np.int64)
+    rs = SimpleNamespace(fraction=rng.uniform(0.001, 1.5, n).astype(np.float32),
+                         inner_fraction=rng.uniform(0.05, 1.0, n).astype(np.float32),
+                         ray0=ray0, ray1=np.minimum(ray0 + 1, rays - 1), ray_w=(pos - ray0).astype(np.float32),
+                         out_way=rng.normal(0, 20, (3, 1, n)).astype(np.float32),
+                         in_way=rng.normal(0, 20, (3, 1, n)).astype(np.float32))
+    reach = rng.uniform(0.0, 1.0, rays).astype(np.float32)
+    reach[4] = 0.02  # pixels on these rays fold more than once
+    base = rng.normal(0, 50, (3, 1, n + extra)).astype(np.float32)
+    expected = base.copy()
+    expected[..., :n] += _crown_shift(rs, reach, 0, n)
+    moves = (expected != base).any(axis=(0, 1))
+    assert 0.3 < moves[:n].mean() < 0.9
+    idx = np.arange(n + extra, dtype=np.int64) * 7
+    for limit in (n, 1200):  # the crown alone; a crown whose pixels from 1200 on are the temples' too
+        got = base.copy()
+        k, moved = native.crown_move(got, limit, rs.fraction, rs.inner_fraction, rs.ray0, rs.ray1, rs.ray_w,
+                                     rs.out_way, rs.in_way, reach, idx)
+        kept = np.flatnonzero(moves[:limit])  # packed in order: only the pixels that move
+        assert k == len(kept) and np.array_equal(moved, idx[kept])
+        assert np.allclose(got[..., :k], expected[..., kept], atol=1e-3)
+        assert np.allclose(got[..., limit:], expected[..., limit:], atol=1e-3)  # in place from limit on
+        assert np.array_equal(got[..., n:], base[..., n:])
 
 
 def test_a_dark_wall_counts_over_the_crown_only_beyond_a_long_scalp():

@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 
 from ..tables import REACH_MIN, LookupTable
+from . import native
 
 MODES = ("auto", "full")  # render.hair_reach
 CONTRAST = 16.0  # CIELAB units (OpenCV's 8-bit scale): hair and background nearer than this cannot be told apart
@@ -61,17 +62,42 @@ class HairReach:
             raise ValueError(f"hair_reach mode {self.mode!r}: expected 'auto'")
 
 
+@dataclass(frozen=True)
+class _Masks:
+    """Where along a probe `read_reach` looks: near (the reference), far (the background), band
+    (bool (M,)); the band's rows (int64) and their counts per row (n_rows,)."""
+
+    near: np.ndarray
+    far: np.ndarray
+    band: np.ndarray
+    band_row: np.ndarray
+    count: np.ndarray
+
+    @staticmethod
+    def of(row: np.ndarray, fraction: np.ndarray, n_rows: int, near: tuple[float, float]) -> "_Masks":
+        band = (fraction >= 0.0) & (fraction <= 1.0)
+        return _Masks((fraction >= near[0]) & (fraction <= near[1]), fraction >= BACKGROUND_FROM, band, row[band],
+                      np.bincount(row[band], minlength=n_rows))
+
+
 @dataclass
 class Probe:
     """Where a reach is read: points: float32 (M, 3) the probe's points that see something (mm) and
     planar, the same (3, 1, M); row: int64 (M,) their row (temples) or ray (crown) of `n_rows`;
-    fraction: float32 (M,) where along the band (0 the face's edge, 1 the head's outline)."""
+    fraction: float32 (M,) where along the band (0 the face's edge, 1 the head's outline); the
+    masks `read_reach` takes of them, made once (`masks`)."""
 
     points: np.ndarray
     planar: np.ndarray
     row: np.ndarray
     fraction: np.ndarray
     n_rows: int
+
+    def masks(self, near: tuple[float, float]) -> "_Masks":
+        cache = self.__dict__.setdefault("_masks", {})
+        if near not in cache:
+            cache[near] = _Masks.of(self.row, self.fraction, self.n_rows, near)
+        return cache[near]
 
     @property
     def nbytes(self) -> int:
@@ -82,31 +108,34 @@ class Probe:
 class ReachSide:
     """Per-table data of the reach (flat pixel indices into the (H, W) view).
 
-    Attributes: idx: int64 (N,) the pixels drawn in (the temples' band, the crown, or both);
-    base: float32 (3, 1, N) their points as the table holds them (mm, planar: the fused sampler's
-    layout); temple: float32 (3, 1, N) the way from each one's point drawn in fully by the
-    temples' reach (`REACH_MIN`) to its base (0 off the temples); extent: float32 (N,) the
-    fraction of the band beside the temples each one's copy spans (1 off the temples); row0, row1:
-    int64 (N,), row_w: float32 (N,) the two probe rows around theirs and the second one's weight;
-    true, edge, inner: float32 (3, 1, N) the crown's true points and the frontal points on their
-    rays at the face's top edge and inside it; fraction, inner_fraction: float32 (N,) how far out
-    the true point and how far in the inner one lie (of the dome's depth: 1 the head's outline); share: float32 (N,) the
-    crown layout's share of the point (0 off the crown); ray0, ray1, ray_w: the crown's rays as the
-    rows; temple_probe, crown_probe: `Probe` or None."""
+    Attributes: idx: int64 (N,) the pixels drawn in: the crown's first (`n_crown` of them), the
+    temples' from `temple_from` on (a pixel of both lies in both ranges); base: float32 (3, 1, N)
+    their points as the table holds them (mm, planar: the fused sampler's layout); share: float32
+    (N,) the crown layout's share of each one's point (0 off the crown).
+    Temples (Nt = N - temple_from): temple: float32 (3, 1, Nt) the way from each one's point
+    drawn in fully by the temples' reach (`REACH_MIN`) to its base; extent: float32 (Nt,) the
+    fraction of the band beside the temples each one's copy spans; row0, row1: int64 (Nt,), row_w:
+    float32 (Nt,) the two probe rows around theirs and the second one's weight.
+    Crown (Nc = `n_crown`): fraction, inner_fraction: float32 (Nc,) how far out its true point
+    and how far in its inner one (the frontal point on its ray inside the face's top edge) lie
+    (of the dome's depth: 1 the head's outline); out_way, in_way: float32 (3, 1, Nc) share times
+    the way from the face's top edge on its ray out to the true point and in to the inner one;
+    ray0, ray1, ray_w: the crown's rays as the rows. temple_probe, crown_probe: `Probe` or None."""
 
     idx: np.ndarray
     base: np.ndarray
+    share: np.ndarray
+    temple_from: int
     temple: np.ndarray
     extent: np.ndarray
     row0: np.ndarray
     row1: np.ndarray
     row_w: np.ndarray
-    true: np.ndarray
-    edge: np.ndarray
-    inner: np.ndarray
+    n_crown: int
     fraction: np.ndarray
-    share: np.ndarray
     inner_fraction: np.ndarray
+    out_way: np.ndarray
+    in_way: np.ndarray
     ray0: np.ndarray
     ray1: np.ndarray
     ray_w: np.ndarray
@@ -149,7 +178,6 @@ def prepare_hair_reach(table: LookupTable, true_side: bool = False) -> ReachSide
     true = U.copy()
     side_idx = np.asarray(table.side_index, np.int64)
     true[side_idx] = np.asarray(table.side_points, np.float32).reshape(-1, 3)
-    parts = {}  # flat pixel -> row
     t_idx = np.zeros(0, np.int64)
     t_probe = None
     if not true_side and table.side_reach_points is not None and table.side_probe is not None:
@@ -174,29 +202,36 @@ def prepare_hair_reach(table: LookupTable, true_side: bool = False) -> ReachSide
             c_probe = None
     if t_probe is None and c_probe is None:
         return None
-    idx = np.union1d(t_idx, c_idx)
+    c_only = np.setdiff1d(c_idx, t_idx)  # in pixel order: the sampler reads the photo and writes the view in turn
+    both = np.intersect1d(c_idx, t_idx)
+    idx = np.concatenate([c_only, both, np.setdiff1d(t_idx, c_idx)])  # crown [0, n_crown), temples [temple_from, N)
+    n_crown, temple_from = len(c_idx), len(c_only)
+    where = np.full(H * W, -1, np.int64)
+    where[idx] = np.arange(len(idx))
     base = (true if true_side else U)[idx]
-    n = len(idx)
-    temple = np.zeros((n, 3), np.float32)
-    extent = np.ones(n, np.float32)
-    row, ray = np.zeros(n, np.float32), np.zeros(n, np.float32)
-    edge, inner = base.copy(), base.copy()
-    fraction, share, inner_fraction = np.ones(n, np.float32), np.zeros(n, np.float32), np.ones(n, np.float32)
-    if t_probe is not None:
-        at = np.searchsorted(idx, t_idx)
+    share = np.zeros(len(idx), np.float32)
+    nt = len(idx) - temple_from
+    temple, extent, row = np.zeros((nt, 3), np.float32), np.ones(nt, np.float32), np.zeros(nt, np.float32)
+    if len(t_idx):
+        at = where[t_idx] - temple_from
         temple[at] = U[t_idx] - t_short
         extent[at], row[at] = t_ext, t_row
-    if c_probe is not None:
-        at = np.searchsorted(idx, c_idx)
-        edge[at] = np.asarray(table.crown_edge, np.float32).reshape(-1, 3)
-        inner[at] = np.asarray(table.crown_inner, np.float32).reshape(-1, 3)
+    fraction, inner_fraction = np.ones(n_crown, np.float32), np.ones(n_crown, np.float32)
+    out_way, in_way, ray = np.zeros((n_crown, 3), np.float32), np.zeros((n_crown, 3), np.float32), np.zeros(n_crown, np.float32)
+    if n_crown:
+        at = where[c_idx]
+        edge = np.asarray(table.crown_edge, np.float32).reshape(-1, 3)
+        inner = np.asarray(table.crown_inner, np.float32).reshape(-1, 3)
+        share[at] = c_share
+        out_way[at] = c_share[:, None] * (true[c_idx] - edge)
+        in_way[at] = c_share[:, None] * (inner - edge)
         fraction[at] = np.maximum(np.asarray(table.crown_fraction, np.float32), np.float32(1e-3))
-        share[at], ray[at] = c_share, np.asarray(table.crown_ray, np.float32)
         inner_fraction[at] = np.maximum(np.asarray(table.crown_inner_fraction, np.float32), np.float32(1e-3))
+        ray[at] = np.asarray(table.crown_ray, np.float32)
     r0, r1, rw = _between(row, t_probe.n_rows if t_probe is not None else 1)
     a0, a1, aw = _between(ray, c_probe.n_rows if c_probe is not None else 1)
-    return ReachSide(idx, _planar(base), _planar(temple), extent, r0, r1, rw, _planar(true[idx]), _planar(edge),
-                     _planar(inner), fraction, share, inner_fraction, a0, a1, aw, t_probe, c_probe)
+    return ReachSide(idx, _planar(base), share, temple_from, _planar(temple), extent, r0, r1, rw, n_crown, fraction,
+                     inner_fraction, _planar(out_way), _planar(in_way), a0, a1, aw, t_probe, c_probe)
 
 
 def read_reach(lab: np.ndarray, row: np.ndarray, fraction: np.ndarray, n_rows: int,
@@ -213,34 +248,55 @@ def read_reach(lab: np.ndarray, row: np.ndarray, fraction: np.ndarray, n_rows: i
     reference is the forehead's top: hair is darker than skin, so a wall darker than the skin
     passes for the hair, except beyond a bald scalp, which runs far over the face's edge; a short
     read there is a hairline)."""
-    near = (fraction >= near[0]) & (fraction <= near[1])
-    far = fraction >= BACKGROUND_FROM
-    if not near.any() or not far.any():
+    return _reach(lab, _Masks.of(row, fraction, n_rows, near), n_rows, floor, dark_wall_reach)
+
+
+def _reach(lab: np.ndarray, at: _Masks, n_rows: int, floor: float, dark_wall_reach: float | None) -> np.ndarray:
+    """`read_reach` on a probe's masks."""
+    if not at.near.any() or not at.far.any():
         return np.ones(n_rows)
-    hair, bg = np.median(lab[near], 0), np.median(lab[far], 0)
+    hair, bg = _median_rows(lab[at.near]), _median_rows(lab[at.far])
     gap = hair - bg
     if float(gap @ gap) < CONTRAST ** 2:
         return np.ones(n_rows)
-    band = (fraction >= 0.0) & (fraction <= 1.0)
-    to_hair, to_bg = lab[band] - hair, lab[band] - bg
+    in_band = lab[at.band]
+    to_hair, to_bg = in_band - hair, in_band - bg
     d_bg = np.einsum("ij,ij->i", to_bg, to_bg)
     not_wall = (np.einsum("ij,ij->i", to_hair, to_hair) <= d_bg) | (d_bg > WALL_NEAR ** 2)
-    n = np.bincount(row[band], minlength=n_rows)
-    share = np.bincount(row[band], weights=not_wall, minlength=n_rows) / np.maximum(n, 1)
-    share = np.where(n > 0, share, share[n > 0].mean() if (n > 0).any() else 1.0)
-    padded = np.r_[share[:1], share, share[-1:]]
+    n = at.count
+    share = np.bincount(at.band_row, weights=not_wall, minlength=n_rows) / np.maximum(n, 1)
+    if not n.all():
+        share = np.where(n > 0, share, share[n > 0].mean() if n.any() else 1.0)
+    padded = np.concatenate((share[:1], share, share[-1:]))
     share = 0.25 * padded[:-2] + 0.5 * padded[1:-1] + 0.25 * padded[2:]  # no row alone decides
-    if dark_wall_reach is not None and bg[0] <= hair[0] and share[n_rows // 4:n_rows - n_rows // 4].mean() < dark_wall_reach:
+    if (dark_wall_reach is not None and float(bg[0]) <= float(hair[0])
+            and float(share[n_rows // 4:n_rows - n_rows // 4].mean()) < dark_wall_reach):
         return np.ones(n_rows)
     return np.clip(share, floor, 1.0)
 
 
-def _read(source, probe: Probe, M: np.ndarray, interpolation: str, kernel: str, **how) -> np.ndarray:
+def _median_rows(a: np.ndarray) -> np.ndarray:
+    """np.median(a, 0) of a float (K, C) array, without np.median's overhead on small arrays."""
+    s = np.sort(a, axis=0)
+    k = len(s)
+    return (s[(k - 1) // 2].astype(np.float64) + s[k // 2]) * 0.5
+
+
+def _read(source, probe: Probe, M: np.ndarray, interpolation: str, kernel: str,
+          near: tuple[float, float] = HAIR_FRACTIONS, floor: float = REACH_MIN,
+          dark_wall_reach: float | None = None) -> np.ndarray:
     from .warp import sample_points
 
     rgb = sample_points(source, probe.points, probe.planar, M, interpolation, kernel)
-    lab = cv2.cvtColor(rgb.reshape(-1, 1, 3), cv2.COLOR_BGR2LAB).reshape(-1, 3).astype(np.float32)
-    return read_reach(lab, probe.row, probe.fraction, probe.n_rows, **how)
+    return _reach(lab8(rgb), probe.masks(near), probe.n_rows, floor, dark_wall_reach)
+
+
+def lab8(bgr: np.ndarray) -> np.ndarray:
+    """float32 (N, 3) CIELAB on OpenCV's 8-bit scale (L 0..255, a and b offset by 128) of uint8 (N, 3)
+    BGR colours, by the float conversion (the 8-bit one's lookup tables, read for a few hundred
+    samples between a view's other work, cost more than the conversion; within 2 units of it)."""
+    f = cv2.cvtColor(np.asarray(bgr, np.float32).reshape(-1, 1, 3) * np.float32(1.0 / 255.0), cv2.COLOR_BGR2LAB)
+    return f.reshape(-1, 3) * np.float32([2.55, 1.0, 1.0]) + np.float32([0.0, 128.0, 128.0])
 
 
 def crown_layout(fraction: np.ndarray, reach: np.ndarray, inner: np.ndarray) -> np.ndarray:
@@ -253,15 +309,35 @@ def crown_layout(fraction: np.ndarray, reach: np.ndarray, inner: np.ndarray) -> 
     a = np.asarray(reach, np.float32)
     m = np.asarray(inner, np.float32)
     span = a + m
-    ph = np.mod(f - a, np.float32(2.0) * span)
-    folded = np.where(ph <= span, a - ph, ph - span - m)
-    return np.where(f <= a, f, folded).astype(np.float32)
+    period = span + span
+    ph = f - a  # past the reach; the layout is a triangle wave of it: a at 0, -m at span, a at the period
+    if (ph >= period).any():  # a second fold (np.mod is slow)
+        ph = ph - period * np.floor(ph / period)
+    return np.where(f <= a, f, np.abs(ph - span) - m).astype(np.float32, copy=False)
 
 
-def _per_pixel(reach: np.ndarray, n_rows: int, r0: np.ndarray, r1: np.ndarray, w: np.ndarray) -> np.ndarray:
+def _crown_shift(rs: ReachSide, crown: np.ndarray, lo: int, hi: int) -> np.ndarray:
+    """float32 (3, 1, hi - lo) the move of crown pixels lo..hi (of `rs`) for the photo's reach
+    `crown` per ray (float32 (R,), `_per_ray`): each one's point laid out (`crown_layout`) along
+    its ray, by its share (`native.crown_move` does the same in one pass)."""
+    at = crown[rs.ray0[lo:hi]] + rs.ray_w[lo:hi] * (crown[rs.ray1[lo:hi]] - crown[rs.ray0[lo:hi]])
+    f, m = rs.fraction[lo:hi], rs.inner_fraction[lo:hi]
+    u = crown_layout(f, at, m)
+    out = np.maximum(u, np.float32(0.0)) / f  # of the way out to the true point
+    inside = np.maximum(-u, np.float32(0.0)) / m  # ... in to the inner one
+    return (out - np.float32(1.0)) * rs.out_way[..., lo:hi] + inside * rs.in_way[..., lo:hi]
+
+
+def _per_ray(reach: np.ndarray, n_rows: int) -> np.ndarray:
+    """float32 (n_rows,) a reach read per probe row, on a table with `n_rows` of them."""
     reach = np.asarray(reach, np.float32)
     if len(reach) != n_rows:  # read on a table with other probe rows: the same heights (or rays)
         reach = np.interp(np.linspace(0, len(reach) - 1, n_rows), np.arange(len(reach)), reach).astype(np.float32)
+    return reach
+
+
+def _per_pixel(reach: np.ndarray, n_rows: int, r0: np.ndarray, r1: np.ndarray, w: np.ndarray) -> np.ndarray:
+    reach = _per_ray(reach, n_rows)
     return reach[r0] + w * (reach[r1] - reach[r0])
 
 
@@ -286,18 +362,25 @@ def hair_reach_inplace(view: np.ndarray, source, rs: ReachSide, M: np.ndarray, c
     use_c = cp is not None and float(np.min(choice.crown)) < 1.0
     if not (use_t or use_c):
         return choice.reach if tp is not None else None
-    planar = rs.base.copy()  # (3, 1, N); a pixel left at its point samples what it had
-    span = np.float32(1.0 / (1.0 - REACH_MIN))
+    lo = 0 if use_c else rs.temple_from  # only the pixels whose points move are resampled
+    hi = len(rs.idx) if use_t else rs.n_crown
+    planar = rs.base[..., lo:hi].copy()  # (3, 1, hi - lo)
     if use_t:
         at = _per_pixel(choice.reach, tp.n_rows, rs.row0, rs.row1, rs.row_w)
         c = np.minimum(at / rs.extent, np.float32(1.0))  # >= REACH_MIN / extent >= REACH_MIN
-        planar -= rs.temple * ((np.float32(1.0) - c) * span)
+        span = np.float32(1.0 / (1.0 - REACH_MIN))
+        planar[..., rs.temple_from - lo:] -= rs.temple * ((np.float32(1.0) - c) * span)
+    idx = rs.idx[lo:hi]
     if use_c:
-        at = _per_pixel(choice.crown, cp.n_rows, rs.ray0, rs.ray1, rs.ray_w)
-        u = crown_layout(rs.fraction, at, rs.inner_fraction)
-        out = np.where(u >= 0, u / rs.fraction, np.float32(0.0))  # of the way out to the true point
-        inside = np.where(u < 0, -u / rs.inner_fraction, np.float32(0.0))  # ... in to the inner one
-        laid = rs.edge + out * (rs.true - rs.edge) + inside * (rs.inner - rs.edge)
-        planar += (laid - rs.true) * rs.share
-    resample_pixels(view, rs.idx, source, planar.reshape(3, -1).T, planar, M, interpolation, kernel)
+        crown = _per_ray(choice.crown, cp.n_rows)
+        if native.use(kernel, "reach"):  # and of the crown's own pixels only those that move are resampled
+            limit = rs.temple_from if use_t else rs.n_crown
+            k, moved = native.crown_move(planar, limit, rs.fraction, rs.inner_fraction, rs.ray0, rs.ray1, rs.ray_w,
+                                         rs.out_way, rs.in_way, crown, idx)
+            idx = np.concatenate((moved, idx[limit:]))
+            planar = np.concatenate((planar[..., :k], planar[..., limit:]), axis=2)
+        else:
+            planar[..., :rs.n_crown] += _crown_shift(rs, crown, 0, rs.n_crown)
+    if len(idx):
+        resample_pixels(view, idx, source, planar.reshape(3, -1).T, planar, M, interpolation, kernel)
     return choice.reach if tp is not None else None

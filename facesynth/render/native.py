@@ -11,7 +11,7 @@ Parts: ``sampling`` (the fused project-and-sample cubic kernel, x86-64 with AVX2
 AVX-512 variant where the CPU has it), ``pose`` (Levenberg-Marquardt pose refinement),
 ``symmetry`` (soft-symmetry weights and mirror blend), ``prep`` (black-border mask, block
 means, out-of-image pad), ``occlusion`` (depth splat, reflection offsets and background lookup
-of the occlusion fill). Sources: ``facesynth/render/kernels/`` (one per part), built by setup.py.
+of the occlusion fill), ``reach`` (the crown's layout of `hair_reach`). Sources: ``facesynth/render/kernels/`` (one per part), built by setup.py.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ except ImportError:  # pragma: no cover - depends on the build
     _lib = None
 
 KERNELS = ("auto", "opencv")
-PARTS = ("sampling", "pose", "symmetry", "prep", "occlusion")
+PARTS = ("sampling", "pose", "symmetry", "prep", "occlusion", "reach")
 SAMPLER_ISAS = {1: "avx2", 2: "avx512"}  # the sampler's variants (bit-identical results)
 # The variant `cubic` runs: 0 = the best this CPU has. The render's one process-wide switch, for
 # tests and benchmarks that pin each variant in turn; the render itself never changes it.
@@ -160,3 +160,21 @@ def occlusion_lookup(points: np.ndarray, idx: np.ndarray, Mg: np.ndarray, M: np.
                                       float(tol), np.ascontiguousarray(sd, np.float32),
                                       np.ascontiguousarray(gap, np.uint8), float(gap_cells), float(slack), sel, xy)
     return sel[:k], xy[:k], int(hidden)
+
+
+def crown_move(planar: np.ndarray, limit: int, fraction: np.ndarray, inner: np.ndarray, ray0: np.ndarray,
+               ray1: np.ndarray, ray_w: np.ndarray, out_way: np.ndarray, in_way: np.ndarray, reach: np.ndarray,
+               idx: np.ndarray) -> tuple[int, np.ndarray]:
+    """Move the n crown pixels' points, columns 0..n of the C-contiguous float32 planar (3, 1, L), in
+    place, for the photo's `reach` per ray (see hair_reach._crown_shift); of columns 0..limit only
+    the k that move are kept, packed to the front in order. Returns k and int64 (k,) their pixels
+    (of `idx`, int64 (>= n,))."""
+    if planar.dtype != np.float32 or not planar.flags.c_contiguous:
+        raise ValueError("crown_move: planar must be C-contiguous float32")
+    moved = np.empty(limit, np.int64)
+    k = _lib.crown_move(planar, planar.shape[-1], int(limit), np.ascontiguousarray(fraction, np.float32),
+                        np.ascontiguousarray(inner, np.float32), np.ascontiguousarray(ray0, np.int64),
+                        np.ascontiguousarray(ray1, np.int64), np.ascontiguousarray(ray_w, np.float32),
+                        np.ascontiguousarray(out_way, np.float32), np.ascontiguousarray(in_way, np.float32),
+                        np.ascontiguousarray(reach, np.float32), np.ascontiguousarray(idx, np.int64), moved)
+    return k, moved[:k]
