@@ -8,7 +8,8 @@ Render-only (paper Table I: pose estimation excluded) times `render.warp.render_
 at 224x224 — projection of the table with K^I[R|t] + one cv2.remap + composition — on ~3 views
 per image, over `--passes` passes: the first pass (which also makes what a worker makes once) and
 each view's best (timeit's convention) are printed; the per-image input preparation (out-of-image
-fill) is timed separately and also shown amortised per view. OpenCV runs single-threaded. The
+fill) is timed separately and also shown amortised per view. End to end runs in a fresh process,
+as a worker starts. OpenCV runs single-threaded. The
 machine is shared: the script prints `uptime` and the CPU time of each section, and should be
 rerun when the load is low.
 """
@@ -399,7 +400,14 @@ def main() -> None:
     ap.add_argument("--skip-jobs", action="store_true", help="skip the 1- and 2-worker job runs")
     ap.add_argument("--only-jobs", action="store_true", help="run only the job runs (and the projection)")
     ap.add_argument("--rounds", type=int, default=5, help="interleaved rounds of 1- and 2-worker jobs")
+    ap.add_argument("--end-to-end-in", type=Path, default=None, help=argparse.SUPPRESS)  # a fresh process's part
     args = ap.parse_args()
+    if args.end_to_end_in is not None:  # the end-to-end figures, in the fresh process main() starts for them
+        cv2.setNumThreads(1)
+        data = load_landmarks(args.lfw, args.landmarks, 400)
+        end_to_end_in_process(args.tables, data, args.end_to_end_in)
+        end_to_end_in_process(args.tables, data, args.end_to_end_in, symmetry=False)
+        return
     cv2.setNumThreads(1)
     print(f"uptime: {os.popen('uptime').read().strip()}")
     print(f"OpenCV {cv2.__version__}, numpy {np.__version__}, tables {args.tables}")
@@ -409,19 +417,24 @@ def main() -> None:
     lm_dir = Path(tempfile.mkdtemp(prefix="facesynth-bench-lm-"))
     for k, _, lm in data:
         pts.write_points(lm_dir / f"{k}.pts", lm, "pts", base=1)
+    rate1 = None
     try:
         if not args.only_jobs:
             render_only(args.tables, data, args.passes)
-            rate1 = end_to_end_in_process(args.tables, data[:400], lm_dir)
-            end_to_end_in_process(args.tables, data[:400], lm_dir, symmetry=False)
+            # end to end in a fresh process, as a worker starts: after render-only's 700 photos' copies
+            # were freed, the same loop ran 5-8 % slower (the allocator's state, not the render)
+            sys.stdout.flush()
+            subprocess.run([sys.executable, __file__, "--tables", str(args.tables), "--lfw", str(args.lfw),
+                            "--landmarks", str(args.landmarks), "--end-to-end-in", str(lm_dir)], check=True)
             memory(args.tables, data, lm_dir)
         if args.only_jobs or not args.skip_jobs:
             print("\n== facesynth render jobs (manifest -> files on disk), steady-state rate ==")
             rate1 = job_speedup(args.tables, data, lm_dir, args.rounds)
-        hours = CASIA_IMAGES / rate1 / 3600.0
-        print(f"\n== projection ==\nCASIA-WebFace, {CASIA_IMAGES:,} images x 3 views (+ aligned) at {rate1:.1f} "
-              f"images/s per core: {hours:.2f} core-hours (paper: {PAPER_CORE_HOURS:.0f} core-hours, "
-              f"{PAPER_CORE_HOURS / hours:.0f}x more)")
+        if rate1 is not None:  # (--skip-jobs: no job rate to project)
+            hours = CASIA_IMAGES / rate1 / 3600.0
+            print(f"\n== projection ==\nCASIA-WebFace, {CASIA_IMAGES:,} images x 3 views (+ aligned) at {rate1:.1f} "
+                  f"images/s per core: {hours:.2f} core-hours (paper: {PAPER_CORE_HOURS:.0f} core-hours, "
+                  f"{PAPER_CORE_HOURS / hours:.0f}x more)")
     finally:
         shutil.rmtree(lm_dir, ignore_errors=True)
     print(f"\nuptime: {os.popen('uptime').read().strip()}")
