@@ -81,8 +81,9 @@ render:
   hair_reach: auto         # the side of the head of views turned >= 35 deg (tables of head_side_texture temple):
                            # auto: sampled only as far out as the photo's hair beside the temples reaches (short
                            # or flat hair: no wall repeated between the locks), and the crown laid out of the
-                           # scalp or hair the photo shows over it (a bald head: no dome of wall); full: to the
-                           # generic outline, as baked
+                           # scalp or hair the photo shows over it (a bald head: no dome of wall; before a wall
+                           # darker than the forehead only a bald scalp's long read counts: dark hair stays);
+                           # full: to the generic outline, as baked
   beyond_jaw: skin         # views turned >= 35 deg of photos turned less far: face pixels of the revealed cheek whose
                            # photo sample lies beyond the person's jaw line (a narrower face: wall, collar or hair
                            # inside the cheek) take the colour of the jaw's skin in the neck's shade; photo: as it is

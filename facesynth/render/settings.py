@@ -168,8 +168,9 @@ SCHEMA = {
                             "bake.head_side_texture temple): auto: sampled only as far out from the face as the "
                             "photo's hair beside the temples reaches (short hair or a narrow head: no wall "
                             "repeated between the locks), and the crown above the face laid out of the scalp or "
-                            "hair the photo shows over it (a bald head: no dome of wall over it); full: the band "
-                            "and the crown to the generic head's outline, as baked",
+                            "hair the photo shows over it (a bald head: no dome of wall over it; before a wall "
+                            "darker than the forehead only a bald scalp's long read counts: dark hair stays); "
+                            "full: the band and the crown to the generic head's outline, as baked",
                             choices=REACH_MODES),
         "beyond_jaw": Field("skin", str, "views turned 35 degrees or more, of photos turned less far: the face "
                             "pixels of the revealed cheek whose photo sample lies beyond the person's jaw line (a "
