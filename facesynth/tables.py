@@ -185,7 +185,7 @@ class LookupTable:
                 meta=json.loads(str(z["meta"])),
                 side_index=z["side_index"] if "side_index" in z.files else None,
                 side_points=z["side_points"] if "side_points" in z.files else None,
-                **{k: z[k] if k in z.files else None for k in _SIDE_EXTRAS + _CROWN},
+                **{k: z[k] if k in z.files else None for k in _SIDE_EXTRAS + CROWN_FIELDS},
             )
 
 
@@ -193,7 +193,7 @@ class LookupTable:
 _SIDE_EXTRAS = ("side_role", "side_skin_points", "side_skin_weight", "side_reach_extent", "side_reach_points",
                 "side_reach_row", "side_probe", "side_probe_fractions")
 # the crown's draw-in (`LookupTable`), all or none
-_CROWN = ("crown_index", "crown_edge", "crown_inner", "crown_inner_fraction", "crown_fraction", "crown_weight",
+CROWN_FIELDS = ("crown_index", "crown_edge", "crown_inner", "crown_inner_fraction", "crown_fraction", "crown_weight",
           "crown_keep", "crown_ray", "crown_probe", "crown_probe_fractions")
 
 

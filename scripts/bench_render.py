@@ -404,7 +404,7 @@ def main() -> None:
     args = ap.parse_args()
     if args.end_to_end_in is not None:  # the end-to-end figures, in the fresh process main() starts for them
         cv2.setNumThreads(1)
-        data = load_landmarks(args.lfw, args.landmarks, 400)
+        data = load_landmarks(args.lfw, args.landmarks, min(400, args.images))
         end_to_end_in_process(args.tables, data, args.end_to_end_in)
         end_to_end_in_process(args.tables, data, args.end_to_end_in, symmetry=False)
         return
@@ -425,7 +425,8 @@ def main() -> None:
             # were freed, the same loop ran 5-8 % slower (the allocator's state, not the render)
             sys.stdout.flush()
             subprocess.run([sys.executable, __file__, "--tables", str(args.tables), "--lfw", str(args.lfw),
-                            "--landmarks", str(args.landmarks), "--end-to-end-in", str(lm_dir)], check=True)
+                            "--landmarks", str(args.landmarks), "--images", str(args.images),
+                            "--end-to-end-in", str(lm_dir)], check=True)
             memory(args.tables, data, lm_dir)
         if args.only_jobs or not args.skip_jobs:
             print("\n== facesynth render jobs (manifest -> files on disk), steady-state rate ==")

@@ -947,14 +947,10 @@ def test_a_flat_haired_photo_has_no_wall_repeated_over_the_side_of_the_head(temp
 
     scene, tables = temple_scene_tables
     assert tables[1].side_probe is not None
-    photo, landmarks = _painted_photo(scene, False)
-    wall = (photo == WALL_BGR).all(2)
-    hair = (photo == HAIR_BGR).all(2)
+    photo, landmarks, hair_above, dist = _hair_above(scene, slice(36, 48))
     # flat hair: the hair's outer half beside the temples (above the eyes) painted as the wall
-    dist = cv2.distanceTransform((~wall).astype(np.uint8), cv2.DIST_L2, 3)
-    above = np.arange(250)[:, None] < landmarks[36:48, 1].min()
     flat = photo.copy()
-    flat[hair & above & (dist <= 10)] = WALL_BGR
+    flat[hair_above & (dist <= 10)] = WALL_BGR
     views, reach = {}, {}
     for name, img in (("full hair", photo), ("flat hair", flat)):
         for mode in ("full", "auto"):
@@ -1111,7 +1107,7 @@ def test_the_crown_kernel_moves_the_points_as_the_numpy_path():
     reach[4] = 0.02  # pixels on these rays fold more than once
     base = rng.normal(0, 50, (3, 1, n + extra)).astype(np.float32)
     expected = base.copy()
-    expected[..., :n] += _crown_shift(rs, reach, 0, n)
+    expected[..., :n] += _crown_shift(rs, reach)
     moves = (expected != base).any(axis=(0, 1))
     assert 0.3 < moves[:n].mean() < 0.9
     idx = np.arange(n + extra, dtype=np.int64) * 7
@@ -1150,18 +1146,24 @@ def test_a_dark_wall_counts_over_the_crown_only_beyond_a_long_scalp():
     assert np.allclose(short, 0.15, atol=0.07), short
 
 
+def _hair_above(scene, points: slice):
+    """The near-frontal painted photo, its landmarks, its hair above the landmarks `points`
+    (bool (H, W)) and each pixel's distance to the wall (px)."""
+    photo, landmarks = _painted_photo(scene, False)
+    wall = (photo == WALL_BGR).all(2)
+    dist = cv2.distanceTransform((~wall).astype(np.uint8), cv2.DIST_L2, 3)
+    above = np.arange(photo.shape[0])[:, None] < landmarks[points, 1].min()
+    return photo, landmarks, (photo == HAIR_BGR).all(2) & above, dist
+
+
 def _bald_photo(scene):
     """The near-frontal painted photo with a bald head: skin on the face and on the head above the
     eyes out to the middle of the generic hair volume over the crown, the wall beyond it (what
     a photo of a head smaller than the generic outline shows there)."""
-    photo, landmarks = _painted_photo(scene, False)
-    head = (photo == HAIR_BGR).all(2)
-    wall = (photo == WALL_BGR).all(2)
-    dist = cv2.distanceTransform((~wall).astype(np.uint8), cv2.DIST_L2, 3)
-    above = np.arange(250)[:, None] < landmarks[17:27, 1].min()
+    photo, landmarks, head_above, dist = _hair_above(scene, slice(17, 27))
     bald = photo.copy()
-    bald[head & above] = SKIN_BGR
-    bald[head & above & (dist <= 7)] = WALL_BGR
+    bald[head_above] = SKIN_BGR
+    bald[head_above & (dist <= 7)] = WALL_BGR
     return bald, landmarks
 
 

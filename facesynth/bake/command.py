@@ -152,7 +152,7 @@ GEOMETRY_VERSION = 9  # 2: the back plane through the head, hair volume, side pl
 # (`LookupTable.side_reach_points`, `side_probe`); 7: the temple rows' repeats leave out the skin next to the
 # face (`borrow.TEMPLE_OUTER_FROM`); 8: no jaw row takes the band of the face's first rows
 # (`borrow.TEMPLE_TOP_WIDTH`: a line of forehead across the side of the head); 9: and the crown's draw-in
-# (`LookupTable.crown_points`, `crown_probe`)
+# (`LookupTable.crown_index` .. `crown_probe`)
 # (bake.head_side is hashed as an option: its default's tables differ from version 2's)
 
 

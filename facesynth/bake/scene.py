@@ -12,7 +12,7 @@ import numpy as np
 import trimesh
 
 from .. import __version__
-from ..tables import REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_SIDE_PLANE, LookupTable
+from ..tables import CROWN_FIELDS, REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_SIDE_PLANE, LookupTable
 from .borrow import CROWN_FRACTIONS, PROBE_FRACTIONS, borrow_from_frontal
 from .head import BELT_RADIUS, HAIR, Assembly, assemble
 from .views import ViewSpec, pixel_rays, target_camera
@@ -258,7 +258,7 @@ def bake_view(scene: Scene, yaw: float, pitch: float = 0.0, roll: float = 0.0,
 
 def crown_arrays(crown: dict | None) -> dict:
     """`borrow.crown_reach`'s arrays as `LookupTable`'s ``crown_*`` fields (all None without)."""
-    keys = ("index", "edge", "inner", "inner_fraction", "fraction", "weight", "keep", "ray", "probe")
+    keys = [k[len("crown_"):] for k in CROWN_FIELDS if k != "crown_probe_fractions"]
     if crown is None:
         return {f"crown_{k}": None for k in keys}
     return {f"crown_{k}": crown[k] if k == "index" else np.asarray(crown[k], np.float32) for k in keys}

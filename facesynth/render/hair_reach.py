@@ -217,7 +217,8 @@ def prepare_hair_reach(table: LookupTable, true_side: bool = False) -> ReachSide
         temple[at] = U[t_idx] - t_short
         extent[at], row[at] = t_ext, t_row
     fraction, inner_fraction = np.ones(n_crown, np.float32), np.ones(n_crown, np.float32)
-    out_way, in_way, ray = np.zeros((n_crown, 3), np.float32), np.zeros((n_crown, 3), np.float32), np.zeros(n_crown, np.float32)
+    out_way, in_way = np.zeros((n_crown, 3), np.float32), np.zeros((n_crown, 3), np.float32)
+    ray = np.zeros(n_crown, np.float32)
     if n_crown:
         at = where[c_idx]
         edge = np.asarray(table.crown_edge, np.float32).reshape(-1, 3)
@@ -293,8 +294,8 @@ def _read(source, probe: Probe, M: np.ndarray, interpolation: str, kernel: str,
 
 def lab8(bgr: np.ndarray) -> np.ndarray:
     """float32 (N, 3) CIELAB on OpenCV's 8-bit scale (L 0..255, a and b offset by 128) of uint8 (N, 3)
-    BGR colours, by the float conversion (the 8-bit one's lookup tables, read for a few hundred
-    samples between a view's other work, cost more than the conversion; within 2 units of it)."""
+    BGR colours, by the float conversion (on a probe's few hundred samples about half the 8-bit
+    one's time; within 2 units of it)."""
     f = cv2.cvtColor(np.asarray(bgr, np.float32).reshape(-1, 1, 3) * np.float32(1.0 / 255.0), cv2.COLOR_BGR2LAB)
     return f.reshape(-1, 3) * np.float32([2.55, 1.0, 1.0]) + np.float32([0.0, 128.0, 128.0])
 
@@ -316,16 +317,15 @@ def crown_layout(fraction: np.ndarray, reach: np.ndarray, inner: np.ndarray) -> 
     return np.where(f <= a, f, np.abs(ph - span) - m).astype(np.float32, copy=False)
 
 
-def _crown_shift(rs: ReachSide, crown: np.ndarray, lo: int, hi: int) -> np.ndarray:
-    """float32 (3, 1, hi - lo) the move of crown pixels lo..hi (of `rs`) for the photo's reach
+def _crown_shift(rs: ReachSide, crown: np.ndarray) -> np.ndarray:
+    """float32 (3, 1, `n_crown`) the move of the crown's pixels (of `rs`) for the photo's reach
     `crown` per ray (float32 (R,), `_per_ray`): each one's point laid out (`crown_layout`) along
     its ray, by its share (`native.crown_move` does the same in one pass)."""
-    at = crown[rs.ray0[lo:hi]] + rs.ray_w[lo:hi] * (crown[rs.ray1[lo:hi]] - crown[rs.ray0[lo:hi]])
-    f, m = rs.fraction[lo:hi], rs.inner_fraction[lo:hi]
-    u = crown_layout(f, at, m)
-    out = np.maximum(u, np.float32(0.0)) / f  # of the way out to the true point
-    inside = np.maximum(-u, np.float32(0.0)) / m  # ... in to the inner one
-    return (out - np.float32(1.0)) * rs.out_way[..., lo:hi] + inside * rs.in_way[..., lo:hi]
+    at = _per_pixel(crown, len(crown), rs.ray0, rs.ray1, rs.ray_w)
+    u = crown_layout(rs.fraction, at, rs.inner_fraction)
+    out = np.maximum(u, np.float32(0.0)) / rs.fraction  # of the way out to the true point
+    inside = np.maximum(-u, np.float32(0.0)) / rs.inner_fraction  # ... in to the inner one
+    return (out - np.float32(1.0)) * rs.out_way + inside * rs.in_way
 
 
 def _per_ray(reach: np.ndarray, n_rows: int) -> np.ndarray:
@@ -380,7 +380,7 @@ def hair_reach_inplace(view: np.ndarray, source, rs: ReachSide, M: np.ndarray, c
             idx = np.concatenate((moved, idx[limit:]))
             planar = np.concatenate((planar[..., :k], planar[..., limit:]), axis=2)
         else:
-            planar[..., :rs.n_crown] += _crown_shift(rs, crown, 0, rs.n_crown)
+            planar[..., :rs.n_crown] += _crown_shift(rs, crown)
     if len(idx):
         resample_pixels(view, idx, source, planar.reshape(3, -1).T, planar, M, interpolation, kernel)
     return choice.reach if tp is not None else None

@@ -11,7 +11,8 @@ Parts: ``sampling`` (the fused project-and-sample cubic kernel, x86-64 with AVX2
 AVX-512 variant where the CPU has it), ``pose`` (Levenberg-Marquardt pose refinement),
 ``symmetry`` (soft-symmetry weights and mirror blend), ``prep`` (black-border mask, block
 means, out-of-image pad), ``occlusion`` (depth splat, reflection offsets and background lookup
-of the occlusion fill), ``reach`` (the crown's layout of `hair_reach`). Sources: ``facesynth/render/kernels/`` (one per part), built by setup.py.
+of the occlusion fill), ``reach`` (the crown's layout of `hair_reach`). Sources:
+``facesynth/render/kernels/`` (one per part), built by setup.py.
 """
 
 from __future__ import annotations

@@ -118,7 +118,8 @@ SCHEMA = {
         "interpolation": Field("cubic", str, "sampling of the input: cubic or linear", choices=tuple(INTERPOLATIONS)),
         "kernel": Field("auto", str, "auto = facesynth's C kernels where built: fused cubic sampling (AVX2/FMA or "
                         "AVX-512), pose refinement, soft symmetry, input preparation, occlusion fill, the crown's "
-                        "layout; opencv = numpy and OpenCV for all of them (the same views to within one grey level)", choices=KERNELS),
+                        "layout; opencv = numpy and OpenCV for all of them (the same views to within one grey "
+                        "level)", choices=KERNELS),
         "fill": Field("extend", str, "points outside the input image: extend (its border carried out, smoothed "
                       "along the border more the farther out; nothing mirrored), smooth (mirror fading into a blur: "
                       "shows what the frame cuts twice), reflect, replicate (streaks), constant", choices=FILLS),
