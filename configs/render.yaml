@@ -43,6 +43,10 @@ render:
   context: head+background # head+background: head, neck and background planes; face: face on `background`
   background: [0, 0, 0]    # BGR of pixels with nothing to show (face context; pixels no ray hit)
   interpolation: cubic     # sampling of the input: cubic or linear
+  max_input_scale: 1.5     # a photo showing the face at more than this many photo px per view px is first
+                           # reduced (area averaging) to one photo px per view px, once for all its views
+                           # (point sampling of a finer photo turns grain into speckle, hair and glasses'
+                           # edges into steps); null: sampled as it is
   kernel: auto             # auto = facesynth's C kernels where built (fused cubic sampling, pose refinement,
                            # soft symmetry, input preparation, occlusion fill, the crown's layout; see
                            # docs/benchmarks.md); opencv = numpy and OpenCV for all of them (the same views to

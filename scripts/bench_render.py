@@ -389,6 +389,33 @@ print(json.dumps({{"tables": n, "rss": kb(st["VmRSS"]), "peak": kb(st["VmHWM"]),
           f"{out['peak']:.0f} MiB")
 
 
+def large_photos(tables_dir: Path, data, n: int = 40, factors=(3, 6), rounds: int = 3) -> None:
+    """`Renderer.render` per photo (pose fit, preparation, every default view) on LFW photos
+    enlarged 3x and 6x (Lanczos), as a camera's photo shows a face: reduced before sampling
+    (`render.max_input_scale`, the default) against sampled as they are (null); CPU time, the
+    best of `rounds` interleaved rounds per photo, median over the photos."""
+    print(f"\n== large photos: Renderer.render per photo, {n} LFW photos enlarged, default views ==")
+    as_is = render.Renderer.from_folder(tables_dir, render.RenderSettings(max_input_scale=None))
+    reduced = render.Renderer.from_folder(tables_dir, render.RenderSettings())
+    photos = [(k, imageio.read_image(p), lm) for k, p, lm in data[:: max(1, len(data) // n)][:n]]
+    for f in (1, *factors):
+        ms = {"reduced": [], "as is": []}
+        for k, img, lm in photos:
+            big = img if f == 1 else cv2.resize(img, None, fx=f, fy=f, interpolation=cv2.INTER_LANCZOS4)
+            big_lm = ((np.asarray(lm, np.float64) + 0.5) * f - 0.5).astype(np.float32)
+            best = {lab: np.inf for lab in ms}
+            for _ in range(rounds):
+                for lab, r in (("reduced", reduced), ("as is", as_is)):
+                    t0 = time.process_time()
+                    r.render(big, big_lm, k)
+                    best[lab] = min(best[lab], time.process_time() - t0)
+            for lab in ms:
+                ms[lab].append(1000.0 * best[lab])
+        h, w = photos[0][1].shape[:2]
+        a, b = np.median(ms["reduced"]), np.median(ms["as is"])
+        print(f"  {w * f}x{h * f}: reduced {a:.1f} ms, as is {b:.1f} ms a photo ({b / a:.2f}x)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--tables", type=Path, default=REPO.parent / "tables")
@@ -400,6 +427,7 @@ def main() -> None:
     ap.add_argument("--skip-jobs", action="store_true", help="skip the 1- and 2-worker job runs")
     ap.add_argument("--only-jobs", action="store_true", help="run only the job runs (and the projection)")
     ap.add_argument("--rounds", type=int, default=5, help="interleaved rounds of 1- and 2-worker jobs")
+    ap.add_argument("--skip-large", action="store_true", help="skip the large photos' per-photo times")
     ap.add_argument("--end-to-end-in", type=Path, default=None, help=argparse.SUPPRESS)  # a fresh process's part
     args = ap.parse_args()
     if args.end_to_end_in is not None:  # the end-to-end figures, in the fresh process main() starts for them
@@ -428,6 +456,8 @@ def main() -> None:
                             "--landmarks", str(args.landmarks), "--images", str(args.images),
                             "--end-to-end-in", str(lm_dir)], check=True)
             memory(args.tables, data, lm_dir)
+            if not args.skip_large:
+                large_photos(args.tables, data)
         if args.only_jobs or not args.skip_jobs:
             print("\n== facesynth render jobs (manifest -> files on disk), steady-state rate ==")
             rate1 = job_speedup(args.tables, data, lm_dir, args.rounds)

@@ -29,11 +29,14 @@ does; dlib's detector and embedder do not read the two facings alike):
     out-of-image fill); --cnn N: dlib's CNN face detector (finds profiles HOG does not) on the
     views of N photos beside HOG; --umist: both detectors on the real UMIST pose sweeps (what a
     detection rate at a yaw means for real faces).
+(h) --enlarge F: the photos enlarged F x with sensor grain (--grain), as a camera's photo
+    shows a face: reduced before sampling (render.max_input_scale, the default) against
+    sampled as they are, paired.
 
     python scripts/bench_render_quality.py [--tables DIR] [--images 300] [--offset K] [--sheet PATH]
                                            [--set render.KEY=VALUE ...] [--run SPEC ...]
                                            [--save F.npz] [--against F.npz] [--focal-sweep]
-                                           [--cnn N] [--umist [DIR]]
+                                           [--cnn N] [--umist [DIR]] [--enlarge F [--grain S]]
 
 Without --tables the default tables are baked into a cache folder first.
 """
@@ -57,6 +60,7 @@ sys.path.insert(0, str(REPO))
 from facesynth import ibug, imageio, render
 from facesynth.render import camera
 from facesynth.render.stage import contact_sheet
+from facesynth.render.source import reduce_photo
 
 
 class Dlib:
@@ -251,6 +255,9 @@ class Run:
         except Exception:
             return
         self.seconds += time.process_time() - t0
+        photo, lm = img, d["lm"]
+        if out.input_scale < 1.0:  # the cameras see the photo as reduced before sampling
+            photo, lm = reduce_photo(img, lm, out.input_scale)
         self.keys.append(d["key"])
         self.err.append(out.camera.error)
         row, lab = [img], [f"yaw {out.camera.yaw:+.0f}{' flip' if out.flipped else ''}"]
@@ -265,9 +272,9 @@ class Run:
             shapes.append(s_v)
             nme = nme_view(dl.points(s_v), v) if y in (0.0, 22.0) else np.nan
             found_cnn = int(dl.cnn_found(v.image, box)) if cnn else -1
-            got[y] = (det, nme, found_cnn, outside_share(t, v.warp_camera or v.camera, img.shape),
+            got[y] = (det, nme, found_cnn, outside_share(t, v.warp_camera or v.camera, photo.shape),
                       ghost_shares(self.occlusion.get((float(y), v.shape)) if v.context == "head+background"
-                                   else None, v.warp_camera or v.camera, out, img, d["lm"], r.settings, t.size[0] * t.size[1]))
+                                   else None, v.warp_camera or v.camera, out, photo, lm, r.settings, t.size[0] * t.size[1]))
             row.append(v.image)
             lab.append(f"{v.view} {'' if det else 'no face'}")
         dist = np.linalg.norm(dl.embeddings(ims, shapes) - d["emb"], axis=1) if ims else []
@@ -514,6 +521,27 @@ def parse_run(spec: str, tables: Path) -> tuple[str, Path, dict]:
     return label, Path(folder) if folder else tables, parse_sets(sets)
 
 
+def enlarged(data: list[dict], dl: Dlib, tables: Path, base: dict, factor: float, grain: float) -> None:
+    """(h) The photos enlarged `factor` x (Lanczos) with Gaussian grain of std `grain`, rendered
+    with `base` settings (reduced before sampling) and sampled as they are; identity against the
+    photo itself, paired."""
+    runs = [Run("enlarged, reduced", tables, render.RenderSettings(**base)),
+            Run("enlarged, as is", tables, render.RenderSettings(**{**base, "max_input_scale": None}))]
+    rng = np.random.default_rng(0)
+    for d in data:
+        img = imageio.read_image(d["path"])
+        big = cv2.resize(img, None, fx=factor, fy=factor, interpolation=cv2.INTER_LANCZOS4).astype(np.float32)
+        big = np.clip(big + rng.normal(0.0, grain, big.shape), 0, 255).astype(np.uint8)
+        scale = (big.shape[1] / img.shape[1], big.shape[0] / img.shape[0])
+        dd = {**d, "lm": ((np.asarray(d["lm"], np.float64) + 0.5) * scale - 0.5).astype(np.float32)}
+        for run in runs:
+            run.measure(dd, big, dl, False)
+    print(f"\n== the photos enlarged {factor:g}x with grain {grain:g} ==")
+    for run in runs:
+        report(run)
+    paired(runs[0], runs[1])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--tables", type=Path, default=None, help="baked tables (default: bake the defaults)")
@@ -543,6 +571,11 @@ def main() -> None:
     ap.add_argument("--umist", type=Path, nargs="?", const=shared / "faces" / "umist", default=None,
                     help="also measure both detectors on the real UMIST pose sweeps (default folder: "
                     "$FACESYNTH_SHARED/faces/umist)")
+    ap.add_argument("--enlarge", type=float, default=0.0, metavar="F", help="also measure the photos enlarged F x "
+                    "(Lanczos) with sensor grain (--grain), as a camera's photo shows a face: the defaults, which "
+                    "reduce them before sampling (render.max_input_scale), against sampled as they are, paired")
+    ap.add_argument("--grain", type=float, default=6.0, help="--enlarge: std of the Gaussian grain added to the "
+                    "enlarged photos (grey levels)")
     ap.add_argument("--without-symmetry", action="store_true", help="also measure with soft symmetry off")
     ap.add_argument("--focal-sweep", action="store_true", help="also compare input focal lengths K^I")
     ap.add_argument("--sweep-images", type=int, default=60)
@@ -595,6 +628,8 @@ def main() -> None:
             path.parent.mkdir(parents=True, exist_ok=True)
             cv2.imwrite(str(path), sheet)
             print(f"  contact sheet of {len(run.rows)} photos ({run.label}): {path}")
+    if args.enlarge:
+        enlarged(data, dl, tables, base, args.enlarge, args.grain)
     if args.umist:
         dl.cnn_found(np.zeros((64, 64, 3), np.uint8))  # loads the CNN
         umist_baseline(args.umist, dl)

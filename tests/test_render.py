@@ -28,7 +28,7 @@ from facesynth.render import camera, native, targets
 from facesynth.runner import RUN_SCHEMA
 from facesynth.manifest import Item
 from facesynth.render.stage import view_records
-from facesynth.tables import LookupTable
+from facesynth.tables import REGION_FACE, LookupTable
 
 ROOT = Path(__file__).resolve().parents[1]
 POSES = (0.0, 22.0, 40.0, 55.0, 75.0)
@@ -351,6 +351,49 @@ def test_output_size_crop_and_aligned(scene, tables_dir):
     assert [v.image.shape for v in out.views] == [(160, 160, 3), (112, 112, 3)]
 
 
+def _grainy_photo(scene, size: int, seed: int = 0):
+    """`photo` with sensor grain (per-pixel noise, sigma 40 grey levels)."""
+    img, lm = photo(scene, 10.0, size=size)
+    noise = np.random.default_rng(seed).normal(0.0, 40.0, img.shape)
+    return np.clip(img + noise, 0, 255).astype(np.uint8), lm
+
+
+def _grain(view: np.ndarray, region: np.ndarray) -> float:
+    """std of the view's detail finer than 2 px over the pixels of `region` (bool (H, W))."""
+    v = view.astype(np.float32)
+    return float((v - cv2.GaussianBlur(v, (0, 0), 2.0))[region].std())
+
+
+def test_a_photo_finer_than_the_views_is_reduced_once_before_sampling(scene, tables_dir):
+    """A 720 px photo shows the head at ~2.9 photo px per view px: it is averaged down to one
+    (render.max_input_scale), so the views carry its colours but not its grain as speckle; the
+    views are those of the same photo reduced beforehand; a photo at the views' scale is untouched."""
+    s = dict(targets=[0, 40], aligned=False, symmetry=False)
+    as_is = render.Renderer.from_folder(tables_dir, render.RenderSettings(**s, max_input_scale=None))
+    default = render.Renderer.from_folder(tables_dir, render.RenderSettings(**s))
+    img, lm = _grainy_photo(scene, 720)
+    out = default.render(img, lm, "fine")
+    assert 0.3 < out.input_scale < 0.4 and out.image_size[0] == round(720 * out.input_scale)
+    small, lm_small = render.source.reduce_photo(img, lm, out.input_scale)
+    before = as_is.render(small, lm_small, "fine")
+    assert before.input_scale == 1.0
+    for a, b in zip(out.views, before.views):
+        assert a.view == b.view and np.array_equal(a.image, b.image)
+    sharp = as_is.render(img, lm, "fine")
+    for a, b in zip(out.views, sharp.views):
+        face = default.tables[a.table_pose][a.shape].region == REGION_FACE
+        assert _grain(a.image, face) < 0.5 * _grain(b.image, face), a.view
+        assert abs(float(a.image[face].mean()) - float(b.image[face].mean())) < 3.0  # the same colours
+    assert abs(out.camera.yaw - sharp.camera.yaw) < 0.5
+    # an absolute focal length is reduced with the photo: the same pose
+    fixed = render.Renderer.from_folder(tables_dir, render.RenderSettings(**s, focal_px=3.0 * 720))
+    fo = fixed.render(img, lm, "fine")
+    assert fo.input_scale < 0.4 and abs(fo.camera.yaw - sharp.camera.yaw) < 0.5
+    img, lm = _grainy_photo(scene, 240)
+    a, b = default.render(img, lm, "k"), as_is.render(img, lm, "k")
+    assert a.input_scale == 1.0 and all(np.array_equal(x.image, y.image) for x, y in zip(a.views, b.views))
+
+
 # --------------------------------------------------------------------------- the job
 
 def test_files_writer_index_and_preview(photos, tables_dir, tmp_path):
@@ -379,6 +422,24 @@ def test_files_writer_index_and_preview(photos, tables_dir, tmp_path):
     sheet = cv2.imread(str(out / "preview.png"))
     assert sheet is not None and sheet.shape[0] > 3 * 128
     assert (out / "index-00000.csv").exists() and not list(out.rglob(".tmp-*"))
+
+
+def test_the_job_records_which_photos_it_reduced(scene, tables_dir, tmp_path):
+    img, lm = _grainy_photo(scene, 720)
+    (tmp_path / "images").mkdir()
+    cv2.imwrite(str(tmp_path / "images" / "fine.png"), img)
+    pts.write_points(tmp_path / "lm" / "fine.pts", lm, "pts", base=1)
+    small, lm_small = _grainy_photo(scene, 240)
+    cv2.imwrite(str(tmp_path / "images" / "plain.png"), small)
+    pts.write_points(tmp_path / "lm" / "plain.pts", lm_small, "pts", base=1)
+    man = write_manifest(tmp_path / "m.csv", [{"path": "fine.png"}, {"path": "plain.png"}])
+    out = tmp_path / "out"
+    res = render.run(config(man, tables_dir, out, tmp_path / "lm", root=tmp_path / "images",
+                            overrides=["render.targets=[0]"]), progress=False)
+    assert res["done"] == 2 and res["input_reduced"] == 1 and "1 photos finer than the views" in res["text"]
+    records = {r["key"]: r for r in map(json.loads, (out / "shards" / "shard-00000.journal.jsonl").read_text().splitlines())}
+    assert 0.3 < records["fine"]["input_reduced"] < 0.4 and "input_reduced" not in records["plain"]
+    assert records["fine"]["image_size"] == [720, 720]  # the photo's own size
 
 
 def test_tar_writer_members_decode_and_match_index(photos, tables_dir, tmp_path):
@@ -622,7 +683,7 @@ def test_views_record_their_landmarks(photos, tables_dir, tmp_path, writer):
     from facesynth import ibug
     from facesynth.render.aligned import reference_points, similarity_transform
     from facesynth.render.outputs import parse_points, parse_visible, read_render_index
-    from facesynth.tables import LookupTable
+    from facesynth.tables import REGION_FACE, LookupTable
 
     d, ph = photos
     man = write_manifest(tmp_path / "m.csv", [{"path": f"synth/{n}.png"} for n in ph])

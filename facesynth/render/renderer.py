@@ -30,7 +30,7 @@ from .jaw_side import JawChoice
 from .outputs import VIEW_ALIGNED
 from .prepared import PreparedTable, Warp, prepare_table
 from .settings import RenderSettings
-from .source import Source, flip_input, prepare_source, should_flip
+from .source import Source, flip_input, prepare_source, reduce_photo, should_flip
 from .targets import choose_pitch, choose_shapes, near_view_targets, parse_targets, pose_key, pose_name
 from .warp import finish_points, finish_view, render_view
 
@@ -65,6 +65,8 @@ class ItemRender:
     face_only: dict = field(default_factory=dict)  # the same, of views rendered face alone (unseen_views: face)
     view_center: tuple = camera.HEAD_CENTER  # the model point the tables' views look at (`Camera.viewing_angles`)
     mirrored_back: bool = False  # flipped, and the views mirrored back (render.mirror_back): they show the photo's side
+    input_scale: float = 1.0  # the factor the photo was reduced by before sampling (render.max_input_scale);
+    # `camera`, the views' cameras and `image_size` are the reduced photo's
 
 
 def photo_choices(settings: RenderSettings) -> tuple[JawChoice | None, HairReach | None]:
@@ -111,6 +113,9 @@ class Renderer:
         self.tables: dict[tuple, dict[int, PreparedTable]] = {}
         # the point the baked views look at: a photo's pose is read as its camera sees that point
         self.view_center = next((_view_center(t) for t in tables if isinstance(t, LookupTable)), camera.HEAD_CENTER)
+        # px per mm at that point in the finest view (None: prepared tables only, no photo is reduced)
+        self.view_scale = max((_view_scale(t, self.view_center) for t in tables if isinstance(t, LookupTable)),
+                              default=None)
         # (pose, shape) -> mirror data of the frontalized views of turned inputs (`frontalize`)
         self.frontalizers: dict[tuple, object] = {}
         # (pose, shape) -> (the head+background warp's indices of the pixels whose head side the
@@ -173,9 +178,22 @@ class Renderer:
 
     # ----------------------------------------------------------------- pieces
 
-    def intrinsics(self, width: int, height: int) -> np.ndarray:
+    def intrinsics(self, width: int, height: int, reduced: float = 1.0) -> np.ndarray:
+        """K^I of a photo of `width` x `height` px (that size after being `reduced` by that factor:
+        an absolute focal length scales with it)."""
         s = self.settings
-        return camera.intrinsics(width, height, s.focal, s.focal_px)
+        return camera.intrinsics(width, height, s.focal, s.focal_px * reduced if s.focal_px else None)
+
+    def reduction(self, cam: Camera) -> float:
+        """The factor (<= 1) a photo whose camera is `cam` is reduced by before its views sample
+        it (``render.max_input_scale``): 1 unless it shows the head at more than that many photo
+        px per view px, else down to one photo px per view px."""
+        limit = self.settings.max_input_scale
+        if limit is None or not self.view_scale:
+            return 1.0
+        depth = float(np.asarray(cam.R)[2] @ np.asarray(self.view_center, np.float64) + np.ravel(cam.t)[2])
+        ratio = float(cam.K[0, 0]) / max(depth, 1e-9) / self.view_scale
+        return 1.0 if ratio <= limit else 1.0 / ratio
 
     def targets(self, abs_yaw: float, pitch: float = 0.0) -> list[tuple]:
         """Target poses for an input of |yaw| `abs_yaw` and pitch `pitch` (its viewing angles,
@@ -230,6 +248,13 @@ class Renderer:
         scale = camera.landmark_scale(lm)  # each fit below normalizes its error by it
         shown = None if input_pose is None else input_pose.visible
         cam0 = self.fitter.frontal(lm, first_shape, K, refine=False, scale=scale, shown=shown)
+        reduced = self.reduction(cam0)
+        if reduced < 1.0:  # a photo finer than the views: averaged down once, and fitted again at that size
+            image, lm = reduce_photo(image, lm, reduced)
+            h, w = image.shape[:2]
+            K = self.intrinsics(w, h, reduced)
+            scale = camera.landmark_scale(lm)
+            cam0 = self.fitter.frontal(lm, first_shape, K, refine=False, scale=scale, shown=shown)
         seen0 = abs(self.view_yaw(cam0)) if self.fixed_targets is None else None
         if seen0 is not None and any(abs(seen0 - float(r["max_yaw"])) < NEAR_VIEW_MARGIN for r in s.near_view):
             cam0 = self.fitter.frontal(lm, first_shape, K, scale=scale, shown=shown)
@@ -351,7 +376,7 @@ class Renderer:
         main = camera_for(shaped[0] if shaped else first_shape)  # the fit the index reports
         return ItemRender(views=views, flipped=flipped, mirrored_back=back, camera=main, image_size=(w, h),
                           skipped=skipped,
-                          face_only=face_only, view_center=self.view_center)
+                          face_only=face_only, view_center=self.view_center, input_scale=reduced)
 
     def with_true_side(self, pose: tuple, shape: int) -> PreparedTable:
         """The prepared table of (pose, shape) for a photo that sees the side of the head behind
@@ -422,6 +447,12 @@ def _view_center(table: LookupTable) -> tuple:
     """The model point (mm) `table`'s view orbits and looks at (bake.view.center in its meta)."""
     c = (table.meta.get("view") or {}).get("center") if isinstance(table.meta, dict) else None
     return tuple(float(x) for x in c) if c is not None and len(c) == 3 else camera.HEAD_CENTER
+
+
+def _view_scale(table: LookupTable, center: tuple) -> float:
+    """px per mm at model point `center` in `table`'s view (its focal length over the point's depth)."""
+    depth = float(np.asarray(table.R)[2] @ np.asarray(center, np.float64) + np.ravel(table.t)[2])
+    return float(np.asarray(table.K)[0, 0]) / max(depth, 1e-9)
 
 
 def _is_frontal(pose: tuple) -> bool:

@@ -116,6 +116,12 @@ SCHEMA = {
         "background": Field([0, 0, 0], list, "BGR colour of pixels with nothing to show (face context, "
                             "pixels no table ray hit)", check=_check_color),
         "interpolation": Field("cubic", str, "sampling of the input: cubic or linear", choices=tuple(INTERPOLATIONS)),
+        "max_input_scale": Field(1.5, float, "a photo that shows the face at more than this many photo pixels per "
+                                 "view pixel (where the views look, at the bridge of the nose) is first reduced by area "
+                                 "averaging to one photo pixel per view pixel, once for all its views: sampled point by "
+                                 "point, a finer photo turns its grain into speckle and the edges of hair and glasses "
+                                 "into steps; null: the photo as it is", nullable=True,
+                                 check=lambda v: None if v is None or v >= 1.0 else "expected null or >= 1"),
         "kernel": Field("auto", str, "auto = facesynth's C kernels where built: fused cubic sampling (AVX2/FMA or "
                         "AVX-512), pose refinement, soft symmetry, input preparation, occlusion fill, the crown's "
                         "layout; opencv = numpy and OpenCV for all of them (the same views to within one grey "

@@ -19,6 +19,8 @@ the out-of-image fill (``fill``):
 - ``constant``: a constant ``fill_value`` (visible holes; for debugging / masks).
 
 `flip_input` / `should_flip`: the photo mirrored to the side the tables were baked for.
+`reduce_photo`: a photo that shows the face larger than the views do, reduced once before any
+view samples it (``max_input_scale``).
 """
 
 from __future__ import annotations
@@ -509,6 +511,19 @@ def _border_band(image: np.ndarray, f: int, r: int):
     slices = [(slice(0, f), slice(0, w + 2 * f)), (slice(h + f, h + 2 * f), slice(0, w + 2 * f)),
               (slice(f, h + f), slice(0, f)), (slice(f, h + f), slice(w + f, w + 2 * f))]
     return [(ys, xs, m) for (ys, xs), m in zip(slices, strips)]
+
+
+def reduce_photo(image: np.ndarray, landmarks: np.ndarray, factor: float) -> tuple[np.ndarray, np.ndarray]:
+    """uint8 (H, W, C) `image` reduced by `factor` (< 1) by area averaging, and its (68, 2)
+    landmarks (px, pixel centres at integers) where they lie in it. A view samples the photo
+    point by point (bicubic): where the photo is finer than the view, every view pixel reads one
+    photo pixel's grain and the edges of hair and glasses step, so the photo is averaged down
+    once first (float32 landmarks; NaN stays NaN)."""
+    h, w = image.shape[:2]
+    w2, h2 = max(1, int(round(w * factor))), max(1, int(round(h * factor)))
+    small = cv2.resize(image, (w2, h2), interpolation=cv2.INTER_AREA)
+    points = (np.asarray(landmarks, np.float64) + 0.5) * (w2 / w, h2 / h) - 0.5
+    return small, points.astype(np.float32)
 
 
 def flip_input(image: np.ndarray, landmarks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

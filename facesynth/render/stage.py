@@ -75,6 +75,8 @@ class RenderStage(Stage):
             record["skipped_views"] = r.skipped
         if r.face_only:  # ... written as the face alone (render.unseen_views face)
             record["face_only_views"] = r.face_only
+        if r.input_scale < 1.0:  # a photo finer than the views, reduced before sampling (render.max_input_scale)
+            record["input_reduced"] = round(r.input_scale, 4)
         return Result(record=record, blobs=blobs)
 
     def output_settings(self) -> dict:
@@ -215,6 +217,11 @@ def run(cfg: dict, progress: bool = True) -> dict:
     summary = run_job(stage, items, out, cfg["run"], progress=progress)
     result = summary.to_dict()
     unseen_views_summary(summary.records, result, settings.max_unseen)
+    n_reduced = sum(1 for r in summary.records if "input_reduced" in r)
+    if n_reduced:
+        result["input_reduced"] = n_reduced
+        result["text"] += (f"\n{n_reduced} photos finer than the views were reduced before sampling (render."
+                           f"max_input_scale {settings.max_input_scale}; each item's input_reduced in shards/*.journal.jsonl)")
     n_prev = io_cfg["preview"]
     if n_prev:
         p = write_preview(out, summary.records, n_prev)
