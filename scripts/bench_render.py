@@ -1,6 +1,7 @@
 #!/usr/bin/env python
 """Speed of `facesynth render` on real LFW images: render-only per view, end-to-end images/s on
-one and two workers, worker memory, and the CASIA-WebFace projection. Prints measured figures.
+one and two workers, worker memory, large photos (LFW enlarged 3x and 6x: reduced before sampling
+against sampled as they are) and the CASIA-WebFace projection. Prints measured figures.
 
     python scripts/bench_render.py [--tables ../tables] [--landmarks ../lfw-landmarks] [--images 700]
 
