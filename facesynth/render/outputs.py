@@ -65,8 +65,9 @@ def tar_member_key(key: str) -> str:
 
 def format_points(points: np.ndarray) -> str:
     """(N, 2) pixel (x, y) -> ``"x y;x y;;..."`` (0.1 px; an empty entry for a NaN point)."""
-    return ";".join(f"{x:.1f} {y:.1f}" if np.isfinite(x) and np.isfinite(y) else "" for x, y in
-                    np.asarray(points, np.float64))
+    p = np.asarray(points, np.float64)
+    finite = np.isfinite(p).all(1).tolist()  # once, not per point: numpy's scalar tests cost ~1 us each
+    return ";".join(f"{x:.1f} {y:.1f}" if ok else "" for (x, y), ok in zip(p.tolist(), finite))
 
 
 def parse_points(text: str) -> np.ndarray | None:
