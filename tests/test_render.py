@@ -763,3 +763,6 @@ def test_bench_render_runs_every_variant_on_synthetic_tables(photos, tables_dir,
                   "head+background + destreak, bicubic"):
         assert f"{label}" in text and "per view: first pass median" in text, text
     assert text.count("per view: first pass median") >= 7 and text.count("best of 2: median") >= 7, text
+    bench.large_photos(tables_dir, data, n=2, factors=(3,), rounds=1)
+    text = capsys.readouterr().out
+    assert "720x720: reduced" in text and "as is" in text, text
