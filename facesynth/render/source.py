@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 
 from .. import ibug
+from ..imageio import DecodedImage
 from . import native
 
 FILLS = ("extend", "smooth", "reflect", "replicate", "constant")
@@ -521,9 +522,8 @@ def reduce_photo(image: np.ndarray, landmarks: np.ndarray, factor: float) -> tup
     once first (float32 landmarks; NaN stays NaN)."""
     h, w = image.shape[:2]
     w2, h2 = max(1, int(round(w * factor))), max(1, int(round(h * factor)))
-    small = cv2.resize(image, (w2, h2), interpolation=cv2.INTER_AREA)
-    points = (np.asarray(landmarks, np.float64) + 0.5) * (w2 / w, h2 / h) - 0.5
-    return small, points.astype(np.float32)
+    small = DecodedImage(cv2.resize(image, (w2, h2), interpolation=cv2.INTER_AREA), (w, h), (w2 / w, h2 / h))
+    return small.image, small.to_decoded(landmarks)
 
 
 def flip_input(image: np.ndarray, landmarks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
