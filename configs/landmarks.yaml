@@ -48,6 +48,7 @@ landmarks:
   frontal_max_yaw: 45.0       # auto: dlib's points below this |yaw| (degrees; dlib's predictor holds to ~45)
   max_pose_disagreement: 15.0 # unreliable_landmarks when the pose model reads the face turned further than the points by more
   min_confidence: 0.3         # unreliable_landmarks below this pose confidence (0..1; 0: never)
+  upright: true               # a face on a photo on its side or upside down (or tilted 35+ deg) is read turned upright
 
 run:
   # workers: null             # processes, the main one included (default: all cores); each loads the models once

@@ -497,3 +497,68 @@ def test_blazeface_finds_a_umist_profile_on_a_crop_about_the_box(umist_dir, face
     assert det is not None and det.score >= 0.5
     right_eye, right_ear = det.keypoints[0], det.keypoints[4]
     assert right_ear[0] < right_eye[0] - 10  # this sweep's profiles face image right
+
+
+# --------------------------------------------------------------------------- faces turned in the image plane
+
+@pytest.mark.parametrize("degrees", [90.0, -90.0, 180.0, 35.0, -128.0])
+def test_a_turned_image_maps_its_pixels_and_points_both_ways(degrees):
+    from facesynth.landmarks import upright
+
+    img = np.zeros((40, 60, 3), np.uint8)
+    img[5, 7] = (255, 0, 0)  # one marked pixel
+    t = upright.turn_image(img, degrees)
+    (x, y), = t.points(np.array([[7.0, 5.0]]))
+    if abs(degrees) in (90.0, 180.0):  # quarter turns are exact: the pixel moves whole
+        assert t.image[int(round(y)), int(round(x))].tolist() == [255, 0, 0]
+        assert t.image.shape[:2] == ((60, 40) if abs(degrees) == 90 else (40, 60))
+    assert np.allclose(t.back(np.array([[x, y]])), [[7.0, 5.0]], atol=1e-4)
+    # positive turns are clockwise on screen: a point right of the centre moves down
+    (_, y_right), = t.points(np.array([[29.5 + 10.0, 19.5]]))
+    (_, y_centre), = t.points(np.array([[29.5, 19.5]]))
+    assert (y_right - y_centre) * math.sin(math.radians(degrees)) > 0 or abs(degrees) == 180.0
+    assert t.roll_back(0.0) == pytest.approx(((degrees + 180.0) % 360.0) - 180.0)
+
+
+def test_eye_roll_reads_the_eye_line():
+    from facesynth.landmarks import upright
+
+    ref = P.reference()[:, :2] * np.array([1.0, -1.0]) + 100.0  # y down, upright
+    assert upright.eye_roll(ref) == pytest.approx(0.0, abs=1e-6)
+    R = np.array([[0.0, -1.0], [1.0, 0.0]])  # content turned 90 deg clockwise on screen
+    assert upright.eye_roll(ref @ R.T) == pytest.approx(90.0, abs=1e-6)
+    assert abs(upright.eye_roll(-ref)) == pytest.approx(180.0, abs=1e-6)
+    assert upright.layout_gap(ref, ref) == 0.0
+
+
+def _lfw_rgb(lfw_dir: Path, key: str) -> np.ndarray:
+    return np.ascontiguousarray(imageio.read_image(lfw_dir / "images" / f"{key}.jpg")[:, :, ::-1])
+
+
+@pytest.mark.parametrize("degrees", [180.0, 90.0, -60.0, 135.0])
+def test_a_photo_on_its_side_or_upside_down_gets_the_faces_own_points(lfw_dir, facemesh_mirror, landmarker,
+                                                                       degrees):
+    """Before, the chain found most such faces (BlazeFace, HOG on a 45-60 deg face) and dlib's
+    predictor laid an upright layout over them (NME 0.8-1.3 of the eye distance from 90 deg on),
+    which a render then sampled; now the face is read turned upright and its points mapped back."""
+    from facesynth.landmarks import upright
+
+    for key in ("AJ_Cook/AJ_Cook_0001", "Aaron_Peirsol/Aaron_Peirsol_0001"):
+        rgb = _lfw_rgb(lfw_dir, key)
+        (level,) = landmarker.find(rgb)
+        t = upright.turn_image(rgb, degrees)
+        (face,) = landmarker.find(np.ascontiguousarray(t.image))
+        truth = t.points(level.points)
+        assert L.nme(face.points, truth) < 0.05, (key, face.detector, face.predictor)
+        # the roll reads the turn (the pose's roll falls as the content turns clockwise)
+        assert abs(((face.pose.roll - level.pose.roll + degrees) + 180.0) % 360.0 - 180.0) < 10.0
+
+
+def test_upright_faces_read_the_same_with_the_turn_search_on(lfw_dir, facemesh_mirror, landmarker):
+    """The search runs only where dlib's and FaceMesh's layouts disagree; upright faces keep their
+    points to the digit."""
+    plain = L.FaceLandmarker.from_config({"upright": False})
+    for key in ("AJ_Cook/AJ_Cook_0001", "Aaron_Peirsol/Aaron_Peirsol_0001", "Don_Siegelman/Don_Siegelman_0002"):
+        rgb = _lfw_rgb(lfw_dir, key)
+        (a,), (b,) = landmarker.find(rgb), plain.find(rgb)
+        assert np.array_equal(a.points, b.points), key

@@ -22,8 +22,8 @@ import numpy as np
 
 from .. import pts
 from ..errors import ConfigError, ItemError
-from . import gate, pose as pose_mod
-from .detectors import DetectorSpec, box_of_points, detect_faces, parse_chain, select_faces
+from . import gate, pose as pose_mod, upright
+from .detectors import DetectorSpec, Face, box_of_points, detect_faces, parse_chain, select_faces
 from .models import Models, predict_landmarks
 from .schema import N_POINTS, SELECT, LandmarksSettings
 
@@ -165,6 +165,10 @@ class FaceLandmarker:
                 if not out:
                     raise errors[0]
                 return out
+        if self.rules.upright and self.rules.pose_model == "facemesh" and rgb is not None:
+            turned = self._find_turned(rgb)
+            if turned:
+                return turned
         if small:
             raise ItemError("too_small", f"only faces narrower than landmarks.min_face_size = "
                             f"{self.min_face_size} px found (detectors tried: {', '.join(tried)})")
@@ -173,9 +177,62 @@ class FaceLandmarker:
         raise ItemError("no_face", f"no face found (detectors tried: {', '.join(tried)})")
 
     def _landmarks(self, rgb: np.ndarray, face, face_index: int, n_faces: int) -> FaceLandmarks:
-        d = gate.decide(self.evidence(rgb, face), self.rules)
+        ev = self.evidence(rgb, face)
+        try:
+            d, refused = gate.decide(ev, self.rules), None
+        except gate.UnreliableLandmarks as e:
+            d, refused = None, e
+        if self.rules.upright and ev.mesh is not None and \
+                upright.suspect(ev.dlib_points, ev.mesh, d is None or d.predictor == "dlib"):
+            turned = self._read_upright(rgb, face, ev)
+            if turned is not None:
+                d, refused = turned, None
+        if refused is not None:
+            raise refused
         return FaceLandmarks(d.points, face.box, face.score, face.detector, face_index, n_faces, d.pose,
                              d.predictor, d.visible)
+
+    def _read_upright(self, rgb: np.ndarray, face, ev: gate.Evidence) -> gate.Decision | None:
+        """The face read on the photo turned upright (`upright.turn_upright`), its points and
+        roll in the photo's frame; None when no turn makes dlib's and FaceMesh's layouts agree.
+        Raises `gate.UnreliableLandmarks` when the gate refuses the upright face."""
+        def layouts(image, box):
+            mesh = self.models.facemesh.fit(image, box)
+            start = upright.predictor_box(mesh.ibug())
+            return predict_landmarks(image, start, self.models.predictor), mesh, start
+
+        found = upright.turn_upright(rgb, face.box, layouts, ev.dlib_points, ev.mesh.ibug())
+        if found is None:
+            return None
+        turn, box, _ = found
+        d = gate.decide(self.evidence(turn.image, Face(box, face.score, face.detector)), self.rules)
+        return gate.Decision(turn.back(d.points), _pose_back(d.pose, turn), d.predictor, d.visible)
+
+    def _find_turned(self, rgb: np.ndarray) -> list[FaceLandmarks]:
+        """Faces found on the photo turned by a quarter turn (`upright.QUARTER_TURNS`, the fast
+        steps of the chain: dlib-hog and blazeface), in the photo's frame; [] when none is."""
+        steps = [s for s in self.chain if s.name in ("dlib-hog", "blazeface")]
+        for degrees in upright.QUARTER_TURNS:
+            turn = upright.turn_image(rgb, degrees)
+            size = (turn.image.shape[1], turn.image.shape[0])
+            for spec in steps:
+                usable = [f for f in detect_faces(turn.image, spec, self.models) if f.box[2] >= self.min_face_size]
+                chosen = select_faces(usable, size, self.select)
+                if not chosen:
+                    continue
+                ranked = select_faces(usable, size, "all")
+                out = []
+                for f in chosen:
+                    try:
+                        got = self._landmarks(turn.image, f, next(i for i, g in enumerate(ranked) if g is f), len(usable))
+                    except ItemError:
+                        continue
+                    out.append(FaceLandmarks(turn.back(got.points), turn.box_back(got.box), got.score,
+                                             f"{got.detector}@turn{degrees:+.0f}", got.face_index, got.n_faces,
+                                             _pose_back(got.pose, turn), got.predictor, got.visible))
+                if out:
+                    return out
+        return []
 
     def evidence(self, rgb: np.ndarray, face) -> gate.Evidence:
         """What the gate reads of one face a detector step found (`detectors.detect_faces`):
@@ -220,6 +277,13 @@ class FaceLandmarker:
         p = pose_mod.points_pose_or_none(points, image_size)
         vis = pose_mod.visible_landmarks(*p.angles) if p is not None else np.ones(N_POINTS, bool)
         return FaceLandmarks(points, box_of_points(points), math.nan, label, pose=p, predictor="file", visible=vis)
+
+
+def _pose_back(pose: pose_mod.Pose | None, turn: upright.Turned) -> pose_mod.Pose | None:
+    """A pose read on `turn`'s image, in the original photo's frame."""
+    if pose is None:
+        return None
+    return pose_mod.Pose(pose.yaw, pose.pitch, turn.roll_back(pose.roll), pose.confidence, pose.source)
 
 
 def uses_blazeface(chain: list[DetectorSpec], rules: LandmarksSettings) -> bool:

@@ -89,6 +89,9 @@ SCHEMA = {
         "max_pose_disagreement": Field(15.0, float, "unreliable_landmarks when the pose model reads the face turned "
                                        "further than dlib's 68 points' own pose by more than this (degrees of yaw)",
                                        check=lambda v: None if v > 0 else "must be > 0"),
+        "upright": Field(True, bool, "pose model: a face whose dlib and FaceMesh layouts disagree or read it rolled "
+                         "35 deg or more is read again on the photo turned upright (quarter turns and the layouts' "
+                         "own roll; a photo on its side or upside down, a head tilted far over), points mapped back"),
         "min_confidence": Field(0.3, float, "unreliable_landmarks when the pose confidence is below this (0..1; "
                                 "0: never fail on confidence)",
                                 check=lambda v: None if 0 <= v <= 1 else "must be in 0..1"),
