@@ -15,8 +15,13 @@ Prints measured figures:
    landmarks-gt images with the default chain: with the default face selection (largest)
    and with the detected face that overlaps the ground truth most (the usual protocol for
    images with several faces).
+4. Faces turned in the image plane (``landmarks.upright``): LFW photos turned by 0-180 degrees,
+   with the turn search on and off: faces whose 68 points land on the face (NME <= 0.1 against
+   the upright photo's points, turned), faces written with points off the face, faces refused or
+   not found, and the CPU time per image.
 
     python scripts/bench_landmarks.py [--shared ../shared] [--n-hog 500] [--n-cnn 40] [--limit N]
+                                      [--n-turned 48] [--skip-turned]
 """
 
 from __future__ import annotations
@@ -105,6 +110,8 @@ def main() -> None:
     ap.add_argument("--n-hog", type=int, default=500, help="LFW images timed with dlib-hog")
     ap.add_argument("--n-cnn", type=int, default=40, help="LFW images timed with dlib-cnn")
     ap.add_argument("--limit", type=int, default=0, help="detection rate on the first N images only (0: all)")
+    ap.add_argument("--n-turned", type=int, default=48, help="LFW photos turned in the image plane (section 4)")
+    ap.add_argument("--skip-turned", action="store_true", help="skip section 4")
     args = ap.parse_args()
     faces = args.shared / "faces"
     lfw = sorted((faces / "lfw-view1" / "images").glob("*/*.jpg"))
@@ -183,6 +190,51 @@ def main() -> None:
               f"({face.detector if face else '-'}, {len(all_faces)} face(s), {ms:.0f} ms)")
     print(f"mean NME on landmarks-gt (default chain, {len(GT_IMAGES)} images): largest face {np.mean(largest):.4f}, "
           f"GT-matched face {np.mean(matched):.4f} (target <= 0.045)")
+
+    # 4. faces turned in the image plane
+    if not args.skip_turned:
+        turned_faces(lfw[::max(1, len(lfw) // args.n_turned)][:args.n_turned], section, models)
+
+
+TURN_DEGREES = (0.0, 30.0, 45.0, 60.0, 90.0, 135.0, 180.0, -90.0, -120.0)
+
+
+def turned_faces(files: list[Path], section: dict, models: L.Models) -> None:
+    """Section 4: each photo turned by `TURN_DEGREES`, read with ``upright`` on and off."""
+    from facesynth.landmarks import upright
+
+    readers = {"on": L.FaceLandmarker.from_config({**section, "upright": True}, models=models),
+               "off": L.FaceLandmarker.from_config({**section, "upright": False}, models=models)}
+    truths = []
+    for f in files:  # the upright photo's own points: the reference its turned copies are read against
+        rgb = np.ascontiguousarray(cv2.cvtColor(imageio.read_image(f), cv2.COLOR_BGR2RGB))
+        try:
+            truths.append((rgb, readers["on"].find(rgb)[0].points))
+        except ItemError:
+            pass
+    print(f"faces turned in the image plane ({len(truths)} LFW photos, every one of them turned by each angle; "
+          "on the face: NME <= 0.1 against the upright photo's points turned):")
+    print("  turn | upright on: on the face / off the face / refused or none, ms an image | upright off: the same")
+    for degrees in TURN_DEGREES:
+        row = []
+        for name, reader in readers.items():
+            on, off, none, cpu = 0, 0, 0, 0.0
+            for rgb, points in truths:
+                t = upright.turn_image(rgb, degrees)
+                t0 = time.process_time()
+                try:
+                    face = reader.find(np.ascontiguousarray(t.image))[0]
+                except ItemError:
+                    face = None
+                cpu += time.process_time() - t0
+                if face is None:
+                    none += 1
+                elif L.nme(face.points, t.points(points)) <= 0.1:
+                    on += 1
+                else:
+                    off += 1
+            row.append(f"{on:3d} / {off:3d} / {none:3d}, {1000 * cpu / max(len(truths), 1):5.1f} ms")
+        print(f"  {degrees:+5.0f} | {row[0]} | {row[1]}")
 
 
 if __name__ == "__main__":
