@@ -562,3 +562,22 @@ def test_upright_faces_read_the_same_with_the_turn_search_on(lfw_dir, facemesh_m
         rgb = _lfw_rgb(lfw_dir, key)
         (a,), (b,) = landmarker.find(rgb), plain.find(rgb)
         assert np.array_equal(a.points, b.points), key
+
+
+def test_a_photo_the_chain_finds_no_face_on_is_tried_turned(lfw_dir, facemesh_mirror, landmarker):
+    """HOG alone finds no face on a photo on its side; the photo turned back by a quarter turn
+    gives the face, its points mapped back and the turn recorded with the detector."""
+    from facesynth.landmarks import upright
+
+    hog_only = L.FaceLandmarker.from_config({"fallback": []})
+    rgb = _lfw_rgb(lfw_dir, "AJ_Cook/AJ_Cook_0001")
+    (level,) = landmarker.find(rgb)
+    t = upright.turn_image(rgb, 90.0)
+    side = np.ascontiguousarray(t.image)
+    with pytest.raises(ItemError):
+        L.FaceLandmarker.from_config({"fallback": [], "upright": False}).find(side)
+    (face,) = hog_only.find(side)
+    assert face.detector == "dlib-hog@turn-90"
+    assert L.nme(face.points, t.points(level.points)) < 0.05
+    x, y, w, h = face.box  # the box is the photo's, around the points
+    assert x <= face.points[:, 0].mean() <= x + w and y <= face.points[:, 1].mean() <= y + h

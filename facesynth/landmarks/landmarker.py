@@ -176,7 +176,7 @@ class FaceLandmarker:
             raise ItemError("no_landmarks", "the manifest has no landmarks file for this item")
         raise ItemError("no_face", f"no face found (detectors tried: {', '.join(tried)})")
 
-    def _landmarks(self, rgb: np.ndarray, face, face_index: int, n_faces: int) -> FaceLandmarks:
+    def _landmarks(self, rgb: np.ndarray, face, face_index: int, n_faces: int, refind: bool = True) -> FaceLandmarks:
         ev = self.evidence(rgb, face)
         try:
             d, refused = gate.decide(ev, self.rules), None
@@ -185,6 +185,8 @@ class FaceLandmarker:
         if self.rules.upright and ev.mesh is not None and \
                 upright.suspect(ev.dlib_points, ev.mesh, d is None or d.predictor == "dlib"):
             turned = self._read_upright(rgb, face, ev)
+            if turned is None and refind and upright.rolled(ev.dlib_points, ev.mesh.ibug(), d.pose if d else None):
+                turned = self._refound_turned(rgb, face)  # the detector's box may sit off a turned face
             if turned is not None:
                 d, refused = turned, None
         if refused is not None:
@@ -208,15 +210,30 @@ class FaceLandmarker:
         d = gate.decide(self.evidence(turn.image, Face(box, face.score, face.detector)), self.rules)
         return gate.Decision(turn.back(d.points), _pose_back(d.pose, turn), d.predictor, d.visible)
 
-    def _find_turned(self, rgb: np.ndarray) -> list[FaceLandmarks]:
+    def _refound_turned(self, rgb: np.ndarray, face) -> gate.Decision | None:
+        """The face in `face.box`, found again by HOG (which finds upright faces only) on the photo
+        turned by a quarter turn (its centre inside the box), as a decision in the photo's frame;
+        None when no turn finds it."""
+        x, y, w, h = (float(v) for v in face.box)
+        for got in self._find_turned(rgb, inside=(x, y, x + w, y + h), detectors=("dlib-hog",)):
+            return gate.Decision(got.points, got.pose, got.predictor, got.visible)
+        return None
+
+    def _find_turned(self, rgb: np.ndarray, inside: tuple | None = None,
+                     detectors: tuple = ("dlib-hog", "blazeface")) -> list[FaceLandmarks]:
         """Faces found on the photo turned by a quarter turn (`upright.QUARTER_TURNS`, the fast
-        steps of the chain: dlib-hog and blazeface), in the photo's frame; [] when none is."""
-        steps = [s for s in self.chain if s.name in ("dlib-hog", "blazeface")]
-        for degrees in upright.QUARTER_TURNS:
-            turn = upright.turn_image(rgb, degrees)
-            size = (turn.image.shape[1], turn.image.shape[0])
-            for spec in steps:
+        steps of the chain: dlib-hog and blazeface), in the photo's frame; [] when none is.
+        `inside`: (x0, y0, x1, y1) of the photo the found face's centre must lie in; `detectors`:
+        the chain's steps tried."""
+        steps = [s for s in self.chain if s.name in detectors]
+        turns = [upright.turn_image(rgb, degrees) for degrees in upright.QUARTER_TURNS]
+        for spec in steps:  # every turn with HOG first: it finds upright faces only, BlazeFace any
+            for turn in turns:
+                degrees = turn.degrees
+                size = (turn.image.shape[1], turn.image.shape[0])
                 usable = [f for f in detect_faces(turn.image, spec, self.models) if f.box[2] >= self.min_face_size]
+                if inside is not None:
+                    usable = [f for f in usable if _centre_in(turn.box_back(f.box), inside)]
                 chosen = select_faces(usable, size, self.select)
                 if not chosen:
                     continue
@@ -224,7 +241,8 @@ class FaceLandmarker:
                 out = []
                 for f in chosen:
                     try:
-                        got = self._landmarks(turn.image, f, next(i for i, g in enumerate(ranked) if g is f), len(usable))
+                        got = self._landmarks(turn.image, f, next(i for i, g in enumerate(ranked) if g is f), len(usable),
+                                              refind=False)
                     except ItemError:
                         continue
                     out.append(FaceLandmarks(turn.back(got.points), turn.box_back(got.box), got.score,
@@ -277,6 +295,11 @@ class FaceLandmarker:
         p = pose_mod.points_pose_or_none(points, image_size)
         vis = pose_mod.visible_landmarks(*p.angles) if p is not None else np.ones(N_POINTS, bool)
         return FaceLandmarks(points, box_of_points(points), math.nan, label, pose=p, predictor="file", visible=vis)
+
+
+def _centre_in(box, bounds: tuple) -> bool:
+    x, y, w, h = (float(v) for v in box)
+    return bounds[0] <= x + w / 2 <= bounds[2] and bounds[1] <= y + h / 2 <= bounds[3]
 
 
 def _pose_back(pose: pose_mod.Pose | None, turn: upright.Turned) -> pose_mod.Pose | None:

@@ -1,18 +1,19 @@
 """Faces turned in the image plane: a photo on its side or upside down, a head tilted far over.
 
-dlib's predictor and FaceMesh both lay out an upright face. On LFW photos rotated in the image
-plane, the default chain still finds most faces, but from ~45 degrees of roll on their 68 points
-are not on the face (NME over the eye distance: 0.02 at 30 degrees, a median 0.17 at 45, 0.77 at
-60, 0.8-1.3 at 90-180), and a render samples the photo at those points. Where the two layouts
-disagree, `turn_upright` tries the image turned by quarter turns and by the layouts' own roll,
-and keeps the turn where they agree; the landmarker then reads the face there and maps its
-points back (`Turned.back`). Photos the detector finds no face on at all are left as they are.
+dlib's predictor and FaceMesh both lay out an upright face. On LFW photos turned in the image
+plane the default chain still finds most faces, but from ~45 degrees on their 68 points are not
+on the face (`scripts/bench_landmarks.py` section 4, 48 photos: on the face at 45 / 60 / 90 /
+180 degrees 21 / 0 / 0 / 0 of them, the rest written off the face or not found), and a render
+samples the photo at those points. Where the two layouts disagree (`suspect`), `turn_upright`
+tries the image turned by quarter and eighth turns and by the layouts' own roll, and keeps the
+turn where they agree; the landmarker reads the face there and maps its points back
+(`Turned.back`), and tries a photo it finds no face on turned by quarter turns.
 
-Measured (`scripts/bench_landmarks.py`'s rotated section): dlib's and FaceMesh's layouts of an
-upright face lie a median 0.045 of FaceMesh's eye distance apart (99 % within 0.12, every LFW
-face within 0.17 where dlib's points are written); of a face rolled 45 degrees or more, 0.12 or
-more (a median 0.4-0.9). Profiles also read apart (dlib's layout under-turns them), but there
-the gate writes the large-pose points and no turn is tried.
+dlib's and FaceMesh's layouts of an upright face lie a median 0.045 of FaceMesh's eye distance
+apart (LFW, 1,248 faces: 2 % from 0.1 on, the most 0.3); on a face turned 180 degrees both may
+lay an upright face over it and still agree to 0.11-0.15, the turned read to 0.04. Profiles
+read apart too (dlib's layout under-turns them), but there the gate writes the large-pose points
+and only FaceMesh finding no face, or a roll, starts a search.
 """
 
 from __future__ import annotations
@@ -127,13 +128,20 @@ def predictor_box(points68: np.ndarray) -> np.ndarray:
     return np.array([c[0] - side / 2, c[1] - side / 2, side, side], np.float32)
 
 
+def rolled(dlib_points: np.ndarray, mesh68: np.ndarray, pose=None) -> bool:
+    """Whether dlib's points, FaceMesh's or the gate's pose (a `pose.Pose` or None) read the face
+    rolled `ROLL_SUSPECT` degrees or more."""
+    rolls = [eye_roll(dlib_points), eye_roll(mesh68)] + ([pose.roll] if pose is not None else [])
+    return max(abs(r) for r in rolls) >= ROLL_SUSPECT
+
+
 def suspect(dlib_points: np.ndarray, mesh, frontal_layout: bool) -> bool:
     """Whether a face's layouts say it may be turned in the image plane: either reads a roll of
     `ROLL_SUSPECT` or more; FaceMesh (a `facemesh.MeshFit`) finds no face; or its points lie
     `LAYOUT_GAP` or more from dlib's where the gate wrote dlib's or refused the face
     (`frontal_layout`; a profile's large-pose points disagree with dlib's by nature)."""
     mesh68 = mesh.ibug()
-    if max(abs(eye_roll(dlib_points)), abs(eye_roll(mesh68))) >= ROLL_SUSPECT or mesh.score < MESH_MIN_SCORE:
+    if rolled(dlib_points, mesh68) or mesh.score < MESH_MIN_SCORE:
         return True
     return frontal_layout and layout_gap(dlib_points, mesh68) >= LAYOUT_GAP
 
