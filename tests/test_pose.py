@@ -581,3 +581,33 @@ def test_a_photo_the_chain_finds_no_face_on_is_tried_turned(lfw_dir, facemesh_mi
     assert L.nme(face.points, t.points(level.points)) < 0.05
     x, y, w, h = face.box  # the box is the photo's, around the points
     assert x <= face.points[:, 0].mean() <= x + w and y <= face.points[:, 1].mean() <= y + h
+
+
+def test_an_upside_down_photo_renders_the_views_of_the_upright_one(lfw_dir, facemesh_mirror, landmarker,
+                                                                  tables_dir):  # noqa: F811
+    """The whole promise: an upside-down photo's landmarks make the same views as the upright
+    photo's (render's pose fit takes any roll); before `landmarks.upright` they were views of a
+    layout laid upside down over the face."""
+    from facesynth.landmarks import upright
+
+    rgb = _lfw_rgb(lfw_dir, "AJ_Cook/AJ_Cook_0001")
+    t = upright.turn_image(rgb, 180.0)
+    turned = np.ascontiguousarray(t.image)
+    r = render.Renderer.from_folder(tables_dir, render.RenderSettings(targets=[0.0, 40.0], aligned=False))
+
+    def views(image_rgb, points):
+        out = r.render(np.ascontiguousarray(image_rgb[:, :, ::-1]), points, "AJ_Cook_0001")
+        return {v.view: v.image.astype(np.float64) for v in out.views}
+
+    level = views(rgb, landmarker.find(rgb)[0].points)
+    (face,) = landmarker.find(turned)
+    got = views(turned, face.points)
+    assert set(got) == set(level)
+    diffs = [np.abs(got[k] - level[k]).mean() for k in level]
+    assert max(diffs) < 6.0, diffs
+    try:  # the old path, for contrast: its views are of something else
+        (old,) = L.FaceLandmarker.from_config({"upright": False}).find(turned)
+        before = views(turned, old.points)
+        assert min(np.abs(before[k] - level[k]).mean() for k in level if k in before) > 3 * max(diffs)
+    except ItemError:
+        pass
