@@ -189,6 +189,13 @@ class FaceLandmarker:
                 turned = self._refound_turned(rgb, face)  # the detector's box may sit off a turned face
             if turned is not None:
                 d, refused = turned, None
+            elif d is not None and d.predictor == "dlib":
+                roll = upright.roll_read(ev.dlib_points, ev.mesh.ibug(), d.pose)
+                if roll >= upright.ROLL_REFUSE:
+                    raise gate.unreliable(
+                        f"the face reads rolled {roll:.0f} deg in the image and no upright reading of it "
+                        f"agrees; dlib's 68 points do not hold from about {upright.ROLL_REFUSE:g} deg of roll "
+                        f"(detector {face.detector})", d.pose)
         if refused is not None:
             raise refused
         return FaceLandmarks(d.points, face.box, face.score, face.detector, face_index, n_faces, d.pose,

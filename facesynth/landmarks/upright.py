@@ -27,6 +27,7 @@ import numpy as np
 LAYOUT_GAP = 0.10  # dlib's vs FaceMesh's points, median distance / FaceMesh's eye distance: from here they may disagree
 ACCEPT_GAP = 0.10  # a turn is kept where the two agree this well (and better than unturned)
 ROLL_SUSPECT = 35.0  # |roll| (degrees) either layout reads from which dlib's predictor is no longer reliable
+ROLL_REFUSE = 40.0  # |roll| from which dlib's points are refused when no upright reading is found (LFW: none beyond 30)
 QUARTER_TURNS = (180.0, 90.0, -90.0)
 TURNS = QUARTER_TURNS + (135.0, -135.0, 45.0, -45.0)  # tried on a face found turned: within 25 deg of any roll
 REFINE_MIN = 5.0  # degrees of roll left after a turn beyond which the turn is refined once
@@ -128,11 +129,16 @@ def predictor_box(points68: np.ndarray) -> np.ndarray:
     return np.array([c[0] - side / 2, c[1] - side / 2, side, side], np.float32)
 
 
-def rolled(dlib_points: np.ndarray, mesh68: np.ndarray, pose=None) -> bool:
-    """Whether dlib's points, FaceMesh's or the gate's pose (a `pose.Pose` or None) read the face
-    rolled `ROLL_SUSPECT` degrees or more."""
+def roll_read(dlib_points: np.ndarray, mesh68: np.ndarray, pose=None) -> float:
+    """The largest |roll| (degrees) dlib's points, FaceMesh's or the gate's pose (a `pose.Pose`
+    or None) read the face at."""
     rolls = [eye_roll(dlib_points), eye_roll(mesh68)] + ([pose.roll] if pose is not None else [])
-    return max(abs(r) for r in rolls) >= ROLL_SUSPECT
+    return max(abs(r) for r in rolls)
+
+
+def rolled(dlib_points: np.ndarray, mesh68: np.ndarray, pose=None) -> bool:
+    """Whether any of them reads the face rolled `ROLL_SUSPECT` degrees or more (`roll_read`)."""
+    return roll_read(dlib_points, mesh68, pose) >= ROLL_SUSPECT
 
 
 def suspect(dlib_points: np.ndarray, mesh, frontal_layout: bool) -> bool:
