@@ -218,9 +218,9 @@ class FaceLandmarker:
         return gate.Decision(turn.back(d.points), _pose_back(d.pose, turn), d.predictor, d.visible)
 
     def _refound_turned(self, rgb: np.ndarray, face) -> gate.Decision | None:
-        """The face in `face.box`, found again by HOG (which finds upright faces only) on the photo
-        turned by a quarter turn (its centre inside the box), as a decision in the photo's frame;
-        None when no turn finds it."""
+        """The face in `face.box`, found again by HOG (which finds near-upright faces, mostly) on
+        the photo turned by a quarter turn (its centre inside the box), as a decision in the
+        photo's frame; None when no turn finds it."""
         x, y, w, h = (float(v) for v in face.box)
         for got in self._find_turned(rgb, inside=(x, y, x + w, y + h), detectors=("dlib-hog",)):
             return gate.Decision(got.points, got.pose, got.predictor, got.visible)
@@ -234,7 +234,7 @@ class FaceLandmarker:
         the chain's steps tried."""
         steps = [s for s in self.chain if s.name in detectors]
         turns = [upright.turn_image(rgb, degrees) for degrees in upright.QUARTER_TURNS]
-        for spec in steps:  # every turn with HOG first: it finds upright faces only, BlazeFace any
+        for spec in steps:  # every turn with HOG first: it finds near-upright faces, BlazeFace any
             for turn in turns:
                 degrees = turn.degrees
                 size = (turn.image.shape[1], turn.image.shape[0])
@@ -248,8 +248,8 @@ class FaceLandmarker:
                 out = []
                 for f in chosen:
                     try:
-                        got = self._landmarks(turn.image, f, next(i for i, g in enumerate(ranked) if g is f), len(usable),
-                                              refind=False)
+                        rank = next(i for i, g in enumerate(ranked) if g is f)
+                        got = self._landmarks(turn.image, f, rank, len(usable), refind=False)
                     except ItemError:
                         continue
                     out.append(FaceLandmarks(turn.back(got.points), turn.box_back(got.box), got.score,
