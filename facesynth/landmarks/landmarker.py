@@ -152,19 +152,11 @@ class FaceLandmarker:
             faces = detect_faces(rgb, spec, self.models, box, self.box_scale, self.center_box_size)
             usable = [f for f in faces if f.box[2] >= self.min_face_size]
             small += len(faces) - len(usable)
-            chosen = select_faces(usable, image_size, self.select)
-            if chosen:
-                ranked = select_faces(usable, image_size, "all")
-                out, errors = [], []
-                for f in chosen:
-                    try:
-                        out.append(self._landmarks(rgb, f, next(i for i, g in enumerate(ranked) if g is f),
-                                                   len(usable)))
-                    except ItemError as e:
-                        errors.append(e)
-                if not out:
-                    raise errors[0]
+            out, errors = self._read_faces(rgb, usable)
+            if out:
                 return out
+            if errors:
+                raise errors[0]
         if self.rules.upright and self.rules.pose_model == "facemesh" and rgb is not None:
             turned = self._find_turned(rgb)
             if turned:
@@ -176,21 +168,37 @@ class FaceLandmarker:
             raise ItemError("no_landmarks", "the manifest has no landmarks file for this item")
         raise ItemError("no_face", f"no face found (detectors tried: {', '.join(tried)})")
 
+    def _read_faces(self, rgb: np.ndarray, usable: list, refind: bool = True) -> tuple[list[FaceLandmarks], list]:
+        """The faces `select` keeps of one step's `usable` faces, each read (`_landmarks`), and
+        the ItemErrors of those that failed."""
+        size = (rgb.shape[1], rgb.shape[0])
+        chosen = select_faces(usable, size, self.select)
+        ranked = select_faces(usable, size, "all") if chosen else []
+        out, errors = [], []
+        for f in chosen:
+            try:
+                out.append(self._landmarks(rgb, f, next(i for i, g in enumerate(ranked) if g is f), len(usable),
+                                           refind))
+            except ItemError as e:
+                errors.append(e)
+        return out, errors
+
     def _landmarks(self, rgb: np.ndarray, face, face_index: int, n_faces: int, refind: bool = True) -> FaceLandmarks:
         ev = self.evidence(rgb, face)
         try:
             d, refused = gate.decide(ev, self.rules), None
         except gate.UnreliableLandmarks as e:
             d, refused = None, e
-        if self.rules.upright and ev.mesh is not None and \
-                upright.suspect(ev.dlib_points, ev.mesh, d is None or d.predictor == "dlib"):
-            turned = self._read_upright(rgb, face, ev)
-            if turned is None and refind and upright.rolled(ev.dlib_points, ev.mesh.ibug(), d.pose if d else None):
+        mesh68 = ev.mesh.ibug() if ev.mesh is not None else None
+        if self.rules.upright and mesh68 is not None and \
+                upright.suspect(ev.dlib_points, mesh68, ev.mesh.score, d is None or d.predictor == "dlib"):
+            turned = self._read_upright(rgb, face, ev.dlib_points, mesh68)
+            if turned is None and refind and upright.rolled(ev.dlib_points, mesh68, d.pose if d else None):
                 turned = self._refound_turned(rgb, face)  # the detector's box may sit off a turned face
             if turned is not None:
                 d, refused = turned, None
             elif d is not None and d.predictor == "dlib":
-                roll = upright.roll_read(ev.dlib_points, ev.mesh.ibug(), d.pose)
+                roll = upright.roll_read(ev.dlib_points, mesh68, d.pose)
                 if roll >= upright.ROLL_REFUSE:
                     raise gate.unreliable(
                         f"the face reads rolled {roll:.0f} deg in the image and no upright reading of it "
@@ -201,7 +209,8 @@ class FaceLandmarker:
         return FaceLandmarks(d.points, face.box, face.score, face.detector, face_index, n_faces, d.pose,
                              d.predictor, d.visible)
 
-    def _read_upright(self, rgb: np.ndarray, face, ev: gate.Evidence) -> gate.Decision | None:
+    def _read_upright(self, rgb: np.ndarray, face, dlib_points: np.ndarray, mesh68: np.ndarray
+                      ) -> gate.Decision | None:
         """The face read on the photo turned upright (`upright.turn_upright`), its points and
         roll in the photo's frame; None when no turn makes dlib's and FaceMesh's layouts agree.
         Raises `gate.UnreliableLandmarks` when the gate refuses the upright face."""
@@ -210,7 +219,7 @@ class FaceLandmarker:
             start = upright.predictor_box(mesh.ibug())
             return predict_landmarks(image, start, self.models.predictor), mesh, start
 
-        found = upright.turn_upright(rgb, face.box, layouts, ev.dlib_points, ev.mesh.ibug())
+        found = upright.turn_upright(rgb, face.box, layouts, dlib_points, mesh68)
         if found is None:
             return None
         turn, box, _ = found
@@ -236,27 +245,14 @@ class FaceLandmarker:
         turns = [upright.turn_image(rgb, degrees) for degrees in upright.QUARTER_TURNS]
         for spec in steps:  # every turn with HOG first: it finds near-upright faces, BlazeFace any
             for turn in turns:
-                degrees = turn.degrees
-                size = (turn.image.shape[1], turn.image.shape[0])
                 usable = [f for f in detect_faces(turn.image, spec, self.models) if f.box[2] >= self.min_face_size]
                 if inside is not None:
                     usable = [f for f in usable if _centre_in(turn.box_back(f.box), inside)]
-                chosen = select_faces(usable, size, self.select)
-                if not chosen:
-                    continue
-                ranked = select_faces(usable, size, "all")
-                out = []
-                for f in chosen:
-                    try:
-                        rank = next(i for i, g in enumerate(ranked) if g is f)
-                        got = self._landmarks(turn.image, f, rank, len(usable), refind=False)
-                    except ItemError:
-                        continue
-                    out.append(FaceLandmarks(turn.back(got.points), turn.box_back(got.box), got.score,
-                                             f"{got.detector}@turn{degrees:+.0f}", got.face_index, got.n_faces,
-                                             _pose_back(got.pose, turn), got.predictor, got.visible))
-                if out:
-                    return out
+                got, _ = self._read_faces(turn.image, usable, refind=False)
+                if got:
+                    return [FaceLandmarks(turn.back(g.points), turn.box_back(g.box), g.score,
+                                          f"{g.detector}@turn{turn.degrees:+.0f}", g.face_index, g.n_faces,
+                                          _pose_back(g.pose, turn), g.predictor, g.visible) for g in got]
         return []
 
     def evidence(self, rgb: np.ndarray, face) -> gate.Evidence:

@@ -106,8 +106,8 @@ def turn_image(image: np.ndarray, degrees: float) -> Turned:
     a = math.radians(degrees)
     quarter = abs(degrees / 90.0 - round(degrees / 90.0)) < 1e-9
     c, s = (round(math.cos(a)), round(math.sin(a))) if quarter else (math.cos(a), math.sin(a))
-    W = int(round(abs(w * c) + abs(h * s))) if quarter else int(math.ceil(abs(w * c) + abs(h * s)))
-    H = int(round(abs(w * s) + abs(h * c))) if quarter else int(math.ceil(abs(w * s) + abs(h * c)))
+    W = int(math.ceil(abs(w * c) + abs(h * s) - 1e-9))  # quarter turns: exactly h x w or w x h
+    H = int(math.ceil(abs(w * s) + abs(h * c) - 1e-9))
     # x' = R (x - centre) + centre', with R turning clockwise on screen (y down) for degrees > 0
     R = np.array([[c, -s], [s, c]], np.float64)
     src_c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
@@ -141,13 +141,12 @@ def rolled(dlib_points: np.ndarray, mesh68: np.ndarray, pose=None) -> bool:
     return roll_read(dlib_points, mesh68, pose) >= ROLL_SUSPECT
 
 
-def suspect(dlib_points: np.ndarray, mesh, frontal_layout: bool) -> bool:
+def suspect(dlib_points: np.ndarray, mesh68: np.ndarray, mesh_score: float, frontal_layout: bool) -> bool:
     """Whether a face's layouts say it may be turned in the image plane: either reads a roll of
-    `ROLL_SUSPECT` or more; FaceMesh (a `facemesh.MeshFit`) finds no face; or its points lie
-    `LAYOUT_GAP` or more from dlib's where the gate wrote dlib's or refused the face
-    (`frontal_layout`; a profile's large-pose points disagree with dlib's by nature)."""
-    mesh68 = mesh.ibug()
-    if rolled(dlib_points, mesh68) or mesh.score < MESH_MIN_SCORE:
+    `ROLL_SUSPECT` or more; FaceMesh finds no face (`mesh_score`); or its points lie `LAYOUT_GAP`
+    or more from dlib's where the gate wrote dlib's or refused the face (`frontal_layout`; a
+    profile's large-pose points disagree with dlib's by nature)."""
+    if rolled(dlib_points, mesh68) or mesh_score < MESH_MIN_SCORE:
         return True
     return frontal_layout and layout_gap(dlib_points, mesh68) >= LAYOUT_GAP
 
