@@ -554,6 +554,46 @@ def test_the_less_turned_fill_worked_out_once_matches_the_photos_own(less_turned
         assert (photo[q[inside, 1], q[inside, 0], 2] > 120).mean() < 0.02
 
 
+def test_soft_symmetry_leaves_the_background_beside_the_head_to_the_fill(less_turned_tables, monkeypatch):
+    """The frontal view of a photo turned 28 degrees whose person's hair stands a few px past the
+    generic head's outline (painted white there, on both sides; the plane's red is 25, the head's
+    green 40). Soft symmetry mirrors what the photo sees badly; were the background among it, the
+    background the head hides on the far side would take the near side's, hair and all: a white
+    arc beside the head (a second head's edge). With the occlusion fill on, that background is the
+    fill's: the same with soft symmetry on as off; the face and head are still mirrored."""
+    from facesynth.render import prepared, symmetry
+
+    scene, tables = less_turned_tables
+    table = tables[0]
+    photo, landmarks = synthetic_photo(scene, (28, 0, 0))
+    head = (photo[:, :, 2] > 120).astype(np.uint8)
+    hair = (cv2.dilate(head, np.ones((7, 7), np.uint8)) > head) & (np.arange(250)[:, None] < landmarks[8, 1])
+    photo[hair] = 230
+    background = np.isin(table.region, (REGION_BACK_PLANE, REGION_SIDE_PLANE))
+    outline = cv2.dilate((~background).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    far = background & ~outline
+    far[:, :int(np.median(np.nonzero(~background)[1])) + 1] = False  # the side away from the photo's camera
+
+    def view(symmetry, fill=True):
+        r = render.Renderer([table], render.RenderSettings(targets=[0], aligned=False, symmetry=symmetry,
+                                                           occlusion_fill=fill, mirror_back=False))
+        return r.render(photo, landmarks, "s").views[0].image
+
+    def hair_beside(im) -> int:
+        return int(((im[:, :, 1] > 150) & (im[:, :, 2] > 150))[far].sum())
+
+    plain, mirrored = view(False), view(True)
+    assert np.array_equal(plain[background], mirrored[background])
+    assert (plain[~background] != mirrored[~background]).any(1).sum() > 200  # the far side, mirrored
+    monkeypatch.setattr(prepared, "SYMMETRY_REGIONS_FILLED", symmetry.SYMMETRY_REGIONS)  # the background mirrored too
+    arc = hair_beside(view(True)) - hair_beside(mirrored)
+    assert arc > 50, arc
+    # without the fill soft symmetry is all that keeps the head's edge from being copied beside the
+    # head (`test_a_view_much_less_turned_than_the_photo_shows_no_second_head`): it mirrors the background
+    monkeypatch.undo()
+    assert not np.array_equal(view(False, fill=False)[background], view(True, fill=False)[background])
+
+
 def test_a_photo_turned_like_the_view_samples_the_true_side_of_the_head(borrowed_tables):
     """bake.head_side textures the side of the head behind a turned face with the frontal band
     for photos that do not see it; a photo turned about as far as the view sees that side itself

@@ -15,7 +15,7 @@ from .hair_reach import ReachSide, prepare_hair_reach
 from .jaw_side import JawSide, prepare_jaw_side
 from .occlusion import ContextOcclusion, prepare_context_occlusion
 from .surface import project_points
-from .symmetry import Symmetry, prepare_symmetry
+from .symmetry import SYMMETRY_REGIONS, SYMMETRY_REGIONS_FILLED, Symmetry, prepare_symmetry
 
 CONTEXTS = ("head+background", "face")
 
@@ -124,7 +124,8 @@ def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
         table: a baked LookupTable.
         contexts: which of ``head+background`` (every pixel with a 3D point) and ``face``
             (face region only) to prepare.
-        symmetry: also prepare soft symmetry (`Symmetry`).
+        symmetry: also prepare soft symmetry (`Symmetry`; with `occlusion`, on the face and head only:
+            the background behind the head is the occlusion fill's).
         eye_feather: px over which the mirrored colour fades out towards the eye regions.
         mirror_tol: mm; a pixel's mirror pixel must see a point this close to its mirrored point.
         grazing: also prepare `destreak` (`Grazing`).
@@ -156,7 +157,8 @@ def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
         shape_index=int(table.shape_index), size=(U.shape[0], U.shape[1]), region=region.copy(),
         eye_mask=np.asarray(table.eye_mask, bool).copy(), landmarks3d=L3.copy(),
         landmarks_visible=np.asarray(table.landmarks_visible, bool).copy(), landmarks2d=L2,
-        warps=warps, symmetry=prepare_symmetry(table, eye_feather, mirror_tol) if symmetry else None,
+        warps=warps, symmetry=prepare_symmetry(table, eye_feather, mirror_tol, SYMMETRY_REGIONS_FILLED if occlusion
+                                               else SYMMETRY_REGIONS) if symmetry else None,
         grazing=prepare_grazing(table) if grazing else None,
         occlusion=prepare_context_occlusion(U, region, warps["head+background"].box, warps["head+background"].U,
                                             table.K, table.R, table.t, table.yaw)

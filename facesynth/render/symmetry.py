@@ -17,6 +17,10 @@ from .occlusion import Occluders, depth_grid, prepare_occluders
 from .surface import SurfaceSamples, facing, project_points, smoothstep, surface_samples
 
 SYMMETRY_REGIONS = (REGION_FACE, REGION_HEAD, REGION_BACK_PLANE)
+# with the occlusion fill on, the back plane is the fill's: the background hidden behind the head
+# in the photo is sampled from beside the head there, and a mirror would lay the other side's
+# background over it, with the hair past the generic outline on that side (a second head's edge)
+SYMMETRY_REGIONS_FILLED = (REGION_FACE, REGION_HEAD)
 SYMMETRY_STRIDE = 2  # soft-symmetry weights are computed on every 2nd pixel of every 2nd row
 BOTH_ROW = 256  # remap-map row length of `Symmetry.both`
 
