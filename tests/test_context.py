@@ -1279,3 +1279,84 @@ def test_tables_keep_the_crown_and_its_true_side_twin_keeps_the_layout(tmp_path,
     assert rs.crown_probe is None and (rs.share == 0).all()
     assert prepare_hair_reach(old, true_side=True) is None
     assert LookupTable.load(old.save(tmp_path / "old.npz")).crown_index is None
+
+
+# ---- the revealed cheek's stretched rows (render.stretch_smooth)
+
+@pytest.fixture(scope="module")
+def striped_turned():
+    """The synthetic scene's 75- and 22-degree tables and a frontal photo of it whose head is striped
+    across its rows (2 px dark, 2 px light): every photo row keeps its own shade, as a photo's rows
+    do at the face's edge, where a turned view stretches each along the row into a streak."""
+    scene = synthetic_scene(ears=False)
+    tables = [bake.bake_view(scene, yaw) for yaw in (22, 75)]
+    photo, landmarks = synthetic_photo(scene, (0, 0, 0))
+    head = photo[:, :, 2] > 120
+    dark = head & ((np.arange(250) // 2) % 2 == 0)[:, None]
+    photo[dark] = (20, 20, 120)
+    return tables, photo, landmarks
+
+
+def _striped_views(tables, photo, landmarks, target, **settings):
+    r = render.Renderer(tables, render.RenderSettings(targets=[target], aligned=False, mirror_back=False, **settings))
+    out = r.render(photo, landmarks, "s")
+    view = out.views[0]
+    return view.image, r.tables[view.table_pose][view.shape], view.camera
+
+
+@pytest.mark.parametrize("kernel", ["auto", "opencv"])
+def test_stretched_rows_of_the_revealed_cheek_are_smoothed_across_only(striped_turned, kernel):
+    """In the 75-degree view of the frontal photo, the face pixels the view shows stretched along the
+    row (more than 2 view px per photo px, against the column's: the cheek towards the ear) lose
+    most of their stripes' contrast from row to row; every other pixel keeps its colour exactly
+    (the face the photo shows well, the head, the background); the 22-degree view is not touched."""
+    tables, photo, landmarks = striped_turned
+    on, _, cam = _striped_views(tables, photo, landmarks, 75, kernel=kernel)
+    off, _, _ = _striped_views(tables, photo, landmarks, 75, kernel=kernel, stretch_smooth=None)
+    assert render.RenderSettings().stretch_smooth == 2.0
+    table = tables[1]
+    changed = (on != off).any(2)
+    face = table.region == REGION_FACE
+    assert changed.sum() > 300 and not changed[~face].any()
+    # the stretch of each face pixel along its row, read from where the camera projects its points
+    U = table.U.astype(np.float64)
+    q = (U.reshape(-1, 3) @ cam.P[:, :3].T + cam.P[:, 3])
+    x = (q[:, 0] / q[:, 2]).reshape(U.shape[:2])
+    y = (q[:, 1] / q[:, 2]).reshape(U.shape[:2])
+    along = np.abs(np.gradient(x, axis=1))
+    down = np.abs(np.gradient(y, axis=0))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        stretch = down / along
+    inner = face & (cv2.erode(face.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0)
+    strong, weak = inner & (stretch > 3.5), inner & (stretch < 1.5)  # (the synthetic face: 3.5x at most on 5 %)
+    assert strong.sum() > 150 and weak.sum() > 2000
+    assert changed[strong].mean() > 0.95 and changed[weak].mean() < 0.02
+
+    def row_contrast(img, where):  # mean colour change from one row to the next
+        d = np.abs(np.diff(img.astype(np.float64)[:, :, 2], axis=0))
+        return d[where[:-1] & where[1:]].mean()
+
+    assert row_contrast(off, strong) > 20  # the photo's stripes, each row a streak
+    assert row_contrast(on, strong) < 0.25 * row_contrast(off, strong)
+    # a view turned less than 35 degrees reveals no cheek: left as sampled
+    near, _, _ = _striped_views(tables, photo, landmarks, 22, kernel=kernel)
+    assert np.array_equal(near, _striped_views(tables, photo, landmarks, 22, kernel=kernel, stretch_smooth=None)[0])
+
+
+def test_stretched_rows_the_c_pass_and_numpy_agree(striped_turned):
+    """The C pass (``kernel: auto``) and the numpy/OpenCV path smooth the same pixels to within one
+    grey level."""
+    from facesynth.render import destreak, native
+
+    if not native.available("rows"):
+        pytest.skip("facesynth's C kernels are not built here")
+    tables, photo, landmarks = striped_turned
+    off, _, cam = _striped_views(tables, photo, landmarks, 75, stretch_smooth=None)
+    table = _striped_views(tables, photo, landmarks, 75)[1]  # prepared with the stretch's data
+    views = {}
+    for kernel in ("auto", "opencv"):
+        views[kernel] = destreak.smooth_stretched_rows_inplace(off.copy(), table.row_stretch, cam.P, 2.0, kernel)
+    assert (views["auto"] != off).any(2).sum() > 300
+    assert np.abs(views["auto"].astype(int) - views["opencv"]).max() <= 1
+    assert np.array_equal((views["auto"] != off).any(2), (views["opencv"] != off).any(2)) or \
+        ((views["auto"] != off).any(2) ^ (views["opencv"] != off).any(2)).sum() < 20

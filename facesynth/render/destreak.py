@@ -14,7 +14,16 @@ second copy of the head's edge). Those background pixels fade into the blurred v
 to the head and not at all `band` px away: the generic outline shows as a soft edge, and what the
 photo cannot place beside it as soft colour, not as a sharp detail in the wrong place. (A blur
 of the background alone, keeping the outline hard, gains less identity and loses faces at
-75 degrees: docs/benchmarks.md.)"""
+75 degrees: docs/benchmarks.md.)
+
+Stretched rows (``render.stretch_smooth``, `RowStretch`): the cheek a 40-75 degree view of a
+frontal photo reveals comes from the few photo pixels at the face's edge, each photo pixel laid
+over several view pixels along the row: every photo row's own shading runs out as a horizontal
+streak, and where the photo's outline steps by a pixel from one row to the next, the streak's end
+steps by several (stair-steps). Those face pixels are smoothed across the rows only (a Gaussian
+along the view's columns among face pixels): the streaks go, and what runs along the rows (the
+jaw's outline, the cheek's shading towards the ear) stays sharp. (An isotropic blur,
+``face_stretch_blur``, also finds more faces but costs identity: docs/benchmarks.md.)"""
 
 from __future__ import annotations
 
@@ -23,8 +32,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .. import ibug
 from ..tables import REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_NONE, REGION_SIDE_PLANE, LookupTable
-from .surface import SurfaceSamples, facing, smoothstep, surface_samples, table_camera_center
+from . import native
+from .pixels import put_pixels, take_pixels
+from .surface import SurfaceSamples, facing, project_points, smoothstep, surface_samples, table_camera_center
 
 
 @dataclass
@@ -185,3 +197,130 @@ def contour_blur_inplace(view: np.ndarray, c: Contour) -> np.ndarray:
     """Fade the background beside the head of a rendered view into the view's blur (`Contour`),
     in place. Returns `view`."""
     return blend_blurred_inplace(view, c.weight, c.box, c.sigma)
+
+
+# stretch_smooth: the smoothing's width across the rows, as a share of the view's height (2.5 px
+# at 224: the streaks go; 2-3.5 px measured alike, docs/benchmarks.md), and the views it looks at
+ROW_SIGMA = 0.011
+ROW_MIN_YAW = 35.0  # degrees: less turned views reveal no cheek to speak of (as beyond_jaw's MIN_YAW)
+ROW_STEP = 2  # view px between the points whose photo distance reads the stretch (less noisy than 1)
+
+
+@dataclass
+class RowStretch:
+    """Per-table data of `smooth_stretched_rows_inplace`: the face pixels on the side a turned view
+    reveals (beyond the nose's line) that a photo may show stretched along the row.
+
+    Attributes: box: (y0, y1, x0, x1) those pixels and the smoothing's reach; ys, xs: int32 (N,)
+    their rows and columns in the box; rows, cols: int32 (N,) in the view (row-major order); flat:
+    int64 (N,) their flat indices into the (H, W) view;
+    planar: float32 (3, 3N) their points, then those ROW_STEP px along the row towards the
+    nose, then ROW_STEP rows below (x, y, z rows: the C pass reads them four at a time); face: uint8 (h, w) 1 on the box's face
+    pixels; norm: float32 (N, 1) the face's share under the smoothing kernel at each (its
+    normaliser); sigma: the smoothing's width in px; view_face: uint8 (H, W) the view's face and
+    taps: float32 (2R + 1,) the smoothing kernel, for the C pass."""
+
+    box: tuple[int, int, int, int]
+    ys: np.ndarray
+    xs: np.ndarray
+    rows: np.ndarray
+    cols: np.ndarray
+    flat: np.ndarray
+    planar: np.ndarray
+    face: np.ndarray
+    norm: np.ndarray
+    sigma: float
+    view_face: np.ndarray
+    taps: np.ndarray
+
+    @property
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in (self.ys, self.xs, self.rows, self.cols, self.flat, self.planar, self.face, self.norm,
+                                      self.view_face, self.taps))
+
+
+def _column_taps(sigma: float) -> int:
+    """The smoothing kernel's length for `sigma` px (OpenCV's: 3 sigma each side)."""
+    return 2 * int(np.ceil(3.0 * sigma)) + 1
+
+
+def _column_blur(img: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian of `img` along its columns only (across the rows), its dtype kept."""
+    return cv2.GaussianBlur(img, (1, _column_taps(sigma)), sigmaX=0.0, sigmaY=sigma, borderType=cv2.BORDER_REPLICATE)
+
+
+def prepare_row_stretch(table: LookupTable, min_yaw: float = ROW_MIN_YAW) -> RowStretch | None:
+    """The table's `RowStretch`, or None for views turned less than `min_yaw` degrees (or without
+    a revealed face)."""
+    if abs(float(table.yaw)) < min_yaw - 1e-6:
+        return None
+    U = np.asarray(table.U, np.float32)
+    face = (np.asarray(table.region) == REGION_FACE) & np.isfinite(U).all(2)
+    H, W = face.shape
+    left = float(table.yaw) > 0  # the revealed side: left of the nose for views turned to the image's right
+    L2 = project_points(np.asarray(table.landmarks3d, np.float64), table.K, table.R, table.t)
+    top, tip = L2[ibug.NOSE_BRIDGE[0]], L2[ibug.NOSE_TIP]
+    if not (np.isfinite(top).all() and np.isfinite(tip).all()):
+        return None
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
+    dy = tip[1] - top[1]
+    line_x = top[0] + (tip[0] - top[0]) * ((ys - top[1]) / dy if abs(dy) > 1e-6 else 0.0)
+    k = ROW_STEP
+    step = k if left else -k  # the neighbour along the row, towards the nose
+    along, below = np.zeros_like(face), np.zeros_like(face)
+    if left:
+        along[:, :-k] = face[:, k:]
+    else:
+        along[:, k:] = face[:, :-k]
+    below[:-k] = face[k:]
+    pick = face & along & below & ((xs < line_x) if left else (xs > line_x))
+    if not pick.any():
+        return None
+    sigma = ROW_SIGMA * H
+    py, px = np.nonzero(pick)
+    reach = int(np.ceil(3.0 * sigma)) + 1
+    y0, y1 = max(0, int(py.min()) - reach), min(H, int(py.max()) + reach + 1)
+    x0, x1 = int(px.min()), int(px.max()) + 1
+    points = np.concatenate([U[py, px], U[py, px + step], U[py + k, px]])
+    f = face[y0:y1, x0:x1].astype(np.uint8)
+    norm = _column_blur(f.astype(np.float32), sigma)[py - y0, px - x0]
+    return RowStretch((y0, y1, x0, x1), (py - y0).astype(np.int32), (px - x0).astype(np.int32),
+                      py.astype(np.int32), px.astype(np.int32), (py * W + px).astype(np.int64),
+                      np.ascontiguousarray(points.T, np.float32), f,
+                      norm.reshape(-1, 1).astype(np.float32), float(sigma), face.astype(np.uint8),
+                      cv2.getGaussianKernel(_column_taps(sigma), sigma).reshape(-1).astype(np.float32))
+
+
+def smooth_stretched_rows_inplace(view: np.ndarray, rs: RowStretch, M: np.ndarray, threshold: float,
+                                  kernel: str = "auto") -> np.ndarray:
+    """Smooth across the rows (`RowStretch`) the face pixels of a view just sampled (uint8 (H, W,
+    3), in place) that the input camera M (3, 4) shows stretched along the row: more than
+    `threshold` times as many view px per photo px along the row as down the column (a stretch,
+    not the photo's scale: a small photo's view is not smoothed all over), fully from twice that.
+    ``kernel: auto`` runs it as one C pass where built (the same view to within one grey level).
+    Returns `view`."""
+    if native.use(kernel, "rows") and view.flags.c_contiguous:
+        native.row_smooth(view, rs.planar, M, rs.rows, rs.cols, rs.view_face, rs.taps, threshold, rs.box)
+        return view
+    points = np.ascontiguousarray(rs.planar.T).reshape(-1, 1, 3)
+    q = cv2.convertPointsFromHomogeneous(cv2.transform(points, np.asarray(M, np.float32))).reshape(3, -1, 2)
+    along = np.abs(q[1, :, 0] - q[0, :, 0])  # photo px a step along the row
+    down = np.abs(q[2, :, 1] - q[0, :, 1])  # ... and down the column
+    w = smoothstep(threshold, 2.0 * threshold, down / np.maximum(along, 1e-4))
+    on = np.flatnonzero(w > 1.0 / 512)
+    if not len(on):
+        return view
+    ys, xs = rs.ys[on], rs.xs[on]
+    # the smoothing on the box of the pixels that change and its reach across the rows only
+    reach = int(np.ceil(3.0 * rs.sigma)) + 1
+    by0, by1 = max(0, int(ys.min()) - reach), min(rs.face.shape[0], int(ys.max()) + reach + 1)
+    bx0, bx1 = int(xs.min()), int(xs.max()) + 1
+    y0, x0 = rs.box[0] + by0, rs.box[2] + bx0
+    part = view[y0:y0 + by1 - by0, x0:x0 + bx1 - bx0]
+    num = _column_blur(cv2.bitwise_and(part, part, mask=rs.face[by0:by1, bx0:bx1]).astype(np.float32), rs.sigma)
+    # (among face pixels only: the side of the head never bleeds in)
+    smooth = num.reshape(-1, 3)[(ys - by0) * (bx1 - bx0) + (xs - bx0)] / rs.norm[on]
+    idx = rs.flat[on]
+    own = take_pixels(view, idx).astype(np.float32)
+    put_pixels(view, idx, (own + (smooth - own) * w[on, None] + 0.5).astype(np.uint8))
+    return view

@@ -11,7 +11,8 @@ Parts: ``sampling`` (the fused project-and-sample cubic kernel, x86-64 with AVX2
 AVX-512 variant where the CPU has it), ``pose`` (Levenberg-Marquardt pose refinement),
 ``symmetry`` (soft-symmetry weights and mirror blend), ``prep`` (black-border mask, block
 means, out-of-image pad), ``occlusion`` (depth splat, reflection offsets and background lookup
-of the occlusion fill), ``reach`` (the crown's layout of `hair_reach`). Sources:
+of the occlusion fill), ``reach`` (the crown's layout of `hair_reach`), ``rows`` (the stretched
+rows' smoothing of `destreak.smooth_stretched_rows_inplace`). Sources:
 ``facesynth/render/kernels/`` (one per part), built by setup.py.
 """
 
@@ -25,7 +26,7 @@ except ImportError:  # pragma: no cover - depends on the build
     _lib = None
 
 KERNELS = ("auto", "opencv")
-PARTS = ("sampling", "pose", "symmetry", "prep", "occlusion", "reach")
+PARTS = ("sampling", "pose", "symmetry", "prep", "occlusion", "reach", "rows")
 SAMPLER_ISAS = {1: "avx2", 2: "avx512"}  # the sampler's variants (bit-identical results)
 # The variant `cubic` runs: 0 = the best this CPU has. The render's one process-wide switch, for
 # tests and benchmarks that pin each variant in turn; the render itself never changes it.
@@ -179,3 +180,24 @@ def crown_move(planar: np.ndarray, limit: int, fraction: np.ndarray, inner: np.n
                         np.ascontiguousarray(out_way, np.float32), np.ascontiguousarray(in_way, np.float32),
                         np.ascontiguousarray(reach, np.float32), np.ascontiguousarray(idx, np.int64), moved)
     return k, moved[:k]
+
+
+def row_smooth(view: np.ndarray, planar: np.ndarray, M: np.ndarray, rows: np.ndarray, cols: np.ndarray,
+               face: np.ndarray, taps: np.ndarray, threshold: float, box: tuple[int, int, int, int]) -> int:
+    """Smooth across the rows, in the C-contiguous uint8 (H, W, 3) `view`, the candidate pixels
+    (int32 `rows`, `cols` (n,), row-major order, inside `box` (y0, y1, x0, x1)) that the camera M (3, 4)
+    shows stretched along the row (float32 `planar` (3, 3n): x, y, z of each one's point, then of
+    the points along the row, then of those below), among the face pixels of uint8 `face` (H, W), by the float32
+    Gaussian `taps` (2R + 1,). Returns the pixels changed."""
+    if view.dtype != np.uint8 or not view.flags.c_contiguous or view.ndim != 3 or view.shape[2] != 3:
+        raise ValueError("row_smooth: view must be a C-contiguous uint8 (H, W, 3) array")
+    H, W = view.shape[:2]
+    y0, y1, x0, x1 = box
+    weights = np.empty(len(rows), np.float32)
+    span = (y1 - y0) + len(taps) + 1  # the box's rows, the smoothing's reach, one row of sums
+    scratch = np.empty(4 * (x1 - x0) * span, np.float32)
+    return _lib.row_smooth(view, H, W, np.ascontiguousarray(planar, np.float32),
+                           np.ascontiguousarray(M, np.float64), np.ascontiguousarray(rows, np.int32),
+                           np.ascontiguousarray(cols, np.int32),
+                           np.ascontiguousarray(face, np.uint8), np.ascontiguousarray(taps, np.float32),
+                           float(threshold), weights, scratch)

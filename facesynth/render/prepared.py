@@ -10,7 +10,7 @@ import numpy as np
 
 from ..tables import REGION_FACE, REGION_NONE, LookupTable
 from .beyond_jaw import CheekSide, prepare_beyond_jaw
-from .destreak import Contour, Grazing, prepare_contour, prepare_grazing
+from .destreak import Contour, Grazing, RowStretch, prepare_contour, prepare_grazing, prepare_row_stretch
 from .hair_reach import ReachSide, prepare_hair_reach
 from .jaw_side import JawSide, prepare_jaw_side
 from .occlusion import ContextOcclusion, prepare_context_occlusion
@@ -64,6 +64,7 @@ class PreparedTable:
         hair_reach: ReachSide (for `hair_reach`, head+background) or None; true_side_reach: the
             crown's alone on the borrowed side's true points (`Renderer.with_true_side`) or None.
         beyond_jaw: CheekSide (for `beyond_jaw`, head+background, views turned 35 degrees or more) or None.
+        row_stretch: RowStretch (for `stretch_smooth`, views turned 35 degrees or more) or None.
     """
 
     name: str
@@ -86,6 +87,7 @@ class PreparedTable:
     hair_reach: ReachSide | None = None
     true_side_reach: ReachSide | None = None
     beyond_jaw: CheekSide | None = None
+    row_stretch: RowStretch | None = None
 
     @property
     def nbytes(self) -> int:
@@ -94,7 +96,7 @@ class PreparedTable:
             n += w.U.nbytes + (w.hole.nbytes if w.hole is not None else 0)
             n += w._planar.nbytes if w._planar is not None else 0
         for part in (self.symmetry, self.grazing, self.occlusion, self.contour, self.jaw_side, self.hair_reach,
-                     self.true_side_reach, self.beyond_jaw):
+                     self.true_side_reach, self.beyond_jaw, self.row_stretch):
             n += part.nbytes if part is not None else 0
         return n
 
@@ -117,7 +119,8 @@ def _warp(U: np.ndarray, mask: np.ndarray) -> Warp | None:
 def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
                   eye_feather: float = 3.0, mirror_tol: float = 6.0, grazing: bool = False,
                   occlusion: bool = False, contour: tuple[float, float] | None = None,
-                  jaw_side: bool = False, hair_reach: bool = False, beyond_jaw: bool = False) -> PreparedTable:
+                  jaw_side: bool = False, hair_reach: bool = False, beyond_jaw: bool = False,
+                  row_stretch: bool = False) -> PreparedTable:
     """Precompute what rendering with `table` needs and does not depend on the input.
 
     Args:
@@ -138,6 +141,8 @@ def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
             crown (`ReachSide`, and the crown's for the table on its true side).
         beyond_jaw: also prepare the revealed face pixels that sample the photo's jaw skin beyond the
             person's jaw line (`CheekSide`).
+        row_stretch: also prepare the revealed face pixels a photo may show stretched along the row
+            (`RowStretch`).
     """
     U = np.asarray(table.U, np.float32)
     finite = np.isfinite(U).all(2)
@@ -168,5 +173,6 @@ def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
         hair_reach=prepare_hair_reach(table) if hair_reach and "head+background" in warps else None,
         true_side_reach=prepare_hair_reach(table, true_side=True) if hair_reach and "head+background" in warps
         else None,
-        beyond_jaw=prepare_beyond_jaw(table) if beyond_jaw and "head+background" in warps else None)
+        beyond_jaw=prepare_beyond_jaw(table) if beyond_jaw and "head+background" in warps else None,
+        row_stretch=prepare_row_stretch(table) if row_stretch else None)
 

@@ -143,7 +143,8 @@ class Renderer:
                                   else None,
                                   jaw_side=settings.jaw_side != "hair" and settings.context == "head+background",
                                   hair_reach=settings.hair_reach == "auto" and settings.context == "head+background",
-                                  beyond_jaw=settings.beyond_jaw == "skin" and settings.context == "head+background")
+                                  beyond_jaw=settings.beyond_jaw == "skin" and settings.context == "head+background",
+                                  row_stretch=settings.stretch_smooth is not None)
                 local = _side_in_warp(t, *side)
                 if local is not None:
                     self._side_points[(pose_key(t.yaw, t.pitch, t.roll), int(t.shape_index))] = local
@@ -348,7 +349,7 @@ class Renderer:
                                   occlusion_grow=s.occlusion_grow if s.occlusion_fill else None, landmarks=lm,
                                   photo_yaw=self.view_yaw(cam) if s.occlusion_fill else None,
                                   contour_blur=s.contour_blur is not None,
-                                  jaw_side=jaw, hair_reach=reach, jaw_source=jaw_src)
+                                  jaw_side=jaw, hair_reach=reach, jaw_source=jaw_src, stretch_smooth=s.stretch_smooth)
                 if front is not None:
                     frontalize_inplace(img, cam.center, front, face_only=context == "face", kernel=s.kernel)
                 # the table's landmarks are where this view shows them, whatever the photo

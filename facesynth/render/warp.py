@@ -15,7 +15,7 @@ import numpy as np
 
 from . import native
 from .beyond_jaw import beyond_jaw_inplace
-from .destreak import contour_blur_inplace, destreak_inplace
+from .destreak import contour_blur_inplace, destreak_inplace, smooth_stretched_rows_inplace
 from .hair_reach import HairReach, hair_reach_inplace
 from .jaw_side import JawChoice, jaw_side_inplace
 from .occlusion import occlusion_fill_inplace, sample_photo
@@ -135,7 +135,7 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
                 occlusion_grow: float | None = None, landmarks: np.ndarray | None = None,
                 photo_yaw: float | None = None, contour_blur: bool = False,
                 jaw_side: JawChoice | str | None = None, hair_reach: HairReach | str | None = None,
-                jaw_source: Source | None = None) -> np.ndarray:
+                jaw_source: Source | None = None, stretch_smooth: float | None = None) -> np.ndarray:
     """Render the input to the table's view (paper Eq. 1-2).
 
     Args:
@@ -174,6 +174,9 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
         jaw_source: None, or the photo retouched beyond the person's jaw line (`beyond_jaw.JawPhoto`):
             the revealed cheek of a turned view samples it (`beyond_jaw.beyond_jaw_inplace`;
             head+background context, needs a prepared `beyond_jaw`).
+        stretch_smooth: None, or smooth across the rows the face pixels this view shows more than
+            this many view px per photo px along the row (`destreak.smooth_stretched_rows_inplace`;
+            needs a prepared `row_stretch`).
     Returns:
         uint8 (H, W, 3) BGR view.
     """
@@ -210,6 +213,8 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
         # jaw's choice, which reads the temples' hair
     if jaw_side is not None and table.jaw_side is not None and context == "head+background":
         jaw_side_inplace(out, source, table.jaw_side, cam_P, jaw_side, interpolation, kernel, skin_source=jaw_source)
+    if stretch_smooth is not None and table.row_stretch is not None:  # the face's own samples, laid
+        smooth_stretched_rows_inplace(out, table.row_stretch, cam_P, stretch_smooth, kernel)  # by the steps above
     if destreak_params is not None and table.grazing is not None and (
             context == "head+background" or destreak_params.face_stretch is not None):
         if context != "head+background":  # the face alone: its own smoothing only

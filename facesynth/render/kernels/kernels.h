@@ -1,5 +1,5 @@
 /* Shared by the C sources of facesynth's optional extension facesynth.render._kernels (one source
- * per kernel: sampling.c, pose.c, symmetry.c, border_mask.c, smooth_pad.c, occlusion.c, reach.c; module.c registers
+ * per kernel: sampling.c, pose.c, symmetry.c, border_mask.c, smooth_pad.c, occlusion.c, reach.c, rows.c; module.c registers
  * them): the includes, the x86 switch, rounding and the 4-lane BGRA pixel helpers that
  * symmetry.c and smooth_pad.c both use (static inline: each source compiles its own copy), and
  * the entry points each source defines.
@@ -101,6 +101,7 @@ FS_ENTRY(black_border_mask)                       /* border_mask.c */
 FS_ENTRY(smooth_pad) FS_ENTRY(shrink_area)        /* smooth_pad.c */
 FS_ENTRY(depth_splat) FS_ENTRY(reflect_offsets) FS_ENTRY(occlusion_lookup) /* occlusion.c */
 FS_ENTRY(crown_move)                              /* reach.c */
+FS_ENTRY(row_smooth)                              /* rows.c */
 /* the best sampler variant this CPU runs: 2 AVX-512, 1 AVX2 + FMA, 0 none (sampling.c) */
 int fs_sampling_isa(void);
 

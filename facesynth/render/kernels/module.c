@@ -8,13 +8,14 @@
 static PyMethodDef methods[] = {
     FS_METHOD(cubic),  FS_METHOD(refine_pose), FS_METHOD(symmetry_weights), FS_METHOD(mirror_blend),
     FS_METHOD(black_border_mask), FS_METHOD(smooth_pad), FS_METHOD(shrink_area), FS_METHOD(depth_splat),
-    FS_METHOD(reflect_offsets), FS_METHOD(occlusion_lookup), FS_METHOD(crown_move), {NULL, NULL, 0, NULL},
+    FS_METHOD(reflect_offsets), FS_METHOD(occlusion_lookup), FS_METHOD(crown_move), FS_METHOD(row_smooth),
+    {NULL, NULL, 0, NULL},
 };
 
 static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT, "facesynth.render._kernels",
     "facesynth's optional C kernels (fused cubic sampling, pose refinement, soft symmetry, input preparation, "
-    "occlusion fill, the crown's layout); "
+    "occlusion fill, the crown's layout, stretched rows); "
     "see facesynth.render.native.", -1, methods,
 };
 
