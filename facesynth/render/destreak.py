@@ -211,42 +211,28 @@ class RowStretch:
     """Per-table data of `smooth_stretched_rows_inplace`: the face pixels on the side a turned view
     reveals (beyond the nose's line) that a photo may show stretched along the row.
 
-    Attributes: box: (y0, y1, x0, x1) those pixels and the smoothing's reach; ys, xs: int32 (N,)
-    their rows and columns in the box; rows, cols: int32 (N,) in the view (row-major order); flat:
-    int64 (N,) their flat indices into the (H, W) view;
-    planar: float32 (3, 3N) their points, then those ROW_STEP px along the row towards the
-    nose, then ROW_STEP rows below (x, y, z rows: the C pass reads them four at a time); face: uint8 (h, w) 1 on the box's face
-    pixels; norm: float32 (N, 1) the face's share under the smoothing kernel at each (its
-    normaliser); sigma: the smoothing's width in px; view_face: uint8 (H, W) the view's face and
-    taps: float32 (2R + 1,) the smoothing kernel, for the C pass."""
+    Attributes: rows, cols: int32 (N,) those pixels in the (H, W) view, row-major order; planar:
+    float32 (3, 3N) their points, then those ROW_STEP px along the row towards the nose, then
+    ROW_STEP rows below (x, y, z rows: the C pass reads them four at a time); face: uint8 (H, W)
+    1 on the view's face; taps: float32 (2R + 1,) the smoothing across the rows, a Gaussian of
+    `sigma` px; box: (y0, y1, x0, x1) the pixels and the smoothing's reach."""
 
-    box: tuple[int, int, int, int]
-    ys: np.ndarray
-    xs: np.ndarray
     rows: np.ndarray
     cols: np.ndarray
-    flat: np.ndarray
     planar: np.ndarray
     face: np.ndarray
-    norm: np.ndarray
-    sigma: float
-    view_face: np.ndarray
     taps: np.ndarray
+    sigma: float
+    box: tuple[int, int, int, int]
 
     @property
     def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self.ys, self.xs, self.rows, self.cols, self.flat, self.planar, self.face, self.norm,
-                                      self.view_face, self.taps))
+        return sum(a.nbytes for a in (self.rows, self.cols, self.planar, self.face, self.taps))
 
 
 def _column_taps(sigma: float) -> int:
     """The smoothing kernel's length for `sigma` px (OpenCV's: 3 sigma each side)."""
     return 2 * int(np.ceil(3.0 * sigma)) + 1
-
-
-def _column_blur(img: np.ndarray, sigma: float) -> np.ndarray:
-    """Gaussian of `img` along its columns only (across the rows), its dtype kept."""
-    return cv2.GaussianBlur(img, (1, _column_taps(sigma)), sigmaX=0.0, sigmaY=sigma, borderType=cv2.BORDER_REPLICATE)
 
 
 def prepare_row_stretch(table: LookupTable, min_yaw: float = ROW_MIN_YAW) -> RowStretch | None:
@@ -279,16 +265,11 @@ def prepare_row_stretch(table: LookupTable, min_yaw: float = ROW_MIN_YAW) -> Row
     sigma = ROW_SIGMA * H
     py, px = np.nonzero(pick)
     reach = int(np.ceil(3.0 * sigma)) + 1
-    y0, y1 = max(0, int(py.min()) - reach), min(H, int(py.max()) + reach + 1)
-    x0, x1 = int(px.min()), int(px.max()) + 1
+    box = (max(0, int(py.min()) - reach), min(H, int(py.max()) + reach + 1), int(px.min()), int(px.max()) + 1)
     points = np.concatenate([U[py, px], U[py, px + step], U[py + k, px]])
-    f = face[y0:y1, x0:x1].astype(np.uint8)
-    norm = _column_blur(f.astype(np.float32), sigma)[py - y0, px - x0]
-    return RowStretch((y0, y1, x0, x1), (py - y0).astype(np.int32), (px - x0).astype(np.int32),
-                      py.astype(np.int32), px.astype(np.int32), (py * W + px).astype(np.int64),
-                      np.ascontiguousarray(points.T, np.float32), f,
-                      norm.reshape(-1, 1).astype(np.float32), float(sigma), face.astype(np.uint8),
-                      cv2.getGaussianKernel(_column_taps(sigma), sigma).reshape(-1).astype(np.float32))
+    taps = cv2.getGaussianKernel(_column_taps(sigma), sigma).reshape(-1).astype(np.float32)
+    return RowStretch(py.astype(np.int32), px.astype(np.int32), np.ascontiguousarray(points.T, np.float32),
+                      face.astype(np.uint8), taps, float(sigma), box)
 
 
 def smooth_stretched_rows_inplace(view: np.ndarray, rs: RowStretch, M: np.ndarray, threshold: float,
@@ -300,7 +281,7 @@ def smooth_stretched_rows_inplace(view: np.ndarray, rs: RowStretch, M: np.ndarra
     ``kernel: auto`` runs it as one C pass where built (the same view to within one grey level).
     Returns `view`."""
     if native.use(kernel, "rows") and view.flags.c_contiguous:
-        native.row_smooth(view, rs.planar, M, rs.rows, rs.cols, rs.view_face, rs.taps, threshold, rs.box)
+        native.row_smooth(view, rs.planar, M, rs.rows, rs.cols, rs.face, rs.taps, threshold, rs.box)
         return view
     points = np.ascontiguousarray(rs.planar.T).reshape(-1, 1, 3)
     q = cv2.convertPointsFromHomogeneous(cv2.transform(points, np.asarray(M, np.float32))).reshape(3, -1, 2)
@@ -310,17 +291,19 @@ def smooth_stretched_rows_inplace(view: np.ndarray, rs: RowStretch, M: np.ndarra
     on = np.flatnonzero(w > 1.0 / 512)
     if not len(on):
         return view
-    ys, xs = rs.ys[on], rs.xs[on]
+    ys, xs = rs.rows[on], rs.cols[on]
     # the smoothing on the box of the pixels that change and its reach across the rows only
-    reach = int(np.ceil(3.0 * rs.sigma)) + 1
-    by0, by1 = max(0, int(ys.min()) - reach), min(rs.face.shape[0], int(ys.max()) + reach + 1)
-    bx0, bx1 = int(xs.min()), int(xs.max()) + 1
-    y0, x0 = rs.box[0] + by0, rs.box[2] + bx0
-    part = view[y0:y0 + by1 - by0, x0:x0 + bx1 - bx0]
-    num = _column_blur(cv2.bitwise_and(part, part, mask=rs.face[by0:by1, bx0:bx1]).astype(np.float32), rs.sigma)
-    # (among face pixels only: the side of the head never bleeds in)
-    smooth = num.reshape(-1, 3)[(ys - by0) * (bx1 - bx0) + (xs - bx0)] / rs.norm[on]
-    idx = rs.flat[on]
+    reach = len(rs.taps) // 2
+    H, W = rs.face.shape
+    y0, y1, x0, x1 = max(0, int(ys.min()) - reach), min(H, int(ys.max()) + reach + 1), int(xs.min()), int(xs.max()) + 1
+    part, face = view[y0:y1, x0:x1], rs.face[y0:y1, x0:x1]
+    num = cv2.sepFilter2D(cv2.bitwise_and(part, part, mask=face).astype(np.float32), -1, np.ones(1, np.float32),
+                          rs.taps, borderType=cv2.BORDER_CONSTANT)  # among face pixels only: the side of the
+    norm = cv2.sepFilter2D(face.astype(np.float32), -1, np.ones(1, np.float32), rs.taps,  # head never bleeds in
+                           borderType=cv2.BORDER_CONSTANT)
+    at = (ys - y0) * (x1 - x0) + (xs - x0)
+    smooth = num.reshape(-1, 3)[at] / np.maximum(norm.reshape(-1)[at], 1e-6)[:, None]
+    idx = ys.astype(np.int64) * W + xs
     own = take_pixels(view, idx).astype(np.float32)
     put_pixels(view, idx, (own + (smooth - own) * w[on, None] + 0.5).astype(np.uint8))
     return view
