@@ -76,9 +76,9 @@ render:
   destreak_sigma: 6.0      # its blur width in pixels (and face_stretch_blur's and contour_blur's)
   face_stretch_blur: null  # e.g. 1.5: face pixels a turned view shows more than 1.5x wider than the photo
                            # (the cheek towards the ear, streaked) fade into a blurred copy, fully at 2x that
-  stretch_smooth: 2.0      # views turned >= 35 deg: face pixels shown more than 2 view px per photo px along the
-                           # row (the revealed cheek: each photo row a horizontal streak) smoothed across the
-                           # rows only, among face pixels, fully at 2x that; null: off
+  stretch_smooth: 2.0      # views turned >= 35 deg: face pixels shown stretched along the row more than 2x as much
+                           # as down the column (the revealed cheek: each photo row a horizontal streak) smoothed
+                           # across the rows only, among face pixels, fully at 2x that; null: off
   contour_blur: null       # e.g. 25: views turned >= 39 deg: background pixels within this many px of the head's
                            # outline (the generic head's; just beyond it the photo shows the person's own cheek,
                            # ear or hair) fade into a blurred copy of the view, fully on the nearer half

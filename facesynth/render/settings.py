@@ -161,11 +161,11 @@ SCHEMA = {
                                    "the photo does (the cheek towards the ear of a turned view of a frontal photo, "
                                    "stretched from a thin strip of it: streaks) fade into a blurred copy of the view, "
                                    "fully at twice that; null: off", nullable=True, check=within(1.0, 10.0)),
-        "stretch_smooth": Field(2.0, float, "views turned 35 degrees or more: face pixels the view shows more than "
-                                "this many view px per photo px along the row (the cheek a turned view of a frontal "
-                                "photo reveals, from a few photo px at the face's edge: each photo row a horizontal "
-                                "streak) are smoothed across the rows only, among face pixels, fully at twice that; "
-                                "null: off", nullable=True, check=within(1.0, 10.0)),
+        "stretch_smooth": Field(2.0, float, "views turned 35 degrees or more: face pixels the view shows stretched "
+                                "along the row more than this many times as much as down the column (the cheek a "
+                                "turned view of a frontal photo reveals, from a few photo px at the face's edge: "
+                                "each photo row a horizontal streak) are smoothed across the rows only, among face "
+                                "pixels, fully at twice that; null: off", nullable=True, check=within(1.0, 10.0)),
         "contour_blur": Field(None, float, "e.g. 25: views turned 39 degrees or more: background pixels within "
                               "this many px of the head's outline (the generic head's, not the person's; just "
                               "beyond it the photo shows the person's own far cheek, ear or hair: a second ear "
