@@ -33,7 +33,7 @@ import numpy as np
 from .. import ibug
 from ..tables import REGION_FACE, LookupTable
 from .jaw_side import neck_shade
-from .surface import project_points
+from .surface import project_points, revealed_side
 
 MODES = ("skin", "photo")  # render.beyond_jaw
 MIN_YAW = 35.0  # degrees: views turned this far (measured on LFW: the 22-degree view's wedge is a sliver,
@@ -79,12 +79,11 @@ def prepare_beyond_jaw(table: LookupTable) -> CheekSide | None:
         return None
     H, W = face.shape
     left = float(table.yaw) > 0
+    revealed = revealed_side(table)  # beyond the nose line
+    if revealed is None:
+        return None
     L2 = project_points(np.asarray(table.landmarks3d, np.float64), table.K, table.R, table.t)
-    top, tip = L2[ibug.NOSE_BRIDGE[0]], L2[ibug.NOSE_TIP]  # the nose line, through the bridge and the tip
-    ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
-    dy = tip[1] - top[1]
-    line_x = top[0] + (tip[0] - top[0]) * ((ys - top[1]) / dy if abs(dy) > 1e-6 else 0.0)
-    revealed = (xs < line_x) if left else (xs > line_x)
+    ys = np.arange(H, dtype=np.float32)[:, None]
     width = float(np.ptp(np.nonzero(face)[1])) + 1.0
     edge = cv2.distanceTransform(face.astype(np.uint8), cv2.DIST_L2, 3)
     below_eyes = ys > np.nanmin(L2[ibug.EYES, 1])  # the jaw line starts below the ear: nothing above the eyes

@@ -32,11 +32,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .. import ibug
 from ..tables import REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_NONE, REGION_SIDE_PLANE, LookupTable
 from . import native
 from .pixels import put_pixels, take_pixels
-from .surface import SurfaceSamples, facing, project_points, smoothstep, surface_samples, table_camera_center
+from .surface import SurfaceSamples, facing, revealed_side, smoothstep, surface_samples, table_camera_center
 
 
 @dataclass
@@ -214,15 +213,14 @@ class RowStretch:
     Attributes: rows, cols: int32 (N,) those pixels in the (H, W) view, row-major order; planar:
     float32 (3, 3N) their points, then those ROW_STEP px along the row towards the nose, then
     ROW_STEP rows below (x, y, z rows: the C pass reads them four at a time); face: uint8 (H, W)
-    1 on the view's face; taps: float32 (2R + 1,) the smoothing across the rows, a Gaussian of
-    `sigma` px; box: (y0, y1, x0, x1) the pixels and the smoothing's reach."""
+    1 on the view's face; taps: float32 (2R + 1,) the smoothing across the rows (a Gaussian of
+    ROW_SIGMA of the view's height); box: (y0, y1, x0, x1) the pixels and the smoothing's reach."""
 
     rows: np.ndarray
     cols: np.ndarray
     planar: np.ndarray
     face: np.ndarray
     taps: np.ndarray
-    sigma: float
     box: tuple[int, int, int, int]
 
     @property
@@ -242,15 +240,10 @@ def prepare_row_stretch(table: LookupTable, min_yaw: float = ROW_MIN_YAW) -> Row
         return None
     U = np.asarray(table.U, np.float32)
     face = (np.asarray(table.region) == REGION_FACE) & np.isfinite(U).all(2)
-    H, W = face.shape
-    left = float(table.yaw) > 0  # the revealed side: left of the nose for views turned to the image's right
-    L2 = project_points(np.asarray(table.landmarks3d, np.float64), table.K, table.R, table.t)
-    top, tip = L2[ibug.NOSE_BRIDGE[0]], L2[ibug.NOSE_TIP]
-    if not (np.isfinite(top).all() and np.isfinite(tip).all()):
+    revealed = revealed_side(table)
+    if revealed is None:
         return None
-    ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
-    dy = tip[1] - top[1]
-    line_x = top[0] + (tip[0] - top[0]) * ((ys - top[1]) / dy if abs(dy) > 1e-6 else 0.0)
+    left = float(table.yaw) > 0  # the revealed side: left of the nose for views turned to the image's right
     k = ROW_STEP
     step = k if left else -k  # the neighbour along the row, towards the nose
     along, below = np.zeros_like(face), np.zeros_like(face)
@@ -259,9 +252,10 @@ def prepare_row_stretch(table: LookupTable, min_yaw: float = ROW_MIN_YAW) -> Row
     else:
         along[:, k:] = face[:, :-k]
     below[:-k] = face[k:]
-    pick = face & along & below & ((xs < line_x) if left else (xs > line_x))
+    pick = face & along & below & revealed
     if not pick.any():
         return None
+    H = face.shape[0]
     sigma = ROW_SIGMA * H
     py, px = np.nonzero(pick)
     reach = int(np.ceil(3.0 * sigma)) + 1
@@ -269,7 +263,7 @@ def prepare_row_stretch(table: LookupTable, min_yaw: float = ROW_MIN_YAW) -> Row
     points = np.concatenate([U[py, px], U[py, px + step], U[py + k, px]])
     taps = cv2.getGaussianKernel(_column_taps(sigma), sigma).reshape(-1).astype(np.float32)
     return RowStretch(py.astype(np.int32), px.astype(np.int32), np.ascontiguousarray(points.T, np.float32),
-                      face.astype(np.uint8), taps, float(sigma), box)
+                      face.astype(np.uint8), taps, box)
 
 
 def smooth_stretched_rows_inplace(view: np.ndarray, rs: RowStretch, M: np.ndarray, threshold: float,

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import ibug
 from ..tables import LookupTable
 
 
@@ -65,6 +66,21 @@ def project_points(P: np.ndarray, K, R, t) -> np.ndarray:
     q = (np.asarray(P, np.float64) @ np.asarray(R, np.float64).T + np.asarray(t, np.float64).reshape(3)) @ np.asarray(K, np.float64).T
     with np.errstate(invalid="ignore", divide="ignore"):
         return q[..., :2] / q[..., 2:3]
+
+
+def revealed_side(table: LookupTable) -> np.ndarray | None:
+    """bool (H, W): the pixels on the side of the nose's line (through the bridge and the tip as the
+    table's camera sees them) that a turned view reveals: left of it for views turned to the
+    image's right (yaw > 0), else right of it. None when the table does not place those points."""
+    L2 = project_points(np.asarray(table.landmarks3d, np.float64), table.K, table.R, table.t)
+    top, tip = L2[ibug.NOSE_BRIDGE[0]], L2[ibug.NOSE_TIP]
+    if not (np.isfinite(top).all() and np.isfinite(tip).all()):
+        return None
+    H, W = np.asarray(table.region).shape
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
+    dy = tip[1] - top[1]
+    line_x = top[0] + (tip[0] - top[0]) * ((ys - top[1]) / dy if abs(dy) > 1e-6 else 0.0)
+    return (xs < line_x) if float(table.yaw) > 0 else (xs > line_x)
 
 
 def smoothstep(e0: float, e1: float, x: np.ndarray) -> np.ndarray:

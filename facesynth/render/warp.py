@@ -174,9 +174,9 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
         jaw_source: None, or the photo retouched beyond the person's jaw line (`beyond_jaw.JawPhoto`):
             the revealed cheek of a turned view samples it (`beyond_jaw.beyond_jaw_inplace`;
             head+background context, needs a prepared `beyond_jaw`).
-        stretch_smooth: None, or smooth across the rows the face pixels this view shows more than
-            this many view px per photo px along the row (`destreak.smooth_stretched_rows_inplace`;
-            needs a prepared `row_stretch`).
+        stretch_smooth: None, or smooth across the rows the face pixels this view shows stretched
+            along the row more than this many times as much as down the column
+            (`destreak.smooth_stretched_rows_inplace`; needs a prepared `row_stretch`).
     Returns:
         uint8 (H, W, 3) BGR view.
     """
