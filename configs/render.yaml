@@ -83,8 +83,10 @@ render:
                            # outline (the generic head's; just beyond it the photo shows the person's own cheek,
                            # ear or hair) fade into a blurred copy of the view, fully on the nearer half
   jaw_side: auto           # behind the jaw of views turned >= 35 deg (tables of bake.head_side_texture temple):
-                           # auto: hair where the photo shows hair beside the jaw too (long hair), else the jaw's
-                           # own skin in its shade (short hair: no dark lock behind the jaw); hair; skin
+                           # auto: the jaw's own skin in its shade where the tables carry it (short hair: no
+                           # dark lock behind the jaw); skin: the same, refusing tables without it; match: hair
+                           # where the photo's colour beside the jaw matches its hair (often fooled by a dark
+                           # collar or wall); hair
   hair_reach: auto         # the side of the head of views turned >= 35 deg (tables of head_side_texture temple):
                            # auto: sampled only as far out as the photo's hair beside the temples reaches (short
                            # or flat hair: no wall repeated between the locks), and the crown laid out of the

@@ -772,17 +772,17 @@ def _painted_photo(scene, short_hair: bool):
 
 
 def test_a_short_haired_photo_gets_skin_behind_the_jaw_and_a_long_haired_one_keeps_the_hair(temple_scene_tables):
-    """render.jaw_side auto: a photo whose head beside the jaw is hair-coloured (long hair) keeps
+    """render.jaw_side match: a photo whose head beside the jaw is hair-coloured (long hair) keeps
     the bake's hair there, the view unchanged to the byte against ``hair``; one that shows the
     wall beside the jaw gets the jaw's skin, in its shade, on the jaw rows behind the face, the
     neck below it fading from the skin (no straight line at the chin's row), and nothing else
-    changes; ``skin`` lays the skin on either."""
+    changes; ``skin`` and the default ``auto`` lay the skin on either, the same to the byte."""
     scene, tables = temple_scene_tables
     assert tables[1].side_skin_points is not None
     views = {}
     for short in (False, True):
         photo, landmarks = _painted_photo(scene, short)
-        for mode in ("hair", "auto", "skin"):
+        for mode in ("hair", "match", "skin", "auto"):
             r = render.Renderer(tables, render.RenderSettings(targets=[40], aligned=False, symmetry=False,
                                                                jaw_side=mode))
             out = r.render(photo, landmarks, "synthetic")
@@ -795,30 +795,33 @@ def test_a_short_haired_photo_gets_skin_behind_the_jaw_and_a_long_haired_one_kee
     assert js.under is not None and len(js.under.idx) > 50 and not on[js.under.idx].any()
     on[js.under.idx] = True
     on = on.reshape(224, 224)
-    assert np.array_equal(views[False, "auto"], views[False, "hair"])  # long hair: the hair stays
+    assert np.array_equal(views[False, "match"], views[False, "hair"])  # long hair: the hair stays
+    for short in (False, True):
+        assert np.array_equal(views[short, "auto"], views[short, "skin"])
     # the neck just below the skin takes most of the skin's colour, ten rows down none of it
     under = js.under
     first = under.idx[under.weight[:, 0] > 0.85]
-    for key in ((True, "auto"), (True, "skin")):
+    for key in ((True, "match"), (True, "skin")):
         before = views[key[0], "hair"].reshape(-1, 3)[first]
         after = views[key].reshape(-1, 3)[first]
         skin_colour = np.median(views[key].reshape(-1, 3)[under.last[0]], 0)
         assert np.median(np.abs(after - skin_colour).max(1)) < 0.5 * np.median(np.abs(before - skin_colour).max(1))
     assert (under.weight > 0).all() and under.weight.max() < 1.0
     for short in (False, True):
-        assert np.array_equal(views[short, "auto"][~on], views[short, "hair"][~on])
+        assert np.array_equal(views[short, "match"][~on], views[short, "hair"][~on])
     full = js.skin_idx[js.skin_weight[:, 0] > 0.99]
     gain = js.skin_gain[js.skin_weight[:, 0] > 0.99]
-    for key in ((True, "auto"), (True, "skin"), (False, "skin")):
+    for key in ((True, "match"), (True, "skin"), (False, "skin")):
         got = views[key].reshape(-1, 3)[full]
         err = np.abs(got - gain * np.array(SKIN_BGR)).max(1)
         assert len(full) > 100 and np.median(err) < 12, key
         assert np.median(np.abs(views[key[0], "hair"].reshape(-1, 3)[full] - got).max(1)) > 40  # it changed
     # OpenCV's sampler (render.kernel opencv) makes the same choice and the same skin
     photo, landmarks = _painted_photo(scene, True)
-    r = render.Renderer(tables, render.RenderSettings(targets=[40], aligned=False, symmetry=False, kernel="opencv"))
+    r = render.Renderer(tables, render.RenderSettings(targets=[40], aligned=False, symmetry=False, kernel="opencv",
+                                                       jaw_side="match"))
     cv_view = r.render(photo, landmarks, "synthetic").views[0].image.astype(np.float64)
-    assert np.median(np.abs(cv_view.reshape(-1, 3)[full] - views[True, "auto"].reshape(-1, 3)[full]).max(1)) <= 2
+    assert np.median(np.abs(cv_view.reshape(-1, 3)[full] - views[True, "match"].reshape(-1, 3)[full]).max(1)) <= 2
 
 
 def test_the_jaws_shade_on_the_skin_begins_below_the_ear(temple_scene_tables):
@@ -903,14 +906,15 @@ def test_a_photo_makes_one_choice_for_all_its_views(temple_scene_tables):
         cam = r.render(photo, landmarks, "synthetic").views[0].camera
         src = r.source(photo)
         views[short] = (render_view(src, cam.P, table, symmetry=None, occlusion_grow=None), src, cam.P)
-    choice = JawChoice("auto")
+    choice = JawChoice("match")
     long_view, src, P = views[False]
     assert jaw_side_inplace(long_view.copy(), src, table.jaw_side, P, choice) == 0.0 and choice.share == 0.0
     short_view, src, P = views[True]
     reused = short_view.copy()
     assert jaw_side_inplace(reused, src, table.jaw_side, P, choice) == 0.0
     assert np.array_equal(reused, short_view)
-    assert jaw_side_inplace(short_view.copy(), src, table.jaw_side, P, JawChoice("auto")) == 1.0
+    assert jaw_side_inplace(short_view.copy(), src, table.jaw_side, P, JawChoice("match")) == 1.0
+    assert jaw_side_inplace(long_view.copy(), src, table.jaw_side, P, JawChoice("auto")) == 1.0  # the default: skin
     with pytest.raises(ValueError, match="jaw_side mode"):
         JawChoice("hair")
 

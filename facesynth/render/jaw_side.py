@@ -1,16 +1,23 @@
-"""Hair or skin behind the jaw of a turned view, chosen per photo (``render.jaw_side``).
+"""Hair or skin behind the jaw of a turned view (``render.jaw_side``).
 
 The bake lays the photo's hair from beside the temples over the side of the head behind a
 turned face (``bake.head_side_texture: temple``), down to the chin's row. For long hair that is
 what a turned head shows there; for short hair it is a dark lock behind the jaw ending in a hard
 line at the chin. The tables also carry, for the rows below the temples, the skin just inside
-the face's edge repeated outwards (`bake.borrow.jaw_skin`). Per view, the photo decides: what it
-shows beside the jaw (the first copy of those rows, `ROLE_BAND`) is compared with the hair beside
-the temples, the jaw's skin and the background beyond the head's outline (median colours in
-CIELAB). Beside the jaw like the hair: the hair stays; like skin or background (a short-haired
-face: neck, collar or wall there): the skin, faded in over the ear's height. All photo samples
-but the skin are pixels the view has already sampled. A photo's first turned view decides and
-its other views take the same choice (`JawChoice`): one person, one hair style in every view.
+the face's edge repeated outwards (`bake.borrow.jaw_skin`), which ``auto`` (the default) and
+``skin`` lay there, faded in over the ear's height and in the jaw's shade: on long hair it reads
+as hair tucked behind the ear. (``skin`` refuses tables without it; ``auto`` renders them as
+they are.)
+
+``match`` chooses per photo instead: what the photo shows beside the jaw (the first copy of those
+rows, `ROLE_BAND`) is compared with the hair beside the temples, the jaw's skin and the
+background beyond the head's outline (median colours in CIELAB); like the hair, the hair stays,
+else the skin. Looked at photo by photo on two samples of 300 LFW photos, the colours cannot tell
+long hair from a dark collar, suit, shadow or wall beside a short-haired jaw: of the 40 and 54
+photos it gave the hair, 33 and 39 were short-haired (a dark lock behind their jaw), no better
+than a blind draw (three photos in four are short-haired). All photo samples but the skin are pixels the view has already sampled. A
+photo's first turned view decides and its other views take the same choice (`JawChoice`): one
+person, one hair style in every view.
 """
 
 from __future__ import annotations
@@ -25,7 +32,7 @@ from ..tables import (REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_SIDE_P
 from .pixels import put_pixels, take_pixels
 from .surface import project_points, smoothstep
 
-MODES = ("auto", "hair", "skin")  # render.jaw_side
+MODES = ("auto", "skin", "match", "hair")  # render.jaw_side
 SOFTNESS = 8.0  # CIELAB units (OpenCV's 8-bit scale) over which the choice passes from hair to skin
 REF_SAMPLES = 64  # pixels at most whose median colour stands for each reference (evenly spread)
 BG_REACH = 16  # view px beyond the head's outline, on the jaw's rows, whose background is the reference
@@ -55,15 +62,16 @@ def neck_shade(dist: np.ndarray, span: float = SHADE_PX) -> np.ndarray:
 
 @dataclass
 class JawChoice:
-    """One photo's choice: `mode` (``auto`` or ``skin``) and, once its first view has made it,
-    `share` (0 hair .. 1 skin), which its other views reuse."""
+    """One photo's choice: `mode` (``auto`` or ``skin``: the skin; ``match``: by the photo's
+    colours) and, once its first view has made it, `share` (0 hair .. 1 skin), which its other
+    views reuse."""
 
     mode: str = "auto"
     share: float | None = None
 
     def __post_init__(self):
-        if self.mode not in ("auto", "skin"):
-            raise ValueError(f"jaw_side mode {self.mode!r}: expected 'auto' or 'skin'")
+        if self.mode not in ("auto", "skin", "match"):
+            raise ValueError(f"jaw_side mode {self.mode!r}: expected 'auto', 'skin' or 'match'")
 
 
 @dataclass
@@ -216,18 +224,18 @@ def skin_share(band: np.ndarray, hair: np.ndarray, skin: np.ndarray, background:
 def jaw_side_inplace(view: np.ndarray, source, js: JawSide, M: np.ndarray, choice: JawChoice | str = "auto",
                      interpolation: str = "cubic", kernel: str = "auto", skin_source=None) -> float:
     """Blend the skin alternative into a view just sampled (uint8 (H, W, 3), in place) with the
-    input camera M (3, 4), by the photo's `choice` (made here by `skin_share` if it has not been
-    yet; ``skin``: always; a mode string: a choice for this view alone). `skin_source`: the Source
-    the laid skin is sampled from (`beyond_jaw`'s copy of the photo, whose wall beyond a narrower
-    jaw is the jaw's skin; None: `source`); the choice reads `source`. Returns the share of skin
-    applied (0: the view is unchanged)."""
+    input camera M (3, 4), by the photo's `choice` (``auto``, ``skin``: the skin; ``match``: made
+    here by `skin_share` if it has not been yet; a mode string: a choice for this view alone).
+    `skin_source`: the Source the laid skin is sampled from (`beyond_jaw`'s copy of the photo,
+    whose wall beyond a narrower jaw is the jaw's skin; None: `source`); the choice reads
+    `source`. Returns the share of skin applied (0: the view is unchanged)."""
     if isinstance(choice, str):
         choice = JawChoice(choice)
     from .warp import resample_pixels, sample_points
 
     laid = source if skin_source is None else skin_source
     flat = view.reshape(-1, 3)
-    if choice.mode == "skin":
+    if choice.mode != "match":
         choice.share = 1.0
     elif choice.share is None:  # the photo's first view with the choice: made on the photo's own skin
         step = max(1, len(js.skin_idx) // REF_SAMPLES)

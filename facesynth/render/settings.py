@@ -172,9 +172,11 @@ SCHEMA = {
                               "or head edge) fade into a blurred copy of the view (destreak_sigma), fully on the "
                               "nearer half; null: off", nullable=True, check=_pos),
         "jaw_side": Field("auto", str, "the side of the head behind the jaw of a turned view (tables baked with "
-                          "bake.head_side_texture temple): auto: the hair beside the temples where the photo shows "
-                          "hair beside the jaw too (long hair), else the jaw's own skin (short hair: no dark lock "
-                          "behind the jaw); hair: the bake's hair always; skin: the skin always",
+                          "bake.head_side_texture temple): auto: the jaw's own skin in its shade where the tables carry "
+                          "it (no dark lock behind a short-haired jaw; long hair reads as tucked behind the ear); "
+                          "skin: the same, refusing tables without it; match: the hair beside the temples where "
+                          "the photo's colour beside the jaw matches it, else the skin (colours often mistake a "
+                          "dark collar or wall for hair); hair: the bake's hair always",
                           choices=JAW_MODES),
         "hair_reach": Field("auto", str, "the side of the head of a turned view (tables baked with "
                             "bake.head_side_texture temple): auto: sampled only as far out from the face as the "
