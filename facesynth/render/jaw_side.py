@@ -15,9 +15,9 @@ background beyond the head's outline (median colours in CIELAB); like the hair, 
 else the skin. Looked at photo by photo on two samples of 300 LFW photos, the colours cannot tell
 long hair from a dark collar, suit, shadow or wall beside a short-haired jaw: of the 40 and 54
 photos it gave the hair, 33 and 39 were short-haired (a dark lock behind their jaw), no better
-than a blind draw (three photos in four are short-haired). All photo samples but the skin are pixels the view has already sampled. A
-photo's first turned view decides and its other views take the same choice (`JawChoice`): one
-person, one hair style in every view.
+than a blind draw (three photos in four are short-haired). All photo samples but the skin are
+pixels the view has already sampled. A photo's first turned view decides and its other views
+take the same choice (`JawChoice`): one person, one hair style in every view.
 """
 
 from __future__ import annotations
