@@ -872,6 +872,46 @@ def test_tables_keep_the_jaws_skin_alternative(tmp_path, temple_scene_tables):
     assert LookupTable.load(tables[0].save(tmp_path / "f.npz")).side_skin_points is None  # frontal: no side
 
 
+def test_a_real_short_haired_photo_gets_skin_behind_the_jaw_where_its_colours_read_as_hair(tmp_path, lfw_dir):
+    """King_Abdullah_II_0001 (short dark hair, the neck's shadow beside the jaw): `match` reads
+    what lies beside his jaw as hair (a dark lock behind the jaw of his 55-degree view, the view
+    there the same as ``hair``'s); the default lays the jaw's skin there, nearly as light as
+    his face, on a real bake of the Surrey Face Model."""
+    import dlib
+    import face_recognition_models as frm
+
+    import realjob
+    from conftest import SFM_MIRROR, need
+
+    need(SFM_MIRROR / "sfm_shape_3448.bin", "Surrey Face Model mirror")
+    tables = tmp_path / "tables"
+    realjob.facesynth(["bake", "--out", str(tables), "--set", "bake.shapes=1", "--set", "bake.poses=[[55,0,0]]",
+                       "--set", "bake.previews=false"], tmp_path / "cache", timeout=300)
+    img = cv2.imread(str(lfw_dir / "images" / "King_Abdullah_II" / "King_Abdullah_II_0001.jpg"))
+    rgb = np.ascontiguousarray(img[:, :, ::-1])
+    face = max(dlib.get_frontal_face_detector()(rgb, 1), key=lambda r: r.area())
+    shape = dlib.shape_predictor(frm.pose_predictor_model_location())(rgb, face)
+    landmarks = np.array([(q.x, q.y) for q in shape.parts()], np.float64)
+    views, table = {}, None
+    for mode in ("auto", "match", "hair"):
+        r = render.Renderer.from_folder(tables, render.RenderSettings(targets=[55], aligned=False, jaw_side=mode))
+        out = r.render(img, landmarks, "King_Abdullah_II_0001")
+        assert not out.flipped
+        views[mode] = out.views[0].image.reshape(-1, 3)
+        if mode == "auto":
+            table = r.tables[out.views[0].table_pose][out.views[0].shape]
+    behind = table.jaw_side.skin_idx[table.jaw_side.skin_weight[:, 0] > 0.99]
+    assert len(behind) > 500
+
+    def lightness(px):
+        return np.median(cv2.cvtColor(px.reshape(-1, 1, 3), cv2.COLOR_BGR2LAB)[:, 0, 0].astype(np.float64))
+
+    assert np.array_equal(views["match"][behind], views["hair"][behind])  # the colours chose the hair
+    face_l = lightness(views["auto"][np.asarray(table.region).reshape(-1) == REGION_FACE])
+    assert lightness(views["auto"][behind]) > lightness(views["hair"][behind]) + 30
+    assert lightness(views["auto"][behind]) > 0.8 * face_l
+
+
 def test_jaw_side_skin_is_refused_for_tables_without_the_alternative(tmp_path, borrowed_tables, temple_scene_tables):
     """render.jaw_side skin cannot be honoured by tables baked without the alternative (another
     head_side_texture, or older tables): refused before any work, naming the folder; auto renders
