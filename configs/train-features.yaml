@@ -42,6 +42,9 @@ embed:
   # face in rendered views: auto = aligned from the landmarks the render index records (older
   # renders: HOG, else the centred box); detect = HOG, then the centred box; center
   render_face: auto
+  # rendered views aligned from their recorded landmarks: 68 = dlib's 68-point chip of them (the 51
+  # from the brows down; a 55-75 deg view's far eye corners lie beside the nose), 5 = dlib's 5 of them
+  render_points: 68
   # HOG of rendered views without landmarks: upsampling tried when the plain detector finds nothing
   upsample: 1
   # which detection when several faces are found: largest or center (closest to the image centre)

@@ -31,6 +31,7 @@ from .io import atomic_write_bytes
 from .manifest import Item
 from .landmarks import DetectorSpec, FaceLandmarker
 from .pooling import REAL, FeatureSet, needs_renders, view_matches
+from .render.outputs import VIEW_ALIGNED
 from .render.landmark_index import LandmarkIndex, item_landmarks
 from .render.outputs import OutputReader, read_render_index
 from .runner import Result, ShardWriter, Stage, run_job, shard_name
@@ -135,7 +136,7 @@ class FeatureStage(Stage):
         emb = self.embed
         max_px = emb.max_pixels
         names: list[str] = []
-        imgs, boxes, modes, centers, points, found, yaws = [], [], [], [], [], [], []
+        imgs, boxes, modes, centers, points, layouts, found, yaws = [], [], [], [], [], [], [], []
         failed: dict[str, str] = {}
         if self.config.get("real", True):
             img = read_image(item.path, max_px)  # a bad real image fails the item
@@ -147,6 +148,7 @@ class FeatureStage(Stage):
             modes.append("center" if emb.face in ("auto", "detect") else emb.face)
             centers.append(None)
             points.append(pts)
+            layouts.append(5)
             found.append(how)
             yaws.append(self._renders.yaw(item.key))
         tokens = self.config.get("render_views") or ()
@@ -163,12 +165,13 @@ class FeatureStage(Stage):
             modes.append(emb.render_face)
             centers.append(emb.render_center_box)
             points.append(self._renders.landmarks(item.key, v)[0] if emb.render_face == "auto" else None)
+            layouts.append(5 if v == VIEW_ALIGNED else emb.render_points)  # the aligned view: the photo's own points
             found.append("")
             yaws.append(self._renders.yaw(item.key, v))
         if not names:
             raise ItemError("no_views", f"{item.key}: no real image requested and no rendered view found "
                             "in the render index")
-        x, hows = self._embedder.embed(imgs, boxes, modes, centers, points)
+        x, hows = self._embedder.embed(imgs, boxes, modes, centers, points, layouts)
         X = np.ascontiguousarray(x, dtype=np.float32)
         faces = [f if f and h == "landmarks" else h for f, h in zip(found, hows)]
         rec = {"views": names, "faces": faces, "yaws": [None if not np.isfinite(y) else round(float(y), 2)
@@ -309,8 +312,9 @@ def load_features(cache_dir: str | os.PathLike) -> FeatureSet:
 
 # what the features of an item are made of beyond the embed settings: bump when that changes
 # (2: faces aligned from landmarks, per-row yaw)
-FEATURES_FORMAT = 4  # 3: photos the landmarks gate refused are aligned by the detector chain, not a centred box;
+FEATURES_FORMAT = 5  # 3: photos the landmarks gate refused are aligned by the detector chain, not a centred box;
 # 4: so are faces the landmarks put at |yaw| >= LARGE_POSE_ALIGN_YAW (their points are the large-pose layout)
+# 5: rendered views aligned by dlib's 68-point chip of their recorded landmarks (embed.render_points)
 
 
 def cache_folder(base: str | os.PathLike, embed_cfg: dict, items: Sequence[Item],

@@ -182,3 +182,48 @@ def test_landmark_alignment_equals_the_detector_chip(lfw_dir):
     a, b = np.array(feats_old), np.array(feats_new)
     cos = (a * b).sum(1) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
     assert np.median(cos) > 0.99, cos
+
+
+def test_a_turned_views_chip_keeps_the_face_by_its_68_points(sfm_env):
+    """The landmarks a 75-degree view records (the SFM mean's, projected by the view's camera)
+    put the far eye's corners beside the nose: dlib's 5 of them set the eyes close together and
+    the chip zooms onto the near cheek (its box about half the frontal view's); the 68-point chip
+    (`align.chip_points` layout 68: the 51 points from the brows down, the inner mouth corners the
+    tables do not place taken at the outer ones) keeps about three quarters of it, a profile being
+    narrower. A frontal view's two chips agree; points missing above the jaw fall back to the 5."""
+    from facesynth.bake.views import target_camera
+    from facesynth.embed.align import chip_points, five_points
+    from facesynth.model import sfm_shapes
+
+    L3 = sfm_shapes(1)[0].landmarks3d.astype(np.float64)
+    assert not np.isfinite(L3[[60, 64]]).any()  # the inner mouth corners: no vertex of their own
+
+    def projected(yaw):
+        K, R, t = target_camera(yaw, 0.0, 0.0)
+        q = (L3 @ R.T + t) @ K.T
+        return q[:, :2] / q[:, 2:3]
+
+    def side(points):
+        import dlib
+
+        from facesynth.embed.align import dlib_rect
+
+        pts = dlib.points([dlib.point(int(round(x)), int(round(y))) for x, y in points])
+        d = dlib.get_face_chip_details(dlib.full_object_detection(dlib_rect((0, 0, 1, 1)), pts), 150, 0.25)
+        return d.rect.width()
+
+    front, turned = projected(0.0), projected(75.0)
+    p68 = chip_points(front, 68)
+    assert p68.shape == (68, 2) and np.isfinite(p68).all()
+    np.testing.assert_array_equal(p68[60], front[48])
+    np.testing.assert_array_equal(chip_points(front, 5), five_points(front))
+    s5, s68 = side(chip_points(front, 5)), side(p68)
+    assert abs(s5 - s68) < 0.15 * s68
+    t5, t68 = side(chip_points(turned, 5)), side(chip_points(turned, 68))
+    assert t5 < 0.55 * s5  # the 5 points zoom in about twice
+    assert t68 > 0.65 * s68 and t68 > 1.4 * t5  # the 68 keep most of the face (a profile is narrower)
+    gap = turned.copy()
+    gap[19] = np.nan  # a brow point missing: the 5 points
+    assert chip_points(gap, 68).shape == (5, 2)
+    with pytest.raises(ValueError, match="chip layout"):
+        chip_points(front, 12)

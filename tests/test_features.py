@@ -80,8 +80,10 @@ def test_real_photos_align_from_landmarks_else_the_detector_chain(lfw_photos, tm
 
 def test_rendered_views_align_from_their_recorded_landmarks(lfw_photos, tmp_path):
     """A "rendered view" that is the photo itself, with the photo's landmarks recorded in the index,
-    embeds exactly as the photo aligned from those landmarks; a view whose row records no
-    landmarks (renders written before views recorded them) is searched for with HOG."""
+    embeds exactly as the photo aligned from those landmarks by dlib's 68-point chip (the default
+    ``render_points: 68``), or with ``render_points: 5`` by the same 5 points as the photo; a view
+    whose row records no landmarks (renders written before views recorded them) is searched for
+    with HOG."""
     root, keys = lfw_photos
     store = L.open_landmarks(tmp_path / "lm")
     rdir = tmp_path / "renders"
@@ -103,17 +105,25 @@ def test_rendered_views_align_from_their_recorded_landmarks(lfw_photos, tmp_path
         w.writeheader()
         w.writerows(rows)
     items = [it for it in read_manifest(root / "all.csv") if it.key in keys[:2]]
-    ext = extract_features(items, _embed_cfg(), tmp_path / "cache", RUN, views=("real", "renders"),
-                           render_dirs=[str(rdir)], landmarks=str(tmp_path / "lm"), progress=False)
-    fs = load_features(ext.cache)
-    got = {(k, v): (f, x, y) for k, v, f, x, y in zip(fs.keys.tolist(), fs.views.tolist(), fs.faces.tolist(),
-                                                      fs.X, fs.yaws.tolist())}
-    for k in keys[:2]:
-        assert got[(k, "yaw40_s00")][0] == "landmarks" and got[(k, "yaw75_s00")][0] == "hog"
-        # the index holds the points to 0.1 px: the same chip as the photo's own points
-        np.testing.assert_allclose(got[(k, "yaw40_s00")][1], got[(k, "real")][1], atol=0.02)
-        assert got[(k, "yaw40_s00")][2] == 40.0 and got[(k, "yaw75_s00")][2] == 75.0
-        assert got[(k, "real")][2] == 3.0  # the photo's own pose, from the index
+    e = make_embedder(_embed_cfg())
+    for layout in (68, 5):
+        ext = extract_features(items, _embed_cfg(render_points=layout), tmp_path / "cache", RUN,
+                               views=("real", "renders"), render_dirs=[str(rdir)], landmarks=str(tmp_path / "lm"),
+                               progress=False)
+        fs = load_features(ext.cache)
+        got = {(k, v): (f, x, y) for k, v, f, x, y in zip(fs.keys.tolist(), fs.views.tolist(), fs.faces.tolist(),
+                                                          fs.X, fs.yaws.tolist())}
+        for k in keys[:2]:
+            assert got[(k, "yaw40_s00")][0] == "landmarks" and got[(k, "yaw75_s00")][0] == "hog"
+            # the index holds the points to 0.1 px: the same chip as the photo's own points give
+            photo = e.embed([read_image(root / f"{k}.jpg")], points=[store.get(k)], layout=layout)[0][0]
+            np.testing.assert_allclose(got[(k, "yaw40_s00")][1], photo, atol=0.02)
+            if layout == 5:
+                np.testing.assert_allclose(got[(k, "yaw40_s00")][1], got[(k, "real")][1], atol=0.02)
+            else:  # another chip than the photo's own (5 points), but the same face
+                assert 0.0 < np.linalg.norm(got[(k, "yaw40_s00")][1] - got[(k, "real")][1]) < 0.3
+            assert got[(k, "yaw40_s00")][2] == 40.0 and got[(k, "yaw75_s00")][2] == 75.0
+            assert got[(k, "real")][2] == 3.0  # the photo's own pose, from the index
 
 
 def test_a_face_the_gate_refused_is_aligned_by_the_detector_chain(umist_dir, tmp_path):

@@ -31,6 +31,35 @@ def five_points(points68: np.ndarray) -> np.ndarray:
     return np.asarray(points68, np.float64)[list(FIVE_OF_68)]
 
 
+# the inner mouth corners (iBUG 61, 65) that a table's generic shape does not place lie where the
+# outer ones (49, 55) are on it; dlib's 68-point chip reads every point but the jaw line (0-16)
+INNER_MOUTH_AT = ((60, 48), (64, 54))
+CHIP_LAYOUTS = (5, 68)  # how given 68 points align a chip: dlib's 5 of them, or its 68-point chip
+
+
+def chip_points(points68: np.ndarray, layout: int = 5) -> np.ndarray:
+    """The points `face_chip` aligns a face from: float64 (5, 2) dlib's 5 of 68 iBUG points
+    (``layout`` 5), or (68, 2) for dlib's 68-point chip (``layout`` 68: its 51 points from the
+    brows down; unplaced inner mouth corners taken at the outer ones, the jaw line, which dlib
+    does not read, filled), falling back to the 5 where one of the 51 is missing.
+
+    A view turned 55-75 degrees shows the far eye's corners beside the nose: the 5 points put the
+    eyes close together and the chip zooms onto the near cheek; the 51 keep the whole face."""
+    if layout not in CHIP_LAYOUTS:
+        raise ValueError(f"chip layout {layout!r}: expected one of {CHIP_LAYOUTS}")
+    p = np.asarray(points68, np.float64)
+    if layout == 5:
+        return five_points(p)
+    q = p.copy()
+    for inner, outer in INNER_MOUTH_AT:
+        if not np.isfinite(q[inner]).all():
+            q[inner] = q[outer]
+    if not np.isfinite(q[17:]).all():
+        return five_points(p)
+    q[:17] = q[17:].mean(0)
+    return q
+
+
 def usable_points(points: np.ndarray | None) -> np.ndarray | None:
     """float64 (68, 2) points if every point an aligner needs is finite, else None."""
     if points is None:

@@ -31,7 +31,7 @@ from ..config import Field, settings_class
 from ..digest import file_sha256
 from ..errors import ConfigError
 from .. import ibug
-from .align import CHIP_SIZE, FivePointAligner, box_of, dlib_rect, face_chip, five_points, usable_points
+from .align import CHIP_LAYOUTS, CHIP_SIZE, FivePointAligner, box_of, chip_points, dlib_rect, face_chip, usable_points
 from .faces import FACE_MODES, Box, FaceFinder
 
 log = logging.getLogger(__name__)
@@ -74,6 +74,11 @@ EMBED_SCHEMA = {
                              "landmarks the render index records (renders from before views recorded them: "
                              "HOG, else the centred box); detect = HOG, then the centred box; center = the "
                              "centred box", choices=FACE_MODES),
+        "render_points": Field(68, int, "rendered views aligned from the landmarks their index records "
+                               "(render_face auto; dlib-resnet, and onnx with onnx_align chip): 68 = dlib's "
+                               "68-point chip of them (the 51 from the brows down), 5 = dlib's 5 of them, as "
+                               "real photos are (a 55-75 degree view's far eye corners lie beside the nose: the "
+                               "chip zooms onto the near cheek)", choices=CHIP_LAYOUTS),
         "upsample": Field(1, int, "HOG of rendered views without landmarks: upsampling tried when the plain "
                           "detector finds nothing (1 finds faces down to ~40 px; 0 = never)",
                           check=lambda v: None if 0 <= v <= 3 else "must be 0..3"),
@@ -120,8 +125,9 @@ EmbedSettings = settings_class("embed", EMBED_SCHEMA["embed"])
 class Embedder:
     """Images in, (N, D) float32 features out. Build with `make_embedder`; load lazily.
 
-    Subclasses implement `_encode(rgbs, boxes) -> (N, D)` for RGB uint8 images and their face
-    boxes; `embed` adds face finding.
+    Subclasses implement `_encode(rgbs, boxes, points, layouts) -> (N, D)` for RGB uint8 images,
+    their face boxes and their landmarks (or None) with how those align a chip; `embed` adds face
+    finding.
     """
 
     name = "embedder"
@@ -142,7 +148,8 @@ class Embedder:
 
     def embed(self, images: Sequence[np.ndarray], boxes: Sequence[Box | None] | None = None,
               face: str | Sequence[str] = "auto", center: float | None | Sequence[float | None] = None,
-              points: Sequence[np.ndarray | None] | None = None) -> tuple[np.ndarray, list[str]]:
+              points: Sequence[np.ndarray | None] | None = None,
+              layout: int | Sequence[int] = 5) -> tuple[np.ndarray, list[str]]:
         """Features of several images, all through the network as one batch.
 
         Args:
@@ -153,7 +160,9 @@ class Embedder:
             center: fraction of the centred fallback box (None: the ``center_box`` setting),
                 for every image or one per image.
             points: per image its 68 iBUG landmarks, float (68, 2) px, or None: the face is
-                aligned from them (`align.five_points`) and not searched for.
+                aligned from them and not searched for.
+            layout: how `points` align a chip (`align.chip_points`: 5 or 68), for every image or
+                one per image.
         Returns:
             ((N, D) float32 features, per image how the face was found: "landmarks" | "box" |
             "hog" | "center").
@@ -163,9 +172,12 @@ class Embedder:
         faces = [face] * n if isinstance(face, str) else list(face)
         centers = list(center) if isinstance(center, (list, tuple)) else [center] * n
         points = [None] * n if points is None else [usable_points(p) for p in points]
-        if not len(boxes) == len(faces) == len(centers) == len(points) == n:
+        layouts = [layout] * n if isinstance(layout, int) else list(layout)
+        if not len(boxes) == len(faces) == len(centers) == len(points) == len(layouts) == n:
             raise ValueError(f"{n} images but {len(boxes)} boxes, {len(faces)} face modes, {len(centers)} "
-                             f"centres, {len(points)} point sets")
+                             f"centres, {len(points)} point sets, {len(layouts)} layouts")
+        if any(lay not in CHIP_LAYOUTS for lay in layouts):
+            raise ValueError(f"chip layouts {sorted(set(layouts))}: expected values of {CHIP_LAYOUTS}")
         rgbs, found, hows = [], [], []
         for img, box, mode, c, pts in zip(images, boxes, faces, centers, points):
             rgb = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
@@ -179,16 +191,19 @@ class Embedder:
         if not rgbs:
             return np.zeros((0, self.dim), np.float32), []
         if not self.flip:
-            return np.asarray(self._encode(rgbs, found, points), dtype=np.float32), hows
+            return np.asarray(self._encode(rgbs, found, points, layouts), dtype=np.float32), hows
         # the mirror image with the mirrored box and points (no second detection), in the same batch
         mirrored = [np.ascontiguousarray(r[:, ::-1]) for r in rgbs]
         mboxes = [(r.shape[1] - x - w, y, w, h) for r, (x, y, w, h) in zip(rgbs, found)]
         mpoints = [None if p is None else ibug.flip_landmarks(p, r.shape[1]) for r, p in zip(rgbs, points)]
-        X = np.asarray(self._encode(rgbs + mirrored, found + mboxes, points + mpoints), dtype=np.float64)
+        X = np.asarray(self._encode(rgbs + mirrored, found + mboxes, points + mpoints, layouts + layouts),
+                       dtype=np.float64)
         return ((X[:n] + X[n:]) / 2.0).astype(np.float32), hows
 
-    def _encode(self, rgbs: list[np.ndarray], boxes: list[Box], points: list[np.ndarray | None]) -> np.ndarray:
-        """(N, D) features of RGB images, each aligned from its 68 points or found in its box."""
+    def _encode(self, rgbs: list[np.ndarray], boxes: list[Box], points: list[np.ndarray | None],
+                layouts: list[int]) -> np.ndarray:
+        """(N, D) features of RGB images, each aligned from its 68 points (by its layout, 5 or 68:
+        `align.chip_points`) or found in its box."""
         raise NotImplementedError
 
 
@@ -237,14 +252,15 @@ class DlibResNetEmbedder(Embedder):
             v["engine_note"] = self.engine_note
         return v
 
-    def chips(self, rgbs: list[np.ndarray], boxes: list[Box],
-              points: list[np.ndarray | None] | None = None) -> list[np.ndarray]:
-        """150x150 RGB chips: from each image's 68 points where given (`align.five_points`), else
-        aligned on dlib's 5 landmarks predicted inside its box."""
+    def chips(self, rgbs: list[np.ndarray], boxes: list[Box], points: list[np.ndarray | None] | None = None,
+              layouts: list[int] | None = None) -> list[np.ndarray]:
+        """150x150 RGB chips: from each image's 68 points where given (`align.chip_points` by its
+        layout, 5 by default), else aligned on dlib's 5 landmarks predicted inside its box."""
         points = [None] * len(rgbs) if points is None else points
+        layouts = [5] * len(rgbs) if layouts is None else layouts
         return [self.aligner.chips([r], [b])[0] if p is None else
-                face_chip(r, five_points(p), self.CHIP_SIZE, self.padding)
-                for r, b, p in zip(rgbs, boxes, points)]
+                face_chip(r, chip_points(p, lay), self.CHIP_SIZE, self.padding)
+                for r, b, p, lay in zip(rgbs, boxes, points, layouts)]
 
     def descriptors(self, chips: Sequence[np.ndarray]) -> np.ndarray:
         """(N, 128) float32 descriptors of aligned chips, all in one batch."""
@@ -255,8 +271,9 @@ class DlibResNetEmbedder(Embedder):
         descs = self._net.compute_face_descriptor(list(chips), self.jitters)
         return np.array([np.asarray(d) for d in descs], dtype=np.float32)
 
-    def _encode(self, rgbs: list[np.ndarray], boxes: list[Box], points: list[np.ndarray | None]) -> np.ndarray:
-        return self.descriptors(self.chips(rgbs, boxes, points))
+    def _encode(self, rgbs: list[np.ndarray], boxes: list[Box], points: list[np.ndarray | None],
+                layouts: list[int]) -> np.ndarray:
+        return self.descriptors(self.chips(rgbs, boxes, points, layouts))
 
 
 _ENGINES: dict[tuple, tuple] = {}  # (engine setting, jitters > 0) -> (engine or None, note), per process
@@ -370,9 +387,10 @@ class OnnxEmbedder(Embedder):
             self._sp = dlib.shape_predictor(loc)
         return self._sp
 
-    def crop(self, rgb: np.ndarray, box: Box, points: np.ndarray | None = None) -> np.ndarray:
+    def crop(self, rgb: np.ndarray, box: Box, points: np.ndarray | None = None, layout: int = 5) -> np.ndarray:
         """The model's input crop (H, W, 3) RGB uint8 for one face, per ``onnx_align``, from
-        its 68 `points` when given, else from dlib's predictor inside `box`."""
+        its 68 `points` when given (``chip``: by `layout`, `align.chip_points`; ``arcface``: its
+        5 points), else from dlib's predictor inside `box`."""
         w, h = self.size
         if self.align == "none":
             return cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
@@ -384,7 +402,7 @@ class OnnxEmbedder(Embedder):
                                   borderMode=cv2.BORDER_REPLICATE)
         if self.align == "chip":
             if points is not None:
-                chip = face_chip(rgb, five_points(points), max(w, h), self.padding)
+                chip = face_chip(rgb, chip_points(points, layout), max(w, h), self.padding)
             else:
                 import dlib
 
@@ -417,8 +435,9 @@ class OnnxEmbedder(Embedder):
         out = self._net.forward(self.output) if self.output else self._net.forward()
         return np.asarray(out, np.float32).reshape(len(crops_rgb), -1)
 
-    def _encode(self, rgbs: list[np.ndarray], boxes: list[Box], points: list[np.ndarray | None]) -> np.ndarray:
-        crops = np.stack([self.crop(rgb, box, p) for rgb, box, p in zip(rgbs, boxes, points)])
+    def _encode(self, rgbs: list[np.ndarray], boxes: list[Box], points: list[np.ndarray | None],
+                layouts: list[int]) -> np.ndarray:
+        crops = np.stack([self.crop(rgb, box, p, lay) for rgb, box, p, lay in zip(rgbs, boxes, points, layouts)])
         if len(crops) > 1 and not self._batch_fails:
             try:
                 return self._forward(crops)
