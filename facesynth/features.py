@@ -68,7 +68,9 @@ class FeatureStage(Stage):
     the landmarks run refused them as ``unreliable_landmarks``) from the points the
     ``facesynth landmarks`` detector chain finds without its pose gate (the manifest box first
     when there is one), else (no face) from a centred box; a rendered view from the landmarks its render index records
-    (``embed.render_face: auto``), else as `embed.faces.FaceFinder` finds it (older renders).
+    (``embed.render_face: auto``; by dlib's 68-point chip of them, ``embed.render_points``, the
+    aligned view by 5 of them like the photo), else as `embed.faces.FaceFinder` finds it (older
+    renders).
     """
 
     name = "features"
