@@ -31,9 +31,8 @@ from .io import atomic_write_bytes
 from .manifest import Item
 from .landmarks import DetectorSpec, FaceLandmarker
 from .pooling import REAL, FeatureSet, needs_renders, view_matches
-from .render.outputs import VIEW_ALIGNED
 from .render.landmark_index import LandmarkIndex, item_landmarks
-from .render.outputs import OutputReader, read_render_index
+from .render.outputs import VIEW_ALIGNED, OutputReader, read_render_index
 from .runner import Result, ShardWriter, Stage, run_job, shard_name
 
 # io.renders of train-features and evaluate

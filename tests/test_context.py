@@ -872,7 +872,8 @@ def test_tables_keep_the_jaws_skin_alternative(tmp_path, temple_scene_tables):
     assert LookupTable.load(tables[0].save(tmp_path / "f.npz")).side_skin_points is None  # frontal: no side
 
 
-def test_a_real_short_haired_photo_gets_skin_behind_the_jaw_where_its_colours_read_as_hair(tmp_path, lfw_dir):
+def test_a_real_short_haired_photo_gets_skin_behind_the_jaw_where_its_colours_read_as_hair(tmp_path, lfw_dir,
+                                                                                              sfm_env):
     """King_Abdullah_II_0001 (short dark hair, the neck's shadow beside the jaw): `match` reads
     what lies beside his jaw as hair (a dark lock behind the jaw of his 55-degree view, the view
     there the same as ``hair``'s); the default lays the jaw's skin there, nearly as light as
@@ -881,9 +882,7 @@ def test_a_real_short_haired_photo_gets_skin_behind_the_jaw_where_its_colours_re
     import face_recognition_models as frm
 
     import realjob
-    from conftest import SFM_MIRROR, need
 
-    need(SFM_MIRROR / "sfm_shape_3448.bin", "Surrey Face Model mirror")
     tables = tmp_path / "tables"
     realjob.facesynth(["bake", "--out", str(tables), "--set", "bake.shapes=1", "--set", "bake.poses=[[55,0,0]]",
                        "--set", "bake.previews=false"], tmp_path / "cache", timeout=300)
