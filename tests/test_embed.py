@@ -203,14 +203,9 @@ def test_a_turned_views_chip_keeps_the_face_by_its_68_points(sfm_env):
         q = (L3 @ R.T + t) @ K.T
         return q[:, :2] / q[:, 2:3]
 
-    def side(points):
-        import dlib
-
-        from facesynth.embed.align import dlib_rect
-
-        pts = dlib.points([dlib.point(int(round(x)), int(round(y))) for x, y in points])
-        d = dlib.get_face_chip_details(dlib.full_object_detection(dlib_rect((0, 0, 1, 1)), pts), 150, 0.25)
-        return d.rect.width()
+    def side(points):  # the chip box's width in the view (px)
+        left, _, right, _ = _chip_rect(None, points)[0]
+        return right - left + 1
 
     front, turned = projected(0.0), projected(75.0)
     p68 = chip_points(front, 68)
