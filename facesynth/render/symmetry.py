@@ -129,11 +129,11 @@ def prepare_symmetry(table: LookupTable, eye_feather: float, mirror_tol: float,
                     occluders=prepare_occluders(U, solid))
 
 
-def _hidden_depth(sym: Symmetry, M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _hidden_depth(sym: Symmetry, M: np.ndarray, kernel: str = "auto") -> tuple[np.ndarray, np.ndarray]:
     """mm by which each point of `sym.P` and of its mirror lies behind the depth buffer of the
-    occluders in the input view of camera M (3, 4); <= 0 means seen."""
-    # the occluders' depth buffer (`occlusion.depth_grid`, numpy: the same cells as always)
-    zb, Mg, _ = depth_grid(sym.occluders, M)
+    occluders in the input view of camera M (3, 4); <= 0 means seen. ``kernel: auto`` splats the
+    buffer in C (`occlusion.depth_grid`; its depths within 1e-3 mm of numpy's)."""
+    zb, Mg, _ = depth_grid(sym.occluders, M, kernel=kernel)
     # hidden only if the whole 3x3 neighbourhood is nearer: a cell on the silhouette holds
     # both the occluder's edge and what is seen just beside it
     zb = cv2.dilate(zb, np.ones((3, 3), np.uint8))
@@ -162,7 +162,7 @@ def symmetry_weights(sym: Symmetry, cam_center: np.ndarray, params: SymmetryPara
     C = np.asarray(cam_center, np.float32).reshape(3)
     dp = dm = None
     if params.occlusion and M is not None:
-        dp, dm = _hidden_depth(sym, np.asarray(M, np.float32))
+        dp, dm = _hidden_depth(sym, np.asarray(M, np.float32), kernel)
     if native.use(kernel, "symmetry"):
         return native.symmetry_weights(sym.P, sym.n, sym.PP, sym.nP, sym.keep, C, params.lo, params.hi, dp, dm,
                                        params.occlusion_tol)
