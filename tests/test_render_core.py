@@ -587,8 +587,9 @@ def test_soft_symmetry_box_equals_the_full_frame_blend(scene, frontal):
 @pytest.mark.skipif(not native.available("symmetry"), reason="facesynth.render._kernels is not built")
 @pytest.mark.parametrize("yaw", [20.0, 35.0, -30.0])
 def test_native_soft_symmetry_matches_numpy_and_opencv(scene, frontal, yaw):
-    """The C passes (weights, the occluders' depth splat, mirror blend) give the numpy weights to float rounding and the
-    OpenCV-blended view to within one grey level, on every weighted pixel and nowhere else."""
+    """The C passes (weights, the occluders' depth splat, mirror blend) give the numpy weights
+    to float rounding and the OpenCV-blended view to within one grey level, on every weighted
+    pixel and nowhere else."""
     t_in, img, lm = input_view(scene, yaw)
     pt = prepared.prepare_table(frontal)
     cam = camera.estimate_camera(lm, frontal, t_in.K)
