@@ -65,9 +65,15 @@ def tar_member_key(key: str) -> str:
 
 def format_points(points: np.ndarray) -> str:
     """(N, 2) pixel (x, y) -> ``"x y;x y;;..."`` (0.1 px; an empty entry for a NaN point)."""
-    p = np.asarray(points, np.float64)
-    finite = np.isfinite(p).all(1).tolist()  # once, not per point: numpy's scalar tests cost ~1 us each
-    return ";".join(f"{x:.1f} {y:.1f}" if ok else "" for (x, y), ok in zip(p.tolist(), finite))
+    p = np.array(points, np.float64).reshape(-1, 2)
+    if not len(p):
+        return ""
+    finite = np.isfinite(p).all(1)
+    p[~finite] = np.nan  # a point with one coordinate unknown is unknown: both print as nan
+    # one %-format over all points (half the time of a per-point f-string), then the unknown
+    # points' "nan nan" emptied
+    text = ("%.1f %.1f;" * len(p) % tuple(p.reshape(-1).tolist()))[:-1]
+    return text if finite.all() else text.replace("nan nan", "")
 
 
 def parse_points(text: str) -> np.ndarray | None:
@@ -85,7 +91,7 @@ def parse_points(text: str) -> np.ndarray | None:
 
 def format_visible(visible: np.ndarray) -> str:
     """(N,) bool -> ``"0011..."``."""
-    return "".join("1" if v else "0" for v in np.asarray(visible, bool))
+    return np.where(np.asarray(visible, bool).reshape(-1), np.uint8(ord("1")), np.uint8(ord("0"))).tobytes().decode()
 
 
 def parse_visible(text: str) -> np.ndarray | None:
