@@ -674,6 +674,23 @@ def test_config_errors_before_any_work(photos, tables_dir, tmp_path):
     assert not (out / "shards").exists()
 
 
+def test_index_point_columns_format_and_parse_back():
+    """The index's landmark column: 0.1 px per point, an empty entry for a point with any
+    coordinate unknown (NaN or inf), read back to the same points; the visibility column one
+    0/1 character a point."""
+    from facesynth.render.outputs import format_points, format_visible, parse_points, parse_visible
+
+    p = np.array([[1.04, 2.06], [np.nan, 3.0], [-0.04, 1e4 + 0.25], [np.inf, np.nan], [5.0, -7.5]], np.float32)
+    text = format_points(p)
+    assert text == "1.0 2.1;;-0.0 10000.2;;5.0 -7.5"
+    back = parse_points(text)
+    assert np.isnan(back[[1, 3]]).all()
+    np.testing.assert_allclose(back[[0, 2, 4]], np.round(p[[0, 2, 4]], 1), atol=0.051)
+    assert format_points(p[[0, 4]]) == "1.0 2.1;5.0 -7.5" and format_points(np.zeros((0, 2))) == ""
+    vis = np.array([True, False, False, True])
+    assert format_visible(vis) == "1001" and (parse_visible("1001") == vis).all()
+
+
 @pytest.mark.parametrize("writer", ["files", "tar"])
 def test_views_record_their_landmarks(photos, tables_dir, tmp_path, writer):
     """Every view's index row (and, with tar, its JSON) says where it shows the 68 points: a
