@@ -350,6 +350,24 @@ def test_padded_fills_have_no_streaks(fill):
     assert np.array_equal(inside, img)  # the photo itself is untouched
 
 
+@pytest.mark.parametrize("n, sp", [(31, 8), (5, 8), (47, 3), (2, 1)])
+def test_extend_far_field_spread_is_the_gaussian_blurs(n, sp):
+    """`extend`'s far field smooths each border line with Gaussians of sigma SPREAD 2^i (a
+    replicated border), mixed log-linearly by the distance; `_spread`'s one product with its
+    weights gives those blurs to float rounding, also for lines shorter than a kernel."""
+    rng = np.random.default_rng(n)
+    lines = rng.integers(0, 256, (2, n, 3)).astype(np.uint8)
+    rows = np.float32(lines)
+    lo, hi, t = source._spread_taps(sp)
+    lev = np.stack([cv2.GaussianBlur(rows, (2 * min(int(3 * source.SPREAD * 2 ** i), n - 1) + 1, 1),
+                                     sigmaX=source.SPREAD * 2 ** i, sigmaY=0, borderType=cv2.BORDER_REPLICATE)
+                    for i in range(int(hi[-1]) + 1)])
+    want = lev[lo] * (1 - t) + lev[hi] * t
+    got = source._spread(lines, sp)
+    assert got.shape == (sp, 2, n, 3) and got.dtype == np.float32
+    np.testing.assert_allclose(got, want, atol=2e-3)
+
+
 @pytest.mark.parametrize("kernel", ["auto", "opencv"])
 def test_extend_fill_never_mirrors_what_the_frame_cuts(scene, frontal, kernel):
     """A tight crop whose right border has, on flat grey, a white blob touching the border and

@@ -474,14 +474,33 @@ SPREAD = 4.0
 def _spread(lines: np.ndarray, sp: int) -> np.ndarray:
     """float32 (sp, k, n, 3): the k (n, 3) border `lines` smoothed along themselves, at distance
     j + 1 from the border (index j) with sigma about SPREAD (j + 1) px: interpolated between
-    copies smoothed with sigmas SPREAD 2^i (log-linearly in the distance; a few blurs whatever
-    `sp`)."""
-    n = lines.shape[1]
-    rows = np.float32(lines)
+    copies smoothed with sigmas SPREAD 2^i (log-linearly in the distance). Linear in the lines,
+    so one product with `_spread_weights` (the same smoothing as cv2.GaussianBlur with a
+    replicated border, to float rounding; a tenth of the time of the blurs)."""
+    k, n = lines.shape[:2]
+    rows = np.float32(lines).transpose(1, 0, 2).reshape(n, -1)  # (n, k * 3)
+    return (_spread_weights(n, sp) @ rows).reshape(sp, n, k, 3).transpose(0, 2, 1, 3)
+
+
+@functools.lru_cache(maxsize=64)
+def _spread_weights(n: int, sp: int) -> np.ndarray:
+    """float32 (sp * n, n): row j * n + x gives, over a line of n samples, `_spread`'s value at
+    sample x and distance j + 1: per level i the Gaussian of sigma SPREAD 2^i (truncated at 3
+    sigma and at the line's length, the border replicated: cv2.GaussianBlur's taps), the two
+    levels around the distance mixed by `_spread_taps`' weight."""
     lo, hi, t = _spread_taps(sp)
-    lev = np.stack([cv2.GaussianBlur(rows, (2 * min(int(3 * SPREAD * 2 ** i), n - 1) + 1, 1), sigmaX=SPREAD * 2 ** i,
-                                     sigmaY=0, borderType=cv2.BORDER_REPLICATE) for i in range(int(hi[-1]) + 1)])
-    return lev[lo] * (1 - t) + lev[hi] * t
+    x = np.arange(n)
+    levels = []
+    for i in range(int(hi[-1]) + 1):
+        sigma = SPREAD * 2 ** i
+        m = np.arange(-min(int(3 * sigma), n - 1), min(int(3 * sigma), n - 1) + 1)
+        g = np.exp(-(m * m) / (2.0 * sigma * sigma))
+        W = np.zeros((n, n))
+        np.add.at(W, (np.repeat(x, len(m)), np.clip(x[:, None] + m, 0, n - 1).reshape(-1)), np.tile(g / g.sum(), n))
+        levels.append(W)
+    L = np.stack(levels)
+    w = t.reshape(-1, 1, 1).astype(np.float64)
+    return np.ascontiguousarray((L[lo] * (1 - w) + L[hi] * w).reshape(sp * n, n), np.float32)
 
 
 @functools.lru_cache(maxsize=16)
