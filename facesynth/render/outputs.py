@@ -64,7 +64,8 @@ def tar_member_key(key: str) -> str:
 
 
 def format_points(points: np.ndarray) -> str:
-    """(N, 2) pixel (x, y) -> ``"x y;x y;;..."`` (0.1 px; an empty entry for a NaN point)."""
+    """(N, 2) pixel (x, y) -> ``"x y;x y;;..."`` (0.1 px; an empty entry for a point not known:
+    a coordinate NaN or inf)."""
     p = np.array(points, np.float64).reshape(-1, 2)
     if not len(p):
         return ""
