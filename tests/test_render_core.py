@@ -350,11 +350,12 @@ def test_padded_fills_have_no_streaks(fill):
     assert np.array_equal(inside, img)  # the photo itself is untouched
 
 
-@pytest.mark.parametrize("n, sp", [(31, 8), (5, 8), (47, 3), (2, 1)])
+@pytest.mark.parametrize("n, sp", [(31, 8), (5, 8), (47, 3), (2, 1), (500, 125)])
 def test_extend_far_field_spread_is_the_gaussian_blurs(n, sp):
     """`extend`'s far field smooths each border line with Gaussians of sigma SPREAD 2^i (a
     replicated border), mixed log-linearly by the distance; `_spread`'s one product with its
-    weights gives those blurs to float rounding, also for lines shorter than a kernel."""
+    weights gives those blurs to float rounding, also for lines shorter than a kernel, and a
+    large photo's small copy (500 samples, whose matrix would take 125 MB) takes the blurs."""
     rng = np.random.default_rng(n)
     lines = rng.integers(0, 256, (2, n, 3)).astype(np.uint8)
     rows = np.float32(lines)
@@ -363,9 +364,12 @@ def test_extend_far_field_spread_is_the_gaussian_blurs(n, sp):
                                      sigmaX=source.SPREAD * 2 ** i, sigmaY=0, borderType=cv2.BORDER_REPLICATE)
                     for i in range(int(hi[-1]) + 1)])
     want = lev[lo] * (1 - t) + lev[hi] * t
+    source._spread_weights.cache_clear()
     got = source._spread(lines, sp)
     assert got.shape == (sp, 2, n, 3) and got.dtype == np.float32
     np.testing.assert_allclose(got, want, atol=2e-3)
+    # a matrix only where it is small (a large photo's would grow as sp n^2)
+    assert source._spread_weights.cache_info().currsize == int(sp * n * n <= source.SPREAD_MATRIX_MAX)
 
 
 @pytest.mark.parametrize("kernel", ["auto", "opencv"])

@@ -474,15 +474,25 @@ SPREAD = 4.0
 def _spread(lines: np.ndarray, sp: int) -> np.ndarray:
     """float32 (sp, k, n, 3): the k (n, 3) border `lines` smoothed along themselves, at distance
     j + 1 from the border (index j) with sigma about SPREAD (j + 1) px: interpolated between
-    copies smoothed with sigmas SPREAD 2^i (log-linearly in the distance). Linear in the lines,
-    so one product with `_spread_weights` (the same smoothing as cv2.GaussianBlur with a
-    replicated border, to float rounding; a tenth of the time of the blurs)."""
+    copies smoothed with sigmas SPREAD 2^i (log-linearly in the distance). It is linear in the
+    lines: on a small copy (LFW's: 31 samples, 8 px of pad) one product with `_spread_weights`,
+    a tenth of the time of the blurs; on larger ones, whose matrix would grow as sp n^2, the
+    blurs themselves (the same values to float rounding)."""
     k, n = lines.shape[:2]
-    rows = np.float32(lines).transpose(1, 0, 2).reshape(n, -1)  # (n, k * 3)
-    return (_spread_weights(n, sp) @ rows).reshape(sp, n, k, 3).transpose(0, 2, 1, 3)
+    rows = np.float32(lines)
+    if sp * n * n <= SPREAD_MATRIX_MAX:
+        flat = rows.transpose(1, 0, 2).reshape(n, -1)  # (n, k * 3)
+        return (_spread_weights(n, sp) @ flat).reshape(sp, n, k, 3).transpose(0, 2, 1, 3)
+    lo, hi, t = _spread_taps(sp)
+    lev = np.stack([cv2.GaussianBlur(rows, (2 * min(int(3 * SPREAD * 2 ** i), n - 1) + 1, 1), sigmaX=SPREAD * 2 ** i,
+                                     sigmaY=0, borderType=cv2.BORDER_REPLICATE) for i in range(int(hi[-1]) + 1)])
+    return lev[lo] * (1 - t) + lev[hi] * t
 
 
-@functools.lru_cache(maxsize=64)
+SPREAD_MATRIX_MAX = 1 << 17  # elements of `_spread_weights`' matrix (512 kB) beyond which the blurs are used
+
+
+@functools.lru_cache(maxsize=16)
 def _spread_weights(n: int, sp: int) -> np.ndarray:
     """float32 (sp * n, n): row j * n + x gives, over a line of n samples, `_spread`'s value at
     sample x and distance j + 1: per level i the Gaussian of sigma SPREAD 2^i (truncated at 3
