@@ -560,7 +560,8 @@ def test_soft_symmetry_leaves_the_background_beside_the_head_to_the_fill(less_tu
     green 40). Soft symmetry mirrors what the photo sees badly; were the background among it, the
     background the head hides on the far side would take the near side's, hair and all: a white
     arc beside the head (a second head's edge). With the occlusion fill on, that background is the
-    fill's: the same with soft symmetry on as off; the face and head are still mirrored."""
+    fill's: the same with soft symmetry on as off; the face and head are still mirrored. (Soft
+    symmetry alone: `symmetry_context`, which mirrors a band of it in full, is off here.)"""
     from facesynth.render import prepared, symmetry
 
     scene, tables = less_turned_tables
@@ -576,7 +577,8 @@ def test_soft_symmetry_leaves_the_background_beside_the_head_to_the_fill(less_tu
 
     def view(symmetry, fill=True):
         r = render.Renderer([table], render.RenderSettings(targets=[0], aligned=False, symmetry=symmetry,
-                                                           occlusion_fill=fill, mirror_back=False))
+                                                           occlusion_fill=fill, mirror_back=False,
+                                                           symmetry_context=False))
         return r.render(photo, landmarks, "s").views[0].image
 
     def hair_beside(im) -> int:
@@ -592,6 +594,88 @@ def test_soft_symmetry_leaves_the_background_beside_the_head_to_the_fill(less_tu
     # head (`test_a_view_much_less_turned_than_the_photo_shows_no_second_head`): it mirrors the background
     monkeypatch.undo()
     assert not np.array_equal(view(False, fill=False)[background], view(True, fill=False)[background])
+
+
+def _hair_past_the_outline(photo: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
+    """The photo with its person's hair standing a few px past the head's outline (white: the
+    plane's red is 25, the head's 220), above the chin, as a real head's hair stands past the
+    generic one."""
+    head = (photo[:, :, 2] > 120).astype(np.uint8)
+    hair = (cv2.dilate(head, np.ones((7, 7), np.uint8)) > head) & (np.arange(250)[:, None] < landmarks[8, 1])
+    out = photo.copy()
+    out[hair] = 230
+    return out
+
+
+@pytest.mark.parametrize("turn", [28, -22])
+def test_a_frontal_view_of_a_turned_photo_mirrors_the_far_side_of_the_head(less_turned_tables, turn):
+    """The frontal view of a photo turned 22-28 degrees (either way), whose person's hair stands
+    past the generic head. Sampled as it is, the background beside the far side of the head shows
+    the head's red a second time (the double head of issue 13) and the hair squeezed beside it;
+    the occlusion fill would move that background but cut the hair past the outline in steps.
+    With `symmetry_context` the head and a band of background beside it on the far side are the
+    view's mirror image: no red beyond the outline, one hair arc a side, as wide as the near
+    side's; the near side is the view as sampled; a photo turned a few degrees is left alone."""
+    from facesynth.render import context_mirror
+
+    scene, tables = less_turned_tables
+    table = tables[0]
+    background = np.isin(table.region, (REGION_BACK_PLANE, REGION_SIDE_PLANE))
+    outline = cv2.dilate((~background).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    W = table.region.shape[1]
+    mid = int(np.median(np.nonzero(~background)[1]))
+    cols = np.arange(W)[None, :]
+
+    def view(pose, on=True, fill=True, symmetry=True):
+        photo, landmarks = synthetic_photo(scene, pose)
+        r = render.Renderer([table], render.RenderSettings(targets=[0], aligned=False, mirror_back=False,
+                                                           symmetry_context=on, occlusion_fill=fill,
+                                                           symmetry=symmetry))
+        out = r.render(_hair_past_the_outline(photo, landmarks), landmarks, "s")
+        return out.views[0].image, out.views[0]
+
+    raw, _ = view((turn, 0, 0), on=False, fill=False, symmetry=False)
+    mirrored, v = view((turn, 0, 0))
+    side = 1 if v.camera.center[0] >= 0 else -1  # the photo's camera's side of the head (model x = view x)
+    near_cols = (cols - mid) * side > 16  # past the fill's margin round the midline (`occlusion.SIDE_MARGIN`)
+    far = background & ~outline & ((mid - cols) * side > 8)
+    far[-12:] = False  # the frame cuts the neck: beyond it the out-of-image fill carries its colour
+    red = lambda im: int(((im[:, :, 2] > 120) & (im[:, :, 1] < 100))[far].sum())  # noqa: E731
+    assert red(raw) > 150  # the second head's edge
+    assert red(mirrored) < 0.05 * red(raw), (red(mirrored), red(raw))
+    # the near side as without the mirror (soft symmetry leaves it: the photo sees it better)
+    assert np.array_equal(mirrored[np.broadcast_to(near_cols, far.shape)],
+                          view((turn, 0, 0), on=False)[0][np.broadcast_to(near_cols, far.shape)])
+    # where the weight is full the far side is the near side's mirror image, hair arc and all
+    pt = next(iter(render.Renderer([table], render.RenderSettings(targets=[0])).tables.values()))[table.shape_index]
+    cm = pt.context_mirror
+    (y0, y1, x0, x1), w = context_mirror.context_weights(cm, v.camera.center, turn)
+    full = np.zeros(far.shape, np.float32)
+    full[y0:y1, x0:x1] = w
+    whole = full > 0.999
+    assert whole.sum() > 2000
+    ys, xs = np.nonzero(whole)
+    assert np.abs(mirrored[ys, xs].astype(int) - mirrored[ys, cm.mirror_sum - xs].astype(int)).max() <= 1
+    white = lambda im, m: int(((im[:, :, 1] > 150) & (im[:, :, 2] > 150))[m].sum())  # noqa: E731
+    near_bg = background & ~outline & np.broadcast_to(near_cols, far.shape)
+    near_bg[-12:] = False
+    assert white(mirrored, near_bg) > 50
+    assert abs(white(mirrored, far) - white(mirrored, near_bg)) < 0.3 * white(mirrored, near_bg)
+    # a photo turned 6 degrees: left as sampled
+    assert np.array_equal(view((6 * np.sign(turn), 0, 0))[0], view((6 * np.sign(turn), 0, 0), on=False)[0])
+
+
+def test_only_frontal_tables_get_the_context_mirror(less_turned_tables):
+    """`symmetry_context` needs the view to be its own mirror image, flipped: frontal tables only
+    (yaw and roll 0), and only where soft symmetry is prepared."""
+    _, tables = less_turned_tables
+    r = render.Renderer(list(tables.values()), render.RenderSettings(symmetry_max_yaw=30.0))
+    assert r.tables[(0.0, 0.0, 0.0)][tables[0].shape_index].context_mirror is not None
+    assert r.tables[(22.0, 0.0, 0.0)][tables[22].shape_index].context_mirror is None
+    for settings in (render.RenderSettings(symmetry=False), render.RenderSettings(symmetry_context=False),
+                     render.RenderSettings(context="face")):
+        assert render.Renderer([tables[0]], settings).tables[(0.0, 0.0, 0.0)][tables[0].shape_index].context_mirror \
+            is None
 
 
 def test_a_photo_turned_like_the_view_samples_the_true_side_of_the_head(borrowed_tables):

@@ -604,7 +604,9 @@ def test_an_upside_down_photo_renders_the_views_of_the_upright_one(lfw_dir, face
     got = views(turned, face.points)
     assert set(got) == set(level)
     diffs = [np.abs(got[k] - level[k]).mean() for k in level]
-    assert max(diffs) < 6.0, diffs
+    # (the frontal view's far side is its near side's mirror image, `symmetry_context`: a difference
+    # on the near side counts twice; the old path's views differ by 54-56)
+    assert max(diffs) < 8.0, diffs
     try:  # the old path, for contrast: its views are of something else
         (old,) = L.FaceLandmarker.from_config({"upright": False}).find(turned)
         before = views(turned, old.points)

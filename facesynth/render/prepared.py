@@ -10,6 +10,7 @@ import numpy as np
 
 from ..tables import REGION_FACE, REGION_NONE, LookupTable
 from .beyond_jaw import CheekSide, prepare_beyond_jaw
+from .context_mirror import ContextMirror, is_mirror_frontal, prepare_context_mirror
 from .destreak import Contour, Grazing, RowStretch, prepare_contour, prepare_grazing, prepare_row_stretch
 from .hair_reach import ReachSide, prepare_hair_reach
 from .jaw_side import JawSide, prepare_jaw_side
@@ -57,6 +58,8 @@ class PreparedTable:
         landmarks2d: float32 (68, 2) where the table's camera sees the landmarks (NaN rows
             for jaw points with no fixed vertex).
         warps: context name -> Warp. symmetry: Symmetry or None (not prepared / no face).
+        context_mirror: ContextMirror (for `symmetry_context`: a frontal table with soft symmetry,
+            head+background) or None.
         grazing: Grazing (for `destreak`) or None (not prepared / nothing but face).
         occlusion: ContextOcclusion (for `occlusion_fill`, head+background) or None.
         contour: Contour (for `contour_blur`, head+background) or None.
@@ -80,6 +83,7 @@ class PreparedTable:
     landmarks2d: np.ndarray
     warps: dict = field(default_factory=dict)
     symmetry: Symmetry | None = None
+    context_mirror: ContextMirror | None = None
     grazing: Grazing | None = None
     occlusion: ContextOcclusion | None = None
     contour: Contour | None = None
@@ -95,7 +99,7 @@ class PreparedTable:
         for w in self.warps.values():
             n += w.U.nbytes + (w.hole.nbytes if w.hole is not None else 0)
             n += w._planar.nbytes if w._planar is not None else 0
-        for part in (self.symmetry, self.grazing, self.occlusion, self.contour, self.jaw_side, self.hair_reach,
+        for part in (self.symmetry, self.context_mirror, self.grazing, self.occlusion, self.contour, self.jaw_side, self.hair_reach,
                      self.true_side_reach, self.beyond_jaw, self.row_stretch):
             n += part.nbytes if part is not None else 0
         return n
@@ -120,7 +124,7 @@ def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
                   eye_feather: float = 3.0, mirror_tol: float = 6.0, grazing: bool = False,
                   occlusion: bool = False, contour: tuple[float, float] | None = None,
                   jaw_side: bool = False, hair_reach: bool = False, beyond_jaw: bool = False,
-                  row_stretch: bool = False) -> PreparedTable:
+                  row_stretch: bool = False, context_mirror: bool = False) -> PreparedTable:
     """Precompute what rendering with `table` needs and does not depend on the input.
 
     Args:
@@ -143,6 +147,8 @@ def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
             person's jaw line (`CheekSide`).
         row_stretch: also prepare the revealed face pixels a photo may show stretched along the row
             (`RowStretch`).
+        context_mirror: with `symmetry`, on a frontal table: also prepare the mirror of the head and
+            background beside it (`ContextMirror`, head+background).
     """
     U = np.asarray(table.U, np.float32)
     finite = np.isfinite(U).all(2)
@@ -157,13 +163,17 @@ def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
             warps[c] = w
     L3 = np.asarray(table.landmarks3d, np.float32)
     L2 = project_points(L3, table.K, table.R, table.t).astype(np.float32)
+    sym = prepare_symmetry(table, eye_feather, mirror_tol, SYMMETRY_REGIONS_FILLED if occlusion
+                           else SYMMETRY_REGIONS) if symmetry else None
     return PreparedTable(
         name=table.name, yaw=float(table.yaw), pitch=float(table.pitch), roll=float(table.roll),
         shape_index=int(table.shape_index), size=(U.shape[0], U.shape[1]), region=region.copy(),
         eye_mask=np.asarray(table.eye_mask, bool).copy(), landmarks3d=L3.copy(),
         landmarks_visible=np.asarray(table.landmarks_visible, bool).copy(), landmarks2d=L2,
-        warps=warps, symmetry=prepare_symmetry(table, eye_feather, mirror_tol, SYMMETRY_REGIONS_FILLED if occlusion
-                                               else SYMMETRY_REGIONS) if symmetry else None,
+        warps=warps, symmetry=sym,
+        context_mirror=prepare_context_mirror(U, region, table.K, table.R, table.t)
+        if context_mirror and sym is not None and "head+background" in warps and
+        is_mirror_frontal(table.yaw, table.roll) else None,
         grazing=prepare_grazing(table) if grazing else None,
         occlusion=prepare_context_occlusion(U, region, warps["head+background"].box, warps["head+background"].U,
                                             table.K, table.R, table.t, table.yaw)

@@ -18,7 +18,7 @@ import numpy as np
 from .. import ibug
 from ..errors import ConfigError, ItemError
 from ..tables import LookupTable, load_index
-from . import camera
+from . import camera, context_mirror
 from . import input_pose as ip
 from .aligned import align_inplane
 from .beyond_jaw import JawPhoto
@@ -144,7 +144,8 @@ class Renderer:
                                   jaw_side=settings.jaw_side != "hair" and settings.context == "head+background",
                                   hair_reach=settings.hair_reach == "auto" and settings.context == "head+background",
                                   beyond_jaw=settings.beyond_jaw == "skin" and settings.context == "head+background",
-                                  row_stretch=settings.stretch_smooth is not None)
+                                  row_stretch=settings.stretch_smooth is not None,
+                                  context_mirror=settings.symmetry_context and settings.context == "head+background")
                 local = _side_in_warp(t, *side)
                 if local is not None:
                     self._side_points[(pose_key(t.yaw, t.pitch, t.roll), int(t.shape_index))] = local
@@ -339,6 +340,11 @@ class Renderer:
                     face_only[view_name] = round(hidden, 3)
                 fit = camera_for(shape)
                 cam = warp_camera_for(shape, pose)
+                # a frontal view of a photo turned more than 10 degrees: its head's far side and the
+                # background beside it mirrored (`context_mirror`), which covers what the fill moves
+                mirror_yaw = self.view_yaw(cam) if s.symmetry_context and context == "head+background" and \
+                    table.context_mirror is not None and (use_sym is not None or front is not None) else None
+                mirror_yaw = mirror_yaw if context_mirror.mirrors(mirror_yaw) else None
                 cheek = table.beyond_jaw
                 # a photo turned as far as the view shows its own side of the face: nothing to retouch
                 jaw_src = jaw_photo.source(cheek.left) if jaw_photo is not None and cheek is not None and \
@@ -346,10 +352,12 @@ class Renderer:
                 img = render_view(src, cam.P, table, context, s.interpolation, s.background,
                                   symmetry=use_sym, cam_center=cam.center, kernel=s.kernel,
                                   destreak_params=streak if use_sym is None else streak_sym,
-                                  occlusion_grow=s.occlusion_grow if s.occlusion_fill else None, landmarks=lm,
+                                  occlusion_grow=s.occlusion_grow if s.occlusion_fill and mirror_yaw is None else None,
+                                  landmarks=lm,
                                   photo_yaw=self.view_yaw(cam) if s.occlusion_fill else None,
                                   contour_blur=s.contour_blur is not None,
-                                  jaw_side=jaw, hair_reach=reach, jaw_source=jaw_src, stretch_smooth=s.stretch_smooth)
+                                  jaw_side=jaw, hair_reach=reach, jaw_source=jaw_src, stretch_smooth=s.stretch_smooth,
+                                  context_mirror_yaw=mirror_yaw)
                 if front is not None:
                     frontalize_inplace(img, cam.center, front, face_only=context == "face", kernel=s.kernel)
                 # the table's landmarks are where this view shows them, whatever the photo

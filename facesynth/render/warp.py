@@ -15,6 +15,7 @@ import numpy as np
 
 from . import native
 from .beyond_jaw import beyond_jaw_inplace
+from .context_mirror import context_mirror_inplace
 from .destreak import contour_blur_inplace, destreak_inplace, smooth_stretched_rows_inplace
 from .hair_reach import HairReach, hair_reach_inplace
 from .jaw_side import JawChoice, jaw_side_inplace
@@ -135,7 +136,8 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
                 occlusion_grow: float | None = None, landmarks: np.ndarray | None = None,
                 photo_yaw: float | None = None, contour_blur: bool = False,
                 jaw_side: JawChoice | str | None = None, hair_reach: HairReach | str | None = None,
-                jaw_source: Source | None = None, stretch_smooth: float | None = None) -> np.ndarray:
+                jaw_source: Source | None = None, stretch_smooth: float | None = None,
+                context_mirror_yaw: float | None = None) -> np.ndarray:
     """Render the input to the table's view (paper Eq. 1-2).
 
     Args:
@@ -177,6 +179,10 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
         stretch_smooth: None, or smooth across the rows the face pixels this view shows stretched
             along the row more than this many times as much as down the column
             (`destreak.smooth_stretched_rows_inplace`; needs a prepared `row_stretch`).
+        context_mirror_yaw: None, or the photo's viewing yaw (degrees): the head and background on the
+            side of a frontal view away from the photo's camera take their mirror image
+            (`context_mirror.context_mirror_inplace`; head+background context, needs a prepared
+            `context_mirror` and `cam_center`).
     Returns:
         uint8 (H, W, 3) BGR view.
     """
@@ -225,6 +231,9 @@ def render_view(source: Source, cam_P: np.ndarray, table: PreparedTable, context
     if symmetry is not None and table.symmetry is not None:
         soft_symmetry_inplace(out, cam_center, table.symmetry, symmetry, face_only=context == "face", M=cam_P,
                               kernel=kernel)
+    if context_mirror_yaw is not None and table.context_mirror is not None and context == "head+background":
+        context_mirror_inplace(out, table.context_mirror, cam_center, context_mirror_yaw)  # after soft
+        # symmetry: the near side as it ends
     return out
 
 

@@ -1,0 +1,140 @@
+"""Soft symmetry for the head and the background beside it in a frontal view
+(``render.symmetry_context``).
+
+A photo turned 15 degrees or more sees the far side of the head (the side away from its camera)
+at a grazing angle and hides the background beside it behind the head, and the person's hair
+stands past the generic head there. Sampled as it is, the frontal view of such a photo shows the
+head's far edge twice (the real head's edge or hair, then the generic head's, a second head
+beside the first); the occlusion fill, which moves the hidden background out from beside the
+head, cuts the hair past the generic outline into steps and leaves an ear or a collar floating
+beside the head. Soft symmetry mends the face from its mirror image; this mends the head and the
+background beside it on the far side the same way: they take the view's mirror image (x -> -x,
+what the photo shows of the near side, which it sees well), in full over the head and over a band
+beyond the head's outline that widens with the photo's turn (`BAND_PER_DEGREE`: the strip the head
+hides in the photo grows with it, and so does the hair the photo shows squeezed there), fading out
+beyond it (`BAND_FADE`) into the background the photo shows itself. The face stays soft
+symmetry's. The head comes out as symmetric as the face does, its hair the near side's.
+
+Only frontal tables (yaw and roll 0, any pitch: the camera stands in the head's plane of symmetry,
+so the mirror image of what a pixel sees is what the pixel mirrored about the principal point's
+column sees, whatever the surface) and views soft symmetry or ``frontalize`` runs on; the renderer
+then leaves the occlusion fill out of the view (what it would move lies in the mirrored band).
+
+Units: mm in the model frame (x the head's left-right axis, 0 its midline), table pixels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..tables import REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_SIDE_PLANE
+from .camera import HEAD_CENTER
+from .surface import smoothstep
+
+TURN_FROM = 10.0  # degrees, the photo's viewing yaw: below it the view is left as it is ...
+TURN_FULL = 15.0  # ... and from here on mirrored in full (smoothly in between)
+FAR_FROM = 35.0  # mm past the midline on the far side where the mirror begins (the crown and forehead
+# between, which the photo sees well, stay its own: the person's parting; identity over the frontal
+# views it changes +0.0014 against +0.0028 from 10 mm) ...
+FAR_RAMP = 20.0  # ... and over how many mm it comes in fully
+BAND_PER_DEGREE = 1.0  # mm of background beyond the head's outline mirrored in full, per degree of turn
+BAND_FADE = 25.0  # mm beyond that over which the mirror fades out into the photo's own background
+WEIGHT_SIGMA = 1.5  # px: the weights smoothed (no step where the face, soft symmetry's own, begins)
+CONTEXT_REGIONS = (REGION_HEAD, REGION_BACK_PLANE, REGION_SIDE_PLANE)
+
+
+@dataclass
+class ContextMirror:
+    """Per frontal table: where its head and background pixels lie, for the weights of the mirror.
+
+    Attributes:
+        sides: {side: (x0, x1, far, gap)} for a photo whose camera stands on `side` (+1 / -1,
+            model x) of the head: the columns x0..x1 of the other side's head and background
+            pixels (whose mirror columns lie in the view), float32 (H, x1 - x0) `far` how far
+            each lies on that side (`FAR_FROM`, `FAR_RAMP`: 0 .. 1; 0 on the face and pixels
+            without a point) and `gap` its distance from the face and head in the view (mm at
+            the head's centre's scale; 0 on them).
+        mirror_sum: column c's mirror column is mirror_sum - c (twice the principal point's
+            column, rounded).
+    """
+
+    sides: dict
+    mirror_sum: int
+
+    @property
+    def nbytes(self) -> int:
+        return sum(far.nbytes + gap.nbytes for _, _, far, gap in self.sides.values())
+
+
+def is_mirror_frontal(yaw: float, roll: float) -> bool:
+    """Whether a table of this pose sees its mirror image (x -> -x) as its own, flipped."""
+    return abs(yaw) < 0.51 and abs(roll) < 0.51
+
+
+def prepare_context_mirror(U: np.ndarray, region: np.ndarray, K: np.ndarray, R: np.ndarray,
+                           t: np.ndarray) -> ContextMirror | None:
+    """The `ContextMirror` of a frontal table: U float (H, W, 3) its points, region uint8 (H, W),
+    K, R, t its camera. None when it has no head or background pixel off the midline."""
+    H, W = region.shape
+    finite = np.isfinite(U).all(2)
+    mirror_sum = int(round(2.0 * float(K[0, 2])))
+    cols = np.arange(W)
+    cand = finite & np.isin(region, CONTEXT_REGIONS) & ((mirror_sum - cols >= 0) & (mirror_sum - cols < W))[None, :]
+    solid = finite & np.isin(region, (REGION_FACE, REGION_HEAD))
+    depth = float((np.asarray(R, np.float64) @ np.asarray(HEAD_CENTER, np.float64) + np.asarray(t, np.float64))[2])
+    px_per_mm = float(K[0, 0]) / max(depth, 1e-6)
+    gap = (cv2.distanceTransform((~solid).astype(np.uint8), cv2.DIST_L2, 3) / px_per_mm).astype(np.float32)
+    x = np.where(cand, U[..., 0], 0.0).astype(np.float32)
+    sides = {}
+    for side in (1, -1):
+        far = np.where(cand, smoothstep(FAR_FROM, FAR_FROM + FAR_RAMP, -side * x), 0.0).astype(np.float32)
+        on = np.flatnonzero((far > 0).any(0))
+        if len(on):
+            x0, x1 = int(on.min()), int(on.max()) + 1
+            sides[side] = (x0, x1, np.ascontiguousarray(far[:, x0:x1]), np.ascontiguousarray(gap[:, x0:x1]))
+    return ContextMirror(sides, mirror_sum) if sides else None
+
+
+def mirrors(photo_yaw: float | None) -> bool:
+    """Whether a frontal view of a photo whose camera sees the head turned `photo_yaw` degrees
+    (its viewing yaw) takes the context's mirror at all."""
+    return photo_yaw is not None and abs(float(photo_yaw)) > TURN_FROM
+
+
+def context_weights(cm: ContextMirror, cam_center: np.ndarray, photo_yaw: float
+                    ) -> tuple[tuple[int, int, int, int], np.ndarray] | None:
+    """(box (y0, y1, x0, x1), float32 weights (y1 - y0, x1 - x0) of the mirror image) for the view
+    of a photo whose camera stands at `cam_center` (float (3,), model frame, mm) and sees the head
+    turned `photo_yaw` degrees; None when nothing mirrors."""
+    turn = abs(float(photo_yaw))
+    ramp = float(smoothstep(TURN_FROM, TURN_FULL, turn))
+    side = 1 if float(np.asarray(cam_center).reshape(3)[0]) >= 0 else -1
+    if ramp <= 0 or side not in cm.sides:
+        return None
+    x0, x1, far, gap = cm.sides[side]
+    band = BAND_PER_DEGREE * turn
+    # 1 - smoothstep(band, band + BAND_FADE, gap), times far and the turn's ramp
+    u = np.clip((band + BAND_FADE - gap) * np.float32(1.0 / BAND_FADE), 0.0, 1.0)
+    w = u * u * (3.0 - 2.0 * u)
+    w *= far
+    if ramp < 1.0:
+        w *= np.float32(ramp)
+    cv2.GaussianBlur(w, (0, 0), WEIGHT_SIGMA, dst=w)
+    return (0, far.shape[0], x0, x1), w
+
+
+def context_mirror_inplace(view: np.ndarray, cm: ContextMirror, cam_center: np.ndarray, photo_yaw: float
+                           ) -> np.ndarray:
+    """Blend the far side's head and background of `view` (uint8 (H, W, 3), the whole frontal view
+    as sampled, written into and returned) with its mirror image by `context_weights`."""
+    got = context_weights(cm, cam_center, photo_yaw)
+    if got is None:
+        return view
+    (y0, y1, x0, x1), w = got
+    m0, m1 = cm.mirror_sum - (x1 - 1), cm.mirror_sum - x0 + 1  # the box's mirror columns, in order
+    mirrored = cv2.flip(view[y0:y1, m0:m1], 1)  # (numpy's reversed copy is 30x slower)
+    view[y0:y1, x0:x1] = cv2.blendLinear(view[y0:y1, x0:x1], mirrored, 1.0 - w, w)
+    return view
