@@ -184,11 +184,13 @@ def outside_share(table, cam, shape) -> float:
     return float(out.sum() / (table.size[0] * table.size[1]))
 
 
-def ghost_shares(co, cam, out, img, lm, settings, view_pixels: int) -> tuple[float, float]:
+def ghost_shares(co, cam, out, img, lm, settings, view_pixels: int, table=None) -> tuple[float, float]:
     """(hidden, ghost) shares of a view (`occlusion.ghost_share`, `co` its table's
     `ContextOcclusion`): its background-plane pixels whose photo sample the face hides from the
     input camera, and those of them that still sample behind the face as rendered (all of them
-    without `render.occlusion_fill`)."""
+    without `render.occlusion_fill`; less those that take their mirror image's colour in a frontal
+    view, `render.symmetry_context`: `table` the view's prepared table)."""
+    from facesynth.render import context_mirror
     from facesynth.render.occlusion import ghost_share
 
     if co is None:
@@ -198,8 +200,18 @@ def ghost_shares(co, cam, out, img, lm, settings, view_pixels: int) -> tuple[flo
     size = (img.shape[1], img.shape[0])
     far = settings.fill_fade * max(img.shape[:2]) if settings.fill in ("extend", "smooth") else 0.0
     grow = settings.occlusion_grow if settings.occlusion_fill else None
-    return ghost_share(co, cam.P, cam.viewing_yaw(out.view_center), size, view_pixels, grow, far, lm,
-                       kernel=settings.kernel)
+    yaw = cam.viewing_yaw(out.view_center)
+    mirrored = None
+    cm = getattr(table, "context_mirror", None)
+    if cm is not None and settings.symmetry_context and settings.symmetry and context_mirror.mirrors(yaw):
+        got = context_mirror.context_weights(cm, cam.center, yaw)
+        if got is not None:
+            (y0, y1, x0, x1), w = got
+            full = np.zeros(table.size, np.float32)
+            full[y0:y1, x0:x1] = w
+            b0, b1, c0, c1 = table.warps["head+background"].box
+            mirrored = full[b0:b1, c0:c1].reshape(-1)[co.idx] >= 0.5
+    return ghost_share(co, cam.P, yaw, size, view_pixels, grow, far, lm, kernel=settings.kernel, mirrored=mirrored)
 
 
 def context_occlusions(tables: Path) -> dict:
@@ -274,7 +286,8 @@ class Run:
             found_cnn = int(dl.cnn_found(v.image, box)) if cnn else -1
             got[y] = (det, nme, found_cnn, outside_share(t, v.warp_camera or v.camera, photo.shape),
                       ghost_shares(self.occlusion.get((float(y), v.shape)) if v.context == "head+background"
-                                   else None, v.warp_camera or v.camera, out, photo, lm, r.settings, t.size[0] * t.size[1]))
+                                   else None, v.warp_camera or v.camera, out, photo, lm, r.settings, t.size[0] * t.size[1],
+                                   table=t))
             row.append(v.image)
             lab.append(f"{v.view} {'' if det else 'no face'}")
         dist = np.linalg.norm(dl.embeddings(ims, shapes) - d["emb"], axis=1) if ims else []

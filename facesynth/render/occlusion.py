@@ -550,12 +550,14 @@ def occlusion_fill_inplace(res: np.ndarray, source, co: ContextOcclusion, M: np.
 
 def ghost_share(co: ContextOcclusion, M: np.ndarray, photo_yaw: float, size: tuple, view_pixels: int,
                 grow: float | None = None, far: float = 0.0, landmarks: np.ndarray | None = None,
-                tol: float = 15.0, kernel: str = "auto") -> tuple[float, float]:
+                tol: float = 15.0, kernel: str = "auto", mirrored: np.ndarray | None = None) -> tuple[float, float]:
     """(hidden, ghost): the shares of a view's `view_pixels` that are background-plane pixels
     whose own photo sample lies behind the face from the input camera M (the generic face's
     silhouette, not grown, joined by the hull of the photo's `landmarks`): what copies the face
     beside itself, a second profile line; and of those that still sample there after the
-    occlusion fill with `grow` (None: no fill, ghost = hidden). A measure for benches."""
+    occlusion fill with `grow` (None: no fill, ghost = hidden) or, `mirrored` (bool (N,) over
+    `co.idx`), take the colour of their mirror image instead (`context_mirror`; then no fill). A
+    measure for benches."""
     Mf = np.asarray(M, np.float32)
     zf, Mg, A = depth_grid(co.occluders, Mf, 2)
     if landmarks is not None:
@@ -564,13 +566,16 @@ def ghost_share(co: ContextOcclusion, M: np.ndarray, photo_yaw: float, size: tup
     q = cv2.transform(points, Mg)
     xy = cv2.convertPointsFromHomogeneous(cv2.transform(points, Mf)).reshape(-1, 2)
 
-    def behind(p: np.ndarray) -> int:
+    def behind(p: np.ndarray) -> np.ndarray:
         c = p @ A[:2, :2].T + A[:2, 2] - 0.5
         z = cv2.remap(zf, c.reshape(-1, 1, 2).astype(np.float32), None, cv2.INTER_NEAREST,
                       borderMode=cv2.BORDER_CONSTANT, borderValue=EMPTY_DEPTH).reshape(-1)
-        return int((q[:, 0, 2] > z + tol).sum())
+        return q[:, 0, 2] > z + tol
 
-    before = behind(xy)
+    hidden = behind(xy)
+    before = int(hidden.sum())
+    if mirrored is not None:
+        return before / view_pixels, int((hidden & ~mirrored).sum()) / view_pixels
     if grow is not None and uncovers_face_side(co, photo_yaw):
         if abs(co.yaw) < FILL_MIN_YAW:  # as the fill does
             tf = co.turned_fill(photo_yaw, grow)
@@ -579,4 +584,4 @@ def ghost_share(co: ContextOcclusion, M: np.ndarray, photo_yaw: float, size: tup
         else:
             sel, moved, _ = hidden_samples(co, Mf, grow, size, far, landmarks, tol, kernel)
             xy[sel] = moved
-    return before / view_pixels, behind(xy) / view_pixels
+    return before / view_pixels, int(behind(xy).sum()) / view_pixels
