@@ -70,9 +70,10 @@ render:
   symmetry_hi: 0.3         # above hi: its own colour; smooth in between
   symmetry_occlusion: true # also mirror pixels hidden behind the face in the photo (depth-buffer test)
   symmetry_occlusion_tol: 15.0  # mm behind the visible surface before a pixel counts as hidden (fully at 2x)
-  symmetry_context: true   # frontal views of photos turned > 10 deg: the head and the background beside it on
-                           # the far side take their mirror image (the near side, seen well), in full from 15
-                           # deg, over a band beyond the head widening with the turn (no second head's edge)
+  symmetry_context: true   # frontal views of photos turned > 5 deg: the head, the background beside it and the
+                           # face's rim (not the eyes) on the far side take their mirror image (the near side,
+                           # seen well), in full from 10 deg, over a band beyond the head widening with the turn
+                           # (no second head's edge or cheek contour)
   eye_feather: 3.0         # pixels over which mirroring fades out towards the eye regions
   destreak: false          # head/background pixels the photo sees at a grazing angle (stretched from a thin
                            # strip of it: streaks) fade into a blurred copy of the view; face pixels never

@@ -613,9 +613,10 @@ def test_a_frontal_view_of_a_turned_photo_mirrors_the_far_side_of_the_head(less_
     past the generic head. Sampled as it is, the background beside the far side of the head shows
     the head's red a second time (the double head of issue 13) and the hair squeezed beside it;
     the occlusion fill would move that background but cut the hair past the outline in steps.
-    With `symmetry_context` the head and a band of background beside it on the far side are the
-    view's mirror image: no red beyond the outline, one hair arc a side, as wide as the near
-    side's; the near side is the view as sampled; a photo turned a few degrees is left alone."""
+    With `symmetry_context` the head, a band of background beside it and the face's rim on the far
+    side are the view's mirror image: no red beyond the outline, one hair arc a side, as wide as the
+    near side's; the near side and the eyes are the view as without it; a photo turned 3 degrees
+    is left alone."""
     from facesynth.render import context_mirror
 
     scene, tables = less_turned_tables
@@ -662,7 +663,9 @@ def test_a_frontal_view_of_a_turned_photo_mirrors_the_far_side_of_the_head(less_
     assert white(mirrored, near_bg) > 50
     assert abs(white(mirrored, far) - white(mirrored, near_bg)) < 0.3 * white(mirrored, near_bg)
     # a photo turned 6 degrees: left as sampled
-    assert np.array_equal(view((6 * np.sign(turn), 0, 0))[0], view((6 * np.sign(turn), 0, 0), on=False)[0])
+    eyes = np.asarray(table.eye_mask, bool)
+    assert eyes.sum() > 50 and np.array_equal(mirrored[eyes], view((turn, 0, 0), on=False)[0][eyes])
+    assert np.array_equal(view((3 * np.sign(turn), 0, 0))[0], view((3 * np.sign(turn), 0, 0), on=False)[0])
 
 
 def test_only_frontal_tables_get_the_context_mirror(less_turned_tables):

@@ -12,8 +12,11 @@ background beside it on the far side the same way: they take the view's mirror i
 what the photo shows of the near side, which it sees well), in full over the head and over a band
 beyond the head's outline that widens with the photo's turn (`BAND_PER_DEGREE`: the strip the head
 hides in the photo grows with it, and so does the hair the photo shows squeezed there), fading out
-beyond it (`BAND_FADE`) into the background the photo shows itself. The face stays soft
-symmetry's. The head comes out as symmetric as the face does, its hair the near side's.
+beyond it (`BAND_FADE`) into the background the photo shows itself. The face is soft symmetry's
+but for its rim (`RIM`): where the person's far cheek is narrower than the generic one, or the turn
+moves its outline in, the photo's own outline lands inside the generic face's edge, a thin second
+contour down the cheek even on photos turned 5-10 degrees; the rim takes its mirror too (not the
+eyes). The head comes out as symmetric as the face does, its hair the near side's.
 
 Only frontal tables (yaw and roll 0, any pitch: the camera stands in the head's plane of symmetry,
 so the mirror image of what a pixel sees is what the pixel mirrored about the principal point's
@@ -34,15 +37,19 @@ from ..tables import REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_SIDE_PL
 from .camera import HEAD_CENTER
 from .surface import smoothstep
 
-TURN_FROM = 10.0  # degrees, the photo's viewing yaw: below it the view is left as it is ...
-TURN_FULL = 15.0  # ... and from here on mirrored in full (smoothly in between)
+TURN_FROM = 5.0  # degrees, the photo's viewing yaw: below it the view is left as it is (both sides seen
+# alike) ...
+TURN_FULL = 10.0  # ... and from here on mirrored in full (smoothly in between)
 FAR_FROM = 35.0  # mm past the midline on the far side where the mirror begins (the crown and forehead
 # between, which the photo sees well, stay its own: the person's parting; identity over the frontal
 # views it changes +0.0014 against +0.0028 from 10 mm) ...
 FAR_RAMP = 20.0  # ... and over how many mm it comes in fully
 BAND_PER_DEGREE = 1.0  # mm of background beyond the head's outline mirrored in full, per degree of turn
 BAND_FADE = 25.0  # mm beyond that over which the mirror fades out into the photo's own background
-WEIGHT_SIGMA = 1.5  # px: the weights smoothed (no step where the face, soft symmetry's own, begins)
+RIM = 20.0  # mm inside the face's edge that its far side's mirror reaches ...
+RIM_FULL = 8.0  # ... in full within this of the edge
+EYE_FEATHER = 3.0  # px over which the rim's mirror fades out towards the eye regions (never on them)
+WEIGHT_SIGMA = 1.5  # px: the weights smoothed (no step where the rest of the face begins)
 CONTEXT_REGIONS = (REGION_HEAD, REGION_BACK_PLANE, REGION_SIDE_PLANE)
 
 
@@ -52,11 +59,13 @@ class ContextMirror:
 
     Attributes:
         sides: {side: (x0, x1, far, gap)} for a photo whose camera stands on `side` (+1 / -1,
-            model x) of the head: the columns x0..x1 of the other side's head and background
-            pixels (whose mirror columns lie in the view), float32 (H, x1 - x0) `far` how far
-            each lies on that side (`FAR_FROM`, `FAR_RAMP`: 0 .. 1; 0 on the face and pixels
-            without a point) and `gap` its distance from the face and head in the view (mm at
-            the head's centre's scale; 0 on them).
+            model x) of the head: the columns x0..x1 of the other side's head, background and
+            face rim pixels (whose mirror columns lie in the view), float32 (H, x1 - x0) `far`
+            how far each lies on that side (`FAR_FROM`, `FAR_RAMP`: 0 .. 1), times the rim's
+            weight on the face (`RIM`; 0 on the rest of the face, the eyes and pixels without a
+            point), `gap` its distance from the face and head in the view (mm at the head's
+            centre's scale; 0 on them) and `eyes` int32 (k,) the flat indices in the box of the
+            eye pixels and of those whose mirror is one (their weight stays exactly 0).
         mirror_sum: column c's mirror column is mirror_sum - c (twice the principal point's
             column, rounded).
     """
@@ -66,7 +75,7 @@ class ContextMirror:
 
     @property
     def nbytes(self) -> int:
-        return sum(far.nbytes + gap.nbytes for _, _, far, gap in self.sides.values())
+        return sum(far.nbytes + gap.nbytes + eyes.nbytes for _, _, far, gap, eyes in self.sides.values())
 
 
 def is_mirror_frontal(yaw: float, roll: float) -> bool:
@@ -74,27 +83,36 @@ def is_mirror_frontal(yaw: float, roll: float) -> bool:
     return abs(yaw) < 0.51 and abs(roll) < 0.51
 
 
-def prepare_context_mirror(U: np.ndarray, region: np.ndarray, K: np.ndarray, R: np.ndarray,
+def prepare_context_mirror(U: np.ndarray, region: np.ndarray, eye_mask: np.ndarray, K: np.ndarray, R: np.ndarray,
                            t: np.ndarray) -> ContextMirror | None:
     """The `ContextMirror` of a frontal table: U float (H, W, 3) its points, region uint8 (H, W),
-    K, R, t its camera. None when it has no head or background pixel off the midline."""
+    eye_mask bool (H, W), K, R, t its camera. None when it has no pixel off the midline to mirror."""
     H, W = region.shape
     finite = np.isfinite(U).all(2)
     mirror_sum = int(round(2.0 * float(K[0, 2])))
     cols = np.arange(W)
-    cand = finite & np.isin(region, CONTEXT_REGIONS) & ((mirror_sum - cols >= 0) & (mirror_sum - cols < W))[None, :]
+    in_view = ((mirror_sum - cols >= 0) & (mirror_sum - cols < W))[None, :]
+    face = finite & (region == REGION_FACE)
     solid = finite & np.isin(region, (REGION_FACE, REGION_HEAD))
     depth = float((np.asarray(R, np.float64) @ np.asarray(HEAD_CENTER, np.float64) + np.asarray(t, np.float64))[2])
     px_per_mm = float(K[0, 0]) / max(depth, 1e-6)
     gap = (cv2.distanceTransform((~solid).astype(np.uint8), cv2.DIST_L2, 3) / px_per_mm).astype(np.float32)
-    x = np.where(cand, U[..., 0], 0.0).astype(np.float32)
+    inside = cv2.distanceTransform(face.astype(np.uint8), cv2.DIST_L2, 3) / px_per_mm  # mm in from the face's edge
+    eyes = np.asarray(eye_mask, bool)
+    eyes = eyes | eyes[:, np.clip(mirror_sum - cols, 0, W - 1)]  # nor does an eye's colour go anywhere
+    clear = smoothstep(0.0, EYE_FEATHER, cv2.distanceTransform((~eyes).astype(np.uint8), cv2.DIST_L2, 3))
+    weight = np.where(face, (1.0 - smoothstep(RIM_FULL, RIM, inside)) * clear,
+                      np.isin(region, CONTEXT_REGIONS).astype(np.float64))
+    weight = np.where(finite & in_view, weight, 0.0)
+    x = np.where(finite, U[..., 0], 0.0).astype(np.float32)
     sides = {}
     for side in (1, -1):
-        far = np.where(cand, smoothstep(FAR_FROM, FAR_FROM + FAR_RAMP, -side * x), 0.0).astype(np.float32)
+        far = (weight * smoothstep(FAR_FROM, FAR_FROM + FAR_RAMP, -side * x)).astype(np.float32)
         on = np.flatnonzero((far > 0).any(0))
         if len(on):
             x0, x1 = int(on.min()), int(on.max()) + 1
-            sides[side] = (x0, x1, np.ascontiguousarray(far[:, x0:x1]), np.ascontiguousarray(gap[:, x0:x1]))
+            sides[side] = (x0, x1, np.ascontiguousarray(far[:, x0:x1]), np.ascontiguousarray(gap[:, x0:x1]),
+                           np.flatnonzero(eyes[:, x0:x1]).astype(np.int32))
     return ContextMirror(sides, mirror_sum) if sides else None
 
 
@@ -114,7 +132,7 @@ def context_weights(cm: ContextMirror, cam_center: np.ndarray, photo_yaw: float
     side = 1 if float(np.asarray(cam_center).reshape(3)[0]) >= 0 else -1
     if ramp <= 0 or side not in cm.sides:
         return None
-    x0, x1, far, gap = cm.sides[side]
+    x0, x1, far, gap, eyes = cm.sides[side]
     band = BAND_PER_DEGREE * turn
     # 1 - smoothstep(band, band + BAND_FADE, gap), times far and the turn's ramp
     u = np.clip((band + BAND_FADE - gap) * np.float32(1.0 / BAND_FADE), 0.0, 1.0)
@@ -123,6 +141,7 @@ def context_weights(cm: ContextMirror, cam_center: np.ndarray, photo_yaw: float
     if ramp < 1.0:
         w *= np.float32(ramp)
     cv2.GaussianBlur(w, (0, 0), WEIGHT_SIGMA, dst=w)
+    w.reshape(-1)[eyes] = 0.0  # the blur spread a little onto them
     return (0, far.shape[0], x0, x1), w
 
 

@@ -171,7 +171,7 @@ def prepare_table(table: LookupTable, contexts=CONTEXTS, symmetry: bool = True,
         eye_mask=np.asarray(table.eye_mask, bool).copy(), landmarks3d=L3.copy(),
         landmarks_visible=np.asarray(table.landmarks_visible, bool).copy(), landmarks2d=L2,
         warps=warps, symmetry=sym,
-        context_mirror=prepare_context_mirror(U, region, table.K, table.R, table.t)
+        context_mirror=prepare_context_mirror(U, region, table.eye_mask, table.K, table.R, table.t)
         if context_mirror and sym is not None and "head+background" in warps and
         is_mirror_frontal(table.yaw, table.roll) else None,
         grazing=prepare_grazing(table) if grazing else None,

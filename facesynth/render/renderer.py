@@ -340,7 +340,7 @@ class Renderer:
                     face_only[view_name] = round(hidden, 3)
                 fit = camera_for(shape)
                 cam = warp_camera_for(shape, pose)
-                # a frontal view of a photo turned more than 10 degrees: its head's far side and the
+                # a frontal view of a photo turned more than 5 degrees: its head's far side and the
                 # background beside it mirrored (`context_mirror`), which covers what the fill moves
                 mirror_yaw = self.view_yaw(cam) if s.symmetry_context and context == "head+background" and \
                     table.context_mirror is not None and (use_sym is not None or front is not None) else None

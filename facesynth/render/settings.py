@@ -152,11 +152,11 @@ SCHEMA = {
         "symmetry_occlusion_tol": Field(15.0, float, "mm behind the visible surface before a pixel counts as "
                                         "hidden (fully at twice this)", check=_pos),
         "symmetry_context": Field(True, bool, "frontal views with soft symmetry (or frontalize) of a photo turned "
-                                  "more than 10 degrees: the head and the background beside it on the side away "
-                                  "from the photo's camera take their mirror image (the side the photo sees), in "
-                                  "full from 15 degrees, over a band beyond the head that widens with the turn: no "
-                                  "second head's edge, cut hair or floating ear there; the occlusion fill leaves "
-                                  "those views alone"),
+                                  "more than 5 degrees: the head, the background beside it and the face's rim "
+                                  "(not the eyes) on the side away from the photo's camera take their mirror image "
+                                  "(the side the photo sees), in full from 10 degrees, over a band beyond the head "
+                                  "that widens with the turn: no second head's edge or cheek contour, cut hair or "
+                                  "floating ear there; the occlusion fill leaves those views alone"),
         "eye_feather": Field(3.0, float, "pixels over which mirroring fades out towards the eye regions",
                              check=lambda v: None if v >= 0 else "must be >= 0"),
         "destreak": Field(False, bool, "wash out streaks: head and background pixels the photo sees at a grazing "
