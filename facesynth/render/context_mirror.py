@@ -28,7 +28,7 @@ Units: mm in the model frame (x the head's left-right axis, 0 its midline), tabl
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -50,6 +50,7 @@ RIM = 20.0  # mm inside the face's edge that its far side's mirror reaches ...
 RIM_FULL = 8.0  # ... in full within this of the edge
 EYE_FEATHER = 3.0  # px over which the rim's mirror fades out towards the eye regions (never on them)
 WEIGHT_SIGMA = 1.5  # px: the weights smoothed (no step where the rest of the face begins)
+TURN_STEP = 2.5  # degrees: the band is worked out once per table and side for turns this far apart
 CONTEXT_REGIONS = (REGION_HEAD, REGION_BACK_PLANE, REGION_SIDE_PLANE)
 
 
@@ -72,10 +73,12 @@ class ContextMirror:
 
     sides: dict
     mirror_sum: int
+    _bands: dict = field(default_factory=dict, repr=False)  # `band_weights`, made on first use
 
     @property
     def nbytes(self) -> int:
-        return sum(far.nbytes + gap.nbytes + eyes.nbytes for _, _, far, gap, eyes in self.sides.values())
+        own = sum(far.nbytes + gap.nbytes + eyes.nbytes for _, _, far, gap, eyes in self.sides.values())
+        return own + sum(q.nbytes for _, q in filter(None, self._bands.values()))
 
 
 def is_mirror_frontal(yaw: float, roll: float) -> bool:
@@ -122,6 +125,30 @@ def mirrors(photo_yaw: float | None) -> bool:
     return photo_yaw is not None and abs(float(photo_yaw)) > TURN_FROM
 
 
+def band_weights(cm: ContextMirror, side: int, turn: float) -> tuple[tuple[int, int, int, int], np.ndarray] | None:
+    """(box (y0, y1, x0, x1) of the pixels that mirror, uint8 weights (y1 - y0, x1 - x0) of the mirror
+    image in 1/255) for a photo whose camera stands on `side` (+1 / -1) and sees the head turned
+    `turn` degrees, before the turn's ramp; None when nothing mirrors. Worked out once per side
+    for the nearest multiple of TURN_STEP (the band moves by TURN_STEP x BAND_PER_DEGREE mm)."""
+    key = (side, int(round(turn / TURN_STEP)))
+    if key not in cm._bands:
+        cm._bands[key] = None
+        if side in cm.sides:
+            x0, x1, far, gap, eyes = cm.sides[side]
+            band = BAND_PER_DEGREE * key[1] * TURN_STEP
+            u = np.clip((band + BAND_FADE - gap) * np.float32(1.0 / BAND_FADE), 0.0, 1.0)
+            w = u * u * (3.0 - 2.0 * u)  # 1 - smoothstep(band, band + BAND_FADE, gap) ...
+            w *= far  # ... on the far side
+            cv2.GaussianBlur(w, (0, 0), WEIGHT_SIGMA, dst=w)
+            w.reshape(-1)[eyes] = 0.0  # the blur spread a little onto them
+            q = np.rint(w * 255.0).astype(np.uint8)
+            rows, cols = np.flatnonzero(q.any(1)), np.flatnonzero(q.any(0))
+            if len(rows):
+                y0, y1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+                cm._bands[key] = ((y0, y1, x0 + c0, x0 + c1), np.ascontiguousarray(q[y0:y1, c0:c1]))
+    return cm._bands[key]
+
+
 def context_weights(cm: ContextMirror, cam_center: np.ndarray, photo_yaw: float
                     ) -> tuple[tuple[int, int, int, int], np.ndarray] | None:
     """(box (y0, y1, x0, x1), float32 weights (y1 - y0, x1 - x0) of the mirror image) for the view
@@ -130,19 +157,13 @@ def context_weights(cm: ContextMirror, cam_center: np.ndarray, photo_yaw: float
     turn = abs(float(photo_yaw))
     ramp = float(smoothstep(TURN_FROM, TURN_FULL, turn))
     side = 1 if float(np.asarray(cam_center).reshape(3)[0]) >= 0 else -1
-    if ramp <= 0 or side not in cm.sides:
+    got = band_weights(cm, side, turn) if ramp > 0 else None
+    if got is None:
         return None
-    x0, x1, far, gap, eyes = cm.sides[side]
-    band = BAND_PER_DEGREE * turn
-    # 1 - smoothstep(band, band + BAND_FADE, gap), times far and the turn's ramp
-    u = np.clip((band + BAND_FADE - gap) * np.float32(1.0 / BAND_FADE), 0.0, 1.0)
-    w = u * u * (3.0 - 2.0 * u)
-    w *= far
-    if ramp < 1.0:
-        w *= np.float32(ramp)
-    cv2.GaussianBlur(w, (0, 0), WEIGHT_SIGMA, dst=w)
-    w.reshape(-1)[eyes] = 0.0  # the blur spread a little onto them
-    return (0, far.shape[0], x0, x1), w
+    box, q = got
+    w = q.astype(np.float32)
+    w *= np.float32(ramp / 255.0)
+    return box, w
 
 
 def context_mirror_inplace(view: np.ndarray, cm: ContextMirror, cam_center: np.ndarray, photo_yaw: float

@@ -340,11 +340,12 @@ class Renderer:
                     face_only[view_name] = round(hidden, 3)
                 fit = camera_for(shape)
                 cam = warp_camera_for(shape, pose)
+                mirrorable = s.symmetry_context and context == "head+background" and \
+                    table.context_mirror is not None and (use_sym is not None or front is not None)
+                photo_yaw = self.view_yaw(cam) if s.occlusion_fill or mirrorable else None
                 # a frontal view of a photo turned more than 5 degrees: its head's far side and the
                 # background beside it mirrored (`context_mirror`), which covers what the fill moves
-                mirror_yaw = self.view_yaw(cam) if s.symmetry_context and context == "head+background" and \
-                    table.context_mirror is not None and (use_sym is not None or front is not None) else None
-                mirror_yaw = mirror_yaw if context_mirror.mirrors(mirror_yaw) else None
+                mirror_yaw = photo_yaw if mirrorable and context_mirror.mirrors(photo_yaw) else None
                 cheek = table.beyond_jaw
                 # a photo turned as far as the view shows its own side of the face: nothing to retouch
                 jaw_src = jaw_photo.source(cheek.left) if jaw_photo is not None and cheek is not None and \
@@ -354,7 +355,7 @@ class Renderer:
                                   destreak_params=streak if use_sym is None else streak_sym,
                                   occlusion_grow=s.occlusion_grow if s.occlusion_fill and mirror_yaw is None else None,
                                   landmarks=lm,
-                                  photo_yaw=self.view_yaw(cam) if s.occlusion_fill else None,
+                                  photo_yaw=photo_yaw if s.occlusion_fill else None,
                                   contour_blur=s.contour_blur is not None,
                                   jaw_side=jaw, hair_reach=reach, jaw_source=jaw_src, stretch_smooth=s.stretch_smooth,
                                   context_mirror_yaw=mirror_yaw)
