@@ -286,8 +286,8 @@ class Run:
             found_cnn = int(dl.cnn_found(v.image, box)) if cnn else -1
             got[y] = (det, nme, found_cnn, outside_share(t, v.warp_camera or v.camera, photo.shape),
                       ghost_shares(self.occlusion.get((float(y), v.shape)) if v.context == "head+background"
-                                   else None, v.warp_camera or v.camera, out, photo, lm, r.settings, t.size[0] * t.size[1],
-                                   table=t))
+                                   else None, v.warp_camera or v.camera, out, photo, lm, r.settings,
+                                   t.size[0] * t.size[1], table=t))
             row.append(v.image)
             lab.append(f"{v.view} {'' if det else 'no face'}")
         dist = np.linalg.norm(dl.embeddings(ims, shapes) - d["emb"], axis=1) if ims else []

@@ -41,8 +41,7 @@ TURN_FROM = 5.0  # degrees, the photo's viewing yaw: below it the view is left a
 # alike) ...
 TURN_FULL = 10.0  # ... and from here on mirrored in full (smoothly in between)
 FAR_FROM = 35.0  # mm past the midline on the far side where the mirror begins (the crown and forehead
-# between, which the photo sees well, stay its own: the person's parting; identity over the frontal
-# views it changes +0.0014 against +0.0028 from 10 mm) ...
+# between, which the photo sees well, stay its own: the person's parting) ...
 FAR_RAMP = 20.0  # ... and over how many mm it comes in fully
 BAND_PER_DEGREE = 1.0  # mm of background beyond the head's outline mirrored in full, per degree of turn
 BAND_FADE = 25.0  # mm beyond that over which the mirror fades out into the photo's own background
@@ -59,7 +58,7 @@ class ContextMirror:
     """Per frontal table: where its head and background pixels lie, for the weights of the mirror.
 
     Attributes:
-        sides: {side: (x0, x1, far, gap)} for a photo whose camera stands on `side` (+1 / -1,
+        sides: {side: (x0, x1, far, gap, eyes)} for a photo whose camera stands on `side` (+1 / -1,
             model x) of the head: the columns x0..x1 of the other side's head, background and
             face rim pixels (whose mirror columns lie in the view), float32 (H, x1 - x0) `far`
             how far each lies on that side (`FAR_FROM`, `FAR_RAMP`: 0 .. 1), times the rim's

@@ -99,8 +99,8 @@ class PreparedTable:
         for w in self.warps.values():
             n += w.U.nbytes + (w.hole.nbytes if w.hole is not None else 0)
             n += w._planar.nbytes if w._planar is not None else 0
-        for part in (self.symmetry, self.context_mirror, self.grazing, self.occlusion, self.contour, self.jaw_side, self.hair_reach,
-                     self.true_side_reach, self.beyond_jaw, self.row_stretch):
+        for part in (self.symmetry, self.context_mirror, self.grazing, self.occlusion, self.contour, self.jaw_side,
+                     self.hair_reach, self.true_side_reach, self.beyond_jaw, self.row_stretch):
             n += part.nbytes if part is not None else 0
         return n
 
