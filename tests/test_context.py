@@ -681,6 +681,30 @@ def test_only_frontal_tables_get_the_context_mirror(less_turned_tables):
             is None
 
 
+@pytest.mark.parametrize("pitch, roll", [(0, 0), (-10, 0), (12, 0), (0, 5)])
+def test_a_frontal_tables_mirror_image_is_its_own_view_flipped(pitch, roll):
+    """`context_mirror` takes a pixel's mirror image (x -> -x) from the pixel mirrored about the
+    principal point's column: exact for a frontal table at any pitch (its camera stands in the
+    head's plane of symmetry), not for one rolled, which gets no mirror."""
+    from facesynth.render import context_mirror
+    from facesynth.render.prepared import prepare_table
+    from facesynth.render.surface import project_points
+
+    table = bake.bake_view(synthetic_scene(ears=False), 0.0, float(pitch), float(roll))
+    U = np.asarray(table.U, np.float64)
+    ok = np.isfinite(U).all(2)
+    q = project_points(U * (-1.0, 1.0, 1.0), table.K, table.R, table.t)
+    rows, cols = np.nonzero(ok)
+    cm = prepare_table(table, context_mirror=True).context_mirror
+    assert context_mirror.is_mirror_frontal(table.yaw, table.roll) == (roll == 0) == (cm is not None)
+    flipped = np.abs(q[ok][:, 0] - (2.0 * table.K[0, 2] - cols)).max(), np.abs(q[ok][:, 1] - rows).max()
+    if roll == 0:
+        assert cm.mirror_sum == round(2.0 * table.K[0, 2])
+        assert max(flipped) < 1e-3, flipped
+    else:
+        assert max(flipped) > 1.0  # a rolled view's mirror image is not its flip
+
+
 def test_a_photo_turned_like_the_view_samples_the_true_side_of_the_head(borrowed_tables):
     """bake.head_side textures the side of the head behind a turned face with the frontal band
     for photos that do not see it; a photo turned about as far as the view sees that side itself
