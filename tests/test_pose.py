@@ -146,6 +146,31 @@ def test_views_needing_what_the_photo_hides_are_skipped(scene, tables_dir):  # n
     assert 0.0 in {v.pose[0] for v in front.render(img, lm, "k", profile).views}  # the mirror fills it
 
 
+def test_a_fixed_frontal_target_of_a_profile_is_not_written(scene, tables_dir):  # noqa: F811
+    """A fixed targets list asks for the frontal view of every photo. Soft symmetry fills what a
+    photo turned less than frontalize_max_yaw hides; a profile's photo sees the middle of the face
+    edge-on, and its frontal view would be a pale patch down the nose and over the far eye: it is
+    skipped and reported, whatever unseen_views says (the face alone is no better), and an item
+    with no view left fails as unseen_face. A 30-degree photo keeps it; frontalize's own frontal
+    view (frontalize_max_yaw raised) is unchanged."""
+    img, lm = photo(scene, 80.0)
+    profile = InputPose(80.0, 0.0, 0.0, 0.9, P.visible_landmarks(80.0))
+    for unseen in ("face", "skip"):
+        r = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, targets=[0.0, 75.0],
+                                                                           unseen_views=unseen))
+        out = r.render(img, lm, "k", profile)
+        assert sorted({v.pose[0] for v in out.views}) == [75.0]
+        assert list(out.skipped) == ["yaw00"] and not out.face_only
+    only0 = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, targets=[0.0]))
+    with pytest.raises(ItemError, match="unseen_face"):
+        only0.render(img, lm, "k", profile)
+    thirty = only0.render(*photo(scene, 30.0), "k", InputPose(30.0, 0.0, 0.0, 0.9, P.visible_landmarks(30.0)))
+    assert [v.pose[0] for v in thirty.views] == [0.0] and not thirty.skipped
+    front = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, frontalize=True,
+                                                                           frontalize_max_yaw=91.0))
+    assert 0.0 in {v.pose[0] for v in front.render(img, lm, "k", profile).views}
+
+
 class _FakeMesh(MeshFit):
     """A FaceMesh answer whose iBUG points are the reference seen at a given yaw."""
 

@@ -332,6 +332,12 @@ class Renderer:
                 else:
                     use_sym = None
                 context = s.context
+                if use_sym is not None and seen_yaw >= s.frontalize_max_yaw and hidden > s.max_unseen:
+                    # soft symmetry cannot fill a frontal view of a photo that sees the middle of the
+                    # face edge-on (a pale patch down the nose and over the far eye), nor would the
+                    # face alone be better: not written, whatever unseen_views says
+                    skipped[view_name] = round(hidden, 3)
+                    break
                 if use_sym is None and front is None and hidden > s.max_unseen:
                     if s.unseen_views == "skip" or "face" not in table.warps:
                         skipped[view_name] = round(hidden, 3)

@@ -239,7 +239,9 @@ SCHEMA = {
         "max_unseen": Field(0.1, float, "a target view (unless soft symmetry fills it) in which more than this "
                             "share of the landmarks it shows are ones the photo does not show (the landmarks' "
                             "per-point visibility) is rendered as unseen_views says: it would need texture the photo "
-                            "does not hold, e.g. a 55-degree view of a full profile (a doubled face); 1: never",
+                            "does not hold, e.g. a 55-degree view of a full profile (a doubled face); a frontal "
+                            "view with soft symmetry over it of a photo turned frontalize_max_yaw or more (a "
+                            "fixed targets list's) is not written, soft symmetry cannot fill it; 1: never",
                             check=within(0, 1)),
         "unseen_views": Field("face", str, "a target view over max_unseen: render the face alone on `background` "
                               "(face; the head and background planes beside a face turned back towards the camera "
