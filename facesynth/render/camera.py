@@ -217,6 +217,13 @@ def _viewing_turn(R: np.ndarray, t: np.ndarray, center) -> tuple[tuple, tuple] |
     return A, Rm
 
 
+def px_per_mm(K: np.ndarray, R: np.ndarray, t: np.ndarray, point=HEAD_CENTER) -> float:
+    """px per mm at model `point` (mm) in the view of camera K [R | t]: its focal length over the
+    point's depth."""
+    depth = float(np.asarray(R, np.float64)[2] @ np.asarray(point, np.float64) + np.ravel(t)[2])
+    return float(np.asarray(K)[0, 0]) / max(depth, 1e-9)
+
+
 def viewing_angles(R: np.ndarray, t: np.ndarray, center=HEAD_CENTER) -> tuple[float, float, float]:
     """(yaw, pitch, roll) degrees of the head as a camera (X_cam = R X + t) sees it: the pose
     angles of R turned so that the optical axis points from the camera centre at the model point

@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 
 from ..tables import REGION_BACK_PLANE, REGION_FACE, REGION_HEAD, REGION_SIDE_PLANE
-from .camera import HEAD_CENTER
+from .camera import px_per_mm
 from .surface import smoothstep
 
 TURN_FROM = 5.0  # degrees, the photo's viewing yaw: below it the view is left as it is (both sides seen
@@ -96,10 +96,9 @@ def prepare_context_mirror(U: np.ndarray, region: np.ndarray, eye_mask: np.ndarr
     in_view = ((mirror_sum - cols >= 0) & (mirror_sum - cols < W))[None, :]
     face = finite & (region == REGION_FACE)
     solid = finite & np.isin(region, (REGION_FACE, REGION_HEAD))
-    depth = float((np.asarray(R, np.float64) @ np.asarray(HEAD_CENTER, np.float64) + np.asarray(t, np.float64))[2])
-    px_per_mm = float(K[0, 0]) / max(depth, 1e-6)
-    gap = (cv2.distanceTransform((~solid).astype(np.uint8), cv2.DIST_L2, 3) / px_per_mm).astype(np.float32)
-    inside = cv2.distanceTransform(face.astype(np.uint8), cv2.DIST_L2, 3) / px_per_mm  # mm in from the face's edge
+    scale = px_per_mm(K, R, t)  # at the head's centre
+    gap = (cv2.distanceTransform((~solid).astype(np.uint8), cv2.DIST_L2, 3) / scale).astype(np.float32)
+    inside = cv2.distanceTransform(face.astype(np.uint8), cv2.DIST_L2, 3) / scale  # mm in from the face's edge
     eyes = np.asarray(eye_mask, bool)
     eyes = eyes | eyes[:, np.clip(mirror_sum - cols, 0, W - 1)]  # nor does an eye's colour go anywhere
     clear = smoothstep(0.0, EYE_FEATHER, cv2.distanceTransform((~eyes).astype(np.uint8), cv2.DIST_L2, 3))

@@ -114,7 +114,7 @@ class Renderer:
         # the point the baked views look at: a photo's pose is read as its camera sees that point
         self.view_center = next((_view_center(t) for t in tables if isinstance(t, LookupTable)), camera.HEAD_CENTER)
         # px per mm at that point in the finest view (None: prepared tables only, no photo is reduced)
-        self.view_scale = max((_view_scale(t, self.view_center) for t in tables if isinstance(t, LookupTable)),
+        self.view_scale = max((camera.px_per_mm(t.K, t.R, t.t, self.view_center) for t in tables if isinstance(t, LookupTable)),
                               default=None)
         # (pose, shape) -> mirror data of the frontalized views of turned inputs (`frontalize`)
         self.frontalizers: dict[tuple, object] = {}
@@ -332,14 +332,12 @@ class Renderer:
                 else:
                     use_sym = None
                 context = s.context
-                if use_sym is not None and seen_yaw >= s.frontalize_max_yaw and hidden > s.max_unseen:
-                    # soft symmetry cannot fill a frontal view of a photo that sees the middle of the
-                    # face edge-on (a pale patch down the nose and over the far eye), nor would the
-                    # face alone be better: not written, whatever unseen_views says
-                    skipped[view_name] = round(hidden, 3)
-                    break
-                if use_sym is None and front is None and hidden > s.max_unseen:
-                    if s.unseen_views == "skip" or "face" not in table.warps:
+                # the mirror fills what the photo hides: frontalize's always, soft symmetry's only for
+                # photos turned less than frontalize_max_yaw (beyond, the photo sees the middle of the
+                # face edge-on: a pale patch down the nose and over the far eye, the face alone no better)
+                filled = front is not None or (use_sym is not None and seen_yaw < s.frontalize_max_yaw)
+                if not filled and hidden > s.max_unseen:
+                    if s.unseen_views == "skip" or use_sym is not None or "face" not in table.warps:
                         skipped[view_name] = round(hidden, 3)
                         break  # so no other shape of this pose is written either
                     context = "face"  # the face alone: no second face on the planes beside it
@@ -463,12 +461,6 @@ def _view_center(table: LookupTable) -> tuple:
     """The model point (mm) `table`'s view orbits and looks at (bake.view.center in its meta)."""
     c = (table.meta.get("view") or {}).get("center") if isinstance(table.meta, dict) else None
     return tuple(float(x) for x in c) if c is not None and len(c) == 3 else camera.HEAD_CENTER
-
-
-def _view_scale(table: LookupTable, center: tuple) -> float:
-    """px per mm at model point `center` in `table`'s view (its focal length over the point's depth)."""
-    depth = float(np.asarray(table.R)[2] @ np.asarray(center, np.float64) + np.ravel(table.t)[2])
-    return float(np.asarray(table.K)[0, 0]) / max(depth, 1e-9)
 
 
 def _is_frontal(pose: tuple) -> bool:
