@@ -112,8 +112,10 @@ render:
   focal_px: null           # input focal length in pixels; overrides focal
   max_pose_error: 0.2      # bad_pose_fit when the landmark reprojection error exceeds this x inter-ocular
   frontalize: false        # inputs with frontalize_min_yaw <= |viewing yaw| < frontalize_max_yaw also get the frontal
-                           # view: the half of the face the photo shows, mirrored onto the other half (far eye included)
-  frontalize_min_yaw: 40.0
+                           # view (near_view gives them none), frontalized
+  frontalize_min_yaw: 35.0 # a frontal view (a fixed target's too) of an input turned this far or more is frontalized:
+                           # the half of the face the photo shows mirrored onto the other half (far eye included),
+                           # the head with it; nearer frontal, soft symmetry
   frontalize_max_yaw: 60.0 # turned further, the photo sees the middle of the face edge-on: pale stripes of background
                            # down the nose and forehead of the frontal view, so none is written
   min_pose_confidence: 0.0 # unreliable_landmarks for items whose landmarks' pose confidence is below this (0: off)

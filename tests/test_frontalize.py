@@ -4,6 +4,7 @@ true frontal view is known); frontalize_max_yaw; render.unseen_views face."""
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -14,7 +15,7 @@ from facesynth.render.frontalize import far_half_weights, prepare_frontalizer
 from facesynth.render.input_pose import InputPose
 from facesynth.render.renderer import load_tables
 from facesynth.landmarks import pose as P
-from facesynth.tables import REGION_FACE
+from facesynth.tables import REGION_FACE, REGION_HEAD
 
 from test_render import tables_dir, scene, texture  # noqa: F401  (fixtures)
 
@@ -161,3 +162,49 @@ def test_unseen_views_summary():
     quiet = {"text": "1 done"}
     unseen_views_summary([{}], quiet, 0.1)
     assert quiet == {"text": "1 done"}
+
+
+def test_fixed_frontal_target_of_a_turned_photo_is_frontalized(scene, tables_dir):  # noqa: F811
+    """A fixed targets list's frontal view of a photo turned frontalize_min_yaw or more is
+    frontalized without render.frontalize (soft symmetry left its far half smeared with the
+    photo's wall and cheek). The mirror stops at the head: the background beyond the context
+    mirror's band keeps the photo's own colours (mirrored whole, the view was symmetric to its
+    edges: two of every person or logo beside the head). Renderers that can give no turned photo
+    a frontal view prepare no frontalizer."""
+    yaw = 45.0
+    img, lm = symmetric_photo(scene, yaw)
+    tables = {(t.shape_index, round(t.yaw)): t for t in load_tables(tables_dir)}
+    fixed = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, targets=[0.0, 40.0]))
+    assert fixed.settings.frontalize_min_yaw == 35.0 and not fixed.settings.frontalize
+    assert fixed.frontalizers
+    v = frontal_view(fixed, img, lm, yaw)
+    soft = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, targets=[0.0, 40.0],
+                                                                          frontalize_min_yaw=89.0))
+    assert not soft.frontalizers
+    s = frontal_view(soft, img, lm, yaw)
+    table = tables[(v.shape, 0)]
+    U = np.asarray(table.U)
+    truth = texture(np.abs(U) * [1, 0, 0] + U * [0, 1, 1])
+    region = np.asarray(table.region)
+    side = np.sign(v.camera.center[0])
+    far = (region == REGION_FACE) & (np.nan_to_num(U[..., 0]) * side < -10.0)
+
+    def err(view, m):
+        return float(np.abs(view.astype(float) - truth.astype(float))[m].mean())
+
+    assert err(v.image, far) < 3.0 and err(v.image, far) < 0.5 * err(s.image, far)
+    # background far beyond the head's outline on the far side: the photo's own in both
+    solid = np.isin(region, (REGION_FACE, REGION_HEAD))
+    gap = cv2.distanceTransform((~solid).astype(np.uint8), cv2.DIST_L2, 3) / camera.px_per_mm(table.K, table.R, table.t)
+    beyond = (gap > yaw + 30.0) & (np.nan_to_num(U[..., 0]) * side < -60.0) & np.isfinite(U).all(2)
+    assert beyond.sum() > 200
+    assert np.array_equal(v.image[beyond], s.image[beyond])
+    whole = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, targets=[0.0, 40.0],
+                                                                           symmetry_context=False))
+    w = frontal_view(whole, img, lm, yaw)
+    assert np.abs(w.image[beyond].astype(int) - s.image[beyond]).mean() > 5.0  # mirrored whole
+    # no frontal target for a turned photo, or mirroring off: nothing prepared
+    assert not render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False)).frontalizers
+    off = render.RenderSettings(aligned=False, targets=[0.0, 40.0], symmetry=False)
+    assert not render.Renderer.from_folder(tables_dir, off).frontalizers
+    assert render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, frontalize=True)).frontalizers

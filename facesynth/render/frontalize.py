@@ -1,6 +1,7 @@
-"""Frontalized views of turned photos (``render.frontalize``): the frontal view of a photo turned
-|yaw| >= ``frontalize_min_yaw`` away from the camera. That photo shows one half of the face, and
-the frontal view needs both.
+"""Frontalized views of turned photos: the frontal view of a photo turned ``frontalize_min_yaw`` to
+``frontalize_max_yaw`` away from the camera, whether a fixed ``targets`` list or
+``render.frontalize`` asked for it. That photo shows one half of the face, and the frontal view
+needs both.
 
 Soft symmetry (`symmetry`) is not enough here. A pixel takes its mirror's colour only as far as
 the mirror is seen better than the pixel itself. So a far-half pixel that the photo sees at a
@@ -12,7 +13,12 @@ A frontalized view is what the near half shows, mirrored: the far half (beyond `
 of the midline) takes its mirror's colour entirely, far eye included. It looks the wrong way no
 more than a mirror does, and the photo does not show it anyway. The near half keeps what the
 photo shows. `prepare_frontalizer` holds a frontal table's mirror data once (eyes included);
-`frontalize_inplace` applies it to one view."""
+`frontalize_inplace` applies it to one view.
+
+With head and background the mirror stops at the head's outline (`solid_only`): beyond it the
+context mirror's band (`context_mirror`) carries the far side's background, and the rest stays
+the photo's own. Mirrored whole, the view was symmetric to its edges: two of every person, logo
+or curtain fold beside the head."""
 
 from __future__ import annotations
 
@@ -20,19 +26,24 @@ import dataclasses
 
 import numpy as np
 
-from ..tables import LookupTable
+from ..tables import REGION_FACE, REGION_HEAD, LookupTable
 from .surface import smoothstep
 from .symmetry import Symmetry, blend_mirror_inplace, prepare_symmetry
 
 MIDLINE_BAND = 8.0  # mm: far-half points this far from the midline (x = 0) take their mirror's colour fully
 
 
-def prepare_frontalizer(table: LookupTable, mirror_tol: float = 6.0) -> Symmetry | None:
+def prepare_frontalizer(table: LookupTable, mirror_tol: float = 6.0, solid_only: bool = False) -> Symmetry | None:
     """The mirror data of a frontal `table` for frontalized views. It is soft symmetry's
-    (`prepare_symmetry`), but the eye regions may take their mirror's colour too. None when no
-    pixel has a mirror in the view."""
+    (`prepare_symmetry`), but the eye regions may take their mirror's colour too; `solid_only`:
+    only face and head pixels (the background keeps its own colour). None when no pixel has a
+    mirror in the view."""
     no_eyes = dataclasses.replace(table, eye_mask=np.zeros_like(np.asarray(table.eye_mask, bool)))
-    return prepare_symmetry(no_eyes, eye_feather=0.0, mirror_tol=mirror_tol)
+    sym = prepare_symmetry(no_eyes, eye_feather=0.0, mirror_tol=mirror_tol)
+    if sym is not None and solid_only:
+        solid = np.isin(np.asarray(table.region), (REGION_FACE, REGION_HEAD))
+        sym = dataclasses.replace(sym, keep_map=np.where(solid, sym.keep_map, np.float32(0.0)))
+    return sym
 
 
 def far_half_weights(sym: Symmetry, cam_center: np.ndarray, band: float = MIDLINE_BAND) -> np.ndarray:

@@ -118,6 +118,7 @@ class Renderer:
                               default=None)
         # (pose, shape) -> mirror data of the frontalized views of turned inputs (`frontalize`)
         self.frontalizers: dict[tuple, object] = {}
+        frontal_tables: dict[tuple, LookupTable] = {}  # kept only until the targets are known
         # (pose, shape) -> (the head+background warp's indices of the pixels whose head side the
         # bake borrowed, their true points): the table's true-side twin is made the first time a
         # photo turned that far needs it
@@ -129,8 +130,8 @@ class Renderer:
                 frontal = _is_frontal((t.yaw, t.pitch, t.roll))
                 sym = (sym_contexts and abs(t.yaw) <= settings.symmetry_max_yaw + 1e-6) or \
                     (settings.frontalize and frontal)
-                if settings.frontalize and frontal:
-                    self.frontalizers[(pose_key(t.yaw, t.pitch, t.roll), int(t.shape_index))] = prepare_frontalizer(t)
+                if frontal:
+                    frontal_tables[(pose_key(t.yaw, t.pitch, t.roll), int(t.shape_index))] = t
                 contexts = tuple(dict.fromkeys((settings.context, "face" if settings.unseen_views == "face"
                                                 else settings.context)))
                 side = (t.side_index, t.side_points, t.size[1])
@@ -158,6 +159,9 @@ class Renderer:
         yaws = [p[0] for p in self.poses if p[0] != 0]
         self.baked_side = 0 if not yaws else (1 if min(yaws) > 0 else (-1 if max(yaws) < 0 else 0))
         self.fixed_targets = parse_targets(settings.targets, self.poses)
+        if frontal_tables and self.frontalizes():
+            solid = settings.symmetry_context and settings.context == "head+background"
+            self.frontalizers = {k: prepare_frontalizer(t, solid_only=solid) for k, t in frontal_tables.items()}
         # per shape: its tables sorted by |yaw| (frontal first) for the PnP visibility masks; the
         # level ones where baked (a tilted table's mask moved the fit of tilted photos' turned views)
         level = [p for p in self.poses if abs(p[1]) < 0.51 and abs(p[2]) < 0.51]
@@ -196,6 +200,17 @@ class Renderer:
         depth = float(np.asarray(cam.R)[2] @ np.asarray(self.view_center, np.float64) + np.ravel(cam.t)[2])
         ratio = float(cam.K[0, 0]) / max(depth, 1e-9) / self.view_scale
         return 1.0 if ratio <= limit else 1.0 / ratio
+
+    def frontalizes(self) -> bool:
+        """Whether some photo gets a frontalized view: a frontal target (a fixed one, a near_view
+        rule's or ``frontalize``'s) for a photo turned frontalize_min_yaw .. frontalize_max_yaw,
+        and mirroring not switched off (``symmetry`` or ``frontalize``)."""
+        s = self.settings
+        if not (s.symmetry or s.frontalize) or s.frontalize_min_yaw >= s.frontalize_max_yaw:
+            return False
+        pitches = sorted({p[1] for p in self.poses})
+        return any(_is_frontal(p) for yaw in np.arange(s.frontalize_min_yaw, s.frontalize_max_yaw, 0.5)
+                   for pitch in pitches for p in self.targets(float(yaw), pitch))
 
     def targets(self, abs_yaw: float, pitch: float = 0.0) -> list[tuple]:
         """Target poses for an input of |yaw| `abs_yaw` and pitch `pitch` (its viewing angles,
@@ -307,7 +322,9 @@ class Renderer:
         # a baked view looks straight at the head, a photo's camera at an off-centre face does not)
         seen_yaw = abs(self.view_yaw(guess))
         seen_pitch = guess.viewing_angles(self.view_center)[1]
-        turned = s.frontalize and s.frontalize_min_yaw <= seen_yaw < s.frontalize_max_yaw
+        # a frontal view of a photo turned this far is frontalized, whoever asked for it: soft
+        # symmetry leaves the far half smeared with the photo's wall, cheek and the other person
+        turned = bool(self.frontalizers) and s.frontalize_min_yaw <= seen_yaw < s.frontalize_max_yaw
         back = flipped and s.mirror_back  # a mirrored photo's views are mirrored back: the person as they are
         jaw, reach = photo_choices(s)  # one choice for all the photo's views
         jaw_photo = JawPhoto(src, lm) if s.beyond_jaw == "skin" else None  # retouched on first use

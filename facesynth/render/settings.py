@@ -225,10 +225,12 @@ SCHEMA = {
                                 "landmark reprojection error exceeds this fraction of the inter-ocular distance",
                                 check=_pos),
         "frontalize": Field(False, bool, "inputs with frontalize_min_yaw <= |yaw| < frontalize_max_yaw (the input "
-                            "camera's viewing yaw) also get the frontal view: the half of the face the photo shows, mirrored "
-                            "onto the other half (far eye included), e.g. to pool frontalized profiles"),
-        "frontalize_min_yaw": Field(40.0, float, "frontalize: smallest input |yaw| (degrees) frontalized",
-                                    check=within(0, 90)),
+                            "camera's viewing yaw) also get the frontal view, frontalized, e.g. to pool frontalized "
+                            "profiles"),
+        "frontalize_min_yaw": Field(35.0, float, "the frontal view (a fixed target's or frontalize's) of an input "
+                                    "turned this far (degrees) or more is frontalized: the half of the face the photo "
+                                    "shows, mirrored onto the other half (far eye included) and the head with it; "
+                                    "nearer frontal, soft symmetry", check=within(0, 90)),
         "frontalize_max_yaw": Field(60.0, float, "frontalize: inputs turned this far (degrees) or more get no "
                                     "frontal view: the photo sees the middle of the face edge-on, and the frontal "
                                     "view shows pale stripes of background down the nose and forehead",
