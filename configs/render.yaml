@@ -115,7 +115,8 @@ render:
                            # view (near_view gives them none), frontalized
   frontalize_min_yaw: 35.0 # a frontal view (a fixed target's too) of an input turned this far or more is frontalized:
                            # the half of the face the photo shows mirrored onto the other half (far eye included),
-                           # the head with it; nearer frontal, soft symmetry
+                           # the head with it (nearer frontal: soft symmetry); its views turned less than 25 degrees
+                           # take the mirror on the far side's face rim and head only
   frontalize_max_yaw: 60.0 # turned further, the photo sees the middle of the face edge-on: pale stripes of background
                            # down the nose and forehead of the frontal view, so none is written
   min_pose_confidence: 0.0 # unreliable_landmarks for items whose landmarks' pose confidence is below this (0: off)

@@ -208,3 +208,40 @@ def test_fixed_frontal_target_of_a_turned_photo_is_frontalized(scene, tables_dir
     off = render.RenderSettings(aligned=False, targets=[0.0, 40.0], symmetry=False)
     assert not render.Renderer.from_folder(tables_dir, off).frontalizers
     assert render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, frontalize=True)).frontalizers
+
+
+def test_slightly_turned_view_of_a_turned_photo_takes_the_rim_mirror(scene, tables_dir):  # noqa: F811
+    """The 22-degree view of a photo turned 45: the far side's face rim and head take their
+    mirror (the generic face's far edge lands beyond the person's in such a photo: wall or the
+    next person down the cheek), much closer to the true view there; the eyes and the near half
+    are exactly what they are without it."""
+    yaw = 45.0
+    img, lm = symmetric_photo(scene, yaw)
+    tables = {(t.shape_index, round(t.yaw)): t for t in load_tables(tables_dir)}
+    views = []
+    for extra in ({}, {"frontalize_min_yaw": 89.0}):
+        r = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, targets=[0.0, 22.0], **extra))
+        out = r.render(img, lm, "k", InputPose(yaw, 0.0, 0.0, 0.9, P.visible_landmarks(yaw)))
+        (v,) = [v for v in out.views if v.pose == (22.0, 0.0, 0.0)]
+        views.append(v)
+    v, plain = views
+    assert v.shape == plain.shape
+    table = tables[(v.shape, 22)]
+    U = np.asarray(table.U)
+    truth = texture(np.abs(U) * [1, 0, 0] + U * [0, 1, 1])
+    region = np.asarray(table.region)
+    x = np.nan_to_num(U[..., 0]) * np.sign(v.camera.center[0])
+    face = region == REGION_FACE
+    rim = face & (x < -10.0) & (cv2.distanceTransform(face.astype(np.uint8), cv2.DIST_L2, 3) < 4)
+    head = (region == REGION_HEAD) & (x < -40.0)
+    assert rim.sum() > 100 and head.sum() > 100
+
+    def err(view, m):
+        return float(np.abs(view.astype(float) - truth.astype(float))[m].mean())
+
+    assert err(v.image, rim) < 8.0 and err(v.image, rim) < 0.3 * err(plain.image, rim)
+    assert err(v.image, head) < 0.5 * err(plain.image, head)
+    eyes = np.asarray(table.eye_mask, bool)
+    assert np.array_equal(v.image[eyes], plain.image[eyes])
+    near = face & (x > 5.0)
+    assert np.array_equal(v.image[near], plain.image[near])

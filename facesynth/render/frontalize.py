@@ -18,7 +18,14 @@ photo shows. `prepare_frontalizer` holds a frontal table's mirror data once (eye
 With head and background the mirror stops at the head's outline (`solid_only`): beyond it the
 context mirror's band (`context_mirror`) carries the far side's background, and the rest stays
 the photo's own. Mirrored whole, the view was symmetric to its edges: two of every person, logo
-or curtain fold beside the head."""
+or curtain fold beside the head.
+
+A view turned a little (less than `RIM_VIEW_MAX`) of such a photo sees its far side better
+than the photo does, and the generic face's far edge lands beyond the person's: a black wedge
+of wall down the cheek, the next person's face or hair at the jaw. There only the rim of the
+face (`context_mirror.RIM`, never the eyes) and the head take their mirror (`rim_only`): the far
+eye and the middle of the face are the photo's, which dlib's descriptor reads closer to the
+photo than their mirror."""
 
 from __future__ import annotations
 
@@ -26,24 +33,49 @@ import dataclasses
 
 import numpy as np
 
+import cv2
+
 from ..tables import REGION_FACE, REGION_HEAD, LookupTable
+from .camera import px_per_mm
+from .context_mirror import EYE_FEATHER, RIM, RIM_FULL, is_mirror_frontal
 from .surface import smoothstep
 from .symmetry import Symmetry, blend_mirror_inplace, prepare_symmetry
 
 MIDLINE_BAND = 8.0  # mm: far-half points this far from the midline (x = 0) take their mirror's colour fully
+RIM_VIEW_MAX = 25.0  # degrees: views turned less than this (but not frontal) take the rim's mirror alone
 
 
-def prepare_frontalizer(table: LookupTable, mirror_tol: float = 6.0, solid_only: bool = False) -> Symmetry | None:
-    """The mirror data of a frontal `table` for frontalized views. It is soft symmetry's
+def frontalizer_kind(yaw: float, roll: float) -> str | None:
+    """How a view of this pose of a photo turned frontalize_min_yaw or more is frontalized:
+    ``full`` (frontal: the far half, eyes included), ``rim`` (turned less than RIM_VIEW_MAX: the
+    face's rim and the head) or None."""
+    if is_mirror_frontal(yaw, roll):
+        return "full"
+    return "rim" if abs(yaw) < RIM_VIEW_MAX and abs(roll) < 0.51 else None
+
+
+def prepare_frontalizer(table: LookupTable, mirror_tol: float = 6.0, solid_only: bool = False,
+                        rim_only: bool = False) -> Symmetry | None:
+    """The mirror data of `table` for frontalized views. It is soft symmetry's
     (`prepare_symmetry`), but the eye regions may take their mirror's colour too; `solid_only`:
-    only face and head pixels (the background keeps its own colour). None when no pixel has a
-    mirror in the view."""
-    no_eyes = dataclasses.replace(table, eye_mask=np.zeros_like(np.asarray(table.eye_mask, bool)))
-    sym = prepare_symmetry(no_eyes, eye_feather=0.0, mirror_tol=mirror_tol)
-    if sym is not None and solid_only:
-        solid = np.isin(np.asarray(table.region), (REGION_FACE, REGION_HEAD))
-        sym = dataclasses.replace(sym, keep_map=np.where(solid, sym.keep_map, np.float32(0.0)))
-    return sym
+    only face and head pixels (the background keeps its own colour); `rim_only`: only the head
+    and the face's outer RIM mm (in full within RIM_FULL of its edge), never the eyes nor from
+    them. None when no pixel has a mirror in the view."""
+    if rim_only:
+        sym = prepare_symmetry(table, eye_feather=EYE_FEATHER, mirror_tol=mirror_tol)
+    else:
+        no_eyes = dataclasses.replace(table, eye_mask=np.zeros_like(np.asarray(table.eye_mask, bool)))
+        sym = prepare_symmetry(no_eyes, eye_feather=0.0, mirror_tol=mirror_tol)
+    if sym is None or not (solid_only or rim_only):
+        return sym
+    region = np.asarray(table.region)
+    face = region == REGION_FACE
+    if rim_only:
+        inside = cv2.distanceTransform(face.astype(np.uint8), cv2.DIST_L2, 3) / px_per_mm(table.K, table.R, table.t)
+        w = np.where(face, 1.0 - smoothstep(RIM_FULL, RIM, inside), region == REGION_HEAD).astype(np.float32)
+    else:
+        w = (face | (region == REGION_HEAD)).astype(np.float32)
+    return dataclasses.replace(sym, keep_map=sym.keep_map * w, keep_map_face=sym.keep_map_face * w)
 
 
 def far_half_weights(sym: Symmetry, cam_center: np.ndarray, band: float = MIDLINE_BAND) -> np.ndarray:
@@ -60,7 +92,7 @@ def far_half_weights(sym: Symmetry, cam_center: np.ndarray, band: float = MIDLIN
 
 def frontalize_inplace(view: np.ndarray, cam_center: np.ndarray, sym: Symmetry, face_only: bool = False,
                        kernel: str = "auto", band: float = MIDLINE_BAND) -> np.ndarray:
-    """Give the far half of a frontal `view` (uint8 (H, W, 3), just rendered; written into and
-    returned) its mirror's colour (`far_half_weights`). `sym` comes from `prepare_frontalizer`;
+    """Give the far half of a `view` (uint8 (H, W, 3), just rendered; written into and returned)
+    its mirror's colour (`far_half_weights`), as far as `sym.keep_map` lets it. `sym` comes from `prepare_frontalizer`;
     `face_only`: only face pixels whose mirror is a face pixel (``face`` context)."""
     return blend_mirror_inplace(view, sym, far_half_weights(sym, cam_center, band), face_only, kernel)

@@ -24,7 +24,7 @@ from .aligned import align_inplane
 from .beyond_jaw import JawPhoto
 from .camera import Camera
 from .destreak import DestreakParams
-from .frontalize import frontalize_inplace, prepare_frontalizer
+from .frontalize import frontalize_inplace, frontalizer_kind, prepare_frontalizer
 from .hair_reach import HairReach
 from .jaw_side import JawChoice
 from .outputs import VIEW_ALIGNED
@@ -118,7 +118,7 @@ class Renderer:
                               default=None)
         # (pose, shape) -> mirror data of the frontalized views of turned inputs (`frontalize`)
         self.frontalizers: dict[tuple, object] = {}
-        frontal_tables: dict[tuple, LookupTable] = {}  # kept only until the targets are known
+        mirror_tables: dict[tuple, LookupTable] = {}  # frontalizable: kept only until the targets are known
         # (pose, shape) -> (the head+background warp's indices of the pixels whose head side the
         # bake borrowed, their true points): the table's true-side twin is made the first time a
         # photo turned that far needs it
@@ -130,8 +130,8 @@ class Renderer:
                 frontal = _is_frontal((t.yaw, t.pitch, t.roll))
                 sym = (sym_contexts and abs(t.yaw) <= settings.symmetry_max_yaw + 1e-6) or \
                     (settings.frontalize and frontal)
-                if frontal:
-                    frontal_tables[(pose_key(t.yaw, t.pitch, t.roll), int(t.shape_index))] = t
+                if frontalizer_kind(t.yaw, t.roll):
+                    mirror_tables[(pose_key(t.yaw, t.pitch, t.roll), int(t.shape_index))] = t
                 contexts = tuple(dict.fromkeys((settings.context, "face" if settings.unseen_views == "face"
                                                 else settings.context)))
                 side = (t.side_index, t.side_points, t.size[1])
@@ -159,9 +159,11 @@ class Renderer:
         yaws = [p[0] for p in self.poses if p[0] != 0]
         self.baked_side = 0 if not yaws else (1 if min(yaws) > 0 else (-1 if max(yaws) < 0 else 0))
         self.fixed_targets = parse_targets(settings.targets, self.poses)
-        if frontal_tables and self.frontalizes():
+        if mirror_tables and self.frontalizes():
             solid = settings.symmetry_context and settings.context == "head+background"
-            self.frontalizers = {k: prepare_frontalizer(t, solid_only=solid) for k, t in frontal_tables.items()}
+            self.frontalizers = {k: prepare_frontalizer(t, solid_only=solid,
+                                                        rim_only=frontalizer_kind(t.yaw, t.roll) == "rim")
+                                 for k, t in mirror_tables.items()}
         # per shape: its tables sorted by |yaw| (frontal first) for the PnP visibility masks; the
         # level ones where baked (a tilted table's mask moved the fit of tilted photos' turned views)
         level = [p for p in self.poses if abs(p[1]) < 0.51 and abs(p[2]) < 0.51]
@@ -202,14 +204,15 @@ class Renderer:
         return 1.0 if ratio <= limit else 1.0 / ratio
 
     def frontalizes(self) -> bool:
-        """Whether some photo gets a frontalized view: a frontal target (a fixed one, a near_view
-        rule's or ``frontalize``'s) for a photo turned frontalize_min_yaw .. frontalize_max_yaw,
-        and mirroring not switched off (``symmetry`` or ``frontalize``)."""
+        """Whether some photo gets a frontalized view: a frontal or slightly turned target
+        (`frontalizer_kind`; a fixed one, a near_view rule's or ``frontalize``'s) for a photo
+        turned frontalize_min_yaw .. frontalize_max_yaw, and mirroring not switched off
+        (``symmetry`` or ``frontalize``)."""
         s = self.settings
         if not (s.symmetry or s.frontalize) or s.frontalize_min_yaw >= s.frontalize_max_yaw:
             return False
         pitches = sorted({p[1] for p in self.poses})
-        return any(_is_frontal(p) for yaw in np.arange(s.frontalize_min_yaw, s.frontalize_max_yaw, 0.5)
+        return any(frontalizer_kind(p[0], p[2]) for yaw in np.arange(s.frontalize_min_yaw, s.frontalize_max_yaw, 0.5)
                    for pitch in pitches for p in self.targets(float(yaw), pitch))
 
     def targets(self, abs_yaw: float, pitch: float = 0.0) -> list[tuple]:
@@ -322,8 +325,8 @@ class Renderer:
         # a baked view looks straight at the head, a photo's camera at an off-centre face does not)
         seen_yaw = abs(self.view_yaw(guess))
         seen_pitch = guess.viewing_angles(self.view_center)[1]
-        # a frontal view of a photo turned this far is frontalized, whoever asked for it: soft
-        # symmetry leaves the far half smeared with the photo's wall, cheek and the other person
+        # a frontal (or slightly turned) view of a photo turned this far is frontalized, whoever
+        # asked for it: the far half is smeared with the photo's wall, cheek and the next person
         turned = bool(self.frontalizers) and s.frontalize_min_yaw <= seen_yaw < s.frontalize_max_yaw
         back = flipped and s.mirror_back  # a mirrored photo's views are mirrored back: the person as they are
         jaw, reach = photo_choices(s)  # one choice for all the photo's views
@@ -340,7 +343,8 @@ class Renderer:
             for shape in chosen:
                 table = self.with_true_side(pose, shape) if sees_side else by_shape[shape]
                 front = self.frontalizers.get((pose, shape)) if turned else None
-                if front is not None:  # a turned input's frontal view: its near half, mirrored
+                whole = front is not None and frontalizer_kind(pose[0], pose[2]) == "full"
+                if whole:  # a turned input's frontal view: its near half, mirrored
                     use_sym = None
                 elif table.symmetry is not None and s.frontalize and _is_frontal(pose):
                     use_sym = s.symmetry_params  # frontalized: soft symmetry even when render.symmetry is off
@@ -352,7 +356,7 @@ class Renderer:
                 # the mirror fills what the photo hides: frontalize's always, soft symmetry's only for
                 # photos turned less than frontalize_max_yaw (beyond, the photo sees the middle of the
                 # face edge-on: a pale patch down the nose and over the far eye, the face alone no better)
-                filled = front is not None or (use_sym is not None and seen_yaw < s.frontalize_max_yaw)
+                filled = whole or (use_sym is not None and seen_yaw < s.frontalize_max_yaw)
                 if not filled and hidden > s.max_unseen:
                     if s.unseen_views == "skip" or use_sym is not None or "face" not in table.warps:
                         skipped[view_name] = round(hidden, 3)

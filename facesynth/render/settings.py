@@ -229,8 +229,10 @@ SCHEMA = {
                             "profiles"),
         "frontalize_min_yaw": Field(35.0, float, "the frontal view (a fixed target's or frontalize's) of an input "
                                     "turned this far (degrees) or more is frontalized: the half of the face the photo "
-                                    "shows, mirrored onto the other half (far eye included) and the head with it; "
-                                    "nearer frontal, soft symmetry", check=within(0, 90)),
+                                    "shows, mirrored onto the other half (far eye included) and the head with it "
+                                    "(nearer frontal: soft symmetry); its views turned less than 25 degrees take the "
+                                    "mirror on the far side's face rim and head only (no wall or next person down "
+                                    "the far cheek)", check=within(0, 90)),
         "frontalize_max_yaw": Field(60.0, float, "frontalize: inputs turned this far (degrees) or more get no "
                                     "frontal view: the photo sees the middle of the face edge-on, and the frontal "
                                     "view shows pale stripes of background down the nose and forehead",
