@@ -66,7 +66,13 @@ def prepare_frontalizer(table: LookupTable, mirror_tol: float = 6.0, solid_only:
     else:
         no_eyes = dataclasses.replace(table, eye_mask=np.zeros_like(np.asarray(table.eye_mask, bool)))
         sym = prepare_symmetry(no_eyes, eye_feather=0.0, mirror_tol=mirror_tol)
-    if sym is None or not (solid_only or rim_only):
+    if sym is None:
+        return None
+    # what frontalize_inplace does not read (normals, the projected pairs and occluders of soft
+    # symmetry's weights) is dropped: a worker holds one of these per frontal and 22-degree table
+    sym = dataclasses.replace(sym, n=sym.n[:0], nP=sym.nP[:0], PP=sym.PP[:0], both=sym.both[:0],
+                              occluders=dataclasses.replace(sym.occluders, points=sym.occluders.points[:0]))
+    if not (solid_only or rim_only):
         return sym
     region = np.asarray(table.region)
     face = region == REGION_FACE

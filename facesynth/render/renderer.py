@@ -182,7 +182,8 @@ class Renderer:
 
     @property
     def nbytes(self) -> int:
-        return sum(t.nbytes for d in self.tables.values() for t in d.values())
+        return sum(t.nbytes for d in self.tables.values() for t in d.values()) + \
+            sum(f.nbytes for f in self.frontalizers.values() if f is not None)
 
     # ----------------------------------------------------------------- pieces
 
