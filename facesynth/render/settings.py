@@ -10,6 +10,7 @@ from ..manifest import MANIFEST_FIELDS
 from .camera import DEFAULT_FOCAL, DEFAULT_MAX_ERROR
 from .beyond_jaw import MODES as BEYOND_JAW_MODES
 from .hair_reach import MODES as REACH_MODES
+from .frontalize import RIM_VIEW_MAX
 from .jaw_side import MODES as JAW_MODES
 from .native import KERNELS
 from .prepared import CONTEXTS
@@ -230,7 +231,8 @@ SCHEMA = {
         "frontalize_min_yaw": Field(35.0, float, "the frontal view (a fixed target's or frontalize's) of an input "
                                     "turned this far (degrees) or more is frontalized: the half of the face the photo "
                                     "shows, mirrored onto the other half (far eye included) and the head with it "
-                                    "(nearer frontal: soft symmetry); its views turned less than 25 degrees take the "
+                                    "(nearer frontal: soft symmetry); its views turned less than "
+                                    f"{RIM_VIEW_MAX:g} degrees take the "
                                     "mirror on the far side's face rim and head only (no wall or next person down "
                                     "the far cheek)", check=within(0, 90)),
         "frontalize_max_yaw": Field(60.0, float, "frontalize: inputs turned this far (degrees) or more get no "
