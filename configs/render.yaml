@@ -125,7 +125,9 @@ render:
                            # texture the photo does not hold, e.g. a 55-degree view of a full profile; 1: off
   unseen_views: face       # such a view: face = rendered as the face alone on `background` (the head and background
                            # planes beside a face turned back towards the camera show the photo's face a second time);
-                           # skip = not written (items whose every target is skipped fail as unseen_face)
+                           # skip = not written (items whose every target is skipped fail as unseen_face); of a photo
+                           # turned frontalize_max_yaw or more, such a view turned 40 degrees or more less than the
+                           # photo (a profile's 0, 22 and 40) is never written
   refit_visible: true      # refit the pose on the landmarks the nearest baked view sees
   aligned: true            # also write the in-plane aligned view (similarity to a reference layout)
   aligned_size: null       # its side in pixels; null = the output size

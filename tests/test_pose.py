@@ -171,6 +171,30 @@ def test_a_fixed_frontal_target_of_a_profile_is_not_written(scene, tables_dir): 
     assert 0.0 in {v.pose[0] for v in front.render(img, lm, "k", profile).views}
 
 
+def test_a_profiles_views_turned_far_back_are_not_written(scene, tables_dir):  # noqa: F811
+    """A fixed targets list's 22- and 40-degree views of an 85-degree profile need its far half
+    and the middle of the face it sees edge-on: the face alone would be a patch of wall over the
+    nose and far eye, so they are skipped and reported (unseen_views face notwithstanding); its
+    55-degree view (30 degrees back, near_view's for a profile) is still the face alone, and the
+    75-degree view is whole. A 65-degree photo's 40-degree view (25 back) stays the face alone;
+    its 22-degree one (43 back) goes."""
+    targets = [22.0, 40.0, 55.0, 75.0]
+    r = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, targets=targets))
+    assert r.settings.unseen_views == "face"
+    img, lm = photo(scene, 85.0)
+    out = r.render(img, lm, "k", InputPose(85.0, 0.0, 0.0, 0.9, P.visible_landmarks(85.0)))
+    assert sorted({v.pose[0] for v in out.views}) == [55.0, 75.0]
+    assert sorted(out.skipped) == ["yaw22", "yaw40"] and list(out.face_only) == ["yaw55"]
+    img, lm = photo(scene, 65.0)
+    out = r.render(img, lm, "k", InputPose(65.0, 0.0, 0.0, 0.9, P.visible_landmarks(65.0)))
+    assert "yaw22" in out.skipped and "yaw40" not in out.skipped
+    assert {v.pose[0] for v in out.views} >= {40.0, 55.0, 75.0}
+    # near_view's views of the same profile: unchanged (55 the face alone, 75 whole)
+    near = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False))
+    out = near.render(*photo(scene, 85.0), "k", InputPose(85.0, 0.0, 0.0, 0.9, P.visible_landmarks(85.0)))
+    assert sorted({v.pose[0] for v in out.views}) == [55.0, 75.0] and not out.skipped
+
+
 class _FakeMesh(MeshFit):
     """A FaceMesh answer whose iBUG points are the reference seen at a given yaw."""
 

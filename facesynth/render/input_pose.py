@@ -45,6 +45,11 @@ class InputPose:
         return InputPose(-self.yaw, self.pitch, -self.roll, self.confidence, vis)
 
 
+# degrees: a view over max_unseen turned this much less than a photo turned frontalize_max_yaw or more
+# (the 22- and 40-degree views of a profile) is not written; the 55-degree view of a full profile is
+MAX_TURN_BACK = 40.0
+
+
 def check_confidence(pose: InputPose | None, min_confidence: float) -> None:
     """Raise ItemError ``unreliable_landmarks`` when the recorded confidence is below the bound."""
     if pose is None or min_confidence <= 0 or not math.isfinite(pose.confidence):

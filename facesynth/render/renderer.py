@@ -358,8 +358,12 @@ class Renderer:
                 # photos turned less than frontalize_max_yaw (beyond, the photo sees the middle of the
                 # face edge-on: a pale patch down the nose and over the far eye, the face alone no better)
                 filled = whole or (use_sym is not None and seen_yaw < s.frontalize_max_yaw)
+                # a profile's views turned far less than it (a 22-degree view of a 70-degree photo)
+                # need its far half and the middle it sees edge-on: the face alone is a patch of wall
+                # over the nose and far eye, so they are not written either
+                turned_back = seen_yaw >= s.frontalize_max_yaw and seen_yaw - abs(pose[0]) >= ip.MAX_TURN_BACK
                 if not filled and hidden > s.max_unseen:
-                    if s.unseen_views == "skip" or use_sym is not None or "face" not in table.warps:
+                    if s.unseen_views == "skip" or use_sym is not None or turned_back or "face" not in table.warps:
                         skipped[view_name] = round(hidden, 3)
                         break  # so no other shape of this pose is written either
                     context = "face"  # the face alone: no second face on the planes beside it

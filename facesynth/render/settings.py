@@ -11,6 +11,7 @@ from .camera import DEFAULT_FOCAL, DEFAULT_MAX_ERROR
 from .beyond_jaw import MODES as BEYOND_JAW_MODES
 from .hair_reach import MODES as REACH_MODES
 from .frontalize import RIM_VIEW_MAX
+from .input_pose import MAX_TURN_BACK
 from .jaw_side import MODES as JAW_MODES
 from .native import KERNELS
 from .prepared import CONTEXTS
@@ -245,9 +246,11 @@ SCHEMA = {
         "max_unseen": Field(0.1, float, "a target view (unless soft symmetry fills it) in which more than this "
                             "share of the landmarks it shows are ones the photo does not show (the landmarks' "
                             "per-point visibility) is rendered as unseen_views says: it would need texture the photo "
-                            "does not hold, e.g. a 55-degree view of a full profile (a doubled face); a frontal "
-                            "view with soft symmetry over it of a photo turned frontalize_max_yaw or more (a "
-                            "fixed targets list's) is not written, soft symmetry cannot fill it; 1: never",
+                            "does not hold, e.g. a 55-degree view of a full profile (a doubled face); such a view "
+                            "of a photo turned frontalize_max_yaw or more is not written when it is frontal with "
+                            f"soft symmetry over it or turned {MAX_TURN_BACK:g} degrees or more less than the photo (a fixed "
+                            "targets list's 0-, 22- and 40-degree views of a profile: a patch of wall over the "
+                            "nose and far eye); 1: never",
                             check=within(0, 1)),
         "unseen_views": Field("face", str, "a target view over max_unseen: render the face alone on `background` "
                               "(face; the head and background planes beside a face turned back towards the camera "
