@@ -176,7 +176,7 @@ def test_fixed_frontal_target_of_a_turned_photo_is_frontalized(scene, tables_dir
     tables = {(t.shape_index, round(t.yaw)): t for t in load_tables(tables_dir)}
     fixed = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, targets=[0.0, 40.0]))
     assert fixed.settings.frontalize_min_yaw == 35.0 and not fixed.settings.frontalize
-    assert fixed.frontalizers
+    assert fixed.frontalizers and {pose for pose, _ in fixed.frontalizers} == {(0.0, 0.0, 0.0)}  # not 22: no target
     v = frontal_view(fixed, img, lm, yaw)
     soft = render.Renderer.from_folder(tables_dir, render.RenderSettings(aligned=False, targets=[0.0, 40.0],
                                                                           frontalize_min_yaw=89.0))

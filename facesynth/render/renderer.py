@@ -159,11 +159,10 @@ class Renderer:
         yaws = [p[0] for p in self.poses if p[0] != 0]
         self.baked_side = 0 if not yaws else (1 if min(yaws) > 0 else (-1 if max(yaws) < 0 else 0))
         self.fixed_targets = parse_targets(settings.targets, self.poses)
-        if mirror_tables and self.frontalizes():
-            solid = settings.symmetry_context and settings.context == "head+background"
-            self.frontalizers = {k: prepare_frontalizer(t, solid_only=solid,
-                                                        rim_only=frontalizer_kind(t.yaw, t.roll) == "rim")
-                                 for k, t in mirror_tables.items()}
+        wanted = self.frontalized_poses() if mirror_tables else set()
+        solid = settings.symmetry_context and settings.context == "head+background"
+        self.frontalizers = {k: prepare_frontalizer(t, solid_only=solid, rim_only=frontalizer_kind(t.yaw, t.roll) == "rim")
+                             for k, t in mirror_tables.items() if k[0] in wanted}
         # per shape: its tables sorted by |yaw| (frontal first) for the PnP visibility masks; the
         # level ones where baked (a tilted table's mask moved the fit of tilted photos' turned views)
         level = [p for p in self.poses if abs(p[1]) < 0.51 and abs(p[2]) < 0.51]
@@ -204,17 +203,17 @@ class Renderer:
         ratio = float(cam.K[0, 0]) / max(depth, 1e-9) / self.view_scale
         return 1.0 if ratio <= limit else 1.0 / ratio
 
-    def frontalizes(self) -> bool:
-        """Whether some photo gets a frontalized view: a frontal or slightly turned target
-        (`frontalizer_kind`; a fixed one, a near_view rule's or ``frontalize``'s) for a photo
-        turned frontalize_min_yaw .. frontalize_max_yaw, and mirroring not switched off
-        (``symmetry`` or ``frontalize``)."""
+    def frontalized_poses(self) -> set[tuple]:
+        """The poses some photo gets a frontalized view at: frontal or slightly turned targets
+        (`frontalizer_kind`; a fixed list's, a near_view rule's or ``frontalize``'s) of photos
+        turned frontalize_min_yaw .. frontalize_max_yaw; none when mirroring is switched off
+        (neither ``symmetry`` nor ``frontalize``)."""
         s = self.settings
-        if not (s.symmetry or s.frontalize) or s.frontalize_min_yaw >= s.frontalize_max_yaw:
-            return False
+        if not (s.symmetry or s.frontalize):
+            return set()
         pitches = sorted({p[1] for p in self.poses})
-        return any(frontalizer_kind(p[0], p[2]) for yaw in np.arange(s.frontalize_min_yaw, s.frontalize_max_yaw, 0.5)
-                   for pitch in pitches for p in self.targets(float(yaw), pitch))
+        return {p for yaw in np.arange(s.frontalize_min_yaw, s.frontalize_max_yaw, 0.5) for pitch in pitches
+                for p in self.targets(float(yaw), pitch) if frontalizer_kind(p[0], p[2])}
 
     def targets(self, abs_yaw: float, pitch: float = 0.0) -> list[tuple]:
         """Target poses for an input of |yaw| `abs_yaw` and pitch `pitch` (its viewing angles,
