@@ -85,6 +85,13 @@ def is_mirror_frontal(yaw: float, roll: float) -> bool:
     return abs(yaw) < 0.51 and abs(roll) < 0.51
 
 
+def rim_weight(face: np.ndarray, scale: float) -> np.ndarray:
+    """float64 (H, W): the far side's mirror weight on bool (H, W) `face` by how far each pixel
+    lies inside its edge (`scale` px per mm): 1 within RIM_FULL mm, falling to 0 at RIM."""
+    inside = cv2.distanceTransform(face.astype(np.uint8), cv2.DIST_L2, 3) / scale  # mm in from the edge
+    return 1.0 - smoothstep(RIM_FULL, RIM, inside)
+
+
 def prepare_context_mirror(U: np.ndarray, region: np.ndarray, eye_mask: np.ndarray, K: np.ndarray, R: np.ndarray,
                            t: np.ndarray) -> ContextMirror | None:
     """The `ContextMirror` of a frontal table: U float (H, W, 3) its points, region uint8 (H, W),
@@ -98,11 +105,10 @@ def prepare_context_mirror(U: np.ndarray, region: np.ndarray, eye_mask: np.ndarr
     solid = finite & np.isin(region, (REGION_FACE, REGION_HEAD))
     scale = px_per_mm(K, R, t)  # at the head's centre
     gap = (cv2.distanceTransform((~solid).astype(np.uint8), cv2.DIST_L2, 3) / scale).astype(np.float32)
-    inside = cv2.distanceTransform(face.astype(np.uint8), cv2.DIST_L2, 3) / scale  # mm in from the face's edge
     eyes = np.asarray(eye_mask, bool)
     eyes = eyes | eyes[:, np.clip(mirror_sum - cols, 0, W - 1)]  # nor does an eye's colour go anywhere
     clear = smoothstep(0.0, EYE_FEATHER, cv2.distanceTransform((~eyes).astype(np.uint8), cv2.DIST_L2, 3))
-    weight = np.where(face, (1.0 - smoothstep(RIM_FULL, RIM, inside)) * clear,
+    weight = np.where(face, rim_weight(face, scale) * clear,
                       np.isin(region, CONTEXT_REGIONS).astype(np.float64))
     weight = np.where(finite & in_view, weight, 0.0)
     x = np.where(finite, U[..., 0], 0.0).astype(np.float32)

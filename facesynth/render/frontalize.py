@@ -23,7 +23,7 @@ or curtain fold beside the head.
 A view turned a little (less than `RIM_VIEW_MAX`) of such a photo sees its far side better
 than the photo does, and the generic face's far edge lands beyond the person's: a black wedge
 of wall down the cheek, the next person's face or hair at the jaw. There only the rim of the
-face (`context_mirror.RIM`, never the eyes) and the head take their mirror (`rim_only`): the far
+face (`context_mirror.rim_weight`, never the eyes) and the head take their mirror (`rim_only`): the far
 eye and the middle of the face are the photo's, which dlib's descriptor reads closer to the
 photo than their mirror."""
 
@@ -33,11 +33,9 @@ import dataclasses
 
 import numpy as np
 
-import cv2
-
 from ..tables import REGION_FACE, REGION_HEAD, LookupTable
 from .camera import px_per_mm
-from .context_mirror import EYE_FEATHER, RIM, RIM_FULL, is_mirror_frontal
+from .context_mirror import EYE_FEATHER, is_mirror_frontal, rim_weight
 from .surface import smoothstep
 from .symmetry import Symmetry, blend_mirror_inplace, prepare_symmetry
 
@@ -59,8 +57,7 @@ def prepare_frontalizer(table: LookupTable, mirror_tol: float = 6.0, solid_only:
     """The mirror data of `table` for frontalized views. It is soft symmetry's
     (`prepare_symmetry`), but the eye regions may take their mirror's colour too; `solid_only`:
     only face and head pixels (the background keeps its own colour); `rim_only`: only the head
-    and the face's outer RIM mm (in full within RIM_FULL of its edge), never the eyes nor from
-    them. None when no pixel has a mirror in the view."""
+    and the face's outer `context_mirror.RIM` mm (`rim_weight`), never the eyes nor from them. None when no pixel has a mirror in the view."""
     if rim_only:
         sym = prepare_symmetry(table, eye_feather=EYE_FEATHER, mirror_tol=mirror_tol)
     else:
@@ -77,8 +74,8 @@ def prepare_frontalizer(table: LookupTable, mirror_tol: float = 6.0, solid_only:
     region = np.asarray(table.region)
     face = region == REGION_FACE
     if rim_only:
-        inside = cv2.distanceTransform(face.astype(np.uint8), cv2.DIST_L2, 3) / px_per_mm(table.K, table.R, table.t)
-        w = np.where(face, 1.0 - smoothstep(RIM_FULL, RIM, inside), region == REGION_HEAD).astype(np.float32)
+        w = np.where(face, rim_weight(face, px_per_mm(table.K, table.R, table.t)), region == REGION_HEAD)
+        w = w.astype(np.float32)
     else:
         w = (face | (region == REGION_HEAD)).astype(np.float32)
     return dataclasses.replace(sym, keep_map=sym.keep_map * w, keep_map_face=sym.keep_map_face * w)
@@ -99,6 +96,6 @@ def far_half_weights(sym: Symmetry, cam_center: np.ndarray, band: float = MIDLIN
 def frontalize_inplace(view: np.ndarray, cam_center: np.ndarray, sym: Symmetry, face_only: bool = False,
                        kernel: str = "auto", band: float = MIDLINE_BAND) -> np.ndarray:
     """Give the far half of a `view` (uint8 (H, W, 3), just rendered; written into and returned)
-    its mirror's colour (`far_half_weights`), as far as `sym.keep_map` lets it. `sym` comes from `prepare_frontalizer`;
-    `face_only`: only face pixels whose mirror is a face pixel (``face`` context)."""
+    its mirror's colour (`far_half_weights`), as far as `sym.keep_map` lets it. `sym` comes from
+    `prepare_frontalizer`; `face_only`: only face pixels whose mirror is a face pixel (``face`` context)."""
     return blend_mirror_inplace(view, sym, far_half_weights(sym, cam_center, band), face_only, kernel)

@@ -161,7 +161,8 @@ class Renderer:
         self.fixed_targets = parse_targets(settings.targets, self.poses)
         wanted = self.frontalized_poses() if mirror_tables else set()
         solid = settings.symmetry_context and settings.context == "head+background"
-        self.frontalizers = {k: prepare_frontalizer(t, solid_only=solid, rim_only=frontalizer_kind(t.yaw, t.roll) == "rim")
+        self.frontalizers = {k: prepare_frontalizer(t, solid_only=solid,
+                                                    rim_only=frontalizer_kind(t.yaw, t.roll) == "rim")
                              for k, t in mirror_tables.items() if k[0] in wanted}
         # per shape: its tables sorted by |yaw| (frontal first) for the PnP visibility masks; the
         # level ones where baked (a tilted table's mask moved the fit of tilted photos' turned views)
